@@ -1,0 +1,1 @@
+"""scenefix ground package."""

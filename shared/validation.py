@@ -1,0 +1,41 @@
+"""Argument checks shared by the math modules.
+
+Every public function of the geometry core checks its inputs here, so a NaN or an infinity
+coming from a corrupted MAVLink field fails loudly with the argument's name instead of
+propagating into a published position.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def require_finite(**arrays) -> None:
+    """Raise ``ValueError`` naming the first argument that holds NaN or +/-inf.
+
+    Each keyword is an argument name and its value (scalar or array-like of numbers).
+    """
+    for name, value in arrays.items():
+        try:
+            arr = np.asarray(value, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{name} must be numeric, got {value!r}") from exc
+        if not np.all(np.isfinite(arr)):
+            raise ValueError(f"{name} must be finite, got {value!r}")
+
+
+def require_positive(**arrays) -> None:
+    """Raise ``ValueError`` naming the first argument that is not finite and > 0."""
+    require_finite(**arrays)
+    for name, value in arrays.items():
+        if not np.all(np.asarray(value, dtype=float) > 0.0):
+            raise ValueError(f"{name} must be > 0, got {value!r}")
+
+
+def as_vector(name: str, value, length: int) -> np.ndarray:
+    """Return ``value`` as a finite float vector of ``length`` elements (last axis)."""
+    arr = np.asarray(value, dtype=float)
+    if arr.shape[-1:] != (length,):
+        raise ValueError(f"{name} must have a last dimension of {length}, got shape {arr.shape}")
+    require_finite(**{name: arr})
+    return arr

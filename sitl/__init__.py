@@ -1,0 +1,1 @@
+"""scenefix sitl package."""
