@@ -1,0 +1,370 @@
+"""Position conversion between the two vehicles: Eq. 16 (static), Eq. 17-18 (moving), the
+general ray / ground-plane intersection, and the analytic sensitivity of Eq. 16.
+
+Frames and conventions: local NED (x North, y East, z Down) or its horizontal part (N, E) for
+Eq. 16, or ENU (E, N) where the name says so; gimbal yaw clockwise from North, gimbal pitch from
+the horizon, negative looking down (MAVLink), so the paper's depression angle is ``-pitch``.
+The ground is a horizontal plane; its height is always an explicit argument (the "height
+datum"): ``height_above_ground_m`` is the UAV's height above the plane the target stands on,
+i.e. ``uav_alt_m - ground_alt_m`` in one common datum (both AMSL, or both relative to home).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.camera import CameraIntrinsics, ray_ned_from_pixel
+from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+from shared.validation import as_vector, require_finite, require_positive
+
+GRAVITY_MPS2 = 9.80665
+G_NED_MPS2 = np.array([0.0, 0.0, GRAVITY_MPS2])
+"""Gravity in NED (points down, +z)."""
+
+MIN_DEPRESSION_RAD = 1e-6
+"""Lines of sight less than this below the horizon never reach the ground plane."""
+
+
+class NoGroundIntersection(ValueError):
+    """The line of sight is at or above the horizon (or the plane is above the camera):
+    it does not hit the ground, so there is no position, not a huge number."""
+
+
+def height_above_ground_m(uav_alt_m: float, ground_alt_m: float) -> float:
+    """The UAV's height above the ground plane (m): ``uav_alt_m - ground_alt_m``, both in the
+    same datum (AMSL, ellipsoid, or relative to home). Must be > 0."""
+    require_finite(uav_alt_m=uav_alt_m, ground_alt_m=ground_alt_m)
+    h = uav_alt_m - ground_alt_m
+    if h <= 0:
+        raise NoGroundIntersection(
+            f"UAV at {uav_alt_m:.2f} m is not above the ground plane at {ground_alt_m:.2f} m")
+    return h
+
+
+def _depression_rad(gimbal_pitch_rad: float) -> float:
+    depression = -gimbal_pitch_rad
+    if depression <= MIN_DEPRESSION_RAD:
+        raise NoGroundIntersection(
+            f"gimbal pitch {math.degrees(gimbal_pitch_rad):.3f} deg is at or above the horizon: "
+            "the line of sight has no ground intersection")
+    if depression > math.pi / 2 + 1e-9:
+        raise ValueError(f"gimbal_pitch_rad must be >= -pi/2 (straight down), got {gimbal_pitch_rad}")
+    return depression
+
+
+def horizontal_range_m(height_above_ground_m_: float, gimbal_pitch_rad: float) -> float:
+    """Eq. 16's range: ground distance (m) from the UAV's nadir to the point on the boresight,
+    ``h * cot(theta_p)`` with theta_p = -pitch the depression angle (rad), h > 0 in m.
+    Raises :class:`NoGroundIntersection` for a line of sight at or above the horizon."""
+    require_positive(height_above_ground_m=height_above_ground_m_)
+    require_finite(gimbal_pitch_rad=gimbal_pitch_rad)
+    depression = _depression_rad(gimbal_pitch_rad)
+    return height_above_ground_m_ * math.cos(depression) / math.sin(depression)
+
+
+def target_ne_from_uav(uav_ne_m, gimbal_yaw_rad: float, gimbal_pitch_rad: float,
+                       height_above_ground_m_: float) -> np.ndarray:
+    """Eq. 16, target from UAV: ``M1 = M2 + h cot(theta_p) [cos yaw, sin yaw]`` in (N, E) metres.
+
+    Args:
+        uav_ne_m: UAV horizontal position (North, East), m, local frame.
+        gimbal_yaw_rad: earth-frame boresight azimuth, clockwise from North, rad.
+        gimbal_pitch_rad: boresight elevation, negative below the horizon, rad.
+        height_above_ground_m_: UAV height above the target's ground plane, m (> 0).
+
+    In the paper's (x East, y North) this is ``+ range [sin yaw, cos yaw]``: the target is
+    *ahead* of the UAV along the line of sight. The paper prints a single "+" for the UAV
+    from the target, which is wrong in sign for that direction (see :func:`uav_ne_from_target`).
+    """
+    uav = as_vector("uav_ne_m", uav_ne_m, 2)
+    require_finite(gimbal_yaw_rad=gimbal_yaw_rad)
+    rng = horizontal_range_m(height_above_ground_m_, gimbal_pitch_rad)
+    return uav + rng * np.array([math.cos(gimbal_yaw_rad), math.sin(gimbal_yaw_rad)])
+
+
+def uav_ne_from_target(target_ne_m, gimbal_yaw_rad: float, gimbal_pitch_rad: float,
+                       height_above_ground_m_: float) -> np.ndarray:
+    """Eq. 16, UAV from target: ``M2 = M1 - h cot(theta_p) [cos yaw, sin yaw]`` in (N, E) m.
+
+    Same arguments as :func:`target_ne_from_uav`, with the target's (N, E) position given. This
+    is the direction that positions the UAV from a ground vehicle that has a scene fix.
+    """
+    tgt = as_vector("target_ne_m", target_ne_m, 2)
+    require_finite(gimbal_yaw_rad=gimbal_yaw_rad)
+    rng = horizontal_range_m(height_above_ground_m_, gimbal_pitch_rad)
+    return tgt - rng * np.array([math.cos(gimbal_yaw_rad), math.sin(gimbal_yaw_rad)])
+
+
+def target_geodetic_from_uav(uav_lat_deg: float, uav_lon_deg: float, uav_alt_m: float,
+                             ground_alt_m: float, gimbal_yaw_rad: float,
+                             gimbal_pitch_rad: float) -> tuple[float, float, float]:
+    """Eq. 16 on WGS84: the ground point on the boresight, (lat_deg, lon_deg, ground_alt_m).
+
+    ``uav_alt_m`` and ``ground_alt_m`` share one datum (e.g. both AMSL). Computed in a local
+    tangent plane at the UAV, so it is exact for the flat-ground model at any range.
+    """
+    h = height_above_ground_m(uav_alt_m, ground_alt_m)
+    origin = GeodeticOrigin(uav_lat_deg, uav_lon_deg, ground_alt_m)
+    n, e = target_ne_from_uav([0.0, 0.0], gimbal_yaw_rad, gimbal_pitch_rad, h)
+    lat, lon, _ = geodetic_from_enu([e, n, 0.0], origin)
+    return float(lat), float(lon), float(ground_alt_m)
+
+
+def uav_geodetic_from_target(target_lat_deg: float, target_lon_deg: float, ground_alt_m: float,
+                             uav_alt_m: float, gimbal_yaw_rad: float,
+                             gimbal_pitch_rad: float) -> tuple[float, float, float]:
+    """Eq. 16 on WGS84, the other direction: the UAV's (lat_deg, lon_deg, uav_alt_m) from the
+    target's position on the ground and the UAV's own height (same datum as ``ground_alt_m``).
+
+    The gimbal yaw is measured from North *at the UAV*, which differs from North at the target
+    by the meridian convergence (~1 mm per 100 m of range at mid latitudes). So the first
+    estimate, made in the target's tangent plane, is refined until
+    :func:`target_geodetic_from_uav` of the result returns the target (exact inverse).
+    """
+    h = height_above_ground_m(uav_alt_m, ground_alt_m)
+    origin = GeodeticOrigin(target_lat_deg, target_lon_deg, ground_alt_m)
+    n, e = uav_ne_from_target([0.0, 0.0], gimbal_yaw_rad, gimbal_pitch_rad, h)
+    guess_en = np.array([e, n])
+    for _ in range(3):
+        lat, lon, _ = geodetic_from_enu([guess_en[0], guess_en[1], 0.0], origin)
+        tlat, tlon, _ = target_geodetic_from_uav(float(lat), float(lon), uav_alt_m, ground_alt_m,
+                                                 gimbal_yaw_rad, gimbal_pitch_rad)
+        miss = enu_from_geodetic(tlat, tlon, ground_alt_m, origin)[:2]
+        guess_en = guess_en - miss
+        if float(np.hypot(*miss)) < 1e-6:
+            break
+    lat, lon, _ = geodetic_from_enu([guess_en[0], guess_en[1], 0.0], origin)
+    return float(lat), float(lon), float(uav_alt_m)
+
+
+def ray_ground_intersection_ned(origin_ned_m, direction_ned, ground_down_m: float) -> np.ndarray:
+    """Intersection (NED, m) of the ray ``origin + s * direction`` (s > 0) with the horizontal
+    plane ``z = ground_down_m`` (NED down coordinate of the ground).
+
+    Raises :class:`NoGroundIntersection` when the ray points at or above the horizon or the
+    plane is not below the origin.
+    """
+    o = as_vector("origin_ned_m", origin_ned_m, 3)
+    d = as_vector("direction_ned", direction_ned, 3)
+    require_finite(ground_down_m=ground_down_m)
+    norm = float(np.linalg.norm(d))
+    if norm == 0.0:
+        raise ValueError("direction_ned is the zero vector")
+    d = d / norm
+    depth_m = ground_down_m - o[2]
+    if depth_m <= 0:
+        raise NoGroundIntersection(f"ground plane (down {ground_down_m:.2f} m) is not below the camera "
+                                   f"(down {o[2]:.2f} m)")
+    if d[2] <= math.sin(MIN_DEPRESSION_RAD):
+        raise NoGroundIntersection("line of sight at or above the horizon: no ground intersection")
+    return o + d * (depth_m / d[2])
+
+
+def ground_point_from_pixel(u_px: float, v_px: float, intrinsics: CameraIntrinsics,
+                            camera_ned_m, gimbal_yaw_rad: float, gimbal_pitch_rad: float,
+                            gimbal_roll_rad: float, ground_down_m: float) -> np.ndarray:
+    """Eq. 13-16 for a general pixel: the ground point (NED, m) seen at pixel (u, v) by a camera
+    at ``camera_ned_m`` on a gimbal at the earth-frame angles given (rad). Reduces to Eq. 16
+    at the principal point."""
+    ray = ray_ned_from_pixel(u_px, v_px, intrinsics, gimbal_yaw_rad, gimbal_pitch_rad, gimbal_roll_rad)
+    return ray_ground_intersection_ned(camera_ned_m, ray, ground_down_m)
+
+
+def relative_position_ned_from_look(gimbal_yaw_rad: float, gimbal_pitch_rad: float,
+                                    height_above_ground_m_: float) -> np.ndarray:
+    """Eq. 16 as a relative vector: r = p_target - p_UAV in NED (m) for a gimbal locked on the
+    target: (range cos yaw, range sin yaw, +h)."""
+    n, e = target_ne_from_uav([0.0, 0.0], gimbal_yaw_rad, gimbal_pitch_rad, height_above_ground_m_)
+    return np.array([n, e, height_above_ground_m_])
+
+
+# --- Eq. 17-18: moving vehicles -------------------------------------------------------------
+
+def accel_ned_from_imu(specific_force_body_mps2, R_ned_from_body) -> np.ndarray:
+    """Kinematic acceleration in NED (m/s^2) from an accelerometer's specific force in the body
+    frame (FRD, m/s^2): ``a = R_ned_from_body @ f + g``. At rest, f = (0, 0, -g) gives 0.
+    Accepts f of shape (3,) with R (3, 3), or (N, 3) with R (N, 3, 3)."""
+    f = as_vector("specific_force_body_mps2", specific_force_body_mps2, 3)
+    R = np.asarray(R_ned_from_body, dtype=float)
+    require_finite(R_ned_from_body=R)
+    return np.einsum("...ij,...j->...i", R, f) + G_NED_MPS2
+
+
+def _cumtrapz(t_s: np.ndarray, y: np.ndarray) -> np.ndarray:
+    dt = np.diff(t_s)
+    inc = 0.5 * (y[1:] + y[:-1]) * (dt[:, None] if y.ndim > 1 else dt)
+    return np.concatenate([np.zeros_like(y[:1]), np.cumsum(inc, axis=0)], axis=0)
+
+
+def _check_times(t_s) -> np.ndarray:
+    t = np.asarray(t_s, dtype=float)
+    if t.ndim != 1 or t.size < 2:
+        raise ValueError(f"t_s must be a 1-D array of at least 2 samples, got shape {t.shape}")
+    require_finite(t_s=t)
+    if np.any(np.diff(t) <= 0):
+        raise ValueError("t_s must be strictly increasing")
+    return t
+
+
+@dataclass(frozen=True)
+class RelativeMotion:
+    """Eq. 17 increments since t0, per sample: ``dv_mps`` (N, 3) relative velocity change,
+    ``dyaw_rad`` and ``dpitch_rad`` (N,) relative yaw / pitch angle changes."""
+
+    dv_mps: np.ndarray
+    dyaw_rad: np.ndarray
+    dpitch_rad: np.ndarray
+
+
+def relative_motion_increments(t_s, accel_ground_mps2, accel_aerial_mps2, yaw_rate_ground_rad_s,
+                               yaw_rate_aerial_rad_s, pitch_rate_ground_rad_s,
+                               pitch_rate_aerial_rad_s) -> RelativeMotion:
+    """Eq. 17: from t0 = t_s[0] to each t_s[k] (trapezoidal rule),
+    dv = integral(a_ground - a_aerial) dt, dtheta_y = integral(w_y,ground - w_y,aerial) dt,
+    dtheta_p = integral(w_p,ground - w_p,aerial) dt.
+
+    Accelerations are (N, 3) in one common world frame (NED, m/s^2, see
+    :func:`accel_ned_from_imu`); rates are (N,) in rad/s. Times in s, strictly increasing.
+    """
+    t = _check_times(t_s)
+    ag = as_vector("accel_ground_mps2", accel_ground_mps2, 3)
+    aa = as_vector("accel_aerial_mps2", accel_aerial_mps2, 3)
+    rates = {}
+    for name, val in (("yaw_rate_ground_rad_s", yaw_rate_ground_rad_s),
+                      ("yaw_rate_aerial_rad_s", yaw_rate_aerial_rad_s),
+                      ("pitch_rate_ground_rad_s", pitch_rate_ground_rad_s),
+                      ("pitch_rate_aerial_rad_s", pitch_rate_aerial_rad_s)):
+        arr = np.asarray(val, dtype=float)
+        require_finite(**{name: arr})
+        if arr.shape != t.shape:
+            raise ValueError(f"{name} must have shape {t.shape}, got {arr.shape}")
+        rates[name] = arr
+    if ag.shape != (t.size, 3) or aa.shape != (t.size, 3):
+        raise ValueError("accelerations must have shape (len(t_s), 3)")
+    return RelativeMotion(
+        dv_mps=_cumtrapz(t, ag - aa),
+        dyaw_rad=_cumtrapz(t, rates["yaw_rate_ground_rad_s"] - rates["yaw_rate_aerial_rad_s"]),
+        dpitch_rad=_cumtrapz(t, rates["pitch_rate_ground_rad_s"] - rates["pitch_rate_aerial_rad_s"]),
+    )
+
+
+def propagate_relative_position(r0_ned_m, v_rel0_ned_mps, t_s, accel_rel_ned_mps2) -> tuple[np.ndarray,
+                                                                                            np.ndarray]:
+    """Eq. 18, implemented as intended: propagate r = p_target - p_UAV from the last look.
+
+    Args:
+        r0_ned_m: relative position at the look time t_s[0] (Eq. 16), NED, m.
+        v_rel0_ned_mps: relative velocity v_target - v_UAV at t_s[0], NED, m/s.
+        t_s: (N,) sample times, s, strictly increasing, t_s[0] = look time.
+        accel_rel_ned_mps2: (N, 3) relative acceleration a_target - a_UAV in NED (m/s^2), i.e.
+            both IMUs' specific forces rotated to the world frame (gravity cancels).
+
+    Returns ``(r_ned_m, v_rel_ned_mps)``, each (N, 3): ``v = v0 + dv`` (Eq. 17's dv) and
+    ``r = r0 + integral(v) dt`` (trapezoidal). The printed Eq. 18 multiplies a speed by
+    [sin dtheta_y, cos dtheta_y] of a *relative* angle change; the physical content is this
+    double integral of the world-frame relative acceleration.
+    """
+    t = _check_times(t_s)
+    r0 = as_vector("r0_ned_m", r0_ned_m, 3)
+    v0 = as_vector("v_rel0_ned_mps", v_rel0_ned_mps, 3)
+    a = as_vector("accel_rel_ned_mps2", accel_rel_ned_mps2, 3)
+    if a.shape != (t.size, 3):
+        raise ValueError(f"accel_rel_ned_mps2 must have shape ({t.size}, 3), got {a.shape}")
+    v = v0 + _cumtrapz(t, a)
+    r = r0 + _cumtrapz(t, v)
+    return r, v
+
+
+def relative_velocity_from_looks(t0_s: float, r0_ned_m, t1_s: float, r1_ned_m,
+                                 accel_rel_ned_mps2=None) -> np.ndarray:
+    """Relative velocity (NED, m/s) at ``t1_s`` from two Eq. 16 looks, with the mean relative
+    acceleration between them (NED, m/s^2, optional) correcting the finite difference:
+    ``v1 = (r1 - r0) / dt + a_mean * dt / 2`` (exact for constant acceleration)."""
+    require_finite(t0_s=t0_s, t1_s=t1_s)
+    dt = t1_s - t0_s
+    if dt <= 0:
+        raise ValueError(f"t1_s must be after t0_s, got dt = {dt}")
+    r0 = as_vector("r0_ned_m", r0_ned_m, 3)
+    r1 = as_vector("r1_ned_m", r1_ned_m, 3)
+    v = (r1 - r0) / dt
+    if accel_rel_ned_mps2 is not None:
+        v = v + as_vector("accel_rel_ned_mps2", accel_rel_ned_mps2, 3) * dt / 2.0
+    return v
+
+
+# --- Sensitivity of Eq. 16 -------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Eq16Sensitivity:
+    """First-order sensitivity of Eq. 16 at one geometry.
+
+    ``range_m``: horizontal range; ``drange_ddepression_m_per_rad`` = -h / sin^2(theta_p);
+    ``drange_dheight_m_per_m`` = cot(theta_p); ``dcross_dyaw_m_per_rad`` = range (a yaw error
+    moves the point sideways by range * d_yaw)."""
+
+    range_m: float
+    drange_ddepression_m_per_rad: float
+    drange_dheight_m_per_m: float
+    dcross_dyaw_m_per_rad: float
+
+
+def eq16_sensitivity(height_above_ground_m_: float, depression_rad: float) -> Eq16Sensitivity:
+    """Analytic partial derivatives of Eq. 16 at height h (m) and depression theta_p (rad,
+    positive below the horizon, in (0, pi/2])."""
+    require_positive(height_above_ground_m=height_above_ground_m_, depression_rad=depression_rad)
+    rng = horizontal_range_m(height_above_ground_m_, -depression_rad)
+    s = math.sin(depression_rad)
+    return Eq16Sensitivity(
+        range_m=rng,
+        drange_ddepression_m_per_rad=-height_above_ground_m_ / (s * s),
+        drange_dheight_m_per_m=math.cos(depression_rad) / s,
+        dcross_dyaw_m_per_rad=rng,
+    )
+
+
+@dataclass(frozen=True)
+class Eq16Error:
+    """1-sigma horizontal error of Eq. 16 (m): along the line of sight (from pitch and height
+    errors), across it (from yaw error), and the root-sum-square total."""
+
+    along_m: float
+    cross_m: float
+    total_m: float
+
+
+def eq16_position_error_m(height_above_ground_m_: float, depression_rad: float, sigma_pitch_rad: float,
+                          sigma_yaw_rad: float, sigma_height_m: float) -> Eq16Error:
+    """Propagate independent 1-sigma errors of gimbal pitch (rad), yaw (rad) and height (m)
+    through Eq. 16 to first order."""
+    require_finite(sigma_pitch_rad=sigma_pitch_rad, sigma_yaw_rad=sigma_yaw_rad,
+                   sigma_height_m=sigma_height_m)
+    if min(sigma_pitch_rad, sigma_yaw_rad, sigma_height_m) < 0:
+        raise ValueError("sigmas must be >= 0")
+    sens = eq16_sensitivity(height_above_ground_m_, depression_rad)
+    along = math.hypot(sens.drange_ddepression_m_per_rad * sigma_pitch_rad,
+                       sens.drange_dheight_m_per_m * sigma_height_m)
+    cross = abs(sens.dcross_dyaw_m_per_rad * sigma_yaw_rad)
+    return Eq16Error(along, cross, math.hypot(along, cross))
+
+
+def eq16_sensitivity_table(height_above_ground_m_: float, depressions_rad, sigma_pitch_rad: float,
+                           sigma_yaw_rad: float, sigma_height_m: float) -> list[dict]:
+    """Rows for the accuracy report: per depression angle, the range and the error each 1-sigma
+    input error causes (m), plus the total."""
+    rows = []
+    for dep in np.atleast_1d(np.asarray(depressions_rad, dtype=float)):
+        sens = eq16_sensitivity(height_above_ground_m_, float(dep))
+        err = eq16_position_error_m(height_above_ground_m_, float(dep), sigma_pitch_rad, sigma_yaw_rad,
+                                    sigma_height_m)
+        rows.append({
+            "depression_rad": float(dep),
+            "range_m": sens.range_m,
+            "err_from_pitch_m": abs(sens.drange_ddepression_m_per_rad) * sigma_pitch_rad,
+            "err_from_yaw_m": sens.dcross_dyaw_m_per_rad * sigma_yaw_rad,
+            "err_from_height_m": abs(sens.drange_dheight_m_per_m) * sigma_height_m,
+            "total_m": err.total_m,
+        })
+    return rows
