@@ -1,0 +1,114 @@
+"""``scenefix-ground``: the ground-unit process.
+
+Today it offers the fix computation the process is built around: ``fix`` turns a recognised
+scene's coordinate, the depth to its features and the camera heading into the camera's position
+(Eq. 8, exact rotation form), and ``centroid`` computes a scene's coordinate from its features
+(Eq. 5). Angles on the command line are degrees; everything inside is radians.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+
+from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+from shared.scene_geometry import camera_position_from_landmark, centroid_geodetic
+from shared.units import heading_rad_from_deg
+
+
+def _finite(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
+    return value
+
+
+def _latlon(text: str) -> tuple[float, float]:
+    try:
+        lat_s, lon_s = text.split(",")
+        return _finite(lat_s), _finite(lon_s)
+    except (ValueError, argparse.ArgumentTypeError) as exc:
+        raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees, got {text!r}") from exc
+
+
+def _emit(as_json: bool, result: dict) -> None:
+    if as_json:
+        print(json.dumps(result))
+    else:
+        print(" ".join(f"{k}={v:.7f}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
+
+
+def _cmd_fix(args: argparse.Namespace) -> int:
+    origin = GeodeticOrigin(args.landmark_lat_deg, args.landmark_lon_deg, 0.0)
+    landmark_en = enu_from_geodetic(args.landmark_lat_deg, args.landmark_lon_deg, 0.0, origin)[:2]
+    cam_en = camera_position_from_landmark(landmark_en, args.range_m, args.lateral_m,
+                                           heading_rad_from_deg(args.heading_deg))
+    lat, lon, _ = geodetic_from_enu([cam_en[0], cam_en[1], 0.0], origin)
+    _emit(args.json, {"camera_lat_deg": float(lat), "camera_lon_deg": float(lon)})
+    return 0
+
+
+def _cmd_centroid(args: argparse.Namespace) -> int:
+    lats = [p[0] for p in args.feature]
+    lons = [p[1] for p in args.feature]
+    lat, lon = centroid_geodetic(lats, lons)
+    _emit(args.json, {"scene_lat_deg": lat, "scene_lon_deg": lon, "features": len(lats)})
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="scenefix-ground",
+        description=(
+            "scenefix ground unit: runs next to an Intel RealSense D435i (and usually an ArduPilot "
+            "Rover autopilot); recognises geotagged scenes, ranges their signs from depth and "
+            "computes the camera's position (Wang et al. 2025, Eq. 4-8)."
+        ),
+        epilog="Example: scenefix-ground fix --landmark-lat-deg -35.3632 --landmark-lon-deg 149.1652 "
+               "--range-m 8.2 --lateral-m 1.5 --heading-deg 270",
+    )
+    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    fix = sub.add_parser("fix", help="camera position from a scene coordinate, depth and heading (Eq. 8)",
+                         description="Eq. 8 (exact rotation form): camera = landmark - R(heading) "
+                                     "[lateral, range]. Range is the depth along the level optical axis.")
+    fix.add_argument("--landmark-lat-deg", type=_finite, required=True, help="scene/landmark latitude, degrees")
+    fix.add_argument("--landmark-lon-deg", type=_finite, required=True, help="scene/landmark longitude, degrees")
+    fix.add_argument("--range-m", type=_finite, required=True, help="forward depth z to the landmark, m")
+    fix.add_argument("--lateral-m", type=_finite, default=0.0,
+                     help="landmark offset to the right of the optical axis, m (default 0)")
+    fix.add_argument("--heading-deg", type=_finite, required=True,
+                     help="camera heading, degrees clockwise from North (any value, normalised)")
+    fix.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    fix.set_defaults(func=_cmd_fix)
+    cen = sub.add_parser("centroid", help="scene coordinate as the centroid of its features (Eq. 5)",
+                         description="Eq. 5 polygon centroid in a local metric frame; 1 feature -> itself, "
+                                     "2 -> midpoint, collinear -> mean.")
+    cen.add_argument("--feature", type=_latlon, action="append", required=True, metavar="LAT,LON",
+                     help="a feature's WGS84 position in degrees; repeat in polygon order")
+    cen.add_argument("--json", action="store_true", help="print one JSON object instead of text")
+    cen.set_defaults(func=_cmd_centroid)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    try:
+        return int(args.func(args) or 0)
+    except ValueError as exc:
+        print(f"scenefix-ground: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
