@@ -1,0 +1,124 @@
+"""The planar INS EKF against a simulated drive: convergence, coasting through a 10 s gap,
+consistency (NEES), outlier gating and heading wrap."""
+
+import math
+
+import numpy as np
+import pytest
+
+from shared.ins_ekf import InsNoise, PlanarInsEkf, level_specific_force
+from shared.rotations import R_ned_from_body_euler
+
+IMU_HZ = 200.0
+
+
+def drive(duration_s=60.0, seed=0):
+    """Truth at IMU rate: speed 0 -> 5 m/s -> stop, turns both ways. Returns dict of arrays."""
+    dt = 1.0 / IMU_HZ
+    t = np.arange(0.0, duration_s, dt)
+    speed = np.clip(0.5 * t, 0, 5.0) * np.where(t > duration_s - 8, np.clip((duration_s - t) / 8, 0, 1), 1.0)
+    yaw_rate = 0.15 * np.sin(2 * np.pi * t / 25.0)
+    acc_fwd = np.gradient(speed, dt)
+    yaw = np.cumsum(yaw_rate) * dt + 0.3
+    vn, ve = speed * np.cos(yaw), speed * np.sin(yaw)
+    pn, pe = np.cumsum(vn) * dt, np.cumsum(ve) * dt
+    return dict(t=t, dt=dt, speed=speed, yaw=yaw, yaw_rate=yaw_rate, acc_fwd=acc_fwd, acc_right=speed * yaw_rate,
+                p=np.stack([pn, pe], 1), v=np.stack([vn, ve], 1))
+
+
+def run_filter(truth, seed=0, fix_hz=2.0, fix_sigma_m=0.5, gap=None, outlier_at_s=None):
+    rng = np.random.default_rng(seed)
+    bias_a = np.array([0.05, -0.03])
+    bias_g = 0.002
+    ekf = PlanarInsEkf(InsNoise())
+    ekf.initialise(truth["p"][0] + rng.normal(0, 0.5, 2), truth["yaw"][0] + rng.normal(0, 0.05), 0.7, 0.1)
+    fix_every = int(IMU_HZ / fix_hz)
+    log = []
+    for k in range(1, len(truth["t"])):
+        acc_true = np.array([truth["acc_fwd"][k], truth["acc_right"][k]])
+        acc = acc_true + bias_a + rng.normal(0, 0.05 * math.sqrt(IMU_HZ), 2)
+        gyro = truth["yaw_rate"][k] + bias_g + rng.normal(0, 1e-3 * math.sqrt(IMU_HZ))
+        assert ekf.predict(acc, gyro, truth["dt"])
+        t = truth["t"][k]
+        in_gap = gap is not None and gap[0] <= t < gap[1]
+        if k % fix_every == 0 and not in_gap:
+            z = truth["p"][k] + rng.normal(0, fix_sigma_m, 2)
+            res = ekf.update_position(z, np.eye(2) * fix_sigma_m ** 2)
+            if k % (fix_every * 4) == 0:
+                ekf.update_heading(truth["yaw"][k] + rng.normal(0, math.radians(2)), math.radians(2))
+            if outlier_at_s is not None and abs(t - outlier_at_s) < 0.5 / fix_hz:
+                bad = ekf.update_position(truth["p"][k] + [30.0, -20.0], np.eye(2) * fix_sigma_m ** 2)
+                log.append(("outlier", t, bad))
+            err = ekf.position_ne_m - truth["p"][k]
+            log.append(("fix", t, res, err, ekf.cov_position_ne_m2))
+        if k % 20 == 0:
+            log.append(("out", t, ekf.position_ne_m - truth["p"][k], ekf.cov_position_ne_m2,
+                        math.remainder(ekf.yaw_rad - truth["yaw"][k], 2 * math.pi)))
+    return ekf, log
+
+
+def test_converges_and_tracks():
+    truth = drive()
+    ekf, log = run_filter(truth)
+    outs = [r for r in log if r[0] == "out" and r[1] > 15.0]
+    err = np.array([np.hypot(*r[2]) for r in outs])
+    yaw_err = np.array([abs(r[4]) for r in outs])
+    assert np.median(err) < 0.4 and np.percentile(err, 95) < 0.8
+    assert np.degrees(np.median(yaw_err)) < 2.0
+    assert ekf.n_rejected == 0
+    # the gyro bias (0.002 rad/s) is learnt
+    assert ekf.x[7] == pytest.approx(0.002, abs=0.001)
+
+
+def test_coasts_through_a_10_s_gap_with_growing_covariance():
+    truth = drive()
+    ekf, log = run_filter(truth, gap=(30.0, 40.0))
+    outs = {round(r[1], 1): r for r in log if r[0] == "out"}
+    before, end = outs[30.0], outs[39.9]
+    assert np.hypot(*end[2]) < 3.0
+    assert np.trace(end[3]) > 4 * np.trace(before[3])
+    # the filter knows how uncertain it is: the error stays within 3 sigma of its covariance
+    d2 = float(end[2] @ np.linalg.solve(end[3], end[2]))
+    assert d2 < 11.8  # chi2(2) 99.7 %
+
+
+def test_consistency_nees():
+    truth = drive(40.0)
+    nees = []
+    for seed in range(6):
+        _, log = run_filter(truth, seed=seed)
+        for r in log:
+            if r[0] == "out" and r[1] > 10.0:
+                nees.append(float(r[2] @ np.linalg.solve(r[3], r[2])))
+    mean = float(np.mean(nees))
+    assert 0.5 < mean < 4.0, mean  # 2 degrees of freedom: ideal 2
+
+
+def test_outlier_is_gated():
+    truth = drive(30.0)
+    ekf, log = run_filter(truth, outlier_at_s=20.0)
+    bad = [r[2] for r in log if r[0] == "outlier"]
+    assert bad and not bad[0].accepted and "gate" in bad[0].reason
+    assert ekf.n_rejected == 1
+    errs = [np.hypot(*r[2]) for r in log if r[0] == "out" and r[1] > 20.0]
+    assert max(errs) < 1.0
+
+
+def test_heading_wrap_and_bad_imu():
+    ekf = PlanarInsEkf()
+    ekf.initialise([0, 0], math.radians(359.0), 1.0, math.radians(5))
+    res = ekf.update_heading(math.radians(1.0), math.radians(1.0))
+    assert res.accepted
+    assert math.degrees(math.remainder(ekf.yaw_rad, 2 * math.pi)) == pytest.approx(0.9, abs=0.3)
+    assert not ekf.predict([float("nan"), 0.0], 0.0, 0.005)
+    assert not ekf.predict([0.0, 0.0], 0.0, -0.005)
+    assert ekf.n_dropped_imu == 2
+    with pytest.raises(RuntimeError):
+        PlanarInsEkf().predict([0, 0], 0, 0.01)
+
+
+def test_level_specific_force():
+    R = R_ned_from_body_euler(0.1, -0.2, 0.0)
+    a_true_level = np.array([0.4, -0.3, 0.0])
+    f_body = R.T @ (a_true_level - [0, 0, 9.80665])
+    np.testing.assert_allclose(level_specific_force(f_body, 0.1, -0.2), a_true_level[:2], atol=1e-12)
