@@ -1,0 +1,177 @@
+"""Target tracking for the UAV gimbal (Eq. 13-15 as a control loop): a constant-velocity track in
+pixel space between detections, the pixel error turned into earth-frame yaw/pitch errors, a PI
+rate controller with feed-forward of the line-of-sight rate whose gain is bounded by the loop
+delay, and a search pattern when the target is lost. Pure math; angles in rad, time in s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.camera import CameraIntrinsics, gimbal_angles_to_centre
+from shared.units import wrap_pi
+from shared.validation import require_finite, require_positive
+
+PHASE_MARGIN_GAIN_DELAY = 0.8
+"""Keep kp * total loop delay below this for ~45 deg of phase margin (integrator plant + delay)."""
+
+
+class PixelTrack:
+    """Constant-velocity Kalman filter of the target's pixel position (u, v) and velocity
+    (px/s), independent per axis. ``lost_after_s`` without a detection -> lost."""
+
+    def __init__(self, meas_sigma_px: float = 2.0, accel_sigma_px_s2: float = 400.0,
+                 lost_after_s: float = 1.0) -> None:
+        require_positive(meas_sigma_px=meas_sigma_px, accel_sigma_px_s2=accel_sigma_px_s2,
+                         lost_after_s=lost_after_s)
+        self.meas_var = meas_sigma_px ** 2
+        self.q = accel_sigma_px_s2 ** 2
+        self.lost_after_s = lost_after_s
+        self.x = np.zeros(4)  # u, v, du, dv
+        self.P = np.eye(4)
+        self.t_s: float | None = None
+        self.t_last_detection_s: float | None = None
+
+    def _predict_to(self, t_s: float) -> None:
+        dt = t_s - self.t_s
+        if dt <= 0:
+            return
+        F = np.eye(4)
+        F[0, 2] = F[1, 3] = dt
+        G = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
+        self.x = F @ self.x
+        self.P = F @ self.P @ F.T + G @ G.T * self.q
+        self.t_s = t_s
+
+    def update(self, t_s: float, uv_px) -> None:
+        """A detection of the target centre at pixel (u, v) at time ``t_s``."""
+        require_finite(t_s=t_s, uv_px=uv_px)
+        uv = np.asarray(uv_px, dtype=float)
+        if self.t_s is None or self.lost(t_s):
+            self.x = np.array([uv[0], uv[1], 0.0, 0.0])
+            self.P = np.diag([self.meas_var, self.meas_var, 200.0 ** 2, 200.0 ** 2])
+            self.t_s = t_s
+        else:
+            self._predict_to(t_s)
+            H = np.zeros((2, 4))
+            H[0, 0] = H[1, 1] = 1.0
+            S = H @ self.P @ H.T + np.eye(2) * self.meas_var
+            K = self.P @ H.T @ np.linalg.inv(S)
+            self.x = self.x + K @ (uv - H @ self.x)
+            self.P = (np.eye(4) - K @ H) @ self.P
+        self.t_last_detection_s = t_s
+
+    def lost(self, t_s: float) -> bool:
+        return self.t_last_detection_s is None or t_s - self.t_last_detection_s > self.lost_after_s
+
+    def predict(self, t_s: float) -> np.ndarray | None:
+        """Predicted pixel position at ``t_s`` (does not change the state), None when lost."""
+        if self.lost(t_s):
+            return None
+        dt = max(t_s - self.t_s, 0.0)
+        return self.x[:2] + self.x[2:] * dt
+
+    def compensate_gimbal_motion(self, du_px: float, dv_px: float) -> None:
+        """Shift the track by the image motion the gimbal's own rotation caused (px)."""
+        self.x[0] += du_px
+        self.x[1] += dv_px
+
+
+def pointing_error_rad(u_px: float, v_px: float, intrinsics: CameraIntrinsics, gimbal_yaw_rad: float,
+                       gimbal_pitch_rad: float, gimbal_roll_rad: float = 0.0) -> tuple[float, float]:
+    """Earth-frame (yaw_error, pitch_error) in rad between the boresight and the target seen at
+    pixel (u, v): the Eq. 15 angles that would centre it minus the current angles."""
+    yaw_c, pitch_c = gimbal_angles_to_centre(u_px, v_px, intrinsics, gimbal_yaw_rad, gimbal_pitch_rad,
+                                             gimbal_roll_rad)
+    return float(wrap_pi(yaw_c - gimbal_yaw_rad)), float(pitch_c - gimbal_pitch_rad)
+
+
+class LosRateEstimator:
+    """Line-of-sight rate (rad/s) of the target direction, from successive earth-frame LOS
+    angles, low-pass filtered with time constant ``tau_s``."""
+
+    def __init__(self, tau_s: float = 0.3) -> None:
+        require_positive(tau_s=tau_s)
+        self.tau_s = tau_s
+        self.last: tuple[float, float, float] | None = None
+        self.rate_rad_s = np.zeros(2)
+
+    def update(self, t_s: float, yaw_rad: float, pitch_rad: float) -> np.ndarray:
+        require_finite(t_s=t_s, yaw_rad=yaw_rad, pitch_rad=pitch_rad)
+        if self.last is not None and t_s > self.last[0]:
+            dt = t_s - self.last[0]
+            raw = np.array([wrap_pi(yaw_rad - self.last[1]), pitch_rad - self.last[2]]) / dt
+            a = dt / (self.tau_s + dt)
+            self.rate_rad_s = (1 - a) * self.rate_rad_s + a * raw
+        self.last = (t_s, yaw_rad, pitch_rad)
+        return self.rate_rad_s.copy()
+
+    def reset(self) -> None:
+        self.last = None
+        self.rate_rad_s = np.zeros(2)
+
+
+@dataclass(frozen=True)
+class PiGains:
+    """PI gains on angle error: ``kp_per_s`` (rad/s per rad), ``ki_per_s2``; the integral term is
+    limited to ``i_limit_rad_s``."""
+
+    kp_per_s: float = 2.0
+    ki_per_s2: float = 0.5
+    i_limit_rad_s: float = math.radians(10.0)
+
+
+def max_stable_kp(loop_delay_s: float) -> float:
+    """Largest proportional gain (1/s) with ~45 deg phase margin for a rate-commanded gimbal
+    (an integrator) behind ``loop_delay_s`` of total delay: kp * delay <= 0.8."""
+    require_positive(loop_delay_s=loop_delay_s)
+    return PHASE_MARGIN_GAIN_DELAY / loop_delay_s
+
+
+class PiRateController:
+    """Yaw/pitch rate commands from angle errors: ``rate = ff + kp * e + ki * integral(e)``,
+    with kp bounded by the measured loop delay, the output limited to ``rate_max_rad_s`` and
+    conditional integration (no wind-up while saturated)."""
+
+    def __init__(self, gains: PiGains, rate_max_rad_s: float, loop_delay_s: float) -> None:
+        require_positive(rate_max_rad_s=rate_max_rad_s)
+        self.kp = min(gains.kp_per_s, max_stable_kp(loop_delay_s))
+        self.ki = gains.ki_per_s2
+        self.i_limit = gains.i_limit_rad_s
+        self.rate_max = rate_max_rad_s
+        self.integral = np.zeros(2)
+
+    def step(self, error_rad, dt_s: float, feed_forward_rad_s=(0.0, 0.0)) -> np.ndarray:
+        """(yaw_rate, pitch_rate) in rad/s for errors (yaw_err, pitch_err) in rad."""
+        e = np.asarray(error_rad, dtype=float)
+        ff = np.asarray(feed_forward_rad_s, dtype=float)
+        require_finite(error_rad=e, dt_s=dt_s, feed_forward_rad_s=ff)
+        unsat = ff + self.kp * e + self.ki * self.integral
+        saturated = np.abs(unsat) >= self.rate_max
+        grow = ~saturated | (np.sign(e) != np.sign(unsat))
+        self.integral = np.where(grow, self.integral + e * dt_s, self.integral)
+        if self.ki > 0:
+            lim = self.i_limit / self.ki
+            self.integral = np.clip(self.integral, -lim, lim)
+        out = ff + self.kp * e + self.ki * self.integral
+        return np.clip(out, -self.rate_max, self.rate_max)
+
+    def reset(self) -> None:
+        self.integral = np.zeros(2)
+
+
+def search_pattern(t_since_lost_s: float, last_yaw_rad: float, last_pitch_rad: float,
+                   sweep_rate_rad_s: float = math.radians(15.0), max_half_width_rad: float = math.radians(90.0),
+                   period_s: float = 6.0) -> tuple[float, float]:
+    """Earth-frame (yaw, pitch) targets of a widening sweep around the last known direction: yaw
+    oscillates with an amplitude growing at ``sweep_rate_rad_s`` up to ``max_half_width_rad``,
+    pitch nods +/- 10 deg (never above -5 deg, always looking at the ground)."""
+    require_finite(t_since_lost_s=t_since_lost_s, last_yaw_rad=last_yaw_rad, last_pitch_rad=last_pitch_rad)
+    t = max(t_since_lost_s, 0.0)
+    amp = min(math.radians(5.0) + sweep_rate_rad_s * t, max_half_width_rad)
+    yaw = last_yaw_rad + amp * math.sin(2 * math.pi * t / period_s)
+    pitch = last_pitch_rad + math.radians(10.0) * math.sin(2 * math.pi * t / (2.7 * period_s))
+    return float(yaw % (2 * math.pi)), float(min(max(pitch, -math.pi / 2), math.radians(-5.0)))
