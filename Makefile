@@ -13,6 +13,8 @@ $(STAMP): pyproject.toml
 	$(BIN)/python -m pip install --upgrade pip >/dev/null
 	$(BIN)/python -m pip install "$(TORCH_PIN)"
 	$(BIN)/python -m pip install -e ".[test]"
+	@# optional: the RealSense extra lets the tests play the real D435 recording (needs libusb-1.0-0)
+	-$(BIN)/python -m pip install -e ".[test,realsense]" || echo "note: pyrealsense2 unavailable, its tests will skip"
 	touch $(STAMP)
 
 install: $(STAMP)
