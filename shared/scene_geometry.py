@@ -179,3 +179,67 @@ def aerial_range_m(feature_size_m_: float, focal_uav_px: float, size_aerial_px: 
     require_positive(feature_size_m=feature_size_m_, focal_uav_px=focal_uav_px,
                      size_aerial_px=size_aerial_px)
     return feature_size_m_ * focal_uav_px / size_aerial_px
+
+
+def camera_pose_from_landmarks(landmarks_en_m, ranges_m, laterals_m) -> tuple[np.ndarray, float, float]:
+    """Camera position *and* heading from two or more landmarks of known position (a 2-D
+    resection, no magnetometer needed): the rigid transform that best maps the landmarks' camera
+    coordinates (lateral x_b to the right, forward z: Eq. 7-8 measurements) onto their local ENU
+    positions (least squares, Kabsch in 2-D).
+
+    Args:
+        landmarks_en_m: (n, 2) landmark positions (E, N), m, n >= 2.
+        ranges_m: (n,) forward depth z of each landmark, m.
+        laterals_m: (n,) lateral offset x_b of each landmark, m (right positive).
+
+    Returns ``(camera_en_m, heading_rad, rms_residual_m)``; heading clockwise from North in
+    [0, 2 pi). With exact inputs this inverts :func:`camera_position_from_landmark` for every
+    landmark at once. Raises ``ValueError`` when the landmarks are (nearly) coincident.
+    """
+    world = np.asarray(landmarks_en_m, dtype=float)
+    z = np.asarray(ranges_m, dtype=float).reshape(-1)
+    xb = np.asarray(laterals_m, dtype=float).reshape(-1)
+    if world.ndim != 2 or world.shape[1] != 2 or world.shape[0] < 2 or z.shape != (world.shape[0],) \
+            or xb.shape != z.shape:
+        raise ValueError("need n >= 2 landmarks (n, 2) with n ranges and n lateral offsets")
+    require_finite(landmarks_en_m=world, ranges_m=z, laterals_m=xb)
+    # camera-frame points in a right-handed (right, forward) = (x, y) plane, like (E, N) at heading 0
+    cam = np.stack([xb, z], axis=1)
+    wc, cc = world.mean(axis=0), cam.mean(axis=0)
+    W, C = world - wc, cam - cc
+    if np.sum(C * C) < 1e-6:
+        raise ValueError("landmarks coincide in the camera frame: heading is unobservable")
+    # rotation R (2x2) minimising |R C - W|: world = R cam + t
+    M = C.T @ W
+    angle = math.atan2(M[0, 1] - M[1, 0], M[0, 0] + M[1, 1])
+    c, s = math.cos(angle), math.sin(angle)
+    R = np.array([[c, -s], [s, c]])
+    t = wc - R @ cc
+    resid = world - (cam @ R.T + t)
+    # R rotates (right, forward) into (E, N): forward (0, 1) -> (sin th, cos th) means R = rot(-th)
+    heading = wrap_2pi(-angle)
+    return t, heading, float(np.sqrt(np.mean(np.sum(resid * resid, axis=1))))
+
+
+def heading_change_from_homography(H, intrinsics_K) -> float:
+    """Rotation about the camera's vertical axis (rad, positive = turned right/clockwise seen
+    from above) between a reference photo and a live frame related by the homography ``H``
+    (reference pixels -> live pixels), assuming the camera mostly rotated: R = K^-1 H K,
+    projected onto the nearest rotation. Adds to the reference photo's heading."""
+    Hm = np.asarray(H, dtype=float)
+    K = np.asarray(intrinsics_K, dtype=float)
+    if Hm.shape != (3, 3) or K.shape != (3, 3):
+        raise ValueError("H and intrinsics_K must be 3x3")
+    require_finite(H=Hm, intrinsics_K=K)
+    A = np.linalg.inv(K) @ Hm @ K
+    det = np.linalg.det(A)
+    if abs(det) < 1e-12:
+        raise ValueError("degenerate homography")
+    A = A / np.cbrt(det)
+    U, _, Vt = np.linalg.svd(A)
+    R = U @ Vt
+    if np.linalg.det(R) < 0:
+        R = U @ np.diag([1, 1, -1]) @ Vt
+    # R maps reference-camera rays to live-camera rays: live = R ref. A heading change of +d (turn
+    # right) makes a fixed world ray appear rotated by -d about the camera y (down) axis.
+    return -math.atan2(R[0, 2], R[2, 2])

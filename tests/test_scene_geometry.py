@@ -13,11 +13,13 @@ from shared.geodesy import GeodeticOrigin, enu_from_geodetic, ned_from_enu
 from shared.scene_geometry import (
     aerial_range_m,
     box_centre_px,
+    camera_pose_from_landmarks,
     camera_position_from_landmark,
     camera_position_quadrant_table,
     centroid_geodetic,
     depth_at_box_m,
     feature_size_m,
+    heading_change_from_homography,
     lateral_offset_m,
     polygon_centroid_m,
     stereo_depth_m,
@@ -172,3 +174,52 @@ def test_eq9_eq10_through_projection():
     assert aerial_range_m(size, uav.fx_px, uv_a[1, 0] - uv_a[0, 0]) == pytest.approx(z_aerial, rel=1e-9)
     with pytest.raises(ValueError, match="size_aerial_px"):
         aerial_range_m(size, uav.fx_px, 0.0)
+
+
+# --- resection and heading from homography -------------------------------------------------------
+
+@given(st.floats(0, 2 * math.pi), st.integers(2, 5), st.integers(0, 1000))
+@settings(max_examples=150, deadline=None)
+def test_resection_recovers_camera_position_and_heading(heading, n, seed):
+    rng = np.random.default_rng(seed)
+    cam_en = rng.uniform(-100, 100, 2)
+    R = R_ned_from_camera(heading, 0.0)
+    p_cam = np.stack([rng.uniform(-6, 6, n), np.zeros(n), rng.uniform(3, 25, n)], axis=1)
+    lm_ned = ned_from_enu(np.concatenate([cam_en, [0.0]])) + p_cam @ R.T
+    lm_en = lm_ned[:, [1, 0]]
+    if np.ptp(p_cam[:, 0]) < 0.5 and np.ptp(p_cam[:, 2]) < 0.5:
+        return
+    pos, hdg, rms = camera_pose_from_landmarks(lm_en, p_cam[:, 2], p_cam[:, 0])
+    np.testing.assert_allclose(pos, cam_en, atol=1e-6)
+    assert abs(math.remainder(hdg - heading, 2 * math.pi)) < 1e-8 and rms < 1e-6
+    # consistent with Eq. 8 for each landmark
+    for k in range(n):
+        np.testing.assert_allclose(camera_position_from_landmark(lm_en[k], p_cam[k, 2], p_cam[k, 0], hdg), cam_en,
+                                   atol=1e-6)
+
+
+def test_resection_with_depth_noise_and_degenerate_input():
+    rng = np.random.default_rng(4)
+    heading = math.radians(130)
+    f, r = np.array([math.sin(heading), math.cos(heading)]), np.array([math.cos(heading), -math.sin(heading)])
+    z = np.array([6.0, 9.0, 12.0])
+    xb = np.array([-3.0, 2.0, 4.0])
+    lm = np.array([10.0, 20.0]) + z[:, None] * f + xb[:, None] * r
+    pos, hdg, rms = camera_pose_from_landmarks(lm, z + rng.normal(0, 0.05, 3), xb + rng.normal(0, 0.05, 3))
+    assert np.hypot(*(pos - [10, 20])) < 0.3 and abs(math.degrees(hdg - heading)) < 1.5 and rms < 0.2
+    with pytest.raises(ValueError, match="unobservable"):
+        camera_pose_from_landmarks([[0, 0], [0, 0]], [5.0, 5.0], [1.0, 1.0])
+    with pytest.raises(ValueError, match="n >= 2"):
+        camera_pose_from_landmarks([[0, 0]], [5.0], [1.0])
+
+
+@pytest.mark.parametrize("turn_deg", [-25.0, -3.0, 0.0, 7.5, 30.0])
+def test_heading_change_from_pure_rotation_homography(turn_deg):
+    K = D435.K
+    # live camera turned right by turn_deg: world->live = R_live^T with R_ned_from_camera
+    R_ref = R_ned_from_camera(math.radians(40.0), 0.0)
+    R_live = R_ned_from_camera(math.radians(40.0 + turn_deg), 0.0)
+    R_live_from_ref = R_live.T @ R_ref
+    H = K @ R_live_from_ref @ np.linalg.inv(K)
+    H = H / H[2, 2] * 3.7  # homographies are up to scale
+    assert math.degrees(heading_change_from_homography(H, K)) == pytest.approx(turn_deg, abs=1e-9)
