@@ -124,15 +124,17 @@ def _rows_static(rng: np.random.Generator, look_times_s) -> list[tuple]:
         for label, noise in (("Eq.16 target<-UAV, exact gimbal", 0.0),
                              ("Eq.16 target<-UAV, gimbal 0.2 deg", math.radians(0.2))):
             tel = quantised_telemetry(t, rng, noise)
+            # one datum: AMSL; the ground is the home altitude, the UAV home + relative_alt
             h = height_above_ground_m(tel.relative_alt_m, 0.0)
-            lat, lon, _ = target_geodetic_from_uav(tel.lat_deg, tel.lon_deg, h, 0.0,
+            lat, lon, _ = target_geodetic_from_uav(tel.lat_deg, tel.lon_deg, ORIGIN.alt_m + h, ORIGIN.alt_m,
                                                    tel.gimbal_yaw_earth_rad, tel.gimbal_pitch_rad)
             est = ned_from_geodetic(lat, lon, ORIGIN.alt_m, ORIGIN)
             rows.append((t, label, tgt[0], tgt[1], est[0], est[1], _horizontal_error_m(lat, lon, tgt)))
         tel = quantised_telemetry(t, rng, 0.0)
         tlat, tlon, _ = geodetic_from_ned(tgt, ORIGIN)
-        ulat, ulon, _ = uav_geodetic_from_target(float(tlat), float(tlon), 0.0, tel.relative_alt_m,
-                                                 tel.gimbal_yaw_earth_rad, tel.gimbal_pitch_rad)
+        ulat, ulon, _ = uav_geodetic_from_target(float(tlat), float(tlon), ORIGIN.alt_m,
+                                                 ORIGIN.alt_m + tel.relative_alt_m, tel.gimbal_yaw_earth_rad,
+                                                 tel.gimbal_pitch_rad)
         est = ned_from_geodetic(ulat, ulon, ORIGIN.alt_m, ORIGIN)
         rows.append((t, "Eq.16 UAV<-target (ground fix)", uav[0], uav[1], est[0], est[1],
                      _horizontal_error_m(ulat, ulon, uav)))
