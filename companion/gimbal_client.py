@@ -1,0 +1,172 @@
+"""The companion's gimbal client: Gimbal Protocol v2 first, MAV_CMD_DO_MOUNT_CONTROL as fallback.
+
+A state machine driven by the messages the autopilot sends and by ``tick`` (time from an injected
+clock), which emits MAVLink through an injected ``send(msg_name, fields)``:
+
+    DISCOVERING --GIMBAL_MANAGER_INFORMATION--> CONFIGURING --ACK ACCEPTED--> MANAGER
+         | no answer after the retries                 | ACK DENIED/FAILED/UNSUPPORTED, or no ACK
+         v                                             v
+    MOUNT_FALLBACK  <----------------------------------+
+
+In MANAGER mode rate setpoints go out as GIMBAL_MANAGER_SET_ATTITUDE (rad/s); in MOUNT_FALLBACK
+the rates are integrated into angle targets sent with DO_MOUNT_CONTROL (degrees). Every switch is
+logged with its reason and kept in ``events``. ``stop`` sends an explicit zero rate (the 4.7 SITL
+kept turning after a rate stream stopped).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections.abc import Callable
+from dataclasses import replace
+from enum import Enum
+
+from shared import gimbal_commands as gc
+from shared.gimbal_commands import GimbalLimits
+
+log = logging.getLogger(__name__)
+
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+                    5: "IN_PROGRESS", 6: "CANCELLED"}
+
+
+class GimbalMode(str, Enum):
+    DISCOVERING = "discovering"
+    CONFIGURING = "configuring"
+    MANAGER = "manager"
+    MOUNT_FALLBACK = "mount_fallback"
+
+
+class GimbalClient:
+    """Takes and keeps control of one gimbal. ``send(msg_name, fields)`` sends a MAVLink message;
+    ``now_s()`` is the clock."""
+
+    def __init__(self, send: Callable[[str, dict], None], now_s: Callable[[], float], our_sysid: int,
+                 our_compid: int, target_system: int = 1, target_component: int = 1,
+                 limits: GimbalLimits | None = None, answer_timeout_s: float = 1.5, retries: int = 3,
+                 yaw_lock: bool = True) -> None:
+        self._send = send
+        self._now = now_s
+        self.our_sysid, self.our_compid = our_sysid, our_compid
+        self.target = (target_system, target_component)
+        self.limits = limits or GimbalLimits()
+        self.answer_timeout_s = answer_timeout_s
+        self.retries = retries
+        self.yaw_lock = yaw_lock
+        self.mode = GimbalMode.DISCOVERING
+        self.gimbal_device_id = 0
+        self.events: list[str] = []
+        self._tries = 0
+        self._asked_at: float | None = None
+        self._mount_target = [math.radians(-45.0), 0.0]  # pitch, yaw (vehicle frame), rad
+        self._last_t: float | None = None
+        self.in_control_confirmed = False
+
+    # --- protocol -------------------------------------------------------------------------------
+    def start(self) -> None:
+        """Begin discovery: MAV_CMD_REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION)."""
+        self._switch(GimbalMode.DISCOVERING, "start")
+        self._ask()
+
+    def _ask(self) -> None:
+        self._tries += 1
+        self._asked_at = self._now()
+        if self.mode is GimbalMode.DISCOVERING:
+            fields = gc.request_message_command(*self.target, gc.MSG_GIMBAL_MANAGER_INFORMATION)
+        else:
+            fields = gc.gimbal_manager_configure_command(*self.target, self.our_sysid, self.our_compid,
+                                                         self.gimbal_device_id)
+        self._send("COMMAND_LONG", fields)
+
+    def _switch(self, mode: GimbalMode, reason: str) -> None:
+        if mode is not self.mode or reason == "start":
+            text = f"gimbal: {self.mode.value} -> {mode.value}: {reason}"
+            log.info(text)
+            self.events.append(text)
+        self.mode = mode
+        self._tries = 0
+
+    def handle(self, msg) -> None:
+        """Feed every message from the autopilot's system."""
+        if msg.get_srcSystem() != self.target[0]:
+            return
+        kind = msg.get_type()
+        if kind == "GIMBAL_MANAGER_INFORMATION" and self.mode is GimbalMode.DISCOVERING:
+            self.gimbal_device_id = int(msg.gimbal_device_id)
+            self.limits = self._intersect_limits(msg)
+            self._switch(GimbalMode.CONFIGURING, f"manager found (device {self.gimbal_device_id})")
+            self._ask()
+        elif kind == "COMMAND_ACK" and getattr(msg, "target_system", self.our_sysid) in (0, self.our_sysid):
+            self._handle_ack(msg)
+        elif kind == "GIMBAL_MANAGER_STATUS" and self.mode is GimbalMode.MANAGER:
+            ours = (msg.primary_control_sysid, msg.primary_control_compid) == (self.our_sysid, self.our_compid)
+            if ours and not self.in_control_confirmed:
+                self.events.append("gimbal: GIMBAL_MANAGER_STATUS confirms primary control")
+            self.in_control_confirmed = ours
+
+    def _handle_ack(self, msg) -> None:
+        result = MAV_RESULT_NAMES.get(msg.result, str(msg.result))
+        if msg.command == gc.MAV_CMD_REQUEST_MESSAGE and self.mode is GimbalMode.DISCOVERING and msg.result not in (
+                MAV_RESULT_ACCEPTED, 5):
+            # the ACK to *our* request for information (not to another request made on the link)
+            if self._asked_at is not None:
+                self._switch(GimbalMode.MOUNT_FALLBACK, f"REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION) {result}")
+        elif msg.command == gc.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE and self.mode is GimbalMode.CONFIGURING:
+            if msg.result == MAV_RESULT_ACCEPTED:
+                self._switch(GimbalMode.MANAGER, "DO_GIMBAL_MANAGER_CONFIGURE accepted")
+            else:
+                self._switch(GimbalMode.MOUNT_FALLBACK, f"DO_GIMBAL_MANAGER_CONFIGURE {result}: gimbal control "
+                                                        "refused, using DO_MOUNT_CONTROL")
+        elif msg.command == gc.MAV_CMD_DO_MOUNT_CONTROL and msg.result != MAV_RESULT_ACCEPTED:
+            text = f"gimbal: DO_MOUNT_CONTROL {result}"
+            log.warning(text)
+            self.events.append(text)
+
+    def _intersect_limits(self, info) -> GimbalLimits:
+        vals = [info.pitch_min, info.pitch_max, info.yaw_min, info.yaw_max]
+        if not all(math.isfinite(v) for v in vals) or info.pitch_min >= info.pitch_max:
+            return self.limits
+        return replace(self.limits, pitch_min_rad=max(self.limits.pitch_min_rad, info.pitch_min),
+                       pitch_max_rad=min(self.limits.pitch_max_rad, info.pitch_max),
+                       yaw_min_rad=max(self.limits.yaw_min_rad, info.yaw_min),
+                       yaw_max_rad=min(self.limits.yaw_max_rad, info.yaw_max))
+
+    def tick(self) -> None:
+        """Retries and time-outs; call at the loop rate."""
+        if self.mode not in (GimbalMode.DISCOVERING, GimbalMode.CONFIGURING) or self._asked_at is None:
+            return
+        if self._now() - self._asked_at < self.answer_timeout_s:
+            return
+        if self._tries < self.retries:
+            self._ask()
+            return
+        what = "no GIMBAL_MANAGER_INFORMATION" if self.mode is GimbalMode.DISCOVERING else "no ACK to CONFIGURE"
+        self._switch(GimbalMode.MOUNT_FALLBACK, f"{what} after {self.retries} tries")
+
+    # --- setpoints ------------------------------------------------------------------------------
+    def command_rates(self, yaw_rate_rad_s: float, pitch_rate_rad_s: float) -> bool:
+        """Send one rate setpoint (call at 20-50 Hz). Returns False while still negotiating."""
+        t = self._now()
+        dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 0.5)
+        self._last_t = t
+        if self.mode is GimbalMode.MANAGER:
+            self._send("GIMBAL_MANAGER_SET_ATTITUDE", gc.gimbal_manager_set_attitude_rates(
+                *self.target, pitch_rate_rad_s, yaw_rate_rad_s, self.limits, yaw_lock=self.yaw_lock,
+                gimbal_device_id=self.gimbal_device_id))
+            return True
+        if self.mode is GimbalMode.MOUNT_FALLBACK:
+            self._mount_target[0] = self.limits.clamp_pitch(self._mount_target[0]
+                                                            + self.limits.clamp_rate(pitch_rate_rad_s) * dt)
+            self._mount_target[1] = self.limits.clamp_yaw(self._mount_target[1]
+                                                          + self.limits.clamp_rate(yaw_rate_rad_s) * dt)
+            self._send("COMMAND_LONG", gc.do_mount_control_command(*self.target, self._mount_target[0],
+                                                                   self._mount_target[1], self.limits))
+            return True
+        return False
+
+    def stop(self) -> None:
+        """An explicit zero rate (do not rely on the autopilot's rate timeout)."""
+        if self.mode is GimbalMode.MANAGER:
+            self.command_rates(0.0, 0.0)
