@@ -9,48 +9,31 @@ line are degrees, as an operator reads them from a ground station; everything in
 from __future__ import annotations
 
 import argparse
-import json
-import logging
-import math
 import sys
 
+from shared.cli_common import add_verbose, emit, finite_float, run_command
 from shared.conversion import NoGroundIntersection, target_geodetic_from_uav, uav_geodetic_from_target
 from shared.units import heading_rad_from_deg, rad_from_deg
 
 
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
-
-
 def _add_gimbal_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--gimbal-yaw-deg", type=_finite, required=True,
+    p.add_argument("--gimbal-yaw-deg", type=finite_float, required=True,
                    help="boresight azimuth in the earth frame, degrees clockwise from North "
                         "(for ArduPilot's vehicle-frame yaw, add the vehicle's heading)")
-    p.add_argument("--gimbal-pitch-deg", type=_finite, required=True,
+    p.add_argument("--gimbal-pitch-deg", type=finite_float, required=True,
                    help="boresight elevation, degrees, negative looking down (MAVLink convention)")
-    p.add_argument("--ground-alt-m", type=_finite, required=True,
+    p.add_argument("--ground-alt-m", type=finite_float, required=True,
                    help="altitude of the ground plane the target stands on, m, same datum as the UAV's")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of text")
 
 
-def _emit(args: argparse.Namespace, result: dict) -> None:
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(" ".join(f"{k}={v:.7f}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
 
 
 def _cmd_geolocate(args: argparse.Namespace) -> int:
     lat, lon, alt = target_geodetic_from_uav(args.uav_lat_deg, args.uav_lon_deg, args.uav_alt_m,
                                              args.ground_alt_m, heading_rad_from_deg(args.gimbal_yaw_deg),
                                              rad_from_deg(args.gimbal_pitch_deg))
-    _emit(args, {"target_lat_deg": lat, "target_lon_deg": lon, "target_alt_m": alt})
+    emit({"target_lat_deg": lat, "target_lon_deg": lon, "target_alt_m": alt}, args.json)
     return 0
 
 
@@ -58,7 +41,7 @@ def _cmd_locate_uav(args: argparse.Namespace) -> int:
     lat, lon, alt = uav_geodetic_from_target(args.target_lat_deg, args.target_lon_deg, args.ground_alt_m,
                                              args.uav_alt_m, heading_rad_from_deg(args.gimbal_yaw_deg),
                                              rad_from_deg(args.gimbal_pitch_deg))
-    _emit(args, {"uav_lat_deg": lat, "uav_lon_deg": lon, "uav_alt_m": alt})
+    emit({"uav_lat_deg": lat, "uav_lon_deg": lon, "uav_alt_m": alt}, args.json)
     return 0
 
 
@@ -73,41 +56,31 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example: scenefix-companion geolocate --uav-lat-deg -35.3632 --uav-lon-deg 149.1652 "
                "--uav-alt-m 634 --ground-alt-m 584 --gimbal-yaw-deg 90 --gimbal-pitch-deg -45",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_verbose(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     geo = sub.add_parser("geolocate", help="ground target position from the UAV's fix and gimbal angles (Eq. 16)",
                          description="Eq. 16, target from UAV: the point on the ground that the gimbal's "
                                      "boresight hits, on a flat ground plane at --ground-alt-m.")
-    geo.add_argument("--uav-lat-deg", type=_finite, required=True, help="UAV latitude, WGS84 degrees")
-    geo.add_argument("--uav-lon-deg", type=_finite, required=True, help="UAV longitude, WGS84 degrees")
-    geo.add_argument("--uav-alt-m", type=_finite, required=True, help="UAV altitude, m (same datum as ground)")
+    geo.add_argument("--uav-lat-deg", type=finite_float, required=True, help="UAV latitude, WGS84 degrees")
+    geo.add_argument("--uav-lon-deg", type=finite_float, required=True, help="UAV longitude, WGS84 degrees")
+    geo.add_argument("--uav-alt-m", type=finite_float, required=True, help="UAV altitude, m (same datum as ground)")
     _add_gimbal_args(geo)
     geo.set_defaults(func=_cmd_geolocate)
     loc = sub.add_parser("locate-uav", help="UAV position from the ground vehicle's fix and gimbal angles (Eq. 16)",
                          description="Eq. 16, UAV from target: where the UAV must be for its gimbal, at "
                                      "the given angles and altitude, to look at the target.")
-    loc.add_argument("--target-lat-deg", type=_finite, required=True, help="target latitude, WGS84 degrees")
-    loc.add_argument("--target-lon-deg", type=_finite, required=True, help="target longitude, WGS84 degrees")
-    loc.add_argument("--uav-alt-m", type=_finite, required=True, help="UAV altitude, m (same datum as ground)")
+    loc.add_argument("--target-lat-deg", type=finite_float, required=True, help="target latitude, WGS84 degrees")
+    loc.add_argument("--target-lon-deg", type=finite_float, required=True, help="target longitude, WGS84 degrees")
+    loc.add_argument("--uav-alt-m", type=finite_float, required=True, help="UAV altitude, m (same datum as ground)")
     _add_gimbal_args(loc)
     loc.set_defaults(func=_cmd_locate_uav)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except NoGroundIntersection as exc:
-        print(f"scenefix-companion: no position: {exc}", file=sys.stderr)
-        return 3
-    except ValueError as exc:
-        print(f"scenefix-companion: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(build_parser(), argv, "scenefix-companion",
+                       ((NoGroundIntersection, 3, "no position"),))
 
 
 if __name__ == "__main__":  # pragma: no cover

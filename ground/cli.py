@@ -9,39 +9,22 @@ scene's coordinate, the depth to its features and the camera heading into the ca
 from __future__ import annotations
 
 import argparse
-import json
-import logging
-import math
 import sys
 
+from shared.cli_common import add_verbose, emit, finite_float, run_command
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
 from shared.scene_geometry import camera_position_from_landmark, centroid_geodetic
 from shared.units import heading_rad_from_deg
 
 
-def _finite(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from exc
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text!r}")
-    return value
-
-
 def _latlon(text: str) -> tuple[float, float]:
     try:
         lat_s, lon_s = text.split(",")
-        return _finite(lat_s), _finite(lon_s)
+        return finite_float(lat_s), finite_float(lon_s)
     except (ValueError, argparse.ArgumentTypeError) as exc:
         raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees, got {text!r}") from exc
 
 
-def _emit(as_json: bool, result: dict) -> None:
-    if as_json:
-        print(json.dumps(result))
-    else:
-        print(" ".join(f"{k}={v:.7f}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
 
 
 def _cmd_fix(args: argparse.Namespace) -> int:
@@ -50,7 +33,7 @@ def _cmd_fix(args: argparse.Namespace) -> int:
     cam_en = camera_position_from_landmark(landmark_en, args.range_m, args.lateral_m,
                                            heading_rad_from_deg(args.heading_deg))
     lat, lon, _ = geodetic_from_enu([cam_en[0], cam_en[1], 0.0], origin)
-    _emit(args.json, {"camera_lat_deg": float(lat), "camera_lon_deg": float(lon)})
+    emit({"camera_lat_deg": float(lat), "camera_lon_deg": float(lon)}, args.json)
     return 0
 
 
@@ -58,7 +41,7 @@ def _cmd_centroid(args: argparse.Namespace) -> int:
     lats = [p[0] for p in args.feature]
     lons = [p[1] for p in args.feature]
     lat, lon = centroid_geodetic(lats, lons)
-    _emit(args.json, {"scene_lat_deg": lat, "scene_lon_deg": lon, "features": len(lats)})
+    emit({"scene_lat_deg": lat, "scene_lon_deg": lon, "features": len(lats)}, args.json)
     return 0
 
 
@@ -73,18 +56,18 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Example: scenefix-ground fix --landmark-lat-deg -35.3632 --landmark-lon-deg 149.1652 "
                "--range-m 8.2 --lateral-m 1.5 --heading-deg 270",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_verbose(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     fix = sub.add_parser("fix", help="camera position from a scene coordinate, depth and heading (Eq. 8)",
                          description="Eq. 8 (exact rotation form): camera = landmark - R(heading) "
                                      "[lateral, range]. Range is the depth along the level optical axis.")
-    fix.add_argument("--landmark-lat-deg", type=_finite, required=True, help="scene/landmark latitude, degrees")
-    fix.add_argument("--landmark-lon-deg", type=_finite, required=True, help="scene/landmark longitude, degrees")
-    fix.add_argument("--range-m", type=_finite, required=True, help="forward depth z to the landmark, m")
-    fix.add_argument("--lateral-m", type=_finite, default=0.0,
+    fix.add_argument("--landmark-lat-deg", type=finite_float, required=True, help="scene/landmark latitude, degrees")
+    fix.add_argument("--landmark-lon-deg", type=finite_float, required=True, help="scene/landmark longitude, degrees")
+    fix.add_argument("--range-m", type=finite_float, required=True, help="forward depth z to the landmark, m")
+    fix.add_argument("--lateral-m", type=finite_float, default=0.0,
                      help="landmark offset to the right of the optical axis, m (default 0)")
-    fix.add_argument("--heading-deg", type=_finite, required=True,
+    fix.add_argument("--heading-deg", type=finite_float, required=True,
                      help="camera heading, degrees clockwise from North (any value, normalised)")
     fix.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     fix.set_defaults(func=_cmd_fix)
@@ -99,15 +82,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    try:
-        return int(args.func(args) or 0)
-    except ValueError as exc:
-        print(f"scenefix-ground: error: {exc}", file=sys.stderr)
-        return 2
+    return run_command(build_parser(), argv, "scenefix-ground")
 
 
 if __name__ == "__main__":  # pragma: no cover
