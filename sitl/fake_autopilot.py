@@ -1,0 +1,446 @@
+"""A fake ArduPilot autopilot + Gimbal Protocol v2 gimbal manager behind a real UDP socket.
+
+:class:`FakeAutopilot` flies the UAV of a precomputed :class:`~sitl.trajectory.Truth` (position
+and attitude follow the scenario), while its gimbal is a live :class:`~sitl.gimbal.GimbalModel`
+moved only by the MAVLink commands it receives: the UAV frame rendered by
+:meth:`FakeAutopilot.render_uav_frame` shows what those commands made the camera look at (closed
+loop).
+
+What it speaks (MAVLink2, sysid 1 / compid 1 like an ArduCopter; facts from
+``../shared/docs/MAVLINK.md``, measured on ArduPilot 4.7 SITL):
+
+- streams HEARTBEAT, SYSTEM_TIME, ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GPS_RAW_INT
+  (fix_type 0 in the GPS-denied windows), SCALED_IMU, HIGHRES_IMU, DISTANCE_SENSOR,
+  GIMBAL_DEVICE_ATTITUDE_STATUS (flags 44 / 60, quaternion with vehicle-frame yaw, angular
+  velocities NaN, ``gimbal_device_id`` 1, sent by the autopilot component like ArduPilot's servo
+  mount) and GIMBAL_MANAGER_STATUS; with ``gimbal_device_compid=154`` the gimbal device instead
+  has its own component (MAV_COMP_ID_GIMBAL) with a HEARTBEAT and sends message 285 itself;
+- answers COMMAND_LONG / COMMAND_INT with COMMAND_ACK: MAV_CMD_REQUEST_MESSAGE (GIMBAL_MANAGER_INFORMATION,
+  AUTOPILOT_VERSION, HOME_POSITION and any streamed message), MAV_CMD_SET_MESSAGE_INTERVAL,
+  MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE, MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (degrees, deg/s),
+  MAV_CMD_DO_MOUNT_CONTROL (mode 2, degrees; out-of-range angles such as centidegrees -> FAILED
+  plus STATUSTEXT "Mount: invalid angle targets"); anything else -> UNSUPPORTED;
+- obeys GIMBAL_MANAGER_SET_ATTITUDE (quaternion, or NaN quaternion + rates, rad/s) and
+  GIMBAL_MANAGER_SET_PITCHYAW (rad, rad/s); control (CONFIGURE) is recorded, never enforced, as
+  ArduPilot;
+- records every GPS_INPUT, VISION_POSITION_ESTIMATE and ODOMETRY (``received``), answers TIMESYNC.
+
+Clock: :meth:`step` advances a simulated clock (deterministic tests); :meth:`start` runs it in a
+thread against the wall clock (a real-time process, ``scenefix-sitl fake-autopilot``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import socket
+import threading
+import time
+
+import numpy as np
+
+from shared.conversion import GRAVITY_MPS2
+from shared.rotations import euler_from_quat
+from sitl import telemetry
+from sitl.gimbal import GimbalLimits, GimbalModel
+from sitl.telemetry import MSG_IDS, MSG_NAMES, VehicleState, mavlink
+from sitl.trajectory import DT_S, Truth
+
+log = logging.getLogger(__name__)
+
+MAV_COMP_ID_GIMBAL = 154
+INVALID_ANGLE_TEXT = "Mount: invalid angle targets"
+
+
+def uav_state(truth: Truth, k: int) -> VehicleState:
+    """The UAV's :class:`VehicleState` at grid index ``k``."""
+    return VehicleState(float(truth.t_s[k]), truth.uav_pos_enu[k], truth.uav_vel_enu[k], float(truth.uav_roll_rad[k]),
+                        float(truth.uav_pitch_rad[k]), float(truth.uav_yaw_rad[k]), truth.uav_omega_body[k],
+                        truth.uav_f_body[k], float(truth.uav_pos_enu[k, 2]))
+
+
+def ground_state(truth: Truth, k: int) -> VehicleState:
+    """The ground vehicle's :class:`VehicleState` (body = the vehicle, not its panning camera)."""
+    yaw = float(truth.ground_yaw_rad[k])
+    a = truth.ground_acc_enu[k]
+    fn, fe, fd = a[1], a[0], -GRAVITY_MPS2
+    c, s = math.cos(yaw), math.sin(yaw)
+    f_body = np.array([c * fn + s * fe, -s * fn + c * fe, fd])
+    omega = np.array([0.0, 0.0, float(truth.ground_yaw_rate_rad_s[k])])
+    return VehicleState(float(truth.t_s[k]), truth.ground_pos_enu[k], truth.ground_vel_enu[k], 0.0, 0.0, yaw, omega,
+                        f_body, float(truth.ground_pos_enu[k, 2]))
+
+
+class _GimbalSnapshot:
+    """Read-only gimbal state from truth arrays (for tlog writing)."""
+
+    def __init__(self, roll, pitch, yaw_body, flags):
+        self.roll_rad, self.pitch_rad, self.yaw_body_rad = roll, pitch, yaw_body
+        self.device_flags = int(flags)
+        self.limits = GimbalLimits()
+
+    def quaternion(self):
+        from shared.rotations import quat_from_euler
+
+        return quat_from_euler(self.roll_rad, self.pitch_rad, self.yaw_body_rad)
+
+
+def gimbal_from_truth(truth: Truth, k: int) -> _GimbalSnapshot:
+    return _GimbalSnapshot(float(truth.gimbal_roll_rad[k]), float(truth.gimbal_pitch_rad[k]),
+                           float(truth.gimbal_yaw_body_rad[k]), truth.gimbal_flags[k])
+
+
+class FakeAutopilot:
+    """Fake ArduCopter + gimbal manager on UDP ``bind`` (host, port; port 0 = any free port).
+
+    Args:
+        truth: the UAV trajectory to fly (gimbal fields are ignored: the gimbal is live).
+        origin: the world's GeodeticOrigin (EKF origin / home).
+        peers: addresses to stream to from the start (like ArduPilot's ``--out udp:HOST:PORT``);
+            every address that sends us a packet is added too (like a ``udpin`` server).
+        gimbal_rate_timeout_s: rate targets decay to zero this long after the last rate command;
+            ``None`` = keep turning until told otherwise (the measured 4.7 SITL behaviour).
+        gps_denied_windows_s: (t0, t1) windows with GPS_RAW_INT fix_type 0.
+        gimbal_device_compid: 1 (ArduPilot servo mount, the default, as measured) or 154.
+        assets, uav_intrinsics: for :meth:`render_uav_frame`.
+    """
+
+    def __init__(self, truth: Truth, origin, bind=("127.0.0.1", 0), peers=(), gimbal_rate_timeout_s: float | None = 3.0,
+                 gps_denied_windows_s=(), streams=telemetry.STREAMS_COPTER, gimbal_device_compid: int = 1,
+                 assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1):
+        self.truth = truth
+        self.origin = origin
+        self.sysid = sysid
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(bind)
+        self.sock.setblocking(False)
+        self.peers: list = [tuple(p) for p in peers]
+        self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
+        self.gimbal_device_compid = gimbal_device_compid
+        self.gimbal_device_id = 1 if gimbal_device_compid == 1 else gimbal_device_compid
+        self.tel = telemetry.VehicleTelemetry(origin, "copter", gps_denied_windows_s, np.random.default_rng([seed, 41]))
+        self.mav = telemetry.new_encoder(sysid, 1)
+        self.mav_gimbal = telemetry.new_encoder(sysid, MAV_COMP_ID_GIMBAL)
+        self.parser = mavlink.MAVLink(None)
+        self.parser.robust_parsing = True
+        self.intervals_s = {name: 1.0 / hz for name, hz in streams}
+        self.default_intervals_s = dict(self.intervals_s)
+        if gimbal_device_compid != 1:
+            self.intervals_s.setdefault("GIMBAL_HEARTBEAT", 1.0)
+        self.next_due_s = {name: 0.0 for name in self.intervals_s}
+        self.t_s = 0.0
+        self.primary_control = (0, 0)
+        self.secondary_control = (0, 0)
+        self.received: dict[str, list] = {"GPS_INPUT": [], "VISION_POSITION_ESTIMATE": [], "ODOMETRY": []}
+        self.command_log: list[tuple[float, str, tuple]] = []
+        self.sent_count = 0
+        self.assets = assets
+        self.uav_intrinsics = uav_intrinsics
+        self._lock = threading.RLock()
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self.started_wall_s: float | None = None
+
+    # ---- addresses / time -------------------------------------------------------------------
+    @property
+    def port(self) -> int:
+        return self.sock.getsockname()[1]
+
+    def index(self, t_s: float) -> int:
+        return self.truth.index(t_s)
+
+    def state(self, t_s: float | None = None) -> VehicleState:
+        """The UAV state at ``t_s`` (default now), holding the last truth sample after its end."""
+        k = self.index(self.t_s if t_s is None else t_s)
+        s = uav_state(self.truth, k)
+        s.t_s = self.t_s if t_s is None else t_s
+        return s
+
+    def camera_pose(self):
+        """Camera pose now: UAV position, gimbal earth-frame angles."""
+        from sitl.render import CameraPose
+
+        k = self.index(self.t_s)
+        roll, pitch, yaw = self.gimbal.earth_angles(float(self.truth.uav_yaw_rad[k]))
+        return CameraPose(self.truth.uav_pos_enu[k].copy(), yaw, pitch, roll)
+
+    def render_uav_frame(self):
+        """Render the UAV camera now (needs ``assets`` and ``uav_intrinsics``): RenderResult."""
+        if self.assets is None or self.uav_intrinsics is None:
+            raise RuntimeError("FakeAutopilot was built without assets / uav_intrinsics: cannot render")
+        k = self.index(self.t_s)
+        with self._lock:
+            pose = self.camera_pose()
+        vp = self.assets.vehicle_planes(self.truth.ground_pos_enu[k], float(self.truth.ground_yaw_rad[k]))
+        return self.assets.uav_renderer.render(pose, self.uav_intrinsics, vp)
+
+    # ---- I/O ------------------------------------------------------------------------------
+    def _send(self, msg, gimbal_component: bool = False, to=None) -> None:
+        buf = telemetry.encode(self.mav_gimbal if gimbal_component else self.mav, msg)
+        for peer in ([to] if to else self.peers):
+            try:
+                self.sock.sendto(buf, peer)
+            except OSError as exc:  # peer gone: keep running, like a real autopilot
+                log.debug("send to %s failed: %s", peer, exc)
+        self.sent_count += 1
+
+    def _poll(self) -> None:
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if addr not in self.peers:
+                self.peers.append(addr)
+                log.info("new peer %s", addr)
+            try:
+                msgs = self.parser.parse_buffer(data) or []
+            except mavlink.MAVError as exc:
+                log.debug("bad packet from %s: %s", addr, exc)
+                continue
+            for m in msgs:
+                self._handle(m, addr)
+
+    # ---- simulation ---------------------------------------------------------------------
+    def step(self, t_s: float) -> None:
+        """Advance the simulated clock to ``t_s``: read incoming packets, move the gimbal,
+        send the streams that are due."""
+        with self._lock:
+            self._poll()
+            while self.t_s < t_s - 1e-12:
+                dt = min(DT_S, t_s - self.t_s)
+                self.t_s = round(self.t_s + dt, 9)  # no float drift across stream boundaries
+                k = self.index(self.t_s)
+                yaw = float(self.truth.uav_yaw_rad[k])
+                k1 = min(k + 1, len(self.truth.t_s) - 1)
+                yaw_rate = (math.remainder(float(self.truth.uav_yaw_rad[k1]) - yaw, 2 * math.pi) / DT_S
+                            if k1 > k else 0.0)
+                self.gimbal.step(self.t_s, dt, yaw, yaw_rate)
+            self._emit_streams()
+
+    def _emit_streams(self) -> None:
+        s = self.state()
+        for name, interval in self.intervals_s.items():
+            if interval is None or self.t_s + 1e-9 < self.next_due_s[name]:
+                continue
+            self.next_due_s[name] += interval
+            if self.next_due_s[name] <= self.t_s:
+                self.next_due_s[name] = self.t_s + interval
+            self._send_stream(name, s)
+
+    def _send_stream(self, name: str, s: VehicleState, to=None) -> None:
+        if name == "GIMBAL_HEARTBEAT":
+            hb = mavlink.MAVLink_heartbeat_message(mavlink.MAV_TYPE_GIMBAL, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                                                   mavlink.MAV_STATE_ACTIVE, 3)
+            self._send(hb, gimbal_component=True, to=to)
+            return
+        device_id = self.gimbal_device_id
+        if name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1:
+            device_id = 0  # MAVLink: 0 when the gimbal device is its own component
+        msg = telemetry.build_stream_message(self.tel, name, s, self.gimbal, self.primary_control, device_id)
+        self._send(msg, gimbal_component=(name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1),
+                   to=to)
+
+    def start(self, rate_hz: float = 200.0) -> None:
+        """Run :meth:`step` in a background thread against the wall clock."""
+        if self._thread is not None:
+            raise RuntimeError("already started")
+        self._stop.clear()
+        self.started_wall_s = time.monotonic() - self.t_s
+
+        def loop():
+            period = 1.0 / rate_hz
+            while not self._stop.is_set():
+                self.step(time.monotonic() - self.started_wall_s)
+                self._stop.wait(period)
+
+        self._thread = threading.Thread(target=loop, name="fake-autopilot", daemon=True)
+        self._thread.start()
+
+    def stop(self) -> None:
+        if self._thread is not None:
+            self._stop.set()
+            self._thread.join(timeout=2.0)
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        self.sock.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    # ---- message handling ---------------------------------------------------------------
+    def _ack(self, m, result: int, addr) -> None:
+        ack = mavlink.MAVLink_command_ack_message(m.command, result, 0, 0, m.get_srcSystem(), m.get_srcComponent())
+        self._send(ack, to=addr)
+
+    def _statustext(self, text: str, severity: int = mavlink.MAV_SEVERITY_ERROR, to=None) -> None:
+        self._send(mavlink.MAVLink_statustext_message(severity, text.encode()[:50]), to=to)
+
+    def _handle(self, m, addr) -> None:
+        mtype = m.get_type()
+        if mtype in self.received:
+            self.received[mtype].append({"t_s": self.t_s, "src": (m.get_srcSystem(), m.get_srcComponent()),
+                                         **m.to_dict()})
+            return
+        if mtype in ("COMMAND_LONG", "COMMAND_INT"):
+            target = getattr(m, "target_system", 0)
+            if target not in (0, self.sysid):
+                return
+            if mtype == "COMMAND_INT":
+                params = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+            else:
+                params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+            self._handle_command(m, params, addr)
+        elif mtype == "GIMBAL_MANAGER_SET_ATTITUDE":
+            self._set_attitude(m)
+        elif mtype == "GIMBAL_MANAGER_SET_PITCHYAW":
+            self._set_pitchyaw(m)
+        elif mtype == "TIMESYNC":
+            if m.tc1 == 0:
+                now_ns = int(round((telemetry.BOOT_OFFSET_S + self.t_s) * 1e9))
+                self._send(mavlink.MAVLink_timesync_message(now_ns, m.ts1, m.get_srcSystem(), m.get_srcComponent()),
+                           to=addr)
+
+    def _handle_command(self, m, p, addr) -> None:
+        cmd = m.command
+        name = mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd)
+        self.command_log.append((self.t_s, name, tuple(p)))
+        ACC, FAIL, UNSUP, DENIED = (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED,
+                                    mavlink.MAV_RESULT_UNSUPPORTED, mavlink.MAV_RESULT_DENIED)
+        if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            msg_id = int(p[0])
+            if msg_id == 148:
+                self._ack(m, ACC, addr)
+                self._send(_autopilot_version(), to=addr)
+            elif msg_id == 283:  # GIMBAL_DEVICE_INFORMATION (ArduPilot answers for its mount)
+                self._ack(m, ACC, addr)
+                self._send(self._gimbal_device_information(),
+                           gimbal_component=self.gimbal_device_compid != 1, to=addr)
+            elif msg_id == 242:
+                self._ack(m, ACC, addr)
+                self._send(self._home_position(), to=addr)
+            elif msg_id in MSG_NAMES and (MSG_NAMES[msg_id] in self.default_intervals_s
+                                          or msg_id == MSG_IDS["GIMBAL_MANAGER_INFORMATION"]):
+                self._ack(m, ACC, addr)
+                self._send_stream(MSG_NAMES[msg_id], self.state(), to=addr)
+            else:
+                self._ack(m, UNSUP, addr)
+        elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
+            msg_id, interval_us = int(p[0]), p[1]
+            name = MSG_NAMES.get(msg_id)
+            if name is None or name == "GIMBAL_MANAGER_INFORMATION":
+                self._ack(m, UNSUP, addr)
+                return
+            if interval_us < 0:
+                self.intervals_s[name] = None
+            elif interval_us == 0:
+                self.intervals_s[name] = self.default_intervals_s.get(name, 1.0)
+            else:
+                self.intervals_s[name] = interval_us * 1e-6
+            self.next_due_s[name] = self.t_s
+            self._ack(m, ACC, addr)
+        elif cmd == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
+            self.primary_control = self._control_ids(p[0], p[1], self.primary_control, m)
+            self.secondary_control = self._control_ids(p[2], p[3], self.secondary_control, m)
+            self._ack(m, ACC, addr)
+        elif cmd == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW:
+            pitch_deg, yaw_deg, pitch_rate, yaw_rate = p[0], p[1], p[2], p[3]
+            flags = int(p[4]) if math.isfinite(p[4]) else 0
+            earth = _yaw_earth(flags)
+            if math.isfinite(pitch_deg) and math.isfinite(yaw_deg):
+                if abs(pitch_deg) > 90 or abs(yaw_deg) > 360:
+                    self._ack(m, FAIL, addr)
+                    return
+                self.gimbal.set_angles(math.radians(pitch_deg), math.radians(yaw_deg), earth)
+                self._ack(m, ACC, addr)
+            elif math.isfinite(pitch_rate) and math.isfinite(yaw_rate):
+                self.gimbal.set_rates(self.t_s, math.radians(pitch_rate), math.radians(yaw_rate), earth)
+                self._ack(m, ACC, addr)
+            else:
+                self._ack(m, FAIL, addr)
+        elif cmd == mavlink.MAV_CMD_DO_MOUNT_CONTROL:
+            mode = int(p[6]) if math.isfinite(p[6]) else -1
+            if mode == mavlink.MAV_MOUNT_MODE_MAVLINK_TARGETING:
+                pitch_deg, roll_deg, yaw_deg = p[0], p[1], p[2]
+                if not all(math.isfinite(v) for v in (pitch_deg, roll_deg, yaw_deg)) or abs(pitch_deg) > 90 \
+                        or abs(roll_deg) > 180 or abs(yaw_deg) > 360:
+                    self._ack(m, FAIL, addr)
+                    self._statustext(INVALID_ANGLE_TEXT, to=addr)
+                    return
+                self.gimbal.set_angles(math.radians(pitch_deg), math.radians(yaw_deg), yaw_earth=False,
+                                       roll_rad=math.radians(roll_deg))
+                self._ack(m, ACC, addr)
+            elif mode == mavlink.MAV_MOUNT_MODE_RETRACT:
+                self.gimbal.set_retract()
+                self._ack(m, ACC, addr)
+            elif mode == mavlink.MAV_MOUNT_MODE_NEUTRAL:
+                self.gimbal.set_neutral()
+                self._ack(m, ACC, addr)
+            else:
+                self._ack(m, DENIED, addr)
+        else:
+            self._ack(m, UNSUP, addr)
+
+    @staticmethod
+    def _control_ids(sys_p: float, comp_p: float, current, m):
+        s, c = int(sys_p), int(comp_p)
+        if s == -1 or c == -1:
+            return current
+        if s == -2:
+            return (m.get_srcSystem(), m.get_srcComponent())
+        if s == -3:
+            return (0, 0) if current == (m.get_srcSystem(), m.get_srcComponent()) else current
+        return (max(s, 0), max(c, 0))
+
+    def _set_attitude(self, m) -> None:
+        q = list(m.q)
+        earth = _yaw_earth(m.flags)
+        if all(math.isfinite(v) for v in q) and any(abs(v) > 0 for v in q):
+            roll, pitch, yaw = euler_from_quat(q)
+            self.gimbal.set_angles(pitch, yaw, earth, roll_rad=roll)
+        else:
+            wy = m.angular_velocity_y if math.isfinite(m.angular_velocity_y) else 0.0
+            wz = m.angular_velocity_z if math.isfinite(m.angular_velocity_z) else 0.0
+            self.gimbal.set_rates(self.t_s, wy, wz, earth)
+
+    def _set_pitchyaw(self, m) -> None:
+        earth = _yaw_earth(m.flags)
+        if math.isfinite(m.pitch) and math.isfinite(m.yaw):
+            self.gimbal.set_angles(m.pitch, m.yaw, earth)
+        elif math.isfinite(m.pitch_rate) and math.isfinite(m.yaw_rate):
+            self.gimbal.set_rates(self.t_s, m.pitch_rate, m.yaw_rate, earth)
+
+    def _gimbal_device_information(self):
+        lim = self.gimbal.limits
+        return mavlink.MAVLink_gimbal_device_information_message(
+            telemetry.time_boot_ms(self.t_s), b"scenefix", b"sitl-gimbal", b"", 1, 1, 1,
+            4095 & ~0, 0, -lim.roll_max_rad, lim.roll_max_rad, lim.pitch_min_rad, lim.pitch_max_rad, -math.pi, math.pi,
+            self.gimbal_device_id)
+
+    def _home_position(self):
+        o = self.origin
+        return mavlink.MAVLink_home_position_message(int(round(o.lat_deg * 1e7)), int(round(o.lon_deg * 1e7)),
+                                                     int(round(o.alt_m * 1000)), 0.0, 0.0, 0.0, [1.0, 0.0, 0.0, 0.0],
+                                                     0.0, 0.0, 0.0, telemetry.time_usec(self.t_s))
+
+
+def _yaw_earth(flags: int) -> bool:
+    """Gimbal manager flags -> yaw target in the earth frame? (YAW_LOCK 16 or YAW_IN_EARTH_FRAME 64,
+    unless YAW_IN_VEHICLE_FRAME 32 is set)."""
+    flags = int(flags)
+    if flags & 32:
+        return False
+    return bool(flags & 16 or flags & 64)
+
+
+def _autopilot_version():
+    caps = 64495  # as ArduPilot 4.7 (measured): MAVLINK2, MISSION_INT, COMMAND_INT, ...
+    return mavlink.MAVLink_autopilot_version_message(caps, 67567616, 0, 0, 0, [0] * 8, [0] * 8, [0] * 8, 0, 0, 0,
+                                                     [0] * 18)
