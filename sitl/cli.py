@@ -8,12 +8,93 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
+from pathlib import Path
+
+log = logging.getLogger("sitl")
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     from sitl import geometry_demo
 
-    return geometry_demo.run(seed=args.seed, out=sys.stdout)
+    rc = geometry_demo.run(seed=args.seed, out=sys.stdout)
+    if rc:
+        return rc
+    if args.duration_s <= 0:
+        return 0
+    from sitl.scenario import ScenarioConfig, generate_scenario
+
+    print(f"\nsynthetic world: a {args.duration_s:g} s scenario into {args.out}/ ...", flush=True)
+    cfg = ScenarioConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s, altitude_m=50.0,
+                         preset="street", ground_fps=5.0, uav_fps=2.0, uav_width_px=960, uav_height_px=540)
+    summary = generate_scenario(cfg, progress=sys.stderr.isatty())
+    print(summary.format())
+    print(f"  map        : {Path(args.out) / 'map.png'}")
+    return 0
+
+
+def _positive_float(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not (v > 0 and v < float("inf")):
+        raise argparse.ArgumentTypeError(f"must be a positive number, got {text}")
+    return v
+
+
+def _cmd_scenario(args: argparse.Namespace) -> int:
+    from shared.geodesy import GeodeticOrigin
+    from sitl.scenario import ScenarioConfig, generate_scenario, validate_config
+
+    try:
+        origin = GeodeticOrigin(args.origin_lat_deg, args.origin_lon_deg, args.origin_alt_m)
+        cfg = ScenarioConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s,
+                             altitude_m=args.altitude_m, preset=args.preset, ground_fps=args.ground_fps,
+                             uav_fps=args.uav_fps, uav_width_px=args.uav_width, uav_height_px=args.uav_height,
+                             survey=not args.no_survey, origin=origin,
+                             gimbal_rate_timeout_s=None if args.gimbal_keeps_turning else 3.0)
+        validate_config(cfg)
+    except ValueError as exc:
+        args.parser.error(str(exc))
+    summary = generate_scenario(cfg, progress=not args.quiet)
+    print(summary.format())
+    return 0
+
+
+def _cmd_fake_autopilot(args: argparse.Namespace) -> int:
+    import time
+
+    from sitl.fake_autopilot import FakeAutopilot
+    from sitl.scenario import gps_denied_windows, track_with_gimbal
+    from sitl.trajectory import simulate_truth
+    from sitl.world import generate_world
+
+    world = generate_world(args.seed, "street")
+    if args.altitude_m <= world.tallest_building_m:
+        args.parser.error(f"altitude_m {args.altitude_m:g} m is not above the tallest building "
+                          f"({world.tallest_building_m:.1f} m)")
+    truth = simulate_truth(world, args.duration_s, args.altitude_m, args.seed)
+    track_with_gimbal(truth)
+    peers = []
+    if args.out_udp:
+        host, _, port = args.out_udp.rpartition(":")
+        peers.append((host or "127.0.0.1", int(port)))
+    ap = FakeAutopilot(truth, world.origin, bind=(args.host, args.port), peers=peers,
+                       gimbal_rate_timeout_s=None if args.gimbal_keeps_turning else 3.0,
+                       gps_denied_windows_s=gps_denied_windows(args.duration_s), seed=args.seed,
+                       gimbal_device_compid=args.gimbal_compid)
+    log.info("fake autopilot on udp %s:%d, streaming to %s, for %.0f s", args.host, ap.port, peers or "peers that "
+             "contact it", args.duration_s)
+    ap.start()
+    try:
+        time.sleep(args.duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        ap.close()
+    for k, v in ap.received.items():
+        log.info("received %d %s", len(v), k)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -40,7 +121,64 @@ def build_parser() -> argparse.ArgumentParser:
         ),
     )
     demo.add_argument("--seed", type=int, default=0, help="seed for the telemetry noise (default 0)")
+    demo.add_argument("--out", default="demo_out", help="folder for the demo scenario (default demo_out/)")
+    demo.add_argument("--duration-s", type=float, default=20.0,
+                      help="length of the demo scenario in s (default 20; 0 skips it)")
     demo.set_defaults(func=_cmd_demo)
+
+    sc = sub.add_parser(
+        "scenario",
+        help="generate a synthetic scenario folder (world, truth, frames, IMU, survey, labels, tlogs, map)",
+        description=(
+            "Writes DIR/world.json, truth.csv, uav.tlog, ground.tlog, frames/ground/ (colour + 16-bit depth), "
+            "frames/uav/, imu_ground.csv, survey/manifest.csv + photos, labels/ (YOLO) and map.png. "
+            "Deterministic: the same arguments give byte-identical files. See sitl/README.md."
+        ),
+    )
+    sc.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    sc.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
+    sc.add_argument("--duration-s", type=_positive_float, default=120.0, help="scenario length, s (default 120)")
+    sc.add_argument("--altitude-m", type=float, default=50.0,
+                    help="UAV height above the ground, m (default 50; must be above the tallest building)")
+    sc.add_argument("--preset", choices=("street", "occluded", "dark"), default="street",
+                    help="street (daylight), occluded (trees hide signs), dark (night) (default street)")
+    sc.add_argument("--ground-fps", type=_positive_float, default=10.0, help="ground frame rate (default 10)")
+    sc.add_argument("--uav-fps", type=_positive_float, default=5.0, help="UAV frame rate (default 5)")
+    sc.add_argument("--uav-width", type=int, default=1280, help="UAV frame width px (default 1280)")
+    sc.add_argument("--uav-height", type=int, default=720, help="UAV frame height px (default 720)")
+    from sitl.world import DEFAULT_ORIGIN
+
+    sc.add_argument("--origin-lat-deg", type=float, default=DEFAULT_ORIGIN.lat_deg,
+                    help=f"WGS84 latitude of the local ENU origin (default {DEFAULT_ORIGIN.lat_deg})")
+    sc.add_argument("--origin-lon-deg", type=float, default=DEFAULT_ORIGIN.lon_deg,
+                    help=f"WGS84 longitude of the local ENU origin (default {DEFAULT_ORIGIN.lon_deg})")
+    sc.add_argument("--origin-alt-m", type=float, default=DEFAULT_ORIGIN.alt_m,
+                    help=f"street level AMSL at the origin, m (default {DEFAULT_ORIGIN.alt_m})")
+    sc.add_argument("--no-survey", action="store_true", help="skip the scene-database survey photos")
+    sc.add_argument("--gimbal-keeps-turning", action="store_true",
+                    help="gimbal rate targets never time out (the measured 4.7 SITL behaviour)")
+    sc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    sc.set_defaults(func=_cmd_scenario, parser=sc)
+
+    fa = sub.add_parser(
+        "fake-autopilot",
+        help="run a fake ArduCopter + gimbal manager on UDP in real time (for mavsdk / companion tests)",
+        description=(
+            "Flies the UAV of a synthetic scenario and streams ArduPilot-like MAVLink2 on UDP; its gimbal obeys "
+            "Gimbal Protocol v2 commands. Streams to --out-udp and to every address that sends it a packet."
+        ),
+    )
+    fa.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1)")
+    fa.add_argument("--port", type=int, default=14555, help="UDP port to bind (default 14555)")
+    fa.add_argument("--out-udp", default="127.0.0.1:14550", metavar="HOST:PORT",
+                    help="also stream to this address (default 127.0.0.1:14550; '' for none)")
+    fa.add_argument("--seed", type=int, default=0)
+    fa.add_argument("--duration-s", type=_positive_float, default=600.0)
+    fa.add_argument("--altitude-m", type=float, default=50.0)
+    fa.add_argument("--gimbal-compid", type=int, choices=(1, 154), default=1,
+                    help="component of the gimbal device: 1 (ArduPilot servo mount, default) or 154")
+    fa.add_argument("--gimbal-keeps-turning", action="store_true", help="rate targets never time out")
+    fa.set_defaults(func=_cmd_fake_autopilot, parser=fa)
     return parser
 
 
