@@ -1,0 +1,183 @@
+"""``scenefix-db``: build, inspect and query a scene database.
+
+    scenefix-db build --manifest M.csv --out DB.sqlite [--images-root DIR]
+    scenefix-db info DB.sqlite [--json]
+    scenefix-db locate --db DB.sqlite [--json] IMAGE [IMAGE ...]
+
+Exit status: 0 on success (also when some images have no fix), 1 on errors (unreadable
+database, missing or unreadable image, bad manifest), 2 on usage errors.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import logging
+import signal
+import sys
+from dataclasses import replace
+
+from shared.scenedb.build import BuildConfig, build_from_manifest
+from shared.scenedb.errors import SceneDBError
+from shared.scenedb.features import FeatureConfig
+from shared.scenedb.recognise import Recogniser, RecogniserConfig
+from shared.scenedb.store import SceneDatabase
+from shared.scenedb.threads import limit_blas_threads
+
+log = logging.getLogger("scenefix-db")
+
+MANIFEST_HELP = """manifest columns (CSV with a header row):
+  image        photo path, relative to --images-root (default: the manifest's folder)
+  lat_deg      WGS84 latitude of the scene   } optional: without them, the photo's
+  lon_deg      WGS84 longitude of the scene  } EXIF GPS is read
+  heading_deg  optional camera heading, clockwise from North
+  scene_id     optional; photos with the same id form one scene (default: the image path)
+  features     optional priority-ordered boxes in photo pixels, e.g.
+               "x0 y0 x1 y1 lat lon; x0 y0 x1 y1" or
+               '[{"box": [x0, y0, x1, y1], "lat_deg": 43.1, "lon_deg": 11.8}]'
+"""
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="scenefix-db",
+        description="Geotagged scene database: build it from photos, inspect it, and locate frames "
+        "(RootSIFT + VLAD retrieval + MAGSAC verification, Eq. 4 score, Eq. 5 centroid).",
+    )
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
+    sub = p.add_subparsers(dest="command", required=True, metavar="{build,info,locate}")
+
+    b = sub.add_parser(
+        "build",
+        help="build a database from a manifest CSV",
+        description="Build a scene database (one SQLite file) from a manifest of photos.",
+        epilog=MANIFEST_HELP,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    b.add_argument("--manifest", required=True, metavar="M.csv", help="manifest CSV (see below)")
+    b.add_argument(
+        "--out", required=True, metavar="DB.sqlite", help="database to write (replaced atomically)"
+    )
+    b.add_argument("--images-root", metavar="DIR", help="folder the manifest's image paths are relative to")
+    b.add_argument(
+        "--max-keypoints",
+        type=int,
+        default=FeatureConfig.max_keypoints,
+        metavar="N",
+        help="keypoints kept per photo (default %(default)s)",
+    )
+    b.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    i = sub.add_parser(
+        "info",
+        help="print a database summary",
+        description="Print the summary of a scene database (scenes, features, keypoints, size).",
+    )
+    i.add_argument("db", metavar="DB", help="scene database file")
+    i.add_argument("--json", action="store_true", help="one JSON object instead of text")
+
+    loc = sub.add_parser(
+        "locate",
+        help="recognise the scene in images",
+        description="Recognise the scene shown in each image and print its position. "
+        "Images without a fix are reported with the reason "
+        "(no_features, no_candidate, below_threshold, ambiguous).",
+    )
+    loc.add_argument("--db", required=True, metavar="DB.sqlite", help="scene database")
+    loc.add_argument(
+        "--json",
+        action="store_true",
+        help='one JSON object per image per line: {"image", "fix", "lat_deg", "lon_deg", '
+        '"scene_id", "score", "latency_ms"} (+ "reason" when "fix" is false)',
+    )
+    loc.add_argument(
+        "--top-k",
+        type=int,
+        default=RecogniserConfig.shortlist_k,
+        metavar="K",
+        help="candidates verified after retrieval (default %(default)s; 0 = all, exhaustive)",
+    )
+    loc.add_argument("--prior-lat-deg", type=float, help="geofence centre latitude")
+    loc.add_argument("--prior-lon-deg", type=float, help="geofence centre longitude")
+    loc.add_argument("--radius-m", type=float, help="geofence radius (m) around the prior")
+    loc.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
+    return p
+
+
+def _cmd_build(args) -> int:
+    # SIGTERM -> SystemExit, so an interrupted build still removes its temporary file.
+    with contextlib.suppress(ValueError):  # not in the main thread: leave signals alone
+        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
+    cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
+    summary = build_from_manifest(args.manifest, args.out, args.images_root, cfg, progress=not args.quiet)
+    print("\n".join(summary.lines()))
+    return 0
+
+
+def _cmd_info(args) -> int:
+    with SceneDatabase(args.db, cache_photos=0) as db:
+        s = db.summary()
+    print(json.dumps(s.to_dict()) if args.json else "\n".join(s.lines()))
+    return 0
+
+
+def _cmd_locate(args) -> int:
+    geofence = (args.prior_lat_deg, args.prior_lon_deg, args.radius_m)
+    if any(v is not None for v in geofence) and not all(v is not None for v in geofence):
+        print(
+            "scenefix-db locate: --prior-lat-deg, --prior-lon-deg and --radius-m go together", file=sys.stderr
+        )
+        return 2
+    if args.top_k is not None and args.top_k < 0:
+        print("scenefix-db locate: --top-k must be >= 0", file=sys.stderr)
+        return 2
+    cfg = replace(RecogniserConfig(), shortlist_k=None if args.top_k == 0 else args.top_k)
+    status = 0
+    with Recogniser(args.db, cfg) as rec:
+        for image in args.images:
+            try:
+                res = rec.recognise(
+                    image,
+                    prior_lat_deg=args.prior_lat_deg,
+                    prior_lon_deg=args.prior_lon_deg,
+                    radius_m=args.radius_m,
+                )
+            except (FileNotFoundError, SceneDBError) as exc:
+                print(f"scenefix-db locate: {image}: {exc}", file=sys.stderr)
+                status = 1
+                continue
+            if args.json:
+                print(json.dumps(res.to_json_dict(image)), flush=True)
+            elif res.fix:
+                print(
+                    f"{image}: FIX scene {res.scene_id} lat {res.lat_deg:.7f} lon {res.lon_deg:.7f} "
+                    f"score {res.score:.4f} inliers {res.n_inliers} ({res.latency_ms:.1f} ms)",
+                    flush=True,
+                )
+            else:
+                print(f"{image}: no fix ({res.reason}: {res.detail}) ({res.latency_ms:.1f} ms)", flush=True)
+    return status
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    limit_blas_threads(1)  # small matrix products: one BLAS thread is faster, esp. on a busy CPU
+    try:
+        if args.command == "build":
+            return _cmd_build(args)
+        if args.command == "info":
+            return _cmd_info(args)
+        return _cmd_locate(args)
+    except (SceneDBError, FileNotFoundError) as exc:
+        print(f"scenefix-db {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        print("scenefix-db: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,398 @@
+"""Stage: recognition. One frame in, the geotagged scene it shows - or an honest "no fix" - out.
+
+Pipeline per frame (Wang et al. 2025, section 2.2, made fast):
+
+1. RootSIFT of the frame (capped keypoints; optionally only inside detector boxes);
+2. global retrieval: VLAD cosine similarity, top ``shortlist_k`` reference photos (optionally
+   only photos within ``radius_m`` of a prior position);
+3. per candidate photo: kNN + Lowe ratio test, then per feature (sign) a USAC_MAGSAC homography;
+   alpha_i = verified matches of feature i;
+4. Eq. 4 score with the priority gates (:mod:`shared.scenedb.scoring`);
+5. decision: the best scene must pass a gate, reach ``min_score`` and beat the best scene *at
+   another place* (farther than ``same_place_radius_m``) by ``margin_ratio``; otherwise no fix
+   with reason ``"no_features"``, ``"no_candidate"``, ``"below_threshold"`` or ``"ambiguous"``;
+6. position: Eq. 5 centroid of the passing features' coordinates when they have any, else the
+   scene coordinate; a heuristic isotropic covariance from the number of verified matches.
+
+``shortlist_k=None`` verifies every photo: the exhaustive, paper-style baseline.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.scene_geometry import centroid_geodetic
+from shared.scenedb.features import FeatureConfig, extract_gray
+from shared.scenedb.images import load_gray
+from shared.scenedb.matching import MatchConfig, find_homography, ratio_match
+from shared.scenedb.retrieval import GlobalIndex, project, vlad
+from shared.scenedb.scoring import SceneScore, ScoringConfig, scene_score
+from shared.scenedb.store import SceneDatabase
+
+log = logging.getLogger(__name__)
+
+NO_FEATURES = "no_features"
+NO_CANDIDATE = "no_candidate"
+BELOW_THRESHOLD = "below_threshold"
+AMBIGUOUS = "ambiguous"
+NO_FIX_REASONS = (NO_FEATURES, NO_CANDIDATE, BELOW_THRESHOLD, AMBIGUOUS)
+
+
+@dataclass(frozen=True)
+class RecogniserConfig:
+    """Everything the recogniser decides with; defaults are the product settings."""
+
+    features: FeatureConfig = field(default_factory=FeatureConfig)
+    match: MatchConfig = field(default_factory=MatchConfig)
+    scoring: ScoringConfig = field(default_factory=ScoringConfig)
+    shortlist_k: int | None = 6
+    """Photos verified geometrically after retrieval; None = every photo (exhaustive baseline)."""
+    frame_max_side_px: int | None = 4096
+    """Frames larger than this are downscaled on load (huge images)."""
+    min_query_keypoints: int = 12
+    same_place_radius_m: float = 30.0
+    """A runner-up closer than this to the best scene is the same place, not an ambiguity."""
+    sigma_floor_m: float = 3.0
+    sigma_scale_m: float = 7.0
+    """1-sigma position error = floor + scale * sqrt(min_inliers / inliers) (heuristic)."""
+    box_margin_frac: float = 0.1
+    cache_photos: int = 4096
+    preload: bool = False
+
+    def __post_init__(self) -> None:
+        if self.shortlist_k is not None and self.shortlist_k < 1:
+            raise ValueError(f"shortlist_k must be >= 1 or None, got {self.shortlist_k}")
+        if self.same_place_radius_m < 0 or self.sigma_floor_m < 0 or self.sigma_scale_m < 0:
+            raise ValueError("same_place_radius_m, sigma_floor_m and sigma_scale_m must be >= 0")
+
+
+@dataclass(frozen=True)
+class FeatureMatch:
+    """Per-feature outcome for one reference photo."""
+
+    priority: int
+    n_keypoints: int
+    n_matches: int
+    n_inliers: int
+    rate_pct: float
+    threshold_pct: float
+    weight: float
+    passed: bool
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """A verified reference photo."""
+
+    scene_index: int
+    scene_id: str
+    photo_index: int
+    image: str
+    retrieval_similarity: float
+    score: float
+    n_matches: int
+    n_inliers: int
+    features: tuple[FeatureMatch, ...]
+    H_query_from_ref: np.ndarray | None
+
+    @property
+    def passed(self) -> bool:
+        return any(f.passed for f in self.features)
+
+
+@dataclass(frozen=True)
+class RecognitionResult:
+    """Outcome of one frame. When ``fix`` is False, ``reason`` says why and the position fields
+    are None. ``covariance_en_m2`` is the 2x2 (East, North) position covariance in m^2."""
+
+    fix: bool
+    reason: str | None
+    detail: str
+    latency_ms: float
+    scene_id: str | None = None
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    heading_deg: float | None = None
+    score: float | None = None
+    feature_rates_pct: tuple[float, ...] = ()
+    features: tuple[FeatureMatch, ...] = ()
+    n_inliers: int = 0
+    H_query_from_ref: np.ndarray | None = None
+    covariance_en_m2: np.ndarray | None = None
+    reference_image: str | None = None
+    runner_up_scene_id: str | None = None
+    runner_up_score: float | None = None
+    n_query_keypoints: int = 0
+    candidates: tuple[Candidate, ...] = ()
+
+    def to_json_dict(self, image: str) -> dict:
+        """The ``scenefix-db locate --json`` record."""
+        d = {
+            "image": image,
+            "fix": self.fix,
+            "lat_deg": self.lat_deg,
+            "lon_deg": self.lon_deg,
+            "scene_id": self.scene_id,
+            "score": None if self.score is None else round(float(self.score), 6),
+            "latency_ms": round(float(self.latency_ms), 2),
+        }
+        if not self.fix:
+            d["reason"] = self.reason
+        return d
+
+
+def _in_boxes(xy: np.ndarray, boxes_px, margin_frac: float) -> np.ndarray:
+    keep = np.zeros(len(xy), bool)
+    for box in boxes_px:
+        x0, y0, x1, y1 = (float(v) for v in box)
+        if x1 < x0:
+            x0, x1 = x1, x0
+        if y1 < y0:
+            y0, y1 = y1, y0
+        mx, my = margin_frac * (x1 - x0), margin_frac * (y1 - y0)
+        keep |= (xy[:, 0] >= x0 - mx) & (xy[:, 0] <= x1 + mx) & (xy[:, 1] >= y0 - my) & (xy[:, 1] <= y1 + my)
+    return keep
+
+
+class Recogniser:
+    """Scene recognition over one database, loaded once (metadata, global descriptors; local
+    features through the database's LRU cache, or all at start with ``preload``).
+
+    Not thread-safe: use one Recogniser per thread (they can share nothing but the file).
+    """
+
+    def __init__(self, database: SceneDatabase | str | Path, config: RecogniserConfig | None = None) -> None:
+        self.config = config or RecogniserConfig()
+        if isinstance(database, SceneDatabase):
+            self.db = database
+            self._owns_db = False
+        else:
+            self.db = SceneDatabase(
+                database, cache_photos=self.config.cache_photos, preload=self.config.preload
+            )
+            self._owns_db = True
+        self.index = GlobalIndex(self.db.global_matrix)
+        built = self.db.feature_config
+        if built and any(
+            built.get(k) != v for k, v in dataclasses.asdict(self.config.features).items() if k in built
+        ):
+            log.info("frame feature settings %s differ from the database's %s", self.config.features, built)
+
+    def close(self) -> None:
+        if self._owns_db:
+            self.db.close()
+
+    def __enter__(self) -> Recogniser:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    # -- geofence -------------------------------------------------------------------------------
+    def _geofence(self, prior_lat_deg, prior_lon_deg, radius_m) -> np.ndarray | None:
+        if prior_lat_deg is None and prior_lon_deg is None and radius_m is None:
+            return None
+        if prior_lat_deg is None or prior_lon_deg is None or radius_m is None:
+            raise ValueError("a geofence needs prior_lat_deg, prior_lon_deg and radius_m together")
+        if not radius_m > 0:
+            raise ValueError(f"radius_m must be > 0, got {radius_m}")
+        origin = GeodeticOrigin(float(prior_lat_deg), float(prior_lon_deg), 0.0)
+        ll = self.db.scene_latlon_deg
+        enu = enu_from_geodetic(ll[:, 0], ll[:, 1], np.zeros(len(ll)), origin)
+        inside = np.hypot(enu[:, 0], enu[:, 1]) <= radius_m
+        return inside[self.db.photo_scene_index]
+
+    def _scene_distance_m(self, a: int, b: int) -> float:
+        la, lb = self.db.scenes[a], self.db.scenes[b]
+        origin = GeodeticOrigin(la.lat_deg, la.lon_deg, 0.0)
+        e = enu_from_geodetic(lb.lat_deg, lb.lon_deg, 0.0, origin)
+        return float(math.hypot(e[0], e[1]))
+
+    # -- verification ---------------------------------------------------------------------------
+    def _verify(
+        self, photo_index: int, q_xy: np.ndarray, q_desc: np.ndarray, similarity: float, threshold_px: float
+    ) -> Candidate:
+        cfg = self.config
+        rec = self.db.photos[photo_index]
+        scene = self.db.scenes[rec.scene_index]
+        pf = self.db.photo_features(photo_index)
+        m = ratio_match(q_desc, pf.root_sift, cfg.match.ratio)
+        n_feat = len(rec.features)
+        n_kp = [f.n_keypoints for f in rec.features]
+        n_matches = [0] * n_feat
+        n_inliers = [0] * n_feat
+        homographies: list[np.ndarray | None] = [None] * n_feat
+        if len(m) >= cfg.scoring.min_inliers:
+            feat_of_match = pf.feature_of_kp[m.ref_idx]
+            for j in range(n_feat):
+                sel = feat_of_match == j
+                n_matches[j] = int(sel.sum())
+                if n_matches[j] < max(cfg.match.min_matches, cfg.scoring.min_inliers):
+                    continue
+                h = find_homography(pf.xy_px[m.ref_idx[sel]], q_xy[m.query_idx[sel]], cfg.match, threshold_px)
+                if h is not None:
+                    n_inliers[j] = h.n_inliers
+                    homographies[j] = h.H_query_from_ref
+        else:
+            feat_of_match = pf.feature_of_kp[m.ref_idx]
+            for j in range(n_feat):
+                n_matches[j] = int((feat_of_match == j).sum())
+        sc: SceneScore = scene_score(n_inliers, n_matches, n_kp, rec.n_keypoints, cfg.scoring)
+        feats = tuple(
+            FeatureMatch(
+                f.priority,
+                n_kp[j],
+                n_matches[j],
+                n_inliers[j],
+                float(sc.rates_pct[j]),
+                float(sc.thresholds_pct[j]),
+                float(sc.weights[j]),
+                bool(sc.passed[j]),
+                f.lat_deg,
+                f.lon_deg,
+            )
+            for j, f in enumerate(rec.features)
+        )
+        passed = [j for j in range(n_feat) if sc.passed[j]]
+        pick = passed[0] if passed else int(np.argmax(n_inliers)) if n_feat else None
+        H = homographies[pick] if pick is not None else None
+        return Candidate(
+            rec.scene_index,
+            scene.scene_id,
+            photo_index,
+            rec.image,
+            float(similarity),
+            sc.score,
+            len(m),
+            int(sum(n_inliers[j] for j in passed)),
+            feats,
+            H,
+        )
+
+    # -- the query -------------------------------------------------------------------------------
+    def recognise(
+        self,
+        frame,
+        boxes_px=None,
+        prior_lat_deg: float | None = None,
+        prior_lon_deg: float | None = None,
+        radius_m: float | None = None,
+    ) -> RecognitionResult:
+        """Recognise the scene in ``frame`` (path or image array, any depth/channels).
+
+        Args:
+            frame: image path or array.
+            boxes_px: optional detector boxes (x0, y0, x1, y1) in frame pixels; only keypoints
+                inside them (plus ``box_margin_frac``) are used.
+            prior_lat_deg, prior_lon_deg, radius_m: optional geofence around a prior position.
+        """
+        t0 = time.perf_counter()
+        cfg = self.config
+
+        def no_fix(reason: str, detail: str, **kw) -> RecognitionResult:
+            return RecognitionResult(False, reason, detail, (time.perf_counter() - t0) * 1000.0, **kw)
+
+        if len(self.db.photos) == 0:
+            return no_fix(NO_CANDIDATE, "the scene database is empty")
+        allowed = self._geofence(prior_lat_deg, prior_lon_deg, radius_m)
+        img = load_gray(frame, max_side_px=cfg.frame_max_side_px)
+        local = extract_gray(img, cfg.features)
+        if boxes_px is not None:
+            local = local.subset(_in_boxes(local.xy_px, boxes_px, cfg.box_margin_frac))
+        nq = len(local)
+        if nq < cfg.min_query_keypoints:
+            return no_fix(
+                NO_FEATURES,
+                f"{nq} keypoints in the frame (need {cfg.min_query_keypoints})",
+                n_query_keypoints=nq,
+            )
+        q_desc = local.root_sift()
+        q_xy = local.xy_px
+        g = project(vlad(q_desc, self.db.vocabulary), self.db.pca_mean, self.db.pca_components)
+        photos, sims = self.index.search(g, cfg.shortlist_k, allowed)
+        if photos.size == 0:
+            return no_fix(NO_CANDIDATE, "no reference photo inside the geofence", n_query_keypoints=nq)
+        threshold_px = cfg.match.ransac_threshold_px * max(
+            1.0, max(img.original_width_px, img.original_height_px) / 640.0
+        )
+        cands = [
+            self._verify(int(p), q_xy, q_desc, float(s), threshold_px)
+            for p, s in zip(photos, sims, strict=True)
+        ]
+        # Best photo per scene, scenes by score.
+        per_scene: dict[int, Candidate] = {}
+        for c in cands:
+            cur = per_scene.get(c.scene_index)
+            if cur is None or (c.score, c.n_inliers) > (cur.score, cur.n_inliers):
+                per_scene[c.scene_index] = c
+        ranked = sorted(per_scene.values(), key=lambda c: (c.score, c.n_inliers), reverse=True)
+        best = ranked[0]
+        common = {"n_query_keypoints": nq, "candidates": tuple(ranked)}
+        if not best.passed or best.score < cfg.scoring.min_score:
+            return no_fix(
+                BELOW_THRESHOLD,
+                f"best scene {best.scene_id!r}: score {best.score:.4f}, no feature above its gate",
+                score=best.score,
+                **common,
+            )
+        runner = next(
+            (
+                c
+                for c in ranked[1:]
+                if c.score > 0
+                and self._scene_distance_m(best.scene_index, c.scene_index) > cfg.same_place_radius_m
+            ),
+            None,
+        )
+        if runner is not None and best.score < cfg.scoring.margin_ratio * runner.score:
+            return no_fix(
+                AMBIGUOUS,
+                f"scene {best.scene_id!r} ({best.score:.4f}) vs {runner.scene_id!r} ({runner.score:.4f}): "
+                f"margin below {cfg.scoring.margin_ratio}",
+                runner_up_scene_id=runner.scene_id,
+                runner_up_score=runner.score,
+                **common,
+            )
+        scene = self.db.scenes[best.scene_index]
+        coords = [
+            (f.lat_deg, f.lon_deg)
+            for f in best.features
+            if f.passed and f.lat_deg is not None and f.lon_deg is not None
+        ]
+        if coords:
+            lat_deg, lon_deg = centroid_geodetic([c[0] for c in coords], [c[1] for c in coords])
+        else:
+            lat_deg, lon_deg = scene.lat_deg, scene.lon_deg
+        sigma_m = cfg.sigma_floor_m + cfg.sigma_scale_m * math.sqrt(
+            cfg.scoring.min_inliers / max(best.n_inliers, 1)
+        )
+        return RecognitionResult(
+            True,
+            None,
+            "ok",
+            (time.perf_counter() - t0) * 1000.0,
+            scene_id=scene.scene_id,
+            lat_deg=float(lat_deg),
+            lon_deg=float(lon_deg),
+            heading_deg=scene.heading_deg,
+            score=best.score,
+            feature_rates_pct=tuple(f.rate_pct for f in best.features),
+            features=best.features,
+            n_inliers=best.n_inliers,
+            H_query_from_ref=best.H_query_from_ref,
+            covariance_en_m2=np.eye(2) * sigma_m**2,
+            reference_image=best.image,
+            runner_up_scene_id=None if runner is None else runner.scene_id,
+            runner_up_score=None if runner is None else runner.score,
+            **common,
+        )

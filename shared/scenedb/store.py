@@ -1,0 +1,486 @@
+"""Stage: persistence. The scene database is one SQLite file.
+
+Layout (``SCHEMA_VERSION`` in ``PRAGMA user_version``, ``APPLICATION_ID`` in
+``PRAGMA application_id``):
+
+* ``meta(key, value)``: vocabulary (k-means centres, float32), optional PCA of the global
+  descriptor, the feature settings used at build time (JSON), creation time, builder version.
+* ``scenes``: one row per scene - id, WGS84 coordinate, optional heading.
+* ``photos``: reference photos of a scene - size, keypoints (float32 x/y, original pixels),
+  SIFT descriptors (uint8, lossless; RootSIFT is computed on load), the feature index of each
+  keypoint (int8, -1 = outside every feature box), and the global descriptor (float16).
+* ``features``: per photo, priority-ordered boxes (original pixels) with an optional WGS84
+  coordinate of the sign itself and its keypoint count.
+
+Writes go through :class:`DatabaseWriter`: a temporary file in the destination folder, one
+transaction, then an atomic rename, so a failed build leaves nothing behind. Reads go through
+:class:`SceneDatabase`, which refuses newer schemas, foreign files and truncated files with a
+:class:`~shared.scenedb.errors.SceneDatabaseError` naming the path.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import os
+import sqlite3
+import tempfile
+from collections import OrderedDict
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from shared.scenedb.errors import SceneDatabaseError
+from shared.scenedb.features import DESCRIPTOR_DIM, LocalFeatures, root_sift
+
+log = logging.getLogger(__name__)
+
+SCHEMA_VERSION = 1
+APPLICATION_ID = 0x53434E46  # "SCNF"
+
+_DDL = """
+CREATE TABLE meta (key TEXT PRIMARY KEY, value BLOB);
+CREATE TABLE scenes (
+    scene_pk INTEGER PRIMARY KEY,
+    scene_id TEXT NOT NULL UNIQUE,
+    lat_deg REAL NOT NULL CHECK (lat_deg BETWEEN -90 AND 90),
+    lon_deg REAL NOT NULL CHECK (lon_deg BETWEEN -180 AND 360),
+    heading_deg REAL
+);
+CREATE TABLE photos (
+    photo_pk INTEGER PRIMARY KEY,
+    scene_pk INTEGER NOT NULL REFERENCES scenes(scene_pk),
+    image TEXT NOT NULL,
+    width_px INTEGER NOT NULL,
+    height_px INTEGER NOT NULL,
+    n_keypoints INTEGER NOT NULL,
+    xy_px BLOB NOT NULL,
+    sift_u8 BLOB NOT NULL,
+    feature_of_kp BLOB NOT NULL,
+    global_desc BLOB
+);
+CREATE TABLE features (
+    feature_pk INTEGER PRIMARY KEY,
+    photo_pk INTEGER NOT NULL REFERENCES photos(photo_pk),
+    priority INTEGER NOT NULL CHECK (priority >= 1),
+    x0_px REAL NOT NULL, y0_px REAL NOT NULL, x1_px REAL NOT NULL, y1_px REAL NOT NULL,
+    lat_deg REAL, lon_deg REAL,
+    n_keypoints INTEGER NOT NULL,
+    UNIQUE (photo_pk, priority)
+);
+CREATE INDEX photos_scene ON photos(scene_pk);
+CREATE INDEX features_photo ON features(photo_pk);
+"""
+
+
+@dataclass(frozen=True)
+class FeatureRecord:
+    """A distinctive feature (sign) of a reference photo: priority 1..n, box in original pixels
+    (x0, y0, x1, y1), optional WGS84 coordinate of the sign itself."""
+
+    priority: int
+    box_px: tuple[float, float, float, float]
+    lat_deg: float | None = None
+    lon_deg: float | None = None
+    n_keypoints: int = 0
+
+    @property
+    def has_coordinate(self) -> bool:
+        return self.lat_deg is not None and self.lon_deg is not None
+
+
+@dataclass(frozen=True)
+class SceneRecord:
+    scene_id: str
+    lat_deg: float
+    lon_deg: float
+    heading_deg: float | None = None
+
+
+@dataclass(frozen=True)
+class PhotoRecord:
+    """Metadata of a reference photo (its keypoints are loaded on demand)."""
+
+    photo_pk: int
+    scene_index: int
+    image: str
+    width_px: int
+    height_px: int
+    n_keypoints: int
+    features: tuple[FeatureRecord, ...]
+
+
+@dataclass(frozen=True)
+class PhotoFeatures:
+    """Decoded local features of a reference photo: RootSIFT (float32), keypoints and the
+    feature index (0-based priority, -1 = none) of each keypoint."""
+
+    xy_px: np.ndarray
+    root_sift: np.ndarray
+    feature_of_kp: np.ndarray
+
+
+@dataclass(frozen=True)
+class DatabaseSummary:
+    path: str
+    schema_version: int
+    n_scenes: int
+    n_photos: int
+    n_features: int
+    n_keypoints: int
+    file_size_bytes: int
+    vocabulary_words: int
+    global_dim: int
+    created_utc: str = ""
+    extra: dict = field(default_factory=dict)
+
+    @property
+    def bytes_per_scene(self) -> float:
+        return self.file_size_bytes / self.n_scenes if self.n_scenes else 0.0
+
+    def lines(self) -> list[str]:
+        return [
+            f"database        {self.path}",
+            f"schema version  {self.schema_version}",
+            f"scenes          {self.n_scenes}",
+            f"photos          {self.n_photos}",
+            f"features        {self.n_features}",
+            f"keypoints       {self.n_keypoints}",
+            f"vocabulary      {self.vocabulary_words} words, global descriptor {self.global_dim} dims",
+            f"file size       {self.file_size_bytes / 1e6:.2f} MB "
+            f"({self.bytes_per_scene / 1e3:.1f} kB per scene)",
+            f"created         {self.created_utc or '-'}",
+        ]
+
+    def to_dict(self) -> dict:
+        return {
+            "path": self.path,
+            "schema_version": self.schema_version,
+            "scenes": self.n_scenes,
+            "photos": self.n_photos,
+            "features": self.n_features,
+            "keypoints": self.n_keypoints,
+            "file_size_bytes": self.file_size_bytes,
+            "bytes_per_scene": self.bytes_per_scene,
+            "vocabulary_words": self.vocabulary_words,
+            "global_dim": self.global_dim,
+            "created_utc": self.created_utc,
+        }
+
+
+def _blob(arr: np.ndarray, dtype) -> bytes:
+    return np.ascontiguousarray(arr, dtype=dtype).tobytes()
+
+
+class DatabaseWriter:
+    """Writes a new database atomically: everything goes to a temporary file next to ``path``
+    inside one transaction; :meth:`publish` commits and renames it onto ``path``; :meth:`abort`
+    (or leaving the ``with`` block by an exception) deletes it."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        parent = self.path.resolve().parent
+        if not parent.is_dir():
+            raise SceneDatabaseError(f"output folder does not exist: {parent}")
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=parent)
+        os.close(fd)
+        self.tmp_path = Path(tmp)
+        self._con = sqlite3.connect(str(self.tmp_path), isolation_level=None)
+        self._con.execute("PRAGMA journal_mode=OFF")
+        self._con.execute("PRAGMA synchronous=OFF")
+        self._con.execute("BEGIN")
+        for stmt in _DDL.strip().split(";"):
+            if stmt.strip():
+                self._con.execute(stmt)
+        self._con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
+        self._con.execute(f"PRAGMA application_id={APPLICATION_ID}")
+        self._scene_pk: dict[str, int] = {}
+        self._done = False
+
+    def __enter__(self) -> DatabaseWriter:
+        return self
+
+    def __exit__(self, exc_type, exc, tb) -> None:
+        if exc_type is not None or not self._done:
+            self.abort()
+
+    def add_scene(self, scene: SceneRecord) -> int:
+        cur = self._con.execute(
+            "INSERT INTO scenes (scene_id, lat_deg, lon_deg, heading_deg) VALUES (?, ?, ?, ?)",
+            (
+                scene.scene_id,
+                float(scene.lat_deg),
+                float(scene.lon_deg),
+                None if scene.heading_deg is None else float(scene.heading_deg),
+            ),
+        )
+        self._scene_pk[scene.scene_id] = int(cur.lastrowid)
+        return int(cur.lastrowid)
+
+    def add_photo(
+        self,
+        scene_id: str,
+        image: str,
+        local: LocalFeatures,
+        feature_of_kp: np.ndarray,
+        features: list[FeatureRecord],
+    ) -> int:
+        if len(feature_of_kp) != len(local):
+            raise ValueError("feature_of_kp must have one entry per keypoint")
+        cur = self._con.execute(
+            "INSERT INTO photos (scene_pk, image, width_px, height_px, n_keypoints, xy_px, sift_u8, "
+            "feature_of_kp) VALUES (?, ?, ?, ?, ?, ?, ?, ?)",
+            (
+                self._scene_pk[scene_id],
+                image,
+                int(local.width_px),
+                int(local.height_px),
+                len(local),
+                _blob(local.xy_px, np.float32),
+                _blob(local.sift_u8, np.uint8),
+                _blob(feature_of_kp, np.int8),
+            ),
+        )
+        photo_pk = int(cur.lastrowid)
+        for f in features:
+            self._con.execute(
+                "INSERT INTO features (photo_pk, priority, x0_px, y0_px, x1_px, y1_px, lat_deg, lon_deg, "
+                "n_keypoints) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (photo_pk, f.priority, *map(float, f.box_px), f.lat_deg, f.lon_deg, int(f.n_keypoints)),
+            )
+        return photo_pk
+
+    def iter_photo_descriptors(self):
+        """Yield (photo_pk, RootSIFT float32) for every photo written so far."""
+        for pk, n, blob in self._con.execute(
+            "SELECT photo_pk, n_keypoints, sift_u8 FROM photos ORDER BY photo_pk"
+        ):
+            yield int(pk), root_sift(np.frombuffer(blob, np.uint8).reshape(n, DESCRIPTOR_DIM))
+
+    def set_global(self, photo_pk: int, desc: np.ndarray) -> None:
+        self._con.execute(
+            "UPDATE photos SET global_desc = ? WHERE photo_pk = ?", (_blob(desc, np.float16), int(photo_pk))
+        )
+
+    def set_meta(self, key: str, value) -> None:
+        if isinstance(value, np.ndarray):
+            value = (
+                json.dumps({"dtype": str(value.dtype), "shape": list(value.shape)}).encode()
+                + b"\n"
+                + value.tobytes()
+            )
+        elif not isinstance(value, (bytes, str)):
+            value = json.dumps(value)
+        self._con.execute("INSERT OR REPLACE INTO meta (key, value) VALUES (?, ?)", (key, value))
+
+    def publish(self) -> Path:
+        """Commit, close and atomically move the file onto ``path``."""
+        self._con.execute("COMMIT")
+        self._con.close()
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(self.tmp_path, 0o666 & ~umask)  # mkstemp creates 0600
+        os.replace(self.tmp_path, self.path)
+        self._done = True
+        return self.path
+
+    def abort(self) -> None:
+        with contextlib.suppress(Exception):
+            self._con.close()
+        with contextlib.suppress(FileNotFoundError):
+            self.tmp_path.unlink()
+        self._done = True
+
+
+def _decode_array(value) -> np.ndarray:
+    header, _, data = bytes(value).partition(b"\n")
+    info = json.loads(header)
+    return np.frombuffer(data, dtype=np.dtype(info["dtype"])).reshape(info["shape"]).copy()
+
+
+class SceneDatabase:
+    """Read access to a scene database. Scene and photo metadata and the global descriptors are
+    loaded at open; the keypoints of a photo are decoded on demand and kept in an LRU cache of
+    ``cache_photos`` photos (``preload=True`` decodes all at open)."""
+
+    def __init__(self, path: str | Path, cache_photos: int = 4096, preload: bool = False) -> None:
+        self.path = Path(path)
+        self._cache: OrderedDict[int, PhotoFeatures] = OrderedDict()
+        self._cache_photos = max(0, int(cache_photos))
+        self._con = self._connect()
+        try:
+            self._load()
+            if preload:
+                self._cache_photos = max(self._cache_photos, len(self.photos))
+                for i in range(len(self.photos)):
+                    self.photo_features(i)
+        except sqlite3.DatabaseError as exc:
+            self.close()
+            raise SceneDatabaseError(f"{self.path}: corrupted scene database ({exc})") from exc
+        except SceneDatabaseError:
+            self.close()
+            raise
+
+    # -- opening --------------------------------------------------------------------------------
+    def _connect(self) -> sqlite3.Connection:
+        p = self.path
+        if not p.is_file():
+            raise SceneDatabaseError(f"scene database not found: {p}")
+        size = p.stat().st_size
+        if size < 512:
+            raise SceneDatabaseError(f"{p}: not a scene database (file of {size} bytes is too small)")
+        with open(p, "rb") as fh:
+            header = fh.read(100)
+        if header[:16] != b"SQLite format 3\x00":
+            raise SceneDatabaseError(f"{p}: not a scene database (not an SQLite file)")
+        # The header's page count is valid when "version-valid-for" equals the change counter.
+        page_size = int.from_bytes(header[16:18], "big")
+        page_size = 65536 if page_size == 1 else page_size
+        n_pages = int.from_bytes(header[28:32], "big")
+        if header[24:28] == header[92:96] and n_pages and page_size * n_pages > size:
+            raise SceneDatabaseError(
+                f"{p}: truncated scene database ({size} bytes on disk, its header says {page_size * n_pages})"
+            )
+        try:
+            con = sqlite3.connect(f"file:{p.resolve().as_posix()}?mode=ro", uri=True, check_same_thread=False)
+            version = int(con.execute("PRAGMA user_version").fetchone()[0])
+            app_id = int(con.execute("PRAGMA application_id").fetchone()[0])
+            page_size = int(con.execute("PRAGMA page_size").fetchone()[0])
+            page_count = int(con.execute("PRAGMA page_count").fetchone()[0])
+        except sqlite3.DatabaseError as exc:
+            raise SceneDatabaseError(f"{p}: corrupted scene database ({exc})") from exc
+        if app_id != APPLICATION_ID:
+            con.close()
+            raise SceneDatabaseError(f"{p}: not a scenefix scene database (application_id {app_id:#x})")
+        if version > SCHEMA_VERSION:
+            con.close()
+            raise SceneDatabaseError(
+                f"{p}: database schema version {version} is newer than this scenefix supports "
+                f"(schema version {SCHEMA_VERSION}); upgrade scenefix or rebuild the database"
+            )
+        if version < 1:
+            con.close()
+            raise SceneDatabaseError(
+                f"{p}: database has no schema version (user_version 0): incomplete build?"
+            )
+        if page_size * page_count > size:
+            con.close()
+            raise SceneDatabaseError(
+                f"{p}: truncated scene database ({size} bytes on disk, header says {page_size * page_count})"
+            )
+        self.schema_version = version
+        return con
+
+    def _load(self) -> None:
+        con = self._con
+        meta = dict(con.execute("SELECT key, value FROM meta").fetchall())
+        self.meta_raw = meta
+        self.vocabulary = _decode_array(meta["vocabulary"]) if "vocabulary" in meta else None
+        self.pca_mean = _decode_array(meta["pca_mean"]) if "pca_mean" in meta else None
+        self.pca_components = _decode_array(meta["pca_components"]) if "pca_components" in meta else None
+        self.feature_config = json.loads(meta["feature_config"]) if "feature_config" in meta else {}
+        self.created_utc = meta.get("created_utc", "")
+        rows = con.execute(
+            "SELECT scene_pk, scene_id, lat_deg, lon_deg, heading_deg FROM scenes ORDER BY scene_pk"
+        ).fetchall()
+        self.scenes = [
+            SceneRecord(r[1], float(r[2]), float(r[3]), None if r[4] is None else float(r[4])) for r in rows
+        ]
+        scene_index = {r[0]: i for i, r in enumerate(rows)}
+        feats: dict[int, list[FeatureRecord]] = {}
+        for pk, pr, x0, y0, x1, y1, la, lo, nk in con.execute(
+            "SELECT photo_pk, priority, x0_px, y0_px, x1_px, y1_px, lat_deg, lon_deg, n_keypoints "
+            "FROM features ORDER BY photo_pk, priority"
+        ):
+            feats.setdefault(pk, []).append(FeatureRecord(int(pr), (x0, y0, x1, y1), la, lo, int(nk)))
+        photos, globals_ = [], []
+        for pk, spk, image, w, h, n, g in con.execute(
+            "SELECT photo_pk, scene_pk, image, width_px, height_px, n_keypoints, global_desc "
+            "FROM photos ORDER BY photo_pk"
+        ):
+            if spk not in scene_index:
+                raise SceneDatabaseError(f"{self.path}: photo {pk} refers to a missing scene")
+            photos.append(
+                PhotoRecord(
+                    int(pk), scene_index[spk], image, int(w), int(h), int(n), tuple(feats.get(pk, ()))
+                )
+            )
+            globals_.append(None if g is None else np.frombuffer(g, np.float16))
+        self.photos = photos
+        if photos and self.vocabulary is None:
+            raise SceneDatabaseError(f"{self.path}: database has photos but no vocabulary (incomplete build)")
+        dims = {g.size for g in globals_ if g is not None}
+        if len(dims) > 1:
+            raise SceneDatabaseError(f"{self.path}: inconsistent global descriptor sizes {sorted(dims)}")
+        if any(g is None for g in globals_):
+            raise SceneDatabaseError(f"{self.path}: some photos have no global descriptor (incomplete build)")
+        dim = dims.pop() if dims else 0
+        self.global_matrix = (
+            np.stack(globals_).astype(np.float32) if photos else np.zeros((0, dim), np.float32)
+        )
+        self.scene_latlon_deg = (
+            np.array([[s.lat_deg, s.lon_deg] for s in self.scenes], float)
+            if self.scenes
+            else np.zeros((0, 2))
+        )
+        self.photo_scene_index = np.array([p.scene_index for p in photos], dtype=np.int64)
+
+    # -- access -----------------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def __enter__(self) -> SceneDatabase:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    def close(self) -> None:
+        con = getattr(self, "_con", None)
+        if con is not None:
+            con.close()
+            self._con = None
+
+    def photo_features(self, photo_index: int) -> PhotoFeatures:
+        """Decoded keypoints of photo ``photo_index`` (0-based position in :attr:`photos`)."""
+        hit = self._cache.get(photo_index)
+        if hit is not None:
+            self._cache.move_to_end(photo_index)
+            return hit
+        rec = self.photos[photo_index]
+        try:
+            row = self._con.execute(
+                "SELECT xy_px, sift_u8, feature_of_kp FROM photos WHERE photo_pk = ?", (rec.photo_pk,)
+            ).fetchone()
+        except sqlite3.DatabaseError as exc:
+            raise SceneDatabaseError(f"{self.path}: corrupted scene database ({exc})") from exc
+        n = rec.n_keypoints
+        try:
+            xy = np.frombuffer(row[0], np.float32).reshape(n, 2)
+            sift = np.frombuffer(row[1], np.uint8).reshape(n, DESCRIPTOR_DIM)
+            fidx = np.frombuffer(row[2], np.int8).reshape(n)
+        except (TypeError, ValueError) as exc:
+            raise SceneDatabaseError(f"{self.path}: photo {rec.image!r} has malformed keypoint data") from exc
+        pf = PhotoFeatures(xy, root_sift(sift), fidx)
+        if self._cache_photos:
+            self._cache[photo_index] = pf
+            if len(self._cache) > self._cache_photos:
+                self._cache.popitem(last=False)
+        return pf
+
+    def summary(self) -> DatabaseSummary:
+        n_features = sum(len(p.features) for p in self.photos)
+        return DatabaseSummary(
+            path=str(self.path),
+            schema_version=self.schema_version,
+            n_scenes=len(self.scenes),
+            n_photos=len(self.photos),
+            n_features=n_features,
+            n_keypoints=sum(p.n_keypoints for p in self.photos),
+            file_size_bytes=self.path.stat().st_size,
+            vocabulary_words=0 if self.vocabulary is None else int(self.vocabulary.shape[0]),
+            global_dim=int(self.global_matrix.shape[1]),
+            created_utc=str(self.created_utc),
+        )
