@@ -1,9 +1,14 @@
 """``scenefix-companion``: the UAV companion process.
 
-Today it offers the position-conversion tool the process is built around: ``geolocate`` turns a
-UAV fix plus gimbal yaw/pitch into the ground target's position (Eq. 16) and ``locate-uav`` does
-the reverse (the UAV's position from a ground vehicle that has a scene fix). Angles on the command
-line are degrees, as an operator reads them from a ground station; everything inside is radians.
+``scenefix-companion --config uav.toml`` (or ``scenefix-companion run --config uav.toml``) runs the
+process (:mod:`companion.app`): gimbal tracking over MAVLink and positions from Eq. 16-18.
+``--set section.key=value`` overrides a config key; ``--check-config`` prints the effective
+configuration and exits (0 = it would start). The configuration is refused at start-up (exit 2)
+for unknown keys and bad values.
+
+Tools: ``geolocate`` turns a UAV fix plus gimbal yaw/pitch into the ground target's position
+(Eq. 16) and ``locate-uav`` does the reverse. Angles on the command line are degrees, as an
+operator reads them from a ground station; everything inside is radians.
 """
 
 from __future__ import annotations
@@ -45,6 +50,40 @@ def _cmd_locate_uav(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
+    default = None if top else argparse.SUPPRESS
+    p.add_argument("--config", metavar="TOML", default=default, help="the companion's configuration file (uav.toml)")
+    p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
+                   default=[] if top else argparse.SUPPRESS,
+                   help="override one config key (TOML value syntax), repeatable")
+    p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="print the effective configuration and exit")
+    p.add_argument("--duration-s", type=finite_float, default=None if top else argparse.SUPPRESS,
+                   help="stop after this many seconds (default: run until interrupted)")
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companion.config import load_companion_config
+    from shared.config import describe_config
+
+    if args.config is None:
+        raise ValueError("run needs --config uav.toml (see companion/uav.example.toml)")
+    cfg = load_companion_config(args.config, args.overrides)
+    if args.check_config:
+        print("\n".join(describe_config(cfg)))
+        return 0
+    from companion.app import CompanionApp
+
+    app = CompanionApp(cfg)
+    try:
+        app.run(args.duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scenefix-companion",
@@ -53,12 +92,18 @@ def build_parser() -> argparse.ArgumentParser:
             "PX4 autopilot, keeps the gimbal on the ground vehicle and converts positions between the "
             "two vehicles from gimbal yaw/pitch and height (Wang et al. 2025, Eq. 11-18)."
         ),
-        epilog="Example: scenefix-companion geolocate --uav-lat-deg -35.3632 --uav-lon-deg 149.1652 "
+        epilog="Run: scenefix-companion --config uav.toml. Tool: scenefix-companion geolocate "
+               "--uav-lat-deg -35.3632 --uav-lon-deg 149.1652 "
                "--uav-alt-m 634 --ground-alt-m 584 --gimbal-yaw-deg 90 --gimbal-pitch-deg -45",
     )
     add_verbose(parser)
+    _add_run_args(parser, top=True)
+    parser.set_defaults(func=_cmd_run)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
+    run = sub.add_parser("run", help="run the companion process (the default when --config is given)",
+                         description="Run the companion: autopilot link, gimbal tracking, Eq. 16-18 positions.")
+    _add_run_args(run, top=False)
+    run.set_defaults(func=_cmd_run)
     geo = sub.add_parser("geolocate", help="ground target position from the UAV's fix and gimbal angles (Eq. 16)",
                          description="Eq. 16, target from UAV: the point on the ground that the gimbal's "
                                      "boresight hits, on a flat ground plane at --ground-alt-m.")
@@ -79,8 +124,11 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from shared.config import ConfigError
+
     return run_command(build_parser(), argv, "scenefix-companion",
-                       ((NoGroundIntersection, 3, "no position"),))
+                       ((NoGroundIntersection, 3, "no position"), (ConfigError, 2, "bad configuration"),
+                        (ConnectionError, 4, "cannot connect")))
 
 
 if __name__ == "__main__":  # pragma: no cover

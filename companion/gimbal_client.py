@@ -46,7 +46,10 @@ class GimbalClient:
     def __init__(self, send: Callable[[str, dict], None], now_s: Callable[[], float], our_sysid: int,
                  our_compid: int, target_system: int = 1, target_component: int = 1,
                  limits: GimbalLimits | None = None, answer_timeout_s: float = 1.5, retries: int = 3,
-                 yaw_lock: bool = True) -> None:
+                 yaw_lock: bool = True, setpoint_message: str = "set_attitude") -> None:
+        if setpoint_message not in ("set_attitude", "set_pitchyaw"):
+            raise ValueError(f"setpoint_message must be set_attitude or set_pitchyaw, got {setpoint_message!r}")
+        self.setpoint_message = setpoint_message
         self._send = send
         self._now = now_s
         self.our_sysid, self.our_compid = our_sysid, our_compid
@@ -152,9 +155,14 @@ class GimbalClient:
         dt = 0.0 if self._last_t is None else min(max(t - self._last_t, 0.0), 0.5)
         self._last_t = t
         if self.mode is GimbalMode.MANAGER:
-            self._send("GIMBAL_MANAGER_SET_ATTITUDE", gc.gimbal_manager_set_attitude_rates(
-                *self.target, pitch_rate_rad_s, yaw_rate_rad_s, self.limits, yaw_lock=self.yaw_lock,
-                gimbal_device_id=self.gimbal_device_id))
+            if self.setpoint_message == "set_pitchyaw":  # ArduPilot >= 4.4 only
+                self._send("GIMBAL_MANAGER_SET_PITCHYAW", gc.gimbal_manager_set_pitchyaw_rates(
+                    *self.target, pitch_rate_rad_s, yaw_rate_rad_s, self.limits, yaw_lock=self.yaw_lock,
+                    gimbal_device_id=self.gimbal_device_id))
+            else:
+                self._send("GIMBAL_MANAGER_SET_ATTITUDE", gc.gimbal_manager_set_attitude_rates(
+                    *self.target, pitch_rate_rad_s, yaw_rate_rad_s, self.limits, yaw_lock=self.yaw_lock,
+                    gimbal_device_id=self.gimbal_device_id))
             return True
         if self.mode is GimbalMode.MOUNT_FALLBACK:
             self._mount_target[0] = self.limits.clamp_pitch(self._mount_target[0]
@@ -165,6 +173,12 @@ class GimbalClient:
                                                                    self._mount_target[1], self.limits))
             return True
         return False
+
+    def sync_mount_target(self, pitch_rad: float, yaw_vehicle_rad: float) -> None:
+        """Start the DO_MOUNT_CONTROL angle integration from the gimbal's reported angles (pitch
+        from the horizon, yaw in the vehicle frame, rad) instead of the -45 deg default."""
+        self._mount_target = [self.limits.clamp_pitch(pitch_rad),
+                              self.limits.clamp_yaw(math.remainder(yaw_vehicle_rad, 2 * math.pi))]
 
     def stop(self) -> None:
         """An explicit zero rate (do not rely on the autopilot's rate timeout)."""

@@ -1,0 +1,177 @@
+"""Composition root of ``scenefix-companion``: wires the adapters and tasks from the config, and
+runs them. No math here.
+
+Two ways to run the same wiring:
+
+- :meth:`CompanionApp.run` (a real process): a vision thread reads the camera port and runs the
+  detector, handing results to the control loop through a bounded queue; the control loop runs
+  in the calling thread at the gimbal setpoint rate on the wall clock. A slow frame or a stalled
+  camera never delays a heartbeat or a setpoint.
+- :meth:`CompanionApp.step` (simulated clock, deterministic): one control tick, with at most one
+  frame read (timeout 0) and processed inline; the caller advances the clock (``sitl.closed_loop``).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import threading
+import time
+
+from companion.config import CompanionConfig
+from companion.control_loop import CompanionLoop
+from companion.gimbal_client import GimbalClient
+from companion.inputs import VehicleInputs
+from companion.link_task import AutopilotLinkTask
+from companion.output import AutopilotFeed
+from companion.positions import PositionSolver, RoleSelector
+from companion.tracking_task import MarkerTargetDetector, TargetTracker
+from shared.config import describe_config
+from shared.cross_fix import CrossFixNoise
+from shared.link import MavLink, SystemClock
+
+log = logging.getLogger(__name__)
+
+
+def _sender(link):
+    return lambda name, fields: link.send(name, **fields)
+
+
+class CompanionApp:
+    """Builds every part from ``cfg``. ``camera``: a :class:`~companion.ports.CameraPort` (None =
+    open ``cfg.camera.source`` with OpenCV); links and detector may be injected for tests."""
+
+    def __init__(self, cfg: CompanionConfig, clock=None, camera=None, autopilot_link=None, partner_link=None,
+                 detector=None) -> None:
+        self.cfg = cfg
+        self.clock = clock or SystemClock()
+        for line in describe_config(cfg):
+            log.info("config: %s", line)
+        ap_cfg = cfg.autopilot
+        self.autopilot_link = autopilot_link or MavLink(ap_cfg.connection, ap_cfg.source_system,
+                                                        ap_cfg.source_component, self.clock,
+                                                        heartbeat_timeout_s=ap_cfg.heartbeat_timeout_s)
+        self.partner_link = partner_link
+        if self.partner_link is None and cfg.partner.connection:
+            self.partner_link = MavLink(cfg.partner.connection, ap_cfg.source_system, ap_cfg.source_component,
+                                        self.clock)
+        if camera is None and cfg.camera.source != "none":
+            if cfg.camera.source == "external":
+                raise ValueError("camera.source = 'external' needs a camera handed to CompanionApp")
+            from companion.camera_opencv import OpenCvCamera
+
+            camera = OpenCvCamera(cfg.camera.source, cfg.camera.width_px, cfg.camera.height_px, self.clock)
+        self.camera = camera
+        now = self.clock.monotonic_s
+        send = _sender(self.autopilot_link)
+        self.inputs = VehicleInputs(ap_cfg.target_system, cfg.partner.sysid, cfg.fallback.own_fix_message)
+        fb = cfg.fallback
+        if cfg.output.mode == "gps_input" and fb.role == "auto" and fb.own_fix_message == "GPS_RAW_INT":
+            log.warning("output.mode = gps_input with the own fix read from GPS_RAW_INT: on ArduPilot GPS_INPUT is "
+                        "GPS1, so GPS_RAW_INT may show our own feed; wire the receiver as GPS2 and set "
+                        "fallback.own_fix_message = 'GPS2_RAW' (fine in the simulator)")
+        g = cfg.gimbal
+        if g.backend == "mavsdk":
+            from companion.gimbal_mavsdk import MavsdkGimbal
+
+            self.gimbal = MavsdkGimbal(g.mavsdk_connection, g.mavsdk_system, g.mavsdk_component, g.limits, g.yaw_lock)
+        else:
+            self.gimbal = GimbalClient(send, now, ap_cfg.source_system, ap_cfg.source_component,
+                                       ap_cfg.target_system, ap_cfg.target_component, g.limits, g.answer_timeout_s,
+                                       g.retries, g.yaw_lock, g.setpoint_message)
+        self.feed = AutopilotFeed(send, cfg.output.mode, ap_cfg.target_system, cfg.output.satellites_visible)
+
+        def on_handshake(reason: str) -> None:
+            self.gimbal.start()
+            if reason == "reboot":
+                self.feed.reset()
+
+        self.link_task = AutopilotLinkTask(send, self.autopilot_link.send_heartbeat, now, ap_cfg.target_system,
+                                           ap_cfg.target_component, cfg.streams.rates_hz(),
+                                           ap_cfg.heartbeat_timeout_s, ap_cfg.stream_check_s, on_handshake)
+        t = cfg.tracker
+        self.tracker = TargetTracker(cfg.camera.intrinsics, t.gains, cfg.gimbal.limits.rate_max_rad_s, t.loop_delay_s,
+                                     t.lost_after_s, t.feed_forward, t.los_rate_tau_s,
+                                     math.radians(t.search_sweep_rate_deg_s), math.radians(t.search_half_width_deg),
+                                     t.search_period_s, t.search_kp_per_s)
+        self.detector = detector or MarkerTargetDetector(t.marker_dictionary, t.marker_id)
+        n = cfg.noise
+        noise = CrossFixNoise(math.radians(n.sigma_pitch_deg), math.radians(n.sigma_yaw_deg), n.sigma_height_m,
+                              n.sigma_partner_position_m)
+        self.solver = PositionSolver(self.inputs, noise, cfg.freshness, t.target_height_m, n.accel_noise_mps2_rthz)
+        self.roles = RoleSelector(cfg.fallback.role, cfg.fallback.own_fix_lost_s, cfg.fallback.own_fix_back_s)
+        self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
+                                  self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,
+                                  self.feed)
+        self._stop = threading.Event()
+
+    # --- simulated clock ---------------------------------------------------------------------
+    def step(self, inline_vision: bool = True) -> None:
+        if inline_vision and self.camera is not None:
+            frame = self.camera.read(0.0)
+            if frame is not None:
+                self.loop.process_frame(frame)
+        self.loop.step()
+
+    # --- real time -----------------------------------------------------------------------------
+    def _vision_thread(self) -> None:
+        stalled_since = None
+        while not self._stop.is_set():
+            try:
+                frame = self.camera.read(0.5)
+            except Exception:  # a camera driver error must not kill the process: log and retry
+                log.exception("camera read failed")
+                frame = None
+            if frame is None:
+                if stalled_since is None:
+                    stalled_since = time.monotonic()
+                    self.loop.camera_stalls += 1
+                    log.warning("camera: no frame (stall); tracking coasts, then searches")
+                self._stop.wait(0.05)
+                continue
+            if stalled_since is not None:
+                log.info("camera: frames back after %.1f s", time.monotonic() - stalled_since)
+                stalled_since = None
+            self.loop.process_frame(frame)
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Run until :meth:`stop` (or ``duration_s``): vision in a thread, control loop here."""
+        # a CPU-bound vision thread may hold the GIL for the whole switch interval (5 ms by default):
+        # hand it back sooner so the control loop wakes on time
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+        vision = threading.Thread(target=self._vision_thread, name="companion-vision", daemon=True)
+        if self.camera is not None:
+            vision.start()
+        else:
+            log.warning("camera.source = 'none': no vision, the gimbal is only negotiated and held")
+        poll_s = 0.005  # link polling period; setpoints wake the loop exactly when due
+        t_end = None if duration_s is None else self.clock.monotonic_s() + duration_s
+        try:
+            while not self._stop.is_set():
+                self.loop.step()
+                now = self.clock.monotonic_s()
+                if t_end is not None and now >= t_end:
+                    break
+                wake = now + poll_s
+                if self.loop.setpoints.next_s is not None:
+                    wake = min(wake, self.loop.setpoints.next_s)
+                self._stop.wait(max(wake - self.clock.monotonic_s(), 0.0))
+        finally:
+            self._stop.set()
+            if vision.is_alive():
+                vision.join(timeout=2.0)
+            self.gimbal.stop()
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self.stop()
+        for link in (self.autopilot_link, self.partner_link):
+            if link is not None:
+                link.close()
+        if self.camera is not None and hasattr(self.camera, "close"):
+            self.camera.close()
+        if hasattr(self.gimbal, "close"):
+            self.gimbal.close()

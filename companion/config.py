@@ -1,0 +1,346 @@
+"""The companion's typed configuration (``scenefix-companion --config uav.toml``).
+
+Loaded with :func:`shared.config.load_config`: unknown keys, wrong types and values refused by a
+``__post_init__`` stop the process at start-up with the key named. Human-facing angles are in
+degrees (``*_deg``) and converted once by the ``*_rad`` properties; everything inside is SI.
+See ``uav.example.toml`` beside this file for a commented example.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from shared.config import load_config
+from shared.gimbal_commands import GimbalLimits
+from shared.gimbal_models import GimbalAttitudeModel
+from shared.tracking import PiGains
+
+
+def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def _positive(**values) -> None:
+    for name, v in values.items():
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be > 0, got {v!r}")
+
+
+def _ids(name: str, sysid: int, compid: int) -> None:
+    if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
+        raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """The link to the UAV's autopilot: a pymavlink connection string (``udpin:0.0.0.0:14550``,
+    ``udpout:HOST:PORT``, ``tcp:HOST:PORT``, ``/dev/ttyAMA0,921600``); our own ids (an onboard
+    computer on the vehicle's system, compid 191) and the autopilot's."""
+
+    connection: str = "udpin:0.0.0.0:14550"
+    source_system: int = 1
+    source_component: int = 191
+    target_system: int = 1
+    target_component: int = 1
+    heartbeat_timeout_s: float = 3.0
+    stream_check_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        if not self.connection:
+            raise ValueError("connection must not be empty")
+        _ids("our ids", self.source_system, self.source_component)
+        _ids("autopilot ids", self.target_system, self.target_component)
+        _positive(heartbeat_timeout_s=self.heartbeat_timeout_s, stream_check_s=self.stream_check_s)
+
+
+@dataclass(frozen=True)
+class StreamsConfig:
+    """Rates (Hz) asked with MAV_CMD_SET_MESSAGE_INTERVAL; 0 = do not ask for that stream."""
+
+    attitude_hz: float = 50.0
+    global_position_int_hz: float = 10.0
+    gps_raw_int_hz: float = 5.0
+    gps2_raw_hz: float = 0.0
+    highres_imu_hz: float = 50.0
+    scaled_imu_hz: float = 0.0
+    gimbal_device_attitude_status_hz: float = 20.0
+    distance_sensor_hz: float = 10.0
+    system_time_hz: float = 1.0
+
+    def __post_init__(self) -> None:
+        for name, hz in self.rates_hz().items():
+            if not (math.isfinite(hz) and 0 <= hz <= 400):
+                raise ValueError(f"{name}_hz must be in [0, 400], got {hz!r}")
+        if self.attitude_hz <= 0 or self.gimbal_device_attitude_status_hz <= 0:
+            raise ValueError("attitude_hz and gimbal_device_attitude_status_hz are needed (> 0)")
+        if self.highres_imu_hz <= 0 and self.scaled_imu_hz <= 0:
+            raise ValueError("one of highres_imu_hz / scaled_imu_hz must be > 0 (Eq. 17-18 need the IMU)")
+
+    def rates_hz(self) -> dict[str, float]:
+        """MAVLink message name -> requested rate (Hz)."""
+        return {"ATTITUDE": self.attitude_hz, "GLOBAL_POSITION_INT": self.global_position_int_hz,
+                "GPS_RAW_INT": self.gps_raw_int_hz, "GPS2_RAW": self.gps2_raw_hz, "HIGHRES_IMU": self.highres_imu_hz,
+                "SCALED_IMU": self.scaled_imu_hz,
+                "GIMBAL_DEVICE_ATTITUDE_STATUS": self.gimbal_device_attitude_status_hz,
+                "DISTANCE_SENSOR": self.distance_sensor_hz, "SYSTEM_TIME": self.system_time_hz}
+
+
+@dataclass(frozen=True)
+class GimbalConfig:
+    """Gimbal control: attitude model of the reports (``stabilised`` | ``servo_joints``), the
+    setpoint message (``set_attitude`` = GIMBAL_MANAGER_SET_ATTITUDE, ArduPilot and PX4;
+    ``set_pitchyaw`` = GIMBAL_MANAGER_SET_PITCHYAW, ArduPilot >= 4.4), setpoint rate 20-50 Hz,
+    angle and rate limits (deg, deg/s), yaw lock (earth-frame yaw, flags 28) or follow (12).
+    ``backend``: ``pymavlink`` (Protocol v2 over the autopilot link, DO_MOUNT_CONTROL fallback) or
+    ``mavsdk`` (the mavsdk package's Gimbal plugin on its own connection ``mavsdk_connection``
+    with ids ``mavsdk_system`` / ``mavsdk_component``; for PX4)."""
+
+    backend: str = "pymavlink"
+    mavsdk_connection: str = "udpout://127.0.0.1:14540"
+    mavsdk_system: int = 1
+    mavsdk_component: int = 190
+    model: str = "stabilised"
+    setpoint_message: str = "set_attitude"
+    setpoint_rate_hz: float = 25.0
+    pitch_min_deg: float = -90.0
+    pitch_max_deg: float = 20.0
+    yaw_min_deg: float = -180.0
+    yaw_max_deg: float = 180.0
+    rate_max_deg_s: float = 30.0
+    yaw_lock: bool = True
+    answer_timeout_s: float = 1.5
+    retries: int = 3
+
+    def __post_init__(self) -> None:
+        _one_of("backend", self.backend, ("pymavlink", "mavsdk"))
+        _ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
+        if self.backend == "mavsdk" and self.setpoint_message != "set_attitude":
+            raise ValueError("the mavsdk backend sends GIMBAL_MANAGER_SET_ATTITUDE only (setpoint_message)")
+        GimbalAttitudeModel.parse(self.model)
+        _one_of("setpoint_message", self.setpoint_message, ("set_attitude", "set_pitchyaw"))
+        if not 20.0 <= self.setpoint_rate_hz <= 50.0:
+            raise ValueError(f"setpoint_rate_hz must be 20..50 (ArduPilot zeroes rate targets after a gap), "
+                             f"got {self.setpoint_rate_hz}")
+        if not -90.0 <= self.pitch_min_deg < self.pitch_max_deg <= 90.0:
+            raise ValueError("need -90 <= pitch_min_deg < pitch_max_deg <= 90")
+        if not -180.0 <= self.yaw_min_deg < self.yaw_max_deg <= 180.0:
+            raise ValueError("need -180 <= yaw_min_deg < yaw_max_deg <= 180")
+        if not 0.0 < self.rate_max_deg_s <= 180.0:
+            raise ValueError(f"rate_max_deg_s must be in (0, 180], got {self.rate_max_deg_s}")
+        _positive(answer_timeout_s=self.answer_timeout_s)
+        if self.retries < 1:
+            raise ValueError("retries must be >= 1")
+
+    @property
+    def attitude_model(self) -> GimbalAttitudeModel:
+        return GimbalAttitudeModel.parse(self.model)
+
+    @property
+    def limits(self) -> GimbalLimits:
+        return GimbalLimits(math.radians(self.pitch_min_deg), math.radians(self.pitch_max_deg),
+                            math.radians(self.yaw_min_deg), math.radians(self.yaw_max_deg),
+                            math.radians(self.rate_max_deg_s))
+
+
+@dataclass(frozen=True)
+class TrackerConfig:
+    """Target tracking: ArUco marker (dictionary, id), pixel track, PI + feed-forward gains (the
+    proportional gain is bounded by ``loop_delay_s``: kp * delay <= 0.8), search pattern."""
+
+    detector: str = "aruco"
+    marker_dictionary: str = "4x4_50"
+    marker_id: int = 7
+    target_height_m: float = 1.5
+    kp_per_s: float = 2.5
+    ki_per_s2: float = 0.5
+    i_limit_deg_s: float = 10.0
+    feed_forward: bool = True
+    los_rate_tau_s: float = 0.3
+    loop_delay_s: float = 0.25
+    lost_after_s: float = 1.0
+    search_sweep_rate_deg_s: float = 15.0
+    search_half_width_deg: float = 90.0
+    search_period_s: float = 6.0
+    search_kp_per_s: float = 1.5
+
+    def __post_init__(self) -> None:
+        _one_of("detector", self.detector, ("aruco",))  # the detector's vehicle class: not wired yet
+        if self.marker_id < 0:
+            raise ValueError("marker_id must be >= 0")
+        if not 0.0 <= self.target_height_m < 10.0:
+            raise ValueError("target_height_m must be in [0, 10)")
+        _positive(kp_per_s=self.kp_per_s, los_rate_tau_s=self.los_rate_tau_s, loop_delay_s=self.loop_delay_s,
+                  lost_after_s=self.lost_after_s, search_sweep_rate_deg_s=self.search_sweep_rate_deg_s,
+                  search_half_width_deg=self.search_half_width_deg, search_period_s=self.search_period_s,
+                  search_kp_per_s=self.search_kp_per_s)
+        if self.ki_per_s2 < 0 or self.i_limit_deg_s < 0:
+            raise ValueError("ki_per_s2 and i_limit_deg_s must be >= 0")
+
+    @property
+    def gains(self) -> PiGains:
+        return PiGains(self.kp_per_s, self.ki_per_s2, math.radians(self.i_limit_deg_s))
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The gimbal camera: ``source`` (an OpenCV device index ``"0"``, a file or GStreamer
+    pipeline; ``"external"`` when the caller hands a camera to the app, as ``sitl`` does), image
+    size, horizontal FOV or calibrated intrinsics (fx_px > 0 overrides the FOV). ``"none"``: no
+    camera (bring-up: link and gimbal negotiation only)."""
+
+    source: str = "0"
+    width_px: int = 1280
+    height_px: int = 720
+    hfov_deg: float = 70.0
+    fx_px: float = 0.0
+    fy_px: float = 0.0
+    cx_px: float = 0.0
+    cy_px: float = 0.0
+    max_frame_age_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        if self.width_px <= 0 or self.height_px <= 0:
+            raise ValueError("width_px and height_px must be > 0")
+        if not 1.0 <= self.hfov_deg < 179.0:
+            raise ValueError(f"hfov_deg must be in [1, 179), got {self.hfov_deg}")
+        if self.fx_px < 0 or self.fy_px < 0:
+            raise ValueError("fx_px / fy_px must be >= 0 (0 = use hfov_deg)")
+        _positive(max_frame_age_s=self.max_frame_age_s)
+
+    @property
+    def intrinsics(self):
+        from shared.camera import CameraIntrinsics
+
+        if self.fx_px > 0:
+            fy = self.fy_px if self.fy_px > 0 else self.fx_px
+            cx = self.cx_px if self.cx_px > 0 else self.width_px / 2.0
+            cy = self.cy_px if self.cy_px > 0 else self.height_px / 2.0
+            return CameraIntrinsics(self.fx_px, fy, cx, cy, self.width_px, self.height_px)
+        return CameraIntrinsics.from_hfov(self.width_px, self.height_px, math.radians(self.hfov_deg))
+
+
+@dataclass(frozen=True)
+class PartnerConfig:
+    """The ground unit: its link (empty = it arrives on the autopilot link, e.g. routed by the
+    telemetry radio) and the only sysid whose FOLLOW_TARGET is accepted."""
+
+    connection: str = ""
+    sysid: int = 2
+    publish_rate_hz: float = 5.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.sysid <= 255:
+            raise ValueError(f"partner sysid must be 1..255, got {self.sysid}")
+        _positive(publish_rate_hz=self.publish_rate_hz)
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """What goes to the UAV autopilot when the UAV is positioned from the ground unit:
+    ``gps_input`` (ArduPilot GPS1_TYPE = 14), ``vision`` (SET_GPS_GLOBAL_ORIGIN +
+    VISION_POSITION_ESTIMATE) or ``none``; rate >= 5 Hz (GPS_INPUT health) / 4 Hz (vision)."""
+
+    mode: str = "gps_input"
+    rate_hz: float = 10.0
+    satellites_visible: int = 10
+    max_fix_age_s: float = 2.0
+
+    def __post_init__(self) -> None:
+        _one_of("mode", self.mode, ("gps_input", "vision", "none"))
+        if not 5.0 <= self.rate_hz <= 50.0:
+            raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks slower feeds unhealthy), got {self.rate_hz}")
+        if not 6 <= self.satellites_visible <= 255:
+            raise ValueError("satellites_visible must be >= 6 (EKF3 alignment check)")
+        _positive(max_fix_age_s=self.max_fix_age_s)
+
+
+@dataclass(frozen=True)
+class NoiseConfig:
+    """1-sigma input errors used for the Eq. 16 covariance (and the error-budget table)."""
+
+    sigma_pitch_deg: float = 0.5
+    sigma_yaw_deg: float = 1.0
+    sigma_height_m: float = 0.5
+    sigma_partner_position_m: float = 0.5
+    accel_noise_mps2_rthz: float = 0.1
+
+    def __post_init__(self) -> None:
+        _positive(sigma_pitch_deg=self.sigma_pitch_deg, sigma_yaw_deg=self.sigma_yaw_deg,
+                  sigma_height_m=self.sigma_height_m, sigma_partner_position_m=self.sigma_partner_position_m,
+                  accel_noise_mps2_rthz=self.accel_noise_mps2_rthz)
+
+
+@dataclass(frozen=True)
+class FreshnessConfig:
+    """Maximum ages (s) of the inputs to one Eq. 16 fix; older -> no fix, logged."""
+
+    gimbal_status_max_age_s: float = 0.25
+    attitude_max_age_s: float = 0.25
+    height_max_age_s: float = 0.5
+    position_max_age_s: float = 0.5
+    follow_target_max_age_s: float = 0.5
+    max_propagation_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        _positive(gimbal_status_max_age_s=self.gimbal_status_max_age_s, attitude_max_age_s=self.attitude_max_age_s,
+                  height_max_age_s=self.height_max_age_s, position_max_age_s=self.position_max_age_s,
+                  follow_target_max_age_s=self.follow_target_max_age_s, max_propagation_s=self.max_propagation_s)
+
+
+@dataclass(frozen=True)
+class FallbackConfig:
+    """Who positions whom. ``role`` = ``auto`` (switch with hysteresis), or forced
+    ``uav_positions_ground`` / ``ground_positions_uav``. ``own_fix_lost_s``: the UAV's own fix
+    must be bad this long before the ground unit positions the UAV; ``own_fix_back_s``: good this
+    long before it switches back. ``own_fix_message``: where the UAV's *own* receiver reports
+    (GPS_RAW_INT = GPS1, GPS2_RAW = GPS2). ArduPilot takes GPS_INPUT only as GPS1 (gps_id 0), so
+    with ``output.mode = "gps_input"`` on a real autopilot GPS_RAW_INT shows our own feed: wire the
+    real receiver as GPS2 and use GPS2_RAW, or the fallback would switch on its own output."""
+
+    role: str = "auto"
+    own_fix_lost_s: float = 1.0
+    own_fix_back_s: float = 5.0
+    min_fix_type: int = 3
+    own_fix_message: str = "GPS_RAW_INT"
+
+    def __post_init__(self) -> None:
+        _one_of("role", self.role, ("auto", "uav_positions_ground", "ground_positions_uav"))
+        _one_of("own_fix_message", self.own_fix_message, ("GPS_RAW_INT", "GPS2_RAW"))
+        _positive(own_fix_lost_s=self.own_fix_lost_s, own_fix_back_s=self.own_fix_back_s)
+        if not 2 <= self.min_fix_type <= 6:
+            raise ValueError("min_fix_type must be 2..6")
+
+
+@dataclass(frozen=True)
+class CompanionConfig:
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    streams: StreamsConfig = field(default_factory=StreamsConfig)
+    gimbal: GimbalConfig = field(default_factory=GimbalConfig)
+    tracker: TrackerConfig = field(default_factory=TrackerConfig)
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    partner: PartnerConfig = field(default_factory=PartnerConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    noise: NoiseConfig = field(default_factory=NoiseConfig)
+    freshness: FreshnessConfig = field(default_factory=FreshnessConfig)
+    fallback: FallbackConfig = field(default_factory=FallbackConfig)
+
+    def __post_init__(self) -> None:
+        if self.partner.connection and self.partner.connection == self.autopilot.connection:
+            raise ValueError("partner.connection equals autopilot.connection: leave it empty to share the link")
+        if self.gimbal.backend == "mavsdk" and (self.gimbal.mavsdk_system, self.gimbal.mavsdk_component) == (
+                self.autopilot.source_system, self.autopilot.source_component):
+            raise ValueError("gimbal.mavsdk_component must differ from autopilot.source_component "
+                             "(two MAVLink clients)")
+        if self.partner.sysid == self.autopilot.target_system:
+            raise ValueError("partner.sysid must differ from the autopilot's system id")
+        own_hz = self.streams.gps_raw_int_hz if self.fallback.own_fix_message == "GPS_RAW_INT" \
+            else self.streams.gps2_raw_hz
+        if self.fallback.role == "auto" and own_hz <= 0:
+            raise ValueError(f"fallback.role = 'auto' needs the {self.fallback.own_fix_message} stream (rate > 0)")
+
+
+def load_companion_config(path=None, overrides=()) -> CompanionConfig:
+    """The companion's configuration from a TOML file plus ``section.key=value`` overrides."""
+    return load_config(CompanionConfig, path, overrides)

@@ -1,0 +1,240 @@
+"""The companion's control loop: one non-blocking ``step`` that polls the links, runs the link
+task, the gimbal client, the tracker and the position solver, and sends what is due (heartbeat,
+gimbal setpoints at the configured rate, the autopilot feed, CAMERA_TRACKING_GEO_STATUS).
+
+Vision results arrive through a bounded queue filled by :meth:`CompanionLoop.process_frame`
+(called by the vision thread, or inline in a simulated-clock run), so a slow frame never delays a
+heartbeat or a setpoint. Timing is recorded for the benchmark: setpoint send times and the
+frame-to-setpoint latency.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import queue
+import threading
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.gimbal_client import GimbalMode
+from companion.output import camera_tracking_geo_status_fields
+from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
+from companion.tracking_task import gimbal_rotation, gimbal_yaw_rad
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class VisionResult:
+    """What the vision thread hands the control loop: frame time and the best detection (px)."""
+
+    t_frame_s: float
+    uv_px: tuple | None
+    t_done_s: float
+
+
+class Periodic:
+    """Fixed-rate schedule on a clock: ``due(now)`` is True once per period (no drift)."""
+
+    def __init__(self, rate_hz: float) -> None:
+        self.period_s = 1.0 / rate_hz
+        self.next_s: float | None = None
+
+    def due(self, now_s: float) -> bool:
+        if self.next_s is None:
+            self.next_s = now_s + self.period_s
+            return True
+        if now_s + 1e-9 < self.next_s:
+            return False
+        self.next_s += self.period_s
+        if self.next_s <= now_s:
+            self.next_s = now_s + self.period_s
+        return True
+
+
+class CompanionLoop:
+    """Wired by :mod:`companion.app`; every collaborator is injected."""
+
+    def __init__(self, cfg, clock, autopilot_link, partner_link, inputs, link_task, gimbal, tracker, detector,
+                 solver, roles, feed) -> None:
+        self.cfg = cfg
+        self.clock = clock
+        self.ap = autopilot_link
+        self.partner = partner_link
+        self.inputs = inputs
+        self.link_task = link_task
+        self.gimbal = gimbal
+        self.tracker = tracker
+        self.detector = detector
+        self.solver = solver
+        self.roles = roles
+        self.feed = feed
+        self.model = cfg.gimbal.attitude_model
+        self.results: queue.Queue = queue.Queue(maxsize=4)
+        self.dropped_results = 0
+        self.setpoints = Periodic(cfg.gimbal.setpoint_rate_hz)
+        self.output = Periodic(cfg.output.rate_hz)
+        self.publish = Periodic(cfg.partner.publish_rate_hz)
+        self.gimbal_history: deque = deque(maxlen=64)  # (t_rx_s, R_ned_from_gimbal)
+        self.setpoint_times_s: deque = deque(maxlen=20000)
+        self.latencies_s: deque = deque(maxlen=20000)
+        self.pixel_errors_px: deque = deque(maxlen=20000)  # (frame time, px from the image centre)
+        self.published = 0
+        self.camera_stalls = 0
+        self._pending_latency: float | None = None
+        self._last_mode = gimbal.mode
+        self._lock = threading.Lock()
+        self.stale_gimbal_frames = 0
+        inputs.imu_listeners.append(solver.on_imu)
+
+    # --- vision side (any thread) -------------------------------------------------------------
+    def process_frame(self, frame) -> VisionResult:
+        dets = self.detector.detect(frame.image)
+        res = VisionResult(frame.t_s, dets[0] if dets else None, self.clock.monotonic_s())
+        try:
+            self.results.put_nowait(res)
+        except queue.Full:
+            try:
+                self.results.get_nowait()
+            except queue.Empty:
+                pass
+            self.dropped_results += 1
+            self.results.put_nowait(res)
+        return res
+
+    # --- control side ------------------------------------------------------------------------
+    def _gimbal_R_at(self, t_s: float):
+        best = None
+        for t_rx, R in self.gimbal_history:
+            if best is None or abs(t_rx - t_s) < abs(best[0] - t_s):
+                best = (t_rx, R)
+        if best is None or abs(best[0] - t_s) > self.cfg.freshness.gimbal_status_max_age_s:
+            return None
+        return best[1]
+
+    def _on_message(self, msg, from_autopilot: bool) -> None:
+        now = self.clock.monotonic_s()
+        self.inputs.handle(msg, now)
+        if not from_autopilot:
+            return
+        self.link_task.dispatch(msg)
+        self.gimbal.handle(msg)
+        kind = msg.get_type()
+        if kind == "GIMBAL_DEVICE_ATTITUDE_STATUS" and msg.get_srcSystem() == self.cfg.autopilot.target_system:
+            g, att = self.inputs.get(kind), self.inputs.get("ATTITUDE")
+            if g is not None and att is not None and self.inputs.t_rx(kind) == now \
+                    and self.inputs.age_s("ATTITUDE", now) <= self.cfg.freshness.attitude_max_age_s:
+                self.gimbal_history.append((now, gimbal_rotation(self.model, g, att)))
+
+    def own_fix_ok(self, now_s: float) -> tuple[bool, str]:
+        fix, t = self.inputs.gps_fix_type, self.inputs.gps_fix_t_rx_s
+        if fix is None or t is None or now_s - t > 1.5:
+            return False, f"no {self.cfg.fallback.own_fix_message}"
+        if fix < self.cfg.fallback.min_fix_type:
+            return False, f"GPS fix_type {fix} < {self.cfg.fallback.min_fix_type}"
+        age = self.inputs.age_s("GLOBAL_POSITION_INT", now_s)
+        if age is None or age > self.cfg.freshness.position_max_age_s:
+            return False, "GLOBAL_POSITION_INT stale"
+        return True, f"GPS fix_type {fix}"
+
+    def step(self) -> None:
+        """One control tick: never blocks."""
+        for msg in self.ap.poll():
+            self._on_message(msg, True)
+        if self.partner is not None:
+            for msg in self.partner.poll():
+                self._on_message(msg, False)
+        now = self.clock.monotonic_s()
+        self.link_task.tick()
+        if self.link_task.link_up:
+            self.gimbal.tick()
+        self._watch_gimbal_mode()
+        ok, why = self.own_fix_ok(now)
+        role = self.roles.update(now, ok, why if not ok else "own fix back")
+        if role == UAV_POSITIONS_GROUND and ok:
+            self.solver.on_own_position(now)
+        if self.setpoints.due(now):  # first: the setpoint is the deadline that matters
+            self._send_setpoint(now)
+        while True:
+            try:
+                res = self.results.get_nowait()
+            except queue.Empty:
+                break
+            self._on_result(res, role, now)
+        if self.output.due(now) and role == GROUND_POSITIONS_UAV and self.cfg.output.mode != "none" \
+                and self.link_task.link_up:
+            self.solver.propagated_uav_fix(now)  # Eq. 18 between looks (no-op right after a look)
+            est = self.solver.uav_estimate(now, self.clock.unix_s(), self.cfg.output.max_fix_age_s)
+            if est is not None:
+                self.feed.publish(est, self.solver.origin)
+        if self.publish.due(now) and role == UAV_POSITIONS_GROUND:
+            self._publish_target(now)
+
+    def _watch_gimbal_mode(self) -> None:
+        if self.gimbal.mode is self._last_mode:
+            return
+        if self.gimbal.mode is GimbalMode.MOUNT_FALLBACK:
+            g, att = self.inputs.get("GIMBAL_DEVICE_ATTITUDE_STATUS"), self.inputs.get("ATTITUDE")
+            if g is not None and att is not None:
+                R = gimbal_rotation(self.model, g, att)
+                pitch = math.asin(max(-1.0, min(1.0, -float(R[2, 0]))))  # boresight elevation
+                self.gimbal.sync_mount_target(pitch, gimbal_yaw_rad(R) - att.yaw_rad)
+        self._last_mode = self.gimbal.mode
+
+    def _on_result(self, res: VisionResult, role: str, now_s: float) -> None:
+        if now_s - res.t_frame_s > self.cfg.camera.max_frame_age_s:
+            log.debug("frame %.3f s old dropped", now_s - res.t_frame_s)
+            return
+        R = self._gimbal_R_at(res.t_frame_s)
+        if res.uv_px is not None and R is None:
+            self.stale_gimbal_frames += 1
+            if self.stale_gimbal_frames == 1 or self.stale_gimbal_frames % 100 == 0:
+                log.warning("GIMBAL_DEVICE_ATTITUDE_STATUS stale or missing at a detection (%d so far): no "
+                            "line of sight, no Eq. 16 fix", self.stale_gimbal_frames)
+        look = self.tracker.on_frame(res.t_frame_s, res.uv_px, R)
+        if res.uv_px is not None:
+            intr = self.tracker.intrinsics
+            err_px = math.hypot(res.uv_px[0] - intr.cx_px, res.uv_px[1] - intr.cy_px)
+            self.pixel_errors_px.append((res.t_frame_s, err_px))
+            self._pending_latency = res.t_frame_s
+        if look is not None:
+            self.solver.on_look(look, role, now_s)
+
+    def _send_setpoint(self, now_s: float) -> None:
+        if self.gimbal.mode not in (GimbalMode.MANAGER, GimbalMode.MOUNT_FALLBACK):
+            return
+        R = self._gimbal_R_at(now_s)
+        cmd = self.tracker.command(now_s, R, self.solver.partner_cue(now_s) if R is not None else None)
+        yaw_rate, pitch_rate = cmd.yaw_rate_rad_s, cmd.pitch_rate_rad_s
+        if not (math.isfinite(yaw_rate) and math.isfinite(pitch_rate)):
+            log.error("non-finite rate command not sent")
+            yaw_rate = pitch_rate = 0.0
+        if self.gimbal.mode is GimbalMode.MOUNT_FALLBACK:
+            att = self.inputs.get("ATTITUDE")  # the mount's yaw is in the vehicle frame
+            if att is not None:
+                yaw_rate -= att.rates_frd_rad_s[2]
+        if self.gimbal.command_rates(yaw_rate, pitch_rate):
+            self.setpoint_times_s.append(now_s)
+            if self._pending_latency is not None and cmd.frame_t_s == self._pending_latency:
+                self.latencies_s.append(now_s - self._pending_latency)
+                self._pending_latency = None
+                if len(self.latencies_s) >= 10 and len(self.latencies_s) % 10 == 0:
+                    lat = float(np.median(list(self.latencies_s)[-50:]))
+                    self.tracker.set_loop_delay(lat + self.setpoints.period_s)
+
+    def _publish_target(self, now_s: float) -> None:
+        est = self.solver.target_estimate(now_s)
+        if est is None:
+            return
+        lat, lon, alt, cov, vel, dist = est
+        coasting = self.solver.relative.t_look_s is not None and now_s - self.solver.relative.t_look_s > 0.5
+        fields = camera_tracking_geo_status_fields(lat, lon, alt, cov, vel, dist, coasting)
+        if not all(math.isfinite(v) for v in fields.values() if isinstance(v, float)):
+            log.error("CAMERA_TRACKING_GEO_STATUS with a non-finite field not sent")
+            return
+        link = self.partner if self.partner is not None else self.ap
+        link.send("CAMERA_TRACKING_GEO_STATUS", **fields)
+        self.published += 1

@@ -1,0 +1,94 @@
+"""What the companion knows about both vehicles: the latest decoded sample of each input, stamped
+with its arrival time on the companion's clock (freshness is data), plus counters of what was
+refused and why.
+
+Messages are decoded once, at this boundary, by :mod:`shared.mavlink_decode` (SI units, every
+field checked); a :class:`~shared.mavlink_decode.Rejected` message is counted by kind and logged
+once per kind, never reaches the math. FOLLOW_TARGET is accepted only from the configured partner
+sysid.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass
+
+from shared.mavlink_decode import DECODERS, Rejected
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class Stamped:
+    """A decoded sample and the companion-clock time it arrived (s)."""
+
+    sample: object
+    t_rx_s: float
+
+
+class VehicleInputs:
+    """Latest samples by message name for the UAV (from the autopilot) and the partner."""
+
+    AUTOPILOT_KINDS = ("ATTITUDE", "GLOBAL_POSITION_INT", "GIMBAL_DEVICE_ATTITUDE_STATUS", "DISTANCE_SENSOR",
+                       "SCALED_IMU", "HIGHRES_IMU", "SYSTEM_TIME")
+
+    def __init__(self, autopilot_sysid: int, partner_sysid: int, own_fix_message: str = "GPS_RAW_INT") -> None:
+        self.autopilot_sysid = autopilot_sysid
+        self.own_fix_message = own_fix_message
+        self.partner_sysid = partner_sysid
+        self.latest: dict[str, Stamped] = {}
+        self.gps_fix_type: int | None = None
+        self.gps_fix_t_rx_s: float | None = None
+        self.ignored: Counter = Counter()
+        self.rejected: Counter = Counter()
+        self._logged: set[str] = set()
+        self.imu_listeners: list = []
+
+    def age_s(self, kind: str, now_s: float) -> float | None:
+        s = self.latest.get(kind)
+        return None if s is None else now_s - s.t_rx_s
+
+    def get(self, kind: str):
+        s = self.latest.get(kind)
+        return None if s is None else s.sample
+
+    def t_rx(self, kind: str) -> float | None:
+        s = self.latest.get(kind)
+        return None if s is None else s.t_rx_s
+
+    def _refuse(self, counter: Counter, kind: str, text: str) -> None:
+        counter[kind] += 1
+        if kind not in self._logged:
+            self._logged.add(kind)
+            log.warning("input ignored (%s): %s (logged once per kind; counted)", kind, text)
+
+    def handle(self, msg, now_s: float) -> None:
+        kind = msg.get_type()
+        src = msg.get_srcSystem()
+        if kind == "FOLLOW_TARGET":
+            if src != self.partner_sysid:
+                self._refuse(self.ignored, "FOLLOW_TARGET.unknown_sysid",
+                             f"FOLLOW_TARGET from sysid {src}, only {self.partner_sysid} is configured")
+                return
+            self._decode(msg, kind, now_s)
+            return
+        if src != self.autopilot_sysid:
+            return
+        if kind == self.own_fix_message:  # the UAV's own receiver: only its fix type is used
+            self.gps_fix_type = int(msg.fix_type)
+            self.gps_fix_t_rx_s = now_s
+            return
+        if kind in self.AUTOPILOT_KINDS:
+            self._decode(msg, kind, now_s)
+
+    def _decode(self, msg, kind: str, now_s: float) -> None:
+        try:
+            sample = DECODERS[kind](msg)
+        except Rejected as exc:
+            self._refuse(self.rejected, exc.kind, exc.reason)
+            return
+        self.latest[kind] = Stamped(sample, now_s)
+        if kind in ("HIGHRES_IMU", "SCALED_IMU"):
+            for fn in self.imu_listeners:
+                fn(kind, sample, now_s)

@@ -1,0 +1,412 @@
+"""Positions: who positions whom (with hysteresis), Eq. 16 both ways at each gimbal look, Eq. 17-18
+between looks, and the UAV's INS EKF.
+
+- :class:`RoleSelector`: ``uav_positions_ground`` while the UAV has its own fix (GPS), else
+  ``ground_positions_uav`` (the ground unit's scene fix, received as FOLLOW_TARGET, positions the
+  UAV). Switches only after the condition held for the configured time; every switch is logged
+  with its reason.
+- :class:`RelativeFilter`: r = p_target - p_UAV (NED, m) and its rate; predicted between looks
+  with the relative acceleration (Eq. 17-18: the ground unit's FOLLOW_TARGET acceleration minus
+  the UAV IMU's, both in NED) and corrected by each Eq. 16 look.
+- :class:`PositionSolver`: Eq. 16 fixes through :mod:`shared.cross_fix` (height from one stated
+  datum, freshness checked, horizon refused), the UAV's :class:`~shared.ins_ekf.PlanarInsEkf`
+  (IMU prediction, fixes as updates) and the estimates the output stage sends.
+
+Pure computation on decoded samples; time is the companion clock (s).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.autopilot_feed import FixHealth, PositionEstimate
+from shared.camera import yaw_pitch_from_ned
+from shared.conversion import NoGroundIntersection, accel_ned_from_imu
+from shared.cross_fix import (
+    CrossFixNoise,
+    StaleInput,
+    height_above_target_m,
+    require_fresh,
+    target_from_uav,
+    uav_from_target,
+)
+from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.ins_ekf import InsNoise, PlanarInsEkf, level_specific_force
+from shared.rotations import R_ned_from_body_euler
+
+log = logging.getLogger(__name__)
+
+UAV_POSITIONS_GROUND = "uav_positions_ground"
+GROUND_POSITIONS_UAV = "ground_positions_uav"
+
+
+class RoleSelector:
+    """Hysteresis on the UAV's own fix: bad for ``lost_s`` -> the ground positions the UAV; good for
+    ``back_s`` -> the UAV positions the ground again. ``forced`` pins one role."""
+
+    def __init__(self, forced: str = "auto", lost_s: float = 1.0, back_s: float = 5.0) -> None:
+        self.forced = forced
+        self.lost_s, self.back_s = lost_s, back_s
+        self.role = forced if forced != "auto" else UAV_POSITIONS_GROUND
+        self.events: list[str] = []
+        self._since: float | None = None
+        self.switches = 0
+
+    def update(self, now_s: float, own_fix_ok: bool, reason: str) -> str:
+        if self.forced != "auto":
+            return self.role
+        want_switch = (self.role == UAV_POSITIONS_GROUND and not own_fix_ok) or \
+                      (self.role == GROUND_POSITIONS_UAV and own_fix_ok)
+        if not want_switch:
+            self._since = None
+            return self.role
+        if self._since is None:
+            self._since = now_s
+        hold = self.lost_s if self.role == UAV_POSITIONS_GROUND else self.back_s
+        if now_s - self._since >= hold:
+            new = GROUND_POSITIONS_UAV if self.role == UAV_POSITIONS_GROUND else UAV_POSITIONS_GROUND
+            text = f"role: {self.role} -> {new} at t={now_s:.2f} s: {reason} for {now_s - self._since:.1f} s"
+            log.warning(text)
+            self.events.append(text)
+            self.role = new
+            self.switches += 1
+            self._since = None
+        return self.role
+
+
+class RelativeFilter:
+    """Constant-acceleration-input Kalman filter of r = p_target - p_UAV and dr/dt (NED)."""
+
+    def __init__(self, accel_noise_mps2_rthz: float = 0.5) -> None:
+        self.q = accel_noise_mps2_rthz ** 2
+        self.x: np.ndarray | None = None
+        self.P = np.eye(6)
+        self.t_s: float | None = None
+        self.t_look_s: float | None = None
+
+    def predict(self, t_s: float, accel_rel_ned_mps2=None) -> None:
+        """Eq. 17-18: integrate the relative acceleration from the last time to ``t_s``."""
+        if self.x is None or self.t_s is None or t_s <= self.t_s:
+            return
+        dt = t_s - self.t_s
+        a = np.zeros(3) if accel_rel_ned_mps2 is None else np.asarray(accel_rel_ned_mps2, float)
+        if not np.all(np.isfinite(a)):
+            a = np.zeros(3)
+        F = np.eye(6)
+        F[:3, 3:] = np.eye(3) * dt
+        self.x = F @ self.x + np.concatenate([0.5 * a * dt * dt, a * dt])
+        G = np.vstack([np.eye(3) * dt * dt / 2, np.eye(3) * dt])
+        self.P = F @ self.P @ F.T + G @ G.T * self.q / max(dt, 1e-3) * dt
+        self.t_s = t_s
+
+    def look(self, t_s: float, r_ned_m, cov_ne_m2, sigma_down_m: float = 0.5) -> None:
+        """An Eq. 16 look: r measured with its NE covariance."""
+        r = np.asarray(r_ned_m, float)
+        R = np.zeros((3, 3))
+        R[:2, :2] = cov_ne_m2
+        R[2, 2] = sigma_down_m ** 2
+        if self.x is None:
+            self.x = np.concatenate([r, np.zeros(3)])
+            self.P = np.diag([*np.diag(R), 4.0, 4.0, 1.0])
+            self.t_s = self.t_look_s = t_s
+            return
+        self.predict(t_s)
+        H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        S = H @ self.P @ H.T + R
+        K = self.P @ H.T @ np.linalg.inv(S)
+        self.x = self.x + K @ (r - H @ self.x)
+        self.P = (np.eye(6) - K @ H) @ self.P
+        self.t_look_s = t_s
+
+    def relative_ned_m(self) -> np.ndarray | None:
+        return None if self.x is None else self.x[:3].copy()
+
+    def relative_velocity_ned_mps(self) -> np.ndarray | None:
+        return None if self.x is None else self.x[3:].copy()
+
+
+@dataclass(frozen=True)
+class Fix:
+    """One Eq. 16 fix of ``who`` ("uav" or "ground") at time ``t_s``: local NED (m), NE covariance."""
+
+    who: str
+    t_s: float
+    pos_ned_m: np.ndarray
+    cov_ne_m2: np.ndarray
+    lat_deg: float
+    lon_deg: float
+    range_m: float
+
+
+class PositionSolver:
+    """Eq. 16-18 and the UAV EKF on top of :class:`companion.inputs.VehicleInputs`."""
+
+    def __init__(self, inputs, noise: CrossFixNoise, freshness, target_height_m: float,
+                 accel_noise_mps2_rthz: float = 0.1) -> None:
+        self.inputs = inputs
+        self.noise = noise
+        self.fresh = freshness
+        self.target_height_m = target_height_m
+        self.origin: GeodeticOrigin | None = None
+        self.relative = RelativeFilter()
+        self.ekf = PlanarInsEkf(InsNoise(accel_noise_mps2_rthz=accel_noise_mps2_rthz))
+        self.counts = {"looks": 0, "uav_fixes": 0, "ground_fixes": 0, "stale": 0, "horizon": 0, "no_partner": 0,
+                       "ekf_rejected": 0, "propagated_fixes": 0}
+        self.last_fix: Fix | None = None
+        self.last_uav_fix_t_s: float | None = None
+        self.last_ground_fix: Fix | None = None
+        self._logged: set[str] = set()
+        self._last_imu_t_boot_s: float | None = None
+        self._last_heading_t_s: float | None = None
+        self._last_own_pos_update_s: float | None = None
+        self.fixes: list[Fix] = []
+
+    # --- helpers ---------------------------------------------------------------------------
+    def _once(self, key: str, text: str) -> None:
+        self.counts[key] = self.counts.get(key, 0) + 1
+        if key not in self._logged:
+            self._logged.add(key)
+            log.warning("no Eq. 16 fix: %s (logged once per reason; counted as %s)", text, key)
+
+    def _ensure_origin(self, lat_deg: float, lon_deg: float, alt_m: float) -> None:
+        if self.origin is None:
+            self.origin = GeodeticOrigin(lat_deg, lon_deg, alt_m)
+            log.info("local NED origin at %.7f, %.7f, %.1f m", lat_deg, lon_deg, alt_m)
+
+    def ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
+        self._ensure_origin(lat_deg, lon_deg, alt_m)
+        return ned_from_geodetic(lat_deg, lon_deg, alt_m, self.origin)
+
+    def height_m(self, now_s: float) -> float:
+        """UAV height above the target (the marker on the roof), from one datum: DISTANCE_SENSOR
+        when fresh, else relative altitude minus the partner's altitude above home."""
+        att = self.inputs.get("ATTITUDE")
+        rng = self.inputs.get("DISTANCE_SENSOR")
+        if rng is not None and self.inputs.age_s("DISTANCE_SENSOR", now_s) <= self.fresh.height_max_age_s \
+                and rng.orientation == 25:
+            R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
+            h_ground = height_above_target_m(0.0, 0.0, rng.distance_m, R)
+        else:
+            gp = self.inputs.get("GLOBAL_POSITION_INT")
+            ft = self.inputs.get("FOLLOW_TARGET")
+            require_fresh(now_s, self.fresh.position_max_age_s, GLOBAL_POSITION_INT=self.inputs.t_rx(
+                "GLOBAL_POSITION_INT"), FOLLOW_TARGET=self.inputs.t_rx("FOLLOW_TARGET"))
+            h_ground = gp.alt_amsl_m - ft.alt_amsl_m
+        h = h_ground - self.target_height_m
+        if h <= 0:
+            raise NoGroundIntersection(f"UAV {h_ground:.1f} m above the ground is not above the target")
+        return h
+
+    def partner_ned_at(self, t_s: float) -> tuple[np.ndarray, object]:
+        """The ground unit's reference point (NED) extrapolated to ``t_s`` with its velocity."""
+        ft = self.inputs.get("FOLLOW_TARGET")
+        p = self.ned(ft.lat_deg, ft.lon_deg, ft.alt_amsl_m)
+        dt = t_s - self.inputs.t_rx("FOLLOW_TARGET")
+        if ft.vel_ned_mps is not None:
+            p = p + np.asarray(ft.vel_ned_mps) * dt
+            if ft.acc_ned_mps2 is not None:
+                p = p + 0.5 * np.asarray(ft.acc_ned_mps2) * dt * dt
+        return p, ft
+
+    def partner_cue(self, now_s: float) -> tuple[float, float] | None:
+        """Earth-frame (yaw, pitch) from the UAV towards the partner's roof, from both positions
+        (the UAV's fused GLOBAL_POSITION_INT, the partner's FOLLOW_TARGET), for acquisition."""
+        gp, ft = self.inputs.get("GLOBAL_POSITION_INT"), self.inputs.get("FOLLOW_TARGET")
+        if gp is None or ft is None or self.inputs.age_s("GLOBAL_POSITION_INT", now_s) > 1.0 \
+                or self.inputs.age_s("FOLLOW_TARGET", now_s) > 1.0:
+            return None
+        p_ground, _ = self.partner_ned_at(now_s)
+        d = p_ground + np.array([0.0, 0.0, -self.target_height_m]) - self.ned(gp.lat_deg, gp.lon_deg, gp.alt_amsl_m)
+        if np.linalg.norm(d) < 1.0:
+            return None
+        yaw, pitch = yaw_pitch_from_ned(d)
+        return float(yaw), float(pitch)
+
+    # --- IMU (Eq. 17-18 and the EKF prediction) -----------------------------------------------
+    def on_imu(self, kind: str, imu, now_s: float) -> None:
+        att = self.inputs.get("ATTITUDE")
+        if att is None or self.inputs.age_s("ATTITUDE", now_s) > self.fresh.attitude_max_age_s:
+            return
+        R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
+        a_uav = accel_ned_from_imu(imu.specific_force_frd_mps2, R)
+        ft = self.inputs.get("FOLLOW_TARGET")
+        a_ground = np.zeros(3)
+        if ft is not None and ft.acc_ned_mps2 is not None and \
+                self.inputs.age_s("FOLLOW_TARGET", now_s) <= self.fresh.follow_target_max_age_s:
+            a_ground = np.asarray(ft.acc_ned_mps2)
+        self.relative.predict(now_s, a_ground - a_uav)
+        dt = None if self._last_imu_t_boot_s is None else imu.t_s - self._last_imu_t_boot_s
+        self._last_imu_t_boot_s = imu.t_s
+        if self.ekf.initialised and dt is not None and 0 < dt <= 0.5:
+            self.ekf.predict(level_specific_force(imu.specific_force_frd_mps2, att.roll_rad, att.pitch_rad),
+                             float(imu.gyro_frd_rad_s[2]), dt)
+            if self._last_heading_t_s is None or now_s - self._last_heading_t_s >= 0.2:
+                self._last_heading_t_s = now_s
+                self.ekf.update_heading(att.yaw_rad, math.radians(3.0))
+
+    def on_own_position(self, now_s: float) -> None:
+        """While the UAV has its own fix, keep the EKF on it (a smooth hand-over when GPS goes)."""
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        att = self.inputs.get("ATTITUDE")
+        if gp is None or att is None:
+            return
+        if self._last_own_pos_update_s is not None and now_s - self._last_own_pos_update_s < 0.5:
+            return
+        self._last_own_pos_update_s = now_s
+        p = self.ned(gp.lat_deg, gp.lon_deg, gp.alt_amsl_m)
+        if not self.ekf.initialised:
+            self.ekf.initialise(p[:2], att.yaw_rad, 2.0, math.radians(5.0), gp.vel_ned_mps[:2], 0.5)
+        else:
+            self.ekf.update_position(p[:2], np.eye(2) * 1.0)
+
+    # --- Eq. 16 at a look -------------------------------------------------------------------------
+    def on_look(self, look, role: str, now_s: float) -> Fix | None:
+        """Eq. 16 for one detection (``look`` from the tracker) in the direction ``role`` says."""
+        self.counts["looks"] += 1
+        try:
+            require_fresh(look.t_s, self.fresh.attitude_max_age_s, ATTITUDE=self.inputs.t_rx("ATTITUDE"))
+            h = self.height_m(look.t_s)
+            if role == GROUND_POSITIONS_UAV:
+                return self._uav_from_ground(look, h, now_s)
+            return self._ground_from_uav(look, h, now_s)
+        except StaleInput as exc:
+            self._once("stale", str(exc))
+        except NoGroundIntersection as exc:
+            self._once("horizon", str(exc))
+        return None
+
+    def _uav_from_ground(self, look, h: float, now_s: float) -> Fix | None:
+        if self.inputs.get("FOLLOW_TARGET") is None:
+            self._once("no_partner", "no FOLLOW_TARGET from the ground unit yet")
+            return None
+        require_fresh(look.t_s, self.fresh.follow_target_max_age_s, FOLLOW_TARGET=self.inputs.t_rx("FOLLOW_TARGET"))
+        p_ground, ft = self.partner_ned_at(look.t_s)
+        ground_alt = ft.alt_amsl_m + self.target_height_m
+        lat_g, lon_g, _ = geodetic_from_ned(p_ground, self.origin)
+        noise = self._noise_with(ft)
+        cf = uav_from_target(float(lat_g), float(lon_g), h, ground_alt, look.los_ned, noise)
+        p_uav = self.ned(cf.lat_deg, cf.lon_deg, ground_alt + h)
+        fix = Fix("uav", look.t_s, p_uav, cf.cov_ne_m2, cf.lat_deg, cf.lon_deg, cf.range_m)
+        self._record(fix, p_ground + np.array([0.0, 0.0, -self.target_height_m]) - p_uav)
+        att = self.inputs.get("ATTITUDE")
+        if not self.ekf.initialised:
+            self.ekf.initialise(p_uav[:2], att.yaw_rad, max(cf.sigma_horizontal_m, 1.0), math.radians(5.0))
+        else:
+            res = self.ekf.update_position(p_uav[:2], cf.cov_ne_m2)
+            if not res.accepted:
+                self.counts["ekf_rejected"] += 1
+                log.debug("EKF refused a UAV fix: %s", res.reason)
+                return fix
+        self.last_uav_fix_t_s = now_s
+        self.counts["uav_fixes"] += 1
+        return fix
+
+    def propagated_uav_fix(self, now_s: float, min_look_age_s: float = 0.3) -> bool:
+        """Eq. 18 between looks (target lost, camera stalled): the UAV at the partner's fresh
+        position minus the relative vector propagated since the last look, as an EKF update whose
+        covariance grows with the propagation (the relative filter's), at most ``max_propagation_s``
+        after the look. Returns True when an update was made."""
+        rel = self.relative
+        if rel.t_look_s is None or not self.ekf.initialised or self.inputs.get("FOLLOW_TARGET") is None:
+            return False
+        age = now_s - rel.t_look_s
+        if not min_look_age_s <= age <= self.fresh.max_propagation_s:
+            return False
+        if self.inputs.age_s("FOLLOW_TARGET", now_s) > self.fresh.follow_target_max_age_s:
+            return False
+        rel.predict(now_s)
+        p_ground, _ = self.partner_ned_at(now_s)
+        p_uav = p_ground + np.array([0.0, 0.0, -self.target_height_m]) - rel.relative_ned_m()
+        cov = 2.0 * (rel.P[:2, :2] + np.eye(2) * self.noise.sigma_origin_m ** 2)  # x2: the IMU is counted twice
+        res = self.ekf.update_position(p_uav[:2], cov)
+        if res.accepted:
+            self.counts["propagated_fixes"] += 1
+            self.last_uav_fix_t_s = now_s
+        return res.accepted
+
+    def _ground_from_uav(self, look, h: float, now_s: float) -> Fix | None:
+        require_fresh(look.t_s, self.fresh.position_max_age_s,
+                      GLOBAL_POSITION_INT=self.inputs.t_rx("GLOBAL_POSITION_INT"))
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        p_uav = self.ned(gp.lat_deg, gp.lon_deg, gp.alt_amsl_m) + np.asarray(gp.vel_ned_mps) * (
+            look.t_s - self.inputs.t_rx("GLOBAL_POSITION_INT"))
+        lat_u, lon_u, alt_u = geodetic_from_ned(p_uav, self.origin)
+        ground_alt = float(alt_u) - h
+        cf = target_from_uav(float(lat_u), float(lon_u), h, ground_alt, look.los_ned, self.noise)
+        p_t = self.ned(cf.lat_deg, cf.lon_deg, ground_alt)
+        fix = Fix("ground", look.t_s, p_t + np.array([0.0, 0.0, self.target_height_m]), cf.cov_ne_m2, cf.lat_deg,
+                  cf.lon_deg, cf.range_m)
+        self._record(fix, p_t - p_uav)
+        self.last_ground_fix = fix
+        self.counts["ground_fixes"] += 1
+        return fix
+
+    def _noise_with(self, ft) -> CrossFixNoise:
+        if ft.position_cov_m2 is not None and ft.position_cov_m2[0] > 0:
+            sigma = math.sqrt(0.5 * (ft.position_cov_m2[0] + ft.position_cov_m2[1]))
+            return CrossFixNoise(self.noise.sigma_pitch_rad, self.noise.sigma_yaw_rad, self.noise.sigma_height_m,
+                                 max(sigma, 1e-3))
+        return self.noise
+
+    def _record(self, fix: Fix, r_ned: np.ndarray) -> None:
+        self.relative.look(fix.t_s, r_ned, fix.cov_ne_m2)
+        self.last_fix = fix
+        self.fixes.append(fix)
+        if len(self.fixes) > 5000:
+            del self.fixes[:1000]
+
+    # --- outputs ---------------------------------------------------------------------------
+    def target_estimate(self, now_s: float):
+        """(lat, lon, alt, cov_ne, vel_ned, range) of the ground vehicle now: the UAV's own position
+        plus the relative vector propagated since the last look (Eq. 17-18); None when too old."""
+        r = self.relative.relative_ned_m()
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        if r is None or gp is None or self.relative.t_look_s is None or self.origin is None:
+            return None
+        if now_s - self.relative.t_look_s > self.fresh.max_propagation_s:
+            return None
+        if self.inputs.age_s("GLOBAL_POSITION_INT", now_s) > self.fresh.position_max_age_s:
+            return None
+        p_uav = self.ned(gp.lat_deg, gp.lon_deg, gp.alt_amsl_m)
+        p_t = p_uav + r
+        lat, lon, alt = geodetic_from_ned(p_t, self.origin)
+        v = np.asarray(gp.vel_ned_mps) + self.relative.relative_velocity_ned_mps()
+        return float(lat), float(lon), float(alt), self.relative.P[:2, :2].copy(), v, float(np.linalg.norm(r))
+
+    def uav_estimate(self, now_s: float, t_unix_s: float, max_fix_age_s: float) -> PositionEstimate | None:
+        """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix."""
+        if not self.ekf.initialised or self.last_uav_fix_t_s is None or self.origin is None:
+            return None
+        pne = self.ekf.position_ne_m
+        cov2 = self.ekf.cov_position_ne_m2
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        alt = None
+        if gp is not None and self.inputs.age_s("GLOBAL_POSITION_INT", now_s) <= self.fresh.position_max_age_s:
+            alt = gp.alt_amsl_m
+        down = self.origin.alt_m - alt if alt is not None else 0.0
+        lat, lon, _ = geodetic_from_ned(np.array([pne[0], pne[1], down]), self.origin)
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = cov2
+        cov[2, 2] = 1.0
+        v = self.ekf.velocity_ne_mps
+        vd = float(gp.vel_ned_mps[2]) if alt is not None else 0.0
+        cov_v = np.diag([*np.diag(self.ekf.P)[2:4], 0.25])
+        age = now_s - self.last_uav_fix_t_s
+        hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
+        if age <= 1.0 and hacc <= 5.0:
+            health = FixHealth.HEALTHY
+        elif age <= max_fix_age_s:
+            health = FixHealth.DEGRADED
+        else:
+            health = FixHealth.LOST
+        att = self.inputs.get("ATTITUDE")
+        return PositionEstimate(t_unix_s=t_unix_s, t_boot_us=int(round(now_s * 1e6)), lat_deg=float(lat),
+                                lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(float(pne[0]), float(pne[1]), down),
+                                cov_pos_ned_m2=cov, vel_ned_mps=(float(v[0]), float(v[1]), vd),
+                                cov_vel_ned_m2ps2=cov_v, roll_rad=att.roll_rad if att else 0.0,
+                                pitch_rad=att.pitch_rad if att else 0.0, yaw_rad=self.ekf.yaw_rad,
+                                sigma_yaw_rad=self.ekf.sigma_yaw_rad, health=health)

@@ -1,0 +1,243 @@
+"""Target tracking: detections in the UAV frames -> gimbal rate commands (Eq. 13-15 as a loop).
+
+- :class:`MarkerTargetDetector`: the ArUco marker on the ground vehicle's roof
+  (:class:`companion.marker.MarkerDetector`) behind the :class:`~companion.ports.TargetDetector`
+  port.
+- :func:`gimbal_rotation`: GIMBAL_DEVICE_ATTITUDE_STATUS + ATTITUDE -> ``R_ned_from_gimbal`` with
+  the configured attitude model (flags honoured: vehicle-frame yaw + vehicle yaw).
+- :func:`gimbal_axis_errors`: yaw/pitch joint errors towards a direction, regular near nadir,
+  on either Euler branch and through the keyhole behind nadir (where differences of the reported
+  Euler angles, as in :func:`shared.tracking.pointing_error_rad`, are singular).
+- :class:`TargetTracker`: constant-velocity pixel track between detections (lost after
+  ``lost_after_s``), the earth-frame line of sight of each detection (Eq. 13-15), its angular
+  velocity for feed-forward, a PI rate controller whose gain is bounded by the measured loop
+  delay, a cue from both vehicles' positions to acquire, and a search pattern when lost.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from companion.marker import MarkerDetector
+from shared.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, ray_from_pixel, yaw_pitch_from_ned
+from shared.gimbal_models import R_ned_from_gimbal
+from shared.tracking import PiGains, PiRateController, PixelTrack, max_stable_kp, search_pattern
+from shared.units import wrap_pi
+
+log = logging.getLogger(__name__)
+
+
+class MarkerTargetDetector:
+    """ArUco marker centres as the target detector port."""
+
+    def __init__(self, dictionary: str, marker_id: int) -> None:
+        self._det = MarkerDetector(dictionary, marker_id)
+
+    def detect(self, image: np.ndarray) -> list[tuple[float, float]]:
+        dets = sorted(self._det.detect(image), key=lambda d: -d.side_px)
+        return [d.centre_px for d in dets]
+
+
+def gimbal_rotation(model, gimbal_sample, attitude_sample) -> np.ndarray:
+    """``R_ned_from_gimbal`` (gimbal FRD, x = boresight) from decoded samples."""
+    return R_ned_from_gimbal(model, gimbal_sample.q_wxyz, gimbal_sample.flags, attitude_sample.roll_rad,
+                             attitude_sample.pitch_rad, attitude_sample.yaw_rad)
+
+
+def los_ned_from_pixel(u_px: float, v_px: float, intrinsics: CameraIntrinsics, R_ned_from_gimbal_) -> np.ndarray:
+    """Eq. 13-15: unit line of sight (NED) through pixel (u, v) of the gimbal camera."""
+    ray = np.asarray(R_ned_from_gimbal_) @ R_GIMBAL_FROM_CAMERA @ ray_from_pixel(u_px, v_px, intrinsics)
+    return ray / np.linalg.norm(ray)
+
+
+@dataclass(frozen=True)
+class Look:
+    """One detection: frame time (s), pixel (u, v), unit LOS (NED) and the gimbal rotation then."""
+
+    t_s: float
+    uv_px: tuple
+    los_ned: np.ndarray
+    R_ned_from_gimbal: np.ndarray
+
+
+@dataclass(frozen=True)
+class RateCommand:
+    """Earth-frame yaw rate and pitch rate (rad/s), the tracker state that produced them, and
+    the capture time of the newest frame used (for latency measurement)."""
+
+    yaw_rate_rad_s: float
+    pitch_rate_rad_s: float
+    state: str
+    frame_t_s: float | None
+
+
+def direction_ned(yaw_rad: float, pitch_rad: float) -> np.ndarray:
+    """Unit NED vector at azimuth ``yaw_rad`` (from North, clockwise) and elevation ``pitch_rad``."""
+    c = math.cos(pitch_rad)
+    return np.array([c * math.cos(yaw_rad), c * math.sin(yaw_rad), -math.sin(pitch_rad)])
+
+
+NADIR_DEADBAND = 0.02
+"""Targets within ~1.1 deg of straight down need no yaw: their azimuth is noise."""
+
+
+def _az_el(v: np.ndarray) -> tuple[float, float, float]:
+    h = math.hypot(v[0], v[1])
+    return math.atan2(v[1], v[0]), math.atan2(-v[2], h), h
+
+
+def gimbal_yaw_rad(R_ned_from_gimbal_: np.ndarray) -> float:
+    """The yaw joint's earth-frame direction: the azimuth of boresight + camera-up, defined for
+    every pitch of a yaw/pitch gimbal including straight down (where the boresight has none)."""
+    R = np.asarray(R_ned_from_gimbal_, float)
+    f = R[:, 0] - R[:, 2]
+    return math.atan2(f[1], f[0])
+
+
+def gimbal_axis_errors(R_ned_from_gimbal_: np.ndarray, target_ned) -> tuple[float, float]:
+    """(yaw, pitch) joint errors (rad) that bring the unit direction ``target_ned`` onto the
+    boresight of a yaw (about earth-down) / pitch (from the horizon) gimbal.
+
+    Regular near nadir and on either Euler branch the gimbal may report: the yaw is the joint's
+    direction (:func:`gimbal_yaw_rad`), not the boresight's azimuth; a target within
+    ``NADIR_DEADBAND`` of straight down needs no yaw; a target behind the nadir (yaw error beyond
+    90 deg, the keyhole of a gimbal whose pitch stops at -90 deg) is reached by yawing round while
+    the pitch goes to straight down, never by pitching past the limit."""
+    R = np.asarray(R_ned_from_gimbal_, float)
+    d = np.asarray(target_ned, float)
+    d = d / np.linalg.norm(d)
+    az_t, el_t, h_t = _az_el(d)
+    _, el_b, _ = _az_el(R[:, 0])
+    yaw_err = 0.0 if h_t < NADIR_DEADBAND else float(wrap_pi(az_t - gimbal_yaw_rad(R)))
+    pitch_err = el_t - el_b if abs(yaw_err) <= math.pi / 2 else -math.pi / 2 - el_b
+    return yaw_err, pitch_err
+
+
+class LosVectorRate:
+    """Angular velocity (rad/s, NED) of the line of sight from successive unit LOS vectors,
+    low-pass filtered (time constant ``tau_s``); regular at nadir, unlike yaw/pitch rates."""
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self.last: tuple[float, np.ndarray] | None = None
+        self.omega_rad_s = np.zeros(3)
+
+    def update(self, t_s: float, d_ned: np.ndarray) -> np.ndarray:
+        if self.last is not None and t_s > self.last[0]:
+            dt = t_s - self.last[0]
+            raw = np.cross(self.last[1], d_ned) / dt
+            a = dt / (self.tau_s + dt)
+            self.omega_rad_s = (1 - a) * self.omega_rad_s + a * raw
+        self.last = (t_s, np.asarray(d_ned, float))
+        return self.omega_rad_s.copy()
+
+    def reset(self) -> None:
+        self.last = None
+        self.omega_rad_s = np.zeros(3)
+
+
+class TargetTracker:
+    def __init__(self, intrinsics: CameraIntrinsics, gains: PiGains, rate_max_rad_s: float, loop_delay_s: float,
+                 lost_after_s: float = 1.0, feed_forward: bool = True, los_rate_tau_s: float = 0.3,
+                 search_sweep_rate_rad_s: float = math.radians(15.0),
+                 search_half_width_rad: float = math.radians(90.0), search_period_s: float = 6.0,
+                 search_kp_per_s: float = 1.5) -> None:
+        self.intrinsics = intrinsics
+        self.gains = gains
+        self.rate_max_rad_s = rate_max_rad_s
+        self.min_loop_delay_s = loop_delay_s
+        self.controller = PiRateController(gains, rate_max_rad_s, loop_delay_s)
+        self.track = PixelTrack(lost_after_s=lost_after_s)
+        self.los_rate = LosVectorRate(los_rate_tau_s)
+        self.feed_forward = feed_forward
+        self.search = (search_sweep_rate_rad_s, search_half_width_rad, search_period_s, search_kp_per_s)
+        self.last_los: tuple[float, np.ndarray] | None = None  # t, unit LOS (NED)
+        self.lost_since_s: float | None = None
+        self.state = "waiting"
+        self.events: list[str] = []
+        self._last_cmd_t: float | None = None
+        self.detections = 0
+        self.frames = 0
+
+    def set_loop_delay(self, delay_s: float) -> None:
+        """Bound kp by the measured loop delay (never below the configured floor)."""
+        d = max(delay_s, self.min_loop_delay_s)
+        self.controller.kp = min(self.gains.kp_per_s, max_stable_kp(d))
+
+    def _set_state(self, state: str, now_s: float, why: str) -> None:
+        if state != self.state:
+            text = f"tracker: {self.state} -> {state}: {why}"
+            log.info(text)
+            self.events.append(text)
+            self.state = state
+            if state == "searching":
+                self.lost_since_s = now_s
+                self.controller.reset()
+                self.los_rate.reset()
+
+    def on_frame(self, t_s: float, uv_px, R_ned_from_gimbal_: np.ndarray | None) -> Look | None:
+        """One processed frame: ``uv_px`` the detection (None when not seen); the gimbal rotation at
+        the frame time (None when the gimbal status is stale: the detection cannot be used)."""
+        self.frames += 1
+        if uv_px is None or R_ned_from_gimbal_ is None:
+            return None
+        self.detections += 1
+        self.track.update(t_s, uv_px)
+        los = los_ned_from_pixel(float(uv_px[0]), float(uv_px[1]), self.intrinsics, R_ned_from_gimbal_)
+        if self.state != "tracking":
+            self.los_rate.reset()
+        self.los_rate.update(t_s, los)
+        self.last_los = (t_s, los)
+        self._set_state("tracking", t_s, "target detected")
+        return Look(t_s, tuple(float(c) for c in uv_px), los, R_ned_from_gimbal_)
+
+    def last_los_angles(self) -> tuple[float, float] | None:
+        """Earth-frame (yaw, pitch) of the last detection's line of sight."""
+        return None if self.last_los is None else yaw_pitch_from_ned(self.last_los[1])
+
+    def command(self, now_s: float, R_ned_from_gimbal_: np.ndarray | None,
+                cue: tuple[float, float] | None = None) -> RateCommand:
+        """Rate command for this setpoint tick from the current gimbal rotation. ``cue``: the
+        earth-frame (yaw, pitch) towards the partner from both vehicles' positions, used to acquire
+        (and to centre the search) when the target is not in view."""
+        dt = 0.0 if self._last_cmd_t is None else min(max(now_s - self._last_cmd_t, 0.0), 0.2)
+        self._last_cmd_t = now_s
+        if R_ned_from_gimbal_ is None:
+            return RateCommand(0.0, 0.0, "no_gimbal_status", None)
+        R = np.asarray(R_ned_from_gimbal_, float)
+        if self.state == "tracking" and self.track.lost(now_s):
+            self._set_state("searching", now_s, f"no detection for {self.track.lost_after_s:.1f} s")
+        if self.state == "tracking" and self.last_los is not None:
+            t0, d0 = self.last_los
+            omega = self.los_rate.omega_rad_s if self.feed_forward else np.zeros(3)
+            ahead = min(now_s - t0, 0.5)
+            d = d0 + np.cross(omega, d0) * ahead  # constant-rate LOS prediction between frames
+            d /= np.linalg.norm(d)
+            err = gimbal_axis_errors(R, d)
+            ff = (0.0, 0.0)
+            if self.feed_forward:  # the LOS's azimuth / elevation rates (none near nadir)
+                step_s = 0.05
+                d2 = d + np.cross(omega, d) * step_s
+                az1, el1, h1 = _az_el(d)
+                az2, el2, _ = _az_el(d2 / np.linalg.norm(d2))
+                lim = self.rate_max_rad_s
+                yaw_ff = float(wrap_pi(az2 - az1)) / step_s if h1 > 5 * NADIR_DEADBAND else 0.0
+                ff = (float(np.clip(yaw_ff, -lim, lim)), float(np.clip((el2 - el1) / step_s, -lim, lim)))
+            out = self.controller.step(err, dt, ff)
+            return RateCommand(float(out[0]), float(out[1]), "tracking", t0)
+        sweep, half, period, kp = self.search
+        if self.state == "waiting" and cue is not None:
+            ty, tp = cue  # slew to where the partner says it is
+        else:
+            if self.state == "waiting":
+                self._set_state("searching", now_s, "no target yet and no cue")
+            yaw_now, _ = yaw_pitch_from_ned(R[:, 0])
+            centre = cue if cue is not None else (self.last_los_angles() or (yaw_now, -1.05))
+            ty, tp = search_pattern(now_s - self.lost_since_s, centre[0], centre[1], sweep, half, period)
+        ey, ep = gimbal_axis_errors(R, direction_ned(ty, tp))
+        lim = self.rate_max_rad_s
+        return RateCommand(float(np.clip(kp * ey, -lim, lim)), float(np.clip(kp * ep, -lim, lim)), self.state, None)
