@@ -22,7 +22,8 @@ import numpy as np
 from companion.gimbal_client import GimbalMode
 from companion.output import camera_tracking_geo_status_fields
 from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
-from companion.tracking_task import gimbal_rotation, gimbal_yaw_rad
+from companion.tracking_task import gimbal_rotation
+from shared.tracking import gimbal_yaw_rad
 
 log = logging.getLogger(__name__)
 

@@ -6,8 +6,7 @@
 - :func:`gimbal_rotation`: GIMBAL_DEVICE_ATTITUDE_STATUS + ATTITUDE -> ``R_ned_from_gimbal`` with
   the configured attitude model (flags honoured: vehicle-frame yaw + vehicle yaw).
 - :func:`gimbal_axis_errors`: yaw/pitch joint errors towards a direction, regular near nadir,
-  on either Euler branch and through the keyhole behind nadir (where differences of the reported
-  Euler angles, as in :func:`shared.tracking.pointing_error_rad`, are singular).
+  on either Euler branch and through the keyhole behind nadir (in :mod:`shared.tracking`).
 - :class:`TargetTracker`: constant-velocity pixel track between detections (lost after
   ``lost_after_s``), the earth-frame line of sight of each detection (Eq. 13-15), its angular
   velocity for feed-forward, a PI rate controller whose gain is bounded by the measured loop
@@ -23,9 +22,21 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.marker import MarkerDetector
-from shared.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, ray_from_pixel, yaw_pitch_from_ned
+from shared.camera import CameraIntrinsics, yaw_pitch_from_ned
 from shared.gimbal_models import R_ned_from_gimbal
-from shared.tracking import PiGains, PiRateController, PixelTrack, max_stable_kp, search_pattern
+from shared.tracking import (
+    NADIR_DEADBAND,
+    LosVectorRate,
+    PiGains,
+    PiRateController,
+    PixelTrack,
+    azimuth_elevation_ned,
+    direction_ned,
+    gimbal_axis_errors,
+    los_ned_from_pixel,
+    max_stable_kp,
+    search_pattern,
+)
 from shared.units import wrap_pi
 
 log = logging.getLogger(__name__)
@@ -48,12 +59,6 @@ def gimbal_rotation(model, gimbal_sample, attitude_sample) -> np.ndarray:
                              attitude_sample.pitch_rad, attitude_sample.yaw_rad)
 
 
-def los_ned_from_pixel(u_px: float, v_px: float, intrinsics: CameraIntrinsics, R_ned_from_gimbal_) -> np.ndarray:
-    """Eq. 13-15: unit line of sight (NED) through pixel (u, v) of the gimbal camera."""
-    ray = np.asarray(R_ned_from_gimbal_) @ R_GIMBAL_FROM_CAMERA @ ray_from_pixel(u_px, v_px, intrinsics)
-    return ray / np.linalg.norm(ray)
-
-
 @dataclass(frozen=True)
 class Look:
     """One detection: frame time (s), pixel (u, v), unit LOS (NED) and the gimbal rotation then."""
@@ -73,71 +78,6 @@ class RateCommand:
     pitch_rate_rad_s: float
     state: str
     frame_t_s: float | None
-
-
-def direction_ned(yaw_rad: float, pitch_rad: float) -> np.ndarray:
-    """Unit NED vector at azimuth ``yaw_rad`` (from North, clockwise) and elevation ``pitch_rad``."""
-    c = math.cos(pitch_rad)
-    return np.array([c * math.cos(yaw_rad), c * math.sin(yaw_rad), -math.sin(pitch_rad)])
-
-
-NADIR_DEADBAND = 0.02
-"""Targets within ~1.1 deg of straight down need no yaw: their azimuth is noise."""
-
-
-def _az_el(v: np.ndarray) -> tuple[float, float, float]:
-    h = math.hypot(v[0], v[1])
-    return math.atan2(v[1], v[0]), math.atan2(-v[2], h), h
-
-
-def gimbal_yaw_rad(R_ned_from_gimbal_: np.ndarray) -> float:
-    """The yaw joint's earth-frame direction: the azimuth of boresight + camera-up, defined for
-    every pitch of a yaw/pitch gimbal including straight down (where the boresight has none)."""
-    R = np.asarray(R_ned_from_gimbal_, float)
-    f = R[:, 0] - R[:, 2]
-    return math.atan2(f[1], f[0])
-
-
-def gimbal_axis_errors(R_ned_from_gimbal_: np.ndarray, target_ned) -> tuple[float, float]:
-    """(yaw, pitch) joint errors (rad) that bring the unit direction ``target_ned`` onto the
-    boresight of a yaw (about earth-down) / pitch (from the horizon) gimbal.
-
-    Regular near nadir and on either Euler branch the gimbal may report: the yaw is the joint's
-    direction (:func:`gimbal_yaw_rad`), not the boresight's azimuth; a target within
-    ``NADIR_DEADBAND`` of straight down needs no yaw; a target behind the nadir (yaw error beyond
-    90 deg, the keyhole of a gimbal whose pitch stops at -90 deg) is reached by yawing round while
-    the pitch goes to straight down, never by pitching past the limit."""
-    R = np.asarray(R_ned_from_gimbal_, float)
-    d = np.asarray(target_ned, float)
-    d = d / np.linalg.norm(d)
-    az_t, el_t, h_t = _az_el(d)
-    _, el_b, _ = _az_el(R[:, 0])
-    yaw_err = 0.0 if h_t < NADIR_DEADBAND else float(wrap_pi(az_t - gimbal_yaw_rad(R)))
-    pitch_err = el_t - el_b if abs(yaw_err) <= math.pi / 2 else -math.pi / 2 - el_b
-    return yaw_err, pitch_err
-
-
-class LosVectorRate:
-    """Angular velocity (rad/s, NED) of the line of sight from successive unit LOS vectors,
-    low-pass filtered (time constant ``tau_s``); regular at nadir, unlike yaw/pitch rates."""
-
-    def __init__(self, tau_s: float) -> None:
-        self.tau_s = tau_s
-        self.last: tuple[float, np.ndarray] | None = None
-        self.omega_rad_s = np.zeros(3)
-
-    def update(self, t_s: float, d_ned: np.ndarray) -> np.ndarray:
-        if self.last is not None and t_s > self.last[0]:
-            dt = t_s - self.last[0]
-            raw = np.cross(self.last[1], d_ned) / dt
-            a = dt / (self.tau_s + dt)
-            self.omega_rad_s = (1 - a) * self.omega_rad_s + a * raw
-        self.last = (t_s, np.asarray(d_ned, float))
-        return self.omega_rad_s.copy()
-
-    def reset(self) -> None:
-        self.last = None
-        self.omega_rad_s = np.zeros(3)
 
 
 class TargetTracker:
@@ -222,8 +162,8 @@ class TargetTracker:
             if self.feed_forward:  # the LOS's azimuth / elevation rates (none near nadir)
                 step_s = 0.05
                 d2 = d + np.cross(omega, d) * step_s
-                az1, el1, h1 = _az_el(d)
-                az2, el2, _ = _az_el(d2 / np.linalg.norm(d2))
+                az1, el1, h1 = azimuth_elevation_ned(d)
+                az2, el2, _ = azimuth_elevation_ned(d2 / np.linalg.norm(d2))
                 lim = self.rate_max_rad_s
                 yaw_ff = float(wrap_pi(az2 - az1)) / step_s if h1 > 5 * NADIR_DEADBAND else 0.0
                 ff = (float(np.clip(yaw_ff, -lim, lim)), float(np.clip((el2 - el1) / step_s, -lim, lim)))

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.camera import CameraIntrinsics, gimbal_angles_to_centre
+from shared.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, gimbal_angles_to_centre, ray_from_pixel
 from shared.units import wrap_pi
 from shared.validation import require_finite, require_positive
 
@@ -83,7 +83,10 @@ class PixelTrack:
 def pointing_error_rad(u_px: float, v_px: float, intrinsics: CameraIntrinsics, gimbal_yaw_rad: float,
                        gimbal_pitch_rad: float, gimbal_roll_rad: float = 0.0) -> tuple[float, float]:
     """Earth-frame (yaw_error, pitch_error) in rad between the boresight and the target seen at
-    pixel (u, v): the Eq. 15 angles that would centre it minus the current angles."""
+    pixel (u, v): the Eq. 15 angles that would centre it minus the current angles.
+
+    Differences of Euler angles: singular near nadir (the azimuth of a straight-down boresight is
+    undefined). A gimbal that looks down uses :func:`gimbal_axis_errors` instead."""
     yaw_c, pitch_c = gimbal_angles_to_centre(u_px, v_px, intrinsics, gimbal_yaw_rad, gimbal_pitch_rad,
                                              gimbal_roll_rad)
     return float(wrap_pi(yaw_c - gimbal_yaw_rad)), float(pitch_c - gimbal_pitch_rad)
@@ -91,7 +94,8 @@ def pointing_error_rad(u_px: float, v_px: float, intrinsics: CameraIntrinsics, g
 
 class LosRateEstimator:
     """Line-of-sight rate (rad/s) of the target direction, from successive earth-frame LOS
-    angles, low-pass filtered with time constant ``tau_s``."""
+    angles, low-pass filtered with time constant ``tau_s``. Singular near nadir like the angles
+    themselves; :class:`LosVectorRate` is the regular form."""
 
     def __init__(self, tau_s: float = 0.3) -> None:
         require_positive(tau_s=tau_s)
@@ -175,3 +179,78 @@ def search_pattern(t_since_lost_s: float, last_yaw_rad: float, last_pitch_rad: f
     yaw = last_yaw_rad + amp * math.sin(2 * math.pi * t / period_s)
     pitch = last_pitch_rad + math.radians(10.0) * math.sin(2 * math.pi * t / (2.7 * period_s))
     return float(yaw % (2 * math.pi)), float(min(max(pitch, -math.pi / 2), math.radians(-5.0)))
+
+
+# --- nadir-safe pointing (yaw/pitch gimbals looking down) ---------------------------------------
+
+def los_ned_from_pixel(u_px: float, v_px: float, intrinsics: CameraIntrinsics, R_ned_from_gimbal_) -> np.ndarray:
+    """Eq. 13-15: unit line of sight (NED) through pixel (u, v) of the gimbal camera."""
+    ray = np.asarray(R_ned_from_gimbal_) @ R_GIMBAL_FROM_CAMERA @ ray_from_pixel(u_px, v_px, intrinsics)
+    return ray / np.linalg.norm(ray)
+
+
+def direction_ned(yaw_rad: float, pitch_rad: float) -> np.ndarray:
+    """Unit NED vector at azimuth ``yaw_rad`` (from North, clockwise) and elevation ``pitch_rad``."""
+    c = math.cos(pitch_rad)
+    return np.array([c * math.cos(yaw_rad), c * math.sin(yaw_rad), -math.sin(pitch_rad)])
+
+
+NADIR_DEADBAND = 0.02
+"""Targets within ~1.1 deg of straight down need no yaw: their azimuth is noise."""
+
+
+def azimuth_elevation_ned(v: np.ndarray) -> tuple[float, float, float]:
+    """(azimuth from North, elevation from the horizon, horizontal length) of a NED vector; the
+    azimuth is meaningless when the horizontal length is ~0 (straight up or down)."""
+    h = math.hypot(v[0], v[1])
+    return math.atan2(v[1], v[0]), math.atan2(-v[2], h), h
+
+
+def gimbal_yaw_rad(R_ned_from_gimbal_: np.ndarray) -> float:
+    """The yaw joint's earth-frame direction: the azimuth of boresight + camera-up, defined for
+    every pitch of a yaw/pitch gimbal including straight down (where the boresight has none)."""
+    R = np.asarray(R_ned_from_gimbal_, float)
+    f = R[:, 0] - R[:, 2]
+    return math.atan2(f[1], f[0])
+
+
+def gimbal_axis_errors(R_ned_from_gimbal_: np.ndarray, target_ned) -> tuple[float, float]:
+    """(yaw, pitch) joint errors (rad) that bring the unit direction ``target_ned`` onto the
+    boresight of a yaw (about earth-down) / pitch (from the horizon) gimbal.
+
+    Regular near nadir and on either Euler branch the gimbal may report: the yaw is the joint's
+    direction (:func:`gimbal_yaw_rad`), not the boresight's azimuth; a target within
+    ``NADIR_DEADBAND`` of straight down needs no yaw; a target behind the nadir (yaw error beyond
+    90 deg, the keyhole of a gimbal whose pitch stops at -90 deg) is reached by yawing round while
+    the pitch goes to straight down, never by pitching past the limit."""
+    R = np.asarray(R_ned_from_gimbal_, float)
+    d = np.asarray(target_ned, float)
+    d = d / np.linalg.norm(d)
+    az_t, el_t, h_t = azimuth_elevation_ned(d)
+    _, el_b, _ = azimuth_elevation_ned(R[:, 0])
+    yaw_err = 0.0 if h_t < NADIR_DEADBAND else float(wrap_pi(az_t - gimbal_yaw_rad(R)))
+    pitch_err = el_t - el_b if abs(yaw_err) <= math.pi / 2 else -math.pi / 2 - el_b
+    return yaw_err, pitch_err
+
+
+class LosVectorRate:
+    """Angular velocity (rad/s, NED) of the line of sight from successive unit LOS vectors,
+    low-pass filtered (time constant ``tau_s``); regular at nadir, unlike yaw/pitch rates."""
+
+    def __init__(self, tau_s: float) -> None:
+        self.tau_s = tau_s
+        self.last: tuple[float, np.ndarray] | None = None
+        self.omega_rad_s = np.zeros(3)
+
+    def update(self, t_s: float, d_ned: np.ndarray) -> np.ndarray:
+        if self.last is not None and t_s > self.last[0]:
+            dt = t_s - self.last[0]
+            raw = np.cross(self.last[1], d_ned) / dt
+            a = dt / (self.tau_s + dt)
+            self.omega_rad_s = (1 - a) * self.omega_rad_s + a * raw
+        self.last = (t_s, np.asarray(d_ned, float))
+        return self.omega_rad_s.copy()
+
+    def reset(self) -> None:
+        self.last = None
+        self.omega_rad_s = np.zeros(3)

@@ -209,7 +209,7 @@ def test_periodic_has_no_drift():
 
 
 def test_gimbal_axis_errors_are_regular_at_nadir_and_on_either_euler_branch():
-    from companion.tracking_task import direction_ned, gimbal_axis_errors, gimbal_yaw_rad
+    from shared.tracking import direction_ned, gimbal_axis_errors, gimbal_yaw_rad
 
     # a target 5 deg right of the boresight at pitch -45: ~5 / cos(45) deg of yaw, ~no pitch
     R = R_ned_from_body_euler(0.0, math.radians(-45), 0.3)
