@@ -1,1 +1,9 @@
-"""Sign detector: YOLO-format datasets and labels, metrics (Eq. 1-3) and the CLI."""
+"""Sign detector: finds road signs and shop signs (and the ground vehicle from the UAV) so that
+scene matching only looks where the distinctive features are (Wang et al. 2025, Sect. 2.1).
+
+Modules: ``labels`` and ``data`` (YOLO datasets), ``decode`` (letterbox, decoding, NMS; numpy),
+``backends`` (onnxruntime: ours and YOLOv8/YOLO11 exports; :func:`load_detector`),
+``torch_backend``, ``model``, ``train``, ``export`` (torch), ``evaluation`` and ``plots``
+(Eq. 1-3 and mAP via :mod:`shared.metrics`), ``synthetic`` (a toy dataset generator), ``cli``.
+Only ``model``, ``train``, ``export`` and ``torch_backend`` import torch.
+"""

@@ -2,7 +2,9 @@
 
 ``score`` evaluates YOLO-format prediction files against ground-truth label files with the
 paper's metrics (Eq. 1-3: precision, recall, F1) and mAP@0.5 / mAP@0.5:0.95, so the output of
-any detector (ours or one trained with other tools) is measured the same way.
+any detector (ours or one trained with other tools) is measured the same way. ``train``,
+``eval``, ``export`` and ``predict`` train, measure, deploy and run our detector. torch is only
+imported by ``train``, ``export`` and a ``.pt`` model; ``.onnx`` models run in onnxruntime.
 """
 
 from __future__ import annotations
@@ -15,10 +17,16 @@ from pathlib import Path
 
 import numpy as np
 
+from shared.detector.data import DatasetError
 from shared.detector.labels import LabelFormatError, read_yolo_labels
+from shared.detector.meta import CheckpointError
 from shared.metrics import ImageDetections, evaluate
 
 DEFAULT_NAMES = "road_sign,shop_sign,ground_vehicle"
+
+
+class UsageError(ValueError):
+    """Bad option values found after parsing (e.g. --crop larger than --imgsz)."""
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
@@ -51,13 +59,117 @@ def _cmd_score(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(report.to_dict()))
     else:
-        print(f"images {len(images)}  conf >= {args.conf}")
-        print(f"{'class':<16} {'n':>5} {'P':>6} {'R':>6} {'F1':>6} {'mAP50':>6} {'mAP50-95':>8}")
-        for name, m in report.per_class.items():
-            print(f"{name:<16} {m['n_true']:>5} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
-                  f"{m['map50']:6.3f} {m['map50_95']:8.3f}")
-        print(f"{'all':<16} {'':>5} {report.precision:6.3f} {report.recall:6.3f} {report.f1:6.3f} "
-              f"{report.map50:6.3f} {report.map50_95:8.3f}")
+        _print_report(report, len(images), args.conf)
+    return 0
+
+
+def _size(text: str) -> tuple[int, int]:
+    try:
+        parts = [int(v) for v in text.replace("x", ",").split(",")]
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"expected W,H (e.g. 640,480), got {text!r}") from exc
+    if len(parts) == 1:
+        parts = parts * 2
+    if len(parts) != 2 or min(parts) <= 0 or parts[0] % 32 or parts[1] % 32:
+        raise argparse.ArgumentTypeError(f"expected W,H, positive multiples of 32 (e.g. 640,480), got {text!r}")
+    return parts[0], parts[1]
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from shared.detector.train import TrainConfig, train
+
+    cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, imgsz=args.imgsz, crop=args.crop,
+                      batch=args.batch, lr=args.lr, seed=args.seed, augment=not args.no_augment,
+                      val_max_images=args.val_max, progress=not args.no_progress,
+                      repeat_threshold=args.repeat_threshold)
+    if args.threads:
+        import torch
+
+        torch.set_num_threads(args.threads)
+    if args.crop and (args.crop[0] > args.imgsz[0] or args.crop[1] > args.imgsz[1]):
+        raise UsageError(f"--crop {args.crop} is larger than --imgsz {args.imgsz}")
+    res = train(cfg, resume=args.resume)
+    m = res.best_metrics
+    print(f"best epoch {res.best_epoch + 1}: val mAP50 {m['map50']:.4f} mAP50-95 {m['map50_95']:.4f} "
+          f"F1 {m['f1']:.4f} -> {res.out}  ({res.params} parameters, {res.wall_s:.0f} s)")
+    return 0
+
+
+def _print_report(report, n_images: int, conf: float) -> None:
+    print(f"images {n_images}  conf >= {conf}")
+    print(f"{'class':<16} {'n':>5} {'P':>6} {'R':>6} {'F1':>6} {'mAP50':>6} {'mAP50-95':>8}")
+    for name, m in report.per_class.items():
+        print(f"{name:<16} {m['n_true']:>5} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
+              f"{m['map50']:6.3f} {m['map50_95']:8.3f}")
+    print(f"{'all':<16} {'':>5} {report.precision:6.3f} {report.recall:6.3f} {report.f1:6.3f} "
+          f"{report.map50:6.3f} {report.map50_95:8.3f}")
+
+
+def _cmd_eval(args: argparse.Namespace) -> int:
+    from shared.detector.backends import load_detector
+    from shared.detector.data import check_images, load_data_yaml, load_split
+    from shared.detector.evaluation import evaluate_samples
+
+    spec = load_data_yaml(args.data)
+    split = args.split or ("test" if "test" in spec.splits else "val")
+    samples = load_split(spec, split)
+    check_images(samples)
+    names = [n.strip() for n in args.names.split(",")] if args.names else None
+    det = load_detector(args.model, class_names=names or spec.names, threads=args.threads)
+    if list(det.class_names) != list(spec.names):
+        print(f"scenefix-detector: the model's classes {list(det.class_names)} differ from {spec.yaml_path}'s "
+              f"{spec.names}", file=sys.stderr)
+        return 2
+    report, images = evaluate_samples(det, samples, spec.names, conf_threshold=args.conf,
+                                      progress=not args.json and sys.stderr.isatty())
+    if args.plots:
+        from shared.detector.plots import write_plots
+
+        paths = write_plots(images, spec.names, args.plots, title=f"({Path(args.model).name}, {split})")
+        if not args.json:
+            print("plots: " + ", ".join(map(str, paths)))
+    if args.json:
+        print(json.dumps(report.to_dict()))
+    else:
+        print(f"model {args.model} ({det.backend}), {spec.yaml_path} split {split}")
+        _print_report(report, len(images), args.conf)
+    return 0
+
+
+def _cmd_export(args: argparse.Namespace) -> int:
+    from shared.detector.export import ExportError, export_onnx
+
+    try:
+        path, meta, diff = export_onnx(args.model, args.out)
+    except ExportError as exc:
+        raise UsageError(str(exc)) from exc
+    print(f"{path}: input {meta.input_size[0]}x{meta.input_size[1]}, classes {list(meta.class_names)}, "
+          f"max |onnxruntime - torch| = {diff:.2e}")
+    return 0
+
+
+def _cmd_predict(args: argparse.Namespace) -> int:
+    from shared.detector.backends import load_detector
+    from shared.detector.data import IMAGE_SUFFIXES, read_image
+
+    src = Path(args.source)
+    files = sorted(p for p in src.rglob("*") if p.suffix.lower() in IMAGE_SUFFIXES) if src.is_dir() else [src]
+    if not files or not files[0].exists():
+        print(f"scenefix-detector: no images at {src}", file=sys.stderr)
+        return 2
+    names = [n.strip() for n in args.names.split(",")] if args.names else None
+    det = load_detector(args.model, class_names=names, threads=args.threads)
+    out = Path(args.out) if args.out else None
+    if out:
+        out.mkdir(parents=True, exist_ok=True)
+    for f in files:
+        d = det.detect(read_image(f), conf=args.conf, iou=args.iou)
+        lines = d.to_yolo_lines()
+        if out:
+            (out / f"{f.stem}.txt").write_text("".join(line + "\n" for line in lines))
+        else:
+            for (x1, y1, x2, y2), s, n in zip(d.boxes, d.scores, d.names(), strict=True):
+                print(f"{f.name} {n} {s:.3f} {x1:.1f} {y1:.1f} {x2:.1f} {y2:.1f}")
     return 0
 
 
@@ -82,6 +194,65 @@ def build_parser() -> argparse.ArgumentParser:
     score.add_argument("--json", action="store_true",
                        help="one JSON object: precision, recall, f1, map50, map50_95, per_class")
     score.set_defaults(func=_cmd_score)
+
+    tr = sub.add_parser(
+        "train", help="train the detector on a YOLO dataset (data.yaml)",
+        description="Train the CenterNet-style sign detector on CPU. Keeps the checkpoint with the best "
+                    "validation fitness (0.1 mAP50 + 0.9 mAP50-95) at --out and the last state at "
+                    "<out stem>.last.pt for --resume. Deterministic for a seed, dataset and thread count.")
+    tr.add_argument("--data", required=True, help="data.yaml with train and val splits and names")
+    tr.add_argument("--out", required=True, help="best checkpoint path (.pt)")
+    tr.add_argument("--epochs", type=int, default=30, help="epochs (default 30)")
+    tr.add_argument("--imgsz", type=_size, default=(640, 480), help="network input W,H (default 640,480)")
+    tr.add_argument("--crop", type=_size, default=None,
+                    help="train on random W,H crops of the letterboxed frames (faster; same object scale)")
+    tr.add_argument("--batch", type=int, default=8, help="batch size (default 8)")
+    tr.add_argument("--lr", type=float, default=3e-3, help="peak learning rate (AdamW, cosine; default 3e-3)")
+    tr.add_argument("--seed", type=int, default=0, help="seed for init, shuffling and augmentation (default 0)")
+    tr.add_argument("--resume", action="store_true", help="continue from <out stem>.last.pt up to --epochs")
+    tr.add_argument("--no-augment", action="store_true", help="no augmentation (for debugging)")
+    tr.add_argument("--repeat-threshold", type=float, default=0.3,
+                    help="oversample images of rare classes: repeat factor max(1, sqrt(t / image fraction)); "
+                         "0 turns it off (default 0.3)")
+    tr.add_argument("--val-max", type=int, default=None, help="validate on at most this many val images")
+    tr.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    tr.add_argument("--no-progress", action="store_true", help="no progress bar")
+    tr.set_defaults(func=_cmd_train)
+
+    ev = sub.add_parser(
+        "eval", help="precision/recall/F1 (Eq. 1-3) and mAP of a model on a dataset split",
+        description="Run a model (.pt in torch, .onnx in onnxruntime: ours or a YOLOv8/YOLO11 export) on "
+                    "the test split of data.yaml (val if there is none) and report P/R/F1 at --conf and "
+                    "mAP@0.5, mAP@0.5:0.95 per class; --plots writes F1-vs-confidence and PR curves.")
+    ev.add_argument("--model", required=True, help="model.pt or model.onnx")
+    ev.add_argument("--data", required=True, help="data.yaml")
+    ev.add_argument("--split", choices=("train", "val", "test"), default=None, help="split (default test, else val)")
+    ev.add_argument("--conf", type=float, default=0.25, help="confidence threshold for P/R/F1 (default 0.25)")
+    ev.add_argument("--plots", default=None, metavar="DIR", help="write f1_confidence.png and pr_curve.png here")
+    ev.add_argument("--names", default=None, help="class names for a YOLOv8 export without names metadata")
+    ev.add_argument("--threads", type=int, default=None, help="inference threads (default: all cores)")
+    ev.add_argument("--json", action="store_true",
+                    help="one JSON object: precision, recall, f1, map50, map50_95, per_class")
+    ev.set_defaults(func=_cmd_eval)
+
+    ex = sub.add_parser("export", help="export a .pt checkpoint to ONNX (for onnxruntime)",
+                        description="Export the network (decoding stays outside the graph) with the model "
+                                    "metadata, and check it against torch.")
+    ex.add_argument("--model", required=True, help="model.pt")
+    ex.add_argument("--out", required=True, help="model.onnx")
+    ex.set_defaults(func=_cmd_export)
+
+    pr = sub.add_parser("predict", help="detect signs in images; print boxes or write YOLO prediction files",
+                        description="With --out, writes one 'cls cx cy w h conf' file per image, the format "
+                                    "'score --pred' reads.")
+    pr.add_argument("--model", default=None, help="model .pt/.onnx (default: the shipped model)")
+    pr.add_argument("--source", required=True, help="an image or a folder of images")
+    pr.add_argument("--out", default=None, help="folder for prediction .txt files (default: print)")
+    pr.add_argument("--conf", type=float, default=0.25, help="confidence threshold (default 0.25)")
+    pr.add_argument("--iou", type=float, default=0.5, help="NMS IoU threshold (default 0.5)")
+    pr.add_argument("--names", default=None, help="class names for a YOLOv8 export without names metadata")
+    pr.add_argument("--threads", type=int, default=None, help="inference threads (default: all cores)")
+    pr.set_defaults(func=_cmd_predict)
     return parser
 
 
@@ -92,7 +263,7 @@ def main(argv: list[str] | None = None) -> int:
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
     try:
         return int(args.func(args) or 0)
-    except LabelFormatError as exc:
+    except (LabelFormatError, DatasetError, CheckpointError, UsageError) as exc:
         print(f"scenefix-detector: {exc}", file=sys.stderr)
         return 2
 
