@@ -24,7 +24,6 @@ class TorchDetector(DetectorBase):
     def from_checkpoint(cls, path, threads: int | None = None) -> TorchDetector:
         if threads:
             torch.set_num_threads(int(threads))
-        torch.set_flush_denormal(True)
         model, meta, _ = load_checkpoint(path)
         return cls(model.to(memory_format=torch.channels_last), meta)
 

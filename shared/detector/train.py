@@ -149,7 +149,6 @@ def epoch_order(rng: np.random.Generator, factors: np.ndarray) -> np.ndarray:
 
 def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
-    torch.set_flush_denormal(True)  # denormals in late training slow CPU convolutions many-fold
     try:
         torch.use_deterministic_algorithms(True, warn_only=True)
     except Exception:  # pragma: no cover - older torch
@@ -173,6 +172,17 @@ def _check_size(size, what):
 
 
 def train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
+    """Train as configured (see :func:`_train`). Denormals are flushed to zero only while training
+    (they slow CPU convolutions many-fold late in training): the flag is process-wide floating
+    point state, so it is restored on the way out, whatever happens."""
+    torch.set_flush_denormal(True)
+    try:
+        return _train(cfg, resume)
+    finally:
+        torch.set_flush_denormal(False)
+
+
+def _train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
     t0 = time.perf_counter()
     out = Path(cfg.out)
     _check_size(cfg.imgsz, "--imgsz")
