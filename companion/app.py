@@ -26,7 +26,7 @@ from companion.inputs import VehicleInputs
 from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
 from companion.positions import PositionSolver, RoleSelector
-from companion.tracking_task import MarkerTargetDetector, TargetTracker
+from companion.tracking_task import MarkerTargetDetector, TargetTracker, VehicleClassTargetDetector
 from shared.config import describe_config
 from shared.cross_fix import CrossFixNoise
 from shared.link import MavLink, SystemClock
@@ -95,7 +95,10 @@ class CompanionApp:
                                      t.lost_after_s, t.feed_forward, t.los_rate_tau_s,
                                      math.radians(t.search_sweep_rate_deg_s), math.radians(t.search_half_width_deg),
                                      t.search_period_s, t.search_kp_per_s)
-        self.detector = detector or MarkerTargetDetector(t.marker_dictionary, t.marker_id)
+        if detector is None:
+            detector = (VehicleClassTargetDetector(t.detector_model or None, min_confidence=t.detector_min_confidence)
+                        if t.detector == "vehicle_class" else MarkerTargetDetector(t.marker_dictionary, t.marker_id))
+        self.detector = detector
         n = cfg.noise
         noise = CrossFixNoise(math.radians(n.sigma_pitch_deg), math.radians(n.sigma_yaw_deg), n.sigma_height_m,
                               n.sigma_partner_position_m)

@@ -150,6 +150,10 @@ class TrackerConfig:
     proportional gain is bounded by ``loop_delay_s``: kp * delay <= 0.8), search pattern."""
 
     detector: str = "aruco"
+    """"aruco" (the roof marker) or "vehicle_class" (the sign detector's ground_vehicle class)."""
+    detector_model: str = ""
+    """ONNX / .pt model for "vehicle_class"; empty = the shipped model."""
+    detector_min_confidence: float = 0.4
     marker_dictionary: str = "4x4_50"
     marker_id: int = 7
     target_height_m: float = 1.5
@@ -166,7 +170,9 @@ class TrackerConfig:
     search_kp_per_s: float = 1.5
 
     def __post_init__(self) -> None:
-        _one_of("detector", self.detector, ("aruco",))  # the detector's vehicle class: not wired yet
+        _one_of("detector", self.detector, ("aruco", "vehicle_class"))
+        if not 0.0 < self.detector_min_confidence < 1.0:
+            raise ValueError("detector_min_confidence must be in (0, 1)")
         if self.marker_id < 0:
             raise ValueError("marker_id must be >= 0")
         if not 0.0 <= self.target_height_m < 10.0:

@@ -1,5 +1,6 @@
 """Target tracking: detections in the UAV frames -> gimbal rate commands (Eq. 13-15 as a loop).
 
+- :class:`VehicleClassTargetDetector`: the sign detector's ``ground_vehicle`` class instead.
 - :class:`MarkerTargetDetector`: the ArUco marker on the ground vehicle's roof
   (:class:`companion.marker.MarkerDetector`) behind the :class:`~companion.ports.TargetDetector`
   port.
@@ -51,6 +52,32 @@ class MarkerTargetDetector:
     def detect(self, image: np.ndarray) -> list[tuple[float, float]]:
         dets = sorted(self._det.detect(image), key=lambda d: -d.side_px)
         return [d.centre_px for d in dets]
+
+
+class VehicleClassTargetDetector:
+    """The sign detector's ``ground_vehicle`` class as the target detector port: the ground
+    vehicle's box centre, no roof marker needed (onnxruntime by default; torch is not imported).
+    ``model_path`` None = the shipped model."""
+
+    def __init__(self, model_path: str | None = None, class_name: str = "ground_vehicle",
+                 min_confidence: float = 0.4) -> None:
+        from shared.detector.backends import load_detector
+
+        if not 0.0 < min_confidence < 1.0:
+            raise ValueError(f"min_confidence must be in (0, 1), got {min_confidence}")
+        self._detector = load_detector(model_path)
+        names = tuple(self._detector.class_names)
+        if class_name not in names:
+            raise ValueError(f"the detector model has no class {class_name!r} (it has {', '.join(names)})")
+        self._class_id = names.index(class_name)
+        self.min_confidence = min_confidence
+
+    def detect(self, image: np.ndarray) -> list[tuple[float, float]]:
+        det = self._detector.detect(image, conf=self.min_confidence)
+        keep = np.asarray(det.classes) == self._class_id
+        boxes, scores = np.asarray(det.boxes)[keep], np.asarray(det.scores)[keep]
+        order = np.argsort(-scores)
+        return [(float((boxes[i, 0] + boxes[i, 2]) / 2), float((boxes[i, 1] + boxes[i, 3]) / 2)) for i in order]
 
 
 def gimbal_rotation(model, gimbal_sample, attitude_sample) -> np.ndarray:
