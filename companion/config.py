@@ -254,7 +254,7 @@ class OutputConfig:
     max_fix_age_s: float = 2.0
 
     def __post_init__(self) -> None:
-        _one_of("mode", self.mode, ("gps_input", "vision", "none"))
+        _one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
         if not 5.0 <= self.rate_hz <= 50.0:
             raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks slower feeds unhealthy), got {self.rate_hz}")
         if not 6 <= self.satellites_visible <= 255:

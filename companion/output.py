@@ -16,6 +16,7 @@ from shared.autopilot_feed import (
     GpsInputConfig,
     PositionEstimate,
     gps_input_fields,
+    odometry_fields,
     set_gps_global_origin_fields,
     vision_position_estimate_fields,
 )
@@ -36,7 +37,9 @@ def all_finite(fields: dict) -> bool:
 
 
 class AutopilotFeed:
-    """Sends one estimate per call in the configured ``mode`` (``gps_input`` | ``vision``)."""
+    """Sends one estimate per call in the configured ``mode``: ``gps_input``, ``vision``
+    (VISION_POSITION_ESTIMATE) or ``odometry`` (ODOMETRY, frame 20 / child 12, which ArduPilot
+    prefers; an estimate without a velocity goes out as VISION_POSITION_ESTIMATE instead)."""
 
     def __init__(self, send: Callable[[str, dict], None], mode: str, target_system: int,
                  satellites_visible: int = 10) -> None:
@@ -64,12 +67,15 @@ class AutopilotFeed:
     def publish(self, est: PositionEstimate, origin) -> None:
         if self.mode == "gps_input":
             self._checked_send("GPS_INPUT", gps_input_fields(est, self.gps_config))
-        elif self.mode == "vision":
+        elif self.mode in ("vision", "odometry"):
             if not self.origin_sent:
                 self._checked_send("SET_GPS_GLOBAL_ORIGIN", set_gps_global_origin_fields(
                     self.target_system, origin.lat_deg, origin.lon_deg, origin.alt_m, est.t_boot_us))
                 self.origin_sent = True
-            self._checked_send("VISION_POSITION_ESTIMATE", vision_position_estimate_fields(est, self.reset_counter))
+            if self.mode == "odometry" and est.vel_ned_mps is not None:
+                self._checked_send("ODOMETRY", odometry_fields(est, self.reset_counter))
+            else:
+                self._checked_send("VISION_POSITION_ESTIMATE", vision_position_estimate_fields(est, self.reset_counter))
 
 
 def camera_tracking_geo_status_fields(lat_deg: float, lon_deg: float, alt_amsl_m: float, cov_ne_m2,

@@ -234,3 +234,17 @@ def test_gimbal_axis_errors_are_regular_at_nadir_and_on_either_euler_branch():
     assert gimbal_axis_errors(R, np.array([0.001, 0.0, 1.0]))[0] == 0.0
     # straight ahead: no error
     assert np.allclose(gimbal_axis_errors(R, R[:, 0]), (0.0, 0.0), atol=1e-12)
+
+
+def test_odometry_mode_sends_frame_20_12_and_falls_back_without_velocity():
+    sent = []
+    feed = AutopilotFeed(lambda n, f: sent.append((n, f)), "odometry", 1)
+    origin = type("O", (), {"lat_deg": 32.06, "lon_deg": 118.79, "alt_m": 60.0})()
+    est = PositionEstimate(1.8e9, 1_000_000, 32.06, 118.79, 60.0, (1.0, 2.0, -50.0), np.eye(3),
+                           vel_ned_mps=(1.0, 0.0, 0.0), cov_vel_ned_m2ps2=np.eye(3) * 0.04, yaw_rad=0.0)
+    feed.publish(est, origin)
+    no_vel = PositionEstimate(1.8e9, 1_100_000, 32.06, 118.79, 60.0, (1.1, 2.0, -50.0), np.eye(3))
+    feed.publish(no_vel, origin)
+    assert [n for n, _ in sent] == ["SET_GPS_GLOBAL_ORIGIN", "ODOMETRY", "VISION_POSITION_ESTIMATE"]
+    odo = sent[1][1]
+    assert (odo["frame_id"], odo["child_frame_id"]) == (20, 12) and odo["vx"] == pytest.approx(1.0)
