@@ -96,3 +96,22 @@ def boresight_ned(model: GimbalAttitudeModel | str, q_gimbal_wxyz, flags: int, v
     """Unit line of sight (NED) of the camera on the gimbal: the gimbal frame's x axis."""
     return R_ned_from_gimbal(model, q_gimbal_wxyz, flags, vehicle_roll_rad, vehicle_pitch_rad,
                              vehicle_yaw_rad)[:, 0].copy()
+
+
+def servo_joint_quaternion(R_ned_from_gimbal_, R_ned_from_body) -> np.ndarray:
+    """What an ArduPilot servo mount reports for a camera attitude: the body-frame joint demand
+    (yaw -> roll -> pitch) packed as ZYX Euler angles in a (w, x, y, z) quaternion — the inverse
+    of :func:`R_ned_from_gimbal_servo_joints` (for simulators and tests).
+
+    Solves ``R_body_from_gimbal = R_z(yaw_j) @ R_x(roll_j) @ R_y(pitch_j)``.
+    """
+    from shared.rotations import quat_from_euler
+
+    Rg = np.asarray(R_ned_from_gimbal_, dtype=float)
+    Rb = np.asarray(R_ned_from_body, dtype=float)
+    require_finite(R_ned_from_gimbal=Rg, R_ned_from_body=Rb)
+    M = Rb.T @ Rg
+    roll_j = float(np.arcsin(np.clip(M[2, 1], -1.0, 1.0)))
+    pitch_j = float(np.arctan2(-M[2, 0], M[2, 2]))
+    yaw_j = float(np.arctan2(-M[0, 1], M[1, 1]))
+    return quat_from_euler(roll_j, pitch_j, yaw_j)

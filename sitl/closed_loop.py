@@ -261,15 +261,17 @@ def start_closed_loop(world, truth, assets, overrides=(), gps_denied_windows_s=(
                       width_px: int = 640, height_px: int = 360, ground_sigma_m: float = 0.5, seed: int = 0,
                       camera_latency_s: float = 0.0, camera_stalls=(), gimbal_rate_timeout_s: float | None = 3.0,
                       ground_rate_hz: float = 10.0, ground_sysid: int = 2,
-                      sensor_errors: tuple[float, float, float] | None = None) -> ClosedLoopRun:
+                      sensor_errors: tuple[float, float, float] | None = None,
+                      gimbal_report: str = "stabilised") -> ClosedLoopRun:
     """Build the fake autopilot, the ground unit, the simulated camera and the companion (config
     defaults + ``overrides``, ``section.key=value``), ready to :meth:`ClosedLoopRun.run_until`.
     ``sensor_errors``: (sigma gimbal pitch rad, sigma gimbal yaw rad, sigma range m) of slowly
-    varying errors in what the fake autopilot reports (:class:`SensorErrors`); None = exact."""
+    varying errors in what the fake autopilot reports (:class:`SensorErrors`); None = exact.
+    ``gimbal_report``: how the fake gimbal reports its attitude (see :class:`FakeAutopilot`)."""
     intr = uav_intrinsics(width_px, height_px)
     ap = FakeAutopilot(truth, world.origin, assets=assets, uav_intrinsics=intr,
                        gps_denied_windows_s=gps_denied_windows_s, gimbal_rate_timeout_s=gimbal_rate_timeout_s,
-                       seed=seed)
+                       seed=seed, gimbal_report=gimbal_report)
     if sensor_errors is not None:
         SensorErrors(ap, *sensor_errors, seed=seed)
     partner_port = free_udp_port()

@@ -85,6 +85,23 @@ class _GimbalSnapshot:
         return quat_from_euler(self.roll_rad, self.pitch_rad, self.yaw_body_rad)
 
 
+class _ServoJointsView:
+    """The live gimbal as an ArduPilot servo mount reports it: body-frame joint demand."""
+
+    def __init__(self, gimbal, s) -> None:
+        self._gimbal, self._s = gimbal, s
+        self.device_flags = gimbal.device_flags
+        self.limits = gimbal.limits
+
+    def quaternion(self):
+        from shared.gimbal_models import servo_joint_quaternion
+        from shared.rotations import R_ned_from_body_euler
+
+        roll, pitch, yaw = self._gimbal.earth_angles(self._s.yaw_rad)
+        return servo_joint_quaternion(R_ned_from_body_euler(roll, pitch, yaw),
+                                      R_ned_from_body_euler(self._s.roll_rad, self._s.pitch_rad, self._s.yaw_rad))
+
+
 def gimbal_from_truth(truth: Truth, k: int) -> _GimbalSnapshot:
     return _GimbalSnapshot(float(truth.gimbal_roll_rad[k]), float(truth.gimbal_pitch_rad[k]),
                            float(truth.gimbal_yaw_body_rad[k]), truth.gimbal_flags[k])
@@ -102,12 +119,19 @@ class FakeAutopilot:
             ``None`` = keep turning until told otherwise (the measured 4.7 SITL behaviour).
         gps_denied_windows_s: (t0, t1) windows with GPS_RAW_INT fix_type 0.
         gimbal_device_compid: 1 (ArduPilot servo mount, the default, as measured) or 154.
+        gimbal_report: what GIMBAL_DEVICE_ATTITUDE_STATUS.q carries: ``"stabilised"``
+            (horizon-referenced roll/pitch, vehicle-frame yaw: Siyi, Gremsy, ...) or
+            ``"servo_joints"`` (an ArduPilot servo mount: the body-frame joint demand, yaw -> roll ->
+            pitch, which includes the vehicle's lean).
         assets, uav_intrinsics: for :meth:`render_uav_frame`.
     """
 
     def __init__(self, truth: Truth, origin, bind=("127.0.0.1", 0), peers=(), gimbal_rate_timeout_s: float | None = 3.0,
                  gps_denied_windows_s=(), streams=telemetry.STREAMS_COPTER, gimbal_device_compid: int = 1,
-                 assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1):
+                 assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1, gimbal_report: str = "stabilised"):
+        if gimbal_report not in ("stabilised", "servo_joints"):
+            raise ValueError(f"gimbal_report must be stabilised or servo_joints, got {gimbal_report!r}")
+        self.gimbal_report = gimbal_report
         self.truth = truth
         self.origin = origin
         self.sysid = sysid
@@ -239,7 +263,10 @@ class FakeAutopilot:
         device_id = self.gimbal_device_id
         if name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1:
             device_id = 0  # MAVLink: 0 when the gimbal device is its own component
-        msg = telemetry.build_stream_message(self.tel, name, s, self.gimbal, self.primary_control, device_id)
+        gimbal = self.gimbal
+        if name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_report == "servo_joints":
+            gimbal = _ServoJointsView(self.gimbal, s)
+        msg = telemetry.build_stream_message(self.tel, name, s, gimbal, self.primary_control, device_id)
         self._send(msg, gimbal_component=(name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1),
                    to=to)
 

@@ -96,3 +96,15 @@ def test_roi_segment_of_the_real_flight_servo_joints_model():
     assert np.median(servo) < 1.0 and np.percentile(servo, 95) < 2.5
     stab = _roi_window_errors("stabilised")
     assert np.median(stab) > 5.0 or np.percentile(stab, 95) > 2.5
+
+
+def test_servo_joint_quaternion_inverts_the_servo_model():
+    from shared.gimbal_models import R_ned_from_gimbal_servo_joints, servo_joint_quaternion
+    from shared.rotations import R_ned_from_body_euler
+
+    rng = np.random.default_rng(2)
+    for _ in range(200):  # a mount's joints stay within +-90 deg of pitch: tilt + gimbal pitch kept inside
+        Rb = R_ned_from_body_euler(*rng.uniform([-0.3, -0.3, -3.1], [0.3, 0.3, 3.1]))
+        Rg = R_ned_from_body_euler(rng.uniform(-0.1, 0.1), rng.uniform(-1.1, 0.3), rng.uniform(-3.1, 3.1))
+        q = servo_joint_quaternion(Rg, Rb)
+        np.testing.assert_allclose(R_ned_from_gimbal_servo_joints(q, Rb), Rg, atol=1e-9)
