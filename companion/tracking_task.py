@@ -26,19 +26,17 @@ from companion.marker import MarkerDetector
 from shared.camera import CameraIntrinsics, yaw_pitch_from_ned
 from shared.gimbal_models import R_ned_from_gimbal
 from shared.tracking import (
-    NADIR_DEADBAND,
     LosVectorRate,
     PiGains,
     PiRateController,
     PixelTrack,
-    azimuth_elevation_ned,
     direction_ned,
     gimbal_axis_errors,
     los_ned_from_pixel,
+    los_yaw_pitch_rates,
     max_stable_kp,
     search_pattern,
 )
-from shared.units import wrap_pi
 
 log = logging.getLogger(__name__)
 
@@ -185,15 +183,7 @@ class TargetTracker:
             d = d0 + np.cross(omega, d0) * ahead  # constant-rate LOS prediction between frames
             d /= np.linalg.norm(d)
             err = gimbal_axis_errors(R, d)
-            ff = (0.0, 0.0)
-            if self.feed_forward:  # the LOS's azimuth / elevation rates (none near nadir)
-                step_s = 0.05
-                d2 = d + np.cross(omega, d) * step_s
-                az1, el1, h1 = azimuth_elevation_ned(d)
-                az2, el2, _ = azimuth_elevation_ned(d2 / np.linalg.norm(d2))
-                lim = self.rate_max_rad_s
-                yaw_ff = float(wrap_pi(az2 - az1)) / step_s if h1 > 5 * NADIR_DEADBAND else 0.0
-                ff = (float(np.clip(yaw_ff, -lim, lim)), float(np.clip((el2 - el1) / step_s, -lim, lim)))
+            ff = los_yaw_pitch_rates(d, omega, self.rate_max_rad_s) if self.feed_forward else (0.0, 0.0)
             out = self.controller.step(err, dt, ff)
             return RateCommand(float(out[0]), float(out[1]), "tracking", t0)
         sweep, half, period, kp = self.search

@@ -1,7 +1,9 @@
 """Target tracking for the UAV gimbal (Eq. 13-15 as a control loop): a constant-velocity track in
-pixel space between detections, the pixel error turned into earth-frame yaw/pitch errors, a PI
-rate controller with feed-forward of the line-of-sight rate whose gain is bounded by the loop
-delay, and a search pattern when the target is lost. Pure math; angles in rad, time in s.
+pixel space between detections, the line of sight of a detection turned into yaw/pitch joint errors
+that stay regular at nadir, a PI rate controller with feed-forward of the line-of-sight rate whose
+gain is bounded by the loop delay, and a search pattern when the target is lost. Pure math; angles
+in rad, time in s. (Differences of reported Euler angles are singular when the gimbal looks
+straight down, which a UAV tracking a vehicle below it does: the forms here avoid them.)
 """
 
 from __future__ import annotations
@@ -11,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, gimbal_angles_to_centre, ray_from_pixel
+from shared.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, ray_from_pixel
 from shared.units import wrap_pi
 from shared.validation import require_finite, require_positive
 
@@ -78,44 +80,6 @@ class PixelTrack:
         """Shift the track by the image motion the gimbal's own rotation caused (px)."""
         self.x[0] += du_px
         self.x[1] += dv_px
-
-
-def pointing_error_rad(u_px: float, v_px: float, intrinsics: CameraIntrinsics, gimbal_yaw_rad: float,
-                       gimbal_pitch_rad: float, gimbal_roll_rad: float = 0.0) -> tuple[float, float]:
-    """Earth-frame (yaw_error, pitch_error) in rad between the boresight and the target seen at
-    pixel (u, v): the Eq. 15 angles that would centre it minus the current angles.
-
-    Differences of Euler angles: singular near nadir (the azimuth of a straight-down boresight is
-    undefined). A gimbal that looks down uses :func:`gimbal_axis_errors` instead."""
-    yaw_c, pitch_c = gimbal_angles_to_centre(u_px, v_px, intrinsics, gimbal_yaw_rad, gimbal_pitch_rad,
-                                             gimbal_roll_rad)
-    return float(wrap_pi(yaw_c - gimbal_yaw_rad)), float(pitch_c - gimbal_pitch_rad)
-
-
-class LosRateEstimator:
-    """Line-of-sight rate (rad/s) of the target direction, from successive earth-frame LOS
-    angles, low-pass filtered with time constant ``tau_s``. Singular near nadir like the angles
-    themselves; :class:`LosVectorRate` is the regular form."""
-
-    def __init__(self, tau_s: float = 0.3) -> None:
-        require_positive(tau_s=tau_s)
-        self.tau_s = tau_s
-        self.last: tuple[float, float, float] | None = None
-        self.rate_rad_s = np.zeros(2)
-
-    def update(self, t_s: float, yaw_rad: float, pitch_rad: float) -> np.ndarray:
-        require_finite(t_s=t_s, yaw_rad=yaw_rad, pitch_rad=pitch_rad)
-        if self.last is not None and t_s > self.last[0]:
-            dt = t_s - self.last[0]
-            raw = np.array([wrap_pi(yaw_rad - self.last[1]), pitch_rad - self.last[2]]) / dt
-            a = dt / (self.tau_s + dt)
-            self.rate_rad_s = (1 - a) * self.rate_rad_s + a * raw
-        self.last = (t_s, yaw_rad, pitch_rad)
-        return self.rate_rad_s.copy()
-
-    def reset(self) -> None:
-        self.last = None
-        self.rate_rad_s = np.zeros(2)
 
 
 @dataclass(frozen=True)
@@ -254,3 +218,20 @@ class LosVectorRate:
     def reset(self) -> None:
         self.last = None
         self.omega_rad_s = np.zeros(3)
+
+
+def los_yaw_pitch_rates(d_ned, omega_rad_s, rate_max_rad_s: float, step_s: float = 0.05) -> tuple[float, float]:
+    """Feed-forward for a yaw/pitch gimbal: the azimuth and elevation rates (rad/s) of a line of
+    sight ``d_ned`` (unit) turning at ``omega_rad_s`` (NED angular velocity, e.g. from
+    :class:`LosVectorRate`), each clipped to ``rate_max_rad_s``. Near nadir (within
+    5 * NADIR_DEADBAND) the azimuth rate is meaningless and 0 is returned for it."""
+    d = np.asarray(d_ned, float)
+    w = np.asarray(omega_rad_s, float)
+    require_finite(d_ned=d, omega_rad_s=w)
+    require_positive(rate_max_rad_s=rate_max_rad_s, step_s=step_s)
+    d2 = d + np.cross(w, d) * step_s
+    az1, el1, h1 = azimuth_elevation_ned(d)
+    az2, el2, _ = azimuth_elevation_ned(d2 / np.linalg.norm(d2))
+    yaw_rate = float(wrap_pi(az2 - az1)) / step_s if h1 > 5 * NADIR_DEADBAND else 0.0
+    lim = rate_max_rad_s
+    return float(np.clip(yaw_rate, -lim, lim)), float(np.clip((el2 - el1) / step_s, -lim, lim))

@@ -19,13 +19,16 @@ from shared.gimbal_commands import (
     gimbal_manager_set_pitchyaw_angles,
     set_message_interval_command,
 )
+from shared.rotations import R_ned_from_body_euler
 from shared.tracking import (
-    LosRateEstimator,
+    LosVectorRate,
     PiGains,
     PiRateController,
     PixelTrack,
+    gimbal_axis_errors,
+    los_ned_from_pixel,
+    los_yaw_pitch_rates,
     max_stable_kp,
-    pointing_error_rad,
     search_pattern,
 )
 
@@ -39,15 +42,24 @@ def circle_path(t):
     return np.array([30.0 + 20.0 * (1 - math.cos(a)), 15.0 + 20.0 * math.sin(a), 0.0])
 
 
-def closed_loop(use_ff=True, duration_s=20.0, delay_s=0.05, seed=0):
+def pass_beneath_path(t):
+    """A vehicle driving almost under the UAV: depression up to ~87 deg, azimuth swinging 180 deg."""
+    return np.array([-20.0 + 4.0 * t, 2.5, 0.0])
+
+
+def closed_loop(use_ff=True, duration_s=20.0, delay_s=0.05, seed=0, path=circle_path):
+    """A yaw/pitch gimbal (earth-frame angles, delayed rate commands with first-order lag) on a
+    UAV hovering at 50 m, driven through the product's tracking math: the detection's line of
+    sight, nadir-safe joint errors, LOS-rate feed-forward, PI."""
     rng = np.random.default_rng(seed)
     uav = np.array([0.0, 0.0, -50.0])
-    yaw, pitch = yaw_pitch_from_ned(circle_path(0.0) - uav)
+    yaw, pitch = yaw_pitch_from_ned(path(0.0) - uav)
     yaw += math.radians(8)
-    pitch += math.radians(-5)
+    pitch = max(pitch - math.radians(5), -math.pi / 2)
     rates = np.zeros(2)
-    ctrl = PiRateController(PiGains(kp_per_s=3.0, ki_per_s2=0.5), math.radians(60), loop_delay_s=delay_s + 0.05)
-    los = LosRateEstimator(0.3)
+    rate_max = math.radians(60)
+    ctrl = PiRateController(PiGains(kp_per_s=3.0, ki_per_s2=0.5), rate_max, loop_delay_s=delay_s + 0.05)
+    los_rate = LosVectorRate(0.3)
     pending = deque()
     dt_sim, dt_ctrl = 0.005, 0.05
     tau = 0.08
@@ -62,12 +74,15 @@ def closed_loop(use_ff=True, duration_s=20.0, delay_s=0.05, seed=0):
         yaw = (yaw + rates[0] * dt_sim) % (2 * math.pi)
         pitch = min(max(pitch + rates[1] * dt_sim, -math.pi / 2), 0.3)
         if k % int(dt_ctrl / dt_sim) == 0:
-            uv, ok = pixel_from_ned_point(circle_path(t), uav, CAM, yaw, pitch)
+            uv, ok = pixel_from_ned_point(path(t), uav, CAM, yaw, pitch)
             assert ok
             uv = uv + rng.normal(0, 1.0, 2)
             errors_px.append((t, math.hypot(uv[0] - CAM.cx_px, uv[1] - CAM.cy_px)))
-            e = pointing_error_rad(uv[0], uv[1], CAM, yaw, pitch)
-            ff = los.update(t, yaw + e[0], pitch + e[1]) if use_ff else np.zeros(2)
+            R_g = R_ned_from_body_euler(0.0, pitch, yaw)
+            d = los_ned_from_pixel(uv[0], uv[1], CAM, R_g)
+            e = gimbal_axis_errors(R_g, d)
+            omega = los_rate.update(t, d)
+            ff = los_yaw_pitch_rates(d, omega, rate_max) if use_ff else (0.0, 0.0)
             out = ctrl.step(e, dt_ctrl, ff)
             pending.append((t + delay_s, out))
     return np.array(errors_px)
@@ -78,8 +93,26 @@ def test_closed_loop_tracking_keeps_target_centred():
     settled = err[err[:, 0] > 2.0, 1]
     assert np.percentile(settled, 95) < 0.1 * CAM.width_px  # the issue's bound; measured ~4 px
     assert np.median(settled) < 10.0
-    no_ff = closed_loop(use_ff=False)  # PI alone lags a target that keeps moving (~17 px)
+    no_ff = closed_loop(use_ff=False)  # PI alone lags a target that keeps moving
     assert np.median(no_ff[no_ff[:, 0] > 2.0, 1]) > 3.0 * np.median(settled)
+
+
+def test_closed_loop_tracking_through_nadir():
+    """The vehicle passes almost under the UAV: the azimuth of the line of sight swings by ~180 deg
+    in a few seconds, where differences of Euler angles break down."""
+    err = closed_loop(path=pass_beneath_path, duration_s=10.0)
+    settled = err[err[:, 0] > 1.0, 1]
+    assert np.percentile(settled, 95) < 0.1 * CAM.width_px
+    assert np.median(settled) < 15.0  # measured: median 6.5 px, p95 36 px
+
+
+def test_los_rates_feed_forward():
+    d = np.array([1.0, 0.0, 1.0]) / math.sqrt(2)  # North, 45 deg down
+    yaw_rate, pitch_rate = los_yaw_pitch_rates(d, np.array([0.0, 0.0, 0.1]), math.radians(60))
+    assert yaw_rate == pytest.approx(0.1, rel=1e-2) and pitch_rate == pytest.approx(0.0, abs=1e-3)
+    down = np.array([0.0, 0.0, 1.0])
+    assert los_yaw_pitch_rates(down, np.array([0.0, 0.0, 0.3]), 1.0)[0] == 0.0  # no azimuth at nadir
+    assert los_yaw_pitch_rates(d, np.array([0.0, 5.0, 0.0]), 0.5)[1] == pytest.approx(0.5)  # tilting up, clipped
 
 
 def test_gain_is_bounded_by_loop_delay():
