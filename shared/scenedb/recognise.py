@@ -88,6 +88,9 @@ class FeatureMatch:
     passed: bool
     lat_deg: float | None = None
     lon_deg: float | None = None
+    query_box_px: tuple[float, float, float, float] | None = None
+    """(x1, y1, x2, y2) in query-frame pixels: the bounding box of this feature's RANSAC inlier
+    keypoints in the frame (None when the feature has no homography). Where to read its depth."""
 
 
 @dataclass(frozen=True)
@@ -232,6 +235,7 @@ class Recogniser:
         n_matches = [0] * n_feat
         n_inliers = [0] * n_feat
         homographies: list[np.ndarray | None] = [None] * n_feat
+        query_boxes: list[tuple[float, float, float, float] | None] = [None] * n_feat
         if len(m) >= cfg.scoring.min_inliers:
             feat_of_match = pf.feature_of_kp[m.ref_idx]
             for j in range(n_feat):
@@ -243,6 +247,10 @@ class Recogniser:
                 if h is not None:
                     n_inliers[j] = h.n_inliers
                     homographies[j] = h.H_query_from_ref
+                    xy_in = q_xy[m.query_idx[sel]][h.inliers]
+                    if len(xy_in):
+                        query_boxes[j] = (float(xy_in[:, 0].min()), float(xy_in[:, 1].min()),
+                                          float(xy_in[:, 0].max()), float(xy_in[:, 1].max()))
         else:
             feat_of_match = pf.feature_of_kp[m.ref_idx]
             for j in range(n_feat):
@@ -260,6 +268,7 @@ class Recogniser:
                 bool(sc.passed[j]),
                 f.lat_deg,
                 f.lon_deg,
+                query_boxes[j],
             )
             for j, f in enumerate(rec.features)
         )
