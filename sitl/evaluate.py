@@ -1,0 +1,241 @@
+"""``scenefix-sitl evaluate RUN_DIR``: accuracy of a closed-loop run from what the autopilots received.
+
+A run folder (written by ``scenefix-sitl demo --out RUN_DIR``, or by any harness that follows the
+same layout) holds:
+
+- ``run.json``: ``version``; ``scenario_dir`` (relative path of the scenario folder with its
+  ``world.json`` and ``truth.csv``); ``vehicles`` (``ground`` / ``uav`` ->
+  ``{"autopilot_tlog": FILE}``); ``t_start_s`` / ``t_end_s`` (evaluation window, scenario time);
+  ``thresholds`` (see :func:`broken_thresholds`).
+- ``*_autopilot.tlog``: everything the vehicle's (fake) autopilot received from our process; tlog
+  timestamps = the scenario's epoch + ``t_s``.
+- ``timeline.csv`` (optional): ``t_s, ground_source, uav_source, gimbal_px_err`` from the harness.
+
+The errors are measured the way the autopilot sees them: each estimate it accepts as a fix
+(GPS_INPUT with ``fix_type >= 3``; VISION_POSITION_ESTIMATE / ODOMETRY around the announced
+SET_GPS_GLOBAL_ORIGIN) is compared with the vehicle's true position at the time it arrived, so
+latency counts. ``fix_share`` is the share of the window in which the autopilot had a fix less
+than :data:`FIX_MAX_AGE_S` old. Conformance is :func:`shared.feed_conformance.check_stream` on the
+recorded stream.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from shared.feed_conformance import check_stream
+from shared.geodesy import GeodeticOrigin, ned_from_geodetic
+
+RUN_VERSION = 1
+FIX_MAX_AGE_S = 0.5
+VEHICLES = ("ground", "uav")
+METRIC_KEYS = ("median_error_m", "p95_error_m", "max_error_m", "fix_share")
+ESTIMATE_TYPES = ("GPS_INPUT", "VISION_POSITION_ESTIMATE", "ODOMETRY", "SET_GPS_GLOBAL_ORIGIN")
+
+
+class RunError(ValueError):
+    """A run folder that cannot be evaluated (missing or malformed file), with the file named."""
+
+
+@dataclass(frozen=True)
+class TruthTrack:
+    """True horizontal positions of both vehicles, NED (m) around the world origin."""
+
+    t_s: np.ndarray
+    ground_ne_m: np.ndarray
+    uav_ne_m: np.ndarray
+
+    def at(self, vehicle: str, t_s: float) -> np.ndarray:
+        ne = self.ground_ne_m if vehicle == "ground" else self.uav_ne_m
+        return np.array([np.interp(t_s, self.t_s, ne[:, 0]), np.interp(t_s, self.t_s, ne[:, 1])])
+
+
+def read_truth(scenario_dir: Path) -> tuple[GeodeticOrigin, float, TruthTrack]:
+    """``world.json`` origin + epoch and ``truth.csv`` of a scenario folder."""
+    try:
+        world = json.loads((scenario_dir / "world.json").read_text())
+        o = world["origin"]
+        origin = GeodeticOrigin(float(o["lat_deg"]), float(o["lon_deg"]), float(o["alt_m"]))
+        epoch_us = float(world["scenario"]["epoch_unix_us"])
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise RunError(f"{scenario_dir / 'world.json'}: cannot read the origin and epoch ({exc})") from exc
+    path = scenario_dir / "truth.csv"
+    try:
+        with open(path, newline="") as f:
+            rows = list(csv.DictReader(f))
+        t = np.array([float(r["t_s"]) for r in rows])
+        # truth.csv carries ENU metres around the origin: NED = (N, E) = (n, e).
+        g = np.array([[float(r["ground_n_m"]), float(r["ground_e_m"])] for r in rows])
+        u = np.array([[float(r["uav_n_m"]), float(r["uav_e_m"])] for r in rows])
+    except (OSError, ValueError, KeyError) as exc:
+        raise RunError(f"{path}: cannot read the truth ({exc})") from exc
+    if len(t) < 2:
+        raise RunError(f"{path}: fewer than 2 rows")
+    return origin, epoch_us, TruthTrack(t, g, u)
+
+
+def read_tlog(path: Path, epoch_us: float, types=ESTIMATE_TYPES) -> list[tuple[float, str, dict]]:
+    """Decoded messages of a tlog as ``(t_s, type, fields)`` with ``t_s`` = tlog time - epoch;
+    bytes that do not parse are skipped, a truncated last record ends the stream."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    if not path.is_file():
+        raise RunError(f"{path}: no such file")
+    log = mavutil.mavlink_connection(str(path), robust_parsing=True)
+    out: list[tuple[float, str, dict]] = []
+    try:
+        while True:
+            try:
+                m = log.recv_msg()
+            except (OSError, ValueError, IndexError, TypeError):
+                continue
+            if m is None:
+                break
+            if m.get_type() in types:
+                out.append((float(m._timestamp) - epoch_us / 1e6, m.get_type(), m.to_dict()))
+    finally:
+        log.close()
+    return out
+
+
+def estimates_ne_m(stream, origin: GeodeticOrigin) -> tuple[np.ndarray, np.ndarray]:
+    """Times (s) and NED horizontal positions (m, around ``origin``) of the estimates an autopilot
+    takes as a fix: GPS_INPUT with fix_type >= 3, vision estimates after an origin was announced
+    (their NED is around that origin, re-expressed around ``origin``)."""
+    t_out, p_out = [], []
+    ext_origin = None
+    for t, kind, f in stream:
+        if kind == "SET_GPS_GLOBAL_ORIGIN":
+            ext_origin = GeodeticOrigin(f["latitude"] * 1e-7, f["longitude"] * 1e-7, f["altitude"] * 1e-3)
+        elif kind == "GPS_INPUT":
+            if f["fix_type"] >= 3:
+                ned = ned_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)
+                t_out.append(t)
+                p_out.append(ned[:2])
+        elif kind in ("VISION_POSITION_ESTIMATE", "ODOMETRY") and ext_origin is not None:
+            x, y = float(f["x"]), float(f["y"])
+            if math.isfinite(x) and math.isfinite(y):
+                shift = ned_from_geodetic(ext_origin.lat_deg, ext_origin.lon_deg, origin.alt_m, origin)
+                t_out.append(t)
+                p_out.append(np.array([x + shift[0], y + shift[1]]))
+    return np.asarray(t_out, float), np.asarray(p_out, float).reshape(-1, 2)
+
+
+def fix_share(times_s: np.ndarray, t0_s: float, t1_s: float, max_age_s: float = FIX_MAX_AGE_S) -> float:
+    """Share of [t0, t1] during which the newest fix was at most ``max_age_s`` old."""
+    if t1_s <= t0_s or len(times_s) == 0:
+        return 0.0
+    grid = np.arange(t0_s, t1_s, 0.05)
+    ts = np.sort(times_s)
+    idx = np.searchsorted(ts, grid, side="right") - 1
+    ok = idx >= 0
+    age = np.where(ok, grid - ts[np.clip(idx, 0, None)], np.inf)
+    return float(np.mean(age <= max_age_s))
+
+
+def vehicle_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTrack, t0_s: float,
+                    t1_s: float) -> tuple[dict, np.ndarray, np.ndarray]:
+    """Metrics of one vehicle; also returns the evaluated times and errors (for the plots)."""
+    t, p = estimates_ne_m(stream, origin)
+    sel = (t >= t0_s) & (t <= t1_s)
+    t, p = t[sel], p[sel]
+    err = np.array([float(np.hypot(*(p[i] - truth.at(vehicle, t[i])))) for i in range(len(t))])
+    if len(err):
+        m = {"median_error_m": float(np.median(err)), "p95_error_m": float(np.percentile(err, 95)),
+             "max_error_m": float(err.max())}
+    else:
+        m = {"median_error_m": None, "p95_error_m": None, "max_error_m": None}
+    m["fix_share"] = fix_share(t, t0_s, t1_s)
+    m["n_estimates"] = int(len(err))
+    return m, t, err
+
+
+def load_run(run_dir: Path) -> dict:
+    path = run_dir / "run.json"
+    try:
+        run = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise RunError(f"{path}: {exc}") from exc
+    if not isinstance(run, dict) or run.get("version") != RUN_VERSION:
+        raise RunError(f"{path}: run version {run.get('version') if isinstance(run, dict) else None!r}, "
+                       f"this tool reads version {RUN_VERSION}")
+    return run
+
+
+def evaluate_run(run_dir: str | Path) -> dict:
+    """The evaluate record: per vehicle ``median_error_m, p95_error_m, max_error_m, fix_share``
+    (+ ``n_estimates``), ``conformance`` per vehicle (bool) with the ``violations``, and the
+    ``thresholds_broken`` (strings; empty = pass)."""
+    run_dir = Path(run_dir)
+    run = load_run(run_dir)
+    origin, epoch_us, truth = read_truth(run_dir / run.get("scenario_dir", "scenario"))
+    t0 = float(run.get("t_start_s", truth.t_s[0]))
+    t1 = float(run.get("t_end_s", truth.t_s[-1]))
+    out: dict = {"conformance": {}, "violations": {}}
+    for vehicle in VEHICLES:
+        spec = run.get("vehicles", {}).get(vehicle)
+        if spec is None:
+            continue
+        stream = read_tlog(run_dir / spec["autopilot_tlog"], epoch_us)
+        metrics, _, _ = vehicle_metrics(vehicle, stream, origin, truth, t0, t1)
+        out[vehicle] = metrics
+        violations = check_stream(stream)
+        out["conformance"][vehicle] = not violations
+        out["violations"][vehicle] = violations
+    out["thresholds_broken"] = broken_thresholds(out, run.get("thresholds", {}))
+    return out
+
+
+def broken_thresholds(result: dict, thresholds: dict) -> list[str]:
+    """``thresholds``: ``{vehicle: {metric: limit}}``; errors are upper limits, ``fix_share`` a
+    lower limit; ``{"conformance": true}`` requires every stream to conform."""
+    broken = []
+    for vehicle, limits in thresholds.items():
+        if vehicle == "conformance":
+            if limits:
+                broken += [f"conformance: {v} stream does not conform" for v, ok in result["conformance"].items()
+                           if not ok]
+            continue
+        got = result.get(vehicle)
+        if got is None:
+            broken.append(f"{vehicle}: no stream recorded")
+            continue
+        for key, limit in limits.items():
+            value = got.get(key)
+            if key == "fix_share":
+                if value is None or value < limit:
+                    broken.append(f"{vehicle}.{key} = {value} < {limit}")
+            elif value is None or value > limit:
+                broken.append(f"{vehicle}.{key} = {value} > {limit}")
+    return broken
+
+
+def json_record(result: dict) -> dict:
+    """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys, ``conformance``."""
+    rec = {v: {k: result[v][k] for k in METRIC_KEYS} for v in VEHICLES if v in result}
+    rec["conformance"] = dict(result["conformance"])
+    return rec
+
+
+def format_table(result: dict) -> str:
+    def f(x, fmt="{:.2f}"):
+        return "-" if x is None else fmt.format(x)
+
+    lines = [f"{'vehicle':<8} {'median m':>9} {'p95 m':>8} {'max m':>8} {'fix share':>10} {'n':>6}  conformance"]
+    for v in VEHICLES:
+        if v not in result:
+            continue
+        m = result[v]
+        lines.append(f"{v:<8} {f(m['median_error_m']):>9} {f(m['p95_error_m']):>8} {f(m['max_error_m']):>8} "
+                     f"{f(m['fix_share'], '{:.1%}'):>10} {m['n_estimates']:>6}  "
+                     f"{'ok' if result['conformance'][v] else 'FAIL: ' + '; '.join(result['violations'][v][:3])}")
+    return "\n".join(lines)

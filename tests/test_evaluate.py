@@ -1,0 +1,125 @@
+"""``scenefix-sitl evaluate``: metrics of a run folder recorded as tlogs, against known errors."""
+
+from __future__ import annotations
+
+import json
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from shared.autopilot_feed import (  # noqa: E402
+    PositionEstimate,
+    gps_input_fields,
+    set_gps_global_origin_fields,
+    vision_position_estimate_fields,
+)
+from shared.geodesy import GeodeticOrigin, geodetic_from_ned  # noqa: E402
+from sitl.evaluate import RunError, broken_thresholds, evaluate_run, fix_share, json_record  # noqa: E402
+from sitl.report import write_report  # noqa: E402
+from sitl.telemetry import EPOCH_UNIX_US, TlogWriter  # noqa: E402
+
+ORIGIN = GeodeticOrigin(32.06, 118.79, 10.0)
+
+
+def truth_ne(t):
+    """Ground drives North at 2 m/s; the UAV East at 5 m/s, 50 m up."""
+    return np.array([2.0 * t, 0.0]), np.array([0.0, 5.0 * t])
+
+
+def _est(t, ne, alt):
+    lat, lon, _ = geodetic_from_ned(np.r_[ne, 0.0], ORIGIN)
+    return PositionEstimate(t_unix_s=EPOCH_UNIX_US / 1e6 + t, t_boot_us=int((60 + t) * 1e6), lat_deg=float(lat),
+                            lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(ne[0], ne[1], 0.0),
+                            cov_pos_ned_m2=np.eye(3) * 0.25, vel_ned_mps=(2.0, 0.0, 0.0),
+                            cov_vel_ned_m2ps2=np.eye(3) * 0.01, yaw_rad=0.0, sigma_yaw_rad=0.05)
+
+
+def make_run(tmp_path, uav_gap=(10.0, 13.0), ground_offset_m=0.5, thresholds=None):
+    sc = tmp_path / "scenario"
+    sc.mkdir(parents=True)
+    (sc / "world.json").write_text(json.dumps({
+        "origin": {"lat_deg": ORIGIN.lat_deg, "lon_deg": ORIGIN.lon_deg, "alt_m": ORIGIN.alt_m},
+        "scenario": {"epoch_unix_us": EPOCH_UNIX_US}}))
+    lines = ["t_s,ground_e_m,ground_n_m,uav_e_m,uav_n_m"]
+    for t in np.arange(0, 20.001, 0.01):
+        g, u = truth_ne(t)
+        lines.append(f"{t:.2f},{g[1]:.4f},{g[0]:.4f},{u[1]:.4f},{u[0]:.4f}")
+    (sc / "truth.csv").write_text("\n".join(lines) + "\n")
+    mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=191)
+    with TlogWriter(tmp_path / "ground_autopilot.tlog") as w:
+        for t in np.arange(1.0, 20.0, 0.2):
+            g, _ = truth_ne(t)
+            f = gps_input_fields(_est(t, g + [ground_offset_m, 0.0], 10.0))
+            w.write(t, mavlink.MAVLink_gps_input_message(**f).pack(mav))
+    mav_u = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    with TlogWriter(tmp_path / "uav_autopilot.tlog") as w:
+        w.write(0.5, mavlink.MAVLink_set_gps_global_origin_message(
+            **set_gps_global_origin_fields(1, ORIGIN.lat_deg, ORIGIN.lon_deg, ORIGIN.alt_m, int(60.5e6))).pack(mav_u))
+        for t in np.arange(1.0, 20.0, 0.1):
+            if uav_gap[0] <= t < uav_gap[1]:
+                continue
+            _, u = truth_ne(t)
+            f = vision_position_estimate_fields(_est(t, u + [0.0, 1.0], 60.0), reset_counter=0)
+            w.write(t, mavlink.MAVLink_vision_position_estimate_message(**f).pack(mav_u))
+    run = {"version": 1, "scenario_dir": "scenario", "t_start_s": 1.0, "t_end_s": 19.0,
+           "vehicles": {"ground": {"autopilot_tlog": "ground_autopilot.tlog"},
+                        "uav": {"autopilot_tlog": "uav_autopilot.tlog"}},
+           "thresholds": thresholds or {"ground": {"median_error_m": 1.0}, "uav": {"median_error_m": 2.0}}}
+    (tmp_path / "run.json").write_text(json.dumps(run))
+    return tmp_path
+
+
+def test_errors_fix_share_and_conformance_from_recorded_streams(tmp_path):
+    res = evaluate_run(make_run(tmp_path))
+    assert res["ground"]["median_error_m"] == pytest.approx(0.5, abs=0.02)
+    assert res["ground"]["max_error_m"] == pytest.approx(0.5, abs=0.05)
+    assert res["uav"]["median_error_m"] == pytest.approx(1.0, abs=0.02)
+    assert res["ground"]["fix_share"] == pytest.approx(1.0, abs=0.01)
+    # 3 s of an 18 s window without a vision estimate (minus the 0.5 s a fix stays fresh)
+    assert res["uav"]["fix_share"] == pytest.approx(1 - 2.4 / 18.0, abs=0.02)
+    assert res["conformance"] == {"ground": True, "uav": False}
+    assert any("gaps longer" in v for v in res["violations"]["uav"])
+    assert res["thresholds_broken"] == []
+    rec = json_record(res)
+    assert set(rec) == {"ground", "uav", "conformance"}
+    assert set(rec["ground"]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share"}
+    files = write_report(tmp_path, res)
+    assert {p.name for p in files} >= {"map.png", "errors.png", "report.html"}
+    assert "0.50" in (tmp_path / "report.html").read_text()
+
+
+def test_thresholds_broken_are_named(tmp_path):
+    res = evaluate_run(make_run(tmp_path, ground_offset_m=3.0, thresholds={
+        "ground": {"median_error_m": 1.0, "fix_share": 0.99}, "uav": {"fix_share": 0.95}, "conformance": True}))
+    broken = res["thresholds_broken"]
+    assert any(b.startswith("ground.median_error_m = 2.99") for b in broken)
+    assert any(b.startswith("uav.fix_share") for b in broken)
+    assert any(b.startswith("conformance: uav") for b in broken)
+    assert not any(b.startswith("ground.fix_share") for b in broken)
+    assert broken_thresholds({"conformance": {}}, {"uav": {"median_error_m": 1}}) == ["uav: no stream recorded"]
+
+
+def test_fix_share_closed_form():
+    t = np.arange(0.0, 10.0, 0.1)
+    assert fix_share(t, 0.0, 10.0) == pytest.approx(1.0, abs=0.01)
+    assert fix_share(np.array([0.0]), 0.0, 10.0, max_age_s=1.0) == pytest.approx(0.1, abs=0.01)
+    assert fix_share(np.array([]), 0.0, 10.0) == 0.0
+
+
+def test_bad_run_folders_are_named(tmp_path):
+    with pytest.raises(RunError, match="run.json"):
+        evaluate_run(tmp_path)
+    (tmp_path / "run.json").write_text(json.dumps({"version": 99}))
+    with pytest.raises(RunError, match="version 99"):
+        evaluate_run(tmp_path)
+    run = make_run(tmp_path / "r")
+    (run / "ground_autopilot.tlog").unlink()
+    with pytest.raises(RunError, match="ground_autopilot.tlog"):
+        evaluate_run(run)
+    (run / "scenario" / "truth.csv").write_text("t_s\n")
+    with pytest.raises(RunError, match="truth"):
+        evaluate_run(run)
