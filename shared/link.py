@@ -7,6 +7,9 @@
   an onboard controller, non-blocking polling (never ``blocking=True`` in a loop that must send
   setpoints on time), counters of what came in, what was corrupt, and per-sender liveness with
   reboot detection (heartbeat gap, boot time going backwards).
+- Optional MAVLink 2 signing (``signing_key``): every outgoing message signed; incoming unsigned,
+  wrongly signed or replayed (old timestamp) messages dropped and counted in ``rejected``; and an
+  optional ``allowed_sysids`` whitelist (messages from any other system dropped and counted).
 """
 
 from __future__ import annotations
@@ -22,6 +25,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire proto
 from pymavlink import mavutil  # noqa: E402
 
 from shared.mavlink_decode import BootClock  # noqa: E402
+from shared.signing import KEY_BYTES, key_id, signing_timestamp  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -83,9 +87,15 @@ class MavLink:
     """A MAVLink 2 connection with our identity. ``poll`` never blocks longer than asked."""
 
     def __init__(self, connection: str, source_system: int, source_component: int = MAV_COMP_ID_ONBOARD_COMPUTER,
-                 clock=None, dialect: str = "ardupilotmega", heartbeat_timeout_s: float = 3.0) -> None:
+                 clock=None, dialect: str = "ardupilotmega", heartbeat_timeout_s: float = 3.0,
+                 signing_key: bytes | None = None, signing_link_id: int = 0,
+                 allowed_sysids: frozenset[int] | set[int] | None = None) -> None:
         if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
             raise ValueError(f"invalid sysid/compid {source_system}/{source_component}")
+        if signing_key is not None and len(signing_key) != KEY_BYTES:
+            raise ValueError(f"signing_key must be {KEY_BYTES} bytes, got {len(signing_key)}")
+        if not 0 <= signing_link_id <= 255:
+            raise ValueError(f"signing_link_id must be 0..255, got {signing_link_id}")
         self.connection = connection
         self.clock = clock or SystemClock()
         self.heartbeat_timeout_s = heartbeat_timeout_s
@@ -98,9 +108,32 @@ class MavLink:
         self.mav = self.conn.mav
         self.received: Counter = Counter()
         self.sent: Counter = Counter()
+        self.rejected: Counter = Counter()
+        """Messages dropped by policy: ``unsigned``, ``bad_signature``, ``replayed``, ``foreign_sysid``."""
         self.peers: dict[tuple[int, int], Peer] = {}
         self.events: list[str] = []
+        self.allowed_sysids = None if allowed_sysids is None else frozenset(int(s) for s in allowed_sysids)
+        self.signing = signing_key is not None
+        if signing_key is not None:
+            self._setup_signing(bytes(signing_key), signing_link_id)
 
+    def _setup_signing(self, key: bytes, link_id: int) -> None:
+        self.conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=lambda _mav, _msg_id: False,
+                                initial_timestamp=signing_timestamp(self.clock.unix_s()), link_id=link_id)
+        original = self.mav.check_signature
+        rejected = self.rejected
+
+        def check_signature(msgbuf, src_system, src_component):
+            ok = original(msgbuf, src_system, src_component)
+            if not ok:
+                import hashlib
+
+                h = hashlib.sha256(key + bytes(msgbuf[:-6])).digest()[:6]
+                rejected["replayed" if h == bytes(msgbuf[-6:]) else "bad_signature"] += 1
+            return ok
+
+        self.mav.check_signature = check_signature
+        log.info("link %s: MAVLink 2 signing on (key %s, link id %d)", self.connection, key_id(key), link_id)
     @property
     def sysid(self) -> int:
         return self.mav.srcSystem
@@ -122,9 +155,11 @@ class MavLink:
 
     def poll(self, max_messages: int = 200) -> list:
         """Up to ``max_messages`` already-arrived messages; corrupt bytes are counted as
-        BAD_DATA and dropped, never raised."""
+        BAD_DATA and dropped, never raised; so are messages refused by the signing policy or the
+        sysid whitelist (counted in ``rejected``)."""
         out = []
         for _ in range(max_messages):
+            before = self._signing_counts()
             try:
                 msg = self.conn.recv_msg()
             except (OSError, ValueError, IndexError, TypeError) as exc:
@@ -134,8 +169,20 @@ class MavLink:
             if msg is None:
                 break
             kind = msg.get_type()
+            if kind == "BAD_DATA" and self.signing:
+                after = self._signing_counts()
+                if after[0] > before[0]:  # refused by the signing policy, not corrupt
+                    self.rejected["unsigned"] += (after[0] - before[0]) - (after[1] - before[1])
+                    self._once_per_kind("signing", f"link {self.connection}: dropping messages that are not "
+                                        "correctly signed (counted in rejected)")
+                    continue
             self.received[kind] += 1
             if kind == "BAD_DATA":
+                continue
+            if self.allowed_sysids is not None and msg.get_srcSystem() not in self.allowed_sysids:
+                self.rejected["foreign_sysid"] += 1
+                self._once_per_kind(f"sysid{msg.get_srcSystem()}", f"link {self.connection}: dropping messages "
+                                    f"from sysid {msg.get_srcSystem()} (not in {sorted(self.allowed_sysids)})")
                 continue
             self._track_peer(msg)
             out.append(msg)
@@ -156,6 +203,19 @@ class MavLink:
         if t_boot_ms is not None and peer.boot.observe(t_boot_ms * 1e-3):
             peer.reboots += 1
             self._event(f"peer {key[0]}/{key[1]}: boot time went back to {t_boot_ms / 1000:.1f} s: rebooted")
+
+    def _signing_counts(self) -> tuple[int, int]:
+        """pymavlink's (rejected, bad signature) counters; unsigned rejects = the difference."""
+        if not self.signing:
+            return (0, 0)
+        sg = self.mav.signing
+        return int(getattr(sg, "reject_count", 0)), int(sg.badsig_count)
+
+    def _once_per_kind(self, kind: str, text: str) -> None:
+        seen = self.__dict__.setdefault("_logged_kinds", set())
+        if kind not in seen:
+            seen.add(kind)
+            log.warning(text)
 
     def _event(self, text: str) -> None:
         log.warning(text)
