@@ -21,6 +21,10 @@ GRAVITY_MPS2 = 9.80665
 UINT16_MAX = 65535
 INT32_MAX = 2**31 - 1
 MAV_SENSOR_ROTATION_PITCH_270 = 25  # downward-facing rangefinder
+MAX_RATE_RAD_S = 35.0  # beyond any MEMS gyro's range (2000 deg/s)
+ALT_AMSL_RANGE_M = (-1_000.0, 30_000.0)  # the Dead Sea shore to the stratosphere
+MAX_SPEED_MPS = 150.0
+MAX_ACCEL_MPS2 = 16 * 9.80665
 
 
 class Rejected(ValueError):
@@ -38,6 +42,19 @@ def _finite(msg_type: str, **fields) -> None:
         for v in vals:
             if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(float(v)):
                 raise Rejected(f"{msg_type}.nonfinite", f"{name} = {value!r}")
+
+
+def _bounded(msg_type: str, limit: float, **fields) -> None:
+    for name, value in fields.items():
+        if any(abs(float(v)) > limit for v in value):
+            raise Rejected(f"{msg_type}.range", f"{name} = {tuple(value)} beyond +-{limit:g}")
+
+
+def _alt_amsl(msg_type: str, alt_m: float) -> float:
+    lo, hi = ALT_AMSL_RANGE_M
+    if not lo <= alt_m <= hi:
+        raise Rejected(f"{msg_type}.range", f"altitude {alt_m:g} m AMSL outside [{lo:g}, {hi:g}]")
+    return alt_m
 
 
 def _latlon_degE7(msg_type: str, lat_degE7: int, lon_degE7: int) -> tuple[float, float]:
@@ -62,6 +79,7 @@ def decode_attitude(msg) -> Attitude:
     _finite("ATTITUDE", roll=msg.roll, pitch=msg.pitch, yaw=msg.yaw)
     rates = (msg.rollspeed, msg.pitchspeed, msg.yawspeed)
     _finite("ATTITUDE", rates=rates)
+    _bounded("ATTITUDE", MAX_RATE_RAD_S, rates_rad_s=rates)
     if abs(msg.roll) > math.pi + 1e-3 or abs(msg.pitch) > math.pi / 2 + 1e-3 or abs(msg.yaw) > 2 * math.pi + 1e-3:
         raise Rejected("ATTITUDE.range", f"angles {msg.roll}, {msg.pitch}, {msg.yaw} rad out of range")
     return Attitude(msg.time_boot_ms * 1e-3, float(msg.roll), float(msg.pitch), float(msg.yaw),
@@ -86,10 +104,15 @@ def decode_global_position_int(msg) -> GlobalPosition:
     if msg.lat == 0 and msg.lon == 0:
         raise Rejected("GLOBAL_POSITION_INT.nofix", "lat = lon = 0: the autopilot has no position")
     lat, lon = _latlon_degE7("GLOBAL_POSITION_INT", msg.lat, msg.lon)
+    if msg.hdg != UINT16_MAX and not 0 <= msg.hdg <= 36000:
+        raise Rejected("GLOBAL_POSITION_INT.range", f"hdg {msg.hdg} cdeg is neither 0..36000 nor UINT16_MAX")
     hdg = None if msg.hdg == UINT16_MAX else units.rad_from_cdeg(msg.hdg)
     vel = (units.mps_from_cmps(msg.vx), units.mps_from_cmps(msg.vy), units.mps_from_cmps(msg.vz))
-    return GlobalPosition(msg.time_boot_ms * 1e-3, lat, lon, units.m_from_mm(msg.alt),
-                          units.m_from_mm(msg.relative_alt), vel, hdg)
+    alt = _alt_amsl("GLOBAL_POSITION_INT", units.m_from_mm(msg.alt))
+    rel = units.m_from_mm(msg.relative_alt)
+    if abs(rel) > ALT_AMSL_RANGE_M[1] - ALT_AMSL_RANGE_M[0]:
+        raise Rejected("GLOBAL_POSITION_INT.range", f"relative_alt {rel:g} m is beyond any flight")
+    return GlobalPosition(msg.time_boot_ms * 1e-3, lat, lon, alt, rel, vel, hdg)
 
 
 @dataclass(frozen=True)
@@ -195,6 +218,7 @@ def decode_follow_target(msg) -> FollowTarget:
         raise Rejected("FOLLOW_TARGET.nopos", "est_capabilities has no position bit")
     lat, lon = _latlon_degE7("FOLLOW_TARGET", msg.lat, msg.lon)
     _finite("FOLLOW_TARGET", alt=msg.alt)
+    _alt_amsl("FOLLOW_TARGET", float(msg.alt))
 
     def opt(bit, values, name):
         if not caps & bit:
@@ -202,14 +226,17 @@ def decode_follow_target(msg) -> FollowTarget:
         _finite("FOLLOW_TARGET", **{name: list(values)})
         return tuple(float(v) for v in values)
 
+    vel, acc, rates = opt(FOLLOW_VEL, msg.vel, "vel"), opt(FOLLOW_ACCEL, msg.acc, "acc"), opt(
+        FOLLOW_ATT_RATES, msg.rates, "rates")
+    for name, v, limit in (("vel", vel, MAX_SPEED_MPS), ("acc", acc, MAX_ACCEL_MPS2), ("rates", rates, MAX_RATE_RAD_S)):
+        if v is not None:
+            _bounded("FOLLOW_TARGET", limit, **{name: v})
     q = opt(FOLLOW_ATT_RATES, msg.attitude_q, "attitude_q")
     if q is not None and not 0.9 < math.sqrt(sum(c * c for c in q)) < 1.1:
         raise Rejected("FOLLOW_TARGET.quaternion", "attitude_q norm is not ~1")
     cov = tuple(float(c) for c in msg.position_cov)
     cov_ok = all(math.isfinite(c) and c >= 0 for c in cov)
-    return FollowTarget(msg.timestamp * 1e-3, lat, lon, float(msg.alt), opt(FOLLOW_VEL, msg.vel, "vel"),
-                        opt(FOLLOW_ACCEL, msg.acc, "acc"), q, opt(FOLLOW_ATT_RATES, msg.rates, "rates"),
-                        cov if cov_ok else None)
+    return FollowTarget(msg.timestamp * 1e-3, lat, lon, float(msg.alt), vel, acc, q, rates, cov if cov_ok else None)
 
 
 @dataclass(frozen=True)
