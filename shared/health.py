@@ -1,0 +1,120 @@
+"""Health reporting both processes share: a status line at a fixed rate for the log, and the same
+facts to the autopilot's ground station as NAMED_VALUE_FLOAT (numbers) and STATUSTEXT (changes),
+so an operator sees why a fix is degraded.
+
+Pure: builds field dicts for :meth:`shared.link.MavLink.send`; the caller sends them.
+
+NAMED_VALUE_FLOAT names (10 characters at most, MAVLink's limit):
+
+| name | value |
+|---|---|
+| ``SF_SRC`` | fix source code: 0 none, 1 own scene fix, 2 other vehicle, 3 coasting (see :data:`SOURCE_CODES`) |
+| ``SF_SIGH`` | 1-sigma horizontal position error (m) of what is sent, -1 when nothing is sent |
+| ``SF_AGE`` | seconds since the last accepted measurement (scene fix or partner), -1 never |
+| ``SF_APAGE`` | seconds since the autopilot's last heartbeat, -1 never |
+| ``SF_PTAGE`` | seconds since the partner vehicle's last message, -1 never |
+| ``SF_DROP`` | input messages dropped at the boundary (invalid, rejected, foreign) since start |
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+SOURCE_CODES = {"none": 0, "own_fix": 1, "other_vehicle": 2, "coasting": 3}
+MAV_SEVERITY = {"error": 3, "warning": 4, "notice": 5, "info": 6}
+STATUSTEXT_MAX = 50
+
+
+@dataclass(frozen=True)
+class HealthSnapshot:
+    """What a process knows about itself at ``t_s`` (monotonic)."""
+
+    process: str
+    t_s: float
+    source: str
+    sigma_h_m: float | None
+    last_measurement_age_s: float | None
+    autopilot_age_s: float | None
+    partner_age_s: float | None
+    dropped: int = 0
+    counters: dict = field(default_factory=dict)
+    reason: str = ""
+    """Why the fix is what it is (``no scene match: below threshold``), empty when healthy."""
+
+    def __post_init__(self) -> None:
+        if self.source not in SOURCE_CODES:
+            raise ValueError(f"source must be one of {sorted(SOURCE_CODES)}, got {self.source!r}")
+
+
+def _age(x: float | None) -> str:
+    return "-" if x is None else f"{x:.1f}s"
+
+
+def status_line(h: HealthSnapshot) -> str:
+    """One log line: ``ground src=own_fix sig=0.82m meas=0.3s ap=0.1s partner=0.2s drop=0 [rx ...] (reason)``."""
+    sig = "-" if h.sigma_h_m is None else f"{h.sigma_h_m:.2f}m"
+    extra = " ".join(f"{k}={v}" for k, v in sorted(h.counters.items()))
+    line = (f"{h.process} src={h.source} sig={sig} meas={_age(h.last_measurement_age_s)} "
+            f"ap={_age(h.autopilot_age_s)} partner={_age(h.partner_age_s)} drop={h.dropped}")
+    if extra:
+        line += f" {extra}"
+    if h.reason:
+        line += f" ({h.reason})"
+    return line
+
+
+def _finite_or(x: float | None, default: float = -1.0) -> float:
+    return default if x is None or not math.isfinite(x) else float(x)
+
+
+def named_value_floats(h: HealthSnapshot, t_boot_ms: int) -> list[dict]:
+    """NAMED_VALUE_FLOAT field dicts (``time_boot_ms``, ``name`` bytes, ``value``): never NaN."""
+    values = {
+        "SF_SRC": float(SOURCE_CODES[h.source]),
+        "SF_SIGH": _finite_or(h.sigma_h_m),
+        "SF_AGE": _finite_or(h.last_measurement_age_s),
+        "SF_APAGE": _finite_or(h.autopilot_age_s),
+        "SF_PTAGE": _finite_or(h.partner_age_s),
+        "SF_DROP": float(h.dropped),
+    }
+    return [{"time_boot_ms": int(t_boot_ms) & 0xFFFFFFFF, "name": k.encode(), "value": v} for k, v in values.items()]
+
+
+def statustext(text: str, severity: str = "info") -> dict:
+    """STATUSTEXT fields, the text cut to MAVLink's 50 characters (ASCII)."""
+    raw = text.encode("ascii", "replace")[:STATUSTEXT_MAX]
+    return {"severity": MAV_SEVERITY[severity], "text": raw, "id": 0, "chunk_seq": 0}
+
+
+class HealthReporter:
+    """Decides what to emit when: every ``period_s`` a status line and the NAMED_VALUE_FLOATs;
+    a STATUSTEXT when the fix source changes (at most one per ``min_text_interval_s``; the newest
+    change is sent when the interval has passed)."""
+
+    def __init__(self, period_s: float = 1.0, min_text_interval_s: float = 2.0) -> None:
+        if not (math.isfinite(period_s) and period_s > 0):
+            raise ValueError(f"period_s must be > 0, got {period_s!r}")
+        self.period_s = period_s
+        self.min_text_interval_s = min_text_interval_s
+        self._next_s: float | None = None
+        self._last_source: str | None = None
+        self._pending_text: dict | None = None
+        self._last_text_s = -math.inf
+
+    def update(self, h: HealthSnapshot, t_boot_ms: int) -> tuple[str | None, list[dict], dict | None]:
+        """-> (status line or None, NAMED_VALUE_FLOAT fields list, STATUSTEXT fields or None)."""
+        line, nvf, text = None, [], None
+        if self._last_source is not None and h.source != self._last_source:
+            severity = "warning" if h.source in ("none", "coasting") else "info"
+            msg = f"scenefix {h.process}: {self._last_source}->{h.source}"
+            if h.reason:
+                msg += f" {h.reason}"
+            self._pending_text = statustext(msg, severity)
+        self._last_source = h.source
+        if self._pending_text is not None and h.t_s - self._last_text_s >= self.min_text_interval_s:
+            text, self._pending_text, self._last_text_s = self._pending_text, None, h.t_s
+        if self._next_s is None or h.t_s + 1e-9 >= self._next_s:
+            self._next_s = h.t_s + self.period_s if self._next_s is None else max(self._next_s + self.period_s, h.t_s)
+            line, nvf = status_line(h), named_value_floats(h, t_boot_ms)
+        return line, nvf, text

@@ -1,0 +1,60 @@
+"""Health reporting: status line content, NAMED_VALUE_FLOAT / STATUSTEXT through real pymavlink."""
+
+from __future__ import annotations
+
+import math
+import os
+
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from shared.health import HealthReporter, HealthSnapshot, named_value_floats, status_line, statustext  # noqa: E402
+
+
+def snap(t, source="own_fix", sigma=0.8, reason=""):
+    return HealthSnapshot("ground", t, source, sigma, 0.3, 0.1, None, dropped=2, counters={"fixes": 5},
+                          reason=reason)
+
+
+def _wire(name, fields):
+    mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=191)
+    buf = getattr(mavlink, f"MAVLink_{name}_message")(**fields).pack(mav)
+    return mavlink.MAVLink(None).parse_buffer(buf)[0]
+
+
+def test_status_line_names_source_accuracy_ages_and_reason():
+    line = status_line(snap(1.0, "coasting", None, reason="no scene match: below threshold"))
+    assert line == ("ground src=coasting sig=- meas=0.3s ap=0.1s partner=- drop=2 fixes=5 "
+                    "(no scene match: below threshold)")
+
+
+def test_named_values_are_finite_and_fit_mavlink():
+    fields = named_value_floats(snap(1.0, sigma=float("nan")), 61_000)
+    names = [f["name"] for f in fields]
+    assert names == [b"SF_SRC", b"SF_SIGH", b"SF_AGE", b"SF_APAGE", b"SF_PTAGE", b"SF_DROP"]
+    for f in fields:
+        m = _wire("named_value_float", f)
+        assert m.name == f["name"].decode() and math.isfinite(m.value)
+    assert dict(zip(names, [f["value"] for f in fields], strict=True))[b"SF_SIGH"] == -1.0  # NaN never sent
+    long = statustext("x" * 80, "warning")
+    assert _wire("statustext", long).text == "x" * 50
+
+
+def test_reporter_rate_and_source_change_texts():
+    rep = HealthReporter(period_s=1.0, min_text_interval_s=2.0)
+    lines, texts = 0, []
+    for k in range(100):  # 10 s at 10 Hz; source flips at 3.0 s and 3.5 s and 8 s
+        t = k * 0.1
+        src = "own_fix" if t < 3.0 or 3.5 <= t < 8.0 else "coasting"
+        line, nvf, text = rep.update(snap(t, src), int(t * 1000))
+        lines += line is not None
+        assert (line is None) == (nvf == [])
+        if text:
+            texts.append((round(t, 1), _wire("statustext", text).text))
+    assert lines == 10
+    assert texts == [(3.0, "scenefix ground: own_fix->coasting"), (5.0, "scenefix ground: coasting->own_fix"),
+                     (8.0, "scenefix ground: own_fix->coasting")]
+    with pytest.raises(ValueError, match="source"):
+        HealthSnapshot("ground", 0.0, "gps", None, None, None, None)
