@@ -35,9 +35,13 @@ class FaultConfig:
     """Uniform extra delay in [0, jitter_s]."""
     reorder_delay_s: float = 0.05
     cuts_s: tuple[tuple[float, float], ...] = field(default_factory=tuple)
+    corrupt: float = 0.0
+    """Probability that a datagram gets 1-8 random bit flips (a noisy radio without CRC)."""
+    garbage: float = 0.0
+    """Probability that a random datagram of 1-300 bytes is inserted before a datagram."""
 
     def __post_init__(self) -> None:
-        for name in ("drop", "duplicate", "reorder"):
+        for name in ("drop", "duplicate", "reorder", "corrupt", "garbage"):
             v = getattr(self, name)
             if not (math.isfinite(v) and 0.0 <= v <= 1.0):
                 raise ValueError(f"{name} must be a probability in [0, 1], got {v!r}")
@@ -60,6 +64,8 @@ class FaultCounters:
     cut: int = 0
     duplicated: int = 0
     reordered: int = 0
+    corrupted: int = 0
+    garbage: int = 0
 
 
 class FaultyUdpProxy:
@@ -95,6 +101,16 @@ class FaultyUdpProxy:
         if self.rng.random() < cfg.drop:
             c.dropped += 1
             return
+        if cfg.garbage and self.rng.random() < cfg.garbage:
+            junk = self.rng.integers(0, 256, size=int(self.rng.integers(1, 301)), dtype=np.uint8).tobytes()
+            heapq.heappush(self.queue, (now_s + cfg.delay_s, next(self._seq), junk, direction))
+            c.garbage += 1
+        if cfg.corrupt and data and self.rng.random() < cfg.corrupt:
+            buf = bytearray(data)
+            for i in self.rng.integers(0, len(buf), size=int(self.rng.integers(1, 9))):
+                buf[i] ^= 1 << int(self.rng.integers(0, 8))
+            data = bytes(buf)
+            c.corrupted += 1
         copies = 2 if self.rng.random() < cfg.duplicate else 1
         c.duplicated += copies - 1
         for _ in range(copies):
