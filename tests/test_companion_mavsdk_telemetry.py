@@ -1,0 +1,74 @@
+"""The MAVSDK telemetry source against the fake autopilot (real UDP, the native MAVSDK): what it
+delivers crosses the same decoders as the pymavlink link and agrees with the simulator's truth."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+
+from companion.inputs import VehicleInputs
+from shared.geodesy import enu_from_geodetic
+from shared.link import SystemClock
+from shared.mavlink_decode import DECODERS
+from shared.rotations import euler_from_quat
+from sitl.fake_autopilot import FakeAutopilot
+from sitl.trajectory import simulate_truth
+from sitl.world import generate_world
+
+pytest.importorskip("mavsdk", reason="the mavsdk package is not installed")
+
+
+def test_mavsdk_telemetry_feeds_the_companion_inputs():
+    try:
+        import mavsdk  # noqa: F401
+
+        from companion.telemetry_mavsdk import MavsdkTelemetry
+    except (ImportError, OSError) as exc:
+        pytest.skip(f"mavsdk native library unavailable: {exc}")
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 60.0, 50.0, 0)
+    ap = FakeAutopilot(truth, world.origin)
+    ap.start()
+    clock = SystemClock()
+    # as a companion on the vehicle: the autopilot's sysid, a component id of its own
+    tel = MavsdkTelemetry(f"udpout://127.0.0.1:{ap.port}", 1, 190, clock)
+    inputs = VehicleInputs(autopilot_sysid=1, partner_sysid=2)
+    try:
+        needed = {"ATTITUDE", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "GIMBAL_DEVICE_ATTITUDE_STATUS"}
+        t_end = time.monotonic() + 15.0
+        while time.monotonic() < t_end and not needed <= set(inputs.latest):
+            for m in tel.poll():
+                inputs.handle(m, clock.monotonic_s())
+            time.sleep(0.02)
+        assert needed <= set(inputs.latest), (tel.events, dict(tel.received), dict(inputs.rejected))
+        assert inputs.gps_fix_type is not None and inputs.gps_fix_type >= 3
+        # fresh samples to compare with the simulator's state at the same moment
+        inputs.latest.clear()
+        t_end = time.monotonic() + 5.0
+        while time.monotonic() < t_end and not needed <= set(inputs.latest):
+            for m in tel.poll():
+                inputs.handle(m, clock.monotonic_s())
+            time.sleep(0.01)
+        t_now = ap.t_s
+        k0, k1 = truth.index(t_now - 1.5), truth.index(t_now)
+        pos = inputs.get("GLOBAL_POSITION_INT")
+        enu = enu_from_geodetic(pos.lat_deg, pos.lon_deg, pos.alt_amsl_m, world.origin)
+        assert np.linalg.norm(truth.uav_pos_enu[k0:k1 + 1] - enu, axis=1).min() < 0.1
+        att = inputs.get("ATTITUDE")
+        yaw_true = truth.uav_yaw_rad[k0:k1 + 1]
+        assert np.min(np.abs(np.angle(np.exp(1j * (yaw_true - att.yaw_rad))))) < math.radians(1.0)
+        g = inputs.get("GIMBAL_DEVICE_ATTITUDE_STATUS")
+        assert g.flags & 64  # earth-frame yaw, from the plugin's quaternion_north
+        _, pitch, _ = euler_from_quat(g.q_wxyz)
+        assert -math.pi / 2 - 1e-6 <= pitch <= 0.2
+        imu = inputs.get("HIGHRES_IMU")
+        assert abs(np.linalg.norm(imu.specific_force_frd_mps2) - 9.81) < 3.0
+        for kind in needed:  # the same decoders as the pymavlink path accepted them
+            assert kind in DECODERS
+        assert not tel.dropped
+    finally:
+        tel.close()
+        ap.close()
