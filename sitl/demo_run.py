@@ -159,6 +159,7 @@ class DemoRun:
             f"camera.width_px={cfg.uav_width_px}", f"camera.height_px={cfg.uav_height_px}", f"camera.hfov_deg={hfov!r}",
             *cfg.companion_overrides])
         self.camera = SimCamera(self.ap, self.clock, cfg.uav_fps)
+        self.companion_cfg = ccfg
         self.companion = CompanionApp(ccfg, self.clock, self.camera)
         manifest = scenario_dir / "survey" / "manifest.csv"
         gcfg = load_ground_config(None, [
@@ -172,6 +173,20 @@ class DemoRun:
         self.t_s = 0.0
         self.timeline: list[tuple] = []
         self._next_sample_s = 0.0
+        self.hooks: list = []
+        """Callables ``hook(run)`` called every tick before the processes step (scripted faults)."""
+        self.companion_down = False
+
+    def kill_companion(self) -> None:
+        """The companion process dies (its sockets close); :meth:`start_companion` brings a new one."""
+        if not self.companion_down:
+            self.companion.close()
+            self.companion_down = True
+
+    def start_companion(self) -> None:
+        if self.companion_down:
+            self.companion = CompanionApp(self.companion_cfg, self.clock, self.camera)
+            self.companion_down = False
 
     def _via_proxy(self, port: int) -> int:
         if self.cfg.faults is None:
@@ -193,7 +208,9 @@ class DemoRun:
         return "coasting"
 
     def uav_source(self, now_s: float) -> str:
-        role = self.companion.roles.role if hasattr(self.companion, "roles") else None
+        if self.companion_down:
+            return "none"
+        role = self.companion.roles.role
         if role == GROUND_POSITIONS_UAV:
             return "other_vehicle"
         return "own_fix"
@@ -216,12 +233,15 @@ class DemoRun:
             self.ap.step(self.t_s)
             self.rover.step(self.t_s)
             self.clock.set(self.t_s)
+            for hook in self.hooks:
+                hook(self)
             for p in self.proxies:
                 p.step(self.t_s)
             self.ground.step()
             for p in self.proxies:
                 p.step(self.t_s)
-            self.companion.step()
+            if not self.companion_down:
+                self.companion.step()
             if self.t_s + 1e-9 >= self._next_sample_s:
                 self._next_sample_s += 0.1
                 self.timeline.append((self.t_s, self.ground_source(self.t_s), self.uav_source(self.t_s),
@@ -232,7 +252,8 @@ class DemoRun:
         bar.close()
 
     def close(self) -> None:
-        for obj in (self.companion, self.ground, self.ap, self.rover, *self.proxies):
+        live = [] if self.companion_down else [self.companion]
+        for obj in [*live, self.ground, self.ap, self.rover, *self.proxies]:
             try:
                 obj.close()
             except Exception as exc:  # closing must not hide the run's results
@@ -307,3 +328,61 @@ def _np_default(o):
     if isinstance(o, (np.floating, np.integer)):
         return o.item()
     raise TypeError(type(o))
+
+
+# --- command line (wired into ``scenefix-sitl`` by sitl.cli) ----------------------------------------
+def _fault_config(args) -> FaultConfig | None:
+    if not (args.loss or args.jitter_ms or args.duplicate or args.corrupt):
+        return None
+    return FaultConfig(drop=args.loss, jitter_s=args.jitter_ms / 1000.0, duplicate=args.duplicate,
+                       corrupt=args.corrupt)
+
+
+def add_demo_arguments(p) -> None:
+    p.add_argument("--out", default="demo_out", help="run folder (default demo_out/)")
+    p.add_argument("--duration-s", type=float, default=120.0,
+                   help="scenario length, s (default 120; 0 = only the geometry tables)")
+    p.add_argument("--preset", default="street", choices=("street", "occluded", "dark"),
+                   help="street (default), occluded (trees hide the signs: the UAV positions the ground) or dark")
+    p.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
+    p.add_argument("--ground-fps", type=float, default=5.0, help="ground camera frame rate (default 5)")
+    p.add_argument("--uav-fps", type=float, default=5.0, help="UAV camera frame rate (default 5)")
+    p.add_argument("--loss", type=float, default=0.0, help="fault injection: datagram loss probability on both links")
+    p.add_argument("--jitter-ms", type=float, default=0.0, help="fault injection: uniform extra delay up to this, ms")
+    p.add_argument("--duplicate", type=float, default=0.0, help="fault injection: duplicate probability")
+    p.add_argument("--corrupt", type=float, default=0.0, help="fault injection: bit-flip probability per datagram")
+    p.add_argument("--no-reuse", action="store_true", help="regenerate the scenario even if RUN_DIR has it")
+
+
+def cmd_demo(args, out) -> int:
+    """The closed-loop part of ``scenefix-sitl demo``: exit 0 when the scenario's thresholds
+    hold, 1 when one is broken (the report says which)."""
+    for name in ("duration_s", "ground_fps", "uav_fps"):
+        v = getattr(args, name)
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"--{name.replace('_', '-')} must be > 0, got {v!r}")
+    cfg = DemoConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s, preset=args.preset,
+                     ground_fps=args.ground_fps, uav_fps=args.uav_fps, faults=_fault_config(args),
+                     reuse_scenario=not args.no_reuse)
+    import sys
+
+    print(f"\nclosed loop: {cfg.duration_s:g} s '{cfg.preset}' scenario (seed {cfg.seed}), both processes and "
+          f"both fake autopilots over UDP, into {cfg.out}/ ...", file=out, flush=True)
+    result = run_demo(cfg, progress=sys.stderr.isatty())
+    print_result(result, out)
+    print(f"report: {cfg.out / 'report.html'}", file=out)
+    return 1 if result["thresholds_broken"] else 0
+
+
+def cmd_evaluate(args, out) -> int:
+    """``scenefix-sitl evaluate RUN_DIR [--json]``: exit 1 when a threshold is broken."""
+    from sitl.evaluate import json_record
+
+    result = evaluate_run(args.run_dir)
+    if args.json:
+        print(json.dumps(json_record(result), default=_np_default), file=out)
+    else:
+        print(format_table(result), file=out)
+        for b in result["thresholds_broken"]:
+            print(f"threshold broken: {b}", file=out)
+    return 1 if result["thresholds_broken"] else 0
