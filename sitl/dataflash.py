@@ -56,8 +56,10 @@ class DataflashToMavlink:
 
     def _emit(self, t_us: int, msg):
         self.counts[msg.get_type()] = self.counts.get(msg.get_type(), 0) + 1
-        # pack once so the message carries real MAVLink 2 bytes (get_msgbuf) and our ids
+        # pack once so the message carries real MAVLink 2 bytes (get_msgbuf) and our ids; the
+        # sequence number advances as an autopilot's does (pack() itself leaves it alone)
         msg.pack(self.mav)
+        self.mav.seq = (self.mav.seq + 1) % 256
         return t_us, msg
 
     def __iter__(self) -> Iterator[tuple[int, object]]:

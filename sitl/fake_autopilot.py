@@ -40,7 +40,9 @@ import time
 import numpy as np
 
 from shared.conversion import GRAVITY_MPS2
-from shared.rotations import euler_from_quat
+from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic
+from shared.gimbal_models import servo_joint_quaternion
+from shared.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
 from sitl import telemetry
 from sitl.gimbal import GimbalLimits, GimbalModel
 from sitl.telemetry import MSG_IDS, MSG_NAMES, VehicleState, mavlink
@@ -50,6 +52,10 @@ log = logging.getLogger(__name__)
 
 MAV_COMP_ID_GIMBAL = 154
 INVALID_ANGLE_TEXT = "Mount: invalid angle targets"
+BANNER = ("ArduCopter V4.7.0-dev (scenefix fake)", "Frame: QUAD/PLUS")
+EXTRA_STREAM_IDS = {31: "ATTITUDE_QUATERNION", 74: "VFR_HUD", 1: "SYS_STATUS", 193: "EKF_STATUS_REPORT",
+                    286: "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE", 108: "SIM_STATE", 242: "HOME_POSITION"}
+"""Messages ArduPilot streams on request that this fake builds itself (id -> name)."""
 
 
 def uav_state(truth: Truth, k: int) -> VehicleState:
@@ -85,21 +91,187 @@ class _GimbalSnapshot:
         return quat_from_euler(self.roll_rad, self.pitch_rad, self.yaw_body_rad)
 
 
-class _ServoJointsView:
-    """The live gimbal as an ArduPilot servo mount reports it: body-frame joint demand."""
+MAV_FRAME_GLOBAL = 0
+MAV_FRAME_GLOBAL_INT = 5
 
-    def __init__(self, gimbal, s) -> None:
-        self._gimbal, self._s = gimbal, s
-        self.device_flags = gimbal.device_flags
-        self.limits = gimbal.limits
+
+class GimbalManager:
+    """ArduPilot 4.7's gimbal manager and mount as measured on its SITL servo gimbal
+    (``../shared/data/mavlink/ardupilot_sitl_gimbal_recordings.README.txt``), around a live
+    :class:`~sitl.gimbal.GimbalModel`; shared by :class:`FakeAutopilot` and the replay stand-in
+    (:mod:`sitl.replay`) for logs that have no gimbal of their own.
+
+    - :meth:`command`: the gimbal commands with their ACK results: DO_GIMBAL_MANAGER_CONFIGURE
+      (recorded, not enforced), DO_GIMBAL_MANAGER_PITCHYAW (deg, deg/s; flags 16 = earth-frame
+      yaw, 2 = NEUTRAL, 1 = RETRACT), DO_MOUNT_CONTROL (mode 2 deg; |pitch| > 90, |roll| > 180,
+      |yaw| > 360 -> FAILED + "Mount: invalid angle targets"), DO_SET_ROI_LOCATION (points at the
+      location, earth-frame yaw: flags 60) and DO_SET_ROI_NONE (back to MAVLink targeting, keeping
+      the last ROI angles, as measured).
+    - :meth:`message`: GIMBAL_MANAGER_SET_ATTITUDE / SET_PITCHYAW (plain messages, no ACK).
+    - :meth:`reported_quaternion`: GIMBAL_DEVICE_ATTITUDE_STATUS.q for ``report`` ``stabilised``
+      (horizon-referenced roll/pitch, vehicle-frame yaw) or ``servo_joints`` (the body-frame joint
+      demand of a servo mount; NEUTRAL / RETRACT = body 0/0/0, q = identity, as measured).
+    """
+
+    def __init__(self, gimbal: GimbalModel, report: str = "stabilised", device_compid: int = 1) -> None:
+        if report not in ("stabilised", "servo_joints"):
+            raise ValueError(f"gimbal_report must be stabilised or servo_joints, got {report!r}")
+        self.gimbal = gimbal
+        self.report = report
+        self.device_compid = device_compid
+        self.device_id = 1 if device_compid == 1 else device_compid
+        self.primary_control = (0, 0)
+        self.secondary_control = (0, 0)
+        self.roi: tuple[float, float, float, bool] | None = None  # lat deg, lon deg, alt m, alt above home?
+
+    @property
+    def device_flags(self) -> int:
+        return self.gimbal.device_flags
+
+    def command(self, cmd: int, p, src: tuple[int, int], t_s: float, frame: int | None = None):
+        """(MAV_RESULT, [STATUSTEXT]) for a gimbal command, None for any other command.
+        ``frame``: the COMMAND_INT frame (its x / y are then degE7), None for COMMAND_LONG."""
+        ACC, FAIL = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED
+        g = self.gimbal
+        if cmd == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
+            self.primary_control = _control_ids(p[0], p[1], self.primary_control, src)
+            self.secondary_control = _control_ids(p[2], p[3], self.secondary_control, src)
+            return ACC, []
+        if cmd == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW:
+            pitch_deg, yaw_deg, pitch_rate, yaw_rate = p[0], p[1], p[2], p[3]
+            flags = int(p[4]) if math.isfinite(p[4]) else 0
+            earth = _yaw_earth(flags)
+            if flags & 1:  # GIMBAL_MANAGER_FLAGS_RETRACT
+                self.roi = None
+                g.set_retract()
+                return ACC, []
+            if flags & 2:  # GIMBAL_MANAGER_FLAGS_NEUTRAL
+                self.roi = None
+                g.set_neutral()
+                return ACC, []
+            if math.isfinite(pitch_deg) and math.isfinite(yaw_deg):
+                if abs(pitch_deg) > 90 or abs(yaw_deg) > 360:
+                    return FAIL, []
+                self.roi = None
+                g.set_angles(math.radians(pitch_deg), math.radians(yaw_deg), earth)
+                return ACC, []
+            if math.isfinite(pitch_rate) and math.isfinite(yaw_rate):
+                self.roi = None
+                g.set_rates(t_s, math.radians(pitch_rate), math.radians(yaw_rate), earth)
+                return ACC, []
+            return FAIL, []
+        if cmd == mavlink.MAV_CMD_DO_MOUNT_CONTROL:
+            mode = int(p[6]) if math.isfinite(p[6]) else -1
+            if mode == mavlink.MAV_MOUNT_MODE_MAVLINK_TARGETING:
+                pitch_deg, roll_deg, yaw_deg = p[0], p[1], p[2]
+                if not all(math.isfinite(v) for v in (pitch_deg, roll_deg, yaw_deg)) or abs(pitch_deg) > 90 \
+                        or abs(roll_deg) > 180 or abs(yaw_deg) > 360:
+                    return FAIL, [INVALID_ANGLE_TEXT]
+                self.roi = None
+                g.set_angles(math.radians(pitch_deg), math.radians(yaw_deg), yaw_earth=False,
+                             roll_rad=math.radians(roll_deg))
+                return ACC, []
+            if mode == mavlink.MAV_MOUNT_MODE_RETRACT:
+                self.roi = None
+                g.set_retract()
+                return ACC, []
+            if mode == mavlink.MAV_MOUNT_MODE_NEUTRAL:
+                self.roi = None
+                g.set_neutral()
+                return ACC, []
+            return mavlink.MAV_RESULT_DENIED, []
+        if cmd == mavlink.MAV_CMD_DO_SET_ROI_LOCATION:
+            if frame is None:  # COMMAND_LONG: deg, deg, m above home (as ArduPilot reads it)
+                lat, lon, alt, rel = p[4], p[5], p[6], True
+            else:
+                lat, lon, alt = p[4] * 1e-7, p[5] * 1e-7, p[6]
+                rel = frame not in (MAV_FRAME_GLOBAL, MAV_FRAME_GLOBAL_INT)
+            if not all(math.isfinite(v) for v in (lat, lon, alt)) or abs(lat) > 90 or abs(lon) > 180:
+                return FAIL, []
+            self.roi = (float(lat), float(lon), float(alt), rel)
+            return ACC, []
+        if cmd == mavlink.MAV_CMD_DO_SET_ROI_NONE:
+            self.roi = None  # the mount keeps the last ROI angles (earth-frame yaw) until a new target
+            return ACC, []
+        return None
+
+    def message(self, m, t_s: float) -> bool:
+        """GIMBAL_MANAGER_SET_ATTITUDE / SET_PITCHYAW; True when ``m`` was one of them."""
+        mtype = m.get_type()
+        g = self.gimbal
+        if mtype == "GIMBAL_MANAGER_SET_ATTITUDE":
+            q = list(m.q)
+            earth = _yaw_earth(m.flags)
+            self.roi = None
+            if all(math.isfinite(v) for v in q) and any(abs(v) > 0 for v in q):
+                roll, pitch, yaw = euler_from_quat(q)
+                g.set_angles(pitch, yaw, earth, roll_rad=roll)
+            else:
+                wy = m.angular_velocity_y if math.isfinite(m.angular_velocity_y) else 0.0
+                wz = m.angular_velocity_z if math.isfinite(m.angular_velocity_z) else 0.0
+                g.set_rates(t_s, wy, wz, earth)
+            return True
+        if mtype == "GIMBAL_MANAGER_SET_PITCHYAW":
+            earth = _yaw_earth(m.flags)
+            if math.isfinite(m.pitch) and math.isfinite(m.yaw):
+                self.roi = None
+                g.set_angles(m.pitch, m.yaw, earth)
+            elif math.isfinite(m.pitch_rate) and math.isfinite(m.yaw_rate):
+                self.roi = None
+                g.set_rates(t_s, m.pitch_rate, m.yaw_rate, earth)
+            return True
+        return False
+
+    def steer_to_roi(self, vehicle_lat_deg: float, vehicle_lon_deg: float, vehicle_alt_amsl_m: float,
+                     home_alt_amsl_m: float) -> None:
+        """While a ROI is set: an earth-frame angle target towards it (call before each gimbal step)."""
+        if self.roi is None:
+            return
+        lat, lon, alt, rel = self.roi
+        d = ned_from_geodetic(lat, lon, alt + (home_alt_amsl_m if rel else 0.0),
+                              GeodeticOrigin(vehicle_lat_deg, vehicle_lon_deg, vehicle_alt_amsl_m))
+        horiz = math.hypot(d[0], d[1])
+        if horiz < 1e-3 and abs(d[2]) < 1e-3:
+            return
+        g = self.gimbal
+        commands = g.commands
+        g.set_angles(math.atan2(-d[2], horiz), math.atan2(d[1], d[0]), yaw_earth=True)
+        g.commands = commands  # the autopilot's own targeting, not a command
+
+    def reported_quaternion(self, vehicle_roll_rad: float, vehicle_pitch_rad: float, vehicle_yaw_rad: float):
+        """GIMBAL_DEVICE_ATTITUDE_STATUS.q (w, x, y, z) for the configured ``report``."""
+        g = self.gimbal
+        if self.report == "stabilised":
+            return g.quaternion()
+        if g.neutral or g.retract:
+            return [1.0, 0.0, 0.0, 0.0]
+        roll, pitch, yaw = g.earth_angles(vehicle_yaw_rad)
+        return servo_joint_quaternion(R_ned_from_body_euler(roll, pitch, yaw),
+                                      R_ned_from_body_euler(vehicle_roll_rad, vehicle_pitch_rad, vehicle_yaw_rad))
+
+
+class ReportedGimbal:
+    """What the telemetry builders read: the manager's reported quaternion and flags for the
+    vehicle attitude ``s`` (anything with ``roll_rad``, ``pitch_rad``, ``yaw_rad``)."""
+
+    def __init__(self, manager: GimbalManager, s) -> None:
+        self._m, self._s = manager, s
+        self.device_flags = manager.device_flags
+        self.limits = manager.gimbal.limits
 
     def quaternion(self):
-        from shared.gimbal_models import servo_joint_quaternion
-        from shared.rotations import R_ned_from_body_euler
+        return self._m.reported_quaternion(self._s.roll_rad, self._s.pitch_rad, self._s.yaw_rad)
 
-        roll, pitch, yaw = self._gimbal.earth_angles(self._s.yaw_rad)
-        return servo_joint_quaternion(R_ned_from_body_euler(roll, pitch, yaw),
-                                      R_ned_from_body_euler(self._s.roll_rad, self._s.pitch_rad, self._s.yaw_rad))
+
+def _control_ids(sys_p: float, comp_p: float, current, src):
+    s, c = int(sys_p), int(comp_p)
+    if s == -1 or c == -1:
+        return current
+    if s == -2:
+        return tuple(src)
+    if s == -3:
+        return (0, 0) if current == tuple(src) else current
+    return (max(s, 0), max(c, 0))
 
 
 def gimbal_from_truth(truth: Truth, k: int) -> _GimbalSnapshot:
@@ -129,8 +301,8 @@ class FakeAutopilot:
     def __init__(self, truth: Truth, origin, bind=("127.0.0.1", 0), peers=(), gimbal_rate_timeout_s: float | None = 3.0,
                  gps_denied_windows_s=(), streams=telemetry.STREAMS_COPTER, gimbal_device_compid: int = 1,
                  assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1, gimbal_report: str = "stabilised"):
-        if gimbal_report not in ("stabilised", "servo_joints"):
-            raise ValueError(f"gimbal_report must be stabilised or servo_joints, got {gimbal_report!r}")
+        self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
+        self.manager = GimbalManager(self.gimbal, gimbal_report, gimbal_device_compid)
         self.gimbal_report = gimbal_report
         self.truth = truth
         self.origin = origin
@@ -139,7 +311,6 @@ class FakeAutopilot:
         self.sock.bind(bind)
         self.sock.setblocking(False)
         self.peers: list = [tuple(p) for p in peers]
-        self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
         self.gimbal_device_compid = gimbal_device_compid
         self.gimbal_device_id = 1 if gimbal_device_compid == 1 else gimbal_device_compid
         self.tel = telemetry.VehicleTelemetry(origin, "copter", gps_denied_windows_s, np.random.default_rng([seed, 41]))
@@ -153,8 +324,8 @@ class FakeAutopilot:
             self.intervals_s.setdefault("GIMBAL_HEARTBEAT", 1.0)
         self.next_due_s = {name: 0.0 for name in self.intervals_s}
         self.t_s = 0.0
-        self.primary_control = (0, 0)
-        self.secondary_control = (0, 0)
+        self.armed = False
+        self.unsimulated_intervals_s: dict[int, float | None] = {}  # accepted, but no builder here
         self.received: dict[str, list] = {"GPS_INPUT": [], "VISION_POSITION_ESTIMATE": [], "ODOMETRY": []}
         self.command_log: list[tuple[float, str, tuple]] = []
         self.sent_count = 0
@@ -164,6 +335,14 @@ class FakeAutopilot:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self.started_wall_s: float | None = None
+
+    @property
+    def primary_control(self) -> tuple[int, int]:
+        return self.manager.primary_control
+
+    @property
+    def secondary_control(self) -> tuple[int, int]:
+        return self.manager.secondary_control
 
     # ---- addresses / time -------------------------------------------------------------------
     @property
@@ -233,14 +412,23 @@ class FakeAutopilot:
         send the streams that are due."""
         with self._lock:
             self._poll()
-            while self.t_s < t_s - 1e-12:
+            # simulated time lives on a 1 ns grid (no float drift across stream boundaries); a
+            # target off that grid (wall-clock differences at a large time.monotonic()) must not
+            # make the loop spin on a step that rounds back to where it is
+            while self.t_s < t_s - 5e-10:
                 dt = min(DT_S, t_s - self.t_s)
-                self.t_s = round(self.t_s + dt, 9)  # no float drift across stream boundaries
+                new_t_s = round(self.t_s + dt, 9)
+                if new_t_s <= self.t_s:
+                    break
+                self.t_s = new_t_s
                 k = self.index(self.t_s)
                 yaw = float(self.truth.uav_yaw_rad[k])
                 k1 = min(k + 1, len(self.truth.t_s) - 1)
                 yaw_rate = (math.remainder(float(self.truth.uav_yaw_rad[k1]) - yaw, 2 * math.pi) / DT_S
                             if k1 > k else 0.0)
+                if self.manager.roi is not None:
+                    lat, lon, alt = geodetic_from_enu(self.truth.uav_pos_enu[k], self.origin)
+                    self.manager.steer_to_roi(float(lat), float(lon), float(alt), self.origin.alt_m)
                 self.gimbal.step(self.t_s, dt, yaw, yaw_rate)
             self._emit_streams()
 
@@ -263,9 +451,11 @@ class FakeAutopilot:
         device_id = self.gimbal_device_id
         if name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1:
             device_id = 0  # MAVLink: 0 when the gimbal device is its own component
-        gimbal = self.gimbal
-        if name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_report == "servo_joints":
-            gimbal = _ServoJointsView(self.gimbal, s)
+        extra = self._extra_stream(name, s)
+        if extra is not None:
+            self._send(extra, to=to)
+            return
+        gimbal = ReportedGimbal(self.manager, s)
         msg = telemetry.build_stream_message(self.tel, name, s, gimbal, self.primary_control, device_id)
         self._send(msg, gimbal_component=(name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1),
                    to=to)
@@ -325,10 +515,8 @@ class FakeAutopilot:
             else:
                 params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
             self._handle_command(m, params, addr)
-        elif mtype == "GIMBAL_MANAGER_SET_ATTITUDE":
-            self._set_attitude(m)
-        elif mtype == "GIMBAL_MANAGER_SET_PITCHYAW":
-            self._set_pitchyaw(m)
+        elif self.manager.message(m, self.t_s):
+            return
         elif mtype == "TIMESYNC":
             if m.tc1 == 0:
                 now_ns = int(round((telemetry.BOOT_OFFSET_S + self.t_s) * 1e9))
@@ -339,110 +527,97 @@ class FakeAutopilot:
         cmd = m.command
         name = mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd)
         self.command_log.append((self.t_s, name, tuple(p)))
-        ACC, FAIL, UNSUP, DENIED = (mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED,
-                                    mavlink.MAV_RESULT_UNSUPPORTED, mavlink.MAV_RESULT_DENIED)
+        ACC, FAIL, UNSUP = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED, mavlink.MAV_RESULT_UNSUPPORTED
+        frame = m.frame if m.get_type() == "COMMAND_INT" else None
+        answer = self.manager.command(cmd, p, (m.get_srcSystem(), m.get_srcComponent()), self.t_s, frame)
+        if answer is not None:
+            result, texts = answer
+            self._ack(m, result, addr)
+            for text in texts:
+                self._statustext(text, to=addr)
+            return
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
             msg_id = int(p[0])
             if msg_id == 148:
                 self._ack(m, ACC, addr)
                 self._send(_autopilot_version(), to=addr)
-            elif msg_id == 283:  # GIMBAL_DEVICE_INFORMATION (ArduPilot answers for its mount)
-                self._ack(m, ACC, addr)
-                self._send(self._gimbal_device_information(),
-                           gimbal_component=self.gimbal_device_compid != 1, to=addr)
+            elif msg_id == 283:  # GIMBAL_DEVICE_INFORMATION: a servo mount has none (FAILED, measured)
+                if self.gimbal_device_compid == 1:
+                    self._ack(m, FAIL, addr)
+                else:
+                    self._ack(m, ACC, addr)
+                    self._send(self._gimbal_device_information(), gimbal_component=True, to=addr)
             elif msg_id == 242:
                 self._ack(m, ACC, addr)
                 self._send(self._home_position(), to=addr)
             elif msg_id in MSG_NAMES and (MSG_NAMES[msg_id] in self.default_intervals_s
-                                          or msg_id == MSG_IDS["GIMBAL_MANAGER_INFORMATION"]):
+                                          or msg_id == MSG_IDS["GIMBAL_MANAGER_INFORMATION"]) \
+                    or msg_id in EXTRA_STREAM_IDS:
                 self._ack(m, ACC, addr)
-                self._send_stream(MSG_NAMES[msg_id], self.state(), to=addr)
+                self._send_stream(MSG_NAMES.get(msg_id) or EXTRA_STREAM_IDS[msg_id], self.state(), to=addr)
             else:
                 self._ack(m, UNSUP, addr)
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id, interval_us = int(p[0]), p[1]
-            name = MSG_NAMES.get(msg_id)
-            if name is None or name == "GIMBAL_MANAGER_INFORMATION":
+            name = MSG_NAMES.get(msg_id) or EXTRA_STREAM_IDS.get(msg_id)
+            if name == "GIMBAL_MANAGER_INFORMATION" or msg_id not in mavlink.mavlink_map:
                 self._ack(m, UNSUP, addr)
                 return
-            if interval_us < 0:
-                self.intervals_s[name] = None
-            elif interval_us == 0:
-                self.intervals_s[name] = self.default_intervals_s.get(name, 1.0)
+            interval_s = None if interval_us < 0 else (
+                self.default_intervals_s.get(name, 1.0) if interval_us == 0 else interval_us * 1e-6)
+            if name is None:  # a real message ArduPilot would stream; this fake has no builder for it
+                if msg_id not in self.unsimulated_intervals_s:
+                    log.info("SET_MESSAGE_INTERVAL(%d) accepted, but this fake does not simulate that message", msg_id)
+                self.unsimulated_intervals_s[msg_id] = interval_s
             else:
-                self.intervals_s[name] = interval_us * 1e-6
-            self.next_due_s[name] = self.t_s
+                self.intervals_s[name] = interval_s
+                self.next_due_s[name] = self.t_s
             self._ack(m, ACC, addr)
-        elif cmd == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE:
-            self.primary_control = self._control_ids(p[0], p[1], self.primary_control, m)
-            self.secondary_control = self._control_ids(p[2], p[3], self.secondary_control, m)
+        elif cmd == mavlink.MAV_CMD_DO_SEND_BANNER:
             self._ack(m, ACC, addr)
-        elif cmd == mavlink.MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW:
-            pitch_deg, yaw_deg, pitch_rate, yaw_rate = p[0], p[1], p[2], p[3]
-            flags = int(p[4]) if math.isfinite(p[4]) else 0
-            earth = _yaw_earth(flags)
-            if math.isfinite(pitch_deg) and math.isfinite(yaw_deg):
-                if abs(pitch_deg) > 90 or abs(yaw_deg) > 360:
-                    self._ack(m, FAIL, addr)
-                    return
-                self.gimbal.set_angles(math.radians(pitch_deg), math.radians(yaw_deg), earth)
-                self._ack(m, ACC, addr)
-            elif math.isfinite(pitch_rate) and math.isfinite(yaw_rate):
-                self.gimbal.set_rates(self.t_s, math.radians(pitch_rate), math.radians(yaw_rate), earth)
-                self._ack(m, ACC, addr)
-            else:
-                self._ack(m, FAIL, addr)
-        elif cmd == mavlink.MAV_CMD_DO_MOUNT_CONTROL:
-            mode = int(p[6]) if math.isfinite(p[6]) else -1
-            if mode == mavlink.MAV_MOUNT_MODE_MAVLINK_TARGETING:
-                pitch_deg, roll_deg, yaw_deg = p[0], p[1], p[2]
-                if not all(math.isfinite(v) for v in (pitch_deg, roll_deg, yaw_deg)) or abs(pitch_deg) > 90 \
-                        or abs(roll_deg) > 180 or abs(yaw_deg) > 360:
-                    self._ack(m, FAIL, addr)
-                    self._statustext(INVALID_ANGLE_TEXT, to=addr)
-                    return
-                self.gimbal.set_angles(math.radians(pitch_deg), math.radians(yaw_deg), yaw_earth=False,
-                                       roll_rad=math.radians(roll_deg))
-                self._ack(m, ACC, addr)
-            elif mode == mavlink.MAV_MOUNT_MODE_RETRACT:
-                self.gimbal.set_retract()
-                self._ack(m, ACC, addr)
-            elif mode == mavlink.MAV_MOUNT_MODE_NEUTRAL:
-                self.gimbal.set_neutral()
-                self._ack(m, ACC, addr)
-            else:
-                self._ack(m, DENIED, addr)
+            for text in BANNER:
+                self._statustext(text, mavlink.MAV_SEVERITY_INFO, to=addr)
+        elif cmd == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            self.armed = bool(p[0] >= 0.5)
+            self._ack(m, ACC, addr)
+        elif cmd == mavlink.MAV_CMD_NAV_TAKEOFF:
+            self._ack(m, ACC if self.armed else FAIL, addr)  # the flight itself is the scripted truth
+        elif cmd == mavlink.MAV_CMD_DO_SET_MODE:
+            self._ack(m, ACC if int(p[0]) & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED else UNSUP, addr)
+        elif cmd == mavlink.MAV_CMD_DO_CHANGE_SPEED:
+            self._ack(m, ACC if math.isfinite(p[1]) and p[1] >= -2 else FAIL, addr)
         else:
             self._ack(m, UNSUP, addr)
 
-    @staticmethod
-    def _control_ids(sys_p: float, comp_p: float, current, m):
-        s, c = int(sys_p), int(comp_p)
-        if s == -1 or c == -1:
-            return current
-        if s == -2:
-            return (m.get_srcSystem(), m.get_srcComponent())
-        if s == -3:
-            return (0, 0) if current == (m.get_srcSystem(), m.get_srcComponent()) else current
-        return (max(s, 0), max(c, 0))
-
-    def _set_attitude(self, m) -> None:
-        q = list(m.q)
-        earth = _yaw_earth(m.flags)
-        if all(math.isfinite(v) for v in q) and any(abs(v) > 0 for v in q):
-            roll, pitch, yaw = euler_from_quat(q)
-            self.gimbal.set_angles(pitch, yaw, earth, roll_rad=roll)
-        else:
-            wy = m.angular_velocity_y if math.isfinite(m.angular_velocity_y) else 0.0
-            wz = m.angular_velocity_z if math.isfinite(m.angular_velocity_z) else 0.0
-            self.gimbal.set_rates(self.t_s, wy, wz, earth)
-
-    def _set_pitchyaw(self, m) -> None:
-        earth = _yaw_earth(m.flags)
-        if math.isfinite(m.pitch) and math.isfinite(m.yaw):
-            self.gimbal.set_angles(m.pitch, m.yaw, earth)
-        elif math.isfinite(m.pitch_rate) and math.isfinite(m.yaw_rate):
-            self.gimbal.set_rates(self.t_s, m.pitch_rate, m.yaw_rate, earth)
+    def _extra_stream(self, name: str, s: VehicleState):
+        """Streams ArduPilot sends that the shared telemetry builders do not cover (None: not one)."""
+        if name == "HOME_POSITION":
+            return self._home_position()
+        if name not in EXTRA_STREAM_IDS.values():
+            return None
+        boot_ms = telemetry.time_boot_ms(s.t_s)
+        q = [float(c) for c in quat_from_euler(s.roll_rad, s.pitch_rad, s.yaw_rad)]
+        w = [float(c) for c in s.omega_body_rad_s]
+        v_ned = [float(s.vel_enu_mps[1]), float(s.vel_enu_mps[0]), -float(s.vel_enu_mps[2])]
+        if name == "ATTITUDE_QUATERNION":
+            return mavlink.MAVLink_attitude_quaternion_message(boot_ms, *q, *w, [0.0, 0.0, 0.0, 0.0])
+        if name == "VFR_HUD":
+            hdg = int(round(math.degrees(s.yaw_rad))) % 360
+            gs = math.hypot(v_ned[0], v_ned[1])
+            return mavlink.MAVLink_vfr_hud_message(gs, gs, hdg, 50, float(s.pos_enu_m[2]) + self.origin.alt_m,
+                                                   -v_ned[2])
+        if name == "SYS_STATUS":
+            return mavlink.MAVLink_sys_status_message(0, 0, 0, 100, 12600, 1000, 90, 0, 0, 0, 0, 0, 0)
+        if name == "EKF_STATUS_REPORT":
+            return mavlink.MAVLink_ekf_status_report_message(831, 0.01, 0.01, 0.01, 0.01, 0.0, 0.0)
+        if name == "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE":
+            return mavlink.MAVLink_autopilot_state_for_gimbal_device_message(
+                0, 0, telemetry.time_usec(s.t_s), q, 0, *v_ned, 0, w[2], 0, 2, w[2])
+        lat, lon, alt = geodetic_from_enu(np.asarray(s.pos_enu_m, float), self.origin)  # SIM_STATE: the truth
+        a = [float(c) for c in s.f_body_mps2]
+        return mavlink.MAVLink_sim_state_message(*q, s.roll_rad, s.pitch_rad, s.yaw_rad, *a, *w, float(lat),
+                                                 float(lon), float(alt), 0.0, 0.0, *v_ned,
+                                                 int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)))
 
     def _gimbal_device_information(self):
         lim = self.gimbal.limits

@@ -12,6 +12,7 @@ ends the timeline cleanly.
 from __future__ import annotations
 
 import os
+import struct
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -38,6 +39,8 @@ class Timeline:
     messages: list[TimedMessage] = field(default_factory=list)
     bad_data: int = 0
     reboots: int = 0
+    truncated: bool = False
+    """The file ends in the middle of a record."""
 
     @property
     def boot_span_s(self) -> float:
@@ -70,12 +73,99 @@ class Timeline:
         return out
 
 
+class _FastTlog:
+    """A tlog (8-byte time + one MAVLink 1/2 packet, back to back) decoded record by record
+    without pymavlink's byte-by-byte parser (2-3x faster). Damaged bytes: the reader counts one
+    bad record (``bad_data``) and resynchronises on the next start byte whose packet passes its
+    CRC and is followed by another record's start byte, taking the 8 bytes before it as its time.
+    A last record cut short ends the file."""
+
+    def __init__(self, path: Path, dialect: str) -> None:
+        mod = mavutil.mavlink if dialect == "ardupilotmega" else __import__(
+            f"pymavlink.dialects.v20.{dialect}", fromlist=["MAVLink"])
+        self.mav = mod.MAVLink(None)
+        self.error = mod.MAVError
+        self.data = path.read_bytes()
+        self.i = 0
+        self.bad_data = 0
+        self.truncated = False
+
+    def _packet_at(self, j: int):
+        """(msg, packet size) of a packet starting at ``j``, None if none decodes there; raises
+        EOFError when it would run past the end."""
+        data, n = self.data, len(self.data)
+        if j + 2 > n:
+            raise EOFError
+        magic, length = data[j], data[j + 1]
+        if magic == 0xFD:
+            size = 12 + length + (13 if j + 2 < n and data[j + 2] & 1 else 0)
+        elif magic == 0xFE:
+            size = 8 + length
+        else:
+            return None
+        if j + size > n:
+            raise EOFError
+        try:
+            return self.mav.decode(bytearray(data[j:j + size])), size
+        except (self.error, struct.error, KeyError, ValueError, IndexError, TypeError, AttributeError):
+            return None
+
+    def recv_msg(self):
+        data, n = self.data, len(self.data)
+        i = self.i
+        if i + 10 > n:
+            self.truncated = i < n
+            return None
+        try:
+            got = self._packet_at(i + 8)
+        except EOFError:
+            self.truncated = True
+            return None
+        if got is None:  # damaged: find the next packet that decodes
+            self.bad_data += 1
+            j = i + 9
+            got = None
+            while j < n:
+                j_fd, j_fe = data.find(b"\xfd", j), data.find(b"\xfe", j)
+                cands = [c for c in (j_fd, j_fe) if c >= 0]
+                if not cands:
+                    break
+                j = min(cands)
+                try:
+                    got = self._packet_at(j)
+                except EOFError:
+                    got = None
+                nxt = j + (got[1] if got is not None else 0) + 8  # where the next record's packet starts
+                if got is not None and j - 8 >= i and (nxt >= n or data[nxt] in (0xFD, 0xFE)):
+                    i = j - 8
+                    break
+                got = None
+                j += 1
+            if got is None:
+                self.i = n
+                return None
+        msg, size = got
+        msg._timestamp = struct.unpack_from(">Q", data, i)[0] * 1e-6
+        self.i = i + 8 + size
+        return msg
+
+    def close(self) -> None:
+        self.data = b""
+
+
 def read_tlog_timeline(path: str | Path, autopilot_sysid: int = 1, dialect: str = "ardupilotmega") -> Timeline:
     """Read ``path`` into a :class:`Timeline` keyed on ``autopilot_sysid``'s boot time."""
     p = Path(path)
     if not p.is_file():
         raise FileNotFoundError(f"tlog not found: {p}")
-    log = mavutil.mavlink_connection(str(p), dialect=dialect, robust_parsing=True)
+    reader = _FastTlog(p, dialect)
+    tl = _read_timeline(reader, autopilot_sysid)
+    tl.bad_data += reader.bad_data
+    tl.truncated = reader.truncated
+    return tl
+
+
+def _read_timeline(log, autopilot_sysid: int) -> Timeline:
     tl = Timeline()
     pending: list = []  # messages before the first autopilot time
     boot_now: float | None = None
