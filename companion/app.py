@@ -21,8 +21,8 @@ import time
 
 from companion.config import CompanionConfig
 from companion.control_loop import CompanionLoop
+from companion.fov_status import FovStatusTask, HistoryInputs
 from companion.gimbal_client import GimbalClient
-from companion.inputs import VehicleInputs
 from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
 from companion.positions import PositionSolver, RoleSelector
@@ -65,7 +65,7 @@ class CompanionApp:
         self.camera = camera
         now = self.clock.monotonic_s
         send = _sender(self.autopilot_link)
-        self.inputs = VehicleInputs(ap_cfg.target_system, cfg.partner.sysid, cfg.fallback.own_fix_message)
+        self.inputs = HistoryInputs(ap_cfg.target_system, cfg.partner.sysid, cfg.fallback.own_fix_message)
         fb = cfg.fallback
         if cfg.output.mode == "gps_input" and fb.role == "auto" and fb.own_fix_message == "GPS_RAW_INT":
             log.warning("output.mode = gps_input with the own fix read from GPS_RAW_INT: on ArduPilot GPS_INPUT is "
@@ -107,6 +107,10 @@ class CompanionApp:
         self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
                                   self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,
                                   self.feed)
+        self.fov = None
+        if cfg.camera.fov_status_hz > 0:
+            self.fov = FovStatusTask(self.inputs, cfg.gimbal.attitude_model, cfg.camera.intrinsics, cfg.freshness,
+                                     cfg.camera.fov_status_hz, send)
         self._stop = threading.Event()
 
     # --- simulated clock ---------------------------------------------------------------------
@@ -116,6 +120,8 @@ class CompanionApp:
             if frame is not None:
                 self.loop.process_frame(frame)
         self.loop.step()
+        if self.fov is not None:
+            self.fov.tick(self.clock.monotonic_s())
 
     # --- real time -----------------------------------------------------------------------------
     def _vision_thread(self) -> None:
@@ -154,6 +160,8 @@ class CompanionApp:
             while not self._stop.is_set():
                 self.loop.step()
                 now = self.clock.monotonic_s()
+                if self.fov is not None:
+                    self.fov.tick(now)
                 if t_end is not None and now >= t_end:
                     break
                 wake = now + poll_s

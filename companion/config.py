@@ -205,8 +205,12 @@ class CameraConfig:
     cx_px: float = 0.0
     cy_px: float = 0.0
     max_frame_age_s: float = 0.5
+    fov_status_hz: float = 5.0
+    """CAMERA_FOV_STATUS rate (1..50 Hz; 0 = not sent): camera position, image-centre ground point."""
 
     def __post_init__(self) -> None:
+        if not (self.fov_status_hz == 0 or 1.0 <= self.fov_status_hz <= 50.0):
+            raise ValueError(f"fov_status_hz must be 0 (off) or 1..50, got {self.fov_status_hz}")
         if self.width_px <= 0 or self.height_px <= 0:
             raise ValueError("width_px and height_px must be > 0")
         if not 1.0 <= self.hfov_deg < 179.0:

@@ -21,6 +21,7 @@ frame. Pure numpy; angles in rad; the gimbal frame is FRD with x along the bores
 
 from __future__ import annotations
 
+import math
 from enum import Enum
 
 import numpy as np
@@ -28,6 +29,7 @@ import numpy as np
 from shared.rotations import R_from_quat, R_ned_from_body_euler, euler_from_quat, rot_x, rot_y, rot_z
 from shared.validation import require_finite
 
+EARTH_RADIUS_M = 6_371_000.0
 GIMBAL_DEVICE_FLAGS_RETRACT = 1
 GIMBAL_DEVICE_FLAGS_NEUTRAL = 2
 GIMBAL_DEVICE_FLAGS_ROLL_LOCK = 4
@@ -115,3 +117,30 @@ def servo_joint_quaternion(R_ned_from_gimbal_, R_ned_from_body) -> np.ndarray:
     pitch_j = float(np.arctan2(-M[2, 0], M[2, 2]))
     yaw_j = float(np.arctan2(-M[0, 1], M[1, 1]))
     return quat_from_euler(roll_j, pitch_j, yaw_j)
+
+
+def boresight_ground_point(camera_lat_deg: float, camera_lon_deg: float, camera_alt_m: float, ground_alt_m: float,
+                           R_ned_from_gimbal_) -> tuple[float, float] | None:
+    """Where the camera's line of sight (the gimbal frame's x axis, the image centre) meets flat
+    ground at ``ground_alt_m`` (same datum as ``camera_alt_m``): (lat_deg, lon_deg), or None when
+    it does not: at or above the horizon, the ground not below the camera, or a flat-ground hit
+    farther than the geometric horizon of a spherical earth, ``sqrt(2 R h + h^2)`` (a line of sight
+    a hair below the horizontal would otherwise "hit" the plane thousands of km away). Local
+    tangent plane at the camera (curvature drop < 1 cm within 300 m, ~2 m at 5 km)."""
+    from shared.conversion import NoGroundIntersection, ray_ground_intersection_ned
+    from shared.geodesy import GeodeticOrigin, geodetic_from_ned
+
+    require_finite(camera_lat_deg=camera_lat_deg, camera_lon_deg=camera_lon_deg, camera_alt_m=camera_alt_m,
+                   ground_alt_m=ground_alt_m)
+    R = np.asarray(R_ned_from_gimbal_, dtype=float)
+    require_finite(R_ned_from_gimbal=R)
+    origin = GeodeticOrigin(camera_lat_deg, camera_lon_deg, camera_alt_m)
+    try:
+        hit = ray_ground_intersection_ned(np.zeros(3), R[:, 0], camera_alt_m - ground_alt_m)
+    except NoGroundIntersection:
+        return None
+    h = camera_alt_m - ground_alt_m
+    if float(np.linalg.norm(hit)) > math.sqrt(2.0 * EARTH_RADIUS_M * h + h * h):
+        return None
+    lat, lon, _ = geodetic_from_ned(hit, origin)
+    return float(lat), float(lon)
