@@ -1,4 +1,4 @@
-"""``scenefix-sitl``: the synthetic world, scenario generation and the demo.
+"""``scenefix-sitl``: the synthetic world, scenario generation, the demo and log replay.
 
 Subcommands are registered in :func:`build_parser`; each has its own ``--help``.
 """
@@ -97,6 +97,23 @@ def _cmd_fake_autopilot(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from sitl.replay import ReplayError, run_replay
+
+    if args.speed is not None and not (args.speed > 0):
+        args.parser.error(f"--speed must be > 0, got {args.speed}")
+    try:
+        summary = run_replay(args.log, args.to, args.record, speed=None if args.fast else (args.speed or 1.0),
+                             frames=args.frames, config_path=args.config, overrides=args.set,
+                             autopilot_sysid=args.autopilot_sysid, gimbal_report=args.sim_gimbal_report,
+                             start_s=args.start_s, duration_s=args.duration_s)
+    except ReplayError as exc:
+        print(f"scenefix-sitl replay: {exc}", file=sys.stderr)
+        return 2
+    print(summary.format())
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scenefix-sitl",
@@ -179,6 +196,36 @@ def build_parser() -> argparse.ArgumentParser:
                     help="component of the gimbal device: 1 (ArduPilot servo mount, default) or 154")
     fa.add_argument("--gimbal-keeps-turning", action="store_true", help="rate targets never time out")
     fa.set_defaults(func=_cmd_fake_autopilot, parser=fa)
+
+    rp = sub.add_parser(
+        "replay",
+        help="play a recorded .tlog / DataFlash .bin into the real companion (or ground) process over UDP",
+        description=(
+            "Plays the autopilot's messages of LOG (.tlog, or DataFlash .bin converted to MAVLink) over a real UDP "
+            "socket into the process, paced by the autopilot's boot time, on a simulated clock (deterministic; "
+            "--fast as fast as possible). Commands the process sends are answered as the autopilot would; a log "
+            "without a gimbal gets the simulator's gimbal. Everything the process sends is recorded to --record "
+            "on the log's timeline. Damaged, truncated, duplicated or out-of-order input is skipped and counted."
+        ),
+    )
+    rp.add_argument("log", metavar="LOG", help="a .tlog or ArduPilot DataFlash .bin")
+    rp.add_argument("--to", choices=("companion", "ground"), required=True, help="the process to replay into")
+    rp.add_argument("--record", required=True, metavar="OUT.tlog", help="what the process sends, as a .tlog")
+    rp.add_argument("--frames", metavar="DIR", help="camera frames (index.csv with time_usec = boot time, images)")
+    rp.add_argument("--config", metavar="FILE", help="the process's TOML config (its links are set by the replay)")
+    rp.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                    help="config override, repeatable (e.g. --set gimbal.model=\"servo_joints\")")
+    pace = rp.add_mutually_exclusive_group()
+    pace.add_argument("--speed", type=float, default=None, metavar="X", help="X times real time (default 1)")
+    pace.add_argument("--fast", action="store_true", help="as fast as possible")
+    rp.add_argument("--autopilot-sysid", type=int, default=None,
+                    help="the recorded autopilot's system id (default: the system whose HEARTBEAT is an autopilot)")
+    rp.add_argument("--start-s", type=float, default=0.0,
+                    help="start this far into the log (s of the autopilot's boot time from its first message)")
+    rp.add_argument("--duration-s", type=_positive_float, default=None, help="replay only this long (s)")
+    rp.add_argument("--sim-gimbal-report", choices=("stabilised", "servo_joints"), default="stabilised",
+                    help="how the simulated gimbal reports, for logs without a gimbal (default stabilised)")
+    rp.set_defaults(func=_cmd_replay, parser=rp)
     return parser
 
 
