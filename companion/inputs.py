@@ -90,5 +90,11 @@ class VehicleInputs:
             return
         self.latest[kind] = Stamped(sample, now_s)
         if kind in ("HIGHRES_IMU", "SCALED_IMU"):
+            # ArduPilot streams both from the same IMU: integrate one of them (HIGHRES_IMU, m/s^2,
+            # when it is flowing; SCALED_IMU, mG, only when HIGHRES_IMU has been silent for 1 s).
+            hi = self.latest.get("HIGHRES_IMU")
+            if kind == "SCALED_IMU" and hi is not None and now_s - hi.t_rx_s < 1.0:
+                self.ignored["SCALED_IMU.duplicate_imu"] += 1
+                return
             for fn in self.imu_listeners:
                 fn(kind, sample, now_s)

@@ -7,6 +7,8 @@ propagating into a published position.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 
 
@@ -16,6 +18,10 @@ def require_finite(**arrays) -> None:
     Each keyword is an argument name and its value (scalar or array-like of numbers).
     """
     for name, value in arrays.items():
+        if type(value) is float or type(value) is int:  # the common case, without numpy's overhead
+            if not math.isfinite(value):
+                raise ValueError(f"{name} must be finite, got {value!r}")
+            continue
         try:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError) as exc:
