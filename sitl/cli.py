@@ -21,15 +21,27 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return rc
     if args.duration_s <= 0:
         return 0
-    from sitl.scenario import ScenarioConfig, generate_scenario
+    from sitl.demo_run import cmd_demo
 
-    print(f"\nsynthetic world: a {args.duration_s:g} s scenario into {args.out}/ ...", flush=True)
-    cfg = ScenarioConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s, altitude_m=50.0,
-                         preset="street", ground_fps=5.0, uav_fps=2.0, uav_width_px=960, uav_height_px=540)
-    summary = generate_scenario(cfg, progress=sys.stderr.isatty())
-    print(summary.format())
-    print(f"  map        : {Path(args.out) / 'map.png'}")
-    return 0
+    if not args.verbose:  # the processes' INFO lines would drown the progress bar; the run folder keeps the facts
+        for name in ("companion", "ground", "shared", "sitl.fake_autopilot", "sitl.fake_rover"):
+            logging.getLogger(name).setLevel(logging.WARNING)
+    try:
+        return cmd_demo(args, sys.stdout)
+    except ValueError as exc:
+        print(f"scenefix-sitl demo: {exc}", file=sys.stderr)
+        return 2
+
+
+def _cmd_evaluate(args: argparse.Namespace) -> int:
+    from sitl.demo_run import cmd_evaluate
+    from sitl.evaluate import RunError
+
+    try:
+        return cmd_evaluate(args, sys.stdout)
+    except RunError as exc:
+        print(f"scenefix-sitl evaluate: {exc}", file=sys.stderr)
+        return 2
 
 
 def _positive_float(text: str) -> float:
@@ -128,19 +140,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     demo = sub.add_parser(
         "demo",
-        help="run the built-in UAV/target scenario and print true vs computed positions",
+        help="the whole two-vehicle scheme in closed loop, with its report (make demo)",
         description=(
-            "Runs the geometry core (Eq. 8, 13-18) on a built-in scenario: a ground vehicle driving "
-            "a street and a UAV at 50 m following it with a gimbal locked on it. Prints a table of "
-            "true vs computed positions (static Eq. 16 both directions from MAVLink-quantised "
-            "telemetry, off-centre pixels, Eq. 18 propagation between looks, Eq. 8 ground fixes) "
-            "and the Eq. 16 sensitivity table."
+            "First the geometry tables (Eq. 8, 13-18 on MAVLink-quantised telemetry and the Eq. 16 "
+            "sensitivity). Then the closed loop: generate a scenario (default 120 s 'street'; "
+            "'occluded' = the fallback case), build its scene database from the survey, run the "
+            "ground and companion processes against two fake autopilots, all over real MAVLink on "
+            "UDP loopback on one simulated clock, and write RUN_DIR/report.html with its PNGs, "
+            "the tlogs of what each autopilot received and run.json. Prints the accuracy table; "
+            "exit 1 when a threshold of the preset is broken."
         ),
     )
-    demo.add_argument("--seed", type=int, default=0, help="seed for the telemetry noise (default 0)")
-    demo.add_argument("--out", default="demo_out", help="folder for the demo scenario (default demo_out/)")
-    demo.add_argument("--duration-s", type=float, default=20.0,
-                      help="length of the demo scenario in s (default 20; 0 skips it)")
+    from sitl.demo_run import add_demo_arguments
+
+    add_demo_arguments(demo)
     demo.set_defaults(func=_cmd_demo)
 
     sc = sub.add_parser(
@@ -226,6 +239,21 @@ def build_parser() -> argparse.ArgumentParser:
     rp.add_argument("--sim-gimbal-report", choices=("stabilised", "servo_joints"), default="stabilised",
                     help="how the simulated gimbal reports, for logs without a gimbal (default stabilised)")
     rp.set_defaults(func=_cmd_replay, parser=rp)
+
+    ev = sub.add_parser(
+        "evaluate",
+        help="accuracy, fix share and conformance of a run folder; exit 1 when a threshold is broken",
+        description=(
+            "Reads RUN_DIR (written by 'scenefix-sitl demo --out RUN_DIR'): the tlogs of what each "
+            "autopilot received and the scenario's truth. Per vehicle: median / p95 / max horizontal "
+            "error at arrival time, share of time with a fix; conformance of each stream to "
+            "ArduPilot's rules. Exit 1 when a threshold in run.json is broken, 2 for an unreadable folder."
+        ),
+    )
+    ev.add_argument("run_dir", metavar="RUN_DIR", help="a run folder")
+    ev.add_argument("--json", action="store_true",
+                    help='one JSON object: {"ground": {...}, "uav": {...}, "conformance": {...}}')
+    ev.set_defaults(func=_cmd_evaluate, parser=ev)
     return parser
 
 

@@ -74,7 +74,7 @@ class DemoConfig:
     duration_s: float = 120.0
     preset: str = "street"
     altitude_m: float = 50.0
-    ground_fps: float = 10.0
+    ground_fps: float = 5.0
     uav_fps: float = 5.0
     uav_width_px: int = 640
     uav_height_px: int = 360
