@@ -106,11 +106,22 @@ class AutopilotLinkTask:
             return
         self._last_check_s = now
         missing = []
+        retries = self.__dict__.setdefault("_retries", {})
         for name, hz in self.rates_hz.items():
             seen = self.last_seen_s.get(name)
             asked = self.requested_at_s.get(name, -1e9)
-            if (seen is None or now - seen > 3.0 / hz + 0.5) and now - asked > self.stream_check_s:
+            if seen is not None and now - seen <= 3.0 / hz + 0.5:
+                retries.pop(name, None)
+                continue
+            # a stream the autopilot accepts but never sends (no rangefinder fitted): ask again with
+            # back-off (2, 4, 8 ... 60 s), not every check forever
+            backoff = min(self.stream_check_s * 2 ** retries.get(name, 0), 60.0)
+            if now - asked > backoff:
                 missing.append(name)
         if missing:
-            log.info("autopilot link: streams not arriving, asking again: %s", ", ".join(missing))
+            new = [n for n in missing if n not in retries]
+            for n in missing:
+                retries[n] = retries.get(n, 0) + 1
+            (log.info if new else log.debug)("autopilot link: streams not arriving, asking again: %s",
+                                             ", ".join(missing))
             self.request_streams(missing)
