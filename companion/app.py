@@ -107,6 +107,14 @@ class CompanionApp:
         self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
                                   self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,
                                   self.feed)
+        self.telemetry = None
+        if cfg.telemetry.backend == "mavsdk":
+            from companion.telemetry_mavsdk import MavsdkTelemetry
+
+            t = cfg.telemetry
+            self.telemetry = MavsdkTelemetry(t.mavsdk_connection, t.mavsdk_system, t.mavsdk_component, self.clock,
+                                             autopilot_sysid=ap_cfg.target_system)
+            self.loop.telemetry = self.telemetry
         self.fov = None
         if cfg.camera.fov_status_hz > 0:
             self.fov = FovStatusTask(self.inputs, cfg.gimbal.attitude_model, cfg.camera.intrinsics, cfg.freshness,
@@ -186,3 +194,5 @@ class CompanionApp:
             self.camera.close()
         if hasattr(self.gimbal, "close"):
             self.gimbal.close()
+        if self.telemetry is not None:
+            self.telemetry.close()

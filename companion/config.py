@@ -324,6 +324,26 @@ class FallbackConfig:
 
 
 @dataclass(frozen=True)
+class TelemetryConfig:
+    """Where the UAV's state comes from: ``pymavlink`` (the autopilot link's ATTITUDE,
+    GLOBAL_POSITION_INT, IMU, DISTANCE_SENSOR, GPS_RAW_INT, GIMBAL_DEVICE_ATTITUDE_STATUS) or
+    ``mavsdk`` (the mavsdk package's Telemetry plugin and the Gimbal plugin's attitude, on its own
+    connection ``mavsdk_connection`` with ids ``mavsdk_system`` / ``mavsdk_component``; for PX4).
+    Outputs (GPS_INPUT, CAMERA_FOV_STATUS, ...) always go over the pymavlink link."""
+
+    backend: str = "pymavlink"
+    mavsdk_connection: str = "udpout://127.0.0.1:14540"
+    mavsdk_system: int = 1
+    mavsdk_component: int = 189
+
+    def __post_init__(self) -> None:
+        _one_of("backend", self.backend, ("pymavlink", "mavsdk"))
+        _ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
+        if not self.mavsdk_connection:
+            raise ValueError("mavsdk_connection must not be empty")
+
+
+@dataclass(frozen=True)
 class CompanionConfig:
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     streams: StreamsConfig = field(default_factory=StreamsConfig)
@@ -335,8 +355,15 @@ class CompanionConfig:
     noise: NoiseConfig = field(default_factory=NoiseConfig)
     freshness: FreshnessConfig = field(default_factory=FreshnessConfig)
     fallback: FallbackConfig = field(default_factory=FallbackConfig)
+    telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
 
     def __post_init__(self) -> None:
+        t = self.telemetry
+        if t.backend == "mavsdk" and (t.mavsdk_system, t.mavsdk_component) in (
+                (self.autopilot.source_system, self.autopilot.source_component),
+                (self.gimbal.mavsdk_system, self.gimbal.mavsdk_component)):
+            raise ValueError("telemetry.mavsdk_component must differ from autopilot.source_component and "
+                             "gimbal.mavsdk_component (separate MAVLink clients)")
         if self.partner.connection and self.partner.connection == self.autopilot.connection:
             raise ValueError("partner.connection equals autopilot.connection: leave it empty to share the link")
         if self.gimbal.backend == "mavsdk" and (self.gimbal.mavsdk_system, self.gimbal.mavsdk_component) == (

@@ -27,6 +27,9 @@ from shared.tracking import gimbal_yaw_rad
 
 log = logging.getLogger(__name__)
 
+TELEMETRY_KINDS = frozenset({"ATTITUDE", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "SCALED_IMU", "DISTANCE_SENSOR",
+                             "GPS_RAW_INT", "GIMBAL_DEVICE_ATTITUDE_STATUS"})
+
 
 @dataclass(frozen=True)
 class VisionResult:
@@ -116,13 +119,27 @@ class CompanionLoop:
             return None
         return best[1]
 
-    def _on_message(self, msg, from_autopilot: bool) -> None:
+    telemetry = None
+    """Optional second source of the UAV's state (:class:`companion.telemetry_mavsdk.MavsdkTelemetry`):
+    when set, the same kinds from the pymavlink link are not used (no double counting)."""
+
+    def _on_message(self, msg, from_autopilot: bool, from_telemetry: bool = False) -> None:
         now = self.clock.monotonic_s()
+        if from_autopilot and self.telemetry is not None and not from_telemetry \
+                and msg.get_type() in TELEMETRY_KINDS:
+            self.link_task.dispatch(msg)
+            return
         self.inputs.handle(msg, now)
+        if from_telemetry:
+            self._gimbal_history_update(msg, now)
+            return
         if not from_autopilot:
             return
         self.link_task.dispatch(msg)
         self.gimbal.handle(msg)
+        self._gimbal_history_update(msg, now)
+
+    def _gimbal_history_update(self, msg, now: float) -> None:
         kind = msg.get_type()
         if kind == "GIMBAL_DEVICE_ATTITUDE_STATUS" and msg.get_srcSystem() == self.cfg.autopilot.target_system:
             g, att = self.inputs.get(kind), self.inputs.get("ATTITUDE")
@@ -145,6 +162,9 @@ class CompanionLoop:
         """One control tick: never blocks."""
         for msg in self.ap.poll():
             self._on_message(msg, True)
+        if self.telemetry is not None:
+            for msg in self.telemetry.poll():
+                self._on_message(msg, True, from_telemetry=True)
         if self.partner is not None:
             for msg in self.partner.poll():
                 self._on_message(msg, False)

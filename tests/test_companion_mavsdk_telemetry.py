@@ -72,3 +72,23 @@ def test_mavsdk_telemetry_feeds_the_companion_inputs():
     finally:
         tel.close()
         ap.close()
+
+
+def test_companion_runs_on_mavsdk_telemetry():
+    try:
+        import mavsdk  # noqa: F401
+    except (ImportError, OSError) as exc:
+        pytest.skip(f"mavsdk native library unavailable: {exc}")
+    from sitl.assets import WorldAssets
+    from sitl.closed_loop import run_realtime
+
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 60.0, 50.0, 0)
+    app, ap = run_realtime(world, truth, WorldAssets(world), 6.0, overrides=[
+        'telemetry.backend="mavsdk"', 'telemetry.mavsdk_connection="udpout://127.0.0.1:{ap_port}"'], fps=5.0)
+    tel = app.telemetry
+    assert tel is not None and tel.connected, tel.events if tel else None
+    assert tel.received["ATTITUDE"] > 20 and tel.received["GIMBAL_DEVICE_ATTITUDE_STATUS"] > 5
+    for kind in ("ATTITUDE", "GLOBAL_POSITION_INT", "GIMBAL_DEVICE_ATTITUDE_STATUS"):
+        assert app.inputs.get(kind) is not None, kind
+    assert app.inputs.gps_fix_type is not None
