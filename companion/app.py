@@ -30,6 +30,7 @@ from companion.tracking_task import MarkerTargetDetector, TargetTracker, Vehicle
 from shared.config import describe_config
 from shared.cross_fix import CrossFixNoise
 from shared.link import MavLink, SystemClock
+from shared.signing import load_key
 
 log = logging.getLogger(__name__)
 
@@ -49,13 +50,17 @@ class CompanionApp:
         for line in describe_config(cfg):
             log.info("config: %s", line)
         ap_cfg = cfg.autopilot
-        self.autopilot_link = autopilot_link or MavLink(ap_cfg.connection, ap_cfg.source_system,
-                                                        ap_cfg.source_component, self.clock,
-                                                        heartbeat_timeout_s=ap_cfg.heartbeat_timeout_s)
+        self.autopilot_link = autopilot_link or MavLink(
+            ap_cfg.connection, ap_cfg.source_system, ap_cfg.source_component, self.clock,
+            heartbeat_timeout_s=ap_cfg.heartbeat_timeout_s,
+            signing_key=load_key(ap_cfg.signing_key_file) if ap_cfg.signing_key_file else None)
         self.partner_link = partner_link
         if self.partner_link is None and cfg.partner.connection:
-            self.partner_link = MavLink(cfg.partner.connection, ap_cfg.source_system, ap_cfg.source_component,
-                                        self.clock)
+            # its own link: only the configured partner is heard on it
+            self.partner_link = MavLink(
+                cfg.partner.connection, ap_cfg.source_system, ap_cfg.source_component, self.clock,
+                signing_key=load_key(cfg.partner.signing_key_file) if cfg.partner.signing_key_file else None,
+                signing_link_id=1, allowed_sysids={cfg.partner.sysid})
         if camera is None and cfg.camera.source != "none":
             if cfg.camera.source == "external":
                 raise ValueError("camera.source = 'external' needs a camera handed to CompanionApp")

@@ -16,7 +16,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.cli_common import add_verbose, emit, finite_float, run_command
+from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
 from shared.conversion import NoGroundIntersection, target_geodetic_from_uav, uav_geodetic_from_target
 from shared.units import heading_rad_from_deg, rad_from_deg
 
@@ -120,14 +120,17 @@ def build_parser() -> argparse.ArgumentParser:
     loc.add_argument("--uav-alt-m", type=finite_float, required=True, help="UAV altitude, m (same datum as ground)")
     _add_gimbal_args(loc)
     loc.set_defaults(func=_cmd_locate_uav)
+    add_keygen_command(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from shared.config import ConfigError
+    from shared.signing import SigningKeyError
 
     return run_command(build_parser(), argv, "scenefix-companion",
                        ((NoGroundIntersection, 3, "no position"), (ConfigError, 2, "bad configuration"),
+                        (SigningKeyError, 2, "signing key"),
                         (ConnectionError, 4, "cannot connect")))
 
 

@@ -28,6 +28,14 @@ def _positive(**values) -> None:
             raise ValueError(f"{name} must be > 0, got {v!r}")
 
 
+def _check_key_file(path: str) -> None:
+    """A configured signing key must exist, be private and well-formed now, not at the first message."""
+    if path:
+        from shared.signing import load_key
+
+        load_key(path)
+
+
 def _ids(name: str, sysid: int, compid: int) -> None:
     if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
         raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
@@ -46,10 +54,14 @@ class AutopilotConfig:
     target_component: int = 1
     heartbeat_timeout_s: float = 3.0
     stream_check_s: float = 2.0
+    signing_key_file: str = ""
+    """MAVLink 2 signing towards the autopilot (its key, 0600; ``scenefix-companion keygen FILE``);
+    empty = unsigned (ArduPilot accepts unsigned until a key is set on its side)."""
 
     def __post_init__(self) -> None:
         if not self.connection:
             raise ValueError("connection must not be empty")
+        _check_key_file(self.signing_key_file)
         _ids("our ids", self.source_system, self.source_component)
         _ids("autopilot ids", self.target_system, self.target_component)
         _positive(heartbeat_timeout_s=self.heartbeat_timeout_s, stream_check_s=self.stream_check_s)
@@ -239,8 +251,12 @@ class PartnerConfig:
     connection: str = ""
     sysid: int = 2
     publish_rate_hz: float = 5.0
+    signing_key_file: str = ""
+    """MAVLink 2 signing on the vehicle-to-vehicle link (the same key file on both vehicles, 0600):
+    unsigned, wrongly signed and replayed messages are then dropped and counted."""
 
     def __post_init__(self) -> None:
+        _check_key_file(self.signing_key_file)
         if not 1 <= self.sysid <= 255:
             raise ValueError(f"partner sysid must be 1..255, got {self.sysid}")
         _positive(publish_rate_hz=self.publish_rate_hz)

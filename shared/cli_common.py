@@ -57,3 +57,22 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: s
     except ValueError as exc:
         print(f"{prog}: error: {exc}", file=sys.stderr)
         return 2
+
+
+def add_keygen_command(sub) -> None:
+    """``keygen FILE``: a new MAVLink 2 signing key (32 random bytes as hex, mode 0600, never
+    overwrites); prints only its fingerprint. Copy the same file to both vehicles for their link."""
+
+    def _cmd(args) -> int:
+        from shared.signing import generate_key
+
+        kid = generate_key(args.file)
+        print(f"wrote a new signing key to {args.file} (mode 0600, fingerprint {kid}); copy it to the other "
+              "vehicle over a trusted channel and name it in both configs (signing_key_file)")
+        return 0
+
+    kg = sub.add_parser("keygen", help="write a new MAVLink 2 signing key file (0600)",
+                        description="Write a new 32-byte MAVLink 2 signing key (hex, mode 0600) to FILE; "
+                                    "refuses to overwrite an existing file. The key is never printed.")
+    kg.add_argument("file", metavar="FILE", help="where to write the key")
+    kg.set_defaults(func=_cmd)

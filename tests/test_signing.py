@@ -116,3 +116,29 @@ def test_unsigned_link_is_unchanged_and_signing_timestamp_follows_the_clock():
         tx.close()
     with pytest.raises(ValueError, match="32 bytes"):
         MavLink("udpin:127.0.0.1:0", 1, 191, signing_key=b"short")
+
+
+def test_companion_config_checks_the_key_file_and_its_partner_link_drops_unsigned(tmp_path):
+    from companion.config import CompanionConfig
+    from shared.config import ConfigError, load_config
+    from sitl.assets import WorldAssets
+    from sitl.closed_loop import start_closed_loop
+    from sitl.trajectory import simulate_truth
+    from sitl.world import generate_world
+
+    key = tmp_path / "partner.key"
+    generate_key(key)
+    key.chmod(0o640)
+    with pytest.raises(ConfigError, match="chmod 600"):
+        load_config(CompanionConfig, None, [f'partner.signing_key_file="{key}"'])
+    key.chmod(0o600)
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 20.0, 50.0, 0)
+    run = start_closed_loop(world, truth, WorldAssets(world), overrides=[f'partner.signing_key_file="{key}"'])
+    try:
+        run.run_until(3.0)
+        link = run.app.partner_link
+        assert link.signing and link.rejected["unsigned"] >= 20  # the emulated ground unit does not sign
+        assert run.app.inputs.get("FOLLOW_TARGET") is None
+    finally:
+        run.close()
