@@ -19,16 +19,19 @@ import sys
 import threading
 import time
 
+import numpy as np
+
 from companion.config import CompanionConfig
 from companion.control_loop import CompanionLoop
 from companion.fov_status import FovStatusTask, HistoryInputs
 from companion.gimbal_client import GimbalClient
 from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
-from companion.positions import PositionSolver, RoleSelector
+from companion.positions import GROUND_POSITIONS_UAV, PositionSolver, RoleSelector
 from companion.tracking_task import MarkerTargetDetector, TargetTracker, VehicleClassTargetDetector
 from shared.config import describe_config
 from shared.cross_fix import CrossFixNoise
+from shared.health import HealthReporter, HealthSnapshot
 from shared.link import MavLink, SystemClock
 from shared.signing import load_key
 
@@ -120,6 +123,7 @@ class CompanionApp:
             self.telemetry = MavsdkTelemetry(t.mavsdk_connection, t.mavsdk_system, t.mavsdk_component, self.clock,
                                              autopilot_sysid=ap_cfg.target_system)
             self.loop.telemetry = self.telemetry
+        self.health = HealthReporter(period_s=1.0)
         self.fov = None
         if cfg.camera.fov_status_hz > 0:
             self.fov = FovStatusTask(self.inputs, cfg.gimbal.attitude_model, cfg.camera.intrinsics, cfg.freshness,
@@ -135,6 +139,7 @@ class CompanionApp:
         self.loop.step()
         if self.fov is not None:
             self.fov.tick(self.clock.monotonic_s())
+        self.report_health(self.clock.monotonic_s())
 
     # --- real time -----------------------------------------------------------------------------
     def _vision_thread(self) -> None:
@@ -175,6 +180,7 @@ class CompanionApp:
                 now = self.clock.monotonic_s()
                 if self.fov is not None:
                     self.fov.tick(now)
+                self.report_health(now)
                 if t_end is not None and now >= t_end:
                     break
                 wake = now + poll_s
@@ -189,6 +195,44 @@ class CompanionApp:
 
     def stop(self) -> None:
         self._stop.set()
+
+    # --- health ---------------------------------------------------------------------------------
+    def health_snapshot(self, now_s: float) -> HealthSnapshot:
+        """Who positions whom, how well, how old the inputs are, what was dropped."""
+        roles, solver = self.roles, self.solver
+        sigma = None
+        if solver.ekf.initialised:
+            sigma = float(math.sqrt(max(float(np.trace(solver.ekf.cov_position_ne_m2)), 0.0)))
+        if roles.role == GROUND_POSITIONS_UAV:
+            source = "other_vehicle" if solver.last_uav_fix_t_s is not None and \
+                now_s - solver.last_uav_fix_t_s < 2.0 else ("coasting" if solver.ekf.initialised else "none")
+            reason = "own GPS lost: positioned from the ground unit"
+        else:
+            source, reason, sigma = "own_fix", "", None  # the autopilot's own GPS; we only publish the target
+        ap_age = None if self.link_task.last_autopilot_heartbeat_s is None else \
+            now_s - self.link_task.last_autopilot_heartbeat_s
+        dropped = sum(self.inputs.rejected.values()) + sum(self.inputs.ignored.values())
+        for link in (self.autopilot_link, self.partner_link):
+            if link is not None:
+                dropped += sum(link.rejected.values())
+        meas = None if solver.last_uav_fix_t_s is None else now_s - solver.last_uav_fix_t_s
+        return HealthSnapshot("companion", now_s, source, sigma, meas, ap_age,
+                              self.inputs.age_s("FOLLOW_TARGET", now_s), dropped,
+                              {"role": roles.role, "gimbal": self.gimbal.mode.value}, reason)
+
+    def report_health(self, now_s: float) -> None:
+        line, nvf, text = self.health.update(self.health_snapshot(now_s), int(now_s * 1000))
+        if line is None and text is None:
+            return
+        if line:
+            log.info("status: %s", line)
+        try:
+            for fields in nvf:
+                self.autopilot_link.send("NAMED_VALUE_FLOAT", **fields)
+            if text:
+                self.autopilot_link.send("STATUSTEXT", **text)
+        except OSError as exc:  # a link down must not stop the loop; the link task notices
+            log.debug("health report not sent: %s", exc)
 
     def close(self) -> None:
         self.stop()

@@ -58,3 +58,29 @@ def test_reporter_rate_and_source_change_texts():
                      (8.0, "scenefix ground: own_fix->coasting")]
     with pytest.raises(ValueError, match="source"):
         HealthSnapshot("ground", 0.0, "gps", None, None, None, None)
+
+
+def test_companion_reports_health_to_the_autopilot():
+    """Closed loop: the fake autopilot receives SF_* NAMED_VALUE_FLOATs at 1 Hz and a STATUSTEXT when
+    the UAV loses its GPS and the ground unit starts positioning it."""
+    from sitl.assets import WorldAssets
+    from sitl.closed_loop import start_closed_loop
+    from sitl.trajectory import simulate_truth
+    from sitl.world import generate_world
+
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 20.0, 50.0, 0)
+    run = start_closed_loop(world, truth, WorldAssets(world), gps_denied_windows_s=[(4.0, 20.0)], fps=5.0)
+    run.ap.received.setdefault("NAMED_VALUE_FLOAT", [])
+    run.ap.received.setdefault("STATUSTEXT", [])
+    try:
+        run.run_until(9.0)
+    finally:
+        run.close()
+    nvf = run.ap.received["NAMED_VALUE_FLOAT"]
+    src = [m for m in nvf if m["name"] == "SF_SRC"]
+    assert 7 <= len(src) <= 10  # 1 Hz over 9 s
+    assert src[0]["value"] == 1.0 and src[-1]["value"] == 2.0  # own GPS, then positioned by the ground
+    assert all(math.isfinite(m["value"]) for m in nvf)
+    texts = [m["text"] for m in run.ap.received["STATUSTEXT"]]
+    assert any("own_fix->other_vehicle" in t for t in texts), texts
