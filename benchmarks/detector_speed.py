@@ -64,7 +64,7 @@ def main(argv=None) -> int:
 
     rows = []
     for name, det in (("torch eager", tdet), ("onnxruntime", odet)):
-        e2e = _time(lambda f, d=det: d.detect(f, conf=0.25), frames)
+        e2e = _time(lambda f, d=det: d.detect(f), frames)  # the model's own thresholds, as at run time
         net = _time(lambda t, d=det: d.infer(t), x, warmup=2)
         rows.append((name, e2e, net))
     w, h = meta.input_size
@@ -82,9 +82,9 @@ def main(argv=None) -> int:
     hist = extra.get("history") or []
     if hist:
         tr = sum(h.get("train_s", 0.0) for h in hist)
-        print(f"training of {model_path.name}: {len(hist)} epochs recorded, {tr / 60:.1f} min in the training loop "
-              f"(excluding validation); wall time {extra.get('wall_s', float('nan')) / 60:.1f} min "
-              f"(see shared/detector/models/README.md)")
+        print(f"last training run of {model_path.name}: {len(hist)} epochs recorded, {tr / 60:.1f} min in the "
+              f"training loop (excluding validation); wall time {extra.get('wall_s', float('nan')) / 60:.1f} min "
+              f"(all stages: shared/detector/models/README.md)")
     return 0
 
 

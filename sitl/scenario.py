@@ -211,13 +211,23 @@ def visible_boxes(ids: np.ndarray, lo: int, hi: int, min_px: int) -> dict[int, t
     return out
 
 
-def yolo_lines(res: RenderResult, assets: WorldAssets, include_vehicle: bool) -> list[str]:
+def yolo_lines(res: RenderResult, assets: WorldAssets, include_vehicle: bool, min_side_per_640_px: float = 12.0,
+               min_fill: float = 0.5) -> list[str]:
+    """The frame's YOLO label lines. A sign is labelled only where it is a detectable object: at
+    least ``MIN_LABEL_PX`` visible pixels, the shorter side of its visible box at least
+    ``min_side_per_640_px`` px per 640 px of frame width (12 px on the 640 x 480 ground camera, 24 px
+    on a 1280-wide UAV frame: the same angular size at any resolution), and its visible pixels filling
+    at least ``min_fill`` of that box (not a sign seen edge-on, e.g. the thin diagonal sliver a
+    vertical sign is from 50 m above, nor one mostly hidden behind a tree). The ground vehicle (UAV
+    frames, ``include_vehicle``) is labelled from 20 visible pixels."""
     H, W = res.ids.shape
+    min_side = max(MIN_LABEL_SIDE_PX, min_side_per_640_px * W / 640.0)
     lines = []
     boxes = visible_boxes(res.ids, SIGN_ID0, TREE_ID0, MIN_LABEL_PX)
-    for pid, (b, _) in sorted(boxes.items()):
-        if b[2] - b[0] < MIN_LABEL_SIDE_PX or b[3] - b[1] < MIN_LABEL_SIDE_PX:
-            continue  # a sign seen edge-on (e.g. from above) is not a detectable sign
+    for pid, (b, cnt) in sorted(boxes.items()):
+        bw, bh = b[2] - b[0], b[3] - b[1]
+        if min(bw, bh) < min_side or cnt < min_fill * bw * bh:
+            continue  # too small, edge-on or mostly hidden: not a detectable sign
         kind, _sid = assets.id_info[pid]
         lines.append(_yolo(LABEL_CLASSES.index(kind), b, W, H))
     if include_vehicle:

@@ -225,3 +225,69 @@ def test_repeat_factor_sampling():
     order = epoch_order(np.random.default_rng(0), r)
     assert sorted(order.tolist()) == list(range(8)) + [8, 8, 9]
     assert repeat_factors(samples, 3, 0.0).tolist() == [1.0] * 10
+
+
+def test_calibrated_thresholds_and_min_side_are_carried_and_used(trained, onnx_path, tiny, tmp_path, capsys):
+    import dataclasses
+
+    from shared.detector.evaluation import best_f1_thresholds, evaluate_at, predict_samples
+    from shared.detector.model import save_checkpoint
+
+    model, meta, extra = load_checkpoint(trained.out)
+    assert set(meta.conf_thresholds) == set(meta.class_names)  # train calibrated every class on val
+    assert all(0.05 <= c <= 1.0 for c in meta.conf_thresholds.values())
+    ort_det = load_detector(onnx_path)
+    assert ort_det.meta.conf_thresholds == meta.conf_thresholds  # export carries them
+    assert ort_det.thresholds().tolist() == [meta.conf_thresholds[n] for n in meta.class_names]
+    assert ort_det.thresholds(0.3).tolist() == [0.3] * 3
+    samples = load_split(load_data_yaml(tiny / "overfit.yaml"), "val")
+    img = read_image(samples[0].image_path)
+    d = ort_det.detect(img)  # default: the model's own thresholds
+    thr = ort_det.thresholds()
+    assert all(s >= thr[c] for s, c in zip(d.scores, d.classes, strict=True))
+    # the thresholds are the F1 peaks on val, and F1 there is what evaluate_at reports
+    images = predict_samples(TorchDetector(model, meta), samples)
+    cal = best_f1_thresholds(images, meta.class_names)
+    assert {k: c for k, (c, _f) in cal.items()} == meta.conf_thresholds
+    rep = evaluate_at(images, meta.class_names, [meta.conf_thresholds[n] for n in meta.class_names])
+    for n, (c, f1) in cal.items():
+        assert rep.per_class[n]["f1"] == pytest.approx(f1, abs=1e-9) and rep.per_class[n]["conf"] == c
+    # a minimum side (px per 640 px of frame width) drops smaller boxes of that class only
+    all_d = ort_det.detect(img, conf=0.05)
+    side = np.minimum(all_d.boxes[:, 2] - all_d.boxes[:, 0], all_d.boxes[:, 3] - all_d.boxes[:, 1])
+    cut = float(np.median(side)) * 640.0 / img.shape[1]
+    strict = dataclasses.replace(meta, min_side_per_640_px={"shop_sign": cut})
+    save_checkpoint(tmp_path / "strict.pt", model, strict, extra)
+    sd = TorchDetector.from_checkpoint(tmp_path / "strict.pt")
+    got = sd.detect(img, conf=0.05)
+    gside = np.minimum(got.boxes[:, 2] - got.boxes[:, 0], got.boxes[:, 3] - got.boxes[:, 1])
+    shop = list(meta.class_names).index("shop_sign")
+    assert all(s >= cut * img.shape[1] / 640.0 - 1e-6 for s, c in zip(gside, got.classes, strict=True) if c == shop)
+    assert (got.classes != shop).sum() == (all_d.classes != shop).sum()
+    assert len(sd.detect(img, conf=0.05, min_size=False)) == len(all_d)
+    # the CLI: calibrate rewrites the thresholds; eval reports P/R/F1 at them
+    assert detector_main(["calibrate", "--model", str(trained.out), "--data", str(tiny / "overfit.yaml"),
+                          "--out", str(tmp_path / "cal.pt")]) == 0
+    assert "confidence thresholds from the F1 peak" in capsys.readouterr().out
+    assert load_checkpoint(tmp_path / "cal.pt")[1].conf_thresholds == meta.conf_thresholds
+    assert detector_main(["eval", "--model", str(tmp_path / "cal.pt"), "--data", str(tiny / "overfit.yaml"),
+                          "--json"]) == 0
+    ev = json.loads(capsys.readouterr().out)
+    assert {n: ev["per_class"][n]["conf"] for n in meta.class_names} == meta.conf_thresholds
+
+
+def test_metadata_without_thresholds_reads_and_bad_values_are_refused():
+    from shared.detector.meta import DEFAULT_CONF, ModelMeta
+    from shared.detector.model import default_meta
+
+    d = default_meta(("a", "b"), (64, 64)).to_dict()
+    del d["conf_thresholds"], d["min_side_per_640_px"]  # an earlier version-1 file
+    m = ModelMeta.from_dict(d)
+    assert m.conf_for("a") == DEFAULT_CONF and m.min_side_px("a", 1280) == 0.0
+    m = ModelMeta.from_dict({**d, "conf_thresholds": {"a": 0.4}, "min_side_per_640_px": {"b": 12}})
+    assert m.conf_for("a") == 0.4 and m.conf_for("b") == DEFAULT_CONF and m.min_side_px("b", 1280) == 24.0
+    assert ModelMeta.from_json(m.to_json()) == m
+    with pytest.raises(CheckpointError, match="conf_thresholds"):
+        ModelMeta.from_dict({**d, "conf_thresholds": {"zebra": 0.4}}, "x.pt")
+    with pytest.raises(CheckpointError, match="min_side_per_640_px"):
+        ModelMeta.from_dict({**d, "min_side_per_640_px": {"a": "big"}}, "x.pt")

@@ -26,7 +26,7 @@ from shared.detector.decode import (
     to_tensor,
     yolov8_candidates,
 )
-from shared.detector.meta import ONNX_METADATA_KEY, CheckpointError, ModelMeta, Normalisation
+from shared.detector.meta import DEFAULT_CONF, ONNX_METADATA_KEY, CheckpointError, ModelMeta, Normalisation
 
 log = logging.getLogger(__name__)
 
@@ -58,10 +58,29 @@ class DetectorBase:
         x, lb = self.preprocess(image_bgr)
         return self.infer(x), lb
 
-    def detect(self, image_bgr: np.ndarray, conf: float = 0.25, iou: float = 0.5, max_det: int = 100) -> Detections:
+    def thresholds(self, conf: float | None = None) -> np.ndarray:
+        """Per-class confidence thresholds: ``conf`` for every class, or (``None``) the model's own
+        (chosen where F1 peaks on validation data; 0.25 for a model without them)."""
+        meta = getattr(self, "meta", None)
+        if conf is not None:
+            return np.full(len(self.class_names), float(conf))
+        return np.array([meta.conf_for(n) if meta is not None else DEFAULT_CONF for n in self.class_names])
+
+    def detect(self, image_bgr: np.ndarray, conf: float | None = None, iou: float = 0.5, max_det: int = 100,
+               min_size: bool = True) -> Detections:
+        """Detections in ``image_bgr``: above ``conf`` (default: the model's per-class thresholds),
+        NMS at ``iou``; with ``min_size``, boxes smaller than the model's per-class minimum side
+        (its labels' rule, scaled to this frame's width) are dropped."""
         out, lb = self.raw(image_bgr)
-        boxes, scores, classes = self.candidates(out, conf)
-        return postprocess(boxes, scores, classes, lb, self.class_names, conf, iou, max_det)
+        thr = self.thresholds(conf)
+        boxes, scores, classes = self.candidates(out, float(thr.min()))
+        keep = scores >= thr[classes]
+        meta = getattr(self, "meta", None)
+        if min_size and meta is not None and meta.min_side_per_640_px and len(boxes):
+            mins = np.array([meta.min_side_px(n, lb.src_w) * lb.scale for n in self.class_names])  # input px
+            keep &= np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1]) >= mins[classes]
+        return postprocess(boxes[keep], scores[keep], classes[keep], lb, self.class_names, float(thr.min()), iou,
+                           max_det)
 
 
 def _session(path: Path, threads: int | None):

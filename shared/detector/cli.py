@@ -75,13 +75,30 @@ def _size(text: str) -> tuple[int, int]:
     return parts[0], parts[1]
 
 
+def _min_side(text: str) -> dict:
+    out = {}
+    for item in (t.strip() for t in text.split(",")):
+        if not item:
+            continue
+        name, sep, px = item.partition("=")
+        try:
+            v = float(px)
+        except ValueError:
+            v = -1.0
+        if not sep or not name.strip() or not v >= 0:
+            raise argparse.ArgumentTypeError(f"expected CLASS=PX[,CLASS=PX...] (e.g. road_sign=12), got {text!r}")
+        out[name.strip()] = v
+    return out
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from shared.detector.train import TrainConfig, train
 
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, imgsz=args.imgsz, crop=args.crop,
                       batch=args.batch, lr=args.lr, seed=args.seed, augment=not args.no_augment,
                       val_max_images=args.val_max, progress=not args.no_progress,
-                      repeat_threshold=args.repeat_threshold)
+                      repeat_threshold=args.repeat_threshold, min_side=args.min_side or {},
+                      calibrate=not args.no_calibrate, init=args.init)
     if args.threads:
         import torch
 
@@ -95,13 +112,14 @@ def _cmd_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _print_report(report, n_images: int, conf: float) -> None:
-    print(f"images {n_images}  conf >= {conf}")
-    print(f"{'class':<16} {'n':>5} {'P':>6} {'R':>6} {'F1':>6} {'mAP50':>6} {'mAP50-95':>8}")
+def _print_report(report, n_images: int, conf: float | None) -> None:
+    print(f"images {n_images}  conf >= {conf if conf is not None else 'the model thresholds (column conf)'}")
+    print(f"{'class':<16} {'n':>5} {'conf':>5} {'P':>6} {'R':>6} {'F1':>6} {'mAP50':>6} {'mAP50-95':>8}")
     for name, m in report.per_class.items():
-        print(f"{name:<16} {m['n_true']:>5} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
+        c = m.get("conf", conf)
+        print(f"{name:<16} {m['n_true']:>5} {c:5.3f} {m['precision']:6.3f} {m['recall']:6.3f} {m['f1']:6.3f} "
               f"{m['map50']:6.3f} {m['map50_95']:8.3f}")
-    print(f"{'all':<16} {'':>5} {report.precision:6.3f} {report.recall:6.3f} {report.f1:6.3f} "
+    print(f"{'all':<16} {'':>5} {'':>5} {report.precision:6.3f} {report.recall:6.3f} {report.f1:6.3f} "
           f"{report.map50:6.3f} {report.map50_95:8.3f}")
 
 
@@ -133,6 +151,19 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     else:
         print(f"model {args.model} ({det.backend}), {spec.yaml_path} split {split}")
         _print_report(report, len(images), args.conf)
+    return 0
+
+
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from shared.detector.data import check_images, load_data_yaml, load_split
+    from shared.detector.train import calibrate_checkpoint
+
+    spec = load_data_yaml(args.data)
+    samples = load_split(spec, args.split)
+    check_images(samples)
+    cal = calibrate_checkpoint(args.model, samples, args.out, args.min_side)
+    print(f"{args.out or args.model}: confidence thresholds from the F1 peak on {len(samples)} {args.split} images: "
+          + ", ".join(f"{k} {c:.3f} (F1 {f:.3f})" for k, (c, f) in cal.items()))
     return 0
 
 
@@ -216,8 +247,29 @@ def build_parser() -> argparse.ArgumentParser:
                          "0 turns it off (default 0.3)")
     tr.add_argument("--val-max", type=int, default=None, help="validate on at most this many val images")
     tr.add_argument("--threads", type=int, default=None, help="torch threads (default: all cores)")
+    tr.add_argument("--min-side", type=_min_side, default=None, metavar="CLASS=PX[,CLASS=PX]",
+                    help="the labels' minimum shorter box side per class, px per 640 px of frame width; stored in "
+                         "the model, whose detections then follow the same rule (e.g. road_sign=12,shop_sign=12)")
+    tr.add_argument("--init", default=None, metavar="MODEL.pt",
+                    help="start from this checkpoint's weights (same classes and architecture; fine-tuning)")
+    tr.add_argument("--no-calibrate", action="store_true",
+                    help="do not choose per-class confidence thresholds (F1 peak on the val split) at the end")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")
     tr.set_defaults(func=_cmd_train)
+
+    ca = sub.add_parser(
+        "calibrate", help="store per-class confidence thresholds (F1 peak on validation data) in a .pt",
+        description="Run a .pt checkpoint on a split (val by default; never the test set) and store, per "
+                    "class, the confidence where its F1 (Eq. 3) peaks as the model's default threshold. "
+                    "train does this at its end; export carries the thresholds into the ONNX model.")
+    ca.add_argument("--model", required=True, help="model.pt (rewritten unless --out)")
+    ca.add_argument("--data", required=True, help="data.yaml")
+    ca.add_argument("--split", choices=("train", "val", "test"), default="val", help="split (default val)")
+    ca.add_argument("--out", default=None, help="write the calibrated checkpoint here instead")
+    ca.add_argument("--min-side", type=_min_side, default=None, metavar="CLASS=PX[,CLASS=PX]",
+                    help="first replace the model's minimum box sides (px per 640 px of frame width; detections "
+                         "smaller are dropped), e.g. a little under the labels' rule to absorb box-size error")
+    ca.set_defaults(func=_cmd_calibrate)
 
     ev = sub.add_parser(
         "eval", help="precision/recall/F1 (Eq. 1-3) and mAP of a model on a dataset split",
@@ -227,7 +279,8 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--model", required=True, help="model.pt or model.onnx")
     ev.add_argument("--data", required=True, help="data.yaml")
     ev.add_argument("--split", choices=("train", "val", "test"), default=None, help="split (default test, else val)")
-    ev.add_argument("--conf", type=float, default=0.25, help="confidence threshold for P/R/F1 (default 0.25)")
+    ev.add_argument("--conf", type=float, default=None,
+                    help="confidence threshold for P/R/F1 (default: the model's per-class thresholds, else 0.25)")
     ev.add_argument("--plots", default=None, metavar="DIR", help="write f1_confidence.png and pr_curve.png here")
     ev.add_argument("--names", default=None, help="class names for a YOLOv8 export without names metadata")
     ev.add_argument("--threads", type=int, default=None, help="inference threads (default: all cores)")
@@ -248,7 +301,8 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--model", default=None, help="model .pt/.onnx (default: the shipped model)")
     pr.add_argument("--source", required=True, help="an image or a folder of images")
     pr.add_argument("--out", default=None, help="folder for prediction .txt files (default: print)")
-    pr.add_argument("--conf", type=float, default=0.25, help="confidence threshold (default 0.25)")
+    pr.add_argument("--conf", type=float, default=None,
+                    help="confidence threshold (default: the model's per-class thresholds, else 0.25)")
     pr.add_argument("--iou", type=float, default=0.5, help="NMS IoU threshold (default 0.5)")
     pr.add_argument("--names", default=None, help="class names for a YOLOv8 export without names metadata")
     pr.add_argument("--threads", type=int, default=None, help="inference threads (default: all cores)")

@@ -1,5 +1,7 @@
 """What a detector model carries besides its weights: class names, input size, normalisation, the
-architecture and a format version. Stored in ``.pt`` checkpoints and in ONNX metadata (key
+architecture, a format version, and how its output is read by default: per-class confidence
+thresholds (chosen where F1 peaks on validation data) and per-class minimum box sizes (the label
+rule of its training data). Stored in ``.pt`` checkpoints and in ONNX metadata (key
 ``scenefix``), so every backend preprocesses and decodes the same way. Pure python, no torch."""
 
 from __future__ import annotations
@@ -10,6 +12,7 @@ from dataclasses import asdict, dataclass, field
 FORMAT_NAME = "scenefix-detector"
 FORMAT_VERSION = 1
 ONNX_METADATA_KEY = "scenefix"
+DEFAULT_CONF = 0.25  # confidence threshold of a model without calibrated thresholds
 
 
 class CheckpointError(ValueError):
@@ -40,6 +43,12 @@ class ModelMeta:
     normalisation: Normalisation = field(default_factory=Normalisation)
     arch: dict = field(default_factory=dict)  # name, stride and constructor arguments
     format_version: int = FORMAT_VERSION
+    # class name -> default confidence threshold (argmax of F1 vs confidence on validation data);
+    # classes not listed use DEFAULT_CONF
+    conf_thresholds: dict = field(default_factory=dict)
+    # class name -> minimum shorter box side, px per 640 px of source-frame width (the training
+    # labels' rule: smaller boxes are not objects of that class); classes not listed: no minimum
+    min_side_per_640_px: dict = field(default_factory=dict)
 
     @property
     def stride(self) -> int:
@@ -48,6 +57,13 @@ class ModelMeta:
     @property
     def num_classes(self) -> int:
         return len(self.class_names)
+
+    def conf_for(self, name: str) -> float:
+        return float(self.conf_thresholds.get(name, DEFAULT_CONF))
+
+    def min_side_px(self, name: str, src_width_px: int) -> float:
+        """The smallest shorter box side of class ``name`` in a frame ``src_width_px`` wide."""
+        return float(self.min_side_per_640_px.get(name, 0.0)) * src_width_px / 640.0
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -78,7 +94,18 @@ class ModelMeta:
             raise CheckpointError(f"{source}: malformed model metadata: {exc!r}") from exc
         if not names or w <= 0 or h <= 0:
             raise CheckpointError(f"{source}: malformed model metadata: class_names={names}, input_size={w}x{h}")
-        return cls(names, (w, h), norm, arch, version)
+        per_class = []
+        for key in ("conf_thresholds", "min_side_per_640_px"):  # optional (absent in older version-1 files)
+            v = d.get(key) or {}
+            try:
+                v = {str(k): float(x) for k, x in dict(v).items()}
+            except (TypeError, ValueError) as exc:
+                raise CheckpointError(f"{source}: malformed model metadata {key}: {v!r}") from exc
+            unknown = sorted(set(v) - set(names))
+            if unknown or any(not x >= 0.0 for x in v.values()):
+                raise CheckpointError(f"{source}: malformed model metadata {key}: {v!r} (classes {list(names)})")
+            per_class.append(v)
+        return cls(names, (w, h), norm, arch, version, *per_class)
 
     @classmethod
     def from_json(cls, text: str, source: str = "model") -> ModelMeta:

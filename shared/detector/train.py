@@ -8,6 +8,7 @@ offset at object centres, each normalised by the number of objects.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import logging
 import math
@@ -57,6 +58,11 @@ class TrainConfig:
     stop_after_epoch: int | None = None  # end this run after that epoch (0-based), as if interrupted
     progress: bool = True
     widths: tuple[int, ...] | None = None
+    # class -> minimum shorter box side, px per 640 px of frame width: the labels' rule, stored in the
+    # model so that its detections follow it too (see ModelMeta.min_side_per_640_px)
+    min_side: dict = field(default_factory=dict)
+    calibrate: bool = True  # choose per-class confidence thresholds on the whole val split at the end
+    init: str | None = None  # start from this checkpoint's weights (same classes and architecture); fresh optimiser
     aug: AugmentConfig = field(default_factory=AugmentConfig)
 
 
@@ -147,6 +153,29 @@ def epoch_order(rng: np.random.Generator, factors: np.ndarray) -> np.ndarray:
     return rng.permutation(np.repeat(np.arange(len(factors)), reps))
 
 
+def calibrate_checkpoint(path, samples: list[Sample], out=None, min_side: dict | None = None) -> dict:
+    """Choose each class's confidence threshold where its F1 peaks on ``samples`` (validation
+    data, never the test set) and store the thresholds in the checkpoint's metadata (``out``,
+    default in place), so that ``detect()`` uses them by default; ``min_side`` first replaces the
+    model's minimum box sides (``ModelMeta.min_side_per_640_px``). Returns ``{class: (conf, f1)}``."""
+    from shared.detector.evaluation import best_f1_thresholds, predict_samples
+    from shared.detector.model import load_checkpoint
+
+    model, meta, extra = load_checkpoint(path)
+    if min_side is not None:
+        unknown = sorted(set(min_side) - set(meta.class_names))
+        if unknown:
+            raise CheckpointError(f"{path}: min_side names {unknown}, which are not its classes {meta.class_names}")
+        meta = dataclasses.replace(meta, min_side_per_640_px={k: float(v) for k, v in min_side.items()})
+    images = predict_samples(TorchDetector(model, meta), samples)
+    cal = best_f1_thresholds(images, meta.class_names)
+    meta = dataclasses.replace(meta, conf_thresholds={k: c for k, (c, _f) in cal.items()})
+    extra = dict(extra)
+    extra["calibration"] = {"images": len(samples), "f1_peak": {k: [c, round(f, 4)] for k, (c, f) in cal.items()}}
+    save_checkpoint(out or path, model, meta, extra)
+    return cal
+
+
 def _seed_everything(seed: int) -> None:
     torch.manual_seed(seed)
     try:
@@ -207,7 +236,11 @@ def _train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
 
     _seed_everything(cfg.seed)
     arch_kw = {"widths": cfg.widths} if cfg.widths else {}
-    meta = default_meta(spec.names, cfg.imgsz, **arch_kw)
+    unknown = sorted(set(cfg.min_side) - set(spec.names))
+    if unknown:
+        raise DatasetError(f"--min-side names {unknown}, which are not classes of {spec.yaml_path} ({spec.names})")
+    meta = dataclasses.replace(default_meta(spec.names, cfg.imgsz, **arch_kw),
+                               min_side_per_640_px={k: float(v) for k, v in cfg.min_side.items()})
     model = build_model(meta).to(memory_format=torch.channels_last)
     decay, no_decay = [], []
     for name, p in model.named_parameters():
@@ -229,12 +262,21 @@ def _train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
 
     start_epoch, best_fit, best_epoch, best_metrics, history, prior_wall = 0, -1.0, -1, {}, [], 0.0
     lp = last_path(out)
+    if cfg.init and not resume:
+        src = read_checkpoint(cfg.init)
+        old = ModelMeta.from_dict(src, str(cfg.init))
+        if old.class_names != meta.class_names or old.arch != meta.arch:
+            raise CheckpointError(f"{cfg.init}: --init model has classes {old.class_names}, arch {old.arch}; this run "
+                                  f"has {meta.class_names}, {meta.arch}")
+        model.load_state_dict(src["state_dict"])
+        log.info("initialised from %s (trained %s epochs)", cfg.init, len(src.get("extra", {}).get("history", [])))
     if resume:
         if not lp.is_file():
             raise CheckpointError(f"{lp}: nothing to resume (no last-state file beside {out})")
         state = read_checkpoint(lp)
         old = ModelMeta.from_dict(state, str(lp))
-        if old.class_names != meta.class_names or old.input_size != meta.input_size or old.arch != meta.arch:
+        if old.class_names != meta.class_names or old.input_size != meta.input_size or old.arch != meta.arch \
+                or old.min_side_per_640_px != meta.min_side_per_640_px:
             raise CheckpointError(f"{lp}: trained with classes {old.class_names}, input {old.input_size}, "
                                   f"arch {old.arch}; this run has {meta.class_names}, {meta.input_size}, {meta.arch}")
         model.load_state_dict(state["state_dict"])
@@ -298,9 +340,14 @@ def _train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
                                           "history": history, "config": cfg_dict, "wall_s": wall_s})
         if cfg.stop_after_epoch is not None and epoch >= cfg.stop_after_epoch:
             break
-    wall = prior_wall + time.perf_counter() - t0
     if best_epoch < 0:
         raise CheckpointError(f"{out}: nothing trained (resumed after the last epoch, {cfg.epochs})")
+    if cfg.calibrate:
+        full_val = load_split(spec, "val")
+        cal = calibrate_checkpoint(out, full_val)
+        log.info("confidence thresholds (F1 peak on %d val images): %s", len(full_val),
+                 ", ".join(f"{k} {c:.3f} (F1 {f:.3f})" for k, (c, f) in cal.items()))
+    wall = prior_wall + time.perf_counter() - t0
     log.info("best epoch %d: %s", best_epoch + 1, json.dumps({k: round(v, 4) for k, v in best_metrics.items()
                                                                if isinstance(v, float)}))
     return TrainResult(out, best_epoch, best_metrics, history, wall, count_parameters(model))

@@ -1,0 +1,63 @@
+#!/bin/bash
+# Reproduces shared/detector/models/signs.pt + signs.onnx (see README.md beside this file).
+#   bash shared/detector/models/reproduce.sh [WORKDIR]     (from the repository root; WORKDIR default /tmp/det_work)
+# Seeds: training worlds 1-3, 5-8, 10-12, 14, 15; validation 4; held-out test 9 (README tables) and 13
+# (tests/test_detector_heldout.py). Training starts from the model shipped at git 92f44f8.
+set -euo pipefail
+W=${1:-/tmp/det_work}; D=$W/data; V=$W/views; S=.venv/bin/scenefix-sitl; T=.venv/bin/scenefix-detector
+N="names: [road_sign, shop_sign, ground_vehicle]"
+mkdir -p "$D" "$V"
+
+# 1. driven scenarios (every 4th frame labelled by the simulator's label rule)
+for seed in 1 2 3 5 6 7; do for p in street occluded dark; do
+  $S scenario --out $D/tr_${p}_${seed} --seed $seed --duration-s 60 --altitude-m 50 --preset $p --ground-fps 5 \
+    --uav-fps 2.5 --no-survey -q
+done; done
+for p in street occluded dark; do
+  $S scenario --out $D/val_${p}_4 --seed 4 --duration-s 30 --altitude-m 50 --preset $p --ground-fps 5 --uav-fps 2.5 \
+    --no-survey -q
+  $S scenario --out $D/test_${p}_9 --seed 9 --duration-s 60 --altitude-m 50 --preset $p --ground-fps 5 --uav-fps 5 \
+    --no-survey -q
+done
+# 2. still views at every approach of every intersection (all of a world's road signs)
+i=0; for seed in 1 2 3 5 6 7 8 10 11 12 14 15; do
+  p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
+  .venv/bin/python -m sitl.simviews --out $V/v${seed}_$p --seed $seed --preset $p
+done
+for p in street dark; do .venv/bin/python -m sitl.simviews --out $V/val4_$p --seed 4 --preset $p; done
+
+# 3. data.yaml files
+{ echo "path: $D"; echo "train:"
+  for seed in 1 2 3 5 6 7; do for p in street occluded dark; do echo "  - tr_${p}_${seed}/labels/images"; done; done
+  echo "val:"; for p in street occluded dark; do echo "  - val_${p}_4/labels/images"; done; echo "$N"; } > $D/train.yaml
+{ echo "path: $W"; echo "train:"
+  for seed in 1 2 3 5 6 7; do for p in street occluded dark; do echo "  - data/tr_${p}_${seed}/labels/images"; done; done
+  for v in v10_occluded v11_dark v12_street v14_occluded v15_dark v1_street v2_occluded v3_dark v5_street v6_occluded \
+    v7_dark v8_street; do echo "  - views/$v/images"; done  # this order (the sample order)
+  echo "val:"; for p in street occluded dark; do echo "  - data/val_${p}_4/labels/images"; done
+  echo "  - views/val4_street/images"; echo "  - views/val4_dark/images"; echo "$N"; } > $W/train_b.yaml
+for p in street occluded dark; do for v in ground uav; do
+  ls $D/test_${p}_9/labels/images/*/${v}_*.jpg > $D/test_${p}_$v.txt
+  printf "path: $D\ntest: test_${p}_$v.txt\n$N\n" > $D/test_${p}_$v.yaml
+done; done
+for v in ground uav; do cat $D/test_*_$v.txt > $D/test_all_$v.txt; printf "path: $D\ntest: test_all_$v.txt\n$N\n" > $D/test_all_$v.yaml; done
+printf "path: $D\ntest:\n  - test_street_9/labels/images\n  - test_occluded_9/labels/images\n  - test_dark_9/labels/images\n$N\n" > $D/test_all.yaml
+
+# 4. training: A = the previous model fine-tuned on the relabelled scenarios; B = A on scenarios + views
+git show 92f44f8:shared/detector/models/signs.pt > $W/init_92f44f8.pt
+$T train --data $D/train.yaml --out $W/stageA.pt --init $W/init_92f44f8.pt --epochs 5 --imgsz 640,480 \
+  --crop 256,192 --batch 8 --lr 2e-3 --seed 0 --val-max 120 --repeat-threshold 0.4 --threads 1 \
+  --min-side road_sign=12,shop_sign=12
+$T train --data $W/train_b.yaml --out $W/signs_b.pt --init $W/stageA.pt --epochs 3 --imgsz 640,480 \
+  --crop 256,192 --batch 8 --lr 1.5e-3 --seed 0 --val-max 160 --repeat-threshold 0.4 --threads 1 \
+  --min-side road_sign=12,shop_sign=12
+# (train ends by choosing per-class confidence thresholds at the F1 peak on the whole val split)
+
+# 5. ship: detections under 10 px per 640 px are dropped (a little under the labels' 12 px, for the box-size
+#    error there; chosen on val), thresholds re-chosen with that filter on val; then measure
+cp $W/signs_b.pt shared/detector/models/signs.pt
+$T calibrate --model shared/detector/models/signs.pt --data $W/train_b.yaml --min-side road_sign=10,shop_sign=10
+$T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
+for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
+  $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_$s
+done

@@ -1,0 +1,98 @@
+"""Labelled still frames of the simulator's world for detector training, from the ground camera at
+the approaches of every scene: 3 distances before each of the 4 approach stops of all 9 inner
+intersections, 5 pans. A driven scenario passes about one road sign a minute (road signs face one
+approach street only), so its frames hold few distinct road signs; these views see every road sign
+of a world from the street it faces. Labels by the simulator's own rule (``sitl.scenario.yolo_lines``).
+
+    python -m sitl.simviews --out DIR --seed N [--preset street|occluded|dark]
+
+writes ``DIR/images/train/*.jpg``, ``DIR/labels/train/*.txt`` and ``DIR/data.yaml``: every view that
+shows a road sign, and a seeded ``--other-fraction`` of the views that show only shop signs.
+Deterministic for its arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+DISTANCES_M = (12.0, 20.0, 28.0)  # camera before the intersection centre (the route stops at 18 m)
+PANS_DEG = (-40.0, -20.0, 0.0, 20.0, 40.0)
+JPEG_QUALITY = 95
+
+
+def write_views(out, seed: int, preset: str = "street", other_fraction: float = 0.15,
+                max_scenes: int | None = None) -> dict:
+    """Render and write the views of world ``seed`` (of its first ``max_scenes`` scenes; default all);
+    returns counts (views, images, labels per class)."""
+    from sitl.assets import WorldAssets
+    from sitl.render import GROUND_INTRINSICS, CameraPose, apply_lighting
+    from sitl.scenario import LABEL_CLASSES, yolo_lines
+    from sitl.trajectory import CAMERA_HEIGHT_M
+    from sitl.world import LANE_OFFSET_M, generate_world
+
+    out = Path(out)
+    for sub in ("images/train", "labels/train"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    world = generate_world(seed, preset)
+    assets = WorldAssets(world)
+    lighting = "dark" if preset == "dark" else "light"
+    rng = np.random.default_rng([int(seed), 77])
+    counts = {"views": 0, "images": 0, **{n: 0 for n in LABEL_CLASSES}}
+    for sc in world.scenes[:max_scenes]:
+        node = np.array(sc["node_en_m"], float)
+        for name, d in (("N", (0.0, 1.0)), ("E", (1.0, 0.0)), ("S", (0.0, -1.0)), ("W", (-1.0, 0.0))):
+            d = np.array(d)
+            right = np.array([d[1], -d[0]])
+            base = math.atan2(d[0], d[1])
+            for dist in DISTANCES_M:
+                cam = node - dist * d + LANE_OFFSET_M * right
+                for pan in PANS_DEG:
+                    counts["views"] += 1
+                    keep_other = rng.random() < other_fraction  # drawn for every view: deterministic
+                    pose = CameraPose(np.array([cam[0], cam[1], CAMERA_HEIGHT_M]),
+                                      (base + math.radians(pan)) % (2 * math.pi), 0.0, 0.0)
+                    res = assets.ground_renderer.render(pose, GROUND_INTRINSICS)
+                    lines = yolo_lines(res, assets, False)
+                    classes = {int(line.split()[0]) for line in lines}
+                    if not (0 in classes or (lines and keep_other)):
+                        continue
+                    colour = apply_lighting(res.colour_bgr, lighting,
+                                            np.random.default_rng([int(seed), 78, counts["views"]]))
+                    stem = f"view_s{seed}_{preset}_{sc['scene_id']}_{name}_{int(dist)}_{int(pan) + 90:03d}"
+                    ok, buf = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
+                    if not ok:
+                        raise OSError(f"JPEG encoding failed for {stem}")
+                    (out / "images/train" / f"{stem}.jpg").write_bytes(buf.tobytes())
+                    (out / "labels/train" / f"{stem}.txt").write_text("".join(line + "\n" for line in lines))
+                    counts["images"] += 1
+                    for line in lines:
+                        counts[LABEL_CLASSES[int(line.split()[0])]] += 1
+    (out / "data.yaml").write_text("# scenefix simulator views (sitl.simviews)\npath: .\n"
+                                   "train: images/train\nnames:\n"
+                                   + "".join(f"  {i}: {n}\n" for i, n in enumerate(LABEL_CLASSES)))
+    return counts
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m sitl.simviews", description=__doc__.splitlines()[0])
+    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--seed", type=int, required=True, help="world seed (as scenefix-sitl scenario --seed)")
+    ap.add_argument("--preset", choices=("street", "occluded", "dark"), default="street")
+    ap.add_argument("--other-fraction", type=float, default=0.15,
+                    help="share of the views without a road sign that are kept (default 0.15)")
+    args = ap.parse_args(argv)
+    if not 0.0 <= args.other_fraction <= 1.0:
+        ap.error("--other-fraction must lie in [0, 1]")
+    c = write_views(args.out, args.seed, args.preset, args.other_fraction)
+    print(f"{args.out}: {c['images']} of {c['views']} views written; labels "
+          + ", ".join(f"{k} {v}" for k, v in c.items() if k not in ("views", "images")))
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())

@@ -1,0 +1,62 @@
+"""The shipped sign detector (``shared/detector/models/signs.onnx``, onnxruntime, its own
+calibrated thresholds) on a held-out simulator scenario rendered here: seed 13 was never used for
+training (seeds 1-3, 5-7), validation / threshold choice (seed 4) or the README's test set (seed 9).
+The issue's targets: mAP@0.5 >= 0.9 and F1 (Eq. 3) >= 0.9 for both sign classes (a strict xfail
+until a model meets them, beside floors at the shipped model's measured level); the UAV side's
+ground_vehicle class meets them. Labels follow the simulator's label rule (sitl/README.md, labels row)."""
+
+import pytest
+
+from shared.detector.backends import DEFAULT_MODEL, load_detector
+from shared.detector.data import load_data_yaml, load_split
+from shared.detector.evaluation import evaluate_samples
+from sitl.scenario import ScenarioConfig, generate_scenario
+
+HELD_OUT_SEED = 13  # see the module docstring; shared/detector/models/README.md lists the seeds used
+TARGET = 0.9
+
+
+@pytest.fixture(scope="module")
+def report(tmp_path_factory):
+    out = tmp_path_factory.mktemp("heldout") / "scenario"
+    # 24 s of the street preset, every ground frame labelled (5 fps): 120 ground + 24 UAV label images
+    generate_scenario(ScenarioConfig(out=out, seed=HELD_OUT_SEED, duration_s=24.0, preset="street", ground_fps=5.0,
+                                     uav_fps=1.0, label_every=1, survey=False), progress=False)
+    spec = load_data_yaml(out / "labels" / "data.yaml")
+    samples = load_split(spec, "train") + load_split(spec, "val")
+    det = load_detector()  # the shipped ONNX model, as the processes run it
+    assert det.backend == "onnxruntime" and det.meta.conf_thresholds, f"{DEFAULT_MODEL} has no calibrated thresholds"
+    rep, _ = evaluate_samples(det, samples, spec.names)
+    return rep
+
+
+# measured for the shipped model on this scenario (models/README.md): road_sign mAP50 0.812, F1 0.723;
+# shop_sign mAP50 0.916, F1 0.835. The floors catch a regression; the issue's targets are not met yet.
+FLOORS = {"road_sign": (0.78, 0.68), "shop_sign": (0.88, 0.80)}  # (mAP50, F1)
+
+
+def _msg(report, name):
+    m = report.per_class[name]
+    return (f"{name}: mAP50 {m['map50']:.3f}, F1 {m['f1']:.3f} at conf {m['conf']:.3f} (P {m['precision']:.3f}, "
+            f"R {m['recall']:.3f}, n {m['n_true']})")
+
+
+@pytest.mark.parametrize("name", ["road_sign", "shop_sign"])
+def test_sign_classes_do_not_regress(report, name):
+    m = report.per_class[name]
+    assert m["n_true"] >= 15, f"the held-out scenario has too few {name} labels to measure: {m['n_true']}"
+    assert m["map50"] >= FLOORS[name][0] and m["f1"] >= FLOORS[name][1], _msg(report, name)
+
+
+@pytest.mark.xfail(strict=True, reason="issue #5 targets not met yet by the shipped model (see FLOORS); "
+                                       "remove this mark when a retrained model passes")
+@pytest.mark.parametrize("name", ["road_sign", "shop_sign"])
+def test_sign_classes_meet_the_issue_targets(report, name):
+    m = report.per_class[name]
+    assert m["map50"] >= TARGET and m["f1"] >= TARGET, _msg(report, name)
+
+
+def test_ground_vehicle_class_for_the_uav_side(report):
+    m = report.per_class["ground_vehicle"]
+    assert m["n_true"] >= 20
+    assert m["map50"] >= TARGET and m["f1"] >= TARGET, m
