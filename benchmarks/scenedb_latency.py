@@ -62,7 +62,7 @@ def _specs(n: int) -> list[PhotoSpec]:
 
 
 def ensure_db(n: int, cache_dir: Path, config: BuildConfig) -> tuple[Path, float | None]:
-    path = cache_dir / f"synthetic_{n}.sqlite"
+    path = cache_dir / f"synthetic_{n}_boxfeat.sqlite"  # box-feature layout (issue 4, second pass)
     if path.is_file():
         return path, None
     t0 = time.perf_counter()

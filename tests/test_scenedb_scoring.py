@@ -8,10 +8,12 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from shared.scenedb.scoring import (
+    PAPER_SCORING,
     ScoringConfig,
     feature_thresholds_pct,
     feature_weights,
     match_rates_pct,
+    rank_value,
     scene_score,
 )
 
@@ -25,8 +27,10 @@ def test_weights_table():
 
 
 def test_thresholds_table():
-    # threshold_k = 90 - 7.5 (k - 1), floor 60 (reached at k = 5).
-    np.testing.assert_allclose(feature_thresholds_pct(7), [90, 82.5, 75, 67.5, 60, 60, 60])
+    # The paper: threshold_k = 90 - 7.5 (k - 1), floor 60 (reached at k = 5).
+    np.testing.assert_allclose(feature_thresholds_pct(7, PAPER_SCORING), [90, 82.5, 75, 67.5, 60, 60, 60])
+    # scenefix's defaults (tuned on simulator views): 70 - 7.5 (k - 1), floor 50.
+    np.testing.assert_allclose(feature_thresholds_pct(5), [70, 62.5, 55, 50, 50])
     cfg = ScoringConfig(threshold_top_pct=80, threshold_step_pct=10, threshold_floor_pct=65)
     np.testing.assert_allclose(feature_thresholds_pct(3, cfg), [80, 70, 65])
 
@@ -41,9 +45,12 @@ def test_rates_both_bases():
 def test_scene_score_gates_and_eq4():
     # Feature 1: 95/100 matches verified (95 % >= 90) -> in; feature 2: 40/50 (80 % < 82.5) -> out;
     # feature 3: 30/40 (75 % >= 75) -> in. beta = 1000 keypoints.
-    s = scene_score([95, 40, 30], [100, 50, 40], [300, 200, 100], 1000)
+    s = scene_score([95, 40, 30], [100, 50, 40], [300, 200, 100], 1000, PAPER_SCORING)
     np.testing.assert_array_equal(s.passed, [True, False, True])
     assert s.score == pytest.approx((1.2 * 95 + 1.0 * 30) / 1000)
+    assert s.weighted_inliers == pytest.approx(1.2 * 95 + 1.0 * 30)
+    assert rank_value(s, PAPER_SCORING) == s.score
+    assert rank_value(s) == s.weighted_inliers
     np.testing.assert_allclose(s.rates_pct, [95, 80, 75])
     assert s.any_passed
 
@@ -52,19 +59,25 @@ def test_min_inliers_blocks_tiny_lucky_sets():
     # 5 of 5 matches verified is 100 %, but 5 < min_inliers: a wrong scene must not pass.
     s = scene_score([5], [5], [500], 500)
     assert not s.any_passed and s.score == 0.0
-    s = scene_score([5], [5], [500], 500, ScoringConfig(min_inliers=5))
+    s = scene_score([5], [5], [500], 500, ScoringConfig(min_inliers=5, min_inlier_fraction=0.0))
     assert s.any_passed
+    # A big feature needs more: 8 % of its 500 keypoints.
+    assert not scene_score([39], [39], [500], 500).any_passed
+    assert scene_score([40], [40], [500], 500).any_passed
+    assert not scene_score([6], [6], [50], 50).any_passed and scene_score([7], [7], [50], 50).any_passed
+    assert not scene_score([11], [11], [500], 500, PAPER_SCORING).any_passed
 
 
 def test_keypoint_basis_is_stricter():
     s = scene_score([95], [100], [300], 300, ScoringConfig(rate_basis="keypoints"))
-    assert not s.any_passed  # 95/300 = 32 % < 90 %
+    assert not s.any_passed  # 95/300 = 32 % < 70 %
 
 
 @pytest.mark.parametrize(
     "kw",
     [
         dict(rate_basis="x"),
+        dict(rank_by="x"),
         dict(min_inliers=3),
         dict(margin_ratio=0.5),
         dict(threshold_top_pct=120),
@@ -85,10 +98,12 @@ def test_shape_mismatch():
 def test_score_properties(inliers, beta):
     n = len(inliers)
     matches = [max(i, 1) for i in inliers]  # every feature at 100 % (or 0 inliers)
-    s = scene_score(inliers, matches, [1000] * n, beta)
+    s = scene_score(inliers, matches, [1000] * n, beta, PAPER_SCORING)
     expected = sum(w * a for w, a, p in zip(feature_weights(n), inliers, s.passed, strict=True) if p) / beta
     assert s.score == pytest.approx(expected)
     assert all(p == (a >= 12) for p, a in zip(s.passed, inliers, strict=True))
+    default = scene_score(inliers, matches, [1000] * n, beta).passed
+    assert all(p == (a >= 80) for p, a in zip(default, inliers, strict=True))  # max(7, 8 % of 1000)
     # Weights strictly decrease with priority and the last is 1.
     w = feature_weights(n)
     assert w[-1] == pytest.approx(1.0) and np.all(np.diff(w) < 0)

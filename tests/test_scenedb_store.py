@@ -55,7 +55,8 @@ def test_round_trip(small_db):
             xy = pf.xy_px[pf.feature_of_kp == j]
             assert len(xy) == f.n_keypoints > 0
             assert np.all((xy[:, 0] >= x0) & (xy[:, 0] < x1) & (xy[:, 1] >= y0) & (xy[:, 1] < y1))
-        assert np.any(pf.feature_of_kp == -1)
+        # Box features (the default): every stored keypoint was extracted inside a feature box.
+        assert db.box_features and not np.any(pf.feature_of_kp == -1)
         assert db.global_matrix.shape[0] == 4
         np.testing.assert_allclose(np.linalg.norm(db.global_matrix, axis=1), 1.0, atol=1e-2)
         assert db.vocabulary.shape[1] == 128
@@ -197,3 +198,19 @@ def test_missing_vocabulary_is_refused(small_db, tmp_path):
     con.close()
     with pytest.raises(SceneDatabaseError, match="no vocabulary"):
         SceneDatabase(dst)
+
+
+def test_whole_photo_layout_and_no_build_table_left(tmp_path):
+    import sqlite3
+
+    from shared.scenedb.build import BuildConfig
+
+    path = tmp_path / "whole.sqlite"
+    build_database(_specs(2), path, BuildConfig(box_features=False), progress=False)
+    with SceneDatabase(path) as db:
+        assert not db.box_features
+        assert np.any(db.photo_features(0).feature_of_kp == -1)  # whole-photo keypoints outside the boxes
+    boxed = tmp_path / "boxed.sqlite"
+    build_database(_specs(2), boxed, progress=False)
+    tables = {r[0] for r in sqlite3.connect(boxed).execute("SELECT name FROM sqlite_master WHERE type='table'")}
+    assert tables == {"meta", "scenes", "photos", "features"}  # the build-time retrieval table is dropped

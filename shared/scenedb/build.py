@@ -34,7 +34,7 @@ from tqdm import tqdm
 import shared
 from shared.scenedb.errors import ImageError, ManifestError
 from shared.scenedb.exif import read_exif_gps
-from shared.scenedb.features import FeatureConfig, LocalFeatures, extract_gray
+from shared.scenedb.features import FeatureConfig, LocalFeatures, extract_boxes, extract_gray
 from shared.scenedb.images import load_gray
 from shared.scenedb.retrieval import RetrievalConfig, fit_pca, project, train_vocabulary, vlad
 from shared.scenedb.store import DatabaseSummary, DatabaseWriter, FeatureRecord, SceneDatabase, SceneRecord
@@ -75,6 +75,12 @@ class BuildConfig:
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     max_side_px: int = 4096
     """Photos are decoded and downscaled to at most this many pixels on the longest side."""
+    box_features: bool = True
+    """Photos with feature boxes: the stored keypoints are SIFT run inside each box at full (or
+    upsampled) resolution (:func:`~shared.scenedb.features.extract_boxes`); the whole-photo
+    keypoints (``features.detect_max_side_px``) only feed the vocabulary and the global
+    descriptor. False: the whole-photo keypoints falling in the boxes are the features (schema 1
+    behaviour, loses small signs)."""
 
 
 def _check_latlon(lat: float, lon: float, where: str) -> None:
@@ -244,10 +250,22 @@ def build_database(
                 except (ImageError, FileNotFoundError) as exc:
                     raise ImageError(f"photo {p.label} (scene {sid!r}): {exc}") from exc
                 local = extract_gray(img, config.features)
-                if len(local) == 0:
-                    log.warning("photo %s: no keypoints (blank or featureless image)", p.label)
                 owner, feats = _assign_features(local, p.features, p.label)
-                writer.add_photo(sid, p.label, local, owner, feats)
+                if p.features and config.box_features:
+                    boxes = [f.box_px for f in p.features]
+                    stored, owner = extract_boxes(img, boxes, config.features, clip_to_box=True)
+                    counts = np.bincount(owner.astype(np.int64), minlength=len(feats)) if len(owner) else None
+                    feats = [
+                        dataclasses.replace(f, n_keypoints=0 if counts is None else int(counts[j]))
+                        for j, f in enumerate(feats)
+                    ]
+                else:
+                    stored = local
+                if len(stored) == 0:
+                    log.warning("photo %s: no keypoints (blank or featureless image)", p.label)
+                pk = writer.add_photo(sid, p.label, stored, owner, feats)
+                if stored is not local:
+                    writer.add_retrieval_descriptors(pk, local.sift_u8)
                 if len(local):
                     k = min(per_photo_sample, len(local))
                     idx = rng.choice(len(local), k, replace=False)
@@ -291,6 +309,7 @@ def build_database(
             writer.set_global(pk, project(v, mean, comps))
         writer.set_meta("vocabulary", vocab)
         writer.set_meta("feature_config", dataclasses.asdict(config.features))
+        writer.set_meta("box_features", bool(config.box_features and any(p.features for p in photos)))
         writer.set_meta("retrieval_config", dataclasses.asdict(config.retrieval))
         writer.set_meta("created_utc", datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
         writer.set_meta("builder", f"scenefix {shared.__version__}")

@@ -24,6 +24,18 @@ class MatchConfig:
     ransac_confidence: float = 0.999
     ransac_max_iters: int = 2000
     min_matches: int = 8
+    cross_scene_ratio: float | None = 0.85
+    """Recognition: a ratio-test match to a photo is kept only if its distance is below this
+    fraction of the query descriptor's distance to the nearest keypoint of the shortlisted photos
+    of other places (None: off). Measured: with min_inliers 6, repeated letters and logos gave
+    6-8-inlier fixes on synthetic scenes that are not in the database."""
+    affine_fallback: bool = True
+    """When the homography fails or is implausible (a small, distant sign: its keypoints span a
+    few pixels, the 8-dof fit is ill-conditioned and often flips), fit a 6-dof affine map by
+    RANSAC instead (returned as a 3x3 with last row 0 0 1). Only plausible affine maps count:
+    orientation kept, scale change within ``max_affine_scale``, anisotropy below ``max_affine_anisotropy``."""
+    max_affine_scale: float = 8.0
+    max_affine_anisotropy: float = 4.0
 
     def __post_init__(self) -> None:
         if not 0.0 < self.ratio <= 1.0:
@@ -59,7 +71,15 @@ def ratio_match(query_desc: np.ndarray, ref_desc: np.ndarray, ratio: float = 0.8
     nq, nr = query_desc.shape[0], ref_desc.shape[0]
     if nq == 0 or nr < 2:
         return _empty()
-    sim = query_desc @ ref_desc.T
+    return ratio_match_similarity(query_desc @ ref_desc.T, ratio)
+
+
+def ratio_match_similarity(sim: np.ndarray, ratio: float = 0.8) -> Matches:
+    """:func:`ratio_match` from the (query x reference) similarity matrix of unit-norm
+    descriptors (modified in place)."""
+    nq, nr = sim.shape
+    if nq == 0 or nr < 2:
+        return _empty()
     rows = np.arange(nq)
     best = sim.argmax(axis=1)
     s1 = sim[rows, best].copy()
@@ -134,8 +154,26 @@ def find_homography(
     except cv2.error:
         return None
     if H is None or mask is None or not _plausible(H):
-        return None
+        return _affine(src, dst, config, thr) if config.affine_fallback else None
     return Homography(H / H[2, 2], mask.ravel().astype(bool))
+
+
+def _affine(src: np.ndarray, dst: np.ndarray, config: MatchConfig, thr: float) -> Homography | None:
+    try:
+        A, mask = cv2.estimateAffine2D(
+            src, dst, method=cv2.RANSAC, ransacReprojThreshold=thr,
+            maxIters=config.ransac_max_iters, confidence=config.ransac_confidence,
+        )
+    except cv2.error:
+        return None
+    if A is None or mask is None or not np.all(np.isfinite(A)):
+        return None
+    sv = np.linalg.svd(A[:, :2], compute_uv=False)
+    det = float(np.linalg.det(A[:, :2]))
+    s_max = config.max_affine_scale
+    if not (det > 0 and 1.0 / s_max <= sv[1] and sv[0] <= s_max and sv[0] <= config.max_affine_anisotropy * sv[1]):
+        return None
+    return Homography(np.vstack([A, [0.0, 0.0, 1.0]]), mask.ravel().astype(bool))
 
 
 def refine_homography_by_warping(

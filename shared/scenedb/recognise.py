@@ -2,14 +2,19 @@
 
 Pipeline per frame (Wang et al. 2025, section 2.2, made fast):
 
-1. RootSIFT of the frame (capped keypoints; optionally only inside detector boxes);
+1. RootSIFT of the frame: the whole frame at ``features.detect_max_side_px`` (320) for retrieval;
+   for matching, SIFT inside each detector box at full or upsampled resolution
+   (:func:`~shared.scenedb.features.extract_boxes`, as the database's feature boxes were), or,
+   without boxes, the whole frame at ``frame_match_max_side_px`` (640). Databases built without
+   box features (schema-1 builds) match the whole-frame keypoints inside the boxes instead;
 2. global retrieval: VLAD cosine similarity, top ``shortlist_k`` reference photos (optionally
    only photos within ``radius_m`` of a prior position);
 3. per candidate photo: kNN + Lowe ratio test, then per feature (sign) a USAC_MAGSAC homography;
    alpha_i = verified matches of feature i;
 4. Eq. 4 score with the priority gates (:mod:`shared.scenedb.scoring`);
 5. decision: the best scene must pass a gate, reach ``min_score`` and beat the best scene *at
-   another place* (farther than ``same_place_radius_m``) by ``margin_ratio``; otherwise no fix
+   another place* (farther than ``same_place_radius_m``) by ``margin_ratio`` (both ranked on
+   ``ScoringConfig.rank_by``, default the weighted verified matches); otherwise no fix
    with reason ``"no_features"``, ``"no_candidate"``, ``"below_threshold"`` or ``"ambiguous"``;
 6. position: Eq. 5 centroid of the passing features' coordinates when they have any, else the
    scene coordinate; a heuristic isotropic covariance from the number of verified matches.
@@ -30,11 +35,11 @@ import numpy as np
 
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic
 from shared.scene_geometry import centroid_geodetic
-from shared.scenedb.features import FeatureConfig, extract_gray
+from shared.scenedb.features import FeatureConfig, extract_boxes, extract_gray
 from shared.scenedb.images import load_gray
-from shared.scenedb.matching import MatchConfig, find_homography, ratio_match
+from shared.scenedb.matching import MatchConfig, Matches, find_homography, ratio_match, ratio_match_similarity
 from shared.scenedb.retrieval import GlobalIndex, project, vlad
-from shared.scenedb.scoring import SceneScore, ScoringConfig, scene_score
+from shared.scenedb.scoring import SceneScore, ScoringConfig, rank_value, scene_score
 from shared.scenedb.store import SceneDatabase
 
 log = logging.getLogger(__name__)
@@ -64,6 +69,12 @@ class RecogniserConfig:
     sigma_scale_m: float = 7.0
     """1-sigma position error = floor + scale * sqrt(min_inliers / inliers) (heuristic)."""
     box_margin_frac: float = 0.1
+    """Databases built without box features: whole-frame keypoints this far outside a detector
+    box still count as inside it."""
+    frame_match_max_side_px: int | None = 640
+    """Frames without detector boxes: SIFT for matching runs on the frame downscaled to this
+    longest side (None = full resolution); retrieval always uses ``features.detect_max_side_px``."""
+    frame_match_max_keypoints: int = 1500
     cache_photos: int = 4096
     preload: bool = False
 
@@ -107,6 +118,10 @@ class Candidate:
     n_inliers: int
     features: tuple[FeatureMatch, ...]
     H_query_from_ref: np.ndarray | None
+    rank_value: float = 0.0
+    """What scenes are ranked and the margin is taken on (``ScoringConfig.rank_by``)."""
+    n_cross_rejected: int = 0
+    """Ratio-test matches dropped because another place's photo matched them almost as well."""
 
     @property
     def passed(self) -> bool:
@@ -152,6 +167,15 @@ class RecognitionResult:
         if not self.fix:
             d["reason"] = self.reason
         return d
+
+
+def _dist(sim: np.ndarray) -> np.ndarray:
+    """RootSIFT similarity (dot product of unit vectors) -> Euclidean distance."""
+    return np.sqrt(np.maximum(2.0 - 2.0 * sim, 0.0))
+
+
+def _no_fix(t0: float, reason: str, detail: str, **kw) -> RecognitionResult:
+    return RecognitionResult(False, reason, detail, (time.perf_counter() - t0) * 1000.0, **kw)
 
 
 def _in_boxes(xy: np.ndarray, boxes_px, margin_frac: float) -> np.ndarray:
@@ -223,13 +247,28 @@ class Recogniser:
 
     # -- verification ---------------------------------------------------------------------------
     def _verify(
-        self, photo_index: int, q_xy: np.ndarray, q_desc: np.ndarray, similarity: float, threshold_px: float
+        self,
+        photo_index: int,
+        q_xy: np.ndarray,
+        q_desc: np.ndarray,
+        similarity: float,
+        threshold_px: float,
+        background_sim: np.ndarray | None = None,
+        sim: np.ndarray | None = None,
     ) -> Candidate:
         cfg = self.config
         rec = self.db.photos[photo_index]
         scene = self.db.scenes[rec.scene_index]
         pf = self.db.photo_features(photo_index)
-        m = ratio_match(q_desc, pf.root_sift, cfg.match.ratio)
+        if sim is not None and len(pf.root_sift) >= 2:
+            m = ratio_match_similarity(sim, cfg.match.ratio)
+        else:
+            m = ratio_match(q_desc, pf.root_sift, cfg.match.ratio)
+        n_cross = 0
+        if background_sim is not None and len(m):
+            keep = m.dist < cfg.match.cross_scene_ratio * _dist(background_sim[m.query_idx])
+            n_cross = int((~keep).sum())
+            m = Matches(m.query_idx[keep], m.ref_idx[keep], m.dist[keep])
         n_feat = len(rec.features)
         n_kp = [f.n_keypoints for f in rec.features]
         n_matches = [0] * n_feat
@@ -286,7 +325,29 @@ class Recogniser:
             int(sum(n_inliers[j] for j in passed)),
             feats,
             H,
+            rank_value(sc, cfg.scoring),
+            n_cross,
         )
+
+    def _backgrounds(self, photos: np.ndarray, q_desc: np.ndarray, sims: list[np.ndarray]) -> list[np.ndarray | None]:
+        """Per shortlisted photo, each query descriptor's best similarity to the shortlisted photos
+        of *other places* (scenes farther than ``same_place_radius_m``): the cross-scene ratio test
+        (``MatchConfig.cross_scene_ratio``) keeps a match only when it is clearly closer than that.
+        A letter, a logo or a chain-store sign that other scenes have too is not distinctive."""
+        cfg = self.config
+        if cfg.match.cross_scene_ratio is None or len(photos) < 2:
+            return [None] * len(photos)
+        best = [s.max(axis=1, initial=-1.0) for s in sims]
+        scenes = [self.db.photos[int(p)].scene_index for p in photos]
+        out: list[np.ndarray | None] = []
+        for _i, si in enumerate(scenes):
+            others = [
+                best[j]
+                for j, sj in enumerate(scenes)
+                if sj != si and self._scene_distance_m(si, sj) > cfg.same_place_radius_m
+            ]
+            out.append(np.max(others, axis=0) if others else None)
+        return out
 
     # -- the query -------------------------------------------------------------------------------
     def recognise(
@@ -309,15 +370,48 @@ class Recogniser:
         cfg = self.config
 
         def no_fix(reason: str, detail: str, **kw) -> RecognitionResult:
-            return RecognitionResult(False, reason, detail, (time.perf_counter() - t0) * 1000.0, **kw)
+            return _no_fix(t0, reason, detail, **kw)
 
         if len(self.db.photos) == 0:
             return no_fix(NO_CANDIDATE, "the scene database is empty")
         allowed = self._geofence(prior_lat_deg, prior_lon_deg, radius_m)
         img = load_gray(frame, max_side_px=cfg.frame_max_side_px)
-        local = extract_gray(img, cfg.features)
-        if boxes_px is not None:
-            local = local.subset(_in_boxes(local.xy_px, boxes_px, cfg.box_margin_frac))
+        whole = extract_gray(img, cfg.features)
+        fine_frame = False
+        if boxes_px is not None and self.db.box_features:
+            local, _ = extract_boxes(img, boxes_px, cfg.features)
+        elif boxes_px is not None:
+            local = whole.subset(_in_boxes(whole.xy_px, boxes_px, cfg.box_margin_frac))
+        else:
+            local = whole
+            fine_frame = self.db.box_features and cfg.frame_match_max_side_px != cfg.features.detect_max_side_px
+        photos = sims = None
+        if len(whole) >= cfg.min_query_keypoints or len(local) >= cfg.min_query_keypoints:
+            g = project(vlad(whole.root_sift(), self.db.vocabulary), self.db.pca_mean, self.db.pca_components)
+            photos, sims = self.index.search(g, cfg.shortlist_k, allowed)
+        res = self._decide(t0, img, local, photos, sims)
+        if fine_frame and not res.fix:
+            # Coarse-to-fine: small signs need the frame's full resolution (a second SIFT pass).
+            fine = extract_gray(
+                img,
+                dataclasses.replace(
+                    cfg.features,
+                    detect_max_side_px=cfg.frame_match_max_side_px,
+                    max_keypoints=cfg.frame_match_max_keypoints,
+                ),
+            )
+            if photos is None and len(fine) >= cfg.min_query_keypoints:
+                g = project(vlad(whole.root_sift(), self.db.vocabulary), self.db.pca_mean, self.db.pca_components)
+                photos, sims = self.index.search(g, cfg.shortlist_k, allowed)
+            res = self._decide(t0, img, fine, photos, sims)
+        return res
+
+    def _decide(self, t0: float, img, local, photos, sims) -> RecognitionResult:
+        """Verify the shortlisted ``photos`` against the query keypoints ``local`` and decide."""
+        cfg = self.config
+
+        def no_fix(reason: str, detail: str, **kw) -> RecognitionResult:
+            return _no_fix(t0, reason, detail, **kw)
         nq = len(local)
         if nq < cfg.min_query_keypoints:
             return no_fix(
@@ -327,27 +421,41 @@ class Recogniser:
             )
         q_desc = local.root_sift()
         q_xy = local.xy_px
-        g = project(vlad(q_desc, self.db.vocabulary), self.db.pca_mean, self.db.pca_components)
-        photos, sims = self.index.search(g, cfg.shortlist_k, allowed)
-        if photos.size == 0:
+        if photos is None or photos.size == 0:
             return no_fix(NO_CANDIDATE, "no reference photo inside the geofence", n_query_keypoints=nq)
         threshold_px = cfg.match.ransac_threshold_px * max(
             1.0, max(img.original_width_px, img.original_height_px) / 640.0
         )
+        # One similarity matrix per shortlisted photo, shared by the cross-scene background and
+        # the ratio test.
+        sim_mats = [q_desc @ self.db.photo_features(int(p)).root_sift.T for p in photos]
+        backgrounds = self._backgrounds(photos, q_desc, sim_mats)
         cands = [
-            self._verify(int(p), q_xy, q_desc, float(s), threshold_px)
-            for p, s in zip(photos, sims, strict=True)
+            self._verify(int(p), q_xy, q_desc, float(s), threshold_px, bg, sm)
+            for p, s, bg, sm in zip(photos, sims, backgrounds, sim_mats, strict=True)
         ]
-        # Best photo per scene, scenes by score.
+        # Best photo per scene, scenes by their rank value (ScoringConfig.rank_by).
         per_scene: dict[int, Candidate] = {}
         for c in cands:
             cur = per_scene.get(c.scene_index)
-            if cur is None or (c.score, c.n_inliers) > (cur.score, cur.n_inliers):
+            if cur is None or (c.rank_value, c.n_inliers) > (cur.rank_value, cur.n_inliers):
                 per_scene[c.scene_index] = c
-        ranked = sorted(per_scene.values(), key=lambda c: (c.score, c.n_inliers), reverse=True)
+        ranked = sorted(per_scene.values(), key=lambda c: (c.rank_value, c.n_inliers), reverse=True)
         best = ranked[0]
         common = {"n_query_keypoints": nq, "candidates": tuple(ranked)}
         if not best.passed or best.score < cfg.scoring.min_score:
+            shared_ = sorted((c for c in ranked if c.n_cross_rejected >= cfg.scoring.min_inliers),
+                             key=lambda c: c.n_cross_rejected, reverse=True)
+            if len(shared_) >= 2:
+                return no_fix(
+                    AMBIGUOUS,
+                    f"scenes {shared_[0].scene_id!r} and {shared_[1].scene_id!r} share their features "
+                    f"({shared_[0].n_cross_rejected} and {shared_[1].n_cross_rejected} matches fail the cross-scene "
+                    "ratio test): not distinctive",
+                    runner_up_scene_id=shared_[1].scene_id,
+                    score=best.score,
+                    **common,
+                )
             return no_fix(
                 BELOW_THRESHOLD,
                 f"best scene {best.scene_id!r}: score {best.score:.4f}, no feature above its gate",
@@ -358,12 +466,12 @@ class Recogniser:
             (
                 c
                 for c in ranked[1:]
-                if c.score > 0
+                if c.rank_value > 0
                 and self._scene_distance_m(best.scene_index, c.scene_index) > cfg.same_place_radius_m
             ),
             None,
         )
-        if runner is not None and best.score < cfg.scoring.margin_ratio * runner.score:
+        if runner is not None and best.rank_value < cfg.scoring.margin_ratio * runner.rank_value:
             return no_fix(
                 AMBIGUOUS,
                 f"scene {best.scene_id!r} ({best.score:.4f}) vs {runner.scene_id!r} ({runner.score:.4f}): "

@@ -19,7 +19,21 @@ live frame, each feature i gets:
 * Eq. 4: ``R = sum_i w_i * alpha_i / beta`` over the features that pass their gate, with
   ``w_i = 1 + 0.1 (n - i)`` (last feature weight 1, each higher priority +0.1; the paper's printed
   series is one term too long) and beta the number of keypoints of the whole scene photo.
-* Gates: ``threshold_k = max(floor, 90 - 7.5 (k - 1))`` percent, k = 1..n (60 % floor from k = 5).
+* Gates: ``threshold_k = max(floor, top - step (k - 1))`` percent, k = 1..n. The paper's values
+  (:data:`PAPER_SCORING`: 90 - 7.5 (k - 1), floor 60, at least 12 inliers) are too strict for
+  the small signs of street imagery: a correct view of a 20-70 px sign gives 6-20 ratio-test
+  matches of which MAGSAC confirms 60-100 %. The defaults (70 - 7.5 (k - 1), floor 50, at least
+  7 inliers and 8 % of the feature's keypoints) were tuned on held-out simulator views of worlds
+  0 and 11 (the accuracy test and benchmark use other worlds): with the 90 % gate 81 % of the
+  usable views were recognised, with 70 % 96-97 %, no wrong fix either way; 7 inliers / 8 % (rather
+  than 6 / 6 %) cost ~0.5 % of those and stopped 3 of 30 synthetic unknown scenes (repeated
+  letters, sign frames) from giving a fix.
+* Ranking (``rank_by``): scenes are ranked, and the margin over the runner-up taken, on
+  ``"weighted_inliers"`` (default: ``sum w_i alpha_i`` of the passing features, Eq. 4 without
+  the 1/beta) or on ``"score"`` (R itself). beta counts the keypoints of the photo's features,
+  so R favours a photo that shows a single small sign over one that shows several - on the
+  simulator that turned a chain-store sign seen in another scene into a wrong fix; the
+  weighted inlier count did not.
 
 All numbers are configuration (:class:`ScoringConfig`). Pure numpy, no I/O.
 """
@@ -31,6 +45,7 @@ from dataclasses import dataclass
 import numpy as np
 
 RATE_BASES = ("matches", "keypoints")
+RANK_BY = ("weighted_inliers", "score")
 
 
 @dataclass(frozen=True)
@@ -39,24 +54,33 @@ class ScoringConfig:
 
     weight_step: float = 0.1
     """w_i = 1 + weight_step * (n - i)."""
-    threshold_top_pct: float = 90.0
-    """Gate of the priority-1 feature, percent."""
+    threshold_top_pct: float = 70.0
+    """Gate of the priority-1 feature, percent (the paper: 90)."""
     threshold_step_pct: float = 7.5
     """Gate decrease per priority level ("boost factor"), percent."""
-    threshold_floor_pct: float = 60.0
-    """Lowest gate, percent."""
-    min_inliers: int = 12
-    """A feature passes only with at least this many verified matches."""
-    min_score: float = 0.01
+    threshold_floor_pct: float = 50.0
+    """Lowest gate, percent (the paper: 60)."""
+    min_inliers: int = 7
+    """A feature passes only with at least this many verified matches..."""
+    min_inlier_fraction: float = 0.08
+    """...and at least this fraction of its reference keypoints: chance agreements (repeated
+    letters, a sign's frame) grow with the number of keypoints a big feature offers."""
+    min_score: float = 0.005
     """Scene threshold on R (Eq. 4); below it: no fix."""
-    margin_ratio: float = 1.5
-    """The best scene's R must be at least this multiple of the runner-up's (at another place)."""
+    margin_ratio: float = 2.0
+    """The best scene must rank at least this multiple of the runner-up (at another place).
+    2.0 rather than 1.5: a chain-store sign (the same texture at several places) cut by a detector
+    box matched another place's copy 1.6-1.7 times better than its own on the simulator."""
     rate_basis: str = "matches"
     """"matches" or "keypoints": see the module docstring."""
+    rank_by: str = "weighted_inliers"
+    """"weighted_inliers" or "score": what scenes are ranked and the margin is taken on."""
 
     def __post_init__(self) -> None:
         if self.rate_basis not in RATE_BASES:
             raise ValueError(f"rate_basis must be one of {RATE_BASES}, got {self.rate_basis!r}")
+        if self.rank_by not in RANK_BY:
+            raise ValueError(f"rank_by must be one of {RANK_BY}, got {self.rank_by!r}")
         if self.min_inliers < 4:
             raise ValueError(f"min_inliers must be >= 4 (a homography needs 4), got {self.min_inliers}")
         if self.margin_ratio < 1.0:
@@ -65,8 +89,17 @@ class ScoringConfig:
             v = getattr(self, name)
             if not 0.0 <= v <= 100.0:
                 raise ValueError(f"{name} must be within [0, 100], got {v}")
+        if not 0.0 <= self.min_inlier_fraction <= 1.0:
+            raise ValueError(f"min_inlier_fraction must be within [0, 1], got {self.min_inlier_fraction}")
         if self.threshold_step_pct < 0 or self.weight_step < 0 or self.min_score < 0:
             raise ValueError("threshold_step_pct, weight_step and min_score must be >= 0")
+
+
+PAPER_SCORING = ScoringConfig(
+    threshold_top_pct=90.0, threshold_step_pct=7.5, threshold_floor_pct=60.0, min_inliers=12, min_score=0.01,
+    rank_by="score", min_inlier_fraction=0.0, margin_ratio=1.5,
+)
+"""Wang et al.'s gates (90 - 7.5 (k - 1), floor 60) with the schema-1 defaults of scenefix."""
 
 
 def feature_weights(n: int, weight_step: float = 0.1) -> np.ndarray:
@@ -105,6 +138,8 @@ class SceneScore:
     thresholds_pct: np.ndarray
     weights: np.ndarray
     passed: np.ndarray
+    weighted_inliers: float = 0.0
+    """``sum w_i alpha_i`` over the passing features (Eq. 4's numerator)."""
 
     @property
     def any_passed(self) -> bool:
@@ -129,6 +164,13 @@ def scene_score(
     rates = match_rates_pct(inl, n_matches, n_keypoints, config.rate_basis)
     thr = feature_thresholds_pct(n, config)
     w = feature_weights(n, config.weight_step)
-    passed = (rates >= thr) & (inl >= config.min_inliers)
-    score = float((w * inl)[passed].sum() / beta) if beta > 0 else 0.0
-    return SceneScore(score, rates, thr, w, passed)
+    need = np.maximum(config.min_inliers, config.min_inlier_fraction * np.asarray(n_keypoints, float).ravel())
+    passed = (rates >= thr) & (inl >= need)
+    weighted = float((w * inl)[passed].sum())
+    score = weighted / beta if beta > 0 else 0.0
+    return SceneScore(score, rates, thr, w, passed, weighted)
+
+
+def rank_value(s: SceneScore, config: ScoringConfig = ScoringConfig()) -> float:
+    """What scenes are ranked on (``config.rank_by``)."""
+    return s.weighted_inliers if config.rank_by == "weighted_inliers" else s.score

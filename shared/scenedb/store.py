@@ -197,6 +197,7 @@ class DatabaseWriter:
         self._con.execute(f"PRAGMA user_version={SCHEMA_VERSION}")
         self._con.execute(f"PRAGMA application_id={APPLICATION_ID}")
         self._scene_pk: dict[str, int] = {}
+        self._has_retrieval = False
         self._done = False
 
     def __enter__(self) -> DatabaseWriter:
@@ -252,11 +253,28 @@ class DatabaseWriter:
             )
         return photo_pk
 
+    def add_retrieval_descriptors(self, photo_pk: int, sift_u8: np.ndarray) -> None:
+        """Whole-photo SIFT of a photo whose stored keypoints are its feature boxes' only: they
+        feed the vocabulary and the global descriptor, and are dropped by :meth:`publish`."""
+        if not self._has_retrieval:
+            self._con.execute("CREATE TABLE build_retrieval (photo_pk INTEGER PRIMARY KEY, n INTEGER, sift_u8 BLOB)")
+            self._has_retrieval = True
+        d = np.ascontiguousarray(sift_u8, np.uint8).reshape(-1, DESCRIPTOR_DIM)
+        self._con.execute(
+            "INSERT INTO build_retrieval (photo_pk, n, sift_u8) VALUES (?, ?, ?)", (int(photo_pk), len(d), d.tobytes())
+        )
+
     def iter_photo_descriptors(self):
-        """Yield (photo_pk, RootSIFT float32) for every photo written so far."""
-        for pk, n, blob in self._con.execute(
-            "SELECT photo_pk, n_keypoints, sift_u8 FROM photos ORDER BY photo_pk"
-        ):
+        """Yield (photo_pk, RootSIFT float32) for every photo written so far: its whole-photo
+        descriptors where :meth:`add_retrieval_descriptors` gave them, else its stored ones."""
+        if self._has_retrieval:
+            sql = (
+                "SELECT p.photo_pk, COALESCE(r.n, p.n_keypoints), COALESCE(r.sift_u8, p.sift_u8) FROM photos p "
+                "LEFT JOIN build_retrieval r ON r.photo_pk = p.photo_pk ORDER BY p.photo_pk"
+            )
+        else:
+            sql = "SELECT photo_pk, n_keypoints, sift_u8 FROM photos ORDER BY photo_pk"
+        for pk, n, blob in self._con.execute(sql):
             yield int(pk), root_sift(np.frombuffer(blob, np.uint8).reshape(n, DESCRIPTOR_DIM))
 
     def set_global(self, photo_pk: int, desc: np.ndarray) -> None:
@@ -277,7 +295,11 @@ class DatabaseWriter:
 
     def publish(self) -> Path:
         """Commit, close and atomically move the file onto ``path``."""
+        if self._has_retrieval:
+            self._con.execute("DROP TABLE build_retrieval")
         self._con.execute("COMMIT")
+        if self._has_retrieval:
+            self._con.execute("VACUUM")
         self._con.close()
         umask = os.umask(0)
         os.umask(umask)
@@ -381,6 +403,8 @@ class SceneDatabase:
         self.pca_mean = _decode_array(meta["pca_mean"]) if "pca_mean" in meta else None
         self.pca_components = _decode_array(meta["pca_components"]) if "pca_components" in meta else None
         self.feature_config = json.loads(meta["feature_config"]) if "feature_config" in meta else {}
+        self.box_features = bool(json.loads(meta["box_features"])) if "box_features" in meta else False
+        """True when the photos' stored keypoints were extracted inside their feature boxes."""
         self.created_utc = meta.get("created_utc", "")
         rows = con.execute(
             "SELECT scene_pk, scene_id, lat_deg, lon_deg, heading_deg FROM scenes ORDER BY scene_pk"
