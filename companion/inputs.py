@@ -44,6 +44,7 @@ class VehicleInputs:
         self.rejected: Counter = Counter()
         self._logged: set[str] = set()
         self.imu_listeners: list = []
+        self.duplicate_imu = 0
 
     def age_s(self, kind: str, now_s: float) -> float | None:
         s = self.latest.get(kind)
@@ -94,7 +95,7 @@ class VehicleInputs:
             # when it is flowing; SCALED_IMU, mG, only when HIGHRES_IMU has been silent for 1 s).
             hi = self.latest.get("HIGHRES_IMU")
             if kind == "SCALED_IMU" and hi is not None and now_s - hi.t_rx_s < 1.0:
-                self.ignored["SCALED_IMU.duplicate_imu"] += 1
+                self.duplicate_imu += 1  # not a refusal: the same IMU twice
                 return
             for fn in self.imu_listeners:
                 fn(kind, sample, now_s)

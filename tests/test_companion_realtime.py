@@ -106,7 +106,9 @@ def test_mavsdk_gimbal_backend_takes_the_gimbal_and_tracks(truth_world):
     from sitl.closed_loop import run_realtime
 
     world, truth = truth_world
-    app, ap = run_realtime(world, truth, WorldAssets(world), 6.0,
+    # 12 s: MAVSDK's gimbal discovery waits ~6 s on the servo mount's FAILED answer to
+    # REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION), as with the recorded ArduPilot 4.7
+    app, ap = run_realtime(world, truth, WorldAssets(world), 12.0,
                            ["gimbal.backend='mavsdk'", "gimbal.rate_max_deg_s=90.0",
                             'gimbal.mavsdk_connection="udpout://127.0.0.1:{ap_port}"'], fps=10.0)
     assert any("take_control accepted" in e for e in app.gimbal.events), app.gimbal.events
