@@ -23,14 +23,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 0
     from sitl.demo_run import cmd_demo
 
-    if not args.verbose:  # the processes' INFO lines would drown the progress bar; the run folder keeps the facts
-        for name in ("companion", "ground", "shared", "sitl.fake_autopilot", "sitl.fake_rover"):
-            logging.getLogger(name).setLevel(logging.WARNING)
+    quiet = () if args.verbose else ("companion", "ground", "shared", "sitl.fake_autopilot", "sitl.fake_rover")
+    levels = {name: logging.getLogger(name).level for name in quiet}
+    for name in quiet:  # the processes' INFO lines would drown the progress bar; the run folder keeps the facts
+        logging.getLogger(name).setLevel(logging.WARNING)
     try:
         return cmd_demo(args, sys.stdout)
     except ValueError as exc:
         print(f"scenefix-sitl demo: {exc}", file=sys.stderr)
         return 2
+    finally:
+        for name, level in levels.items():
+            logging.getLogger(name).setLevel(level)
 
 
 def _cmd_evaluate(args: argparse.Namespace) -> int:

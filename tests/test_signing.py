@@ -70,6 +70,7 @@ def test_key_files(tmp_path):
 
 def test_signed_link_accepts_its_partner_and_rejects_spoofs(caplog):
     caplog.set_level(logging.DEBUG)
+    caplog.set_level(logging.DEBUG, logger="shared.link")
     port = _port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 191, signing_key=KEY, allowed_sysids={2})
     good = MavLink(f"udpout:127.0.0.1:{port}", 2, 191, signing_key=KEY)
