@@ -1,9 +1,17 @@
 """``scenefix-ground``: the ground-unit process.
 
-Today it offers the fix computation the process is built around: ``fix`` turns a recognised
-scene's coordinate, the depth to its features and the camera heading into the camera's position
-(Eq. 8, exact rotation form), and ``centroid`` computes a scene's coordinate from its features
-(Eq. 5). Angles on the command line are degrees; everything inside is radians.
+``scenefix-ground --config ground.toml`` (or ``scenefix-ground run --config ground.toml``) runs the
+process (:mod:`ground.app`): D435i frames, depth and IMU -> scene fixes (Eq. 4-8) -> INS EKF ->
+GPS_INPUT / VISION_POSITION_ESTIMATE to the rover autopilot and FOLLOW_TARGET to the UAV.
+``--scenario DIR`` runs it against a simulator scenario folder (camera, depth and IMU from the
+folder, its survey manifest as the reference poses) in real time; ``--set section.key=value``
+overrides a config key; ``--check-config`` prints the effective configuration and exits (0 = it
+would start). The configuration is refused at start-up (exit 2) for unknown keys and bad values.
+
+Tools: ``fix`` turns a recognised scene's coordinate, the depth to its features and the camera
+heading into the camera's position (Eq. 8, exact rotation form), and ``centroid`` computes a
+scene's coordinate from its features (Eq. 5). Angles on the command line are degrees; everything
+inside is radians.
 """
 
 from __future__ import annotations
@@ -45,6 +53,59 @@ def _cmd_centroid(args: argparse.Namespace) -> int:
     return 0
 
 
+def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
+    default = None if top else argparse.SUPPRESS
+    p.add_argument("--config", metavar="TOML", default=default,
+                   help="the ground unit's configuration file (ground.toml; see ground/ground.example.toml)")
+    p.add_argument("--scenario", metavar="DIR", default=default,
+                   help="run against a scenefix-sitl scenario folder (sets camera.source = 'scenario')")
+    p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
+                   default=[] if top else argparse.SUPPRESS,
+                   help="override one config key (TOML value syntax), repeatable")
+    p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
+                   help="print the effective configuration and exit")
+    p.add_argument("--duration-s", type=finite_float, default=None if top else argparse.SUPPRESS,
+                   help="stop after this many seconds (default: run until interrupted)")
+
+
+def _scenario_overrides(folder: str) -> list[str]:
+    import json
+    from pathlib import Path
+
+    root = Path(folder)
+    if not (root / "world.json").is_file():
+        raise ValueError(f"--scenario {folder}: not a scenario folder (no world.json)")
+    world = json.loads((root / "world.json").read_text())
+    out = ['camera.source="scenario"', f'camera.scenario_dir="{root.as_posix()}"',
+           f"vehicle.ground_alt_amsl_m={float(world['origin']['alt_m'])!r}"]
+    if (root / "survey" / "manifest.csv").is_file():
+        out.append(f'scene.reference_poses="{(root / "survey" / "manifest.csv").as_posix()}"')
+    return out
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from ground.config import load_ground_config
+    from shared.config import describe_config
+
+    if args.config is None and args.scenario is None:
+        raise ValueError("run needs --config ground.toml (see ground/ground.example.toml) or --scenario DIR")
+    overrides = (_scenario_overrides(args.scenario) if args.scenario else []) + list(args.overrides)
+    cfg = load_ground_config(args.config, overrides)
+    if args.check_config:
+        print("\n".join(describe_config(cfg)))
+        return 0
+    from ground.app import GroundApp
+
+    app = GroundApp(cfg)
+    try:
+        app.run(args.duration_s)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        app.close()
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scenefix-ground",
@@ -53,12 +114,17 @@ def build_parser() -> argparse.ArgumentParser:
             "Rover autopilot); recognises geotagged scenes, ranges their signs from depth and "
             "computes the camera's position (Wang et al. 2025, Eq. 4-8)."
         ),
-        epilog="Example: scenefix-ground fix --landmark-lat-deg -35.3632 --landmark-lon-deg 149.1652 "
-               "--range-m 8.2 --lateral-m 1.5 --heading-deg 270",
+        epilog="Run: scenefix-ground --config ground.toml. Tool: scenefix-ground fix --landmark-lat-deg -35.3632 "
+               "--landmark-lon-deg 149.1652 --range-m 8.2 --lateral-m 1.5 --heading-deg 270",
     )
     add_verbose(parser)
+    _add_run_args(parser, top=True)
+    parser.set_defaults(func=_cmd_run)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
+    run = sub.add_parser("run", help="run the ground process (the default when --config is given)",
+                         description="Run the ground unit: camera, scene fixes, EKF, autopilot and UAV links.")
+    _add_run_args(run, top=False)
+    run.set_defaults(func=_cmd_run)
     fix = sub.add_parser("fix", help="camera position from a scene coordinate, depth and heading (Eq. 8)",
                          description="Eq. 8 (exact rotation form): camera = landmark - R(heading) "
                                      "[lateral, range]. Range is the depth along the level optical axis.")
@@ -82,7 +148,12 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    return run_command(build_parser(), argv, "scenefix-ground")
+    from ground.camera import CameraUnavailable
+    from shared.config import ConfigError
+
+    return run_command(build_parser(), argv, "scenefix-ground",
+                       ((ConfigError, 2, "bad configuration"), (ConnectionError, 4, "cannot connect"),
+                        (CameraUnavailable, 5, "no camera")))
 
 
 if __name__ == "__main__":  # pragma: no cover

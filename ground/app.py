@@ -1,0 +1,364 @@
+"""Composition root of ``scenefix-ground``: wires camera, vision stages, estimator and links from the
+config, and runs them. No math here.
+
+Two ways to run the same wiring:
+
+- :meth:`GroundApp.step` (simulated clock, deterministic): poll both links, read at most one frame
+  (timeout 0) and process it inline (IMU -> EKF, then the scene fix), send what is due; the caller
+  advances the clock (``sitl.ground_loop``).
+- :meth:`GroundApp.run` (a real process): a vision thread reads the camera and runs the slow
+  stages; the calling thread polls the links and sends GPS_INPUT / VISION_POSITION_ESTIMATE,
+  FOLLOW_TARGET and HEARTBEAT on time from the estimator (under a lock), so a slow frame or an
+  unplugged camera never delays an output: the estimate coasts and its accuracy says so.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import sys
+import threading
+import time
+from collections import Counter, deque
+
+from ground.config import GroundConfig
+from ground.estimator import GroundEstimator
+from ground.odometry import DepthOdometer
+from ground.output import AutopilotOutput, SafeSender
+from ground.partner import decode_camera_tracking_geo_status, follow_target_fields, should_send_follow_target
+from ground.scene_fix import SceneFixer, load_reference_poses
+from ground.sources import ReconnectingCamera, open_camera_factory
+from shared.config import describe_config
+from shared.link import MavLink, SystemClock
+from shared.mavlink_decode import Rejected
+
+log = logging.getLogger(__name__)
+
+IMU_CHUNK = 8
+"""IMU samples per lock hold in the vision thread (the output loop interleaves between chunks)."""
+
+
+def _build_recogniser(scene_cfg):
+    if not scene_cfg.database:
+        log.warning("scene.database is empty: no scene fixes, only the UAV's cross fixes")
+        return None
+    import dataclasses
+
+    from shared.scenedb.features import FeatureConfig
+    from shared.scenedb.recognise import Recogniser, RecogniserConfig
+
+    full = scene_cfg.full_resolution_features
+    names = {f.name for f in dataclasses.fields(RecogniserConfig)}
+    if "frame_match_max_side_px" in names:  # retrieval at the database's resolution, matching at full
+        rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints),
+                              frame_match_max_side_px=None if full else 640)
+    else:
+        rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints,
+                                                     detect_max_side_px=None if full else 320))
+    return Recogniser(scene_cfg.database, rc)
+
+
+class UnixTime:
+    """UTC for GPS_INPUT, anchored on the monotonic clock: a wall-clock step (NTP, RTC) of more
+    than ``jump_s`` is logged and counted, then adopted (GPS time must be right, and it only moves
+    once)."""
+
+    def __init__(self, clock, jump_s: float = 1.0) -> None:
+        self.clock = clock
+        self.jump_s = jump_s
+        self.offset_s = clock.unix_s() - clock.monotonic_s()
+        self.jumps = 0
+
+    def now(self) -> float:
+        mono = self.clock.monotonic_s()
+        off = self.clock.unix_s() - mono
+        if abs(off - self.offset_s) > self.jump_s:
+            self.jumps += 1
+            log.warning("wall clock stepped by %.3f s: GPS time re-anchored", off - self.offset_s)
+            self.offset_s = off
+        return mono + self.offset_s
+
+
+class GroundApp:
+    """Builds every part from ``cfg``. ``camera``: a camera port (None = open ``cfg.camera``);
+    links, recogniser and detector may be injected (tests, the simulator loop)."""
+
+    def __init__(self, cfg: GroundConfig, clock=None, camera=None, autopilot_link=None, partner_link=None,
+                 recogniser=None, detector=None) -> None:
+        self.cfg = cfg
+        self.clock = clock or SystemClock()
+        for line in describe_config(cfg):
+            log.info("config: %s", line)
+        ap = cfg.autopilot
+        self.autopilot_link = autopilot_link or MavLink(ap.connection, ap.source_system, ap.source_component,
+                                                        self.clock, heartbeat_timeout_s=ap.heartbeat_timeout_s)
+        self.partner_link = partner_link
+        if self.partner_link is None and cfg.partner.connection:
+            self.partner_link = MavLink(cfg.partner.connection, ap.source_system, ap.source_component, self.clock)
+        c = cfg.camera
+        if camera is None:
+            open_fn = open_camera_factory(c, self.clock)
+        else:
+            first = [camera]
+
+            def open_fn():
+                cam = first.pop() if first else camera
+                return cam.reopen() if hasattr(cam, "reopen") else cam
+
+        self.camera = ReconnectingCamera(open_fn, self.clock.monotonic_s, c.reconnect_min_s, c.reconnect_max_s,
+                                         c.stall_timeout_s)
+        self.recogniser = recogniser if recogniser is not None else _build_recogniser(cfg.scene)
+        if detector is None and cfg.scene.detector == "onnx":
+            from shared.detector.backends import load_detector
+
+            detector = load_detector(cfg.scene.detector_model or None)
+        poses = load_reference_poses(cfg.scene.reference_poses) if cfg.scene.reference_poses else None
+        self.fixer = SceneFixer(self.recogniser, cfg.scene, detector, poses) if self.recogniser is not None else None
+        self.estimator = GroundEstimator(cfg)
+        self.odometer = DepthOdometer(cfg.ekf.max_speed_mps) if cfg.ekf.depth_odometry else None
+        self.unix = UnixTime(self.clock)
+        self.ap_send = SafeSender(self.autopilot_link, "autopilot")
+        self.partner_send = SafeSender(self.partner_link, "partner") if self.partner_link is not None else None
+        self.output = AutopilotOutput(self.ap_send, ap.mode, ap.target_system, ap.satellites_visible)
+        self.lock = threading.RLock()
+        self.counts: Counter = Counter()
+        self.frame_index = 0
+        self._next_output_s: float | None = None
+        self._next_follow_s: float | None = None
+        self._next_heartbeat_s: float | None = None
+        self._next_status_s: float | None = None
+        self._ap_reboots = 0
+        self._last_uav_fix_s: float | None = None
+        self._pending_latency: deque = deque(maxlen=64)  # (t_frame_arrival_s, stage times) awaiting output
+        self.latencies: deque = deque(maxlen=5000)  # (frame -> MAVLink s, {stage: s})
+        self.published: deque = deque(maxlen=100_000)  # (now_s, PositionEstimate)
+        self._stop = threading.Event()
+        self._rejected_logged: set[str] = set()
+        self.last_outcome = None
+
+    # --- inputs ----------------------------------------------------------------------------------
+    def _poll_links(self, now_s: float) -> None:
+        try:
+            msgs = self.autopilot_link.poll()
+        except Exception as exc:  # noqa: BLE001 - a dead serial port must not stop the estimates
+            self.counts["autopilot_poll_errors"] += 1
+            log.debug("autopilot poll failed: %s", exc)
+            msgs = []
+        tgt = self.cfg.autopilot.target_system
+        for m in msgs:
+            if m.get_srcSystem() == tgt and m.get_type() == "HEARTBEAT":
+                self.counts["autopilot_heartbeats"] += 1
+        reboots = sum(p.reboots for (s, _), p in self.autopilot_link.peers.items() if s == tgt)
+        if reboots != self._ap_reboots:
+            self._ap_reboots = reboots
+            log.warning("autopilot rebooted: announcing the origin again")
+            self.output.autopilot_rebooted()
+        if self.partner_link is None:
+            return
+        try:
+            msgs = self.partner_link.poll()
+        except Exception as exc:  # noqa: BLE001
+            self.counts["partner_poll_errors"] += 1
+            log.debug("partner poll failed: %s", exc)
+            return
+        for m in msgs:
+            if m.get_type() != "CAMERA_TRACKING_GEO_STATUS":
+                continue
+            if m.get_srcSystem() != self.cfg.partner.uav_sysid:
+                self._refuse("CAMERA_TRACKING_GEO_STATUS.unknown_sysid", f"from sysid {m.get_srcSystem()}")
+                continue
+            try:
+                fix = decode_camera_tracking_geo_status(m, now_s)
+            except Rejected as exc:
+                self._refuse(exc.kind, exc.reason)
+                continue
+            self.counts["uav_fixes_received"] += 1
+            p = self.cfg.partner
+            if not p.fuse_uav_fixes:
+                continue
+            if self._last_uav_fix_s is not None and now_s - self._last_uav_fix_s < p.uav_fix_min_interval_s:
+                continue
+            self._last_uav_fix_s = now_s
+            with self.lock:
+                self.estimator.add_uav_fix(fix, now_s)
+
+    def _refuse(self, kind: str, text: str) -> None:
+        self.counts[kind] += 1
+        if kind not in self._rejected_logged:
+            self._rejected_logged.add(kind)
+            log.warning("input ignored (%s): %s (logged once per kind; counted)", kind, text)
+
+    def _origin_for(self, lat_deg: float, lon_deg: float):
+        with self.lock:
+            return self.estimator.ensure_origin(lat_deg, lon_deg)
+
+    def process_frame(self, frame, now_s: float) -> None:
+        """IMU of the frame into the EKF, the depth odometer's speed, then (every
+        ``every_n_frames``) the scene fix. Stage times go to ``latencies`` with the frame -> MAVLink
+        time once the next output has been sent."""
+        t_arrival = time.perf_counter()
+        stages = {}
+        with self.lock:
+            self.estimator.add_frame_time(frame.t_s, now_s)
+        imu = frame.imu
+        for i in range(0, max(len(imu), 1), IMU_CHUNK):  # the output loop never waits long for the lock
+            with self.lock:
+                self.estimator.add_imu(imu[i:i + IMU_CHUNK], now_s, new_batch=i == 0)
+        t = time.perf_counter()
+        stages["imu_ekf_s"] = t - t_arrival
+        self.frame_index += 1
+        self.counts["frames"] += 1
+        if self.odometer is not None:
+            try:
+                speed = self.odometer.process(frame)
+            except Exception:  # noqa: BLE001 - one bad frame must not stop the process
+                self.counts["odometry_errors"] += 1
+                log.exception("depth odometry failed on a frame")
+                speed = None
+            if speed is not None:
+                with self.lock:
+                    self.estimator.add_forward_speed(*speed)
+            t, stages["odometry_s"] = time.perf_counter(), time.perf_counter() - t
+        if self.fixer is not None and (self.frame_index - 1) % self.cfg.scene.every_n_frames == 0:
+            self._scene_fix(frame, now_s, stages)
+        stages["frame_total_s"] = time.perf_counter() - t_arrival
+        self._pending_latency.append((t_arrival, stages))
+
+    def _scene_fix(self, frame, now_s: float, stages: dict) -> None:
+        with self.lock:
+            est = self.estimator.estimate(now_s, self.unix.now())
+            e = self.estimator.ekf
+            heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and e.sigma_yaw_rad < math.radians(20) else None
+        prior = None if est is None else (est.lat_deg, est.lon_deg)
+        prior_sigma = None if est is None else math.sqrt(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1])
+        try:
+            outcome = self.fixer.process(frame, self._origin_for, prior, prior_sigma, heading)
+        except Exception:  # noqa: BLE001 - one bad frame must not stop the process
+            self.counts["vision_errors"] += 1
+            log.exception("scene fix stage failed on a frame")
+            return
+        self.last_outcome = outcome
+        t = time.perf_counter()
+        with self.lock:
+            if outcome.fix is not None:
+                self.estimator.add_scene_fix(outcome.fix, now_s)
+            elif outcome.heading_only is not None:
+                self.estimator.add_heading(*outcome.heading_only)
+        stages.update(detect_s=outcome.times.detect_s, recognise_s=outcome.times.recognise_s,
+                      range_fix_s=outcome.times.range_s, ekf_update_s=time.perf_counter() - t)
+
+    # --- outputs ---------------------------------------------------------------------------------
+    def _due(self, attr: str, now_s: float, period_s: float) -> bool:
+        nxt = getattr(self, attr)
+        if nxt is not None and now_s + 1e-9 < nxt:
+            return False
+        nxt = now_s + period_s if nxt is None or now_s - nxt > period_s else nxt + period_s
+        setattr(self, attr, nxt)
+        return True
+
+    def _send_outputs(self, now_s: float) -> None:
+        cfg = self.cfg
+        if self._due("_next_heartbeat_s", now_s, 1.0):
+            try:
+                self.autopilot_link.send_heartbeat()
+                if self.partner_link is not None:
+                    self.partner_link.send_heartbeat()
+            except (OSError, ConnectionError) as exc:
+                self.counts["heartbeat_failed"] += 1
+                log.debug("heartbeat not sent: %s", exc)
+        out_due = self._due("_next_output_s", now_s, 1.0 / cfg.autopilot.rate_hz)
+        follow_due = self.partner_send is not None and self._due("_next_follow_s", now_s,
+                                                                 1.0 / cfg.partner.follow_target_rate_hz)
+        if not (out_due or follow_due):
+            return
+        with self.lock:
+            est = self.estimator.estimate(now_s, self.unix.now())
+            origin = self.estimator.origin
+            reset_counter = self.estimator.reset_counter
+            acc = self.estimator.accel_ned_mps2()
+            rates = tuple(float(r) for r in self.estimator._gyro)
+        if est is None:
+            self._pending_latency.clear()  # nothing goes out for these frames
+            if out_due:
+                self.counts["no_estimate_yet"] += 1
+                if self.counts["no_estimate_yet"] == 1:
+                    log.info("no fix yet: nothing sent to the autopilot until the EKF starts")
+            return
+        if out_due:
+            self.output.publish(est, origin, reset_counter)
+            self.published.append((now_s, est))
+            t_done = time.perf_counter()
+            while self._pending_latency:
+                t_arr, times = self._pending_latency.popleft()
+                self.latencies.append((t_done - t_arr, times))
+        if follow_due and should_send_follow_target(est):
+            alt = cfg.vehicle.ground_alt_amsl_m if cfg.vehicle.ground_alt_amsl_m is not None else origin.alt_m
+            try:
+                fields = follow_target_fields(est, acc, rates, now_s, alt)
+            except ValueError as exc:
+                self.counts["follow_target_refused"] += 1
+                log.error("FOLLOW_TARGET not sent: %s", exc)
+                return
+            self.partner_send("FOLLOW_TARGET", fields)
+
+    def _status(self, now_s: float) -> None:
+        if not self._due("_next_status_s", now_s, 10.0):
+            return
+        est = self.published[-1][1] if self.published else None
+        c = self.estimator.counts
+        log.info("status: %s, hacc %s, scene fixes %d (refused %d), UAV fixes %d (refused %d), frames %d, "
+                 "camera %s", "no fix" if est is None else est.health.name,
+                 "-" if est is None else f"{math.sqrt(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1]):.2f} m",
+                 c["scene_accepted"], c["scene_rejected"], c["uav_accepted"], c["uav_rejected"], self.counts["frames"],
+                 "connected" if self.camera.connected else "disconnected")
+
+    # --- simulated clock ---------------------------------------------------------------------------
+    def step(self) -> None:
+        now = self.clock.monotonic_s()
+        self._poll_links(now)
+        frame = self.camera.read(0.0)
+        if frame is not None:
+            self.process_frame(frame, now)
+        self._send_outputs(now)
+        self._status(now)
+
+    # --- real time ---------------------------------------------------------------------------------
+    def _vision_thread(self) -> None:
+        while not self._stop.is_set():
+            frame = self.camera.read(self.cfg.camera.read_timeout_s)
+            if frame is None:
+                self._stop.wait(0.01 if self.camera.connected else 0.1)
+                continue
+            self.process_frame(frame, self.clock.monotonic_s())
+
+    def run(self, duration_s: float | None = None) -> None:
+        """Run until :meth:`stop` (or ``duration_s``): vision in a thread, links and outputs here."""
+        sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+        vision = threading.Thread(target=self._vision_thread, name="ground-vision", daemon=True)
+        vision.start()
+        t_end = None if duration_s is None else self.clock.monotonic_s() + duration_s
+        try:
+            while not self._stop.is_set():
+                now = self.clock.monotonic_s()
+                self._poll_links(now)
+                self._send_outputs(now)
+                self._status(now)
+                if t_end is not None and now >= t_end:
+                    break
+                wake = min(x for x in (self._next_output_s, self._next_follow_s, now + 0.005) if x is not None)
+                self._stop.wait(max(min(wake - self.clock.monotonic_s(), 0.005), 0.0))
+        finally:
+            self._stop.set()
+            vision.join(timeout=5.0)
+
+    def stop(self) -> None:
+        self._stop.set()
+
+    def close(self) -> None:
+        self.stop()
+        for link in (self.autopilot_link, self.partner_link):
+            if link is not None:
+                link.close()
+        self.camera.close()
+        if self.recogniser is not None and hasattr(self.recogniser, "close"):
+            self.recogniser.close()

@@ -1,0 +1,273 @@
+"""The ground unit's typed configuration (``scenefix-ground --config ground.toml``).
+
+Loaded with :func:`shared.config.load_config`: unknown keys, wrong types and values refused by a
+``__post_init__`` stop the process at start-up with the key named. Human-facing angles are in
+degrees (``*_deg``) and converted once by ``*_rad`` properties; everything inside is SI.
+``ground.example.toml`` beside this file is a commented example.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+from shared.config import load_config
+
+
+def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def _positive(**values) -> None:
+    for name, v in values.items():
+        if not (math.isfinite(v) and v > 0):
+            raise ValueError(f"{name} must be > 0, got {v!r}")
+
+
+def _ids(name: str, sysid: int, compid: int) -> None:
+    if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
+        raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
+
+
+@dataclass(frozen=True)
+class CameraConfig:
+    """The D435i: ``source`` = ``realsense`` (live, optional ``serial``), ``bag`` (a recording at
+    ``bag_path``), ``scenario`` (a simulator scenario folder ``scenario_dir``, paced by the process
+    clock) or ``external`` (handed to the app by the caller). A read that delivers nothing for
+    ``stall_timeout_s`` counts as a stall; a device error closes it and reopens with exponential
+    back-off between ``reconnect_min_s`` and ``reconnect_max_s``."""
+
+    source: str = "realsense"
+    serial: str = ""
+    bag_path: str = ""
+    scenario_dir: str = ""
+    width_px: int = 640
+    height_px: int = 480
+    fps: int = 30
+    read_timeout_s: float = 0.5
+    stall_timeout_s: float = 2.0
+    reconnect_min_s: float = 0.5
+    reconnect_max_s: float = 10.0
+    mount_yaw_deg: float = 0.0
+    """Camera boresight relative to the vehicle's forward axis (clockwise, deg); 0 = looking ahead."""
+
+    def __post_init__(self) -> None:
+        _one_of("source", self.source, ("realsense", "bag", "scenario", "external"))
+        if self.source == "bag" and not self.bag_path:
+            raise ValueError("source = 'bag' needs bag_path")
+        if self.source == "scenario" and not self.scenario_dir:
+            raise ValueError("source = 'scenario' needs scenario_dir (or --scenario DIR)")
+        if self.width_px <= 0 or self.height_px <= 0 or not 1 <= self.fps <= 90:
+            raise ValueError("width_px/height_px must be > 0 and fps 1..90")
+        _positive(read_timeout_s=self.read_timeout_s, stall_timeout_s=self.stall_timeout_s,
+                  reconnect_min_s=self.reconnect_min_s, reconnect_max_s=self.reconnect_max_s)
+        if self.reconnect_max_s < self.reconnect_min_s:
+            raise ValueError("reconnect_max_s must be >= reconnect_min_s")
+        if not -180.0 <= self.mount_yaw_deg <= 180.0:
+            raise ValueError("mount_yaw_deg must be in [-180, 180]")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Scene fixes: the scene database (``scenefix-db build``), the sign detector (``onnx`` = the
+    shipped model or ``detector_model``; ``off`` = whole-frame matching), the geofence around the
+    current estimate, ranging (Eq. 6-7: median depth in a ``depth_window_px`` square), and the
+    fix covariance (``sigma_floor_m`` plus the depth noise and the heading error times range)."""
+
+    database: str = ""
+    detector: str = "off"
+    detector_model: str = ""
+    detector_min_confidence: float = 0.3
+    full_resolution_features: bool = True
+    """SIFT at the frame's full 640x480 (the recogniser's default halves it: ~3x faster, far fewer fixes)."""
+    max_keypoints: int = 1000
+    geofence_radius_m: float = 80.0
+    """Only scenes within this distance of the estimate (plus its uncertainty) are searched; 0 = off."""
+    every_n_frames: int = 1
+    depth_window_px: int = 7
+    min_depth_m: float = 0.3
+    max_depth_m: float = 16.0
+    depth_sigma_at_1m_m: float = 0.0026
+    """RealSense depth RMS error ~ z^2 * this (m); 0.0026 = D435 (2 % at 7.7 m)."""
+    sigma_floor_m: float = 0.4
+    sigma_heading_deg: float = 3.0
+    """Heading uncertainty taken for Eq. 8 when the EKF is better than this (the Eq. 8 error is range x heading)."""
+    min_inliers: int = 10
+    reference_poses: str = ""
+    """Optional CSV of the survey (``image,lat_deg,lon_deg,heading_deg``, e.g. the manifest the
+    database was built from): the matched reference photo's heading -> the camera's heading."""
+    heading_init_sigma_deg: float = 6.0
+
+    def __post_init__(self) -> None:
+        _one_of("detector", self.detector, ("onnx", "off"))
+        if not 0.0 < self.detector_min_confidence < 1.0:
+            raise ValueError("detector_min_confidence must be in (0, 1)")
+        if self.max_keypoints < 50:
+            raise ValueError("max_keypoints must be >= 50")
+        if self.geofence_radius_m < 0:
+            raise ValueError("geofence_radius_m must be >= 0 (0 = off)")
+        if self.every_n_frames < 1:
+            raise ValueError("every_n_frames must be >= 1")
+        if self.depth_window_px < 1 or self.depth_window_px % 2 == 0:
+            raise ValueError("depth_window_px must be an odd number >= 1")
+        if not 0 < self.min_depth_m < self.max_depth_m:
+            raise ValueError("need 0 < min_depth_m < max_depth_m")
+        _positive(depth_sigma_at_1m_m=self.depth_sigma_at_1m_m, sigma_floor_m=self.sigma_floor_m,
+                  sigma_heading_deg=self.sigma_heading_deg, heading_init_sigma_deg=self.heading_init_sigma_deg)
+        if self.min_inliers < 4:
+            raise ValueError("min_inliers must be >= 4 (a homography)")
+
+
+@dataclass(frozen=True)
+class EkfConfig:
+    """The INS EKF (:mod:`shared.ground_ins`): IMU noise densities, the Mahalanobis gate, the
+    no-side-slip constraint, and when the output is trusted. ``healthy_max_hacc_m``: above this
+    horizontal accuracy (DRMS, m) fix_type drops to 2; ``lost_max_hacc_m``: above it, to 1 (no fix;
+    ArduPilot ignores it). ``max_fix_age_s``: no scene or UAV fix for this long -> degraded."""
+
+    accel_noise_mps2_rthz: float = 0.05
+    gyro_noise_rad_s_rthz: float = 0.003
+    accel_bias_rw_mps3_rthz: float = 0.002
+    gyro_bias_rw_rad_s2_rthz: float = 0.0001
+    gate_probability: float = 0.999
+    no_sideslip_sigma_mps: float = 0.1
+    no_sideslip_rate_hz: float = 10.0
+    init_sigma_vel_mps: float = 1.0
+    init_sigma_accel_bias_mps2: float = 0.1
+    init_sigma_gyro_bias_rad_s: float = 0.01
+    healthy_max_hacc_m: float = 2.5
+    lost_max_hacc_m: float = 10.0
+    max_fix_age_s: float = 30.0
+    max_imu_gap_s: float = 0.25
+    blind_speed_mps: float = 2.0
+    """While no IMU arrives (camera unplugged), the position sigma grows by this speed (m/s)."""
+    depth_odometry: bool = True
+    """Forward speed from consecutive RGB-D frames + gyro (a visual wheel odometer) as an EKF update."""
+    max_speed_mps: float = 10.0
+    tilt_calibration_s: float = 1.0
+    """Roll/pitch of the camera head from the mean specific force over the first seconds of IMU
+    (the vehicle standing); afterwards the accelerometer bias state absorbs slow tilt changes."""
+
+    def __post_init__(self) -> None:
+        _positive(accel_noise_mps2_rthz=self.accel_noise_mps2_rthz, gyro_noise_rad_s_rthz=self.gyro_noise_rad_s_rthz,
+                  accel_bias_rw_mps3_rthz=self.accel_bias_rw_mps3_rthz,
+                  gyro_bias_rw_rad_s2_rthz=self.gyro_bias_rw_rad_s2_rthz,
+                  no_sideslip_sigma_mps=self.no_sideslip_sigma_mps, no_sideslip_rate_hz=self.no_sideslip_rate_hz,
+                  init_sigma_vel_mps=self.init_sigma_vel_mps,
+                  init_sigma_accel_bias_mps2=self.init_sigma_accel_bias_mps2,
+                  init_sigma_gyro_bias_rad_s=self.init_sigma_gyro_bias_rad_s,
+                  healthy_max_hacc_m=self.healthy_max_hacc_m, lost_max_hacc_m=self.lost_max_hacc_m,
+                  max_fix_age_s=self.max_fix_age_s, max_imu_gap_s=self.max_imu_gap_s,
+                  blind_speed_mps=self.blind_speed_mps, max_speed_mps=self.max_speed_mps,
+                  tilt_calibration_s=self.tilt_calibration_s)
+        if not 0.5 < self.gate_probability < 1.0:
+            raise ValueError("gate_probability must be in (0.5, 1)")
+        if self.lost_max_hacc_m <= self.healthy_max_hacc_m:
+            raise ValueError("lost_max_hacc_m must be > healthy_max_hacc_m")
+        if self.healthy_max_hacc_m > 5.0:
+            raise ValueError("healthy_max_hacc_m must be <= 5 m (ArduPilot's EKF gate; a 3D fix must be believed)")
+
+
+@dataclass(frozen=True)
+class VehicleConfig:
+    """Where the vehicle is vertically and where the EKF origin is. ``ground_alt_amsl_m``: street
+    level AMSL (the D435i has no altimeter; without it GPS_INPUT carries no altitude and at most
+    a 2D fix); ``camera_height_m``: camera above the ground reference point. ``origin_*``: the
+    local tangent-plane origin announced with SET_GPS_GLOBAL_ORIGIN; unset (lat = lon = 0) =
+    the first fix."""
+
+    ground_alt_amsl_m: float | None = None
+    camera_height_m: float = 1.6
+    origin_lat_deg: float = 0.0
+    origin_lon_deg: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.camera_height_m < 5.0:
+            raise ValueError("camera_height_m must be in [0, 5)")
+        if not (-90 <= self.origin_lat_deg <= 90 and -180 <= self.origin_lon_deg <= 180):
+            raise ValueError("origin_lat_deg/origin_lon_deg out of range")
+
+    @property
+    def has_origin(self) -> bool:
+        return not (self.origin_lat_deg == 0.0 and self.origin_lon_deg == 0.0)
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """The rover autopilot: a pymavlink connection string (``udpout:127.0.0.1:14550``,
+    ``/dev/ttyACM0,921600``, ...), our ids (an onboard computer, compid 191, on the rover's
+    system) and the autopilot's. ``mode``: ``gps_input`` (ArduPilot GPS1_TYPE = 14), ``vision``
+    (SET_GPS_GLOBAL_ORIGIN + VISION_POSITION_ESTIMATE), ``odometry`` (ODOMETRY 20/12) or ``none``.
+    ``satellites_visible``: there are none; ArduPilot's EKF3 refuses a GPS with < 6, so a healthy
+    fix claims ``satellites_visible`` (>= 6) and a lost one 0."""
+
+    connection: str = "udpout:127.0.0.1:14550"
+    source_system: int = 2
+    source_component: int = 191
+    target_system: int = 2
+    target_component: int = 1
+    mode: str = "gps_input"
+    rate_hz: float = 10.0
+    satellites_visible: int = 10
+    heartbeat_timeout_s: float = 3.0
+
+    def __post_init__(self) -> None:
+        if not self.connection:
+            raise ValueError("connection must not be empty")
+        _ids("our ids", self.source_system, self.source_component)
+        _ids("autopilot ids", self.target_system, self.target_component)
+        _one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
+        if not 5.0 <= self.rate_hz <= 50.0:
+            raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks GPS_INPUT unhealthy after ~215 ms), "
+                             f"got {self.rate_hz}")
+        if not 6 <= self.satellites_visible <= 255:
+            raise ValueError("satellites_visible must be >= 6 (EKF3 alignment check)")
+        _positive(heartbeat_timeout_s=self.heartbeat_timeout_s)
+
+
+@dataclass(frozen=True)
+class PartnerConfig:
+    """The UAV: its link (empty = none), the sysid whose CAMERA_TRACKING_GEO_STATUS is accepted,
+    FOLLOW_TARGET rate (>= 10 Hz: the UAV's Eq. 17-18 integrate our acceleration), and how its
+    cross fixes are fused (``fuse_uav_fixes``; at most every ``uav_fix_min_interval_s``; taken at
+    their arrival, brought to the EKF's time with its velocity; accuracy clamped to
+    [``uav_fix_min_sigma_m``, ``uav_fix_max_sigma_m``])."""
+
+    connection: str = ""
+    uav_sysid: int = 1
+    follow_target_rate_hz: float = 10.0
+    fuse_uav_fixes: bool = True
+    fuse_uav_velocity: bool = True
+    uav_fix_min_interval_s: float = 0.2
+    uav_fix_min_sigma_m: float = 0.5
+    uav_fix_max_sigma_m: float = 10.0
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.uav_sysid <= 255:
+            raise ValueError("uav_sysid must be 1..255")
+        if not 10.0 <= self.follow_target_rate_hz <= 50.0:
+            raise ValueError("follow_target_rate_hz must be 10..50 (the UAV needs our acceleration at >= 10 Hz)")
+        _positive(uav_fix_min_interval_s=self.uav_fix_min_interval_s,
+                  uav_fix_min_sigma_m=self.uav_fix_min_sigma_m, uav_fix_max_sigma_m=self.uav_fix_max_sigma_m)
+
+
+@dataclass(frozen=True)
+class GroundConfig:
+    camera: CameraConfig = field(default_factory=CameraConfig)
+    scene: SceneConfig = field(default_factory=SceneConfig)
+    ekf: EkfConfig = field(default_factory=EkfConfig)
+    vehicle: VehicleConfig = field(default_factory=VehicleConfig)
+    autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
+    partner: PartnerConfig = field(default_factory=PartnerConfig)
+
+    def __post_init__(self) -> None:
+        if self.partner.connection and self.partner.connection == self.autopilot.connection:
+            raise ValueError("partner.connection equals autopilot.connection: give the UAV its own link")
+        if self.partner.uav_sysid == self.autopilot.source_system:
+            raise ValueError("partner.uav_sysid must differ from our own system id")
+
+
+def load_ground_config(path=None, overrides=()) -> GroundConfig:
+    """The ground unit's configuration from a TOML file plus ``section.key=value`` overrides."""
+    return load_config(GroundConfig, path, overrides)

@@ -1,0 +1,451 @@
+"""The ground unit's state estimate: the INS EKF (:class:`shared.ground_ins.GroundInsEkf`, the
+paper's Fig. 13) driven by the D435i's IMU, corrected by scene fixes and by the UAV's cross fixes,
+and the honest estimate the outputs send.
+
+Time: the EKF runs on the camera's clock (IMU and frame timestamps); the process clock (``now_s``,
+monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and notices jumps.
+
+- IMU: accel and gyro samples may arrive separately (a D435i streams them at different rates);
+  each gyro sample predicts with the latest accelerometer sample, levelled with the camera head's
+  roll/pitch (calibrated while standing at start). NaN / infinite samples are dropped and counted;
+  a gap or a backwards step restarts the chain (counted).
+- Initialisation needs a position *and* a heading (no magnetometer): a scene fix that observed
+  the heading (resection, reference photo), or a UAV fix while the vehicle moves (the course over
+  ground of the UAV-measured velocity). Until then nothing is published.
+- Relocalisation: a run of consecutive consistent fixes that the gate keeps refusing means the
+  filter is confidently wrong (after a long blind stretch); it restarts at the latest fix and the
+  ``reset_counter`` for VISION_POSITION_ESTIMATE / ODOMETRY increments.
+- Health (GPS_INPUT fix_type): HEALTHY when the horizontal accuracy is within the healthy gate,
+  a fix was fused within ``max_fix_age_s`` and the IMU is flowing; DEGRADED up to the lost gate;
+  LOST beyond. Without IMU the position sigma grows with ``blind_speed_mps``.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+from collections import Counter, deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.autopilot_feed import FixHealth, PositionEstimate
+from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.ground_ins import GroundInsEkf
+from shared.ins_ekf import InsNoise, level_specific_force
+
+log = logging.getLogger(__name__)
+
+GRAVITY_MPS2 = 9.80665
+INIT_CONFIRM_S = 5.0
+"""A first scene fix must be confirmed by a second, agreeing one within this time."""
+MAX_SIGMA_YAW_RAD = math.radians(10.0)
+"""Above this heading sigma the heading is reported as unknown (GPS_INPUT yaw 0)."""
+MAX_SIGMA_VEL_MPS = 0.7
+"""Above this velocity sigma the velocity is reported as unknown."""
+BLIND_TURN_RATE_RAD_S = 0.3
+"""How fast the heading may change while no gyro sample arrives (a ground vehicle turning)."""
+
+
+class CameraClock:
+    """camera time -> process time: offset = min over recent frames of (arrival - capture),
+    re-anchored (and counted) when it moves by more than ``jump_s`` (a camera clock jump)."""
+
+    def __init__(self, jump_s: float = 1.0) -> None:
+        self.offset_s: float | None = None
+        self.jump_s = jump_s
+        self.jumps = 0
+
+    def observe(self, t_cam_s: float, t_now_s: float) -> bool:
+        """Feed a frame; True when the camera clock jumped (the IMU chain must restart)."""
+        off = t_now_s - t_cam_s
+        if self.offset_s is None:
+            self.offset_s = off
+            return False
+        if abs(off - self.offset_s) > self.jump_s:
+            self.jumps += 1
+            log.warning("camera clock jumped by %.3f s: re-anchored", self.offset_s - off)
+            self.offset_s = off
+            return True
+        self.offset_s = min(self.offset_s, off) if off > self.offset_s - 0.05 else off
+        return False
+
+    def to_process(self, t_cam_s: float) -> float:
+        return t_cam_s + (self.offset_s or 0.0)
+
+    def to_camera(self, t_now_s: float) -> float:
+        return t_now_s - (self.offset_s or 0.0)
+
+
+@dataclass(frozen=True)
+class UavFix:
+    """A cross fix from the UAV (CAMERA_TRACKING_GEO_STATUS), SI: position, horizontal accuracy
+    (DRMS, m), NED velocity and its accuracy (None when absent), process time of arrival."""
+
+    t_rx_s: float
+    lat_deg: float
+    lon_deg: float
+    h_acc_m: float
+    vel_ne_mps: tuple | None
+    vel_acc_mps: float | None
+
+
+class GroundEstimator:
+    """The EKF plus everything around it. ``cfg``: :class:`ground.config.GroundConfig`."""
+
+    def __init__(self, cfg) -> None:
+        self.cfg = cfg
+        e = cfg.ekf
+        self.noise = InsNoise(e.accel_noise_mps2_rthz, e.gyro_noise_rad_s_rthz, e.accel_bias_rw_mps3_rthz,
+                              e.gyro_bias_rw_rad_s2_rthz)
+        self.ekf = GroundInsEkf(self.noise, e.gate_probability)
+        v = cfg.vehicle
+        self.origin: GeodeticOrigin | None = None
+        if v.has_origin:
+            self.origin = GeodeticOrigin(v.origin_lat_deg, v.origin_lon_deg, v.ground_alt_amsl_m or 0.0)
+        self.clock = CameraClock()
+        self.counts: Counter = Counter()
+        self.reset_counter = 0
+        self.t_state_cam_s: float | None = None  # camera time of the EKF state
+        self.last_imu_rx_s: float | None = None  # process time of the last IMU batch
+        self._batch_interval_s = 0.0  # IMU batches come with frames: their usual spacing
+        self._last_gyro_t: float | None = None
+        self._accel: np.ndarray | None = None
+        self._gyro: np.ndarray = np.zeros(3)
+        self._tilt_samples: list = []
+        self.roll_rad = 0.0
+        self.pitch_rad = 0.0
+        self.tilt_ready = False
+        self._accel_level: np.ndarray = np.zeros(2)
+        self._since_nhc = 0.0
+        self.last_fix_s: float | None = None  # process time of the last fused fix
+        self.last_scene_fix_s: float | None = None
+        self._rejected: deque = deque(maxlen=3)
+        self._pending_init: tuple | None = None
+        self.events: list[str] = []
+        self._logged: set[str] = set()
+
+    # --- helpers -------------------------------------------------------------------------------
+    def _once(self, key: str, text: str, level=logging.WARNING) -> None:
+        self.counts[key] += 1
+        if key not in self._logged:
+            self._logged.add(key)
+            log.log(level, "%s (logged once; counted)", text)
+
+    def _event(self, text: str) -> None:
+        log.warning(text)
+        self.events.append(text)
+        del self.events[:-200]
+
+    def ensure_origin(self, lat_deg: float, lon_deg: float) -> GeodeticOrigin:
+        if self.origin is None:
+            self.origin = GeodeticOrigin(lat_deg, lon_deg, self.cfg.vehicle.ground_alt_amsl_m or 0.0)
+            log.info("EKF origin at the first fix: %.7f, %.7f", lat_deg, lon_deg)
+        return self.origin
+
+    @property
+    def initialised(self) -> bool:
+        return self.ekf.initialised
+
+    # --- IMU -----------------------------------------------------------------------------------
+    def add_frame_time(self, t_cam_s: float, now_s: float) -> None:
+        if self.clock.observe(t_cam_s, now_s):
+            self._restart_chain("camera clock jump")
+
+    def _restart_chain(self, why: str) -> None:
+        self._last_gyro_t = None
+        self.t_state_cam_s = None
+        self.counts["imu_chain_restarts"] += 1
+        log.warning("IMU chain restarted: %s", why)
+
+    def add_imu(self, samples, now_s: float, new_batch: bool = True) -> None:
+        """Feed the IMU samples that came with a frame (camera time, FRD); a frame's samples may
+        come in several calls, the first with ``new_batch``."""
+        if samples and new_batch:
+            if self.last_imu_rx_s is not None and 0.0 < now_s - self.last_imu_rx_s < 2.0:
+                self._batch_interval_s += 0.1 * (now_s - self.last_imu_rx_s - self._batch_interval_s)
+            self.last_imu_rx_s = now_s
+        for s in samples:
+            v = np.asarray(s.value_frd, dtype=float)
+            if v.shape != (3,) or not np.all(np.isfinite(v)) or not math.isfinite(s.t_s):
+                self._once("imu_nonfinite", f"IMU {s.kind} sample with NaN/inf dropped: {s.value_frd}")
+                continue
+            if s.kind == "accel":
+                self._accel = v
+                if not self.tilt_ready:
+                    self._tilt_samples.append((s.t_s, v))
+                    self._calibrate_tilt()
+                continue
+            if s.kind != "gyro":
+                continue
+            self._gyro = v
+            self._predict(s.t_s, v)
+
+    def _calibrate_tilt(self) -> None:
+        t0 = self._tilt_samples[0][0]
+        if self._tilt_samples[-1][0] - t0 < self.cfg.ekf.tilt_calibration_s:
+            return
+        f = np.mean([v for _, v in self._tilt_samples], axis=0)
+        self.roll_rad = math.atan2(-f[1], -f[2])
+        self.pitch_rad = math.atan2(f[0], math.hypot(f[1], f[2]))
+        self.tilt_ready = True
+        self._tilt_samples.clear()
+        log.info("camera head tilt: roll %.2f deg, pitch %.2f deg", math.degrees(self.roll_rad),
+                 math.degrees(self.pitch_rad))
+
+    def _predict(self, t_s: float, gyro: np.ndarray) -> None:
+        if self._last_gyro_t is None:
+            self._last_gyro_t = t_s
+            if self.ekf.initialised and self.t_state_cam_s is None:
+                self.t_state_cam_s = t_s
+            return
+        dt = t_s - self._last_gyro_t
+        if dt <= 0:
+            self._once("imu_backwards", f"IMU time went backwards or repeated ({dt * 1e3:.2f} ms): sample dropped")
+            return
+        self._last_gyro_t = t_s
+        if dt > self.cfg.ekf.max_imu_gap_s:
+            self.counts["imu_gaps"] += 1
+            if self.ekf.initialised:
+                self._coast(dt)
+                self.t_state_cam_s = t_s
+            return
+        if self._accel is None:
+            return
+        self._accel_level = level_specific_force(self._accel, self.roll_rad, self.pitch_rad)
+        if not self.ekf.initialised:
+            return
+        if not self.ekf.predict(self._accel_level, float(gyro[2]), dt):
+            self.counts["imu_dropped"] += 1
+            return
+        self.t_state_cam_s = t_s
+        self._since_nhc += dt
+        if self._since_nhc >= 1.0 / self.cfg.ekf.no_sideslip_rate_hz:
+            self._since_nhc = 0.0
+            self.ekf.update_no_sideslip(self.cfg.ekf.no_sideslip_sigma_mps)
+
+    def _coast(self, gap_s: float) -> None:
+        """No IMU for ``gap_s`` (camera unplugged, USB reset): constant velocity and heading (the
+        bias-compensated input is zero), and the position / velocity sigmas grown by what the
+        vehicle could have done meanwhile (``blind_speed_mps``)."""
+        x = self.ekf.x
+        remaining = min(gap_s, 60.0)
+        while remaining > 1e-9:
+            dt = min(remaining, 1.0)
+            self.ekf.predict(x[5:7], float(x[7]), dt)
+            remaining -= dt
+        grow_m = self.cfg.ekf.blind_speed_mps * gap_s
+        self.ekf.inflate_position(grow_m)
+        self.ekf.inflate_heading(BLIND_TURN_RATE_RAD_S * gap_s)
+        log.warning("IMU gap of %.2f s: coasted at constant velocity, position sigma grown by %.1f m, heading sigma "
+                    "by %.0f deg", gap_s, grow_m, math.degrees(min(BLIND_TURN_RATE_RAD_S * gap_s, math.pi)))
+
+    def coast_to(self, now_s: float) -> None:
+        """Before a fix while the IMU is late: bring the state to ``now_s`` at constant velocity
+        (the fix must be compared with where the vehicle could be now, not where it was)."""
+        if not self.ekf.initialised or self.t_state_cam_s is None or self.clock.offset_s is None:
+            return
+        target = self.clock.to_camera(now_s)
+        gap = target - self.t_state_cam_s
+        # a slow frame (the IMU comes with the frames) is not an outage: only a stall is coasted over
+        if gap > self.cfg.camera.stall_timeout_s and self.imu_gap_s(now_s) > 0.0:
+            self.counts["imu_gaps"] += 1
+            self._coast(gap)
+            self.t_state_cam_s = target
+            self._last_gyro_t = target
+
+    # --- fixes ---------------------------------------------------------------------------------
+    def _initialise(self, pos_ne, sigma_pos_m: float, yaw_rad: float, sigma_yaw_rad: float, now_s: float,
+                    why: str, vel_ne=(0.0, 0.0), sigma_vel_mps: float | None = None) -> None:
+        e = self.cfg.ekf
+        self.ekf.initialise(pos_ne, yaw_rad, max(sigma_pos_m, 0.1), max(sigma_yaw_rad, math.radians(0.5)), vel_ne,
+                            sigma_vel_mps or e.init_sigma_vel_mps, e.init_sigma_accel_bias_mps2,
+                            e.init_sigma_gyro_bias_rad_s)
+        self.t_state_cam_s = self._last_gyro_t
+        self.last_fix_s = now_s
+        self._rejected.clear()
+        self._event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
+                    f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})")
+
+    def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None) -> bool:
+        res = self.ekf.update_position(pos_ne, cov)
+        if res.accepted:
+            self._rejected.clear()
+            self.last_fix_s = now_s
+            self.counts[f"{kind}_accepted"] += 1
+            if heading is not None:
+                h = self.ekf.update_heading(*heading)
+                self.counts["heading_accepted" if h.accepted else "heading_rejected"] += 1
+            return True
+        self.counts[f"{kind}_rejected"] += 1
+        log.info("%s fix refused by the gate: %s", kind, res.reason)
+        self._rejected.append((now_s, np.asarray(pos_ne, float), np.asarray(cov, float), heading, kind))
+        self._maybe_relocalise(now_s)
+        return False
+
+    def _maybe_relocalise(self, now_s: float) -> None:
+        """Three refused fixes within 20 s that agree with each other (within 3 sigma + motion):
+        the filter, not the fixes, is wrong -> restart at the latest one."""
+        if len(self._rejected) < self._rejected.maxlen:
+            return
+        t0, p0, _, _, _ = self._rejected[0]
+        t1, p1, c1, hdg, kind = self._rejected[-1]
+        if t1 - t0 > 20.0:
+            return
+        spread = max(float(np.linalg.norm(p - p1)) for _, p, _, _, _ in self._rejected)
+        if spread > 3.0 * math.sqrt(np.trace(c1)) + 3.0 * (t1 - t0):
+            return
+        yaw, s_yaw = (hdg if hdg is not None else (self.ekf.yaw_rad, max(self.ekf.sigma_yaw_rad, math.radians(10))))
+        self.reset_counter += 1
+        self.counts["relocalisations"] += 1
+        self._initialise(p1, math.sqrt(max(c1[0, 0], c1[1, 1])), yaw, s_yaw, now_s,
+                         f"relocalisation on {len(self._rejected)} consistent refused {kind} fixes "
+                         f"(reset_counter {self.reset_counter})", self.ekf.velocity_ne_mps, 1.0)
+
+    def add_scene_fix(self, fix, now_s: float) -> bool:
+        """A :class:`ground.scene_fix.SceneFix` (at the EKF state's time: its frame's IMU came first)."""
+        heading = None if fix.heading_rad is None else (fix.heading_rad, fix.sigma_heading_rad)
+        if not self.ekf.initialised:
+            if heading is None:
+                self._once("init_no_heading", "scene fix without a heading: waiting for one (resection, reference "
+                                              "photo or the UAV's course) to start the EKF", logging.INFO)
+                return False
+            # one recognition is not trusted to start the filter: a second, agreeing one confirms it
+            pend = self._pending_init
+            self._pending_init = (now_s, fix, heading)
+            if pend is None or now_s - pend[0] > INIT_CONFIRM_S:
+                self._once("init_wait_confirm", "first scene fix: waiting for a second, agreeing one to start the EKF",
+                           logging.INFO)
+                return False
+            t0, f0, h0 = pend
+            sep = float(np.linalg.norm(fix.pos_ne_m - f0.pos_ne_m))
+            tol = 3.0 * math.sqrt(np.trace(fix.cov_ne_m2) + np.trace(f0.cov_ne_m2)) + \
+                self.cfg.ekf.max_speed_mps * (now_s - t0)
+            dh = abs(math.remainder(heading[0] - h0[0], 2 * math.pi))
+            if sep > tol or dh > 3.0 * math.hypot(heading[1], h0[1]):
+                self.counts["init_disagree"] += 1
+                log.info("scene fixes disagree (%.1f m, %.0f deg apart): not starting the EKF on them", sep,
+                         math.degrees(dh))
+                return False
+            self._pending_init = None
+            self._initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
+                             now_s, f"scene {fix.scene_id} ({fix.method}), confirmed by a second fix")
+            self.last_scene_fix_s = now_s
+            return True
+        ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading)
+        if ok:
+            self.last_scene_fix_s = now_s
+        return ok
+
+    def add_forward_speed(self, speed_mps: float, sigma_mps: float) -> bool:
+        """The depth odometer's speed along the boresight, at the frame's time (= the state's)."""
+        if not self.ekf.initialised:
+            return False
+        r = self.ekf.update_forward_speed(speed_mps, sigma_mps)
+        self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
+        return r.accepted
+
+    def add_heading(self, heading_rad: float, sigma_rad: float) -> None:
+        if self.ekf.initialised and sigma_rad < 3.0 * self.ekf.sigma_yaw_rad:
+            r = self.ekf.update_heading(heading_rad, sigma_rad)
+            self.counts["ref_heading_accepted" if r.accepted else "ref_heading_rejected"] += 1
+
+    def add_uav_fix(self, fix: UavFix, now_s: float) -> bool:
+        """A cross fix from the UAV, brought to the EKF state's time with the estimated velocity."""
+        p = self.cfg.partner
+        origin = self.ensure_origin(fix.lat_deg, fix.lon_deg)
+        pos = ned_from_geodetic(fix.lat_deg, fix.lon_deg, origin.alt_m, origin)[:2]
+        sigma = min(max(fix.h_acc_m / math.sqrt(2.0), p.uav_fix_min_sigma_m), p.uav_fix_max_sigma_m)
+        cov = np.eye(2) * sigma ** 2
+        if not self.ekf.initialised:
+            v = fix.vel_ne_mps
+            if v is None or math.hypot(*v) < 1.5:
+                self._once("init_uav_still", "UAV fix while the vehicle stands: no heading yet, not starting the EKF",
+                           logging.INFO)
+                return False
+            speed = math.hypot(*v)
+            s_v = fix.vel_acc_mps or 1.0
+            yaw = math.atan2(v[1], v[0]) + math.radians(self.cfg.camera.mount_yaw_deg)
+            s_yaw = min(math.atan2(s_v, speed) + math.radians(3.0), math.radians(45.0))
+            self._initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v)
+            return True
+        self.coast_to(now_s)
+        lag = 0.0
+        if self.t_state_cam_s is not None:
+            lag = now_s - self.clock.to_process(self.t_state_cam_s)
+        if not 0.0 <= lag <= self.cfg.camera.stall_timeout_s:
+            lag = 0.0
+        v_est = self.ekf.velocity_ne_mps
+        pos_at_state = pos - v_est * lag
+        cov = cov + np.eye(2) * (0.5 * lag) ** 2
+        ok = self._position_update(pos_at_state, cov, now_s, "uav")
+        if ok and p.fuse_uav_velocity and fix.vel_ne_mps is not None and fix.vel_acc_mps is not None:
+            sv = max(fix.vel_acc_mps, 0.2)
+            r = self.ekf.update_velocity(fix.vel_ne_mps, np.eye(2) * sv ** 2)
+            self.counts["uav_velocity_accepted" if r.accepted else "uav_velocity_rejected"] += 1
+        return ok
+
+    # --- outputs -------------------------------------------------------------------------------
+    def imu_gap_s(self, now_s: float) -> float:
+        """How late the IMU is: time since the last batch beyond the usual batch spacing."""
+        if self.last_imu_rx_s is None:
+            return math.inf
+        return max(now_s - self.last_imu_rx_s - 1.5 * self._batch_interval_s, 0.0)
+
+    def accel_ned_mps2(self) -> np.ndarray:
+        """Horizontal kinematic acceleration (NED, down = 0) from the last levelled IMU sample."""
+        if not self.ekf.initialised:
+            return np.zeros(3)
+        x = self.ekf.x
+        f = self._accel_level - x[5:7]
+        c, s = math.cos(x[4]), math.sin(x[4])
+        return np.array([c * f[0] - s * f[1], s * f[0] + c * f[1], 0.0])
+
+    def estimate(self, now_s: float, t_unix_s: float) -> PositionEstimate | None:
+        """The position to publish at process time ``now_s`` (extrapolated from the EKF state with
+        its velocity), with honest accuracies and health; None before the first fix."""
+        if not self.ekf.initialised or self.origin is None:
+            return None
+        e = self.cfg.ekf
+        t_state = self.clock.to_process(self.t_state_cam_s) if self.t_state_cam_s is not None else now_s
+        dt = min(max(now_s - t_state, 0.0), 3.0)
+        x = self.ekf.x
+        P = self.ekf.P
+        pos = x[0:2] + x[2:4] * dt
+        cov2 = P[0:2, 0:2] + P[2:4, 2:4] * dt * dt
+        gap = self.imu_gap_s(now_s)
+        if gap > e.max_imu_gap_s:
+            blind = e.blind_speed_mps * min(gap, 3600.0)
+            cov2 = cov2 + np.eye(2) * blind ** 2
+        hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
+        fix_age = math.inf if self.last_fix_s is None else now_s - self.last_fix_s
+        if hacc <= e.healthy_max_hacc_m and fix_age <= e.max_fix_age_s and gap <= e.max_imu_gap_s \
+                and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD:
+            health = FixHealth.HEALTHY
+        elif hacc <= e.lost_max_hacc_m:
+            health = FixHealth.DEGRADED
+        else:
+            health = FixHealth.LOST
+        alt = self.cfg.vehicle.ground_alt_amsl_m
+        down = 0.0 if alt is None else self.origin.alt_m - alt
+        lat, lon, _ = geodetic_from_ned(np.array([pos[0], pos[1], down]), self.origin)
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = cov2
+        cov[2, 2] = 0.5 ** 2
+        v = x[2:4]
+        cov_v = np.diag([P[2, 2], P[3, 3], 0.1 ** 2])
+        # a velocity we do not know (just started, long blind stretch) is not sent: GPS_INPUT sets its
+        # ignore flags instead of asserting one (zeros would say "stationary")
+        vel_known = math.sqrt(max(P[2, 2], P[3, 3])) <= MAX_SIGMA_VEL_MPS
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov)) and np.all(np.isfinite(v))):
+            self._once("nonfinite_state", "EKF state not finite: nothing published", logging.ERROR)
+            return None
+        return PositionEstimate(t_unix_s=t_unix_s, t_boot_us=int(round(now_s * 1e6)), lat_deg=float(lat),
+                                lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(float(pos[0]), float(pos[1]), down),
+                                cov_pos_ned_m2=cov,
+                                vel_ned_mps=(float(v[0]), float(v[1]), 0.0) if vel_known else None,
+                                cov_vel_ned_m2ps2=cov_v if vel_known else None, roll_rad=self.roll_rad,
+                                pitch_rad=self.pitch_rad,
+                                yaw_rad=self.ekf.yaw_rad if self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD else None,
+                                sigma_yaw_rad=min(self.ekf.sigma_yaw_rad, math.pi),
+                                health=health)

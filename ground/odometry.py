@@ -1,0 +1,55 @@
+"""The depth-camera odometer stage: forward speed between consecutive frames from their grey images,
+the previous depth and the gyro's rotation in between (:mod:`shared.depth_odometry`), for the EKF's
+forward-speed update. Keeps only the previous frame."""
+
+from __future__ import annotations
+
+import math
+import time
+
+import cv2
+import numpy as np
+
+from ground.camera import Frame
+from shared.depth_odometry import forward_motion_photometric, rotation_from_gyro_frd
+
+
+class DepthOdometer:
+    """``process(frame) -> (speed_mps, sigma_mps) | None``; ``max_speed_mps`` bounds the search;
+    frames further apart than ``max_dt_s`` (drops, reconnects) restart it."""
+
+    def __init__(self, max_speed_mps: float = 10.0, max_dt_s: float = 0.6, sigma_floor_mps: float = 0.05) -> None:
+        self.max_speed_mps = max_speed_mps
+        self.max_dt_s = max_dt_s
+        self.sigma_floor_mps = sigma_floor_mps
+        self._prev = None
+        self.last_s = 0.0
+        self.results = 0
+        self.refused = 0
+
+    def process(self, frame: Frame) -> tuple[float, float] | None:
+        t0 = time.perf_counter()
+        gray = cv2.cvtColor(frame.color_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
+        depth = frame.depth_raw.astype(np.float32) * np.float32(frame.depth_scale_m)
+        gyro = [(s.t_s, s.value_frd) for s in frame.imu if s.kind == "gyro"
+                and all(math.isfinite(v) for v in s.value_frd)]
+        prev, self._prev = self._prev, (frame.t_s, gray, depth)
+        out = None
+        if prev is not None:
+            t_prev, g0, z0 = prev
+            dt = frame.t_s - t_prev
+            if 0.0 < dt <= self.max_dt_s and gyro:
+                ts = np.array([g[0] for g in gyro])
+                dts = np.diff(np.concatenate([[t_prev], ts]))
+                R = rotation_from_gyro_frd(np.array([g[1] for g in gyro]), np.clip(dts, 0.0, 0.05))
+                d_max = self.max_speed_mps * dt
+                i = frame.intrinsics
+                fm = forward_motion_photometric(g0, z0, gray, i.fx_px, i.fy_px, i.cx_px, i.cy_px, R, d_max,
+                                                d_min_m=-0.3 * d_max, step_m=max(0.01, d_max / 80.0))
+                if fm is not None:
+                    self.results += 1
+                    out = (fm.d_m / dt, max(fm.sigma_m / dt, self.sigma_floor_mps))
+                else:
+                    self.refused += 1
+        self.last_s = time.perf_counter() - t0
+        return out

@@ -1,0 +1,198 @@
+"""Forward speed from two consecutive RGB-D frames and the gyro's rotation between them: the D435i as
+its own wheel odometer. A ground vehicle moves (almost) only along its boresight (the no-side-slip
+constraint), so between two frames the scene's points are the previous frame's points (depth ->
+3-D), rotated by the camera's rotation (gyro) and shifted by d along the optical axis. The depth
+at a pixel alone cannot see that motion in a street (the road and the facades are parallel to it),
+the texture can: :func:`forward_motion_photometric` searches the d whose reprojection of the
+previous frame's textured points best matches the current grey image (a 1-D direct method).
+
+Camera optical frame: x right, y down, z forward (the depth image's frame). Pure numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.validation import require_positive
+
+
+@dataclass(frozen=True)
+class ForwardMotion:
+    """Translation along the boresight ``d_m`` (positive = forward) between the frames, its
+    1-sigma ``sigma_m`` (from the spread of the per-point estimates), the ``n_points`` used."""
+
+    d_m: float
+    sigma_m: float
+    n_points: int
+
+
+def rotation_from_gyro_frd(omega_frd_rad_s, dt_s) -> np.ndarray:
+    """The camera's rotation over a sequence of gyro samples (FRD, rad/s; ``dt_s`` each) as the 3x3
+    matrix R with X_now = R X_before for static points in the *optical* frame (x right, y down,
+    z forward)."""
+    w = np.asarray(omega_frd_rad_s, dtype=float).reshape(-1, 3)
+    dts = np.broadcast_to(np.asarray(dt_s, dtype=float), (w.shape[0],))
+    R_cam = np.eye(3)  # orientation of the camera now relative to before (optical axes)
+    for (wx, wy, wz), dt in zip(w, dts, strict=True):
+        theta = np.array([wy, wz, wx]) * dt  # FRD -> optical (right, down, forward)
+        a = float(np.linalg.norm(theta))
+        if a < 1e-12:
+            continue
+        k = theta / a
+        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+        R_cam = R_cam @ (np.eye(3) + math.sin(a) * Kx + (1 - math.cos(a)) * Kx @ Kx)
+    return R_cam.T
+
+
+def forward_motion_from_depth(depth_before_m, depth_now_m, fx_px: float, fy_px: float, cx_px: float, cy_px: float,
+                              R_now_from_before, step_px: int = 8, min_depth_m: float = 0.5,
+                              max_depth_m: float = 12.0, min_points: int = 200) -> ForwardMotion | None:
+    """Translation along the optical axis between two depth images (m, 0 / NaN = invalid) given
+    the camera rotation ``R_now_from_before``; None when too few points agree."""
+    require_positive(fx_px=fx_px, fy_px=fy_px, step_px=step_px)
+    z0 = np.asarray(depth_before_m, dtype=float)
+    z1 = np.asarray(depth_now_m, dtype=float)
+    if z0.shape != z1.shape or z0.ndim != 2:
+        raise ValueError("depth images must be 2-D and of equal shape")
+    h, w = z0.shape
+    vv, uu = np.mgrid[step_px // 2:h:step_px, step_px // 2:w:step_px]
+    z = z0[vv, uu]
+    ok = np.isfinite(z) & (z >= min_depth_m) & (z <= max_depth_m)
+    if int(ok.sum()) < min_points:
+        return None
+    u, v, z = uu[ok].astype(float), vv[ok].astype(float), z[ok]
+    X = np.stack([(u - cx_px) / fx_px * z, (v - cy_px) / fy_px * z, z])
+    Xr = np.asarray(R_now_from_before, dtype=float) @ X
+    d = 0.0
+    est = None
+    for _ in range(3):
+        Xc = Xr - np.array([[0.0], [0.0], [d]])
+        front = Xc[2] > min_depth_m
+        uc = np.round(fx_px * Xc[0, front] / Xc[2, front] + cx_px).astype(int)
+        vc = np.round(fy_px * Xc[1, front] / Xc[2, front] + cy_px).astype(int)
+        inside = (uc >= 0) & (uc < w) & (vc >= 0) & (vc < h)
+        zc = z1[vc[inside], uc[inside]]
+        zr = Xr[2, front][inside]
+        good = np.isfinite(zc) & (zc >= min_depth_m) & (zc <= max_depth_m)
+        diff = zr[good] - zc[good]
+        # depth noise grows as z^2: weight the near points (median of the near half)
+        near = zr[good] <= np.median(zr[good]) if diff.size else np.zeros(0, bool)
+        diff = diff[near]
+        if diff.size < min_points // 2:
+            return None
+        med = float(np.median(diff))
+        mad = float(np.median(np.abs(diff - med))) * 1.4826
+        inl = np.abs(diff - med) <= 3.0 * max(mad, 0.01)
+        if int(inl.sum()) < min_points // 2:
+            return None
+        d = float(np.median(diff[inl]))
+        est = ForwardMotion(d, 1.253 * max(mad, 0.005) / math.sqrt(inl.sum()) + 0.01, int(inl.sum()))
+    return est
+
+
+def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Bilinear samples of a 2-D float image at (u, v) (caller keeps them inside)."""
+    u0 = np.floor(u).astype(int)
+    v0 = np.floor(v).astype(int)
+    a, b = u - u0, v - v0
+    return ((1 - a) * (1 - b) * img[v0, u0] + a * (1 - b) * img[v0, u0 + 1] + (1 - a) * b * img[v0 + 1, u0]
+            + a * b * img[v0 + 1, u0 + 1])
+
+
+def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: float, fy_px: float, cx_px: float,
+                               cy_px: float, R_now_from_before, d_max_m: float, d_min_m: float = -0.2,
+                               step_m: float = 0.01, min_gradient: float = 12.0, max_depth_m: float = 15.0,
+                               min_points: int = 150) -> ForwardMotion | None:
+    """Translation d along the optical axis between two frames (a 1-D direct method with a lateral
+    nuisance term): the previous frame's textured points (gradient >= ``min_gradient``, valid depth)
+    are moved by the gyro's rotation and by t = (l, 0, d) (l: the small sideways shift of a turning
+    vehicle, which the image cannot tell from forward motion otherwise) and compared with the
+    current grey image. A coarse grid over d in [d_min_m, d_max_m] and l in +-15 % of d_max, then
+    Gauss-Newton on (d, l) with Huber weights. ``sigma_m`` from the Gauss-Newton covariance (at
+    least ``step_m``); None when the fit does not converge or is not clearly better than no motion."""
+    require_positive(fx_px=fx_px, fy_px=fy_px, step_m=step_m)
+    g0 = np.asarray(gray_before, dtype=float)
+    g1 = np.asarray(gray_now, dtype=float)
+    z0 = np.asarray(depth_before_m, dtype=float)
+    if not (g0.shape == g1.shape == z0.shape) or g0.ndim != 2:
+        raise ValueError("grey and depth images must be 2-D and of equal shape")
+    h, w = g0.shape
+    gx0 = np.zeros_like(g0)
+    gy0 = np.zeros_like(g0)
+    gx0[:, 1:-1] = 0.5 * (g0[:, 2:] - g0[:, :-2])
+    gy0[1:-1, :] = 0.5 * (g0[2:, :] - g0[:-2, :])
+    gx1 = np.zeros_like(g1)
+    gy1 = np.zeros_like(g1)
+    gx1[:, 1:-1] = 0.5 * (g1[:, 2:] - g1[:, :-2])
+    gy1[1:-1, :] = 0.5 * (g1[2:, :] - g1[:-2, :])
+    vv, uu = np.mgrid[2:h - 2:3, 2:w - 2:3]
+    z = z0[vv, uu]
+    ok = np.isfinite(z) & (z > 0.5) & (z <= max_depth_m) & (np.hypot(gx0, gy0)[vv, uu] >= min_gradient)
+    if int(ok.sum()) < min_points:
+        return None
+    u, v, z = uu[ok].astype(float), vv[ok].astype(float), z[ok]
+    ref = g0[vv[ok], uu[ok]]
+    X = np.asarray(R_now_from_before, dtype=float) @ np.stack([(u - cx_px) / fx_px * z, (v - cy_px) / fy_px * z, z])
+
+    def residuals(d: float, lat: float, with_jac: bool = False):
+        xc, yc, zc = X[0] - lat, X[1], X[2] - d
+        front = zc > 0.3
+        uc = fx_px * xc / np.where(front, zc, 1.0) + cx_px
+        vc = fy_px * yc / np.where(front, zc, 1.0) + cy_px
+        inside = front & (uc >= 0) & (uc < w - 1) & (vc >= 0) & (vc < h - 1)
+        if int(inside.sum()) < min_points:
+            return None
+        uc, vc = uc[inside], vc[inside]
+        r = _sample(g1, uc, vc) - ref[inside]
+        if not with_jac:
+            return r
+        iz = 1.0 / zc[inside]
+        gu, gv = _sample(gx1, uc, vc), _sample(gy1, uc, vc)
+        j_d = gu * fx_px * xc[inside] * iz * iz + gv * fy_px * yc[inside] * iz * iz  # d(u,v)/dd
+        j_l = -gu * fx_px * iz
+        return r, np.stack([j_d, j_l], axis=1)
+
+    def cost(r) -> float:
+        return float(np.median(np.abs(r)))
+
+    span_l = 0.15 * max(d_max_m, 0.05)
+    best = None
+    for d in np.linspace(d_min_m, d_max_m, 17):
+        for lat in np.linspace(-span_l, span_l, 5):
+            r = residuals(float(d), float(lat))
+            if r is not None and (best is None or cost(r) < best[0]):
+                best = (cost(r), float(d), float(lat))
+    if best is None:
+        return None
+    r0 = residuals(0.0, 0.0)
+    c_still = cost(r0) if r0 is not None else math.inf
+    _, d, lat = best
+    cov = None
+    for _ in range(8):
+        out = residuals(d, lat, with_jac=True)
+        if out is None:
+            return None
+        r, J = out
+        k = 1.345 * max(1.4826 * float(np.median(np.abs(r))), 1.0)
+        wts = np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-9))
+        A = J.T @ (J * wts[:, None])
+        b = J.T @ (wts * r)
+        try:
+            step = -np.linalg.solve(A + np.eye(2) * 1e-6 * np.trace(A), b)
+        except np.linalg.LinAlgError:
+            return None
+        d, lat = d + float(step[0]), lat + float(step[1])
+        s2 = float(np.sum(wts * r * r) / max(r.size - 2, 1))
+        cov = np.linalg.inv(A) * s2
+        if abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4:
+            break
+    if cov is None or not (d_min_m - 0.1 <= d <= d_max_m + 0.1) or abs(lat) > 2 * span_l + 0.1:
+        return None
+    c_fit = cost(residuals(d, lat) if residuals(d, lat) is not None else np.array([np.inf]))
+    if abs(d) > 2 * step_m and not c_fit < 0.9 * c_still:
+        return None  # motion not clearly better than standing still: no texture to tell
+    sigma = max(step_m, 3.0 * math.sqrt(max(cov[0, 0], 0.0)))
+    return ForwardMotion(d, sigma, int(ok.sum()))

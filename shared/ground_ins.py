@@ -1,0 +1,93 @@
+"""The ground vehicle's INS EKF: :class:`~shared.ins_ekf.PlanarInsEkf` (the paper's Fig. 13) plus
+the two constraints a wheeled vehicle gives for free, and the two non-GPS fixes it fuses.
+
+- Non-holonomic constraint: a wheeled vehicle does not slide sideways, so the velocity across
+  the camera's boresight is ~0 (the D435i looks along the vehicle's axis; while the simulator's
+  head pans the vehicle is stopped, so the constraint still holds). It ties the velocity direction
+  to the heading and stops lateral drift between scene fixes.
+- Forward speed: from the depth camera itself (:mod:`shared.depth_odometry`), like a wheel
+  odometer; with the constraint above it observes the whole velocity (and the accelerometer bias).
+- Zero-velocity update: while the vehicle is known to be stopped.
+- Scene fixes (Eq. 8 / the 2-sign resection) and cross fixes from the UAV (Eq. 16) are plain
+  position updates with their covariance (:meth:`PlanarInsEkf.update_position`).
+
+State and frames as :mod:`shared.ins_ekf`: local NED, ``yaw`` clockwise from North (rad). Pure
+numpy, no I/O.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from shared.ins_ekf import DIM_X, IX_V, IX_YAW, PlanarInsEkf, UpdateResult
+from shared.validation import require_positive
+
+
+class GroundInsEkf(PlanarInsEkf):
+    """:class:`PlanarInsEkf` with a non-holonomic (no side-slip) velocity constraint."""
+
+    def update_no_sideslip(self, sigma_mps: float) -> UpdateResult:
+        """Velocity across the boresight = 0 with 1-sigma ``sigma_mps``.
+
+        h(x) = -sin(yaw) v_N + cos(yaw) v_E (the velocity along the body's right axis); the
+        Jacobian is taken at the current state and the innovation uses the exact h(x)."""
+        require_positive(sigma_mps=sigma_mps)
+        x = self.x
+        yaw = float(x[IX_YAW])
+        vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
+        s, c = math.sin(yaw), math.cos(yaw)
+        h_x = -s * vn + c * ve
+        H = np.zeros((1, DIM_X))
+        H[0, 2], H[0, 3] = -s, c
+        H[0, IX_YAW] = -c * vn - s * ve
+
+        def residual(z, _hx):
+            return np.array([[float(z[0, 0]) - h_x]])
+
+        return self._update([0.0], H, np.array([[sigma_mps ** 2]]), residual)
+
+    def update_forward_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
+        """Speed along the boresight (e.g. from the depth camera, :mod:`shared.depth_odometry`):
+        h(x) = cos(yaw) v_N + sin(yaw) v_E, Jacobian at the current state, exact innovation."""
+        require_positive(sigma_mps=sigma_mps)
+        if not math.isfinite(speed_mps):
+            raise ValueError(f"speed_mps must be finite, got {speed_mps}")
+        x = self.x
+        yaw = float(x[IX_YAW])
+        vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
+        s, c = math.sin(yaw), math.cos(yaw)
+        h_x = c * vn + s * ve
+        H = np.zeros((1, DIM_X))
+        H[0, 2], H[0, 3] = c, s
+        H[0, IX_YAW] = -s * vn + c * ve
+
+        def residual(z, _hx):
+            return np.array([[float(z[0, 0]) - h_x]])
+
+        return self._update([float(speed_mps)], H, np.array([[sigma_mps ** 2]]), residual)
+
+    def update_zero_velocity(self, sigma_mps: float) -> UpdateResult:
+        """The vehicle is stopped: v_N = v_E = 0 with 1-sigma ``sigma_mps``."""
+        require_positive(sigma_mps=sigma_mps)
+        return self.update_velocity((0.0, 0.0), np.eye(2) * sigma_mps ** 2)
+
+    def inflate_position(self, sigma_m: float) -> None:
+        """Add ``sigma_m``^2 to the position variances (a blind interval with no IMU: the vehicle
+        may have moved; the covariance says so instead of pretending it did not)."""
+        if not (math.isfinite(sigma_m) and sigma_m >= 0):
+            raise ValueError(f"sigma_m must be finite and >= 0, got {sigma_m}")
+        P = self._ekf.P
+        P[0, 0] += sigma_m ** 2
+        P[1, 1] += sigma_m ** 2
+        P[2, 2] += (sigma_m / 2.0) ** 2
+        P[3, 3] += (sigma_m / 2.0) ** 2
+
+    def inflate_heading(self, sigma_rad: float) -> None:
+        """Add ``sigma_rad``^2 to the heading variance (capped at pi^2): the vehicle may have
+        turned while no gyro sample arrived."""
+        if not (math.isfinite(sigma_rad) and sigma_rad >= 0):
+            raise ValueError(f"sigma_rad must be finite and >= 0, got {sigma_rad}")
+        P = self._ekf.P
+        P[IX_YAW, IX_YAW] = min(P[IX_YAW, IX_YAW] + sigma_rad ** 2, math.pi ** 2)

@@ -1,0 +1,234 @@
+"""The real ground process (``ground.app.GroundApp``) in closed loop over real UDP, on a simulated
+clock (``sitl.ground_loop``): a generated street scenario (D435i-like colour, depth, IMU; the
+scene database built from its survey with the real SQLite/OpenCV recogniser), a fake rover
+autopilot recording what it receives, and the UAV emulated with CAMERA_TRACKING_GEO_STATUS from
+truth + 1 m correlated + 0.7 m white noise. Errors are measured against the simulator's truth.
+
+Thresholds are what was measured with margin: on this short scenario (20 s, 2 fps, to stay fast)
+the recogniser's recall gives no scene fix with a valid depth, so the position comes from the
+UAV's cross fixes (the paper's heterogeneous fallback) carried by the IMU and the depth odometer.
+The scene-fix path itself (recognition, ranging, Eq. 8, heading from the reference photo) is
+checked on frames the simulator renders at known poses. Long runs with scene fixes (the issue's
+street / occluded numbers) are ``python -m sitl.ground_loop --scenario DIR [--uav-fixes]``.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from ground.camera import Frame
+from ground.config import SceneConfig
+from ground.scene_fix import SceneFixer, load_reference_poses
+from ground.sources import ScenarioFaults
+from shared.camera import CameraIntrinsics
+from shared.feed_conformance import check_stream
+from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.mavlink_decode import decode_follow_target
+from sitl.ground_loop import ensure_database, start_ground_loop
+from sitl.scenario import ScenarioConfig, generate_scenario
+
+DURATION_S = 20.0
+
+
+class _Msg:
+    """A recorded message's fields as attributes (what the companion's decoder reads)."""
+
+    def __init__(self, d):
+        self.__dict__.update(d)
+
+
+@pytest.fixture(scope="module")
+def scenario(tmp_path_factory):
+    out = tmp_path_factory.mktemp("ground_scenario")
+    generate_scenario(ScenarioConfig(out=out, seed=3, duration_s=DURATION_S, ground_fps=2.0, uav_fps=1.0,
+                                     uav_width_px=160, uav_height_px=96, label_every=1000))
+    return out, ensure_database(out)
+
+
+@pytest.fixture(scope="module")
+def uav_run(scenario):
+    root, db = scenario
+    run = start_ground_loop(root, db, uav_fixes=True)
+    run.run_until(DURATION_S)
+    yield run
+    run.close()
+
+
+def test_street_with_uav_fixes_error_and_conformance(uav_run):
+    run = uav_run
+    ts, errs = run.errors_m()
+    assert len(errs) > 50
+    # nothing before the EKF had a position and a heading (the vehicle stands for the first seconds)
+    assert ts[0] > 2.0
+    # measured: median 1.15 m, p95 1.64 m, max 2.27 m (UAV fixes with 1 m correlated error)
+    assert np.median(errs) < 1.6 and np.percentile(errs, 95) < 2.5 and errs.max() < 3.0
+    assert check_stream(run.rover.stream()) == []
+    g = run.gps_input()
+    assert all(m["fix_type"] == 3 for m in g[5:])
+    assert all(m["gps_id"] == 0 and m["satellites_visible"] >= 6 for m in g if m["fix_type"] == 3)
+    assert np.diff([m["t_s"] for m in g]).max() <= 0.2
+    hacc = np.array([m["horiz_accuracy"] for m in g])
+    assert np.all((hacc > 0.2) & (hacc < 2.5))
+    # our HEARTBEAT as an onboard controller with the configured ids
+    hb = run.rover.received["HEARTBEAT"]
+    assert hb and hb[0]["type"] == 18 and hb[0]["src"] == (2, 191)
+
+
+def test_follow_target_reaches_the_uav_at_10_hz_and_decodes(uav_run):
+    fts = uav_run.uav.follow_targets
+    t = np.array([t for t, _ in fts])
+    assert len(fts) > 50 and np.median(np.diff(t)) == pytest.approx(0.1, abs=0.011)
+    truth = uav_run.truth
+    errs = []
+    for t_rx, f in fts:
+        ft = decode_follow_target(_Msg(f))  # the companion's decoder
+        assert ft.vel_ned_mps is not None and ft.acc_ned_mps2 is not None and ft.rates_rad_s is not None
+        assert ft.position_cov_m2 is not None and ft.attitude_q_wxyz is not None
+        e = enu_from_geodetic(ft.lat_deg, ft.lon_deg, uav_run.origin.alt_m, uav_run.origin)
+        errs.append(math.dist(e[:2], truth.pos_en[truth.index(t_rx)]))
+    assert np.median(errs) < 1.6
+
+
+def test_bad_input_camera_unplugged_depth_nan_imu_link_down(scenario):
+    """Vision mode. Camera unplugged 11-14 s (reconnect with back-off, the EKF coasts, fix type and
+    accuracy degrade, no NaN), all-invalid depth 4-8 s, NaN gyro samples 3-6 s (dropped, counted),
+    the rover's link down 16-17 s (nothing crashes, estimates resume)."""
+    root, db = scenario
+    faults = ScenarioFaults(unplugged_s=((11.0, 14.0),), invalid_depth_s=((4.0, 8.0),), nan_imu_s=((3.0, 6.0),))
+    run = start_ground_loop(root, db, uav_fixes=True, faults=faults, rover_down_s=((16.0, 17.0),), mode="vision",
+                            uav_outages_s=((10.0, 14.5),))
+    try:
+        run.run_until(DURATION_S)
+        app = run.app
+        assert app.camera.disconnects == 1 and app.camera.reconnects == 1 and app.camera.failed_opens >= 2
+        assert app.estimator.counts["imu_nonfinite"] > 100
+        vpe = run.rover.received["VISION_POSITION_ESTIMATE"]
+        assert run.rover.received["SET_GPS_GLOBAL_ORIGIN"][0]["seq"] < vpe[0]["seq"]
+        assert check_stream([r for r in run.rover.stream() if r[0] < 16.0]) == []
+        assert any(m["t_s"] > 17.0 for m in vpe)  # sending again after the link came back
+        all_vals = [v for m in vpe for v in [m["x"], m["y"], *m["covariance"]]]
+        assert np.all(np.isfinite(all_vals))
+        # accuracy (covariance) grows while the camera is away, and comes back down afterwards
+        var = {round(m["t_s"], 1): m["covariance"][0] + m["covariance"][6] for m in vpe}
+        before = var[min(var, key=lambda t: abs(t - 10.9))]
+        during = var[min(var, key=lambda t: abs(t - 13.9))]
+        after = var[min(var, key=lambda t: abs(t - 19.9))]
+        assert during > 4.0 * before and after < during / 4.0
+        ts, errs = run.errors_m("VISION_POSITION_ESTIMATE")
+        assert np.median(errs) < 2.0 and errs.max() < 3.0 * math.sqrt(during) + 2.0
+    finally:
+        run.close()
+
+
+def test_gps_input_fix_type_drops_while_the_camera_is_unplugged(scenario):
+    root, db = scenario
+    run = start_ground_loop(root, db, uav_fixes=True, faults=ScenarioFaults(unplugged_s=((11.0, 15.0),)),
+                            uav_outages_s=((10.0, 15.5),))
+    try:
+        run.run_until(18.0)
+        g = run.gps_input()
+        ft = {round(m["t_s"], 1): m["fix_type"] for m in g}
+        assert ft[10.5] == 3 and ft[14.9] < 3 and ft[17.9] == 3
+        assert check_stream(run.rover.stream()) == []  # the stream stays on rate, honestly degraded
+        # degraded: while the camera is away, and at the start until the heading has converged
+        # (the UAV's course gives it to ~20 deg; HEALTHY needs 10)
+        degraded = [m for m in g if m["fix_type"] < 3 and m["t_s"] > 10.0]
+        assert all(11.0 <= m["t_s"] <= 16.0 for m in degraded)
+        hacc = np.array([m["horiz_accuracy"] for m in degraded])
+        assert np.all(np.diff(hacc) > -0.05)  # honestly growing while blind
+        assert all(m["horiz_accuracy"] > 10.0 and m["satellites_visible"] == 0 for m in g if m["fix_type"] == 1)
+        # honest: the error stays within the reported accuracy (DRMS) plus a margin
+        ts, errs = run.errors_m()
+        acc = np.array([m["horiz_accuracy"] for m in g])
+        assert np.all(errs <= 1.5 * acc + 1.0)
+    finally:
+        run.close()
+
+
+@pytest.fixture(scope="module")
+def rendered_world(scenario):
+    from sitl.assets import WorldAssets
+    from sitl.world import generate_world
+
+    root, _ = scenario
+    w = json.loads((root / "world.json").read_text())
+    o = w["origin"]
+    origin = GeodeticOrigin(o["lat_deg"], o["lon_deg"], o["alt_m"])
+    return origin, WorldAssets(generate_world(w["seed"], w["preset"], origin))
+
+
+def _render_frame(assets, pos, yaw_rad, K, t_s=0.0, imu=()):
+    from sitl.render import CameraPose
+
+    res = assets.ground_renderer.render(CameraPose(np.asarray(pos, float), yaw_rad, 0.0, 0.0), K)
+    ok = np.isfinite(res.depth_m) & (res.depth_m < 16.0)
+    depth = np.where(ok, np.round(np.nan_to_num(res.depth_m) * 1000.0), 0).astype(np.uint16)
+    return Frame(t_s, res.colour_bgr, depth, 0.001, K, tuple(imu))
+
+
+def test_depth_odometer_measures_forward_speed_on_rendered_frames(scenario, rendered_world):
+    """Two frames rendered 0.4 m apart along the heading (while the head also turns 3 deg, told by
+    the gyro): the odometer's speed against the renderer's truth."""
+    from ground.camera import ImuSample
+    from ground.odometry import DepthOdometer
+
+    origin, assets = rendered_world
+    K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
+    errs = []
+    for start, hdg_deg in (((0.0, -30.0), 0.0), ((2.0, 40.0), 180.0), ((-40.0, 2.0), 90.0)):
+        hdg = math.radians(hdg_deg)
+        p0 = np.array([start[0], start[1], 1.6])
+        odo = DepthOdometer()
+        assert odo.process(_render_frame(assets, p0, hdg, K, 0.0)) is None  # the first frame: nothing yet
+        turn = math.radians(3.0)
+        gyro = [ImuSample(0.005 * (i + 1), "gyro", (0.0, 0.0, turn / 0.1)) for i in range(20)]
+        p1 = p0 + 0.4 * np.array([math.sin(hdg + turn / 2), math.cos(hdg + turn / 2), 0.0])
+        out = odo.process(_render_frame(assets, p1, hdg + turn, K, 0.1, gyro))
+        if out is not None:
+            errs.append(out[0] - 4.0)
+            assert 0.0 < out[1] < 1.0
+    # measured: -0.07 and -0.29 m/s of 4 m/s
+    assert len(errs) >= 2 and max(abs(e) for e in errs) < 0.5
+
+
+def test_scene_fix_on_rendered_frames(scenario, rendered_world):
+    """The scene stages on frames the simulator renders at known poses near survey viewpoints
+    (1 m further along the heading, turned 4 deg): real recogniser, real depth ranging, Eq. 8.
+    Measured: fixes within 0.01-0.95 m with the true heading; heading from the reference photo +
+    homography within -3..19 deg."""
+    root, db = scenario
+    origin, assets = rendered_world
+    K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
+    from ground.app import _build_recogniser
+
+    scene_cfg = SceneConfig(database=str(db))
+    rec = _build_recogniser(scene_cfg)  # what the process builds
+    fixer = SceneFixer(rec, scene_cfg, None, load_reference_poses(root / "survey/manifest.csv"))
+    import csv
+
+    rows = [r for r in csv.DictReader((root / "survey/manifest.csv").open())
+            if min(f["range_m"] for f in json.loads(r["features"])) < 12.0][:14]
+    errs, hdg_errs = [], []
+    for r in rows:
+        p = enu_from_geodetic(float(r["lat_deg"]), float(r["lon_deg"]), origin.alt_m, origin)
+        hdg = math.radians(float(r["heading_deg"]) + 4.0)
+        pos = np.array([p[0] + math.sin(hdg), p[1] + math.cos(hdg), 1.6])
+        frame = _render_frame(assets, pos, hdg, K)
+        out = fixer.process(frame, lambda *_: origin, None, None, (hdg, math.radians(1.0)))
+        if out.fix is None:
+            continue
+        n, e = out.fix.pos_ne_m
+        errs.append(math.hypot(n - pos[1], e - pos[0]))
+        sigma = math.sqrt(np.trace(out.fix.cov_ne_m2))
+        assert 0.4 < sigma < 3.0
+        no_heading = fixer.process(frame, lambda *_: origin, None, None, None)
+        if no_heading.fix is not None and no_heading.fix.heading_rad is not None:
+            hdg_errs.append(math.degrees(math.remainder(no_heading.fix.heading_rad - hdg, 2 * math.pi)))
+    assert len(errs) >= 4
+    assert np.median(errs) < 1.0 and max(errs) < 1.5
+    assert len(hdg_errs) >= 4 and np.median(np.abs(hdg_errs)) < 6.0 and max(np.abs(hdg_errs)) < 25.0
+    rec.close()

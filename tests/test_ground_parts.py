@@ -1,0 +1,360 @@
+"""The ground process's parts, each against an independent reference: configuration (strict,
+refused at start), the no-side-slip EKF constraint, the scene-fix covariance and Eq. 8 mean, the
+UAV link (FOLLOW_TARGET decoded by the companion's own decoder over real pymavlink bytes;
+CAMERA_TRACKING_GEO_STATUS as the companion builds it), the estimator's bad-input handling (NaN
+IMU, clock jumps, blind coasting), the reconnecting camera and the never-raising sender."""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
+
+from ground.camera import CameraUnavailable, ImuSample  # noqa: E402
+from ground.config import GroundConfig, load_ground_config  # noqa: E402
+from ground.estimator import CameraClock, GroundEstimator, UavFix  # noqa: E402
+from ground.output import AutopilotOutput, SafeSender  # noqa: E402
+from ground.partner import decode_camera_tracking_geo_status, follow_target_fields  # noqa: E402
+from ground.scene_fix import SceneFix  # noqa: E402
+from ground.sources import ReconnectingCamera  # noqa: E402
+from shared.autopilot_feed import FixHealth, PositionEstimate  # noqa: E402
+from shared.config import ConfigError  # noqa: E402
+from shared.ground_ins import GroundInsEkf  # noqa: E402
+from shared.mavlink_decode import Rejected, decode_follow_target  # noqa: E402
+from shared.scene_fix_geometry import eq8_fix_covariance_ne, mean_eq8_position_en  # noqa: E402
+from shared.scene_geometry import camera_position_from_landmark  # noqa: E402
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "ground" / "ground.example.toml"
+
+
+# --- configuration -----------------------------------------------------------------------------
+def test_example_config_loads_and_bad_values_are_refused():
+    cfg = load_ground_config(EXAMPLE)
+    assert cfg.autopilot.mode == "gps_input" and cfg.partner.follow_target_rate_hz >= 10
+    for bad, words in (("autopilot.rate_hz=4.0", "rate_hz"), ("autopilot.satellites_visible=5", "satellites"),
+                       ("partner.follow_target_rate_hz=5.0", "follow_target_rate_hz"), ("ekf.bogus=1", "unknown"),
+                       ('camera.source="webcam"', "source"), ("ekf.healthy_max_hacc_m=8.0", "healthy_max_hacc_m"),
+                       ("scene.depth_window_px=4", "odd")):
+        with pytest.raises(ConfigError, match=words):
+            load_ground_config(EXAMPLE, [bad])
+    with pytest.raises(ConfigError, match="own system id"):
+        load_ground_config(None, ["partner.uav_sysid=2"])
+
+
+def test_cli_check_config_exit_codes(tmp_path, capsys):
+    from ground.cli import main
+
+    assert main(["--config", str(EXAMPLE), "--check-config"]) == 0
+    assert "autopilot.mode = 'gps_input'" in capsys.readouterr().out
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[ekf]\ngate_probability = 2.0\n")
+    assert main(["--config", str(bad), "--check-config"]) == 2
+    assert "gate_probability" in capsys.readouterr().err
+    assert main(["run", "--config", str(tmp_path / "missing.toml")]) == 2
+    # the tools stay
+    assert main(["fix", "--landmark-lat-deg", "10", "--landmark-lon-deg", "20", "--range-m", "5",
+                 "--heading-deg", "0", "--json"]) == 0
+    assert "camera_lat_deg" in capsys.readouterr().out
+
+
+# --- EKF constraint ----------------------------------------------------------------------------
+def test_no_sideslip_pulls_the_velocity_onto_the_heading():
+    ekf = GroundInsEkf()
+    yaw = math.radians(60.0)
+    ekf.initialise((0.0, 0.0), yaw, 1.0, math.radians(0.5), vel_ne_mps=(1.0, 3.0), sigma_vel_mps=2.0)
+    for _ in range(20):
+        assert ekf.update_no_sideslip(0.05).accepted
+    v = ekf.velocity_ne_mps
+    right = np.array([-math.sin(yaw), math.cos(yaw)])  # body right axis in (N, E)
+    assert abs(v @ right) < 0.05
+    assert np.linalg.norm(v) > 1.0  # the forward part stays
+
+
+def test_inflate_position_grows_only_the_covariance():
+    ekf = GroundInsEkf()
+    ekf.initialise((1.0, 2.0), 0.0, 0.5, 0.1)
+    p0 = ekf.cov_position_ne_m2.copy()
+    ekf.inflate_position(3.0)
+    assert np.allclose(np.diag(ekf.cov_position_ne_m2), np.diag(p0) + 9.0)
+    assert np.allclose(ekf.position_ne_m, [1.0, 2.0])
+
+
+# --- scene-fix geometry --------------------------------------------------------------------------
+def test_mean_eq8_inverts_eq8_per_feature():
+    cam_en = np.array([12.0, -4.0])
+    hdg = math.radians(237.0)
+    fwd, right = np.array([math.sin(hdg), math.cos(hdg)]), np.array([math.cos(hdg), -math.sin(hdg)])
+    feats = [(8.0, -1.5), (11.0, 2.0), (6.5, 0.3)]
+    L = [cam_en + z * fwd + xb * right for z, xb in feats]
+    got = mean_eq8_position_en(L, [f[0] for f in feats], [f[1] for f in feats], hdg)
+    assert np.allclose(got, cam_en, atol=1e-9)
+    one = camera_position_from_landmark(L[0], feats[0][0], feats[0][1], hdg)
+    assert np.allclose(mean_eq8_position_en([L[0]], [feats[0][0]], [feats[0][1]], hdg), one)
+
+
+def test_eq8_covariance_matches_monte_carlo():
+    rng = np.random.default_rng(4)
+    z, xb, hdg, s_hdg, k, floor = np.array([9.0]), np.array([2.0]), math.radians(30.0), math.radians(3.0), 0.0026, 0.3
+    L = np.array([[5.0, 7.0]])
+    cov = eq8_fix_covariance_ne(z, xb, hdg, s_hdg, k, floor)
+    samples = []
+    for _ in range(6000):
+        dz = rng.normal(0, k * z[0] ** 2)
+        zz = z + dz
+        xx = xb * zz / z  # the lateral offset is computed from the same depth
+        e, n = mean_eq8_position_en(L, zz, xx, hdg + rng.normal(0, s_hdg)) + rng.normal(0, floor, 2)
+        samples.append((n, e))
+    emp = np.cov(np.asarray(samples).T)
+    assert np.allclose(cov, emp, rtol=0.1, atol=0.006)
+
+
+# --- the UAV link ----------------------------------------------------------------------------------
+def _estimate(health=FixHealth.HEALTHY) -> PositionEstimate:
+    cov = np.diag([0.3, 0.4, 0.25])
+    return PositionEstimate(1.74e9, 5_000_000, 32.0613, 118.7976, 10.0, (1.0, 2.0, 0.0), cov, (1.5, -0.5, 0.0),
+                            np.eye(3) * 0.01, 0.01, -0.02, math.radians(100.0), 0.05, health)
+
+
+def test_follow_target_is_what_the_companion_decodes():
+    est = _estimate()
+    fields = follow_target_fields(est, (0.2, -0.1, 0.0), (0.0, 0.0, 0.3), 12.345, 10.0)
+    mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=191)
+    buf = mav.follow_target_encode(**fields).pack(mav)
+    parser = mavlink.MAVLink(None)
+    msg = parser.parse_buffer(buf)[0]
+    ft = decode_follow_target(msg)  # the companion's boundary decoder
+    assert ft.t_s == pytest.approx(12.345, abs=1e-3)
+    assert ft.lat_deg == pytest.approx(32.0613, abs=1e-7) and ft.lon_deg == pytest.approx(118.7976, abs=1e-7)
+    assert ft.alt_amsl_m == pytest.approx(10.0)
+    assert ft.vel_ned_mps == pytest.approx((1.5, -0.5, 0.0), abs=1e-6)
+    assert ft.acc_ned_mps2 == pytest.approx((0.2, -0.1, 0.0), abs=1e-6)
+    assert ft.rates_rad_s == pytest.approx((0.0, 0.0, 0.3), abs=1e-6)
+    w, x, y, z = ft.attitude_q_wxyz
+    yaw = math.atan2(2 * (w * z + x * y), 1 - 2 * (y * y + z * z))
+    assert math.degrees(yaw) % 360 == pytest.approx(100.0, abs=1e-3)
+    assert ft.position_cov_m2 == pytest.approx((0.3, 0.4, 0.25), abs=1e-6)
+
+
+def test_camera_tracking_geo_status_as_the_companion_sends_it():
+    from companion.output import camera_tracking_geo_status_fields
+
+    fields = camera_tracking_geo_status_fields(32.06, 118.79, 10.0, np.diag([1.0, 2.0]), (1.0, 2.0, 0.0), 55.0,
+                                               coasting=False)
+    mav = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
+    msg = mavlink.MAVLink(None).parse_buffer(mav.camera_tracking_geo_status_encode(**fields).pack(mav))[0]
+    fix = decode_camera_tracking_geo_status(msg, 3.0)
+    assert fix.lat_deg == pytest.approx(32.06, abs=1e-7) and fix.h_acc_m == pytest.approx(math.sqrt(3.0), rel=1e-6)
+    assert fix.vel_ne_mps == pytest.approx((1.0, 2.0)) and fix.t_rx_s == 3.0
+    for bad in ({"tracking_status": 0}, {"h_acc": float("nan")}, {"lat": 0, "lon": 0}):
+        buf = mav.camera_tracking_geo_status_encode(**{**fields, **bad}).pack(mav)
+        msg = mavlink.MAVLink(None).parse_buffer(buf)[0]
+        with pytest.raises(Rejected):
+            decode_camera_tracking_geo_status(msg, 3.0)
+
+
+# --- estimator: bad input ----------------------------------------------------------------------------
+def _imu(t0, n, dt=0.005, gyro_z=0.0, nan_every=0):
+    out = []
+    for i in range(n):
+        g = (float("nan") if nan_every and i % nan_every == 0 else 0.0, 0.0, gyro_z)
+        out += [ImuSample(t0 + i * dt, "accel", (0.0, 0.0, -9.80665)), ImuSample(t0 + i * dt, "gyro", g)]
+    return out
+
+
+def _estimator(**over) -> GroundEstimator:
+    cfg = load_ground_config(None, ["vehicle.ground_alt_amsl_m=10.0", "vehicle.origin_lat_deg=32.06",
+                                    "vehicle.origin_lon_deg=118.79", *[f"{k}={v}" for k, v in over.items()]])
+    return GroundEstimator(cfg)
+
+
+def _start(est, t_s, cov):
+    for _ in range(2):
+        est.add_scene_fix(SceneFix(t_s, np.zeros(2), cov, 0.0, 0.02, "resection", "S", 2), t_s)
+    assert est.initialised
+
+
+def test_first_scene_fixes_that_disagree_do_not_start_the_filter():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    est.add_scene_fix(SceneFix(1.25, np.zeros(2), np.eye(2) * 0.25, 0.0, 0.05, "eq8", "SC01", 1), 1.25)
+    est.add_scene_fix(SceneFix(1.35, np.array([80.0, 0.0]), np.eye(2) * 0.25, 0.0, 0.05, "eq8", "SC07", 1), 1.35)
+    assert not est.initialised and est.counts["init_disagree"] == 1
+
+
+def test_estimator_nothing_before_a_fix_then_healthy_then_degrades_without_imu():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 300), now_s=1.5)
+    assert est.estimate(1.5, 1.7e9) is None  # no fix: nothing to publish
+    fix = SceneFix(1.5, np.array([3.0, 4.0]), np.eye(2) * 0.25, math.radians(90.0), math.radians(2.0), "resection",
+                   "SC01", 2)
+    assert not est.add_scene_fix(fix, 1.5)  # one recognition does not start the filter ...
+    assert not est.initialised
+    assert est.add_scene_fix(fix, 1.5)  # ... a second, agreeing one does
+    for k in range(1, 20):  # IMU flowing with every 0.1 s "frame"
+        est.add_imu(_imu(1.5 + 0.1 * (k - 1) + 0.005, 20), now_s=1.5 + 0.1 * k)
+    e = est.estimate(3.4, 1.7e9)
+    assert e.health is FixHealth.HEALTHY and e.yaw_rad == pytest.approx(math.radians(90.0), abs=0.05)
+    assert e.pos_ned_m[0] == pytest.approx(3.0, abs=0.3) and e.pos_ned_m[1] == pytest.approx(4.0, abs=0.3)
+    # the camera (and its IMU) goes away: accuracy grows honestly, fix type drops, then lost
+    hacc = [math.sqrt(np.trace(est.estimate(t, 1.7e9).cov_pos_ned_m2[:2, :2])) for t in (3.6, 4.5, 12.0)]
+    assert hacc[0] < hacc[1] < hacc[2]
+    assert est.estimate(4.5, 1.7e9).health is FixHealth.DEGRADED
+    assert est.estimate(12.0, 1.7e9).health is FixHealth.LOST
+
+
+def test_nan_imu_samples_are_dropped_and_counted_and_never_reach_the_state():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2))
+    est.add_imu(_imu(1.25, 200, nan_every=3), 2.25)
+    assert est.counts["imu_nonfinite"] == len(range(0, 200, 3))
+    x = est.ekf.x
+    assert np.all(np.isfinite(x)) and np.all(np.isfinite(est.ekf.P))
+
+
+def test_camera_clock_jump_restarts_the_imu_chain():
+    clock = CameraClock(jump_s=1.0)
+    assert not clock.observe(100.0, 5.0)
+    assert not clock.observe(100.1, 5.1)
+    assert clock.observe(500.2, 5.2)  # the camera's timestamps jumped 400 s
+    assert clock.to_process(500.3) == pytest.approx(5.3)
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2))
+    est.add_frame_time(1.25, 1.25)
+    est.add_frame_time(901.25, 1.35)
+    assert est.counts["imu_chain_restarts"] == 1
+    est.add_imu(_imu(901.25, 20), 1.35)
+    assert np.all(np.isfinite(est.ekf.x))
+
+
+def test_uav_fix_starts_the_filter_only_when_moving_and_is_gated():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    assert not est.add_uav_fix(UavFix(1.25, 32.06, 118.79, 1.5, (0.0, 0.0), 0.5), 1.25)  # standing: no heading
+    assert not est.initialised
+    assert est.add_uav_fix(UavFix(1.3, 32.06, 118.79, 1.5, (0.0, 3.0), 0.5), 1.3)  # driving East
+    assert est.ekf.yaw_rad == pytest.approx(math.radians(90.0), abs=0.01)
+    far = UavFix(1.4, 32.07, 118.79, 1.5, None, None)  # 1.1 km away: refused by the gate
+    assert not est.add_uav_fix(far, 1.4)
+    assert est.counts["uav_rejected"] == 1
+
+
+# --- camera reconnect, sender -------------------------------------------------------------------------
+class _FlakyCamera:
+    def __init__(self):
+        self.reads = 0
+
+    def read(self, timeout_s):
+        self.reads += 1
+        raise CameraUnavailable("unplugged")
+
+    def close(self):
+        pass
+
+
+def test_reconnecting_camera_backs_off_exponentially_and_never_raises():
+    now = [0.0]
+    opens = []
+
+    def open_fn():
+        opens.append(now[0])
+        if len(opens) == 1:
+            return _FlakyCamera()
+        raise CameraUnavailable("no device")
+
+    cam = ReconnectingCamera(open_fn, lambda: now[0], min_s=0.5, max_s=4.0)
+    for _ in range(2000):
+        assert cam.read(0.0) is None
+        now[0] += 0.01
+    assert cam.disconnects == 1 and not cam.connected
+    gaps = np.diff(opens[1:])
+    assert gaps[0] == pytest.approx(0.5, abs=0.02) and gaps[1] == pytest.approx(1.0, abs=0.02)
+    assert max(gaps) == pytest.approx(4.0, abs=0.02)
+
+
+class _DeadLink:
+    def send(self, name, **fields):
+        raise OSError("network is unreachable")
+
+
+class _ListLink:
+    def __init__(self):
+        self.sent = []
+
+    def send(self, name, **fields):
+        self.sent.append((name, fields))
+
+
+def test_sender_counts_a_dead_link_and_refuses_nan():
+    s = SafeSender(_DeadLink(), "autopilot")
+    assert not s("GPS_INPUT", {"lat": 1})
+    assert s.counts["failed"] == 1
+    link = _ListLink()
+    s = SafeSender(link, "autopilot")
+    assert not s("GPS_INPUT", {"hdop": float("nan")}) and not link.sent
+    assert s.counts["refused_nonfinite"] == 1
+
+
+def test_vision_mode_announces_the_origin_first_and_again_after_a_reboot():
+    link = _ListLink()
+    out = AutopilotOutput(SafeSender(link, "ap"), "vision", 2)
+    from shared.geodesy import GeodeticOrigin
+
+    o = GeodeticOrigin(32.06, 118.79, 10.0)
+    out.publish(_estimate(), o, 0)
+    out.publish(_estimate(), o, 0)
+    out.autopilot_rebooted()
+    out.publish(_estimate(), o, 1)
+    vpe, origin = "VISION_POSITION_ESTIMATE", "SET_GPS_GLOBAL_ORIGIN"
+    assert [n for n, _ in link.sent] == [origin, vpe, vpe, origin, vpe]
+    assert link.sent[-1][1]["reset_counter"] == 1
+
+
+def test_default_config_is_self_consistent():
+    GroundConfig()  # no exception: the defaults start
+
+
+class _SteppingClock:
+    def __init__(self):
+        self.mono, self.unix_offset = 100.0, 1.7e9
+
+    def monotonic_s(self):
+        return self.mono
+
+    def unix_s(self):
+        return self.mono + self.unix_offset
+
+
+def test_wall_clock_step_is_logged_counted_and_adopted_once():
+    from ground.app import UnixTime
+
+    clock = _SteppingClock()
+    ut = UnixTime(clock)
+    t0 = ut.now()
+    clock.mono += 0.1
+    assert ut.now() == pytest.approx(t0 + 0.1)
+    clock.unix_offset -= 3600.0  # NTP / RTC step back by an hour
+    clock.mono += 0.1
+    assert ut.now() == pytest.approx(t0 + 0.2 - 3600.0) and ut.jumps == 1
+    clock.mono += 0.1
+    assert ut.now() == pytest.approx(t0 + 0.3 - 3600.0) and ut.jumps == 1
+
+
+def test_consistent_refused_fixes_relocalise_and_bump_the_reset_counter():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 0.04)
+    far = np.array([30.0, -12.0])
+    for k in range(3):  # the filter is confidently wrong: the gate refuses, then it restarts there
+        t = 1.35 + 0.1 * k
+        est.add_imu(_imu(t - 0.1 + 0.005, 20), t)
+        est.add_scene_fix(SceneFix(t, far + 0.05 * k, np.eye(2) * 0.09, None, None, "eq8", "S", 1), t)
+    assert est.counts["scene_rejected"] == 3 and est.reset_counter == 1
+    assert np.allclose(est.ekf.position_ne_m, far + 0.1, atol=0.2)
