@@ -1,0 +1,68 @@
+"""End to end: ``scenefix-sitl demo`` on a short scenario — both real processes, both fake
+autopilots, MAVLink over real UDP — then ``scenefix-sitl evaluate`` on the run folder it wrote.
+
+The scenario is short (CI time), so the thresholds are the demo's own (`DEFAULT_THRESHOLDS`), and
+the numbers quoted in the README come from the full 120 s run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+
+from sitl.cli import main as sitl_main
+from sitl.evaluate import VEHICLES, evaluate_run
+
+
+@pytest.fixture(scope="module")
+def demo_dir(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("demo") / "run"
+    rc = sitl_main(["demo", "--out", str(out), "--duration-s", "24", "--seed", "0"])
+    assert rc in (0, 1)  # 1 = a threshold broken: the assertions below say which
+    return out
+
+
+def test_demo_writes_the_run_folder_and_report(demo_dir):
+    for name in ("run.json", "ground_autopilot.tlog", "uav_autopilot.tlog", "timeline.csv", "report.html",
+                 "map.png", "errors.png", "sources.png", "gimbal.png"):
+        assert (demo_dir / name).is_file(), name
+    html = (demo_dir / "report.html").read_text()
+    assert "ground" in html and "uav" in html and "errors.png" in html
+
+
+def test_demo_accuracy_and_conformance(demo_dir):
+    res = evaluate_run(demo_dir)
+    assert res["conformance"] == {"ground": True, "uav": True}, res["violations"]
+    assert res["ground"]["median_error_m"] <= 1.0, res["ground"]
+    assert res["ground"]["p95_error_m"] <= 3.0, res["ground"]
+    assert res["uav"]["median_error_m"] <= 2.0, res["uav"]
+    assert res["ground"]["fix_share"] >= 0.8  # GPS_INPUT with a 3D fix from the first scene fix on
+    assert res["thresholds_broken"] == []
+    timeline = (demo_dir / "timeline.csv").read_text().splitlines()
+    sources = {line.split(",")[2] for line in timeline[1:]}
+    assert "other_vehicle" in sources  # the GPS-denied window: the ground positions the UAV
+
+
+def test_evaluate_cli_json_contract(demo_dir, capsys):
+    rc = sitl_main(["evaluate", str(demo_dir), "--json"])
+    rec = json.loads(capsys.readouterr().out)
+    assert rc == 0
+    assert set(rec) == {"ground", "uav", "conformance"}
+    for v in VEHICLES:
+        assert set(rec[v]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share"}
+    assert rec["conformance"] == {"ground": True, "uav": True}
+
+
+def test_evaluate_exits_non_zero_on_a_broken_threshold(demo_dir, capsys):
+    original = (demo_dir / "run.json").read_text()
+    run = json.loads(original)
+    run["thresholds"] = {"ground": {"median_error_m": 0.001}}
+    (demo_dir / "run.json").write_text(json.dumps(run))
+    try:
+        rc = sitl_main(["evaluate", str(demo_dir)])
+        out = capsys.readouterr().out
+        assert rc == 1 and "threshold broken: ground.median_error_m" in out
+    finally:
+        (demo_dir / "run.json").write_text(original)
