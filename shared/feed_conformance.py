@@ -19,6 +19,10 @@ VISION_MAX_GAP_S = 0.300  # external navigation health timeout
 EKF_MAX_HACC_M = 5.0
 EKF_MIN_SATS = 6
 STATIONARY_EPS_MPS = 1e-6
+PAUSE_S = 2.0
+"""A gap at least this long is a deliberate pause (the sender had nothing it was sure of, e.g. the
+companion while the UAV has its own GPS): the autopilot falls back, which is the intent. Gaps
+between the health limit and this are jitter or stalls while streaming: violations."""
 
 
 def _non_finite(fields: dict) -> list[str]:
@@ -112,8 +116,23 @@ def _rate_violations(name: str, times: list[float], max_gap_s: float) -> list[st
     if len(times) < 2:
         return []
     gaps = np.diff(np.asarray(times, dtype=float))
+    stalls = gaps[(gaps > max_gap_s) & (gaps < PAUSE_S)]
     out = []
-    n_long = int(np.sum(gaps > max_gap_s))
-    if n_long:
-        out.append(f"{name}: {n_long} gaps longer than {max_gap_s * 1000:.0f} ms (max {gaps.max() * 1000:.0f} ms)")
+    if len(stalls):
+        out.append(f"{name}: {len(stalls)} gaps longer than {max_gap_s * 1000:.0f} ms while streaming "
+                   f"(max {stalls.max() * 1000:.0f} ms)")
+    return out
+
+
+def pauses(messages, kinds=("GPS_INPUT", "VISION_POSITION_ESTIMATE", "ODOMETRY")) -> list[tuple[str, float, float]]:
+    """The deliberate pauses (gaps >= :data:`PAUSE_S`) of each estimate stream: (kind, t0, t1)."""
+    times: dict[str, list[float]] = {}
+    for t, kind, _f in messages:
+        if kind in kinds:
+            times.setdefault(kind, []).append(t)
+    out = []
+    for kind, ts in times.items():
+        for a, b in zip(ts[:-1], ts[1:], strict=True):
+            if b - a >= PAUSE_S:
+                out.append((kind, a, b))
     return out

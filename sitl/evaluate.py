@@ -29,7 +29,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.feed_conformance import check_stream
+from shared.feed_conformance import check_stream, pauses
 from shared.geodesy import GeodeticOrigin, ned_from_geodetic
 
 RUN_VERSION = 1
@@ -180,7 +180,7 @@ def evaluate_run(run_dir: str | Path) -> dict:
     origin, epoch_us, truth = read_truth(run_dir / run.get("scenario_dir", "scenario"))
     t0 = float(run.get("t_start_s", truth.t_s[0]))
     t1 = float(run.get("t_end_s", truth.t_s[-1]))
-    out: dict = {"conformance": {}, "violations": {}}
+    out: dict = {"conformance": {}, "violations": {}, "pauses": {}}
     for vehicle in VEHICLES:
         spec = run.get("vehicles", {}).get(vehicle)
         if spec is None:
@@ -191,6 +191,7 @@ def evaluate_run(run_dir: str | Path) -> dict:
         violations = check_stream(stream)
         out["conformance"][vehicle] = not violations
         out["violations"][vehicle] = violations
+        out["pauses"][vehicle] = pauses(stream)
     out["thresholds_broken"] = broken_thresholds(out, run.get("thresholds", {}))
     return out
 
@@ -238,4 +239,8 @@ def format_table(result: dict) -> str:
         lines.append(f"{v:<8} {f(m['median_error_m']):>9} {f(m['p95_error_m']):>8} {f(m['max_error_m']):>8} "
                      f"{f(m['fix_share'], '{:.1%}'):>10} {m['n_estimates']:>6}  "
                      f"{'ok' if result['conformance'][v] else 'FAIL: ' + '; '.join(result['violations'][v][:3])}")
+    for v, ps in result.get("pauses", {}).items():
+        if ps:
+            lines.append(f"{v}: pauses >= 2 s (the sender stopped: nothing to send or nothing it was sure of): "
+                         + ", ".join(f"{a:.1f}-{b:.1f} s" for _k, a, b in ps))
     return "\n".join(lines)

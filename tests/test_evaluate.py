@@ -81,8 +81,8 @@ def test_errors_fix_share_and_conformance_from_recorded_streams(tmp_path):
     assert res["ground"]["fix_share"] == pytest.approx(1.0, abs=0.01)
     # 3 s of an 18 s window without a vision estimate (minus the 0.5 s a fix stays fresh)
     assert res["uav"]["fix_share"] == pytest.approx(1 - 2.4 / 18.0, abs=0.02)
-    assert res["conformance"] == {"ground": True, "uav": False}
-    assert any("gaps longer" in v for v in res["violations"]["uav"])
+    assert res["conformance"] == {"ground": True, "uav": True}  # a 3 s pause is deliberate, not a stall
+    assert res["pauses"]["uav"] == [("VISION_POSITION_ESTIMATE", pytest.approx(9.9), pytest.approx(13.0))]
     assert res["thresholds_broken"] == []
     rec = json_record(res)
     assert set(rec) == {"ground", "uav", "conformance"}
@@ -93,12 +93,12 @@ def test_errors_fix_share_and_conformance_from_recorded_streams(tmp_path):
 
 
 def test_thresholds_broken_are_named(tmp_path):
-    res = evaluate_run(make_run(tmp_path, ground_offset_m=3.0, thresholds={
-        "ground": {"median_error_m": 1.0, "fix_share": 0.99}, "uav": {"fix_share": 0.95}, "conformance": True}))
+    res = evaluate_run(make_run(tmp_path, ground_offset_m=3.0, uav_gap=(10.0, 11.0), thresholds={
+        "ground": {"median_error_m": 1.0, "fix_share": 0.99}, "uav": {"fix_share": 0.99}, "conformance": True}))
     broken = res["thresholds_broken"]
     assert any(b.startswith("ground.median_error_m = 2.99") for b in broken)
     assert any(b.startswith("uav.fix_share") for b in broken)
-    assert any(b.startswith("conformance: uav") for b in broken)
+    assert any(b.startswith("conformance: uav") for b in broken)  # a 1 s stall while streaming
     assert not any(b.startswith("ground.fix_share") for b in broken)
     assert broken_thresholds({"conformance": {}}, {"uav": {"median_error_m": 1}}) == ["uav: no stream recorded"]
 
