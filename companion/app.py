@@ -221,6 +221,9 @@ class CompanionApp:
                               {"role": roles.role, "gimbal": self.gimbal.mode.value}, reason)
 
     def report_health(self, now_s: float) -> None:
+        if now_s < getattr(self, "_next_health_s", -1.0):
+            return  # 10 Hz is plenty to notice a change of source; the report itself is 1 Hz
+        self._next_health_s = now_s + 0.1
         line, nvf, text = self.health.update(self.health_snapshot(now_s), int(now_s * 1000))
         if line is None and text is None:
             return
