@@ -9,7 +9,7 @@
    jitter on both links, and scripted faults (a 5 s link cut, the ground camera unplugged for
    10 s, the rover autopilot rebooting, the companion killed and restarted), median / max errors.
 
-    python -m benchmarks robustness [--quick] [--streams N] [--closed-loop] [--duration-s S]
+    python -m benchmarks.robustness [--quick] [--streams N] [--closed-loop] [--duration-s S]
 """
 
 from __future__ import annotations
@@ -215,3 +215,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"\n-- closed loop ({args.duration_s:g} s street scenario) under faults")
             closed_loop_table(args.duration_s, Path(tmp))
     return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
