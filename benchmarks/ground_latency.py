@@ -2,7 +2,7 @@
 
 The real process (:meth:`ground.app.GroundApp.run`: vision thread + output loop, wall clock) reads a
 simulator scenario in real time (10 fps colour + depth + IMU), runs the IMU/EKF, the depth odometer,
-the scene recogniser (full-resolution SIFT, the scenario's database) and ranging, and sends
+the scene recogniser (its default resolutions, the scenario's database) and ranging, and sends
 GPS_INPUT over real UDP to a fake rover. "Frame -> MAVLink" is from the moment the vision thread
 has the frame to the first GPS_INPUT sent after its fix was fused (so it includes the wait for the
 next 10 Hz output slot; the UAV's cross fixes, emulated, start the EKF). Frames the vision thread

@@ -10,6 +10,12 @@ Two ways to run the same wiring:
   stages; the calling thread polls the links and sends GPS_INPUT / VISION_POSITION_ESTIMATE,
   FOLLOW_TARGET and HEARTBEAT on time from the estimator (under a lock), so a slow frame or an
   unplugged camera never delays an output: the estimate coasts and its accuracy says so.
+
+Links: the UAV link accepts only ``partner.uav_sysid`` and, with ``partner.signing_key_file``, only
+messages signed with that key (unsigned, wrongly signed and replayed ones are dropped and counted);
+``autopilot.signing_key_file`` signs towards the autopilot. Health (:mod:`shared.health`): a status
+line at 1 Hz in the log and SF_* NAMED_VALUE_FLOATs to the autopilot, a STATUSTEXT when the fix
+source changes (own_fix / other_vehicle / coasting / none), with the reason when degraded.
 """
 
 from __future__ import annotations
@@ -28,12 +34,17 @@ from ground.output import AutopilotOutput, SafeSender
 from ground.partner import decode_camera_tracking_geo_status, follow_target_fields, should_send_follow_target
 from ground.scene_fix import SceneFixer, load_reference_poses
 from ground.sources import ReconnectingCamera, open_camera_factory
+from shared.autopilot_feed import FixHealth
 from shared.config import describe_config
+from shared.health import HealthReporter, HealthSnapshot
 from shared.link import MavLink, SystemClock
 from shared.mavlink_decode import Rejected
+from shared.signing import load_key
 
 log = logging.getLogger(__name__)
 
+HEALTH_RECENT_FIX_S = 3.0
+"""A fix (scene or UAV) fused within this long makes it the reported fix source; older = coasting."""
 IMU_CHUNK = 8
 """IMU samples per lock hold in the vision thread (the output loop interleaves between chunks)."""
 
@@ -42,19 +53,12 @@ def _build_recogniser(scene_cfg):
     if not scene_cfg.database:
         log.warning("scene.database is empty: no scene fixes, only the UAV's cross fixes")
         return None
-    import dataclasses
-
     from shared.scenedb.features import FeatureConfig
     from shared.scenedb.recognise import Recogniser, RecogniserConfig
 
-    full = scene_cfg.full_resolution_features
-    names = {f.name for f in dataclasses.fields(RecogniserConfig)}
-    if "frame_match_max_side_px" in names:  # retrieval at the database's resolution, matching at full
-        rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints),
-                              frame_match_max_side_px=None if full else 640)
-    else:
-        rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints,
-                                                     detect_max_side_px=None if full else 320))
+    # the recogniser's own resolutions: retrieval at the database's 320 px, matching on the 640x480 frame
+    # (or on upsampled detector box crops)
+    rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints))
     return Recogniser(scene_cfg.database, rc)
 
 
@@ -90,11 +94,17 @@ class GroundApp:
         for line in describe_config(cfg):
             log.info("config: %s", line)
         ap = cfg.autopilot
-        self.autopilot_link = autopilot_link or MavLink(ap.connection, ap.source_system, ap.source_component,
-                                                        self.clock, heartbeat_timeout_s=ap.heartbeat_timeout_s)
+        self.autopilot_link = autopilot_link or MavLink(
+            ap.connection, ap.source_system, ap.source_component, self.clock,
+            heartbeat_timeout_s=ap.heartbeat_timeout_s,
+            signing_key=load_key(ap.signing_key_file) if ap.signing_key_file else None)
         self.partner_link = partner_link
-        if self.partner_link is None and cfg.partner.connection:
-            self.partner_link = MavLink(cfg.partner.connection, ap.source_system, ap.source_component, self.clock)
+        p = cfg.partner
+        if self.partner_link is None and p.connection:
+            # its own link: only the configured UAV is heard on it (signed, when a key is configured)
+            self.partner_link = MavLink(p.connection, ap.source_system, ap.source_component, self.clock,
+                                        signing_key=load_key(p.signing_key_file) if p.signing_key_file else None,
+                                        signing_link_id=1, allowed_sysids={p.uav_sysid})
         c = cfg.camera
         if camera is None:
             open_fn = open_camera_factory(c, self.clock)
@@ -108,7 +118,7 @@ class GroundApp:
         self.camera = ReconnectingCamera(open_fn, self.clock.monotonic_s, c.reconnect_min_s, c.reconnect_max_s,
                                          c.stall_timeout_s)
         self.recogniser = recogniser if recogniser is not None else _build_recogniser(cfg.scene)
-        if detector is None and cfg.scene.detector == "onnx":
+        if detector is None and cfg.scene.detector == "onnx" and self.recogniser is not None:
             from shared.detector.backends import load_detector
 
             detector = load_detector(cfg.scene.detector_model or None)
@@ -126,7 +136,9 @@ class GroundApp:
         self._next_output_s: float | None = None
         self._next_follow_s: float | None = None
         self._next_heartbeat_s: float | None = None
-        self._next_status_s: float | None = None
+        self.health = HealthReporter(period_s=1.0)
+        self._dropped = 0
+        self._last_partner_rx_s: float | None = None
         self._ap_reboots = 0
         self._last_uav_fix_s: float | None = None
         self._pending_latency: deque = deque(maxlen=64)  # (t_frame_arrival_s, stage times) awaiting output
@@ -161,6 +173,8 @@ class GroundApp:
             self.counts["partner_poll_errors"] += 1
             log.debug("partner poll failed: %s", exc)
             return
+        if msgs:
+            self._last_partner_rx_s = now_s
         for m in msgs:
             if m.get_type() != "CAMERA_TRACKING_GEO_STATUS":
                 continue
@@ -184,6 +198,7 @@ class GroundApp:
 
     def _refuse(self, kind: str, text: str) -> None:
         self.counts[kind] += 1
+        self._dropped += 1
         if kind not in self._rejected_logged:
             self._rejected_logged.add(kind)
             log.warning("input ignored (%s): %s (logged once per kind; counted)", kind, text)
@@ -228,7 +243,9 @@ class GroundApp:
         with self.lock:
             est = self.estimator.estimate(now_s, self.unix.now())
             e = self.estimator.ekf
-            heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and e.sigma_yaw_rad < math.radians(20) else None
+            # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading
+            heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and self.estimator.confirmed \
+                and e.sigma_yaw_rad < math.radians(20) else None
         prior = None if est is None else (est.lat_deg, est.lon_deg)
         prior_sigma = None if est is None else math.sqrt(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1])
         try:
@@ -301,16 +318,78 @@ class GroundApp:
                 return
             self.partner_send("FOLLOW_TARGET", fields)
 
-    def _status(self, now_s: float) -> None:
-        if not self._due("_next_status_s", now_s, 10.0):
-            return
-        est = self.published[-1][1] if self.published else None
-        c = self.estimator.counts
-        log.info("status: %s, hacc %s, scene fixes %d (refused %d), UAV fixes %d (refused %d), frames %d, "
-                 "camera %s", "no fix" if est is None else est.health.name,
-                 "-" if est is None else f"{math.sqrt(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1]):.2f} m",
-                 c["scene_accepted"], c["scene_rejected"], c["uav_accepted"], c["uav_rejected"], self.counts["frames"],
-                 "connected" if self.camera.connected else "disconnected")
+    # --- health ---------------------------------------------------------------------------------
+    def health_snapshot(self, now_s: float) -> HealthSnapshot:
+        """Where the fix comes from (own scene fix, the UAV's cross fix, coasting, none), how good
+        what is sent is, how old the inputs are, what was dropped, and why it is degraded."""
+        with self.lock:
+            est_obj = self.estimator
+            c = est_obj.counts
+            last_scene, last_uav, last_fix = est_obj.last_scene_fix_s, est_obj.last_uav_fix_s, est_obj.last_fix_s
+            initialised, confirmed = est_obj.initialised, est_obj.confirmed
+            imu_gap = est_obj.imu_gap_s(now_s)
+            counters = {"scene": c["scene_accepted"], "uav": c["uav_accepted"], "reloc": c["relocalisations"]
+                        + c["provisional_restarts"], "frames": self.counts["frames"]}
+        est = self.published[-1][1] if self.published and now_s - self.published[-1][0] < 1.0 else None
+
+        def recent(t):
+            return t is not None and now_s - t <= HEALTH_RECENT_FIX_S
+
+        if not initialised:
+            source = "none"
+        elif recent(last_scene) and (not recent(last_uav) or last_scene >= last_uav):
+            source = "own_fix"
+        elif recent(last_uav):
+            source = "other_vehicle"
+        else:
+            source = "coasting"
+        sigma = None if est is None else math.sqrt(max(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1], 0.0))
+        health = None if est is None else est.health
+        counters["fix"] = "-" if health is None else health.name.lower()
+        reason = ""
+        if health is not FixHealth.HEALTHY:
+            reason = self._degraded_reason(now_s, initialised, confirmed, imu_gap, sigma, last_fix)
+        ap = self.cfg.autopilot
+        ap_age = self.autopilot_link.heartbeat_age_s(ap.target_system, ap.target_component) \
+            if hasattr(self.autopilot_link, "heartbeat_age_s") else None
+        partner_age = None if self._last_partner_rx_s is None else now_s - self._last_partner_rx_s
+        dropped = self._dropped
+        for link in (self.autopilot_link, self.partner_link):
+            if link is not None and hasattr(link, "rejected"):
+                dropped += sum(link.rejected.values())
+        meas = None if last_fix is None else now_s - last_fix
+        return HealthSnapshot("ground", now_s, source, sigma, meas, ap_age, partner_age, dropped, counters, reason)
+
+    def _degraded_reason(self, now_s, initialised, confirmed, imu_gap_s, sigma_m, last_fix_s) -> str:
+        if not self.camera.connected:
+            return "camera disconnected"
+        if imu_gap_s > self.cfg.ekf.max_imu_gap_s:
+            return f"no IMU for {imu_gap_s:.1f}s"
+        if not initialised:
+            o = self.last_outcome
+            return "no start yet: waiting for 2 agreeing fixes" + ("" if o is None or o.fix is not None
+                                                                    else f", last frame {o.reason}")
+        if not confirmed:
+            return "provisional: one survey photo"
+        e = self.cfg.ekf
+        if last_fix_s is None or now_s - last_fix_s > e.max_fix_age_s:
+            return f"no fix for >{e.max_fix_age_s:.0f}s"
+        if sigma_m is not None and sigma_m > e.healthy_max_hacc_m:
+            o = self.last_outcome
+            why = "" if o is None or o.fix is not None else f", {o.reason}"
+            return f"sigma {sigma_m:.1f}m > {e.healthy_max_hacc_m:.1f}m{why}"
+        return "heading uncertain"
+
+    def report_health(self, now_s: float) -> None:
+        """The 1 Hz status line in the log, SF_* NAMED_VALUE_FLOATs and, on a fix-source change, a
+        STATUSTEXT to the autopilot (for its ground station)."""
+        line, nvf, text = self.health.update(self.health_snapshot(now_s), int(now_s * 1000))
+        if line:
+            log.info("status: %s", line)
+        for fields in nvf:
+            self.ap_send("NAMED_VALUE_FLOAT", fields)
+        if text:
+            self.ap_send("STATUSTEXT", text)
 
     # --- simulated clock ---------------------------------------------------------------------------
     def step(self) -> None:
@@ -320,7 +399,7 @@ class GroundApp:
         if frame is not None:
             self.process_frame(frame, now)
         self._send_outputs(now)
-        self._status(now)
+        self.report_health(now)
 
     # --- real time ---------------------------------------------------------------------------------
     def _vision_thread(self) -> None:
@@ -342,7 +421,7 @@ class GroundApp:
                 now = self.clock.monotonic_s()
                 self._poll_links(now)
                 self._send_outputs(now)
-                self._status(now)
+                self.report_health(now)
                 if t_end is not None and now >= t_end:
                     break
                 wake = min(x for x in (self._next_output_s, self._next_follow_s, now + 0.005) if x is not None)

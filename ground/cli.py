@@ -19,7 +19,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.cli_common import add_verbose, emit, finite_float, run_command
+from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
 from shared.scene_geometry import camera_position_from_landmark, centroid_geodetic
 from shared.units import heading_rad_from_deg
@@ -144,15 +144,18 @@ def build_parser() -> argparse.ArgumentParser:
                      help="a feature's WGS84 position in degrees; repeat in polygon order")
     cen.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     cen.set_defaults(func=_cmd_centroid)
+    add_keygen_command(sub)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from ground.camera import CameraUnavailable
     from shared.config import ConfigError
+    from shared.signing import SigningKeyError
 
     return run_command(build_parser(), argv, "scenefix-ground",
-                       ((ConfigError, 2, "bad configuration"), (ConnectionError, 4, "cannot connect"),
+                       ((ConfigError, 2, "bad configuration"), (SigningKeyError, 2, "signing key"),
+                        (ConnectionError, 4, "cannot connect"),
                         (CameraUnavailable, 5, "no camera")))
 
 

@@ -25,6 +25,15 @@ def _positive(**values) -> None:
             raise ValueError(f"{name} must be > 0, got {v!r}")
 
 
+def _check_key_file(path: str) -> None:
+    """A configured signing key must exist, be private (0600) and well-formed at start, not at the
+    first message (:func:`shared.signing.load_key`; the key itself is never logged)."""
+    if path:
+        from shared.signing import load_key
+
+        load_key(path)
+
+
 def _ids(name: str, sysid: int, compid: int) -> None:
     if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
         raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
@@ -76,11 +85,12 @@ class SceneConfig:
     fix covariance (``sigma_floor_m`` plus the depth noise and the heading error times range)."""
 
     database: str = ""
-    detector: str = "off"
+    detector: str = "onnx"
+    """On by default: on the street scenario (120 s) it halved the median error (1.1 vs 2.7 m) and cut
+    p95 from 7.5 to 5.7 m against whole-frame matching; the first 3D fix came 8 s later."""
     detector_model: str = ""
-    detector_min_confidence: float = 0.3
-    full_resolution_features: bool = True
-    """SIFT at the frame's full 640x480 (the recogniser's default halves it: ~3x faster, far fewer fixes)."""
+    detector_min_confidence: float = 0.0
+    """0 = the model's calibrated per-class thresholds (its metadata); > 0 = one threshold for every class."""
     max_keypoints: int = 1000
     geofence_radius_m: float = 80.0
     """Only scenes within this distance of the estimate (plus its uncertainty) are searched; 0 = off."""
@@ -101,8 +111,8 @@ class SceneConfig:
 
     def __post_init__(self) -> None:
         _one_of("detector", self.detector, ("onnx", "off"))
-        if not 0.0 < self.detector_min_confidence < 1.0:
-            raise ValueError("detector_min_confidence must be in (0, 1)")
+        if not 0.0 <= self.detector_min_confidence < 1.0:
+            raise ValueError("detector_min_confidence must be in [0, 1) (0 = the model's per-class thresholds)")
         if self.max_keypoints < 50:
             raise ValueError("max_keypoints must be >= 50")
         if self.geofence_radius_m < 0:
@@ -211,10 +221,14 @@ class AutopilotConfig:
     rate_hz: float = 10.0
     satellites_visible: int = 10
     heartbeat_timeout_s: float = 3.0
+    signing_key_file: str = ""
+    """MAVLink 2 signing towards the autopilot (its key file, 0600; ``scenefix-ground keygen FILE``);
+    empty = unsigned (ArduPilot accepts unsigned messages until a key is set on its side)."""
 
     def __post_init__(self) -> None:
         if not self.connection:
             raise ValueError("connection must not be empty")
+        _check_key_file(self.signing_key_file)
         _ids("our ids", self.source_system, self.source_component)
         _ids("autopilot ids", self.target_system, self.target_component)
         _one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
@@ -242,8 +256,12 @@ class PartnerConfig:
     uav_fix_min_interval_s: float = 0.2
     uav_fix_min_sigma_m: float = 0.5
     uav_fix_max_sigma_m: float = 10.0
+    signing_key_file: str = ""
+    """MAVLink 2 signing on the vehicle-to-vehicle link (the same key file on both vehicles, 0600):
+    unsigned, wrongly signed and replayed messages are then dropped and counted."""
 
     def __post_init__(self) -> None:
+        _check_key_file(self.signing_key_file)
         if not 1 <= self.uav_sysid <= 255:
             raise ValueError("uav_sysid must be 1..255")
         if not 10.0 <= self.follow_target_rate_hz <= 50.0:

@@ -12,6 +12,13 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
 - Initialisation needs a position *and* a heading (no magnetometer): a scene fix that observed
   the heading (resection, reference photo), or a UAV fix while the vehicle moves (the course over
   ground of the UAV-measured velocity). Until then nothing is published.
+- Independence: two fixes matched against the same survey photo are not independent (the same
+  homography gives the same heading, right or wrong: in testing two such fixes agreed on a heading
+  35-40 deg off). A start on fixes of one photo only is *provisional*: published, but DEGRADED with
+  its accuracy widened by ``UNCONFIRMED_SIGMA_M`` until a fix from another photo or scene agrees
+  with the state (position and heading), or a UAV fix with its velocity is accepted while moving.
+  An independent fix that disagrees with a provisional start restarts the filter on it (still
+  provisional; ``reset_counter`` increments).
 - Relocalisation: a run of consecutive consistent fixes that the gate keeps refusing means the
   filter is confidently wrong (after a long blind stretch); it restarts at the latest fix and the
   ``reset_counter`` for VISION_POSITION_ESTIMATE / ODOMETRY increments.
@@ -39,6 +46,13 @@ log = logging.getLogger(__name__)
 GRAVITY_MPS2 = 9.80665
 INIT_CONFIRM_S = 5.0
 """A first scene fix must be confirmed by a second, agreeing one within this time."""
+INIT_CANDIDATES = 8
+"""Recent first scene fixes kept to find an agreeing (preferably independent) pair."""
+UNCONFIRMED_SIGMA_M = 6.0
+"""Per-axis sigma added to the published position while the start is unconfirmed: the Eq. 8 error
+of a heading ~35 deg off at the ~10 m range of a sign (what one photo's homography can do)."""
+MIN_CONFIRM_SPEED_MPS = 1.5
+"""A UAV fix confirms the heading only through its velocity while the vehicle moves this fast."""
 MAX_SIGMA_YAW_RAD = math.radians(10.0)
 """Above this heading sigma the heading is reported as unknown (GPS_INPUT yaw 0)."""
 MAX_SIGMA_VEL_MPS = 0.7
@@ -120,8 +134,12 @@ class GroundEstimator:
         self._since_nhc = 0.0
         self.last_fix_s: float | None = None  # process time of the last fused fix
         self.last_scene_fix_s: float | None = None
+        self.last_uav_fix_s: float | None = None  # process time of the last fused UAV fix
         self._rejected: deque = deque(maxlen=3)
-        self._pending_init: tuple | None = None
+        self._init_candidates: deque = deque(maxlen=INIT_CANDIDATES)  # (now_s, fix, heading, key)
+        self.confirmed = False
+        """False while the EKF runs on fixes of one survey photo only (published as DEGRADED)."""
+        self._init_keys: set = set()
         self.events: list[str] = []
         self._logged: set[str] = set()
 
@@ -256,7 +274,8 @@ class GroundEstimator:
 
     # --- fixes ---------------------------------------------------------------------------------
     def _initialise(self, pos_ne, sigma_pos_m: float, yaw_rad: float, sigma_yaw_rad: float, now_s: float,
-                    why: str, vel_ne=(0.0, 0.0), sigma_vel_mps: float | None = None) -> None:
+                    why: str, vel_ne=(0.0, 0.0), sigma_vel_mps: float | None = None, confirmed: bool = True,
+                    keys=()) -> None:
         e = self.cfg.ekf
         self.ekf.initialise(pos_ne, yaw_rad, max(sigma_pos_m, 0.1), max(sigma_yaw_rad, math.radians(0.5)), vel_ne,
                             sigma_vel_mps or e.init_sigma_vel_mps, e.init_sigma_accel_bias_mps2,
@@ -264,22 +283,28 @@ class GroundEstimator:
         self.t_state_cam_s = self._last_gyro_t
         self.last_fix_s = now_s
         self._rejected.clear()
+        self.confirmed = confirmed
+        self._init_keys = set(keys)
         self._event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
-                    f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})")
+                    f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
+                    + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent fix "
+                                            "agrees"))
 
-    def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None) -> bool:
+    def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None, key=None) -> bool:
         res = self.ekf.update_position(pos_ne, cov)
         if res.accepted:
             self._rejected.clear()
             self.last_fix_s = now_s
             self.counts[f"{kind}_accepted"] += 1
+            if kind == "uav":
+                self.last_uav_fix_s = now_s
             if heading is not None:
                 h = self.ekf.update_heading(*heading)
                 self.counts["heading_accepted" if h.accepted else "heading_rejected"] += 1
             return True
         self.counts[f"{kind}_rejected"] += 1
         log.info("%s fix refused by the gate: %s", kind, res.reason)
-        self._rejected.append((now_s, np.asarray(pos_ne, float), np.asarray(cov, float), heading, kind))
+        self._rejected.append((now_s, np.asarray(pos_ne, float), np.asarray(cov, float), heading, kind, key))
         self._maybe_relocalise(now_s)
         return False
 
@@ -288,54 +313,126 @@ class GroundEstimator:
         the filter, not the fixes, is wrong -> restart at the latest one."""
         if len(self._rejected) < self._rejected.maxlen:
             return
-        t0, p0, _, _, _ = self._rejected[0]
-        t1, p1, c1, hdg, kind = self._rejected[-1]
+        t0, p0, _, _, _, _ = self._rejected[0]
+        t1, p1, c1, hdg, kind, _ = self._rejected[-1]
         if t1 - t0 > 20.0:
             return
-        spread = max(float(np.linalg.norm(p - p1)) for _, p, _, _, _ in self._rejected)
+        spread = max(float(np.linalg.norm(p - p1)) for _, p, _, _, _, _ in self._rejected)
         if spread > 3.0 * math.sqrt(np.trace(c1)) + 3.0 * (t1 - t0):
             return
         yaw, s_yaw = (hdg if hdg is not None else (self.ekf.yaw_rad, max(self.ekf.sigma_yaw_rad, math.radians(10))))
+        keys = {r[5] for r in self._rejected}
+        # three fixes of one photo are one observation: the restart is provisional unless they are independent
+        confirmed = kind == "uav" or (None not in keys and len(keys) >= 2)
         self.reset_counter += 1
         self.counts["relocalisations"] += 1
         self._initialise(p1, math.sqrt(max(c1[0, 0], c1[1, 1])), yaw, s_yaw, now_s,
                          f"relocalisation on {len(self._rejected)} consistent refused {kind} fixes "
-                         f"(reset_counter {self.reset_counter})", self.ekf.velocity_ne_mps, 1.0)
+                         f"(reset_counter {self.reset_counter})", self.ekf.velocity_ne_mps, 1.0, confirmed,
+                         keys - {None})
+
+    @staticmethod
+    def _fix_key(fix) -> tuple:
+        """What makes two scene fixes independent: a different scene or a different survey photo."""
+        return (fix.scene_id, getattr(fix, "reference_image", None))
+
+    def _agree(self, pos_a, cov_a, hdg_a, pos_b, cov_b, hdg_b, dt_s: float) -> tuple[bool, float, float]:
+        """Two position (+ heading) observations within 3 sigma (+ the motion possible in ``dt_s``)."""
+        sep = float(np.linalg.norm(np.asarray(pos_a) - np.asarray(pos_b)))
+        tol = 3.0 * math.sqrt(np.trace(cov_a) + np.trace(cov_b)) + self.cfg.ekf.max_speed_mps * abs(dt_s)
+        dh = 0.0
+        ok = sep <= tol
+        if hdg_a is not None and hdg_b is not None:
+            dh = abs(math.remainder(hdg_a[0] - hdg_b[0], 2 * math.pi))
+            ok = ok and dh <= 3.0 * math.hypot(hdg_a[1], hdg_b[1])
+        return ok, sep, dh
 
     def add_scene_fix(self, fix, now_s: float) -> bool:
         """A :class:`ground.scene_fix.SceneFix` (at the EKF state's time: its frame's IMU came first)."""
         heading = None if fix.heading_rad is None else (fix.heading_rad, fix.sigma_heading_rad)
+        key = self._fix_key(fix)
         if not self.ekf.initialised:
-            if heading is None:
-                self._once("init_no_heading", "scene fix without a heading: waiting for one (resection, reference "
-                                              "photo or the UAV's course) to start the EKF", logging.INFO)
-                return False
-            # one recognition is not trusted to start the filter: a second, agreeing one confirms it
-            pend = self._pending_init
-            self._pending_init = (now_s, fix, heading)
-            if pend is None or now_s - pend[0] > INIT_CONFIRM_S:
-                self._once("init_wait_confirm", "first scene fix: waiting for a second, agreeing one to start the EKF",
-                           logging.INFO)
-                return False
-            t0, f0, h0 = pend
-            sep = float(np.linalg.norm(fix.pos_ne_m - f0.pos_ne_m))
-            tol = 3.0 * math.sqrt(np.trace(fix.cov_ne_m2) + np.trace(f0.cov_ne_m2)) + \
-                self.cfg.ekf.max_speed_mps * (now_s - t0)
-            dh = abs(math.remainder(heading[0] - h0[0], 2 * math.pi))
-            if sep > tol or dh > 3.0 * math.hypot(heading[1], h0[1]):
-                self.counts["init_disagree"] += 1
-                log.info("scene fixes disagree (%.1f m, %.0f deg apart): not starting the EKF on them", sep,
-                         math.degrees(dh))
-                return False
-            self._pending_init = None
-            self._initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
-                             now_s, f"scene {fix.scene_id} ({fix.method}), confirmed by a second fix")
-            self.last_scene_fix_s = now_s
-            return True
-        ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading)
+            return self._try_start(fix, heading, key, now_s)
+        if not self.confirmed:
+            if key not in self._init_keys:
+                return self._check_provisional(fix, heading, key, now_s)
+            # the start's own photo again: the same error again (fused, N such fixes would shrink the
+            # covariance around a position biased by a wrong heading): counted, not fused
+            self.counts["provisional_same_photo"] += 1
+            return False
+        ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key)
         if ok:
             self.last_scene_fix_s = now_s
         return ok
+
+    def _try_start(self, fix, heading, key, now_s: float) -> bool:
+        """One recognition is not trusted to start the filter: a second, agreeing one confirms it. An
+        agreeing pair from two photos / scenes starts it confirmed; a pair from one photo, provisional."""
+        if heading is None:
+            self._once("init_no_heading", "scene fix without a heading: waiting for one (resection, reference "
+                                          "photo or the UAV's course) to start the EKF", logging.INFO)
+            return False
+        while self._init_candidates and now_s - self._init_candidates[0][0] > INIT_CONFIRM_S:
+            self._init_candidates.popleft()
+        agreeing, disagree = [], None
+        for t0, f0, h0, k0 in self._init_candidates:
+            ok, sep, dh = self._agree(fix.pos_ne_m, fix.cov_ne_m2, heading, f0.pos_ne_m, f0.cov_ne_m2, h0, now_s - t0)
+            if ok:
+                agreeing.append(k0)
+            elif disagree is None:
+                disagree = (sep, dh)
+        self._init_candidates.append((now_s, fix, heading, key))
+        if not agreeing:
+            if disagree is not None:
+                self.counts["init_disagree"] += 1
+                log.info("scene fixes disagree (%.1f m, %.0f deg apart): not starting the EKF on them", disagree[0],
+                         math.degrees(disagree[1]))
+            else:
+                self._once("init_wait_confirm", "first scene fix: waiting for a second, agreeing one to start the EKF",
+                           logging.INFO)
+            return False
+        independent = [k for k in agreeing if k != key]
+        self._init_candidates.clear()
+        sigma = math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2)))
+        if independent:
+            self._initialise(fix.pos_ne_m, sigma, heading[0], heading[1], now_s,
+                             f"scene {fix.scene_id} ({fix.method}), confirmed by an independent fix "
+                             f"({independent[0][0]}, photo {independent[0][1]})", keys={key, independent[0]})
+        else:
+            self.counts["provisional_starts"] += 1
+            self._initialise(fix.pos_ne_m, sigma, heading[0], heading[1], now_s,
+                             f"scene {fix.scene_id} ({fix.method}), two fixes of one photo ({key[1]})",
+                             confirmed=False, keys={key})
+        self.last_scene_fix_s = now_s
+        return True
+
+    def _check_provisional(self, fix, heading, key, now_s: float) -> bool:
+        """An independent scene fix against a provisional start: agreeing (position and heading with
+        the state) confirms it and is fused; disagreeing restarts the filter on it, still provisional."""
+        e = self.ekf
+        if heading is None:  # made with the EKF's own heading: it cannot vouch for it
+            ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", None, key)
+            if ok:
+                self.last_scene_fix_s = now_s
+            return ok
+        state_hdg = (e.yaw_rad, e.sigma_yaw_rad)
+        ok, sep, dh = self._agree(fix.pos_ne_m, fix.cov_ne_m2, heading, e.position_ne_m, e.P[0:2, 0:2], state_hdg,
+                                  0.0)
+        if ok and self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key):
+            self.confirmed = True
+            self.counts["confirmed_starts"] += 1
+            self.last_scene_fix_s = now_s
+            self._event(f"provisional start confirmed by an independent fix (scene {key[0]}, photo {key[1]})")
+            return True
+        self.counts["provisional_restarts"] += 1
+        self.reset_counter += 1
+        self._initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
+                         now_s, f"scene {fix.scene_id} ({fix.method}): an independent fix disagreed with the "
+                                f"provisional start by {sep:.1f} m / {math.degrees(dh):.0f} deg (reset_counter "
+                                f"{self.reset_counter})", confirmed=False, keys={key} | self._init_keys)
+        # both photos are now "seen": only a third, agreeing view confirms
+        self.last_scene_fix_s = now_s
+        return True
 
     def add_forward_speed(self, speed_mps: float, sigma_mps: float) -> bool:
         """The depth odometer's speed along the boresight, at the frame's time (= the state's)."""
@@ -346,7 +443,8 @@ class GroundEstimator:
         return r.accepted
 
     def add_heading(self, heading_rad: float, sigma_rad: float) -> None:
-        if self.ekf.initialised and sigma_rad < 3.0 * self.ekf.sigma_yaw_rad:
+        # not while provisional: a reference heading of unknown photo could be the doubted one again
+        if self.ekf.initialised and self.confirmed and sigma_rad < 3.0 * self.ekf.sigma_yaw_rad:
             r = self.ekf.update_heading(heading_rad, sigma_rad)
             self.counts["ref_heading_accepted" if r.accepted else "ref_heading_rejected"] += 1
 
@@ -368,6 +466,7 @@ class GroundEstimator:
             yaw = math.atan2(v[1], v[0]) + math.radians(self.cfg.camera.mount_yaw_deg)
             s_yaw = min(math.atan2(s_v, speed) + math.radians(3.0), math.radians(45.0))
             self._initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v)
+            self.last_uav_fix_s = now_s
             return True
         self.coast_to(now_s)
         lag = 0.0
@@ -383,6 +482,10 @@ class GroundEstimator:
             sv = max(fix.vel_acc_mps, 0.2)
             r = self.ekf.update_velocity(fix.vel_ne_mps, np.eye(2) * sv ** 2)
             self.counts["uav_velocity_accepted" if r.accepted else "uav_velocity_rejected"] += 1
+            if r.accepted and not self.confirmed and math.hypot(*fix.vel_ne_mps) >= MIN_CONFIRM_SPEED_MPS:
+                self.confirmed = True
+                self.counts["confirmed_starts"] += 1
+                self._event("provisional start confirmed by the UAV's fix and velocity")
         return ok
 
     # --- outputs -------------------------------------------------------------------------------
@@ -417,10 +520,12 @@ class GroundEstimator:
         if gap > e.max_imu_gap_s:
             blind = e.blind_speed_mps * min(gap, 3600.0)
             cov2 = cov2 + np.eye(2) * blind ** 2
+        if not self.confirmed:
+            cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
         hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
         fix_age = math.inf if self.last_fix_s is None else now_s - self.last_fix_s
         if hacc <= e.healthy_max_hacc_m and fix_age <= e.max_fix_age_s and gap <= e.max_imu_gap_s \
-                and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD:
+                and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and self.confirmed:
             health = FixHealth.HEALTHY
         elif hacc <= e.lost_max_hacc_m:
             health = FixHealth.DEGRADED

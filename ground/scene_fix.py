@@ -23,7 +23,7 @@ import math
 import time
 from collections import Counter
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
@@ -68,6 +68,9 @@ class SceneFix:
     scene_id: str
     n_features: int
     ranges_m: tuple = ()
+    reference_image: str | None = None
+    """The survey photo the match was made against: two fixes from the same photo are not
+    independent (the same homography gives the same heading, right or wrong)."""
 
 
 @dataclass
@@ -109,7 +112,8 @@ class SceneFixer:
     def _detect(self, frame: Frame):
         if self.detector is None:
             return None
-        det = self.detector.detect(frame.color_bgr, conf=self.cfg.detector_min_confidence)
+        conf = self.cfg.detector_min_confidence or None  # None: the model's calibrated per-class thresholds
+        det = self.detector.detect(frame.color_bgr, conf=conf)
         names = det.names()
         boxes = [tuple(float(v) for v in b) for b, n in zip(det.boxes, names, strict=True) if n in SIGN_CLASSES]
         if not boxes:
@@ -159,7 +163,10 @@ class SceneFixer:
         ranged = [r for r in ranged if r.landmark_en_m is not None]
         if not ranged:
             return done(None, "no_depth", ref_heading)
-        return done(self._fix(frame.t_s, res.scene_id, ranged, heading, ref_heading), "fix")
+        fix = self._fix(frame.t_s, res.scene_id, ranged, heading, ref_heading)
+        if fix is not None:
+            fix = replace(fix, reference_image=res.reference_image)
+        return done(fix, "fix")
 
     def _reference_heading(self, res, frame: Frame) -> tuple | None:
         """(heading_rad, sigma_rad) of the camera from the reference photo + homography."""

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
@@ -32,6 +33,13 @@ IX_YAW = 4
 IX_BA = slice(5, 7)
 IX_BG = 7
 DIM_X = 8
+
+
+@lru_cache(maxsize=64)
+def chi2_gate(probability: float, dof: int) -> float:
+    """The Mahalanobis^2 gate: the chi-square quantile at ``probability`` for ``dof`` degrees of
+    freedom, computed once per (probability, dof) (``chi2.ppf`` costs ~70 us, every update)."""
+    return float(chi2.ppf(probability, df=dof))
 
 
 def _wrap(a: float) -> float:
@@ -184,7 +192,7 @@ class PlanarInsEkf:
         y = residual(z, hx)
         S = H @ ekf.P @ H.T + R
         d2 = float((y.T @ np.linalg.solve(S, y)).item())
-        gate = float(chi2.ppf(self.gate_probability, df=z.shape[0]))
+        gate = chi2_gate(self.gate_probability, z.shape[0])
         if not math.isfinite(d2) or d2 > gate:
             self.n_rejected += 1
             return UpdateResult(False, d2, gate, f"innovation Mahalanobis^2 {d2:.1f} > gate {gate:.1f}")

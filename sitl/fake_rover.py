@@ -18,7 +18,8 @@ from sitl.telemetry import BOOT_OFFSET_S, mavlink
 
 log = logging.getLogger(__name__)
 
-RECORDED = ("GPS_INPUT", "VISION_POSITION_ESTIMATE", "ODOMETRY", "SET_GPS_GLOBAL_ORIGIN", "HEARTBEAT")
+RECORDED = ("GPS_INPUT", "VISION_POSITION_ESTIMATE", "ODOMETRY", "SET_GPS_GLOBAL_ORIGIN", "HEARTBEAT",
+            "NAMED_VALUE_FLOAT", "STATUSTEXT")
 
 
 class FakeRover:

@@ -191,7 +191,17 @@ class GroundLoopRun:
                "scene_fixes_accepted": c["scene_accepted"], "scene_fixes_refused": c["scene_rejected"],
                "uav_fixes_accepted": c["uav_accepted"], "uav_fixes_refused": c["uav_rejected"],
                "frames": self.app.counts["frames"], "relocalisations": c["relocalisations"],
+               "provisional_starts": c["provisional_starts"], "provisional_restarts": c["provisional_restarts"],
+               "confirmed_starts": c["confirmed_starts"],
                "scene_outcomes": dict(self.app.fixer.counts) if self.app.fixer else {}}
+        ts3, _ = self.errors_m(min_fix_type=3)
+        period_s = 1.0 / self.app.cfg.autopilot.rate_hz
+        out["fix3_share"] = float(len(ts3) * period_s / self.t_s) if self.t_s > 0 else 0.0
+        if len(ts3):
+            out["first_fix3_s"] = float(ts3[0])
+            # the overconfidence measure: time spent claiming a 3D fix while more than 3 m off
+            out["fix3_over_3m_s"] = float(np.count_nonzero(errs3 > 3.0) * period_s)
+            out["max_error_fix3_m"] = float(np.max(errs3))
         if len(errs):
             out.update(first_estimate_s=float(ts[0]), median_error_m=float(np.median(errs)),
                        p95_error_m=float(np.percentile(errs, 95)), max_error_m=float(np.max(errs)))
@@ -318,6 +328,12 @@ def main(argv: list[str] | None = None) -> int:
             out = Path(args.out)
             out.mkdir(parents=True, exist_ok=True)
             (out / "ground_loop.json").write_text(json.dumps(summary, indent=1))
+            ts, errs = run.errors_m()
+            g = run.gps_input()
+            with (out / "ground_loop_series.csv").open("w") as fh:
+                fh.write("t_s,fix_type,horiz_accuracy_m,error_m\n")
+                for t, m, err in zip(ts, g, errs, strict=True):
+                    fh.write(f"{t:.2f},{m['fix_type']},{m['horiz_accuracy']:.2f},{err:.2f}\n")
             run.plot(out / "ground_loop.png", f"{Path(args.scenario).name}: uav_fixes={args.uav_fixes}")
     finally:
         run.close()

@@ -78,6 +78,21 @@ def test_street_with_uav_fixes_error_and_conformance(uav_run):
     assert hb and hb[0]["type"] == 18 and hb[0]["src"] == (2, 191)
 
 
+def test_health_reaches_the_rover_as_named_values_and_texts(uav_run):
+    """The fake rover receives the SF_* NAMED_VALUE_FLOATs at 1 Hz (never NaN) and a STATUSTEXT
+    when the fix source changes: none before the EKF starts, then the UAV's cross fixes."""
+    nvf = uav_run.rover.received["NAMED_VALUE_FLOAT"]
+    src = [m for m in nvf if m["name"] == "SF_SRC"]
+    assert DURATION_S - 2 <= len(src) <= DURATION_S + 1  # 1 Hz in simulated time
+    assert src[0]["value"] == 0.0 and src[-1]["value"] == 2.0  # none, then positioned by the UAV
+    assert all(math.isfinite(m["value"]) for m in nvf)
+    sigma = [m["value"] for m in nvf if m["name"] == "SF_SIGH"]
+    assert sigma[0] == -1.0 and 0.0 < sigma[-1] < 2.5  # nothing sent yet, then the accuracy of what is sent
+    texts = [m["text"] for m in uav_run.rover.received["STATUSTEXT"]]
+    assert any("none->other_vehicle" in t for t in texts), texts
+    assert all(m["src"] == (2, 191) for m in nvf)
+
+
 def test_follow_target_reaches_the_uav_at_10_hz_and_decodes(uav_run):
     fts = uav_run.uav.follow_targets
     t = np.array([t for t, _ in fts])
@@ -225,6 +240,7 @@ def test_scene_fix_on_rendered_frames(scenario, rendered_world):
         errs.append(math.hypot(n - pos[1], e - pos[0]))
         sigma = math.sqrt(np.trace(out.fix.cov_ne_m2))
         assert 0.4 < sigma < 3.0
+        assert out.fix.reference_image  # which survey photo: what makes two fixes independent (or not)
         no_heading = fixer.process(frame, lambda *_: origin, None, None, None)
         if no_heading.fix is not None and no_heading.fix.heading_rad is not None:
             hdg_errs.append(math.degrees(math.remainder(no_heading.fix.heading_rad - hdg, 2 * math.pi)))

@@ -6,6 +6,7 @@ IMU, clock jumps, blind coasting), the reconnecting camera and the never-raising
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 from pathlib import Path
@@ -174,9 +175,9 @@ def _estimator(**over) -> GroundEstimator:
 
 
 def _start(est, t_s, cov):
-    for _ in range(2):
-        est.add_scene_fix(SceneFix(t_s, np.zeros(2), cov, 0.0, 0.02, "resection", "S", 2), t_s)
-    assert est.initialised
+    for photo in ("a.jpg", "b.jpg"):  # two independent views: a confirmed start
+        est.add_scene_fix(SceneFix(t_s, np.zeros(2), cov, 0.0, 0.02, "resection", "S", 2, reference_image=photo), t_s)
+    assert est.initialised and est.confirmed
 
 
 def test_first_scene_fixes_that_disagree_do_not_start_the_filter():
@@ -192,10 +193,11 @@ def test_estimator_nothing_before_a_fix_then_healthy_then_degrades_without_imu()
     est.add_imu(_imu(0.0, 300), now_s=1.5)
     assert est.estimate(1.5, 1.7e9) is None  # no fix: nothing to publish
     fix = SceneFix(1.5, np.array([3.0, 4.0]), np.eye(2) * 0.25, math.radians(90.0), math.radians(2.0), "resection",
-                   "SC01", 2)
+                   "SC01", 2, reference_image="sc01_a.jpg")
     assert not est.add_scene_fix(fix, 1.5)  # one recognition does not start the filter ...
     assert not est.initialised
-    assert est.add_scene_fix(fix, 1.5)  # ... a second, agreeing one does
+    assert est.add_scene_fix(dataclasses.replace(fix, reference_image="sc01_b.jpg"), 1.5)  # ... a second, agreeing one
+    assert est.confirmed  # from another photo does
     for k in range(1, 20):  # IMU flowing with every 0.1 s "frame"
         est.add_imu(_imu(1.5 + 0.1 * (k - 1) + 0.005, 20), now_s=1.5 + 0.1 * k)
     e = est.estimate(3.4, 1.7e9)
@@ -358,3 +360,67 @@ def test_consistent_refused_fixes_relocalise_and_bump_the_reset_counter():
         est.add_scene_fix(SceneFix(t, far + 0.05 * k, np.eye(2) * 0.09, None, None, "eq8", "S", 1), t)
     assert est.counts["scene_rejected"] == 3 and est.reset_counter == 1
     assert np.allclose(est.ekf.position_ne_m, far + 0.1, atol=0.2)
+
+
+def _frames(est, t0_s, t1_s):
+    """IMU flowing with a 0.1 s "frame" cadence from t0_s to t1_s (standing still)."""
+    t = t0_s
+    while t < t1_s - 1e-9:
+        est.add_imu(_imu(t + 0.005, 20), now_s=t + 0.1)
+        t += 0.1
+
+
+def test_a_wrong_but_repeated_fix_of_one_photo_never_makes_a_healthy_start():
+    """The occluded-preset failure: two consecutive frames matched the same reference photo and its
+    homography gave the same heading, 38 deg off, with positions off by metres. Before the fix the
+    filter started on the pair and reported fix_type 3 with a sub-metre accuracy."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    truth_ne, truth_yaw = np.array([-55.0, -62.0]), math.radians(183.0)
+    wrong = SceneFix(1.25, np.array([-50.0, -58.0]), np.eye(2) * 0.3, truth_yaw + math.radians(38.0),
+                     math.radians(6.0), "eq8", "SC02", 2, reference_image="sc02_03.jpg")
+    est.add_scene_fix(wrong, 1.25)
+    est.add_scene_fix(dataclasses.replace(wrong, t_s=1.35, pos_ne_m=wrong.pos_ne_m + 0.1), 1.35)
+    assert est.initialised and not est.confirmed and est.counts["provisional_starts"] == 1
+    _frames(est, 1.35, 3.0)
+    e = est.estimate(3.0, 1.7e9)
+    hacc = math.sqrt(np.trace(e.cov_pos_ned_m2[:2, :2]))
+    assert e.health is FixHealth.DEGRADED and hacc > est.cfg.ekf.healthy_max_hacc_m  # honest: not fix_type 3
+    assert float(np.linalg.norm(np.array(e.pos_ned_m[:2]) - truth_ne)) < hacc  # and the error is within it
+    # more fixes of the same photo add nothing independent (fused, they would shrink the covariance
+    # around the biased position): not fused, still provisional
+    assert not est.add_scene_fix(dataclasses.replace(wrong, t_s=3.0), 3.0)
+    assert est.counts["provisional_same_photo"] == 1 and est.counts["scene_accepted"] == 0
+    assert not est.confirmed and est.estimate(3.0, 1.7e9).health is FixHealth.DEGRADED
+    # an independent view (another photo of the scene) disagrees: restart on it, still provisional
+    right = SceneFix(3.1, truth_ne + 0.2, np.eye(2) * 0.3, truth_yaw, math.radians(6.0), "eq8", "SC02", 2,
+                     reference_image="sc02_05.jpg")
+    _frames(est, 3.0, 3.1)
+    est.add_scene_fix(right, 3.1)
+    assert est.reset_counter == 1 and not est.confirmed
+    assert est.ekf.yaw_rad == pytest.approx(truth_yaw, abs=math.radians(1.0))
+    assert est.estimate(3.1, 1.7e9).health is FixHealth.DEGRADED
+    # a third, agreeing view confirms: now (and only now) a healthy fix near the truth
+    _frames(est, 3.1, 3.5)
+    est.add_scene_fix(dataclasses.replace(right, t_s=3.5, pos_ne_m=truth_ne - 0.2, reference_image="sc03_01.jpg",
+                                          scene_id="SC03"), 3.5)
+    assert est.confirmed
+    _frames(est, 3.5, 4.0)
+    e = est.estimate(4.0, 1.7e9)
+    assert e.health is FixHealth.HEALTHY
+    assert float(np.linalg.norm(np.array(e.pos_ned_m[:2]) - truth_ne)) < 1.0
+
+
+def test_an_agreeing_independent_fix_confirms_a_provisional_start():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    f = SceneFix(1.25, np.array([3.0, 4.0]), np.eye(2) * 0.25, 0.5, math.radians(4.0), "eq8", "SC01", 2,
+                 reference_image="a.jpg")
+    est.add_scene_fix(f, 1.25)
+    est.add_scene_fix(f, 1.25)
+    assert not est.confirmed
+    _frames(est, 1.25, 2.0)
+    est.add_scene_fix(dataclasses.replace(f, reference_image="b.jpg", pos_ne_m=np.array([3.3, 4.1])), 2.0)
+    assert est.confirmed and est.reset_counter == 0 and est.counts["confirmed_starts"] == 1
+    _frames(est, 2.0, 2.5)
+    assert est.estimate(2.5, 1.7e9).health is FixHealth.HEALTHY
