@@ -134,7 +134,9 @@ class EkfConfig:
     """The INS EKF (:mod:`shared.ground_ins`): IMU noise densities, the Mahalanobis gate, the
     no-side-slip constraint, and when the output is trusted. ``healthy_max_hacc_m``: above this
     horizontal accuracy (DRMS, m) fix_type drops to 2; ``lost_max_hacc_m``: above it, to 1 (no fix;
-    ArduPilot ignores it). ``max_fix_age_s``: no scene or UAV fix for this long -> degraded."""
+    ArduPilot ignores it). ``max_fix_age_s``: no scene or UAV fix for this long -> degraded (10 s: on
+    the street scenario the coasting filter drifted ~0.5 m/s while its covariance stayed ~1.5 m, so
+    a healthy fix is only claimed as long as the drift is verified to stay under 3 m)."""
 
     accel_noise_mps2_rthz: float = 0.05
     gyro_noise_rad_s_rthz: float = 0.003
@@ -148,7 +150,7 @@ class EkfConfig:
     init_sigma_gyro_bias_rad_s: float = 0.01
     healthy_max_hacc_m: float = 2.5
     lost_max_hacc_m: float = 10.0
-    max_fix_age_s: float = 30.0
+    max_fix_age_s: float = 10.0
     max_imu_gap_s: float = 0.25
     blind_speed_mps: float = 2.0
     """While no IMU arrives (camera unplugged), the position sigma grows by this speed (m/s)."""
