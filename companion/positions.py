@@ -383,6 +383,11 @@ class PositionSolver:
             return None
         pne = self.ekf.position_ne_m
         cov2 = self.ekf.cov_position_ne_m2
+        ft = self.inputs.get("FOLLOW_TARGET")
+        if ft is not None and ft.position_cov_m2 is not None:
+            # The ground unit's own error is common to every look: repeated Eq. 16 fixes do not average
+            # it away, so what we report can never be better than what the ground reports.
+            cov2 = cov2 + np.diag([max(ft.position_cov_m2[0], 0.0), max(ft.position_cov_m2[1], 0.0)])
         gp = self.inputs.get("GLOBAL_POSITION_INT")
         alt = None
         if gp is not None and self.inputs.age_s("GLOBAL_POSITION_INT", now_s) <= self.fresh.position_max_age_s:

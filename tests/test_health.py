@@ -84,3 +84,25 @@ def test_companion_reports_health_to_the_autopilot():
     assert all(math.isfinite(m["value"]) for m in nvf)
     texts = [m["text"] for m in run.ap.received["STATUSTEXT"]]
     assert any("own_fix->other_vehicle" in t for t in texts), texts
+
+
+def test_uav_never_claims_better_than_the_ground_it_is_positioned_from():
+    """The ground unit's error is common to every look: with a FOLLOW_TARGET of 8 m sigma, the UAV's
+    GPS_INPUT reports at least that and never a healthy 3D fix (repeated looks do not average it away)."""
+    from sitl.assets import WorldAssets
+    from sitl.closed_loop import start_closed_loop
+    from sitl.trajectory import simulate_truth
+    from sitl.world import generate_world
+
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 20.0, 50.0, 0)
+    run = start_closed_loop(world, truth, WorldAssets(world), gps_denied_windows_s=[(2.0, 20.0)], fps=5.0,
+                            ground_sigma_m=8.0)
+    try:
+        run.run_until(10.0)
+    finally:
+        run.close()
+    msgs = run.ap.received["GPS_INPUT"]
+    assert len(msgs) > 20
+    assert all(m["horiz_accuracy"] >= 8.0 * math.sqrt(2) - 1e-3 for m in msgs)
+    assert not any(m["fix_type"] >= 3 for m in msgs)
