@@ -46,6 +46,8 @@ log = logging.getLogger(__name__)
 GRAVITY_MPS2 = 9.80665
 INIT_CONFIRM_S = 5.0
 """A first scene fix must be confirmed by a second, agreeing one within this time."""
+BLIND_RESTART_S = 2.0
+"""An IMU gap at least this long (camera unplugged) makes the filter provisional again."""
 INIT_CANDIDATES = 8
 """Recent first scene fixes kept to find an agreeing (preferably independent) pair."""
 UNCONFIRMED_SIGMA_M = 6.0
@@ -257,6 +259,14 @@ class GroundEstimator:
         self.ekf.inflate_heading(BLIND_TURN_RATE_RAD_S * gap_s)
         log.warning("IMU gap of %.2f s: coasted at constant velocity, position sigma grown by %.1f m, heading sigma "
                     "by %.0f deg", gap_s, grow_m, math.degrees(min(BLIND_TURN_RATE_RAD_S * gap_s, math.pi)))
+        if gap_s >= BLIND_RESTART_S and self.ekf.initialised and self.confirmed:
+            # blind for seconds (camera and its IMU unplugged): the vehicle may have turned or stopped;
+            # the state is a guess, so the next scene fix restarts it provisionally and only an
+            # independent second fix (or the UAV) makes it healthy again
+            self.confirmed = False
+            self._after_blind = True
+            self._init_keys = set()
+            self._event(f"blind for {gap_s:.1f} s: the filter is provisional until an independent fix confirms it")
 
     def coast_to(self, now_s: float) -> None:
         """Before a fix while the IMU is late: bring the state to ``now_s`` at constant velocity
@@ -410,6 +420,15 @@ class GroundEstimator:
         """An independent scene fix against a provisional start: agreeing (position and heading with
         the state) confirms it and is fused; disagreeing restarts the filter on it, still provisional."""
         e = self.ekf
+        if getattr(self, "_after_blind", False) and heading is not None:
+            self._after_blind = False
+            self.counts["provisional_restarts"] += 1
+            self.reset_counter += 1
+            self._initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
+                             now_s, f"scene {fix.scene_id} ({fix.method}): first fix after a blind interval "
+                                    f"(reset_counter {self.reset_counter})", confirmed=False, keys={key})
+            self.last_scene_fix_s = now_s
+            return True
         if heading is None:  # made with the EKF's own heading: it cannot vouch for it
             ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", None, key)
             if ok:

@@ -38,7 +38,8 @@ def test_demo_accuracy_and_conformance(demo_dir):
     assert res["ground"]["median_error_m"] <= 1.0, res["ground"]
     assert res["ground"]["p95_error_m"] <= 3.0, res["ground"]
     assert res["uav"]["median_error_m"] <= 2.0, res["uav"]
-    assert res["ground"]["fix_share"] >= 0.8  # GPS_INPUT with a 3D fix from the first scene fix on
+    # a 3D fix only once a start is confirmed by an independent photo or the UAV (a clean clone measured 0.65)
+    assert res["ground"]["fix_share"] >= 0.5
     assert res["thresholds_broken"] == []
     timeline = (demo_dir / "timeline.csv").read_text().splitlines()
     sources = {line.split(",")[2] for line in timeline[1:]}

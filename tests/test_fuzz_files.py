@@ -91,3 +91,17 @@ def test_random_config_values_load_or_fail_with_the_key_named(items):
         return
     assert cfg.autopilot.connection
     assert math.isfinite(cfg.autopilot.heartbeat_timeout_s) and cfg.autopilot.heartbeat_timeout_s > 0
+
+
+def test_damaged_metadata_json_is_a_clear_database_error(db_bytes, tmp_path):
+    """Found by the fuzzer: a flipped byte inside the stored feature configuration (JSON)."""
+    import sqlite3
+
+    path = tmp_path / "meta.sqlite"
+    path.write_bytes(db_bytes[0])
+    con = sqlite3.connect(path)
+    con.execute("UPDATE meta SET value = ? WHERE key = 'feature_config'", ('{"detect_max_side_px" 320}',))
+    con.commit()
+    con.close()
+    with pytest.raises(SceneDatabaseError, match="metadata"):
+        SceneDatabase(path)

@@ -341,6 +341,9 @@ class SceneDatabase:
         except sqlite3.DatabaseError as exc:
             self.close()
             raise SceneDatabaseError(f"{self.path}: corrupted scene database ({exc})") from exc
+        except (ValueError, TypeError, KeyError) as exc:  # a damaged metadata value (JSON, array blob)
+            self.close()
+            raise SceneDatabaseError(f"{self.path}: corrupted scene database metadata ({exc})") from exc
         except SceneDatabaseError:
             self.close()
             raise
