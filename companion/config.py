@@ -11,34 +11,11 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from shared.config import load_config
+from shared.config import load_config, mavlink_ids, one_of, signing_key_file
 from shared.gimbal_commands import GimbalLimits
 from shared.gimbal_models import GimbalAttitudeModel
 from shared.tracking import PiGains
-
-
-def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
-
-
-def _positive(**values) -> None:
-    for name, v in values.items():
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be > 0, got {v!r}")
-
-
-def _check_key_file(path: str) -> None:
-    """A configured signing key must exist, be private and well-formed now, not at the first message."""
-    if path:
-        from shared.signing import load_key
-
-        load_key(path)
-
-
-def _ids(name: str, sysid: int, compid: int) -> None:
-    if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
-        raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
+from shared.validation import require_positive
 
 
 @dataclass(frozen=True)
@@ -61,10 +38,10 @@ class AutopilotConfig:
     def __post_init__(self) -> None:
         if not self.connection:
             raise ValueError("connection must not be empty")
-        _check_key_file(self.signing_key_file)
-        _ids("our ids", self.source_system, self.source_component)
-        _ids("autopilot ids", self.target_system, self.target_component)
-        _positive(heartbeat_timeout_s=self.heartbeat_timeout_s, stream_check_s=self.stream_check_s)
+        signing_key_file(self.signing_key_file)
+        mavlink_ids("our ids", self.source_system, self.source_component)
+        mavlink_ids("autopilot ids", self.target_system, self.target_component)
+        require_positive(heartbeat_timeout_s=self.heartbeat_timeout_s, stream_check_s=self.stream_check_s)
 
 
 @dataclass(frozen=True)
@@ -126,12 +103,12 @@ class GimbalConfig:
     retries: int = 3
 
     def __post_init__(self) -> None:
-        _one_of("backend", self.backend, ("pymavlink", "mavsdk"))
-        _ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
+        one_of("backend", self.backend, ("pymavlink", "mavsdk"))
+        mavlink_ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
         if self.backend == "mavsdk" and self.setpoint_message != "set_attitude":
             raise ValueError("the mavsdk backend sends GIMBAL_MANAGER_SET_ATTITUDE only (setpoint_message)")
         GimbalAttitudeModel.parse(self.model)
-        _one_of("setpoint_message", self.setpoint_message, ("set_attitude", "set_pitchyaw"))
+        one_of("setpoint_message", self.setpoint_message, ("set_attitude", "set_pitchyaw"))
         if not 20.0 <= self.setpoint_rate_hz <= 50.0:
             raise ValueError(f"setpoint_rate_hz must be 20..50 (ArduPilot zeroes rate targets after a gap), "
                              f"got {self.setpoint_rate_hz}")
@@ -141,7 +118,7 @@ class GimbalConfig:
             raise ValueError("need -180 <= yaw_min_deg < yaw_max_deg <= 180")
         if not 0.0 < self.rate_max_deg_s <= 180.0:
             raise ValueError(f"rate_max_deg_s must be in (0, 180], got {self.rate_max_deg_s}")
-        _positive(answer_timeout_s=self.answer_timeout_s)
+        require_positive(answer_timeout_s=self.answer_timeout_s)
         if self.retries < 1:
             raise ValueError("retries must be >= 1")
 
@@ -182,14 +159,14 @@ class TrackerConfig:
     search_kp_per_s: float = 1.5
 
     def __post_init__(self) -> None:
-        _one_of("detector", self.detector, ("aruco", "vehicle_class"))
+        one_of("detector", self.detector, ("aruco", "vehicle_class"))
         if not 0.0 < self.detector_min_confidence < 1.0:
             raise ValueError("detector_min_confidence must be in (0, 1)")
         if self.marker_id < 0:
             raise ValueError("marker_id must be >= 0")
         if not 0.0 <= self.target_height_m < 10.0:
             raise ValueError("target_height_m must be in [0, 10)")
-        _positive(kp_per_s=self.kp_per_s, los_rate_tau_s=self.los_rate_tau_s, loop_delay_s=self.loop_delay_s,
+        require_positive(kp_per_s=self.kp_per_s, los_rate_tau_s=self.los_rate_tau_s, loop_delay_s=self.loop_delay_s,
                   lost_after_s=self.lost_after_s, search_sweep_rate_deg_s=self.search_sweep_rate_deg_s,
                   search_half_width_deg=self.search_half_width_deg, search_period_s=self.search_period_s,
                   search_kp_per_s=self.search_kp_per_s)
@@ -229,7 +206,7 @@ class CameraConfig:
             raise ValueError(f"hfov_deg must be in [1, 179), got {self.hfov_deg}")
         if self.fx_px < 0 or self.fy_px < 0:
             raise ValueError("fx_px / fy_px must be >= 0 (0 = use hfov_deg)")
-        _positive(max_frame_age_s=self.max_frame_age_s)
+        require_positive(max_frame_age_s=self.max_frame_age_s)
 
     @property
     def intrinsics(self):
@@ -256,10 +233,10 @@ class PartnerConfig:
     unsigned, wrongly signed and replayed messages are then dropped and counted."""
 
     def __post_init__(self) -> None:
-        _check_key_file(self.signing_key_file)
+        signing_key_file(self.signing_key_file)
         if not 1 <= self.sysid <= 255:
             raise ValueError(f"partner sysid must be 1..255, got {self.sysid}")
-        _positive(publish_rate_hz=self.publish_rate_hz)
+        require_positive(publish_rate_hz=self.publish_rate_hz)
 
 
 @dataclass(frozen=True)
@@ -274,12 +251,12 @@ class OutputConfig:
     max_fix_age_s: float = 2.0
 
     def __post_init__(self) -> None:
-        _one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
+        one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
         if not 5.0 <= self.rate_hz <= 50.0:
             raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks slower feeds unhealthy), got {self.rate_hz}")
         if not 6 <= self.satellites_visible <= 255:
             raise ValueError("satellites_visible must be >= 6 (EKF3 alignment check)")
-        _positive(max_fix_age_s=self.max_fix_age_s)
+        require_positive(max_fix_age_s=self.max_fix_age_s)
 
 
 @dataclass(frozen=True)
@@ -293,7 +270,7 @@ class NoiseConfig:
     accel_noise_mps2_rthz: float = 0.1
 
     def __post_init__(self) -> None:
-        _positive(sigma_pitch_deg=self.sigma_pitch_deg, sigma_yaw_deg=self.sigma_yaw_deg,
+        require_positive(sigma_pitch_deg=self.sigma_pitch_deg, sigma_yaw_deg=self.sigma_yaw_deg,
                   sigma_height_m=self.sigma_height_m, sigma_partner_position_m=self.sigma_partner_position_m,
                   accel_noise_mps2_rthz=self.accel_noise_mps2_rthz)
 
@@ -310,7 +287,8 @@ class FreshnessConfig:
     max_propagation_s: float = 3.0
 
     def __post_init__(self) -> None:
-        _positive(gimbal_status_max_age_s=self.gimbal_status_max_age_s, attitude_max_age_s=self.attitude_max_age_s,
+        require_positive(gimbal_status_max_age_s=self.gimbal_status_max_age_s,
+                  attitude_max_age_s=self.attitude_max_age_s,
                   height_max_age_s=self.height_max_age_s, position_max_age_s=self.position_max_age_s,
                   follow_target_max_age_s=self.follow_target_max_age_s, max_propagation_s=self.max_propagation_s)
 
@@ -332,9 +310,9 @@ class FallbackConfig:
     own_fix_message: str = "GPS_RAW_INT"
 
     def __post_init__(self) -> None:
-        _one_of("role", self.role, ("auto", "uav_positions_ground", "ground_positions_uav"))
-        _one_of("own_fix_message", self.own_fix_message, ("GPS_RAW_INT", "GPS2_RAW"))
-        _positive(own_fix_lost_s=self.own_fix_lost_s, own_fix_back_s=self.own_fix_back_s)
+        one_of("role", self.role, ("auto", "uav_positions_ground", "ground_positions_uav"))
+        one_of("own_fix_message", self.own_fix_message, ("GPS_RAW_INT", "GPS2_RAW"))
+        require_positive(own_fix_lost_s=self.own_fix_lost_s, own_fix_back_s=self.own_fix_back_s)
         if not 2 <= self.min_fix_type <= 6:
             raise ValueError("min_fix_type must be 2..6")
 
@@ -353,8 +331,8 @@ class TelemetryConfig:
     mavsdk_component: int = 189
 
     def __post_init__(self) -> None:
-        _one_of("backend", self.backend, ("pymavlink", "mavsdk"))
-        _ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
+        one_of("backend", self.backend, ("pymavlink", "mavsdk"))
+        mavlink_ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
         if not self.mavsdk_connection:
             raise ValueError("mavsdk_connection must not be empty")
 

@@ -8,35 +8,10 @@ degrees (``*_deg``) and converted once by ``*_rad`` properties; everything insid
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 
-from shared.config import load_config
-
-
-def _one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
-    if value not in allowed:
-        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
-
-
-def _positive(**values) -> None:
-    for name, v in values.items():
-        if not (math.isfinite(v) and v > 0):
-            raise ValueError(f"{name} must be > 0, got {v!r}")
-
-
-def _check_key_file(path: str) -> None:
-    """A configured signing key must exist, be private (0600) and well-formed at start, not at the
-    first message (:func:`shared.signing.load_key`; the key itself is never logged)."""
-    if path:
-        from shared.signing import load_key
-
-        load_key(path)
-
-
-def _ids(name: str, sysid: int, compid: int) -> None:
-    if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
-        raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
+from shared.config import load_config, mavlink_ids, one_of, signing_key_file
+from shared.validation import require_positive
 
 
 @dataclass(frozen=True)
@@ -62,14 +37,14 @@ class CameraConfig:
     """Camera boresight relative to the vehicle's forward axis (clockwise, deg); 0 = looking ahead."""
 
     def __post_init__(self) -> None:
-        _one_of("source", self.source, ("realsense", "bag", "scenario", "external"))
+        one_of("source", self.source, ("realsense", "bag", "scenario", "external"))
         if self.source == "bag" and not self.bag_path:
             raise ValueError("source = 'bag' needs bag_path")
         if self.source == "scenario" and not self.scenario_dir:
             raise ValueError("source = 'scenario' needs scenario_dir (or --scenario DIR)")
         if self.width_px <= 0 or self.height_px <= 0 or not 1 <= self.fps <= 90:
             raise ValueError("width_px/height_px must be > 0 and fps 1..90")
-        _positive(read_timeout_s=self.read_timeout_s, stall_timeout_s=self.stall_timeout_s,
+        require_positive(read_timeout_s=self.read_timeout_s, stall_timeout_s=self.stall_timeout_s,
                   reconnect_min_s=self.reconnect_min_s, reconnect_max_s=self.reconnect_max_s)
         if self.reconnect_max_s < self.reconnect_min_s:
             raise ValueError("reconnect_max_s must be >= reconnect_min_s")
@@ -110,7 +85,7 @@ class SceneConfig:
     heading_init_sigma_deg: float = 6.0
 
     def __post_init__(self) -> None:
-        _one_of("detector", self.detector, ("onnx", "off"))
+        one_of("detector", self.detector, ("onnx", "off"))
         if not 0.0 <= self.detector_min_confidence < 1.0:
             raise ValueError("detector_min_confidence must be in [0, 1) (0 = the model's per-class thresholds)")
         if self.max_keypoints < 50:
@@ -123,7 +98,7 @@ class SceneConfig:
             raise ValueError("depth_window_px must be an odd number >= 1")
         if not 0 < self.min_depth_m < self.max_depth_m:
             raise ValueError("need 0 < min_depth_m < max_depth_m")
-        _positive(depth_sigma_at_1m_m=self.depth_sigma_at_1m_m, sigma_floor_m=self.sigma_floor_m,
+        require_positive(depth_sigma_at_1m_m=self.depth_sigma_at_1m_m, sigma_floor_m=self.sigma_floor_m,
                   sigma_heading_deg=self.sigma_heading_deg, heading_init_sigma_deg=self.heading_init_sigma_deg)
         if self.min_inliers < 4:
             raise ValueError("min_inliers must be >= 4 (a homography)")
@@ -162,7 +137,8 @@ class EkfConfig:
     (the vehicle standing); afterwards the accelerometer bias state absorbs slow tilt changes."""
 
     def __post_init__(self) -> None:
-        _positive(accel_noise_mps2_rthz=self.accel_noise_mps2_rthz, gyro_noise_rad_s_rthz=self.gyro_noise_rad_s_rthz,
+        require_positive(accel_noise_mps2_rthz=self.accel_noise_mps2_rthz,
+                  gyro_noise_rad_s_rthz=self.gyro_noise_rad_s_rthz,
                   accel_bias_rw_mps3_rthz=self.accel_bias_rw_mps3_rthz,
                   gyro_bias_rw_rad_s2_rthz=self.gyro_bias_rw_rad_s2_rthz,
                   no_sideslip_sigma_mps=self.no_sideslip_sigma_mps, no_sideslip_rate_hz=self.no_sideslip_rate_hz,
@@ -230,16 +206,16 @@ class AutopilotConfig:
     def __post_init__(self) -> None:
         if not self.connection:
             raise ValueError("connection must not be empty")
-        _check_key_file(self.signing_key_file)
-        _ids("our ids", self.source_system, self.source_component)
-        _ids("autopilot ids", self.target_system, self.target_component)
-        _one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
+        signing_key_file(self.signing_key_file)
+        mavlink_ids("our ids", self.source_system, self.source_component)
+        mavlink_ids("autopilot ids", self.target_system, self.target_component)
+        one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
         if not 5.0 <= self.rate_hz <= 50.0:
             raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks GPS_INPUT unhealthy after ~215 ms), "
                              f"got {self.rate_hz}")
         if not 6 <= self.satellites_visible <= 255:
             raise ValueError("satellites_visible must be >= 6 (EKF3 alignment check)")
-        _positive(heartbeat_timeout_s=self.heartbeat_timeout_s)
+        require_positive(heartbeat_timeout_s=self.heartbeat_timeout_s)
 
 
 @dataclass(frozen=True)
@@ -263,12 +239,12 @@ class PartnerConfig:
     unsigned, wrongly signed and replayed messages are then dropped and counted."""
 
     def __post_init__(self) -> None:
-        _check_key_file(self.signing_key_file)
+        signing_key_file(self.signing_key_file)
         if not 1 <= self.uav_sysid <= 255:
             raise ValueError("uav_sysid must be 1..255")
         if not 10.0 <= self.follow_target_rate_hz <= 50.0:
             raise ValueError("follow_target_rate_hz must be 10..50 (the UAV needs our acceleration at >= 10 Hz)")
-        _positive(uav_fix_min_interval_s=self.uav_fix_min_interval_s,
+        require_positive(uav_fix_min_interval_s=self.uav_fix_min_interval_s,
                   uav_fix_min_sigma_m=self.uav_fix_min_sigma_m, uav_fix_max_sigma_m=self.uav_fix_max_sigma_m)
 
 

@@ -162,3 +162,25 @@ def describe_config(cfg, prefix: str = "") -> list[str]:
         else:
             lines.append(f"{name} = {value!r}")
     return lines
+
+
+# --- checks the process configs share (each raises ValueError naming the key) -------------------
+def one_of(name: str, value: str, allowed: tuple[str, ...]) -> None:
+    """``value`` must be one of ``allowed``."""
+    if value not in allowed:
+        raise ValueError(f"{name} must be one of {', '.join(allowed)}, got {value!r}")
+
+
+def mavlink_ids(name: str, sysid: int, compid: int) -> None:
+    """A MAVLink system id 1..255 and component id 0..255."""
+    if not 1 <= sysid <= 255 or not 0 <= compid <= 255:
+        raise ValueError(f"{name}: sysid must be 1..255 and compid 0..255, got {sysid}/{compid}")
+
+
+def signing_key_file(path: str) -> None:
+    """A configured signing key must exist, be private (0600) and well-formed at start, not at the
+    first message (:func:`shared.signing.load_key`; the key itself is never logged). Empty = none."""
+    if path:
+        from shared.signing import load_key
+
+        load_key(path)
