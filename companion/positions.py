@@ -81,26 +81,38 @@ class RoleSelector:
 class RelativeFilter:
     """Constant-acceleration-input Kalman filter of r = p_target - p_UAV and dr/dt (NED)."""
 
-    def __init__(self, accel_noise_mps2_rthz: float = 0.5) -> None:
+    def __init__(self, accel_noise_mps2_rthz: float = 0.5, target_accel_noise_mps2_rthz: float = 1.0) -> None:
         self.q = accel_noise_mps2_rthz ** 2
+        self.q_target = target_accel_noise_mps2_rthz ** 2
+        """Added while the ground unit's acceleration is not known (FOLLOW_TARGET without it): the
+        target then manoeuvres unseen between looks, and a filter that assumes it does not lags
+        it by metres with a covariance of decimetres."""
         self.x: np.ndarray | None = None
         self.P = np.eye(6)
         self.t_s: float | None = None
         self.t_look_s: float | None = None
 
-    def predict(self, t_s: float, accel_rel_ned_mps2=None) -> None:
-        """Eq. 17-18: integrate the relative acceleration from the last time to ``t_s``."""
+    def predict(self, t_s: float, accel_rel_ned_mps2=None, target_accel_known: bool = True) -> None:
+        """Eq. 17-18: integrate the relative acceleration from the last time to ``t_s``;
+        ``target_accel_known`` False: it holds the UAV's part only (more process noise)."""
         if self.x is None or self.t_s is None or t_s <= self.t_s:
             return
         dt = t_s - self.t_s
         a = np.zeros(3) if accel_rel_ned_mps2 is None else np.asarray(accel_rel_ned_mps2, float)
+        q = self.q if target_accel_known and accel_rel_ned_mps2 is not None else self.q + self.q_target
         if not np.all(np.isfinite(a)):
             a = np.zeros(3)
+            q = self.q + self.q_target
         F = np.eye(6)
         F[:3, 3:] = np.eye(3) * dt
         self.x = F @ self.x + np.concatenate([0.5 * a * dt * dt, a * dt])
-        G = np.vstack([np.eye(3) * dt * dt / 2, np.eye(3) * dt])
-        self.P = F @ self.P @ F.T + G @ G.T * self.q / max(dt, 1e-3) * dt
+        # white acceleration noise of PSD q ((m/s^2)^2/Hz): the same covariance growth whatever the
+        # IMU rate that drives the steps
+        Q = np.zeros((6, 6))
+        Q[:3, :3] = np.eye(3) * q * dt ** 3 / 3.0
+        Q[:3, 3:] = Q[3:, :3] = np.eye(3) * q * dt ** 2 / 2.0
+        Q[3:, 3:] = np.eye(3) * q * dt
+        self.P = F @ self.P @ F.T + Q
         self.t_s = t_s
 
     def look(self, t_s: float, r_ned_m, cov_ne_m2, sigma_down_m: float = 0.5) -> None:
@@ -116,6 +128,15 @@ class RelativeFilter:
             return
         self.predict(t_s)
         H = np.hstack([np.eye(3), np.zeros((3, 3))])
+        back_s = self.t_s - t_s
+        if back_s > 0.0:
+            # The look is older than the state (the IMU moved the filter on while the frame was
+            # processed): compare it with the state retrodicted to the frame's time,
+            # r(t_look) = r - dr/dt * back_s, and add the process noise of that interval to R.
+            # Fusing it as if current would leave the estimate behind by the vision latency times
+            # the relative speed, with a covariance that does not know it.
+            H = np.hstack([np.eye(3), -np.eye(3) * back_s])
+            R = R + np.eye(3) * self.q * back_s ** 3 / 3.0
         S = H @ self.P @ H.T + R
         K = self.P @ H.T @ np.linalg.inv(S)
         self.x = self.x + K @ (r - H @ self.x)
@@ -235,10 +256,11 @@ class PositionSolver:
         a_uav = accel_ned_from_imu(imu.specific_force_frd_mps2, R)
         ft = self.inputs.get("FOLLOW_TARGET")
         a_ground = np.zeros(3)
-        if ft is not None and ft.acc_ned_mps2 is not None and \
-                self.inputs.age_s("FOLLOW_TARGET", now_s) <= self.fresh.follow_target_max_age_s:
+        known = ft is not None and ft.acc_ned_mps2 is not None and \
+            self.inputs.age_s("FOLLOW_TARGET", now_s) <= self.fresh.follow_target_max_age_s
+        if known:
             a_ground = np.asarray(ft.acc_ned_mps2)
-        self.relative.predict(now_s, a_ground - a_uav)
+        self.relative.predict(now_s, a_ground - a_uav, target_accel_known=known)
         dt = None if self._last_imu_t_boot_s is None else imu.t_s - self._last_imu_t_boot_s
         self._last_imu_t_boot_s = imu.t_s
         if self.ekf.initialised and dt is not None and 0 < dt <= 0.5:

@@ -260,7 +260,7 @@ class GroundApp:
             if outcome.fix is not None:
                 self.estimator.add_scene_fix(outcome.fix, now_s)
             elif outcome.heading_only is not None:
-                self.estimator.add_heading(*outcome.heading_only)
+                self.estimator.add_heading(*outcome.heading_only, key=outcome.reference_key, now_s=now_s)
         stages.update(detect_s=outcome.times.detect_s, recognise_s=outcome.times.recognise_s,
                       range_fix_s=outcome.times.range_s, ekf_update_s=time.perf_counter() - t)
 
@@ -292,8 +292,8 @@ class GroundApp:
             est = self.estimator.estimate(now_s, self.unix.now())
             origin = self.estimator.origin
             reset_counter = self.estimator.reset_counter
-            acc = self.estimator.accel_ned_mps2()
-            rates = tuple(float(r) for r in self.estimator._gyro)
+            acc = self.estimator.accel_ned_mps2(now_s)
+            rates = self.estimator.rates_frd_rad_s(now_s)
         if est is None:
             self._pending_latency.clear()  # nothing goes out for these frames
             if out_due:

@@ -32,7 +32,7 @@ class CameraConfig:
     read_timeout_s: float = 0.5
     stall_timeout_s: float = 2.0
     reconnect_min_s: float = 0.5
-    reconnect_max_s: float = 10.0
+    reconnect_max_s: float = 2.0
     mount_yaw_deg: float = 0.0
     """Camera boresight relative to the vehicle's forward axis (clockwise, deg); 0 = looking ahead."""
 

@@ -19,6 +19,17 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
   with the state (position and heading), or a UAV fix with its velocity is accepted while moving.
   An independent fix that disagrees with a provisional start restarts the filter on it (still
   provisional; ``reset_counter`` increments).
+- The same photo's heading is fused at most once in ``REF_HEADING_REPEAT_S``: consecutive frames
+  matched to it share its error, and fusing each would shrink the heading sigma around it.
+- Blind intervals (camera and its IMU unplugged): measured on the process clock (a reconnected
+  RealSense may restart its timestamps) and coasted exactly once; from ``BLIND_RESTART_S`` on the
+  filter is provisional again. While blind nothing heading-related is trusted: the UAV's fix and
+  velocity confirm it only with the IMU back and the heading known (sigma <= 10 deg); a heading
+  lost beyond ``COURSE_RESET_SIGMA_YAW_RAD`` is replaced by the UAV-measured course while moving,
+  and the no-sideslip / forward-speed updates wait for it (linearised around an unknown heading
+  they rotate the velocity onto the wrong axis). The acceleration and rates sent to the UAV in
+  FOLLOW_TARGET are withheld while the IMU is silent or the heading unknown (the UAV integrates
+  them between looks, Eq. 17-18).
 - Relocalisation: a run of consecutive consistent fixes that the gate keeps refusing means the
   filter is confidently wrong (after a long blind stretch); it restarts at the latest fix and the
   ``reset_counter`` for VISION_POSITION_ESTIMATE / ODOMETRY increments.
@@ -56,6 +67,13 @@ of a heading ~35 deg off at the ~10 m range of a sign (what one photo's homograp
 MIN_CONFIRM_SPEED_MPS = 1.5
 """A UAV fix confirms the heading only through its velocity while the vehicle moves this fast."""
 MAX_SIGMA_YAW_RAD = math.radians(10.0)
+REF_HEADING_REPEAT_S = 30.0
+"""A survey photo's heading (reference heading + homography) is fused at most once in this time:
+consecutive frames matched to one photo share its error (its tag, the parallax of the view), and
+fusing each as independent would shrink the heading sigma around a wrong heading."""
+COURSE_RESET_SIGMA_YAW_RAD = math.radians(30.0)
+"""Heading sigma above which a moving vehicle's course (the UAV's velocity) replaces the heading
+outright instead of being linearised around a heading that may be off by anything."""
 """Above this heading sigma the heading is reported as unknown (GPS_INPUT yaw 0)."""
 MAX_SIGMA_VEL_MPS = 0.7
 """Above this velocity sigma the velocity is reported as unknown."""
@@ -134,6 +152,10 @@ class GroundEstimator:
         self.tilt_ready = False
         self._accel_level: np.ndarray = np.zeros(2)
         self._since_nhc = 0.0
+        self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
+        self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
+        self._after_blind = False  # blind (no IMU) for seconds: heading and position in doubt
+        self._heading_photo_s: dict = {}  # reference photo key -> process time its heading was fused
         self.last_fix_s: float | None = None  # process time of the last fused fix
         self.last_scene_fix_s: float | None = None
         self.last_uav_fix_s: float | None = None  # process time of the last fused UAV fix
@@ -180,11 +202,26 @@ class GroundEstimator:
 
     def add_imu(self, samples, now_s: float, new_batch: bool = True) -> None:
         """Feed the IMU samples that came with a frame (camera time, FRD); a frame's samples may
-        come in several calls, the first with ``new_batch``."""
+        come in several calls, the first with ``new_batch``.
+
+        An outage is measured in process time (``now_s``), not in the camera's timestamps: a
+        reconnected RealSense restarts its clock, and the stretch without IMU must still be coasted
+        (and its sigma grown) exactly once."""
         if samples and new_batch:
-            if self.last_imu_rx_s is not None and 0.0 < now_s - self.last_imu_rx_s < 2.0:
-                self._batch_interval_s += 0.1 * (now_s - self.last_imu_rx_s - self._batch_interval_s)
+            self._gap_coasted = False
+            if self.last_imu_rx_s is not None:
+                gap_s = now_s - self.last_imu_rx_s
+                if 0.0 < gap_s < 2.0:
+                    self._batch_interval_s += 0.1 * (gap_s - self._batch_interval_s)
+                if gap_s > self.cfg.camera.stall_timeout_s and self.ekf.initialised:
+                    start = self.last_imu_rx_s if self._coasted_to_s is None else max(self.last_imu_rx_s,
+                                                                                       self._coasted_to_s)
+                    self.counts["imu_gaps"] += 1
+                    self._coast(max(now_s - start, 0.0), blind_s=gap_s)
+                    self._gap_coasted = True  # the batch's own timestamps will show the gap again
+
             self.last_imu_rx_s = now_s
+            self._coasted_to_s = None
         for s in samples:
             v = np.asarray(s.value_frd, dtype=float)
             if v.shape != (3,) or not np.all(np.isfinite(v)) or not math.isfinite(s.t_s):
@@ -225,6 +262,11 @@ class GroundEstimator:
             return
         self._last_gyro_t = t_s
         if dt > self.cfg.ekf.max_imu_gap_s:
+            if self._gap_coasted:  # already coasted on the process clock
+                self._gap_coasted = False
+                if self.ekf.initialised:
+                    self.t_state_cam_s = t_s
+                return
             self.counts["imu_gaps"] += 1
             if self.ekf.initialised:
                 self._coast(dt)
@@ -242,12 +284,19 @@ class GroundEstimator:
         self._since_nhc += dt
         if self._since_nhc >= 1.0 / self.cfg.ekf.no_sideslip_rate_hz:
             self._since_nhc = 0.0
-            self.ekf.update_no_sideslip(self.cfg.ekf.no_sideslip_sigma_mps)
+            # linearised around a heading that may be off by anything (after a blind interval), the
+            # constraint would rotate the velocity onto the wrong axis: wait for a heading first
+            if self.ekf.sigma_yaw_rad <= COURSE_RESET_SIGMA_YAW_RAD:
+                self.ekf.update_no_sideslip(self.cfg.ekf.no_sideslip_sigma_mps)
+            else:
+                self.counts["no_sideslip_skipped_no_heading"] += 1
 
-    def _coast(self, gap_s: float) -> None:
+    def _coast(self, gap_s: float, blind_s: float | None = None) -> None:
         """No IMU for ``gap_s`` (camera unplugged, USB reset): constant velocity and heading (the
         bias-compensated input is zero), and the position / velocity sigmas grown by what the
-        vehicle could have done meanwhile (``blind_speed_mps``)."""
+        vehicle could have done meanwhile (``blind_speed_mps``). ``blind_s``: the whole outage so
+        far (it may be coasted in several pieces), which decides whether the filter restarts."""
+        blind_s = gap_s if blind_s is None else blind_s
         x = self.ekf.x
         remaining = min(gap_s, 60.0)
         while remaining > 1e-9:
@@ -259,14 +308,14 @@ class GroundEstimator:
         self.ekf.inflate_heading(BLIND_TURN_RATE_RAD_S * gap_s)
         log.warning("IMU gap of %.2f s: coasted at constant velocity, position sigma grown by %.1f m, heading sigma "
                     "by %.0f deg", gap_s, grow_m, math.degrees(min(BLIND_TURN_RATE_RAD_S * gap_s, math.pi)))
-        if gap_s >= BLIND_RESTART_S and self.ekf.initialised and self.confirmed:
+        if blind_s >= BLIND_RESTART_S and self.ekf.initialised and not self._after_blind:
             # blind for seconds (camera and its IMU unplugged): the vehicle may have turned or stopped;
             # the state is a guess, so the next scene fix restarts it provisionally and only an
             # independent second fix (or the UAV) makes it healthy again
             self.confirmed = False
             self._after_blind = True
             self._init_keys = set()
-            self._event(f"blind for {gap_s:.1f} s: the filter is provisional until an independent fix confirms it")
+            self._event(f"blind for {blind_s:.1f} s: the filter is provisional until an independent fix confirms it")
 
     def coast_to(self, now_s: float) -> None:
         """Before a fix while the IMU is late: bring the state to ``now_s`` at constant velocity
@@ -278,9 +327,11 @@ class GroundEstimator:
         # a slow frame (the IMU comes with the frames) is not an outage: only a stall is coasted over
         if gap > self.cfg.camera.stall_timeout_s and self.imu_gap_s(now_s) > 0.0:
             self.counts["imu_gaps"] += 1
-            self._coast(gap)
+            blind = now_s - self.last_imu_rx_s if self.last_imu_rx_s is not None else gap
+            self._coast(gap, blind_s=blind)
             self.t_state_cam_s = target
             self._last_gyro_t = target
+            self._coasted_to_s = now_s
 
     # --- fixes ---------------------------------------------------------------------------------
     def _initialise(self, pos_ne, sigma_pos_m: float, yaw_rad: float, sigma_yaw_rad: float, now_s: float,
@@ -294,7 +345,10 @@ class GroundEstimator:
         self.last_fix_s = now_s
         self._rejected.clear()
         self.confirmed = confirmed
+        self._after_blind = False  # a fresh start: what it stands on is after the blind interval
         self._init_keys = set(keys)
+        for k in self._init_keys:  # the start used these photos' headings
+            self._heading_photo_s[k] = now_s
         self._event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
                     f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
                     + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent fix "
@@ -370,6 +424,8 @@ class GroundEstimator:
             # covariance around a position biased by a wrong heading): counted, not fused
             self.counts["provisional_same_photo"] += 1
             return False
+        if heading is not None and fix.method != "resection" and self._photo_heading_repeat(key, now_s):
+            heading = None
         ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key)
         if ok:
             self.last_scene_fix_s = now_s
@@ -457,13 +513,33 @@ class GroundEstimator:
         """The depth odometer's speed along the boresight, at the frame's time (= the state's)."""
         if not self.ekf.initialised:
             return False
+        if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)
+            self.counts["speed_skipped_no_heading"] += 1
+            return False
         r = self.ekf.update_forward_speed(speed_mps, sigma_mps)
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
         return r.accepted
 
-    def add_heading(self, heading_rad: float, sigma_rad: float) -> None:
+    def _photo_heading_repeat(self, key, now_s: float | None) -> bool:
+        """True when ``key``'s photo already gave a heading within ``REF_HEADING_REPEAT_S`` (its
+        error is shared: not a new observation); else remembers this one."""
+        if key is None or now_s is None:
+            return False
+        t0 = self._heading_photo_s.get(key)
+        if t0 is not None and 0.0 <= now_s - t0 < REF_HEADING_REPEAT_S:
+            self.counts["ref_heading_same_photo"] += 1
+            return True
+        self._heading_photo_s[key] = now_s
+        if len(self._heading_photo_s) > 256:
+            self._heading_photo_s = {k: t for k, t in self._heading_photo_s.items() if now_s - t < REF_HEADING_REPEAT_S}
+        return False
+
+    def add_heading(self, heading_rad: float, sigma_rad: float, key=None, now_s: float | None = None) -> None:
+        """A heading from a reference photo (``key``: its scene and photo) without a position."""
         # not while provisional: a reference heading of unknown photo could be the doubted one again
         if self.ekf.initialised and self.confirmed and sigma_rad < 3.0 * self.ekf.sigma_yaw_rad:
+            if self._photo_heading_repeat(key, now_s):
+                return
             r = self.ekf.update_heading(heading_rad, sigma_rad)
             self.counts["ref_heading_accepted" if r.accepted else "ref_heading_rejected"] += 1
 
@@ -499,12 +575,29 @@ class GroundEstimator:
         ok = self._position_update(pos_at_state, cov, now_s, "uav")
         if ok and p.fuse_uav_velocity and fix.vel_ne_mps is not None and fix.vel_acc_mps is not None:
             sv = max(fix.vel_acc_mps, 0.2)
+            speed = math.hypot(*fix.vel_ne_mps)
+            # the gyro is what carries the heading between fixes: while it is silent the course says
+            # nothing about where the camera will point when it comes back
+            imu_live = self.imu_gap_s(now_s) <= self.cfg.ekf.max_imu_gap_s
+            if imu_live and speed >= MIN_CONFIRM_SPEED_MPS and self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:
+                yaw = math.atan2(fix.vel_ne_mps[1], fix.vel_ne_mps[0]) + math.radians(self.cfg.camera.mount_yaw_deg)
+                s_yaw = min(math.atan2(sv, speed) + math.radians(3.0), math.radians(45.0))
+                self.ekf.reset_heading(yaw, s_yaw)
+                self.counts["heading_from_course"] += 1
+                self._event(f"heading lost (sigma > {math.degrees(COURSE_RESET_SIGMA_YAW_RAD):.0f} deg): taken from "
+                            f"the UAV-measured course, {math.degrees(yaw) % 360:.1f} deg (sigma "
+                            f"{math.degrees(s_yaw):.1f})")
             r = self.ekf.update_velocity(fix.vel_ne_mps, np.eye(2) * sv ** 2)
             self.counts["uav_velocity_accepted" if r.accepted else "uav_velocity_rejected"] += 1
-            if r.accepted and not self.confirmed and math.hypot(*fix.vel_ne_mps) >= MIN_CONFIRM_SPEED_MPS:
-                self.confirmed = True
-                self.counts["confirmed_starts"] += 1
-                self._event("provisional start confirmed by the UAV's fix and velocity")
+            if r.accepted and not self.confirmed and speed >= MIN_CONFIRM_SPEED_MPS:
+                if not imu_live or self.ekf.sigma_yaw_rad > MAX_SIGMA_YAW_RAD:
+                    # position and velocity agree, but the heading is not known yet: stay provisional
+                    self.counts["uav_confirm_wait_heading"] += 1
+                else:
+                    self.confirmed = True
+                    self._after_blind = False
+                    self.counts["confirmed_starts"] += 1
+                    self._event("provisional start confirmed by the UAV's fix and velocity")
         return ok
 
     # --- outputs -------------------------------------------------------------------------------
@@ -514,10 +607,25 @@ class GroundEstimator:
             return math.inf
         return max(now_s - self.last_imu_rx_s - 1.5 * self._batch_interval_s, 0.0)
 
-    def accel_ned_mps2(self) -> np.ndarray:
-        """Horizontal kinematic acceleration (NED, down = 0) from the last levelled IMU sample."""
+    def imu_live(self, now_s: float | None) -> bool:
+        """The IMU's samples are current (not late by more than ``max_imu_gap_s``)."""
+        return now_s is None or self.imu_gap_s(now_s) <= self.cfg.ekf.max_imu_gap_s
+
+    def rates_frd_rad_s(self, now_s: float | None = None) -> tuple | None:
+        """The last gyro sample (FRD, rad/s), None while the IMU is silent (a stale one is a lie)."""
+        return tuple(float(r) for r in self._gyro) if self.imu_live(now_s) else None
+
+    def accel_ned_mps2(self, now_s: float | None = None) -> np.ndarray | None:
+        """Horizontal kinematic acceleration (NED, down = 0) from the last levelled IMU sample;
+        None while the IMU is silent (``now_s`` given) or the heading that rotates it into NED is
+        unknown: the UAV integrates this between looks (Eq. 17-18), and a stale or misrotated one
+        drags its estimate of us off."""
+        if not self.imu_live(now_s):
+            return None
         if not self.ekf.initialised:
             return np.zeros(3)
+        if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # rotated into NED by a heading we do not know
+            return None
         x = self.ekf.x
         f = self._accel_level - x[5:7]
         c, s = math.cos(x[4]), math.sin(x[4])

@@ -30,15 +30,21 @@ def follow_target_fields(est: PositionEstimate, accel_ned_mps2, rates_frd_rad_s,
     (lat/lon degE7, ``alt`` = the ground's altitude AMSL, m: the companion takes the UAV's height
     above it), NED velocity (m/s) and acceleration (m/s^2), attitude quaternion (w, x, y, z) and
     body rates (rad/s), ``position_cov`` (N, E, D variances, m^2), ``timestamp`` in ms of our boot
-    clock. ``est_capabilities`` = position | velocity | acceleration | attitude+rates."""
-    acc = [float(a) for a in accel_ned_mps2]
-    rates = [float(r) for r in rates_frd_rad_s]
-    if not all(math.isfinite(v) for v in acc + rates):
+    clock. ``est_capabilities`` = position | velocity | acceleration | attitude+rates, each bit
+    only for what is known: ``accel_ned_mps2`` / ``rates_frd_rad_s`` None (the IMU is silent), no
+    velocity or no heading in ``est`` -> that bit cleared and its fields zeros."""
+    acc = None if accel_ned_mps2 is None else [float(a) for a in accel_ned_mps2]
+    rates = None if rates_frd_rad_s is None else [float(r) for r in rates_frd_rad_s]
+    if not all(math.isfinite(v) for v in (acc or []) + (rates or [])):
         raise ValueError("non-finite acceleration or rates: FOLLOW_TARGET not built")
     q = quat_from_euler(est.roll_rad, est.pitch_rad, 0.0 if est.yaw_rad is None else est.yaw_rad)
     cov = np.asarray(est.cov_pos_ned_m2, float)
     v = est.vel_ned_mps or (0.0, 0.0, 0.0)
-    caps = FOLLOW_POS | FOLLOW_ATT_RATES | FOLLOW_ACCEL | (FOLLOW_VEL if est.vel_ned_mps is not None else 0)
+    caps = FOLLOW_POS | (FOLLOW_VEL if est.vel_ned_mps is not None else 0) | (FOLLOW_ACCEL if acc is not None else 0)
+    if rates is not None and est.yaw_rad is not None:
+        caps |= FOLLOW_ATT_RATES
+    acc = acc if acc is not None else [0.0, 0.0, 0.0]
+    rates = rates if rates is not None else [0.0, 0.0, 0.0]
     return {"timestamp": int(round(t_boot_s * 1000.0)), "est_capabilities": caps,
             "lat": units.degE7_from_deg(est.lat_deg), "lon": units.degE7_from_deg(est.lon_deg),
             "alt": float(ground_alt_amsl_m), "vel": [float(c) for c in v], "acc": acc,

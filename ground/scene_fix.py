@@ -82,6 +82,8 @@ class FrameOutcome:
     times: StageTimes = field(default_factory=StageTimes)
     heading_only: tuple | None = None
     """(heading_rad, sigma_rad) from the reference photo when no position could be made."""
+    reference_key: tuple | None = None
+    """(scene_id, reference_image) of ``heading_only``: repeats of one photo are one observation."""
 
 
 def load_reference_poses(path: str | Path) -> dict[str, float]:
@@ -143,7 +145,8 @@ class SceneFixer:
             times.range_s = time.perf_counter() - t2
             times.total_s = time.perf_counter() - t_start
             self.counts[reason] += 1
-            return FrameOutcome(fix, reason, times, heading_only)
+            key = None if heading_only is None else (res.scene_id, res.reference_image)
+            return FrameOutcome(fix, reason, times, heading_only, key)
 
         if not res.fix:
             return done(None, f"no_scene:{res.reason}")

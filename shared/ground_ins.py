@@ -91,3 +91,16 @@ class GroundInsEkf(PlanarInsEkf):
             raise ValueError(f"sigma_rad must be finite and >= 0, got {sigma_rad}")
         P = self._ekf.P
         P[IX_YAW, IX_YAW] = min(P[IX_YAW, IX_YAW] + sigma_rad ** 2, math.pi ** 2)
+
+    def reset_heading(self, yaw_rad: float, sigma_rad: float) -> None:
+        """Replace the heading by an absolute one (e.g. a moving vehicle's course) with 1-sigma
+        ``sigma_rad``, forgetting its correlations: used when the heading sigma is so large that a
+        linearised update around it could converge anywhere (after a blind interval)."""
+        if not (math.isfinite(yaw_rad) and math.isfinite(sigma_rad) and sigma_rad > 0):
+            raise ValueError(f"yaw_rad / sigma_rad must be finite (sigma > 0), got {yaw_rad}, {sigma_rad}")
+        x = self._ekf.x
+        x[IX_YAW, 0] = math.remainder(yaw_rad, 2.0 * math.pi)
+        P = self._ekf.P
+        P[IX_YAW, :] = 0.0
+        P[:, IX_YAW] = 0.0
+        P[IX_YAW, IX_YAW] = sigma_rad ** 2

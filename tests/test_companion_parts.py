@@ -125,6 +125,40 @@ def test_relative_filter_propagates_eq17_18_like_the_closed_form():
     assert 11.5 < r[0] < 12.2  # ~1 m/s North from the two looks
 
 
+def test_relative_filter_covariance_does_not_depend_on_the_imu_rate():
+    """White acceleration noise of a PSD: 1 s in 100 IMU steps grows P as 1 s in one step
+    (the old per-step form shrank it with the IMU rate: a 100 Hz IMU made the filter 100x stiffer)."""
+    def grown(steps):
+        f = RelativeFilter(accel_noise_mps2_rthz=0.5)
+        f.look(0.0, [10.0, 0.0, 50.0], np.eye(2) * 0.01)
+        for i in range(1, steps + 1):
+            f.predict(i / steps, [0.0, 0.0, 0.0])
+        return f.P
+    P1, P100 = grown(1), grown(100)
+    assert P100 == pytest.approx(P1, rel=1e-9, abs=1e-12)
+    assert P1[3, 3] - 4.0 == pytest.approx(0.25, rel=1e-9)  # q * dt on the velocity (look prior 2 m/s)
+
+
+def test_relative_filter_follows_a_target_that_accelerates_unannounced():
+    """FOLLOW_TARGET without acceleration (the ground unit's IMU silent): the ground vehicle pulls
+    away at 0.8 m/s^2 while the UAV hovers. Looks at 5 Hz (0.3 m noise) must keep the estimate on it
+    and the covariance must cover the error (before: 4 m behind with a 0.45 m claimed accuracy)."""
+    rng = np.random.default_rng(1)
+    f = RelativeFilter()
+    worst_ratio, err = 0.0, 0.0
+    for k in range(0, 600):  # 6 s of 100 Hz IMU steps
+        t = k * 0.01
+        truth_e = 20.0 + 0.5 * 0.8 * t * t
+        f.predict(t, np.zeros(3), target_accel_known=False)
+        if k % 20 == 0:
+            f.look(t, [0.0, truth_e + rng.normal(0, 0.3), 50.0], np.eye(2) * 0.3 ** 2)
+        if t > 1.0:
+            err = abs(f.relative_ned_m()[1] - truth_e)
+            worst_ratio = max(worst_ratio, err / math.sqrt(f.P[1, 1]))
+    assert err < 0.6
+    assert worst_ratio < 3.5
+
+
 def tracker():
     intr = CameraIntrinsics.from_hfov(640, 360, math.radians(70))
     return TargetTracker(intr, PiGains(2.0, 0.0), math.radians(60), 0.1), intr

@@ -98,14 +98,17 @@ def test_follow_target_reaches_the_uav_at_10_hz_and_decodes(uav_run):
     t = np.array([t for t, _ in fts])
     assert len(fts) > 50 and np.median(np.diff(t)) == pytest.approx(0.1, abs=0.011)
     truth = uav_run.truth
-    errs = []
+    errs, no_attitude = [], 0
     for t_rx, f in fts:
         ft = decode_follow_target(_Msg(f))  # the companion's decoder
-        assert ft.vel_ned_mps is not None and ft.acc_ned_mps2 is not None and ft.rates_rad_s is not None
-        assert ft.position_cov_m2 is not None and ft.attitude_q_wxyz is not None
+        assert ft.vel_ned_mps is not None and ft.acc_ned_mps2 is not None and ft.position_cov_m2 is not None
+        # attitude + rates only once the heading is known (sigma <= 10 deg): never a made-up yaw
+        no_attitude += ft.attitude_q_wxyz is None
+        assert (ft.attitude_q_wxyz is None) == (ft.rates_rad_s is None)
         e = enu_from_geodetic(ft.lat_deg, ft.lon_deg, uav_run.origin.alt_m, uav_run.origin)
         errs.append(math.dist(e[:2], truth.pos_en[truth.index(t_rx)]))
     assert np.median(errs) < 1.6
+    assert no_attitude <= 0.1 * len(fts)  # measured: the first 4 of 120, right after the start
 
 
 def test_bad_input_camera_unplugged_depth_nan_imu_link_down(scenario):
@@ -149,12 +152,12 @@ def test_gps_input_fix_type_drops_while_the_camera_is_unplugged(scenario):
         ft = {round(m["t_s"], 1): m["fix_type"] for m in g}
         assert ft[10.5] == 3 and ft[14.9] < 3 and ft[17.9] == 3
         assert check_stream(run.rover.stream()) == []  # the stream stays on rate, honestly degraded
-        # degraded: while the camera is away, and at the start until the heading has converged
-        # (the UAV's course gives it to ~20 deg; HEALTHY needs 10)
+        # degraded: while the camera is away, and after it until the UAV's fix and course have
+        # confirmed position and heading again (measured: back to 3 at 16.2 s, UAV back at 15.5 s)
         degraded = [m for m in g if m["fix_type"] < 3 and m["t_s"] > 10.0]
-        assert all(11.0 <= m["t_s"] <= 16.0 for m in degraded)
-        hacc = np.array([m["horiz_accuracy"] for m in degraded])
-        assert np.all(np.diff(hacc) > -0.05)  # honestly growing while blind
+        assert all(11.0 <= m["t_s"] <= 16.5 for m in degraded)
+        hacc = np.array([m["horiz_accuracy"] for m in degraded if m["t_s"] <= 15.5])
+        assert np.all(np.diff(hacc) > -0.05)  # honestly growing while blind (until the UAV is back)
         assert all(m["horiz_accuracy"] > 10.0 and m["satellites_visible"] == 0 for m in g if m["fix_type"] == 1)
         # honest: the error stays within the reported accuracy (DRMS) plus a margin
         ts, errs = run.errors_m()

@@ -26,6 +26,7 @@ from ground.scene_fix import SceneFix  # noqa: E402
 from ground.sources import ReconnectingCamera  # noqa: E402
 from shared.autopilot_feed import FixHealth, PositionEstimate  # noqa: E402
 from shared.config import ConfigError  # noqa: E402
+from shared.geodesy import geodetic_from_ned  # noqa: E402
 from shared.ground_ins import GroundInsEkf  # noqa: E402
 from shared.mavlink_decode import Rejected, decode_follow_target  # noqa: E402
 from shared.scene_fix_geometry import eq8_fix_covariance_ne, mean_eq8_position_en  # noqa: E402
@@ -424,3 +425,93 @@ def test_an_agreeing_independent_fix_confirms_a_provisional_start():
     assert est.confirmed and est.reset_counter == 0 and est.counts["confirmed_starts"] == 1
     _frames(est, 2.0, 2.5)
     assert est.estimate(2.5, 1.7e9).health is FixHealth.HEALTHY
+
+
+# --- blind intervals (camera and its IMU unplugged) ------------------------------------------------------
+def _imu_batches(est, t0_s, t1_s, cam_offset_s=0.0):
+    """IMU flowing with 0.1 s frames from process time t0_s to t1_s; camera time = process + offset."""
+    t = t0_s
+    while t < t1_s - 1e-9:
+        est.add_frame_time(t + 0.1 + cam_offset_s, t + 0.1)
+        est.add_imu(_imu(t + 0.005 + cam_offset_s, 20), now_s=t + 0.1)
+        t += 0.1
+
+
+@pytest.mark.parametrize("clock_restarts", [False, True])
+def test_a_blind_interval_is_coasted_once_whatever_the_camera_clock_does(clock_restarts):
+    """A reconnected RealSense restarts its clock (or not); the 5 s without IMU must grow the
+    position variance by (blind_speed x 5 s)^2 exactly once, not twice, not never."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2))
+    _imu_batches(est, 1.25, 3.0)
+    var0 = float(est.ekf.P[0, 0])
+    offset = -1000.0 if clock_restarts else 0.0  # camera time after the reconnect
+    _imu_batches(est, 8.0, 8.2, cam_offset_s=offset)
+    grown = float(est.ekf.P[0, 0]) - var0
+    once = (est.cfg.ekf.blind_speed_mps * 5.05) ** 2  # 2.95 -> 8.0 s: no batch
+    # once: the inflation plus the coasted velocity's share (measured 156 m^2); twice would be > 4x
+    assert once <= grown < 2.0 * once
+    assert est.counts["imu_gaps"] == 1
+    assert not est.confirmed and est._after_blind  # blind for seconds: provisional until confirmed
+    assert np.all(np.isfinite(est.ekf.x))
+
+
+def _uav_fix_at(est, t_s, ne_m, vel_ne):
+    lat, lon, _ = geodetic_from_ned(np.array([ne_m[0], ne_m[1], 0.0]), est.origin)
+    return UavFix(t_s, float(lat), float(lon), 0.5, tuple(vel_ne), 0.3)
+
+
+def test_after_a_blind_interval_the_uav_confirms_only_with_the_imu_back_and_the_heading_known():
+    """The unplug60 failure: the UAV's fix and velocity re-confirmed the filter while the IMU was
+    still silent, the heading (off by the 90 deg turn made meanwhile) stayed wrong, and the
+    ground reported fix_type 3 while drifting to 10.8 m."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2))  # heading 0 (North)
+    _imu_batches(est, 1.25, 3.0)
+    vel = (0.0, 3.0)  # meanwhile the vehicle turned East and drives at 3 m/s
+    for k in range(10):  # UAV fixes while the camera is still unplugged (IMU silent)
+        t = 6.0 + 0.2 * k
+        est.add_uav_fix(_uav_fix_at(est, t, (0.0, 3.0 * (t - 5.0)), vel), t)
+    assert not est.confirmed and est.counts["uav_confirm_wait_heading"] >= 1
+    assert est.estimate(7.8, 1.7e9).health is not FixHealth.HEALTHY
+    assert est.accel_ned_mps2(7.8) is None and est.rates_frd_rad_s(7.8) is None  # nothing stale to the UAV
+    # the camera is back: the first UAV fix while moving gives the heading from the course
+    t = 8.0
+    while t < 10.0 - 1e-9:
+        _imu_batches(est, t, t + 0.2)
+        t += 0.2
+        est.add_uav_fix(_uav_fix_at(est, t, (0.0, 3.0 * (t - 5.0)), vel), t)
+    assert est.counts["heading_from_course"] == 1
+    assert est.ekf.yaw_rad == pytest.approx(math.radians(90.0), abs=math.radians(5.0))
+    assert est.confirmed and not est._after_blind and est.counts["relocalisations"] == 0
+    e = est.estimate(10.0, 1.7e9)
+    assert e.health is FixHealth.HEALTHY
+    assert float(np.linalg.norm(np.array(e.pos_ned_m[:2]) - np.array([0.0, 15.0]))) < 1.0
+
+
+def test_one_reference_photo_gives_its_heading_once_not_every_frame():
+    """Frames matched to one survey photo share its heading error: fused each time, 20 of them would
+    shrink a 6 deg error to ~1.3 deg of claimed sigma."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2))
+    est.ekf.inflate_heading(math.radians(30.0))
+    s6 = math.radians(6.0)
+    for k in range(20):
+        est.add_heading(math.radians(8.0), s6, key=("SC01", "a.jpg"), now_s=1.3 + 0.1 * k)
+    assert est.counts["ref_heading_accepted"] == 1 and est.counts["ref_heading_same_photo"] == 19
+    assert est.ekf.sigma_yaw_rad > math.radians(5.0)
+    est.add_heading(math.radians(8.0), s6, key=("SC01", "b.jpg"), now_s=3.5)  # another photo: independent
+    assert est.counts["ref_heading_accepted"] == 2
+    est.add_heading(math.radians(8.0), s6, key=("SC01", "a.jpg"), now_s=40.0)  # the first photo, 30 s later
+    assert est.counts["ref_heading_accepted"] == 3
+
+
+def test_follow_target_drops_the_acceleration_and_rates_bits_it_does_not_know():
+    fields = follow_target_fields(_estimate(), None, None, 12.3, 10.0)  # the IMU is silent
+    mav = mavlink.MAVLink(None, srcSystem=2, srcComponent=191)
+    ft = decode_follow_target(mavlink.MAVLink(None).parse_buffer(mav.follow_target_encode(**fields).pack(mav))[0])
+    assert ft.acc_ned_mps2 is None and ft.rates_rad_s is None and ft.attitude_q_wxyz is None
+    assert ft.vel_ned_mps is not None and ft.position_cov_m2 is not None
