@@ -124,11 +124,41 @@ class CompanionApp:
                                              autopilot_sysid=ap_cfg.target_system)
             self.loop.telemetry = self.telemetry
         self.health = HealthReporter(period_s=1.0)
+        self.aerial = None
+        if cfg.aerial.enabled:
+            self.aerial = self._aerial_worker(cfg)
+            self.loop.aerial = self.aerial
+            self.loop.aerial_noise = self._aerial_noise(cfg)
         self.fov = None
         if cfg.camera.fov_status_hz > 0:
             self.fov = FovStatusTask(self.inputs, cfg.gimbal.attitude_model, cfg.camera.intrinsics, cfg.freshness,
                                      cfg.camera.fov_status_hz, send)
         self._stop = threading.Event()
+
+    @staticmethod
+    def _aerial_noise(cfg):
+        from shared.aerial_ranging import AerialNoise
+
+        a, n = cfg.aerial, cfg.noise
+        return AerialNoise(a.sigma_outline_px, a.sigma_size_rel, math.radians(a.sigma_normal_deg),
+                           math.radians(math.hypot(n.sigma_pitch_deg, n.sigma_yaw_deg) / math.sqrt(2.0)),
+                           a.sigma_sign_position_m)
+
+    def _aerial_worker(self, cfg, threaded: bool = False):
+        """The aerial-sign recogniser (``[aerial]``); inline until :meth:`run` moves it to its thread.
+        A database without sizes is refused here with a clear message (``ValueError``)."""
+        from companion.aerial_task import AerialSignRecogniser, AerialWorker
+
+        a = cfg.aerial
+        det = None
+        if a.detector_boxes:
+            from shared.detector.backends import load_detector
+
+            det = load_detector(a.detector_model or None)
+        rec = AerialSignRecogniser(a.database, a.geofence_radius_m, a.frame_match_max_side_px or None, det)
+        log.info("aerial ranging on: %s (%d photos), at most %.1f frames/s", a.database, len(rec.recogniser.db.photos),
+                 a.rate_hz)
+        return AerialWorker(rec, a.rate_hz, threaded)
 
     # --- simulated clock ---------------------------------------------------------------------
     def step(self, inline_vision: bool = True) -> None:
@@ -168,6 +198,12 @@ class CompanionApp:
         # hand it back sooner so the control loop wakes on time
         sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
         vision = threading.Thread(target=self._vision_thread, name="companion-vision", daemon=True)
+        if self.aerial is not None and self.aerial._thread is None:
+            # real time: the aerial recogniser gets its own thread (a slow frame delays nothing)
+            from companion.aerial_task import AerialWorker
+
+            self.aerial = AerialWorker(self.aerial.recogniser, self.cfg.aerial.rate_hz, threaded=True)
+            self.loop.aerial = self.aerial
         if self.camera is not None:
             vision.start()
         else:
@@ -204,9 +240,11 @@ class CompanionApp:
         if solver.ekf.initialised:
             sigma = float(math.sqrt(max(float(np.trace(solver.ekf.cov_position_ne_m2)), 0.0)))
         if roles.role == GROUND_POSITIONS_UAV:
-            source = "other_vehicle" if solver.last_uav_fix_t_s is not None and \
-                now_s - solver.last_uav_fix_t_s < 2.0 else ("coasting" if solver.ekf.initialised else "none")
-            reason = "own GPS lost: positioned from the ground unit"
+            fresh = solver.last_uav_fix_t_s is not None and now_s - solver.last_uav_fix_t_s < 2.0
+            source = (solver.last_uav_fix_source or "other_vehicle") if fresh else \
+                ("coasting" if solver.ekf.initialised else "none")
+            reason = "own GPS lost: positioned from aerial signs (Eq. 10)" if source == "aerial_signs" else \
+                "own GPS lost: positioned from the ground unit"
         else:
             source, reason, sigma = "own_fix", "", None  # the autopilot's own GPS; we only publish the target
         ap_age = None if self.link_task.last_autopilot_heartbeat_s is None else \
@@ -246,5 +284,7 @@ class CompanionApp:
             self.camera.close()
         if hasattr(self.gimbal, "close"):
             self.gimbal.close()
+        if self.aerial is not None:
+            self.aerial.close()
         if self.telemetry is not None:
             self.telemetry.close()

@@ -338,6 +338,58 @@ class TelemetryConfig:
 
 
 @dataclass(frozen=True)
+class AerialConfig:
+    """Aerial ranging of recognised signs by their size (Eq. 9-10): another position source of
+    the UAV (``aerial_signs``), fused into its EKF while the UAV has no GPS. Off by default.
+
+    ``database``: an aerial scene database with feature sizes (``scenefix-db build --aerial
+    --sizes-from GROUND.sqlite``); refused at start when it has none (schema 1). ``rate_hz``: frames
+    recognised per second, at most (each takes about 0.5 s on 2 cores at 1280 x 720; it runs in
+    its own thread). ``geofence_radius_m``: scenes searched around the UAV's current estimate.
+    ``frame_match_max_side_px``: 0 = SIFT on the full frame (small signs need it).
+    ``detector_boxes``: run the sign detector first and recognise inside its boxes (else the
+    recogniser's box-less path; from above the detector rarely finds signs). Gates: the line of
+    sight at least ``min_depression_deg`` below the horizon, |cos| to the sign's normal at least
+    ``min_facing_cos``, the fix's horizontal 1-sigma at most ``max_sigma_m``, its height within
+    ``altitude_gate_m`` (or 3 sigma) of the autopilot's; the EKF's chi-square gate after that.
+    Noise (1-sigma): outline corners ``sigma_outline_px``, sign size ``sigma_size_rel``, stored
+    normal ``sigma_normal_deg``, the sign's surveyed position ``sigma_sign_position_m``; the
+    gimbal attitude is ``[noise] sigma_pitch_deg / sigma_yaw_deg``."""
+
+    enabled: bool = False
+    database: str = ""
+    rate_hz: float = 1.0
+    geofence_radius_m: float = 150.0
+    frame_match_max_side_px: int = 0
+    detector_boxes: bool = False
+    detector_model: str = ""
+    min_depression_deg: float = 2.0
+    min_facing_cos: float = 0.25
+    max_sigma_m: float = 5.0
+    altitude_gate_m: float = 5.0
+    sigma_outline_px: float = 2.0
+    sigma_size_rel: float = 0.03
+    sigma_normal_deg: float = 3.0
+    sigma_sign_position_m: float = 0.3
+
+    def __post_init__(self) -> None:
+        if self.enabled and not self.database:
+            raise ValueError("aerial.enabled needs aerial.database (an aerial scene database with sizes)")
+        require_positive(rate_hz=self.rate_hz, geofence_radius_m=self.geofence_radius_m,
+                         max_sigma_m=self.max_sigma_m, altitude_gate_m=self.altitude_gate_m,
+                         sigma_outline_px=self.sigma_outline_px, sigma_size_rel=self.sigma_size_rel,
+                         sigma_normal_deg=self.sigma_normal_deg, sigma_sign_position_m=self.sigma_sign_position_m)
+        if self.rate_hz > 30:
+            raise ValueError(f"rate_hz must be <= 30, got {self.rate_hz}")
+        if self.frame_match_max_side_px < 0:
+            raise ValueError("frame_match_max_side_px must be >= 0 (0 = full resolution)")
+        if not (math.isfinite(self.min_depression_deg) and 0 <= self.min_depression_deg < 90):
+            raise ValueError(f"min_depression_deg must be in [0, 90), got {self.min_depression_deg}")
+        if not (math.isfinite(self.min_facing_cos) and 0 < self.min_facing_cos <= 1):
+            raise ValueError(f"min_facing_cos must be in (0, 1], got {self.min_facing_cos}")
+
+
+@dataclass(frozen=True)
 class CompanionConfig:
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     streams: StreamsConfig = field(default_factory=StreamsConfig)
@@ -350,6 +402,7 @@ class CompanionConfig:
     freshness: FreshnessConfig = field(default_factory=FreshnessConfig)
     fallback: FallbackConfig = field(default_factory=FallbackConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
+    aerial: AerialConfig = field(default_factory=AerialConfig)
 
     def __post_init__(self) -> None:
         t = self.telemetry

@@ -23,6 +23,8 @@ from companion.gimbal_client import GimbalMode
 from companion.output import camera_tracking_geo_status_fields
 from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
 from companion.tracking_task import gimbal_rotation
+from shared.camera import R_GIMBAL_FROM_CAMERA
+from shared.geodesy import geodetic_from_ned
 from shared.tracking import gimbal_yaw_rad
 
 log = logging.getLogger(__name__)
@@ -93,9 +95,14 @@ class CompanionLoop:
         self._lock = threading.Lock()
         self.stale_gimbal_frames = 0
         inputs.imu_listeners.append(solver.on_imu)
+        self.aerial = None
+        """Optional :class:`companion.aerial_task.AerialWorker` (``[aerial] enabled``)."""
+        self.aerial_noise = None
 
     # --- vision side (any thread) -------------------------------------------------------------
     def process_frame(self, frame) -> VisionResult:
+        if self.aerial is not None:
+            self.aerial.submit(frame.t_s, frame.image)  # never blocks (own thread, or rate-limited inline)
         dets = self.detector.detect(frame.image)
         res = VisionResult(frame.t_s, dets[0] if dets else None, self.clock.monotonic_s())
         try:
@@ -185,6 +192,10 @@ class CompanionLoop:
             except queue.Empty:
                 break
             self._on_result(res, role, now)
+        if self.aerial is not None:
+            for m in self.aerial.poll():
+                self._on_aerial(m, role, now)
+            self.aerial.prior_latlon_deg = self._aerial_prior()
         if self.output.due(now) and role == GROUND_POSITIONS_UAV and self.cfg.output.mode != "none" \
                 and self.link_task.link_up:
             self.solver.propagated_uav_fix(now)  # Eq. 18 between looks (no-op right after a look)
@@ -223,6 +234,28 @@ class CompanionLoop:
             self._pending_latency = res.t_frame_s
         if look is not None:
             self.solver.on_look(look, role, now_s)
+
+    def _aerial_prior(self) -> tuple[float, float] | None:
+        """The UAV's current estimate (EKF, else the autopilot's position) for the aerial geofence."""
+        s = self.solver
+        if s.origin is None:
+            return None
+        if s.ekf.initialised:
+            lat, lon, _ = geodetic_from_ned(np.array([*s.ekf.position_ne_m, 0.0]), s.origin)
+            return float(lat), float(lon)
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        return None if gp is None else (float(gp.lat_deg), float(gp.lon_deg))
+
+    def _on_aerial(self, m, role: str, now_s: float) -> None:
+        a = self.cfg.aerial
+        R = self._gimbal_R_at(m.t_frame_s)
+        R_cam = None if R is None else R @ R_GIMBAL_FROM_CAMERA
+        recs = self.solver.on_aerial(m, R_cam, self.tracker.intrinsics, self.aerial_noise, role, now_s,
+                                     a.max_sigma_m, a.altitude_gate_m, math.radians(a.min_depression_deg),
+                                     a.min_facing_cos)
+        for r in recs:
+            log.debug("aerial_signs: sign %s range %.1f m (1-sigma %.1f), fix %s%s", r.feature_id, r.fix.range_m,
+                      r.fix.sigma_range_m, "fused" if r.fused else "not fused: ", r.reason)
 
     def _send_setpoint(self, now_s: float) -> None:
         if self.gimbal.mode not in (GimbalMode.MANAGER, GimbalMode.MOUNT_FALLBACK):

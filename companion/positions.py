@@ -10,7 +10,9 @@ between looks, and the UAV's INS EKF.
   the UAV IMU's, both in NED) and corrected by each Eq. 16 look.
 - :class:`PositionSolver`: Eq. 16 fixes through :mod:`shared.cross_fix` (height from one stated
   datum, freshness checked, horizon refused), the UAV's :class:`~shared.ins_ekf.PlanarInsEkf`
-  (IMU prediction, fixes as updates) and the estimates the output stage sends.
+  (IMU prediction, fixes as updates) and the estimates the output stage sends; and the aerial-sign
+  fixes (Eq. 10 range of recognised signs, :mod:`shared.aerial_ranging`, source ``aerial_signs``):
+  :meth:`PositionSolver.on_aerial`.
 
 Pure computation on decoded samples; time is the companion clock (s).
 """
@@ -23,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.aerial_ranging import AerialNoise, NoAerialSolution, aerial_range_m_from_outline, uav_camera_from_sign
 from shared.autopilot_feed import FixHealth, PositionEstimate
 from shared.camera import yaw_pitch_from_ned
 from shared.conversion import NoGroundIntersection, accel_ned_from_imu
@@ -34,7 +37,7 @@ from shared.cross_fix import (
     target_from_uav,
     uav_from_target,
 )
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_from_geodetic
 from shared.ins_ekf import InsNoise, PlanarInsEkf, level_specific_force
 from shared.rotations import R_ned_from_body_euler
 
@@ -151,6 +154,18 @@ class RelativeFilter:
 
 
 @dataclass(frozen=True)
+class AerialFixRecord:
+    """One aerial-sign fix (:class:`shared.aerial_ranging.AerialFix`) at frame time ``t_s``, the
+    sign's id, whether it was fused, and why not (a gate's name) when not."""
+
+    t_s: float
+    fix: object
+    feature_id: str
+    fused: bool
+    reason: str
+
+
+@dataclass(frozen=True)
 class Fix:
     """One Eq. 16 fix of ``who`` ("uav" or "ground") at time ``t_s``: local NED (m), NE covariance."""
 
@@ -185,6 +200,13 @@ class PositionSolver:
         self._last_heading_t_s: float | None = None
         self._last_own_pos_update_s: float | None = None
         self.fixes: list[Fix] = []
+        self.last_uav_fix_source: str | None = None
+        """``other_vehicle`` (Eq. 16-18) or ``aerial_signs`` (Eq. 10): the source of the last fused UAV fix."""
+        self.aerial_counts = {"frames": 0, "signs": 0, "fixes": 0, "fused": 0, "no_solution": 0, "stale": 0,
+                              "sigma_too_large": 0, "altitude_gate": 0, "ekf_rejected": 0, "not_needed": 0,
+                              "no_origin": 0}
+        self.aerial_fixes: list[AerialFixRecord] = []
+        self._aerial_pending = None
 
     # --- helpers ---------------------------------------------------------------------------
     def _once(self, key: str, text: str) -> None:
@@ -324,6 +346,7 @@ class PositionSolver:
                 log.debug("EKF refused a UAV fix: %s", res.reason)
                 return fix
         self.last_uav_fix_t_s = now_s
+        self.last_uav_fix_source = "other_vehicle"
         self.counts["uav_fixes"] += 1
         return fix
 
@@ -348,6 +371,7 @@ class PositionSolver:
         if res.accepted:
             self.counts["propagated_fixes"] += 1
             self.last_uav_fix_t_s = now_s
+            self.last_uav_fix_source = "other_vehicle"
         return res.accepted
 
     def _ground_from_uav(self, look, h: float, now_s: float) -> Fix | None:
@@ -380,6 +404,106 @@ class PositionSolver:
         self.fixes.append(fix)
         if len(self.fixes) > 5000:
             del self.fixes[:1000]
+
+    # --- aerial signs (Eq. 9-10) ----------------------------------------------------------------
+    def on_aerial(self, measurement, R_ned_from_cam: np.ndarray | None, intrinsics, noise: AerialNoise, role: str,
+                  now_s: float, max_sigma_m: float = 5.0, altitude_gate_m: float = 5.0,
+                  min_depression_rad: float = math.radians(2.0), min_facing_cos: float = 0.25) -> list:
+        """Aerial-sign fixes of one frame (:class:`companion.aerial_task.AerialMeasurement`): per
+        sign, the Eq. 10 range from its outline (foreshortening from its stored normal), the ray
+        (Eq. 13-15, the gimbal attitude at the frame's time ``R_ned_from_cam``), camera = sign -
+        z * ray. Fused into the UAV's EKF (chi-square gated) while the ground positions the UAV
+        (``role``), after the gates: horizontal 1-sigma <= ``max_sigma_m``, height within
+        ``altitude_gate_m`` (or 3 sigma) of the autopilot's. Every fix is recorded in
+        ``aerial_fixes`` (with whether it was fused); every refusal is counted in ``aerial_counts``."""
+        c = self.aerial_counts
+        c["frames"] += 1
+        out = []
+        if not measurement.signs:
+            return out
+        if R_ned_from_cam is None:
+            c["stale"] += len(measurement.signs)
+            self._once("aerial_stale", "gimbal attitude stale at an aerial frame: no aerial-sign fix")
+            return out
+        if self.origin is None:  # the local frame's tangent point only: the first sign will do
+            s0 = measurement.signs[0]
+            self._ensure_origin(s0.lat_deg, s0.lon_deg, s0.alt_m)
+        for sign in measurement.signs:
+            c["signs"] += 1
+            try:
+                normal = None if sign.normal_enu is None else ned_from_enu(np.asarray(sign.normal_enu, float))
+                rng = aerial_range_m_from_outline(sign.outline_px, intrinsics, R_ned_from_cam, sign.width_m,
+                                                  sign.height_m, normal, min_depression_rad, min_facing_cos)
+                p_sign = ned_from_geodetic(sign.lat_deg, sign.lon_deg, sign.alt_m, self.origin)
+                fix = uav_camera_from_sign(p_sign, rng, noise, intrinsics, sign.feature_id)
+            except (NoAerialSolution, ValueError) as exc:
+                c["no_solution"] += 1
+                log.debug("aerial sign %s: no fix (%s)", sign.feature_id, exc)
+                continue
+            c["fixes"] += 1
+            rec = AerialFixRecord(measurement.t_frame_s, fix, sign.feature_id, False, "")
+            reason = self._aerial_gate(fix, measurement.t_frame_s, max_sigma_m, altitude_gate_m)
+            if reason is None and role != GROUND_POSITIONS_UAV:
+                reason = "not_needed"  # the UAV has its own fix: recorded, not fused
+            if reason is None:
+                reason = self._fuse_aerial(fix, measurement.t_frame_s, now_s)
+            if reason is None:
+                rec = AerialFixRecord(measurement.t_frame_s, fix, sign.feature_id, True, "")
+                c["fused"] += 1
+            else:
+                c[reason] = c.get(reason, 0) + 1
+                rec = AerialFixRecord(measurement.t_frame_s, fix, sign.feature_id, False, reason)
+            self.aerial_fixes.append(rec)
+            if len(self.aerial_fixes) > 5000:
+                del self.aerial_fixes[:1000]
+            out.append(rec)
+        return out
+
+    def _aerial_gate(self, fix, t_s: float, max_sigma_m: float, altitude_gate_m: float) -> str | None:
+        if not fix.sigma_horizontal_m <= max_sigma_m:
+            return "sigma_too_large"
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        if gp is not None and self.inputs.age_s("GLOBAL_POSITION_INT", t_s) is not None \
+                and abs(self.inputs.age_s("GLOBAL_POSITION_INT", t_s)) <= self.fresh.position_max_age_s:
+            down_ap = self.origin.alt_m - gp.alt_amsl_m
+            gate = max(altitude_gate_m, 3.0 * math.sqrt(max(float(fix.cov_ned_m2[2, 2]), 0.0)))
+            if abs(float(fix.camera_ned_m[2]) - down_ap) > gate:
+                return "altitude_gate"
+        return None
+
+    def _fuse_aerial(self, fix, t_s: float, now_s: float) -> str | None:
+        cov = fix.cov_ned_m2[:2, :2]
+        if not self.ekf.initialised:
+            # No estimate yet: one fix is not trusted alone (a wrong recognition would start the
+            # filter wrong); a second, independent one within 5 s must agree (chi-square, 2 dof, 99 %).
+            att = self.inputs.get("ATTITUDE")
+            if att is None:
+                return "no_solution"
+            pend = self._aerial_pending
+            self._aerial_pending = (t_s, fix)
+            if pend is None or t_s - pend[0] > 5.0 or t_s <= pend[0]:
+                return "awaiting_confirmation"
+            d = fix.camera_ned_m[:2] - pend[1].camera_ned_m[:2]
+            S = cov + pend[1].cov_ned_m2[:2, :2]
+            if float(d @ np.linalg.solve(S, d)) > 9.21:
+                return "unconfirmed"
+            self.ekf.initialise(fix.camera_ned_m[:2], att.yaw_rad, max(fix.sigma_horizontal_m, 1.0),
+                                math.radians(5.0))
+        else:
+            # the frame is older than the state (recognition runs on its own thread, ~1 frame/s):
+            # bring the fix to now with the UAV's velocity, and say how uncertain that is
+            pos = fix.camera_ned_m[:2]
+            lag_s = now_s - t_s
+            if 0.0 < lag_s <= 3.0:
+                pos = pos + self.ekf.velocity_ne_mps * lag_s
+                cov = cov + self.ekf.P[2:4, 2:4] * lag_s ** 2
+            res = self.ekf.update_position(pos, cov)
+            if not res.accepted:
+                log.debug("EKF refused an aerial-sign fix: %s", res.reason)
+                return "ekf_rejected"
+        self.last_uav_fix_t_s = now_s
+        self.last_uav_fix_source = "aerial_signs"
+        return None
 
     # --- outputs ---------------------------------------------------------------------------
     def target_estimate(self, now_s: float):

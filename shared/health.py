@@ -8,7 +8,7 @@ NAMED_VALUE_FLOAT names (10 characters at most, MAVLink's limit):
 
 | name | value |
 |---|---|
-| ``SF_SRC`` | fix source code: 0 none, 1 own scene fix, 2 other vehicle, 3 coasting (see :data:`SOURCE_CODES`) |
+| ``SF_SRC`` | fix source: 0 none, 1 own scene fix, 2 other vehicle, 3 coasting, 4 aerial signs (:data:`SOURCE_CODES`) |
 | ``SF_SIGH`` | 1-sigma horizontal position error (m) of what is sent, -1 when nothing is sent |
 | ``SF_AGE`` | seconds since the last accepted measurement (scene fix or partner), -1 never |
 | ``SF_APAGE`` | seconds since the autopilot's last heartbeat, -1 never |
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-SOURCE_CODES = {"none": 0, "own_fix": 1, "other_vehicle": 2, "coasting": 3}
+SOURCE_CODES = {"none": 0, "own_fix": 1, "other_vehicle": 2, "coasting": 3, "aerial_signs": 4}
 MAV_SEVERITY = {"error": 3, "warning": 4, "notice": 5, "info": 6}
 STATUSTEXT_MAX = 50
 

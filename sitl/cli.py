@@ -67,7 +67,8 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         cfg = ScenarioConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s,
                              altitude_m=args.altitude_m, preset=args.preset, ground_fps=args.ground_fps,
                              uav_fps=args.uav_fps, uav_width_px=args.uav_width, uav_height_px=args.uav_height,
-                             survey=not args.no_survey, origin=origin,
+                             survey=not args.no_survey, origin=origin, survey_depth=args.survey_depth,
+                             aerial_survey_altitude_m=args.aerial_survey_altitude_m,
                              gimbal_rate_timeout_s=None if args.gimbal_keeps_turning else 3.0)
         validate_config(cfg)
     except ValueError as exc:
@@ -189,6 +190,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--origin-alt-m", type=float, default=DEFAULT_ORIGIN.alt_m,
                     help=f"street level AMSL at the origin, m (default {DEFAULT_ORIGIN.alt_m})")
     sc.add_argument("--no-survey", action="store_true", help="skip the scene-database survey photos")
+    sc.add_argument("--survey-depth", action="store_true",
+                    help="also write the survey camera's depth (photos/*_depth.png + manifest 'depth' column): "
+                    "scenefix-db build then sizes each sign by Eq. 9")
+    sc.add_argument("--aerial-survey-altitude-m", type=_positive_float, metavar="H",
+                    help="also write an aerial (UAV) survey at H m above the street: survey_aerial/manifest.csv + "
+                    "photos, for 'scenefix-db build --aerial --sizes-from GROUND.sqlite' (aerial ranging, Eq. 10)")
     sc.add_argument("--gimbal-keeps-turning", action="store_true",
                     help="gimbal rate targets never time out (the measured 4.7 SITL behaviour)")
     sc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")

@@ -70,6 +70,11 @@ class ScenarioConfig:
     label_every: int = 4
     survey: bool = True
     survey_pans_deg: tuple = (-55.0, -30.0, 0.0, 30.0, 55.0)
+    survey_depth: bool = False
+    """Also write the survey camera's depth (``photos/*_depth.png``, the ``depth`` manifest column):
+    ``scenefix-db build`` then sizes the signs by Eq. 9."""
+    aerial_survey_altitude_m: float | None = None
+    """Also write an aerial (UAV) survey at this height, ``survey_aerial/`` (:mod:`sitl.aerial_survey`)."""
     gimbal_rate_timeout_s: float | None = 3.0
     origin: GeodeticOrigin = field(default_factory=lambda: DEFAULT_ORIGIN)
 
@@ -378,8 +383,18 @@ def generate_scenario(cfg: ScenarioConfig, progress: bool = True) -> ScenarioSum
     timings["uav_frames"] = time.perf_counter() - t0
 
     t0 = time.perf_counter()
-    n_survey = write_survey(out / "survey", world, assets, cfg.survey_pans_deg, progress) if cfg.survey else 0
+    n_survey = write_survey(out / "survey", world, assets, cfg.survey_pans_deg, progress,
+                            depth=cfg.survey_depth) if cfg.survey else 0
     timings["survey"] = time.perf_counter() - t0
+    if cfg.aerial_survey_altitude_m is not None:
+        from sitl.aerial_survey import write_aerial_survey
+
+        t0 = time.perf_counter()
+        if (out / "survey_aerial").exists():
+            shutil.rmtree(out / "survey_aerial")
+        write_aerial_survey(out / "survey_aerial", world, assets, cfg.aerial_survey_altitude_m, uav_intr,
+                            progress=progress)
+        timings["aerial_survey"] = time.perf_counter() - t0
     (out / "labels/data.yaml").write_text(
         "# YOLO detector data written by scenefix-sitl; 'path' is relative to this file's folder.\n"
         "path: .\ntrain: images/train\nval: images/val\n"
@@ -508,8 +523,11 @@ def write_imu_csv(path: Path, imu) -> None:
 MANIFEST_COLUMNS = ("image", "lat_deg", "lon_deg", "heading_deg", "scene_id", "features")
 
 
+DEPTH_MANIFEST_COLUMNS = ("depth", "fx_px", "fy_px", "cx_px", "cy_px", "depth_scale_m")
+
+
 def write_survey(folder: Path, world: World, assets: WorldAssets, pans_deg=SURVEY_PANS_DEG,
-                 progress: bool = False) -> int:
+                 progress: bool = False, depth: bool = False, scene_ids=None) -> int:
     """Render the scene-database survey into ``folder/photos`` and write ``folder/manifest.csv``.
 
     ``features`` (JSON, one list per photo, the scene's visible signs in priority order): objects
@@ -519,10 +537,17 @@ def write_survey(folder: Path, world: World, assets: WorldAssets, pans_deg=SURVE
     WGS84 position (alt AMSL). Photos where none of the scene's signs is visible are not written.
     The survey is always rendered in daylight (the database is built once, in good light), whatever
     the scenario's preset; trees of the ``occluded`` preset are in it.
+
+    ``depth``: also the survey camera's noisy 16-bit depth (mm, the D435 model of the frames),
+    ``photos/<stem>_depth.png``, in the manifest's ``depth`` column with the camera's intrinsics
+    (``fx_px, fy_px, cx_px, cy_px, depth_scale_m``): the database sizes the signs by Eq. 9.
+    ``scene_ids``: only these scenes (None = all).
     """
     rows = []
     views = survey_viewpoints(world, pans_deg)
     for i, (sc, name, cam, heading, pan) in enumerate(tqdm(views, desc="survey", disable=not progress, unit="view")):
+        if scene_ids is not None and sc["scene_id"] not in scene_ids:
+            continue
         pose = CameraPose(np.array([cam[0], cam[1], CAMERA_HEIGHT_M]), heading, 0.0, 0.0)
         res = assets.ground_renderer.render(pose, GROUND_INTRINSICS)
         feats = sign_features(res, assets, world, sc, pose)
@@ -534,9 +559,14 @@ def write_survey(folder: Path, world: World, assets: WorldAssets, pans_deg=SURVE
         lat, lon, _ = geodetic_from_enu(pose.position_enu_m, world.origin)
         rows.append([fname, f"{float(lat):.9f}", f"{float(lon):.9f}", f"{math.degrees(heading) % 360.0:.3f}",
                      sc["scene_id"], json.dumps(feats, separators=(",", ":"))])
+        if depth:
+            dname = fname[:-4] + "_depth.png"
+            _write_image(folder / dname, depth_to_z16(res.depth_m, _frame_rng(world.seed, 4, i)))
+            g = GROUND_INTRINSICS
+            rows[-1] += [dname, f"{g.fx_px:g}", f"{g.fy_px:g}", f"{g.cx_px:g}", f"{g.cy_px:g}", "0.001"]
     with open(folder / "manifest.csv", "w", newline="") as f:
         w = csv.writer(f, lineterminator="\n")
-        w.writerow(MANIFEST_COLUMNS)
+        w.writerow(MANIFEST_COLUMNS + (DEPTH_MANIFEST_COLUMNS if depth else ()))
         w.writerows(rows)
     return len(rows)
 

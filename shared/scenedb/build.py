@@ -10,7 +10,20 @@ Manifest (CSV, header row, UTF-8):
 * ``features`` (optional): priority-ordered feature boxes in the photo's pixels, either compact
   ``"x0 y0 x1 y1 [lat lon]; x0 y0 x1 y1; ..."`` or JSON
   ``[{"box": [x0, y0, x1, y1], "lat_deg": .., "lon_deg": ..}, ...]``. Without boxes the whole photo
-  is the scene's single feature.
+  is the scene's single feature. JSON objects may also carry (schema 2, all optional):
+  ``feature_id`` (or ``sign_id``: the same sign in every photo that shows it), ``alt_m`` (AMSL),
+  ``width_m`` / ``height_m`` (the sign's physical size, m), ``normal_enu`` (its front normal) and
+  ``corners_px`` (its outline in this photo, ``[[u, v]] * 4``: TL, TR, BR, BL from the front);
+* ``depth`` (optional): a 16-bit depth image aligned with the photo (the survey camera's depth,
+  ``depth_scale_m`` per unit, default 0.001; 0 = invalid) with the camera's ``fx_px``, ``fy_px``,
+  ``cx_px``, ``cy_px`` columns; the camera must be level (a ground survey). Each feature with an id
+  then gets its size by Eq. 9 (S = z_ground * p_ground / f_depth, median over the photos that see
+  it whole) and its normal from the depth (:func:`shared.aerial_ranging.sign_size_from_depth`);
+  ``size_source`` records ``depth``, or ``manifest`` where only the manifest's size was available.
+
+``sizes_from`` (``scenefix-db build --aerial --sizes-from GROUND.sqlite``): the ids, coordinates,
+altitudes, sizes and normals of the features come from a ground database, by feature id: an
+aerial database built from UAV survey photos shares them with the ground one.
 
 Every row is validated before any image is processed; errors name the manifest line and column.
 The database is written to a temporary file beside ``out`` and renamed when complete
@@ -44,11 +57,31 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class FeatureSpec:
-    """A feature box (photo pixels, x0 < x1, y0 < y1) with an optional WGS84 coordinate."""
+    """A feature box (photo pixels, x0 < x1, y0 < y1) with an optional WGS84 coordinate and the
+    optional schema-2 data (see :class:`~shared.scenedb.store.FeatureRecord`)."""
 
     box_px: tuple[float, float, float, float]
     lat_deg: float | None = None
     lon_deg: float | None = None
+    feature_id: str | None = None
+    alt_m: float | None = None
+    width_m: float | None = None
+    height_m: float | None = None
+    normal_enu: tuple[float, float, float] | None = None
+    corners_px: tuple[tuple[float, float], ...] | None = None
+
+
+@dataclass(frozen=True)
+class DepthSpec:
+    """A photo's aligned depth image (path or array, ``depth_scale_m`` per unit) and its camera's
+    intrinsics (px). The camera is level."""
+
+    image: object
+    fx_px: float
+    fy_px: float
+    cx_px: float
+    cy_px: float
+    depth_scale_m: float = 0.001
 
 
 @dataclass(frozen=True)
@@ -63,6 +96,7 @@ class PhotoSpec:
     heading_deg: float | None = None
     features: tuple[FeatureSpec, ...] = ()
     name: str | None = None
+    depth: DepthSpec | None = None
 
     @property
     def label(self) -> str:
@@ -106,6 +140,7 @@ def parse_features(cell: str, where: str) -> tuple[FeatureSpec, ...]:
     if not cell:
         return ()
     items: list[list[float]] = []
+    extras: list[dict] = []
     if cell.startswith("["):
         try:
             data = json.loads(cell)
@@ -116,8 +151,10 @@ def parse_features(cell: str, where: str) -> tuple[FeatureSpec, ...]:
                 vals = list(item["box"])
                 if item.get("lat_deg") is not None or item.get("lon_deg") is not None:
                     vals += [item.get("lat_deg"), item.get("lon_deg")]
+                extras.append(_feature_extras(item, f"{where}: feature {k + 1}"))
             elif isinstance(item, list):
                 vals = list(item)
+                extras.append({})
             else:
                 raise ManifestError(f"{where}: feature {k + 1} must be a box list or an object with 'box'")
             try:
@@ -128,6 +165,7 @@ def parse_features(cell: str, where: str) -> tuple[FeatureSpec, ...]:
         for k, part in enumerate(p for p in cell.split(";") if p.strip()):
             vals = part.replace(",", " ").split()
             items.append([_float(v, f"feature {k + 1} value", where) for v in vals])
+            extras.append({})
     feats = []
     for k, vals in enumerate(items):
         fw = f"{where}: feature {k + 1}"
@@ -142,8 +180,46 @@ def parse_features(cell: str, where: str) -> tuple[FeatureSpec, ...]:
         if len(vals) == 6:
             lat, lon = vals[4], vals[5]
             _check_latlon(lat, lon, fw)
-        feats.append(FeatureSpec((x0, y0, x1, y1), lat, lon))
+        feats.append(FeatureSpec((x0, y0, x1, y1), lat, lon, **extras[k]))
     return tuple(feats)
+
+
+def _feature_extras(item: dict, where: str) -> dict:
+    """The optional schema-2 keys of a JSON feature object, validated."""
+    out: dict = {}
+    fid = item.get("feature_id", item.get("sign_id"))
+    if fid is not None:
+        if not isinstance(fid, (str, int)) or str(fid).strip() == "":
+            raise ManifestError(f"{where}: feature_id must be a non-empty string, got {fid!r}")
+        out["feature_id"] = str(fid).strip()
+    for key in ("alt_m", "width_m", "height_m"):
+        if item.get(key) is not None:
+            try:
+                v = float(item[key])
+            except (TypeError, ValueError):
+                raise ManifestError(f"{where}: {key} {item[key]!r} is not a number") from None
+            if not math.isfinite(v) or (key != "alt_m" and v <= 0):
+                raise ManifestError(f"{where}: {key} must be finite{'' if key == 'alt_m' else ' and > 0'}, got {v}")
+            out[key] = v
+    if ("width_m" in out) != ("height_m" in out):
+        raise ManifestError(f"{where}: width_m and height_m go together")
+    if item.get("normal_enu") is not None:
+        try:
+            n = np.asarray(item["normal_enu"], float).reshape(3)
+        except (TypeError, ValueError):
+            raise ManifestError(f"{where}: normal_enu must be 3 numbers, got {item['normal_enu']!r}") from None
+        if not np.all(np.isfinite(n)) or np.linalg.norm(n) < 1e-6:
+            raise ManifestError(f"{where}: normal_enu must be a finite non-zero vector, got {n.tolist()}")
+        out["normal_enu"] = tuple(float(v) for v in n / np.linalg.norm(n))
+    if item.get("corners_px") is not None:
+        try:
+            c = np.asarray(item["corners_px"], float).reshape(4, 2)
+        except (TypeError, ValueError):
+            raise ManifestError(f"{where}: corners_px must be 4 [u, v] pairs, got {item['corners_px']!r}") from None
+        if not np.all(np.isfinite(c)):
+            raise ManifestError(f"{where}: corners_px must be finite")
+        out["corners_px"] = tuple((float(a), float(b)) for a, b in c)
+    return out
 
 
 def parse_manifest(manifest: str | Path, images_root: str | Path | None = None) -> list[PhotoSpec]:
@@ -189,7 +265,28 @@ def parse_manifest(manifest: str | Path, images_root: str | Path | None = None) 
                 heading = _float(htxt, "heading_deg", where) % 360.0
             scene_id = (row.get("scene_id") or "").strip() or image
             feats = parse_features(row.get("features") or "", where)
-            specs.append(PhotoSpec(str(path), scene_id, lat, lon, heading, feats, name=image))
+            depth = None
+            dtxt = (row.get("depth") or "").strip()
+            if dtxt:
+                dpath = Path(dtxt) if Path(dtxt).is_absolute() else root / dtxt
+                if not dpath.is_file():
+                    raise ManifestError(f"{where}: depth image not found: {dpath}")
+                intr = {}
+                for key in ("fx_px", "fy_px", "cx_px", "cy_px"):
+                    txt = (row.get(key) or "").strip()
+                    if not txt:
+                        raise ManifestError(f"{where}: a depth image needs the camera's {key} column")
+                    intr[key] = _float(txt, key, where)
+                if intr["fx_px"] <= 0 or intr["fy_px"] <= 0:
+                    raise ManifestError(f"{where}: fx_px and fy_px must be > 0")
+                stxt = (row.get("depth_scale_m") or "").strip()
+                scale = _float(stxt, "depth_scale_m", where) if stxt else 0.001
+                if scale <= 0:
+                    raise ManifestError(f"{where}: depth_scale_m must be > 0")
+                if heading is None:
+                    raise ManifestError(f"{where}: a depth image needs heading_deg (the normal is turned into ENU)")
+                depth = DepthSpec(str(dpath), depth_scale_m=scale, **intr)
+            specs.append(PhotoSpec(str(path), scene_id, lat, lon, heading, feats, name=image, depth=depth))
     return specs
 
 
@@ -208,21 +305,158 @@ def _assign_features(
         x, y = local.xy_px[:, 0], local.xy_px[:, 1]
         inside = (x >= x0) & (x < x1) & (y >= y0) & (y < y1) & (owner < 0)
         owner[inside] = j
-        records.append(FeatureRecord(j + 1, (x0, y0, x1, y1), f.lat_deg, f.lon_deg, int(inside.sum())))
+        records.append(FeatureRecord(j + 1, (x0, y0, x1, y1), f.lat_deg, f.lon_deg, int(inside.sum()),
+                                     f.feature_id, f.alt_m, f.width_m, f.height_m,
+                                     "manifest" if f.width_m is not None else None, f.normal_enu, f.corners_px))
     if len(feats) > 127:
         raise ManifestError(f"{label}: at most 127 features per photo")
     return owner, records
 
 
+@dataclass
+class SizeReport:
+    """What :func:`resolve_feature_data` found: feature ids sized from depth (Eq. 9), from the
+    manifest, from a ground database, and the ids left without a size."""
+
+    depth: int = 0
+    manifest: int = 0
+    ground_db: int = 0
+    unsized: list = field(default_factory=list)
+    depth_rejected: int = 0
+
+
+def _load_depth_m(spec: DepthSpec, label: str) -> np.ndarray:
+    import cv2
+
+    if isinstance(spec.image, np.ndarray):
+        raw = spec.image
+    else:
+        raw = cv2.imread(str(spec.image), cv2.IMREAD_UNCHANGED)
+        if raw is None:
+            raise ImageError(f"photo {label}: cannot read depth image {spec.image}")
+    raw = np.asarray(raw)
+    if raw.ndim != 2:
+        raise ImageError(f"photo {label}: depth image must be single-channel, got shape {raw.shape}")
+    return raw.astype(np.float64) * spec.depth_scale_m
+
+
+def resolve_feature_data(photos: list[PhotoSpec], sizes_from: str | Path | None = None
+                         ) -> tuple[dict[str, dict], SizeReport]:
+    """Per feature id, the id-level data every photo's record of it gets: ``width_m``,
+    ``height_m``, ``size_source``, ``normal_enu`` (and from a ground database also ``lat_deg``,
+    ``lon_deg``, ``alt_m``).
+
+    Order of preference: a ground database (``sizes_from``, by id); else Eq. 9 on the photos'
+    depth (median over the photos that show the sign whole: boxes touching the image border are
+    skipped, and photos showing much less of it than the others), with the normal from the same
+    depth; else the manifest's size and normal.
+    """
+    from shared.aerial_ranging import NoAerialSolution, normal_enu_from_level_camera, sign_size_from_depth
+    from shared.camera import CameraIntrinsics
+
+    rep = SizeReport()
+    ids = {f.feature_id for p in photos for f in p.features if f.feature_id is not None}
+    out: dict[str, dict] = {}
+    if sizes_from is not None:
+        with SceneDatabase(sizes_from, cache_photos=0) as gdb:
+            ground = gdb.features_by_id()
+        for fid in sorted(ids):
+            g = ground.get(fid)
+            if g is None:
+                continue
+            d = {"lat_deg": g.lat_deg, "lon_deg": g.lon_deg, "alt_m": g.alt_m, "normal_enu": g.normal_enu}
+            if g.has_size:
+                d.update(width_m=g.width_m, height_m=g.height_m, size_source=g.size_source)
+                rep.ground_db += 1
+            out[fid] = {k: v for k, v in d.items() if v is not None}
+    sizes: dict[str, list] = {}
+    for p in photos:
+        if p.depth is None or not any(f.feature_id for f in p.features):
+            continue
+        depth = _load_depth_m(p.depth, p.label)
+        h, w = depth.shape
+        intr = CameraIntrinsics(p.depth.fx_px, p.depth.fy_px, p.depth.cx_px, p.depth.cy_px, w, h)
+        for f in p.features:
+            if f.feature_id is None or "width_m" in out.get(f.feature_id, {}):
+                continue
+            x0, y0, x1, y1 = f.box_px
+            if x0 <= 0 or y0 <= 0 or x1 >= w or y1 >= h:
+                continue  # cut by the image border: its size in pixels is not the sign's
+            try:
+                ds = sign_size_from_depth(depth, f.box_px, intr)
+            except NoAerialSolution as exc:
+                rep.depth_rejected += 1
+                log.debug("photo %s, feature %s: no Eq. 9 size (%s)", p.label, f.feature_id, exc)
+                continue
+            n = normal_enu_from_level_camera(ds.normal_cam, math.radians(p.heading_deg))
+            sizes.setdefault(f.feature_id, []).append((ds.width_m, ds.height_m, n))
+    for fid, vals in sizes.items():
+        arr = np.array([[v[0], v[1]] for v in vals])
+        # A sign partly hidden (a tree, a corner) only ever looks smaller: the median is taken over
+        # the photos that see most of it (area >= 70 % of the 90th percentile's).
+        area = arr[:, 0] * arr[:, 1]
+        whole = area >= 0.7 * np.percentile(area, 90)
+        arr = arr[whole]
+        vals = [v for v, k in zip(vals, whole, strict=True) if k]
+        normals = np.array([v[2] for v in vals])
+        # depth cannot tell a sign's front from its back: align the normals on their main axis
+        _, _, vt = np.linalg.svd(normals)
+        axis = vt[0] * (1.0 if (normals @ vt[0]).sum() >= 0 else -1.0)
+        aligned = normals * np.sign(normals @ axis + 1e-12)[:, None]
+        nm = np.median(aligned, axis=0)
+        nm = nm / np.linalg.norm(nm)
+        d = out.setdefault(fid, {})
+        d.update(width_m=float(np.median(arr[:, 0])), height_m=float(np.median(arr[:, 1])), size_source="depth")
+        d.setdefault("normal_enu", tuple(float(v) for v in nm))
+        rep.depth += 1
+    for p in photos:
+        for f in p.features:
+            if f.feature_id is None:
+                continue
+            d = out.setdefault(f.feature_id, {})
+            if "width_m" not in d and f.width_m is not None:
+                d.update(width_m=f.width_m, height_m=f.height_m, size_source="manifest")
+                rep.manifest += 1
+            if "normal_enu" not in d and f.normal_enu is not None:
+                d["normal_enu"] = f.normal_enu
+    rep.unsized = sorted(fid for fid in ids if "width_m" not in out.get(fid, {}))
+    return out, rep
+
+
+def _with_feature_data(records: list[FeatureRecord], data: dict[str, dict]) -> list[FeatureRecord]:
+    out = []
+    for r in records:
+        d = data.get(r.feature_id) if r.feature_id is not None else None
+        if d:
+            kw = {k: v for k, v in d.items() if k in ("width_m", "height_m", "size_source", "normal_enu", "alt_m")}
+            if d.get("lat_deg") is not None:
+                kw.update(lat_deg=d["lat_deg"], lon_deg=d["lon_deg"])
+            if "width_m" not in d:
+                kw.update(width_m=None, height_m=None, size_source=None)
+            r = dataclasses.replace(r, **kw)
+        out.append(r)
+    return out
+
+
 def build_database(
-    photos: list[PhotoSpec], out: str | Path, config: BuildConfig | None = None, progress: bool = True
+    photos: list[PhotoSpec], out: str | Path, config: BuildConfig | None = None, progress: bool = True,
+    sizes_from: str | Path | None = None, view: str = "ground",
 ) -> DatabaseSummary:
     """Extract, index and write ``photos`` into a new database at ``out`` (replaced atomically).
 
     Scene coordinate: the mean of its photos' coordinates (a warning when they spread > 50 m).
+    Feature sizes, normals (and with ``sizes_from``, a ground database, coordinates):
+    :func:`resolve_feature_data`. ``view``: ``ground`` or ``aerial`` (UAV survey photos; recorded in
+    the database for the companion's aerial ranging).
     """
+    if view not in ("ground", "aerial"):
+        raise ValueError(f"view must be 'ground' or 'aerial', got {view!r}")
     config = config or BuildConfig()
     out = Path(out)
+    feature_data, size_report = resolve_feature_data(photos, sizes_from)
+    if size_report.unsized:
+        log.warning("%d feature ids have no size (aerial ranging will skip them): %s", len(size_report.unsized),
+                    ", ".join(size_report.unsized[:10]) + (" ..." if len(size_report.unsized) > 10 else ""))
     rng = np.random.default_rng(config.retrieval.seed)
     scenes: dict[str, list[PhotoSpec]] = {}
     for p in photos:
@@ -263,7 +497,7 @@ def build_database(
                     stored = local
                 if len(stored) == 0:
                     log.warning("photo %s: no keypoints (blank or featureless image)", p.label)
-                pk = writer.add_photo(sid, p.label, stored, owner, feats)
+                pk = writer.add_photo(sid, p.label, stored, owner, _with_feature_data(list(feats), feature_data))
                 if stored is not local:
                     writer.add_retrieval_descriptors(pk, local.sift_u8)
                 if len(local):
@@ -313,6 +547,8 @@ def build_database(
         writer.set_meta("retrieval_config", dataclasses.asdict(config.retrieval))
         writer.set_meta("created_utc", datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
         writer.set_meta("builder", f"scenefix {shared.__version__}")
+        writer.set_meta("view", view)
+        writer.set_meta("size_report", dataclasses.asdict(size_report))
         writer.publish()
     with SceneDatabase(out, cache_photos=0) as db:
         return db.summary()
@@ -324,6 +560,8 @@ def build_from_manifest(
     images_root: str | Path | None = None,
     config: BuildConfig | None = None,
     progress: bool = True,
+    sizes_from: str | Path | None = None,
+    view: str = "ground",
 ) -> DatabaseSummary:
     """``scenefix-db build``: parse and validate the manifest, then :func:`build_database`."""
-    return build_database(parse_manifest(manifest, images_root), out, config, progress)
+    return build_database(parse_manifest(manifest, images_root), out, config, progress, sizes_from, view)

@@ -1,6 +1,6 @@
 """``scenefix-db``: build, inspect and query a scene database.
 
-    scenefix-db build --manifest M.csv --out DB.sqlite [--images-root DIR]
+    scenefix-db build --manifest M.csv --out DB.sqlite [--images-root DIR] [--aerial --sizes-from GROUND.sqlite]
     scenefix-db info DB.sqlite [--json]
     scenefix-db locate --db DB.sqlite [--json] IMAGE [IMAGE ...]
 
@@ -36,6 +36,16 @@ MANIFEST_HELP = """manifest columns (CSV with a header row):
   features     optional priority-ordered boxes in photo pixels, e.g.
                "x0 y0 x1 y1 lat lon; x0 y0 x1 y1" or
                '[{"box": [x0, y0, x1, y1], "lat_deg": 43.1, "lon_deg": 11.8}]'
+               JSON objects may add "feature_id" (or "sign_id"), "alt_m", "width_m", "height_m"
+               (the sign's size, m), "normal_enu" [e, n, u], "corners_px" [[u, v] x 4: TL, TR, BR, BL]
+  depth        optional 16-bit depth image aligned with the photo (level camera), with the columns
+  fx_px fy_px cx_px cy_px [depth_scale_m, default 0.001]: feature sizes by Eq. 9 (median over the
+               photos), size_source "depth"; else the manifest's width_m/height_m ("manifest")
+
+aerial database (UAV survey photos; the companion's [aerial] ranging, Eq. 10):
+  scenefix-db build --aerial --sizes-from ground.sqlite --manifest survey_aerial/manifest.csv --out aerial.sqlite
+  takes each feature's coordinate, altitude, size and normal from the ground database by feature id.
+  The simulator writes such a survey with: scenefix-sitl scenario ... --aerial-survey-altitude-m H
 """
 
 
@@ -67,6 +77,11 @@ def _parser() -> argparse.ArgumentParser:
         metavar="N",
         help="keypoints kept per photo (default %(default)s)",
     )
+    b.add_argument("--aerial", action="store_true",
+                   help="the photos are an aerial (UAV) survey: the database is marked 'aerial' (for the companion)")
+    b.add_argument("--sizes-from", metavar="GROUND.sqlite",
+                   help="take feature coordinates, altitudes, sizes and normals from this (ground) database, "
+                   "by feature id")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
 
     i = sub.add_parser(
@@ -110,7 +125,8 @@ def _cmd_build(args) -> int:
     with contextlib.suppress(ValueError):  # not in the main thread: leave signals alone
         signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
-    summary = build_from_manifest(args.manifest, args.out, args.images_root, cfg, progress=not args.quiet)
+    summary = build_from_manifest(args.manifest, args.out, args.images_root, cfg, progress=not args.quiet,
+                                  sizes_from=args.sizes_from, view="aerial" if args.aerial else "ground")
     print("\n".join(summary.lines()))
     return 0
 

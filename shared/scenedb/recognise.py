@@ -102,6 +102,9 @@ class FeatureMatch:
     query_box_px: tuple[float, float, float, float] | None = None
     """(x1, y1, x2, y2) in query-frame pixels: the bounding box of this feature's RANSAC inlier
     keypoints in the frame (None when the feature has no homography). Where to read its depth."""
+    H_query_from_ref: np.ndarray | None = None
+    """This feature's own homography (reference photo -> query frame pixels, the sign's plane),
+    None without one: maps the reference outline of the sign into the frame (aerial ranging)."""
 
 
 @dataclass(frozen=True)
@@ -308,6 +311,7 @@ class Recogniser:
                 f.lat_deg,
                 f.lon_deg,
                 query_boxes[j],
+                homographies[j],
             )
             for j, f in enumerate(rec.features)
         )

@@ -10,7 +10,13 @@ Layout (``SCHEMA_VERSION`` in ``PRAGMA user_version``, ``APPLICATION_ID`` in
   SIFT descriptors (uint8, lossless; RootSIFT is computed on load), the feature index of each
   keypoint (int8, -1 = outside every feature box), and the global descriptor (float16).
 * ``features``: per photo, priority-ordered boxes (original pixels) with an optional WGS84
-  coordinate of the sign itself and its keypoint count.
+  coordinate of the sign itself and its keypoint count. Schema 2 adds, all optional: the feature's
+  id (the same sign in several photos, and in the ground and the aerial database), its altitude
+  (AMSL), its physical size ``width_m`` x ``height_m`` and where that came from (``size_source``:
+  ``depth`` = Eq. 9 on the ground survey's depth, median over its photos; ``manifest`` = given in
+  the survey manifest), its front normal (unit, ENU) and its outline in the photo (4 corners TL,
+  TR, BR, BL, JSON). Sizes are what aerial ranging (Eq. 10) needs; a schema-1 database opens with
+  none (aerial ranging unavailable for it).
 
 Writes go through :class:`DatabaseWriter`: a temporary file in the destination folder, one
 transaction, then an atomic rename, so a failed build leaves nothing behind. Reads go through
@@ -37,7 +43,8 @@ from shared.scenedb.features import DESCRIPTOR_DIM, LocalFeatures, root_sift
 
 log = logging.getLogger(__name__)
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""2: feature ids, altitudes, sizes (Eq. 9), normals and outlines. 1 is still read (no sizes)."""
 APPLICATION_ID = 0x53434E46  # "SCNF"
 
 _DDL = """
@@ -68,6 +75,13 @@ CREATE TABLE features (
     x0_px REAL NOT NULL, y0_px REAL NOT NULL, x1_px REAL NOT NULL, y1_px REAL NOT NULL,
     lat_deg REAL, lon_deg REAL,
     n_keypoints INTEGER NOT NULL,
+    feature_id TEXT,
+    alt_m REAL,
+    width_m REAL CHECK (width_m IS NULL OR width_m > 0),
+    height_m REAL CHECK (height_m IS NULL OR height_m > 0),
+    size_source TEXT CHECK (size_source IS NULL OR size_source IN ('depth', 'manifest')),
+    normal_e REAL, normal_n REAL, normal_u REAL,
+    corners_px TEXT,
     UNIQUE (photo_pk, priority)
 );
 CREATE INDEX photos_scene ON photos(scene_pk);
@@ -75,20 +89,38 @@ CREATE INDEX features_photo ON features(photo_pk);
 """
 
 
+SIZE_SOURCES = ("depth", "manifest")
+
+
 @dataclass(frozen=True)
 class FeatureRecord:
     """A distinctive feature (sign) of a reference photo: priority 1..n, box in original pixels
-    (x0, y0, x1, y1), optional WGS84 coordinate of the sign itself."""
+    (x0, y0, x1, y1), optional WGS84 coordinate of the sign itself. Schema 2, all optional:
+    ``feature_id``, ``alt_m`` (AMSL), physical ``width_m`` / ``height_m`` and their
+    ``size_source`` (``depth``: Eq. 9 on the survey's depth; ``manifest``: given), the front
+    ``normal_enu`` (unit) and the sign's outline ``corners_px`` in the photo (TL, TR, BR, BL)."""
 
     priority: int
     box_px: tuple[float, float, float, float]
     lat_deg: float | None = None
     lon_deg: float | None = None
     n_keypoints: int = 0
+    feature_id: str | None = None
+    alt_m: float | None = None
+    width_m: float | None = None
+    height_m: float | None = None
+    size_source: str | None = None
+    normal_enu: tuple[float, float, float] | None = None
+    corners_px: tuple[tuple[float, float], ...] | None = None
 
     @property
     def has_coordinate(self) -> bool:
         return self.lat_deg is not None and self.lon_deg is not None
+
+    @property
+    def has_size(self) -> bool:
+        """True when the sign's physical size is known (Eq. 10 can range it)."""
+        return self.width_m is not None and self.height_m is not None
 
 
 @dataclass(frozen=True)
@@ -135,6 +167,12 @@ class DatabaseSummary:
     global_dim: int
     created_utc: str = ""
     extra: dict = field(default_factory=dict)
+    n_features_with_size: int = 0
+    n_features_sized_by_depth: int = 0
+    n_features_with_normal: int = 0
+    n_distinct_features: int = 0
+    n_distinct_with_size: int = 0
+    view: str = "ground"
 
     @property
     def bytes_per_scene(self) -> float:
@@ -152,6 +190,13 @@ class DatabaseSummary:
             f"file size       {self.file_size_bytes / 1e6:.2f} MB "
             f"({self.bytes_per_scene / 1e3:.1f} kB per scene)",
             f"created         {self.created_utc or '-'}",
+            f"view            {self.view}",
+            f"sizes           {self.n_features_with_size} of {self.n_features} features have a size "
+            f"({self.n_features_sized_by_depth} from depth, Eq. 9; "
+            f"{self.n_features_with_size - self.n_features_sized_by_depth} from the manifest), "
+            f"{self.n_features_with_normal} a normal; {self.n_distinct_with_size} of {self.n_distinct_features} "
+            "distinct feature ids sized"
+            + ("" if self.schema_version >= 2 else " (schema 1: no sizes, aerial ranging unavailable)"),
         ]
 
     def to_dict(self) -> dict:
@@ -167,6 +212,12 @@ class DatabaseSummary:
             "vocabulary_words": self.vocabulary_words,
             "global_dim": self.global_dim,
             "created_utc": self.created_utc,
+            "view": self.view,
+            "features_with_size": self.n_features_with_size,
+            "features_sized_by_depth": self.n_features_sized_by_depth,
+            "features_with_normal": self.n_features_with_normal,
+            "distinct_features": self.n_distinct_features,
+            "distinct_features_with_size": self.n_distinct_with_size,
         }
 
 
@@ -246,10 +297,17 @@ class DatabaseWriter:
         )
         photo_pk = int(cur.lastrowid)
         for f in features:
+            if f.size_source is not None and f.size_source not in SIZE_SOURCES:
+                raise ValueError(f"size_source must be one of {SIZE_SOURCES}, got {f.size_source!r}")
+            n = f.normal_enu
             self._con.execute(
                 "INSERT INTO features (photo_pk, priority, x0_px, y0_px, x1_px, y1_px, lat_deg, lon_deg, "
-                "n_keypoints) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
-                (photo_pk, f.priority, *map(float, f.box_px), f.lat_deg, f.lon_deg, int(f.n_keypoints)),
+                "n_keypoints, feature_id, alt_m, width_m, height_m, size_source, normal_e, normal_n, normal_u, "
+                "corners_px) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?, ?)",
+                (photo_pk, f.priority, *map(float, f.box_px), f.lat_deg, f.lon_deg, int(f.n_keypoints),
+                 f.feature_id, f.alt_m, f.width_m, f.height_m, f.size_source if f.has_size else None,
+                 *((None, None, None) if n is None else tuple(float(v) for v in n)),
+                 None if f.corners_px is None else json.dumps([[float(a), float(b)] for a, b in f.corners_px])),
             )
         return photo_pk
 
@@ -416,12 +474,33 @@ class SceneDatabase:
             SceneRecord(r[1], float(r[2]), float(r[3]), None if r[4] is None else float(r[4])) for r in rows
         ]
         scene_index = {r[0]: i for i, r in enumerate(rows)}
+        view = meta.get("view", "ground")
+        self.view = view.decode() if isinstance(view, bytes) else str(view)
+        """``ground`` or ``aerial`` (built from UAV survey photos, ``scenefix-db build --aerial``)."""
         feats: dict[int, list[FeatureRecord]] = {}
-        for pk, pr, x0, y0, x1, y1, la, lo, nk in con.execute(
-            "SELECT photo_pk, priority, x0_px, y0_px, x1_px, y1_px, lat_deg, lon_deg, n_keypoints "
-            "FROM features ORDER BY photo_pk, priority"
-        ):
-            feats.setdefault(pk, []).append(FeatureRecord(int(pr), (x0, y0, x1, y1), la, lo, int(nk)))
+        if self.schema_version >= 2:
+            sql = ("SELECT photo_pk, priority, x0_px, y0_px, x1_px, y1_px, lat_deg, lon_deg, n_keypoints, feature_id, "
+                   "alt_m, width_m, height_m, size_source, normal_e, normal_n, normal_u, corners_px "
+                   "FROM features ORDER BY photo_pk, priority")
+        else:  # schema 1: no ids, sizes, normals or outlines
+            sql = ("SELECT photo_pk, priority, x0_px, y0_px, x1_px, y1_px, lat_deg, lon_deg, n_keypoints "
+                   "FROM features ORDER BY photo_pk, priority")
+        for row in con.execute(sql):
+            pk, pr, x0, y0, x1, y1, la, lo, nk = row[:9]
+            extra = {}
+            if len(row) > 9:
+                fid, alt, wm, hm, src, ne, nn, nu, cj = row[9:]
+                corners = None
+                if cj is not None:
+                    c = json.loads(cj)
+                    if not (isinstance(c, list) and len(c) == 4
+                            and all(isinstance(p, list) and len(p) == 2 for p in c)):
+                        raise ValueError(f"feature corners_px must be 4 [u, v] pairs, got {cj!r}")
+                    corners = tuple((float(p[0]), float(p[1])) for p in c)
+                normal = None if ne is None or nn is None or nu is None else (float(ne), float(nn), float(nu))
+                extra = {"feature_id": fid, "alt_m": alt, "width_m": wm, "height_m": hm, "size_source": src,
+                         "normal_enu": normal, "corners_px": corners}
+            feats.setdefault(pk, []).append(FeatureRecord(int(pr), (x0, y0, x1, y1), la, lo, int(nk), **extra))
         photos, globals_ = [], []
         for pk, spk, image, w, h, n, g in con.execute(
             "SELECT photo_pk, scene_pk, image, width_px, height_px, n_keypoints, global_desc "
@@ -497,8 +576,20 @@ class SceneDatabase:
                 self._cache.popitem(last=False)
         return pf
 
+    def features_by_id(self) -> dict[str, FeatureRecord]:
+        """One record per feature id (the first photo's), for the sign's id-level data (size,
+        normal, coordinate); features without an id are not listed."""
+        out: dict[str, FeatureRecord] = {}
+        for p in self.photos:
+            for f in p.features:
+                if f.feature_id is not None and f.feature_id not in out:
+                    out[f.feature_id] = f
+        return out
+
     def summary(self) -> DatabaseSummary:
         n_features = sum(len(p.features) for p in self.photos)
+        all_f = [f for p in self.photos for f in p.features]
+        by_id = self.features_by_id()
         return DatabaseSummary(
             path=str(self.path),
             schema_version=self.schema_version,
@@ -510,4 +601,10 @@ class SceneDatabase:
             vocabulary_words=0 if self.vocabulary is None else int(self.vocabulary.shape[0]),
             global_dim=int(self.global_matrix.shape[1]),
             created_utc=str(self.created_utc),
+            n_features_with_size=sum(f.has_size for f in all_f),
+            n_features_sized_by_depth=sum(f.has_size and f.size_source == "depth" for f in all_f),
+            n_features_with_normal=sum(f.normal_enu is not None for f in all_f),
+            n_distinct_features=len(by_id),
+            n_distinct_with_size=sum(f.has_size for f in by_id.values()),
+            view=self.view,
         )
