@@ -124,6 +124,18 @@ def spoof_table(n: int) -> None:
     print(f"rejected by kind: {dict(rx.rejected)}")
 
 
+def _conformance_cell(res: dict, faults) -> str:
+    """``ok``; ``ok*`` when the only violations are rate gaps and the proxy drops packets (the
+    gaps are the link's, measured at the receiver, not the sender's); else ``FAIL`` (printed)."""
+    if all(res["conformance"].values()):
+        return "ok"
+    bad = [v for vs in res["violations"].values() for v in vs]
+    if faults is not None and getattr(faults, "drop", 0.0) > 0 and all("gaps longer than" in v for v in bad):
+        return "ok*"
+    print("   violations:", res["violations"])
+    return "FAIL"
+
+
 def closed_loop_table(duration_s: float, out_root: Path) -> None:
     from sitl.demo_run import DemoConfig, DemoRun, ensure_database, evaluate_run, prepare_scenario
     from sitl.faults import FaultConfig
@@ -187,11 +199,12 @@ def closed_loop_table(duration_s: float, out_root: Path) -> None:
 
         print(f"{name:<30} {f(g.get('median_error_m')):>10} {f(g.get('max_error_m')):>10} "
               f"{f(u.get('median_error_m')):>8} {f(u.get('max_error_m')):>8} "
-              f"{'ok' if all(res['conformance'].values()) else 'FAIL':>8} {crashed or '-'}")
+              f"{_conformance_cell(res, faults):>8} {crashed or '-'}")
         if i == 0:
             ref = (g.get("median_error_m"), u.get("median_error_m"))
         elif i == 1 and ref and None not in ref and g.get("median_error_m") is not None \
                 and u.get("median_error_m") is not None:
+            print(f"{'':<30} (ok* = only rate gaps, made by the link's drops at the receiver)")
             print(f"{'':<30} ratio to clean: ground {g['median_error_m'] / ref[0]:.2f}x, "
                   f"uav {u['median_error_m'] / ref[1]:.2f}x (goal <= 1.5x)")
 
