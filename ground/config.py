@@ -83,6 +83,23 @@ class SceneConfig:
     """Optional CSV of the survey (``image,lat_deg,lon_deg,heading_deg``, e.g. the manifest the
     database was built from): the matched reference photo's heading -> the camera's heading."""
     heading_init_sigma_deg: float = 6.0
+    size_ranging: bool = False
+    """When no matched sign has a valid depth (beyond the D435's range, or all-invalid depth): range
+    them by their size from the database instead (Eq. 10 on the ground camera: a level camera sees a
+    vertical sign's height unforeshortened), with the larger covariance that has. Off by default:
+    the survey's sign boxes are bounding boxes (a slant error of 15-30 % on near oblique signs, hence
+    ``size_range_min_m``), and the far fixes it gives are weak (2.7-4.1 m off at 20-30 m, within
+    their sigma, tests/test_ground_loop.py); the sign's outline in the survey photo would fix that."""
+    size_range_min_m: float = 12.0
+    """Size ranges nearer than this are not taken: the survey box's slant error grows as the sign
+    nears (depth covers these ranges when it is valid)."""
+    size_range_max_m: float = 40.0
+    size_range_min_px: float = 10.0
+    """Sign height in the frame (px) below which no size range is taken (1.5 px is 15 % of it)."""
+    size_range_sigma_px: float = 3.0
+    """1-sigma of each mapped edge of the sign's box in the frame (px): the survey box is the visible
+    part's bounding box and tiny-sign homographies are loose (measured on street: 1.5 px left fixes
+    3.2 sigma off)."""
 
     def __post_init__(self) -> None:
         one_of("detector", self.detector, ("onnx", "off"))
@@ -102,6 +119,10 @@ class SceneConfig:
                   sigma_heading_deg=self.sigma_heading_deg, heading_init_sigma_deg=self.heading_init_sigma_deg)
         if self.min_inliers < 4:
             raise ValueError("min_inliers must be >= 4 (a homography)")
+        if not 0.0 <= self.size_range_min_m < self.size_range_max_m:
+            raise ValueError("need 0 <= size_range_min_m < size_range_max_m")
+        require_positive(size_range_max_m=self.size_range_max_m, size_range_min_px=self.size_range_min_px,
+                         size_range_sigma_px=self.size_range_sigma_px)
 
 
 @dataclass(frozen=True)

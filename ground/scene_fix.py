@@ -30,7 +30,7 @@ import numpy as np
 
 from ground.camera import Frame
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic
-from shared.ranging import RangedFeature, locate_camera, range_features
+from shared.ranging import RangedFeature, locate_camera, range_features, size_range_feature
 from shared.scene_fix_geometry import (
     eq8_fix_covariance_ne,
     heading_from_reference,
@@ -164,12 +164,66 @@ class SceneFixer:
                                 window_px=self.cfg.depth_window_px, min_depth_m=self.cfg.min_depth_m,
                                 max_depth_m=self.cfg.max_depth_m)
         ranged = [r for r in ranged if r.landmark_en_m is not None]
+        if not ranged and self.cfg.size_ranging:
+            sized = self._size_ranged(res, frame, origin)
+            if sized:
+                fix = self._fix_from_sizes(frame.t_s, res.scene_id, sized, heading, ref_heading)
+                if fix is not None:
+                    return done(replace(fix, reference_image=res.reference_image), "fix_size")
         if not ranged:
             return done(None, "no_depth", ref_heading)
         fix = self._fix(frame.t_s, res.scene_id, ranged, heading, ref_heading)
         if fix is not None:
             fix = replace(fix, reference_image=res.reference_image)
         return done(fix, "fix")
+
+    def _size_ranged(self, res, frame: Frame, origin) -> list:
+        """(RangedFeature, sigma_z) of the matched photo's signs ranged by their size (Eq. 10,
+        :func:`shared.ranging.size_range_feature`): those with a size and a coordinate in the
+        database and their own homography in this frame."""
+        db = getattr(self.recogniser, "db", None)
+        if db is None or not res.candidates:
+            return []
+        photo = db.photos[res.candidates[0].photo_index]
+        if len(photo.features) != len(res.features):
+            return []
+        c = self.cfg
+        out = []
+        for rec, fm in zip(photo.features, res.features, strict=True):
+            if not fm.passed or fm.n_inliers < c.min_inliers or fm.H_query_from_ref is None:
+                continue
+            if not rec.has_size or not rec.has_coordinate:
+                self.counts["size_range_no_size"] += 1
+                continue
+            lm = tuple(enu_from_geodetic(rec.lat_deg, rec.lon_deg, origin.alt_m, origin)[:2])
+            got = size_range_feature(rec.feature_id or f"p{rec.priority}", rec.box_px, fm.H_query_from_ref,
+                                     float(rec.height_m), frame.intrinsics, lm, c.size_range_sigma_px,
+                                     min_height_px=c.size_range_min_px, max_range_m=c.size_range_max_m,
+                                     width_m=float(rec.width_m), min_range_m=c.size_range_min_m)
+            if got is None:
+                self.counts["size_range_refused"] += 1
+                continue
+            out.append(got)
+        return out
+
+    def _fix_from_sizes(self, t_s: float, scene_id: str, sized: list, heading, ref_heading) -> SceneFix | None:
+        """Eq. 8 on size ranges (no resection: their range errors are too large to fix a heading)."""
+        c = self.cfg
+        use = heading if heading is not None else ref_heading
+        if use is None:
+            self.counts["no_heading"] += 1
+            return None
+        yaw, s_yaw = use
+        s_yaw = max(float(s_yaw), math.radians(c.sigma_heading_deg) if heading is not None else 0.0)
+        z = np.array([r.depth_m for r, _ in sized])
+        xb = np.array([r.lateral_m for r, _ in sized])
+        L = np.array([r.landmark_en_m for r, _ in sized])
+        e, n = mean_eq8_position_en(L, z, xb, yaw)
+        cov = eq8_fix_covariance_ne(z, xb, yaw, s_yaw, c.depth_sigma_at_1m_m, c.sigma_floor_m,
+                                    range_sigmas_m=[sz for _, sz in sized])
+        hdg = ref_heading
+        return SceneFix(t_s, np.array([n, e]), cov, None if hdg is None else hdg[0], None if hdg is None else hdg[1],
+                        "eq8_size", scene_id, len(sized), tuple(z))
 
     def _reference_heading(self, res, frame: Frame) -> tuple | None:
         """(heading_rad, sigma_rad) of the camera from the reference photo + homography."""

@@ -28,14 +28,15 @@ def _R_en_from_cam(heading_rad: float) -> np.ndarray:
 
 
 def eq8_fix_covariance_ne(ranges_m, laterals_m, heading_rad: float, sigma_heading_rad: float,
-                          depth_sigma_at_1m_m: float, sigma_floor_m: float) -> np.ndarray:
+                          depth_sigma_at_1m_m: float, sigma_floor_m: float, range_sigmas_m=None) -> np.ndarray:
     """2x2 (N, E) covariance (m^2) of the mean Eq. 8 fix over features with forward depths
     ``ranges_m`` and lateral offsets ``laterals_m`` (right positive), at ``heading_rad``.
 
     Per feature: sigma_z = k z^2 (k = ``depth_sigma_at_1m_m``), sigma_x = sigma_z |x_b| / z (x_b is
     computed from z), both independent between features (averaged: / n); the floor and the heading
     error are common to all features (not averaged). Heading: d(camera)/d(theta) = -dR/dtheta m
-    with m the mean camera-frame offset."""
+    with m the mean camera-frame offset. ``range_sigmas_m``: per-feature sigma_z (m) instead of k z^2
+    (ranges from the sign's size, Eq. 10)."""
     z = np.atleast_1d(np.asarray(ranges_m, dtype=float))
     xb = np.atleast_1d(np.asarray(laterals_m, dtype=float))
     if z.shape != xb.shape or z.ndim != 1 or z.size == 0:
@@ -46,6 +47,10 @@ def eq8_fix_covariance_ne(ranges_m, laterals_m, heading_rad: float, sigma_headin
         raise ValueError(f"sigma_heading_rad must be finite and >= 0, got {sigma_heading_rad}")
     n = z.size
     sz = depth_sigma_at_1m_m * z * z
+    if range_sigmas_m is not None:
+        sz = np.atleast_1d(np.asarray(range_sigmas_m, dtype=float))
+        if sz.shape != z.shape or not np.all(np.isfinite(sz)) or np.any(sz <= 0):
+            raise ValueError("range_sigmas_m must be positive, finite and match ranges_m")
     sx = sz * np.abs(xb) / np.maximum(z, 1e-6)
     # rho = corr(x_b, z) = 1 for each feature (x_b = z (u - cx) / fx)
     cov_cam = np.zeros((2, 2))

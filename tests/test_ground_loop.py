@@ -251,3 +251,46 @@ def test_scene_fix_on_rendered_frames(scenario, rendered_world):
     assert np.median(errs) < 1.0 and max(errs) < 1.5
     assert len(hdg_errs) >= 4 and np.median(np.abs(hdg_errs)) < 6.0 and max(np.abs(hdg_errs)) < 25.0
     rec.close()
+
+
+def test_scene_fix_from_sign_sizes_when_depth_is_all_invalid(scenario, rendered_world):
+    """``scene.size_ranging`` (off by default): with no valid depth the matched signs are ranged by
+    their size from the database (Eq. 10 on the ground camera), with a covariance that covers the
+    error. Survey views whose signs are all beyond 17 m, rendered 1 m further on and turned 4 deg,
+    depth zeroed. Measured: 4 of 14 ranged (tiny survey boxes and near signs refused), 2.7-4.1 m off
+    at error/sigma 0.73-1.07: weak but honest fixes. Off, the same frames give no fix."""
+    root, db = scenario
+    origin, assets = rendered_world
+    K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
+    from ground.app import _build_recogniser
+
+    scene_cfg = SceneConfig(database=str(db), size_ranging=True)
+    rec = _build_recogniser(scene_cfg)
+    fixer = SceneFixer(rec, scene_cfg, None, load_reference_poses(root / "survey/manifest.csv"))
+    off = SceneFixer(rec, SceneConfig(database=str(db)), None,
+                     load_reference_poses(root / "survey/manifest.csv"))
+    import csv
+
+    rows = [r for r in csv.DictReader((root / "survey/manifest.csv").open())
+            if min(f["range_m"] for f in json.loads(r["features"])) > 17.0][:14]
+    ratios, errs = [], []
+    for r in rows:
+        p = enu_from_geodetic(float(r["lat_deg"]), float(r["lon_deg"]), origin.alt_m, origin)
+        hdg = math.radians(float(r["heading_deg"]) + 4.0)
+        pos = np.array([p[0] + math.sin(hdg), p[1] + math.cos(hdg), 1.6])
+        frame = _render_frame(assets, pos, hdg, K)
+        frame = Frame(frame.t_s, frame.color_bgr, np.zeros_like(frame.depth_raw), frame.depth_scale_m,
+                      frame.intrinsics, frame.imu)
+        out = fixer.process(frame, lambda *_: origin, None, None, (hdg, math.radians(1.0)))
+        assert off.process(frame, lambda *_: origin, None, None, (hdg, math.radians(1.0))).fix is None
+        if out.fix is None:
+            continue
+        assert out.reason == "fix_size" and out.fix.method == "eq8_size"
+        n, e = out.fix.pos_ne_m
+        err = math.hypot(n - pos[1], e - pos[0])
+        sigma = math.sqrt(np.trace(out.fix.cov_ne_m2))
+        errs.append(err)
+        ratios.append(err / sigma)
+    assert len(errs) >= 3
+    assert np.median(errs) < 5.0 and max(ratios) < 2.0
+    rec.close()
