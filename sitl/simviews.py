@@ -4,7 +4,7 @@ intersections, 5 pans. A driven scenario passes about one road sign a minute (ro
 approach street only), so its frames hold few distinct road signs; these views see every road sign
 of a world from the street it faces. Labels by the simulator's own rule (``sitl.scenario.yolo_lines``).
 
-    python -m sitl.simviews --out DIR --seed N [--preset street|occluded|dark]
+    python -m sitl.simviews --out DIR --seed N [--preset street|occluded|dark] [--pans DEG,DEG,...]
 
 writes ``DIR/images/train/*.jpg``, ``DIR/labels/train/*.txt`` and ``DIR/data.yaml``: every view that
 shows a road sign, and a seeded ``--other-fraction`` of the views that show only shop signs.
@@ -26,8 +26,9 @@ JPEG_QUALITY = 95
 
 
 def write_views(out, seed: int, preset: str = "street", other_fraction: float = 0.15,
-                max_scenes: int | None = None) -> dict:
-    """Render and write the views of world ``seed`` (of its first ``max_scenes`` scenes; default all);
+                max_scenes: int | None = None, pans_deg=PANS_DEG) -> dict:
+    """Render and write the views of world ``seed`` (of its first ``max_scenes`` scenes; default all)
+    at the camera pans ``pans_deg`` (whole degrees, default ``PANS_DEG``; the file names carry them);
     returns counts (views, images, labels per class)."""
     from sitl.assets import WorldAssets
     from sitl.render import GROUND_INTRINSICS, CameraPose, apply_lighting
@@ -36,6 +37,8 @@ def write_views(out, seed: int, preset: str = "street", other_fraction: float = 
     from sitl.world import LANE_OFFSET_M, generate_world
 
     out = Path(out)
+    if any(float(p) != int(p) or abs(p) > 90 for p in pans_deg):
+        raise ValueError(f"pans_deg {pans_deg}: whole degrees in [-90, 90] expected")
     for sub in ("images/train", "labels/train"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     world = generate_world(seed, preset)
@@ -51,7 +54,7 @@ def write_views(out, seed: int, preset: str = "street", other_fraction: float = 
             base = math.atan2(d[0], d[1])
             for dist in DISTANCES_M:
                 cam = node - dist * d + LANE_OFFSET_M * right
-                for pan in PANS_DEG:
+                for pan in pans_deg:
                     counts["views"] += 1
                     keep_other = rng.random() < other_fraction  # drawn for every view: deterministic
                     pose = CameraPose(np.array([cam[0], cam[1], CAMERA_HEIGHT_M]),
@@ -85,10 +88,21 @@ def main(argv=None) -> int:
     ap.add_argument("--preset", choices=("street", "occluded", "dark"), default="street")
     ap.add_argument("--other-fraction", type=float, default=0.15,
                     help="share of the views without a road sign that are kept (default 0.15)")
+    ap.add_argument("--pans", default=None, metavar="DEG,DEG,...",
+                    help="camera pans from the approach street, whole degrees (default "
+                         + ",".join(f"{p:g}" for p in PANS_DEG) + ")")
     args = ap.parse_args(argv)
+    pans = PANS_DEG
+    if args.pans is not None:
+        try:
+            pans = tuple(int(v) for v in args.pans.split(","))
+        except ValueError:
+            ap.error(f"--pans {args.pans!r}: expected comma-separated whole degrees")
+        if not pans or any(abs(p) > 90 for p in pans):
+            ap.error("--pans: each pan must lie in [-90, 90] degrees")
     if not 0.0 <= args.other_fraction <= 1.0:
         ap.error("--other-fraction must lie in [0, 1]")
-    c = write_views(args.out, args.seed, args.preset, args.other_fraction)
+    c = write_views(args.out, args.seed, args.preset, args.other_fraction, pans_deg=pans)
     print(f"{args.out}: {c['images']} of {c['views']} views written; labels "
           + ", ".join(f"{k} {v}" for k, v in c.items() if k not in ("views", "images")))
     return 0

@@ -30,9 +30,10 @@ def report(tmp_path_factory):
     return rep
 
 
-# measured for the shipped model on this scenario (models/README.md): road_sign mAP50 0.812, F1 0.723;
-# shop_sign mAP50 0.916, F1 0.835. The floors catch a regression; the targets are not met yet.
-FLOORS = {"road_sign": (0.78, 0.68), "shop_sign": (0.88, 0.80)}  # (mAP50, F1)
+# measured for the shipped model on this scenario (models/README.md, stage C of 2026-12-13): road_sign
+# mAP50 0.923, F1 0.821; shop_sign mAP50 0.941, F1 0.860 (the model before: 0.812 / 0.723, 0.916 / 0.835).
+# The floors catch a regression; the F1 target is not met yet on this scenario.
+FLOORS = {"road_sign": (0.89, 0.78), "shop_sign": (0.90, 0.82)}  # (mAP50, F1)
 
 
 def _msg(report, name):

@@ -227,6 +227,22 @@ def test_repeat_factor_sampling():
     assert repeat_factors(samples, 3, 0.0).tolist() == [1.0] * 10
 
 
+def test_min_side_after_augment_drops_only_the_signs_made_too_small():
+    import dataclasses
+
+    from shared.detector.model import default_meta
+    from shared.detector.train import _apply_min_side
+
+    meta = dataclasses.replace(default_meta(["road_sign", "shop_sign", "ground_vehicle"], (640, 480)),
+                               min_side_per_640_px={"road_sign": 12.0, "shop_sign": 12.0})
+    boxes = np.array([[0, 0, 11.9, 30], [0, 0, 12, 12], [5, 5, 10, 10], [0, 0, 40, 20]], float)
+    b, c = _apply_min_side(boxes, np.array([0, 1, 2, 1]), meta)
+    assert c.tolist() == [1, 2, 1] and b[0].tolist() == [0, 0, 12, 12]  # ground_vehicle has no minimum
+    small = dataclasses.replace(meta, input_size=(320, 240))  # the rule is per 640 px of input width
+    assert _apply_min_side(np.array([[0, 0, 6, 6]], float), np.array([0]), small)[1].tolist() == [0]
+    assert TrainConfig(data="x", out="y").min_side_after_augment is False  # the older recipes' behaviour
+
+
 def test_calibrated_thresholds_and_min_side_are_carried_and_used(trained, onnx_path, tiny, tmp_path, capsys):
     import dataclasses
 

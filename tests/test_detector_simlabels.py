@@ -3,6 +3,7 @@ too small, seen edge-on or mostly hidden are not labelled) and the still views o
 ``sitl.simviews``."""
 
 import numpy as np
+import pytest
 
 from shared.detector.labels import read_yolo_labels
 from sitl.assets import SIGN_ID0, VEHICLE_ID0
@@ -67,3 +68,12 @@ def test_simviews_writes_labelled_views_deterministically(tmp_path):
         n += len(c)
     assert n == a["road_sign"] + a["shop_sign"]
     assert "train: images/train" in (tmp_path / "a" / "data.yaml").read_text()
+
+
+def test_simviews_other_pans(tmp_path):
+    c = write_views(tmp_path, seed=1, preset="street", other_fraction=1.0, max_scenes=1, pans_deg=(-50, 50))
+    assert c["views"] == 4 * 3 * 2
+    stems = [f.stem for f in (tmp_path / "images" / "train").glob("*.jpg")]
+    assert stems and all(s.endswith(("_040", "_140")) for s in stems)  # pan + 90 in the name
+    with pytest.raises(ValueError):
+        write_views(tmp_path / "x", seed=1, pans_deg=(10.5,), max_scenes=1)

@@ -98,7 +98,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                       batch=args.batch, lr=args.lr, seed=args.seed, augment=not args.no_augment,
                       val_max_images=args.val_max, progress=not args.no_progress,
                       repeat_threshold=args.repeat_threshold, min_side=args.min_side or {},
-                      calibrate=not args.no_calibrate, init=args.init)
+                      calibrate=not args.no_calibrate, init=args.init,
+                      min_side_after_augment=args.min_side_after_augment)
     if args.threads:
         import torch
 
@@ -250,6 +251,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--min-side", type=_min_side, default=None, metavar="CLASS=PX[,CLASS=PX]",
                     help="the labels' minimum shorter box side per class, px per 640 px of frame width; stored in "
                          "the model, whose detections then follow the same rule (e.g. road_sign=12,shop_sign=12)")
+    tr.add_argument("--min-side-after-augment", action="store_true",
+                    help="apply --min-side to the boxes after scale augmentation and cropping as well (a sign "
+                         "made smaller than the rule is no longer a positive)")
     tr.add_argument("--init", default=None, metavar="MODEL.pt",
                     help="start from this checkpoint's weights (same classes and architecture; fine-tuning)")
     tr.add_argument("--no-calibrate", action="store_true",

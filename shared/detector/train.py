@@ -62,6 +62,10 @@ class TrainConfig:
     # model so that its detections follow it too (see ModelMeta.min_side_per_640_px)
     min_side: dict = field(default_factory=dict)
     calibrate: bool = True  # choose per-class confidence thresholds on the whole val split at the end
+    # apply ``min_side`` to the boxes after augmentation and cropping too: a sign that scaling or a crop
+    # border made smaller than the labels' rule is no longer a positive (the rule's frames do not label
+    # it either); off in the recipes before 2026-12-13
+    min_side_after_augment: bool = False
     init: str | None = None  # start from this checkpoint's weights (same classes and architecture); fresh optimiser
     aug: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -112,6 +116,16 @@ def _crop(img, boxes, classes, crop_wh, rng, min_visible):
     return out, boxes, classes
 
 
+def _apply_min_side(boxes, classes, meta: ModelMeta):
+    """Drop the boxes (network-input px) whose shorter side is under their class's minimum
+    (``ModelMeta.min_side_per_640_px``, here per 640 px of network input width: the size at which the
+    network sees them)."""
+    mins = np.array([meta.min_side_px(n, meta.input_size[0]) for n in meta.class_names])
+    side = np.minimum(boxes[:, 2] - boxes[:, 0], boxes[:, 3] - boxes[:, 1])
+    keep = side >= mins[classes]
+    return boxes[keep], classes[keep]
+
+
 def make_example(sample: Sample, meta: ModelMeta, cfg: TrainConfig, rng: np.random.Generator | None):
     """One training example: letterbox, augment (when ``rng``), crop, targets."""
     img = read_image(sample.image_path)
@@ -124,6 +138,8 @@ def make_example(sample: Sample, meta: ModelMeta, cfg: TrainConfig, rng: np.rand
         if cfg.crop:
             img, boxes, classes = _crop(img, boxes, classes, cfg.crop, rng, cfg.aug.min_visible)
         img = photometric(img, rng, cfg.aug, boxes)
+        if cfg.min_side_after_augment and meta.min_side_per_640_px and len(boxes):
+            boxes, classes = _apply_min_side(boxes, classes, meta)
     hh, ww = img.shape[:2]
     heat, reg, mask = build_targets(boxes, classes, meta.num_classes, (hh // meta.stride, ww // meta.stride),
                                     meta.stride)

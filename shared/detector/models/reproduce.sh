@@ -25,6 +25,13 @@ i=0; for seed in 1 2 3 5 6 7 8 10 11 12 14 15; do
   .venv/bin/python -m sitl.simviews --out $V/v${seed}_$p --seed $seed --preset $p
 done
 for p in street dark; do .venv/bin/python -m sitl.simviews --out $V/val4_$p --seed 4 --preset $p; done
+# 2b. (stage C) more views of the same worlds at six other pans, presets one on from 2.'s; seed 4's in all presets
+P6=-50,-30,-10,10,30,50; i=1; for seed in 1 2 3 5 6 7 8 10 11 12 14 15; do
+  p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
+  .venv/bin/python -m sitl.simviews --out $W/views_c/w${seed}_$p --seed $seed --preset $p --pans=$P6
+done
+for p in street occluded dark; do .venv/bin/python -m sitl.simviews --out $W/views_c/val4_$p --seed 4 --preset $p --pans=$P6; done
+.venv/bin/python -m sitl.simviews --out $W/views_c/val4_occluded_p5 --seed 4 --preset occluded
 
 # 3. data.yaml files
 { echo "path: $D"; echo "train:"
@@ -36,6 +43,11 @@ for p in street dark; do .venv/bin/python -m sitl.simviews --out $V/val4_$p --se
     v7_dark v8_street; do echo "  - views/$v/images"; done  # this order (the sample order)
   echo "val:"; for p in street occluded dark; do echo "  - data/val_${p}_4/labels/images"; done
   echo "  - views/val4_street/images"; echo "  - views/val4_dark/images"; echo "$N"; } > $W/train_b.yaml
+{ echo "path: $W"; sed -n '/^train:/,/^val:/p' $W/train_b.yaml | sed '$d'
+  for v in w1_occluded w2_dark w3_street w5_occluded w6_dark w7_street w8_occluded w10_dark w11_street w12_occluded \
+    w14_dark w15_street; do echo "  - views_c/$v/images"; done
+  sed -n '/^val:/,/^names/p' $W/train_b.yaml | sed '$d'
+  for v in val4_street val4_occluded val4_dark val4_occluded_p5; do echo "  - views_c/$v/images"; done; echo "$N"; } > $W/train_c.yaml
 for p in street occluded dark; do for v in ground uav; do
   ls $D/test_${p}_9/labels/images/*/${v}_*.jpg > $D/test_${p}_$v.txt
   printf "path: $D\ntest: test_${p}_$v.txt\n$N\n" > $D/test_${p}_$v.yaml
@@ -43,7 +55,7 @@ done; done
 for v in ground uav; do cat $D/test_*_$v.txt > $D/test_all_$v.txt; printf "path: $D\ntest: test_all_$v.txt\n$N\n" > $D/test_all_$v.yaml; done
 printf "path: $D\ntest:\n  - test_street_9/labels/images\n  - test_occluded_9/labels/images\n  - test_dark_9/labels/images\n$N\n" > $D/test_all.yaml
 
-# 4. training: A = the previous model fine-tuned on the relabelled scenarios; B = A on scenarios + views
+# 4. training: A = the previous model fine-tuned on the relabelled scenarios; B = A on scenarios + views; C below
 git show 92f44f8:shared/detector/models/signs.pt > $W/init_92f44f8.pt
 $T train --data $D/train.yaml --out $W/stageA.pt --init $W/init_92f44f8.pt --epochs 5 --imgsz 640,480 \
   --crop 256,192 --batch 8 --lr 2e-3 --seed 0 --val-max 120 --repeat-threshold 0.4 --threads 1 \
@@ -51,12 +63,16 @@ $T train --data $D/train.yaml --out $W/stageA.pt --init $W/init_92f44f8.pt --epo
 $T train --data $W/train_b.yaml --out $W/signs_b.pt --init $W/stageA.pt --epochs 3 --imgsz 640,480 \
   --crop 256,192 --batch 8 --lr 1.5e-3 --seed 0 --val-max 160 --repeat-threshold 0.4 --threads 1 \
   --min-side road_sign=12,shop_sign=12
+# C = B (as shipped before 2026-12-13) on B's data + the views of 2b., with the size rule applied after augmentation
+$T train --data $W/train_c.yaml --out $W/signs_c.pt --init $W/signs_b.pt --epochs 5 --imgsz 640,480 \
+  --crop 256,192 --batch 8 --lr 1e-3 --seed 0 --val-max 240 --repeat-threshold 0.4 --threads 1 \
+  --min-side road_sign=12,shop_sign=12 --min-side-after-augment
 # (train ends by choosing per-class confidence thresholds at the F1 peak on the whole val split)
 
-# 5. ship: detections under 10 px per 640 px are dropped (a little under the labels' 12 px, for the box-size
-#    error there; chosen on val), thresholds re-chosen with that filter on val; then measure
-cp $W/signs_b.pt shared/detector/models/signs.pt
-$T calibrate --model shared/detector/models/signs.pt --data $W/train_b.yaml --min-side road_sign=10,shop_sign=10
+# 5. ship: detections under 10 px (road_sign) / 11 px (shop_sign) per 640 px are dropped (a little under the labels'
+#    12 px, for the box-size error there; chosen on val), thresholds re-chosen with that filter on val; then measure
+cp $W/signs_c.pt shared/detector/models/signs.pt
+$T calibrate --model shared/detector/models/signs.pt --data $W/train_c.yaml --min-side road_sign=10,shop_sign=11
 $T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
 for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
   $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_$s
