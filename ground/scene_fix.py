@@ -208,6 +208,13 @@ class SceneFixer:
 
     def _fix_from_sizes(self, t_s: float, scene_id: str, sized: list, heading, ref_heading) -> SceneFix | None:
         """Eq. 8 on size ranges (no resection: their range errors are too large to fix a heading)."""
+        return self._eq8_fix(t_s, scene_id, [r for r, _ in sized], heading, ref_heading, "eq8_size",
+                             [sz for _, sz in sized])
+
+    def _eq8_fix(self, t_s: float, scene_id: str, ranged: list[RangedFeature], heading, ref_heading, method: str,
+                 range_sigmas_m=None) -> SceneFix | None:
+        """Eq. 8 (mean over the features) with the EKF's heading, or the reference photo's when the
+        EKF has none, and its covariance (depth noise, or ``range_sigmas_m``)."""
         c = self.cfg
         use = heading if heading is not None else ref_heading
         if use is None:
@@ -215,15 +222,15 @@ class SceneFixer:
             return None
         yaw, s_yaw = use
         s_yaw = max(float(s_yaw), math.radians(c.sigma_heading_deg) if heading is not None else 0.0)
-        z = np.array([r.depth_m for r, _ in sized])
-        xb = np.array([r.lateral_m for r, _ in sized])
-        L = np.array([r.landmark_en_m for r, _ in sized])
+        z = np.array([r.depth_m for r in ranged])
+        xb = np.array([r.lateral_m for r in ranged])
+        L = np.array([r.landmark_en_m for r in ranged])
         e, n = mean_eq8_position_en(L, z, xb, yaw)
         cov = eq8_fix_covariance_ne(z, xb, yaw, s_yaw, c.depth_sigma_at_1m_m, c.sigma_floor_m,
-                                    range_sigmas_m=[sz for _, sz in sized])
-        hdg = ref_heading
+                                    range_sigmas_m=range_sigmas_m)
+        hdg = ref_heading  # an independent, absolute heading observation: fused as such
         return SceneFix(t_s, np.array([n, e]), cov, None if hdg is None else hdg[0], None if hdg is None else hdg[1],
-                        "eq8_size", scene_id, len(sized), tuple(z))
+                        method, scene_id, len(ranged), tuple(z))
 
     def _reference_heading(self, res, frame: Frame) -> tuple | None:
         """(heading_rad, sigma_rad) of the camera from the reference photo + homography."""
@@ -256,14 +263,4 @@ class SceneFixer:
                     return SceneFix(t_s, np.array([n, e]), cov, cam.heading_rad, s_hdg, "resection", scene_id,
                                     len(ranged), tuple(z))
                 self.counts["resection_residual"] += 1
-        use = heading if heading is not None else ref_heading
-        if use is None:
-            self.counts["no_heading"] += 1
-            return None
-        yaw, s_yaw = use
-        s_yaw = max(float(s_yaw), math.radians(c.sigma_heading_deg) if heading is not None else 0.0)
-        e, n = mean_eq8_position_en(L, z, xb, yaw)
-        cov = eq8_fix_covariance_ne(z, xb, yaw, s_yaw, c.depth_sigma_at_1m_m, c.sigma_floor_m)
-        hdg = ref_heading  # an independent, absolute heading observation: fused as such
-        return SceneFix(t_s, np.array([n, e]), cov, None if hdg is None else hdg[0], None if hdg is None else hdg[1],
-                        "eq8", scene_id, len(ranged), tuple(z))
+        return self._eq8_fix(t_s, scene_id, ranged, heading, ref_heading, "eq8")
