@@ -136,6 +136,22 @@ def _conformance_cell(res: dict, faults) -> str:
     return "FAIL"
 
 
+def recovery_s(run_dir: Path, vehicle: str, t_return_s: float, max_error_m: float) -> float | None:
+    """Seconds from ``t_return_s`` (a link back) to the first estimate ``vehicle``'s autopilot took
+    as a fix (GPS_INPUT fix_type 3 / vision) within ``max_error_m`` of the truth; None if none came."""
+    import numpy as np
+
+    from sitl.evaluate import estimates_ne_m, load_run, read_tlog, read_truth
+
+    run = load_run(run_dir)
+    origin, epoch_us, truth = read_truth(run_dir / run.get("scenario_dir", "scenario"))
+    t, p = estimates_ne_m(read_tlog(run_dir / run["vehicles"][vehicle]["autopilot_tlog"], epoch_us), origin)
+    for ti, pi in zip(t, p, strict=True):
+        if ti >= t_return_s and float(np.hypot(*(pi - truth.at(vehicle, ti)))) <= max_error_m:
+            return float(ti - t_return_s)
+    return None
+
+
 def closed_loop_table(duration_s: float, out_root: Path) -> None:
     from sitl.demo_run import DemoConfig, DemoRun, ensure_database, evaluate_run, prepare_scenario
     from sitl.faults import FaultConfig
@@ -167,7 +183,12 @@ def closed_loop_table(duration_s: float, out_root: Path) -> None:
         return evaluate_run(out), crashed
 
     lossy = FaultConfig(drop=0.10, jitter_s=0.05)
-    cut = FaultConfig(cuts_s=((duration_s / 2, duration_s / 2 + 5.0),))
+    # the cut falls inside the UAV's longest GPS-denied window, where it needs the ground's FOLLOW_TARGET
+    from sitl.scenario import gps_denied_windows
+
+    w0, w1 = max(gps_denied_windows(duration_s), key=lambda w: w[1] - w[0], default=(duration_s / 2, duration_s))
+    cut_s = (w0 + 1.0, w0 + 6.0) if w1 - w0 >= 7.0 else (duration_s / 2, duration_s / 2 + 5.0)
+    cut = FaultConfig(cuts_s=(cut_s,))
 
     def camera_unplugged(run_):
         t = run_.t_s
@@ -202,6 +223,13 @@ def closed_loop_table(duration_s: float, out_root: Path) -> None:
               f"{_conformance_cell(res, faults):>8} {crashed or '-'}")
         if i == 0:
             ref = (g.get("median_error_m"), u.get("median_error_m"))
+            p95 = (g.get("p95_error_m"), u.get("p95_error_m"))
+        if name == "link cut 5 s" and ref is not None:
+            back = cut_s[1]
+            rec = {v: recovery_s(out_root / f"case{i}", v, back, max(lim or 0.0, 1.0))
+                   for v, lim in (("ground", p95[0]), ("uav", p95[1]))}
+            print(f"{'':<30} after the link came back at {back:g} s: first fix within the clean run's p95 after "
+                  + ", ".join(f"{v} {'-' if r is None else f'{r:.2f} s'}" for v, r in rec.items()) + " (goal <= 1 s)")
         elif i == 1 and ref and None not in ref and g.get("median_error_m") is not None \
                 and u.get("median_error_m") is not None:
             print(f"{'':<30} (ok* = only rate gaps, made by the link's drops at the receiver)")

@@ -143,7 +143,8 @@ class GroundApp:
         self._last_uav_fix_s: float | None = None
         self._pending_latency: deque = deque(maxlen=64)  # (t_frame_arrival_s, stage times) awaiting output
         self.latencies: deque = deque(maxlen=5000)  # (frame -> MAVLink s, {stage: s})
-        self.published: deque = deque(maxlen=100_000)  # (now_s, PositionEstimate)
+        self.published: deque = deque(maxlen=3000)  # (now_s, PositionEstimate): the last 10 min at 5 Hz
+        self.published_count = 0
         self._stop = threading.Event()
         self._rejected_logged: set[str] = set()
         self.last_outcome = None
@@ -304,6 +305,7 @@ class GroundApp:
         if out_due:
             self.output.publish(est, origin, reset_counter)
             self.published.append((now_s, est))
+            self.published_count += 1
             t_done = time.perf_counter()
             while self._pending_latency:
                 t_arr, times = self._pending_latency.popleft()

@@ -781,7 +781,7 @@ class GroundTarget(ReplayTarget):
         c = app.estimator.counts
         out = [f"ground: scene fixes {c.get('scene_accepted', 0)} (refused {c.get('scene_rejected', 0)}), "
                f"UAV fixes {c.get('uav_accepted', 0)}, frames {app.counts.get('frames', 0)}, "
-               f"estimates published {len(app.published)}"]
+               f"estimates published {app.published_count}"]
         if not app.published:
             out.append("ground: no scene fixes and no UAV fixes: nothing sent to the autopilot but HEARTBEAT")
         return out
