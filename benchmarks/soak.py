@@ -1,8 +1,14 @@
-"""Soak: both processes in closed loop for a long simulated time (default 1 h, faster than real
+"""Soak: both processes in closed loop for a long simulated time (default 20 min, faster than real
 time), reporting the process's resident memory and the length of every buffer the two processes
 keep, so that growth shows up as a number, not as a crash on the vehicle after a day.
 
-    python -m benchmarks.soak [--duration-s 3600] [--ground-fps 0.5] [--uav-fps 1] [--dt-s 0.02]
+    python -m benchmarks.soak [--duration-s 1200] [--ground-fps 0.5] [--uav-fps 1] [--dt-s 0.02]
+
+Measured (2026-12-13, 1200 s simulated in 126 s of loop, 9.5x real time): RSS 499 -> 500 MB from
+360 to 720 s, one 16 MB step near 800 s (the recogniser's photo cache reaching scenes it had not
+seen), then flat to 517 MB at 1200 s; every buffer below its cap. The 1 h run waits on the
+scenario generator, which is super-linear in duration (1200 s took 7.5 min to generate, 3600 s
+had written no frame after 19 min; its truth simulation alone is linear: 3.5 s per 300 s).
 
 The simulator's own recorders (what the fake autopilots received, the timeline) are emptied at
 every sample so that the memory reported is the product's. Frames are rendered at low rates to
@@ -50,11 +56,11 @@ def buffers(run) -> dict[str, int]:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m benchmarks.soak", description=__doc__.splitlines()[0])
-    p.add_argument("--duration-s", type=float, default=3600.0, help="simulated seconds (default 3600)")
+    p.add_argument("--duration-s", type=float, default=1200.0, help="simulated seconds (default 1200)")
     p.add_argument("--ground-fps", type=float, default=0.5)
     p.add_argument("--uav-fps", type=float, default=1.0)
     p.add_argument("--dt-s", type=float, default=0.02, help="simulation step (default 0.02 s)")
-    p.add_argument("--sample-s", type=float, default=300.0, help="simulated seconds between samples")
+    p.add_argument("--sample-s", type=float, default=120.0, help="simulated seconds between samples")
     p.add_argument("--out", type=Path, default=None, help="run folder (default: a temporary one)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.ERROR)
