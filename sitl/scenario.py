@@ -187,7 +187,8 @@ def track_with_gimbal(truth: Truth, rate_timeout_s: float | None = 3.0, command_
 def ground_camera_pose(truth: Truth, k: int) -> CameraPose:
     p = truth.ground_pos_enu[k].copy()
     p[2] += CAMERA_HEIGHT_M
-    return CameraPose(p, float(truth.ground_cam_yaw_rad[k]), 0.0, 0.0)
+    yaw = float(np.mod(truth.ground_yaw_rad[k] + truth.ground_pan_rad[k], 2 * np.pi))  # = ground_cam_yaw_rad[k]
+    return CameraPose(p, yaw, 0.0, 0.0)
 
 
 def uav_camera_pose(truth: Truth, k: int) -> CameraPose:
@@ -494,13 +495,14 @@ def write_truth_csv(path: Path, truth: Truth, origin: GeodeticOrigin, every: int
     buf = io.StringIO()
     buf.write(",".join(TRUTH_COLUMNS) + "\n")
     gp, gv, up, uv = truth.ground_pos_enu, truth.ground_vel_enu, truth.uav_pos_enu, truth.uav_vel_enu
+    cam_yaw = truth.ground_cam_yaw_rad  # a computed array: once, not per row (that was O(n^2))
     for j, k in enumerate(idx):
         t = float(truth.t_s[k])
         buf.write(
             f"{t:.3f},{telemetry.time_usec(t)},{glat[j]:.9f},{glon[j]:.9f},{galt[j]:.4f},{gp[k, 0]:.4f},{gp[k, 1]:.4f},"
             f"{gp[k, 2]:.4f},{gv[k, 0]:.4f},{gv[k, 1]:.4f},{gv[k, 2]:.4f},0.000000,0.000000,"
             f"{truth.ground_yaw_rad[k]:.6f},"
-            f"{truth.ground_cam_yaw_rad[k]:.6f},{truth.ground_pan_rad[k]:.6f},{int(truth.ground_stopped[k])},"
+            f"{cam_yaw[k]:.6f},{truth.ground_pan_rad[k]:.6f},{int(truth.ground_stopped[k])},"
             f"{ulat[j]:.9f},{ulon[j]:.9f},{ualt[j]:.4f},{up[k, 0]:.4f},{up[k, 1]:.4f},{up[k, 2]:.4f},"
             f"{uv[k, 0]:.4f},{uv[k, 1]:.4f},{uv[k, 2]:.4f},{truth.uav_roll_rad[k]:.6f},{truth.uav_pitch_rad[k]:.6f},"
             f"{truth.uav_yaw_rad[k] % (2 * math.pi):.6f},{truth.gimbal_roll_rad[k]:.6f},"
