@@ -4,16 +4,10 @@ keep, so that growth shows up as a number, not as a crash on the vehicle after a
 
     python -m benchmarks.soak [--duration-s 1200] [--ground-fps 0.5] [--uav-fps 1] [--dt-s 0.02]
 
-Measured (2026-12-13, 1200 s simulated in 126 s of loop, 9.5x real time): RSS 499 -> 500 MB from
-360 to 720 s, one 16 MB step near 800 s (the recogniser's photo cache reaching scenes it had not
-seen), then flat to 517 MB at 1200 s; every buffer below its cap. The 1 h run waits on the
-scenario generator, which is super-linear in duration (1200 s took 7.5 min to generate, 3600 s
-had written no frame after 19 min; its truth simulation alone is linear: 3.5 s per 300 s).
-
-The simulator's own recorders (what the fake autopilots received, the timeline) are emptied at
-every sample so that the memory reported is the product's. Frames are rendered at low rates to
-keep the run short; everything else (telemetry at its rates, IMU, the EKFs, the links, health) runs
-as in the demo. Not a test: no assertions, a table and the growth per hour after the warm-up.
+Measured (2026-12-13): 3600 s simulated in 447 s (8x real time): RSS 799 -> 802 MB from 600 to
+2400 s, one 17 MB step near 2700 s, flat to 820 MB at 3600 s; a 1200 s run had one 16 MB step near
+800 s and was flat otherwise (the allocator or the recogniser's photo cache, not a buffer: every
+buffer stayed under its cap).
 """
 
 from __future__ import annotations
