@@ -30,11 +30,11 @@ from collections import Counter, deque
 from ground.config import GroundConfig
 from ground.estimator import GroundEstimator
 from ground.odometry import DepthOdometer
-from ground.output import AutopilotOutput, SafeSender
+from ground.output import SafeSender
 from ground.partner import decode_camera_tracking_geo_status, follow_target_fields, should_send_follow_target
 from ground.scene_fix import SceneFixer, load_reference_poses
 from ground.sources import ReconnectingCamera, open_camera_factory
-from shared.autopilot_feed import FixHealth
+from shared.autopilot_feed import AutopilotFeed, FixHealth
 from shared.config import describe_config
 from shared.health import HealthReporter, HealthSnapshot
 from shared.link import MavLink, SystemClock
@@ -129,7 +129,7 @@ class GroundApp:
         self.unix = UnixTime(self.clock)
         self.ap_send = SafeSender(self.autopilot_link, "autopilot")
         self.partner_send = SafeSender(self.partner_link, "partner") if self.partner_link is not None else None
-        self.output = AutopilotOutput(self.ap_send, ap.mode, ap.target_system, ap.satellites_visible)
+        self.output = AutopilotFeed(self.ap_send, ap.mode, ap.target_system, ap.satellites_visible)
         self.lock = threading.RLock()
         self.counts: Counter = Counter()
         self.frame_index = 0
@@ -165,7 +165,7 @@ class GroundApp:
         if reboots != self._ap_reboots:
             self._ap_reboots = reboots
             log.warning("autopilot rebooted: announcing the origin again")
-            self.output.autopilot_rebooted()
+            self.output.reset()
         if self.partner_link is None:
             return
         try:

@@ -476,7 +476,7 @@ class GroundEstimator:
         """An independent scene fix against a provisional start: agreeing (position and heading with
         the state) confirms it and is fused; disagreeing restarts the filter on it, still provisional."""
         e = self.ekf
-        if getattr(self, "_after_blind", False) and heading is not None:
+        if self._after_blind and heading is not None:
             self._after_blind = False
             self.counts["provisional_restarts"] += 1
             self.reset_counter += 1

@@ -4,12 +4,14 @@ SET_GPS_GLOBAL_ORIGIN.
 
 This is the link boundary: the builders take a :class:`PositionEstimate` in SI units and return a
 dict of MAVLink fields (degE7, mm, cdeg, cm/s where the message says so), named exactly as the
-MAVLink XML names them, so an adapter can call ``mav.<msg>_encode(**fields)``. No I/O here.
+MAVLink XML names them, so an adapter can call ``mav.<msg>_encode(**fields)``. No I/O here:
+:class:`AutopilotFeed` sends through a callable the process gives it.
 A NaN or infinity in an estimate is refused with ``ValueError``: no NaN is ever sent.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass
 from enum import IntEnum
@@ -19,6 +21,8 @@ import numpy as np
 from shared import units
 from shared.rotations import R_ned_from_body_euler, quat_from_euler
 from shared.validation import as_vector, require_finite
+
+log = logging.getLogger(__name__)
 
 GPS_EPOCH_UNIX_S = 315_964_800  # 1980-01-06T00:00:00Z
 GPS_LEAP_SECONDS = 18  # GPS - UTC since 2017-01-01
@@ -268,3 +272,65 @@ def set_gps_global_origin_fields(target_system: int, lat_deg: float, lon_deg: fl
         "altitude": units.mm_from_m(alt_amsl_m),
         "time_usec": int(t_boot_us),
     }
+
+
+def all_finite(fields: dict) -> bool:
+    """True when no float in a MAVLink field dict (scalars and arrays) is NaN or infinite."""
+    for v in fields.values():
+        for x in v if isinstance(v, (list, tuple)) else [v]:
+            if isinstance(x, float) and not math.isfinite(x):
+                return False
+    return True
+
+
+class AutopilotFeed:
+    """One estimate per :meth:`publish` to an autopilot's EKF, in the configured ``mode``:
+    ``gps_input``, ``vision`` (VISION_POSITION_ESTIMATE after SET_GPS_GLOBAL_ORIGIN), ``odometry``
+    (ODOMETRY frame 20 / child 12, which ArduPilot prefers; an estimate without a velocity goes
+    out as VISION_POSITION_ESTIMATE) or ``none``. Both processes feed their autopilot with it.
+
+    ``send(name, fields)`` is the link adapter (the I/O lives there); it returns False when the
+    message did not go out (None or True: sent). A field set with a NaN / infinity is refused and
+    counted (``refused``), never sent; the origin counts as announced only once it went out, and
+    :meth:`reset` (the autopilot rebooted: its EKF lost the origin) announces it again."""
+
+    def __init__(self, send, mode: str, target_system: int, satellites_visible: int = 10) -> None:
+        self._send = send
+        self.mode = mode
+        self.target_system = target_system
+        self.gps_config = GpsInputConfig(satellites_visible=satellites_visible)
+        self.origin_sent = False
+        self.sent = 0
+        self.refused = 0
+
+    def reset(self) -> None:
+        """After an autopilot reboot its EKF has no origin any more."""
+        self.origin_sent = False
+
+    def _checked_send(self, name: str, fields: dict) -> bool:
+        if not all_finite(fields):
+            self.refused += 1
+            log.error("%s with a non-finite field not sent: %s", name, fields)
+            return False
+        if self._send(name, fields) is False:
+            return False
+        self.sent += 1
+        return True
+
+    def publish(self, est: PositionEstimate, origin, reset_counter: int = 0) -> None:
+        """``origin``: the local frame's origin (lat_deg, lon_deg, alt_m attributes) announced for
+        the vision modes; ``reset_counter``: increments on relocalisation jumps."""
+        if self.mode == "gps_input":
+            self._checked_send("GPS_INPUT", gps_input_fields(est, self.gps_config))
+            return
+        if self.mode not in ("vision", "odometry"):
+            return
+        if not self.origin_sent:
+            self.origin_sent = self._checked_send("SET_GPS_GLOBAL_ORIGIN", set_gps_global_origin_fields(
+                self.target_system, origin.lat_deg, origin.lon_deg, origin.alt_m, est.t_boot_us))
+            if not self.origin_sent:
+                return
+        if self.mode == "odometry" and est.vel_ned_mps is not None:
+            self._checked_send("ODOMETRY", odometry_fields(est, reset_counter))
+        else:
+            self._checked_send("VISION_POSITION_ESTIMATE", vision_position_estimate_fields(est, reset_counter))

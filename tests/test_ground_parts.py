@@ -20,11 +20,11 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 from ground.camera import CameraUnavailable, ImuSample  # noqa: E402
 from ground.config import GroundConfig, load_ground_config  # noqa: E402
 from ground.estimator import CameraClock, GroundEstimator, UavFix  # noqa: E402
-from ground.output import AutopilotOutput, SafeSender  # noqa: E402
+from ground.output import SafeSender  # noqa: E402
 from ground.partner import decode_camera_tracking_geo_status, follow_target_fields  # noqa: E402
 from ground.scene_fix import SceneFix  # noqa: E402
 from ground.sources import ReconnectingCamera  # noqa: E402
-from shared.autopilot_feed import FixHealth, PositionEstimate  # noqa: E402
+from shared.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
 from shared.config import ConfigError  # noqa: E402
 from shared.geodesy import geodetic_from_ned  # noqa: E402
 from shared.ground_ins import GroundInsEkf  # noqa: E402
@@ -307,17 +307,25 @@ def test_sender_counts_a_dead_link_and_refuses_nan():
 
 def test_vision_mode_announces_the_origin_first_and_again_after_a_reboot():
     link = _ListLink()
-    out = AutopilotOutput(SafeSender(link, "ap"), "vision", 2)
+    out = AutopilotFeed(SafeSender(link, "ap"), "vision", 2)
     from shared.geodesy import GeodeticOrigin
 
     o = GeodeticOrigin(32.06, 118.79, 10.0)
     out.publish(_estimate(), o, 0)
     out.publish(_estimate(), o, 0)
-    out.autopilot_rebooted()
+    out.reset()
     out.publish(_estimate(), o, 1)
     vpe, origin = "VISION_POSITION_ESTIMATE", "SET_GPS_GLOBAL_ORIGIN"
     assert [n for n, _ in link.sent] == [origin, vpe, vpe, origin, vpe]
     assert link.sent[-1][1]["reset_counter"] == 1
+    # the origin counts as announced only once it went out: a dead link then a live one
+    dead = AutopilotFeed(SafeSender(_DeadLink(), "ap"), "vision", 2)
+    dead.publish(_estimate(), o, 0)
+    assert not dead.origin_sent and dead.sent == 0
+    dead._send = SafeSender(link, "ap")
+    link.sent.clear()
+    dead.publish(_estimate(), o, 0)
+    assert [n for n, _ in link.sent] == [origin, vpe] and dead.sent == 2
 
 
 def test_default_config_is_self_consistent():
