@@ -8,7 +8,7 @@ import pytest
 
 from shared.scene_geometry import centroid_geodetic
 from shared.scenedb.build import FeatureSpec, PhotoSpec, build_database
-from shared.scenedb.matching import project_px
+from shared.scenedb.matching import MatchConfig, project_px
 from shared.scenedb.recognise import (
     AMBIGUOUS,
     BELOW_THRESHOLD,
@@ -140,6 +140,50 @@ def test_detector_boxes_restrict_keypoints(synth):
     assert not empty_box.fix and empty_box.reason == NO_FEATURES
 
 
+def test_box_fallback_whole_frame(synth):
+    """A detector box on a sign-less corner gives no fix; with the fallback the whole frame does,
+    and a frame that fixes on no path keeps the boxes' reason and reports the time of every pass."""
+    scenes, specs, rec = synth
+    s = scenes[4]
+    wrong_box = [(0, 0, 40, 40)]
+    assert not rec.recognise(s.image_bgr, boxes_px=wrong_box).fix
+    with Recogniser(rec.db, RecogniserConfig(box_fallback_whole_frame=True)) as fb:
+        r = fb.recognise(s.image_bgr, boxes_px=wrong_box)
+        assert r.fix and r.scene_id == "s4"
+        grey = np.full((480, 640, 3), 90, np.uint8)
+        plain = fb.recognise(grey, boxes_px=wrong_box)
+        assert not plain.fix and plain.reason == NO_FEATURES and plain.n_query_keypoints == 0
+        boxed = fb.recognise(s.image_bgr, boxes_px=[s.boxes_px[0]])
+        assert boxed.fix and boxed.n_query_keypoints < r.n_query_keypoints  # the boxes first
+
+
+@pytest.mark.parametrize("radius_m", [30.0, 120.0, 300.0])
+def test_cross_scene_backgrounds_match_brute_force(synth, radius_m):
+    """The cross-scene background of each verified photo (its best similarity at other places),
+    as computed for shortlists of any length, equals the pairwise definition: the maximum over
+    every photo whose scene is farther than ``same_place_radius_m`` (60 scenes 55 m apart: at 120 m
+    the two neighbours on each side are the same place; at 300 m, in a shortlist of the first 12
+    scenes, most of a middle scene's best 8 are the same place)."""
+    _, _, rec = synth
+    with Recogniser(rec.db, RecogniserConfig(same_place_radius_m=radius_m)) as r:
+        rng = np.random.default_rng(3)
+        n_all = len(rec.db.photos)
+        for photos in [np.sort(rng.choice(n_all, n, replace=False)) for n in (2, 5, 9, 30, n_all)] + [np.arange(12)]:
+            nq = 50
+            # few distinct values: ties between places, and columns whose best 8 are all one place
+            sims = [np.round(rng.random((nq, 4)), 1) for _ in photos]
+            got = r._backgrounds(photos, None, sims)
+            best = [m.max(axis=1) for m in sims]
+            for i, p in enumerate(photos):
+                si = rec.db.photos[int(p)].scene_index
+                others = [best[j] for j, q in enumerate(photos)
+                          if r._scene_distance_m(si, rec.db.photos[int(q)].scene_index) > radius_m]
+                if not others:
+                    assert got[i] is None
+                else:
+                    np.testing.assert_array_equal(got[i], np.max(others, axis=0))
+
+
 def test_same_sign_at_two_places_is_ambiguous(tmp_path):
     s = render_scene(7, n_signs=1)
     other = render_scene(8, n_signs=1)
@@ -161,6 +205,30 @@ def test_same_sign_at_two_places_is_ambiguous(tmp_path):
     with Recogniser(out2) as rec:
         r = rec.recognise(render_view(s, 1)[0])
         assert r.fix and r.scene_id in ("here", "there")
+
+
+def test_a_sign_that_passes_at_two_places_gives_no_fix(tmp_path):
+    """One sign photographed at two places 1.1 km apart (a chain store's), the second photo from
+    another viewpoint: a frame of it that matches one photo by more than the margin, but passes
+    the other's gate with the same sign, is no fix (it was one before the shared-sign rule)."""
+    s = render_scene(7, n_signs=1)
+    specs = [
+        PhotoSpec(s.image_bgr, "here", 43.0, 11.0, name="a"),
+        PhotoSpec(render_view(s, 51)[0], "there", 43.01, 11.0, name="b"),
+        PhotoSpec(render_scene(8, n_signs=1).image_bgr, "else", 43.02, 11.0, name="c"),
+    ]
+    out = tmp_path / "chain.sqlite"
+    build_database(specs, out, progress=False)
+    frame = render_view(s, 3)[0]
+    with Recogniser(out) as rec:
+        r = rec.recognise(frame)
+        assert not r.fix and r.reason == AMBIGUOUS and r.runner_up_scene_id == "there", (r.reason, r.detail)
+        assert "not distinctive" in r.detail
+        # both photos' features passed, over the margin (115 against 33 inliers measured)
+        best, other = r.candidates[0], r.candidates[1]
+        assert best.scene_id == "here" and best.rank_value >= 2.0 * other.rank_value > 0
+    with Recogniser(out, RecogniserConfig(match=MatchConfig(shared_sign_iou=None))) as rec:
+        assert rec.recognise(frame).scene_id == "here"
 
 
 def test_exhaustive_mode_agrees(synth):

@@ -36,12 +36,20 @@ class MatchConfig:
     orientation kept, scale change within ``max_affine_scale``, anisotropy below ``max_affine_anisotropy``."""
     max_affine_scale: float = 8.0
     max_affine_anisotropy: float = 4.0
+    shared_sign_iou: float | None = 0.3
+    """Recognition: when every sign that fixes the best scene also passes its gate at another place
+    (the features' inlier boxes in the frame overlapping by this IoU), the frame shows a sign both
+    places have (a chain store's) and gives no fix, whatever the margin (None: off). Measured: a
+    held-out view of one QUIKMART fixed the QUIKMART of a scene 2 blocks away (47 against 20
+    inliers, above the margin)."""
 
     def __post_init__(self) -> None:
         if not 0.0 < self.ratio <= 1.0:
             raise ValueError(f"ratio must be in (0, 1], got {self.ratio}")
         if self.ransac_threshold_px <= 0:
             raise ValueError(f"ransac_threshold_px must be > 0, got {self.ransac_threshold_px}")
+        if self.shared_sign_iou is not None and not 0.0 < self.shared_sign_iou <= 1.0:
+            raise ValueError(f"shared_sign_iou must be in (0, 1] or None, got {self.shared_sign_iou}")
         if self.min_matches < 4:
             raise ValueError(f"min_matches must be >= 4 (a homography needs 4), got {self.min_matches}")
 

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic
 from shared.scene_geometry import centroid_geodetic
@@ -75,6 +76,10 @@ class RecogniserConfig:
     """Frames without detector boxes: SIFT for matching runs on the frame downscaled to this
     longest side (None = full resolution); retrieval always uses ``features.detect_max_side_px``."""
     frame_match_max_keypoints: int = 1500
+    box_fallback_whole_frame: bool = False
+    """Frames with detector boxes that give no fix are matched again as a whole frame (the
+    coarse-to-fine path of frames without boxes): a sign the detector missed can still fix the
+    scene. Costs the whole-frame passes on every frame without a fix."""
     cache_photos: int = 4096
     preload: bool = False
 
@@ -181,6 +186,16 @@ def _no_fix(t0: float, reason: str, detail: str, **kw) -> RecognitionResult:
     return RecognitionResult(False, reason, detail, (time.perf_counter() - t0) * 1000.0, **kw)
 
 
+def _iou(a, b) -> float:
+    """Intersection over union of two (x0, y0, x1, y1) boxes."""
+    w = min(a[2], b[2]) - max(a[0], b[0])
+    h = min(a[3], b[3]) - max(a[1], b[1])
+    if w <= 0 or h <= 0:
+        return 0.0
+    inter = w * h
+    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
+
+
 def _in_boxes(xy: np.ndarray, boxes_px, margin_frac: float) -> np.ndarray:
     keep = np.zeros(len(xy), bool)
     for box in boxes_px:
@@ -212,6 +227,8 @@ class Recogniser:
             )
             self._owns_db = True
         self.index = GlobalIndex(self.db.global_matrix)
+        self._near_cache: dict[int, np.ndarray] | None = None
+        self._scene_tree = None
         built = self.db.feature_config
         if built and any(
             built.get(k) != v for k, v in dataclasses.asdict(self.config.features).items() if k in built
@@ -333,24 +350,61 @@ class Recogniser:
             n_cross,
         )
 
+    def _near_scenes(self, scene_index: int) -> np.ndarray:
+        """Indices of the scenes within ``same_place_radius_m`` of ``scene_index`` (itself included):
+        the same place. Chord distances between the scene coordinates at 0 m altitude (a KD-tree
+        over them, built once), equal to the ground distance at this scale."""
+        if self._near_cache is None:
+            ll = self.db.scene_latlon_deg
+            origin = GeodeticOrigin(float(ll[0, 0]), float(ll[0, 1]), 0.0)
+            xyz = np.atleast_2d(enu_from_geodetic(ll[:, 0], ll[:, 1], np.zeros(len(ll)), origin))
+            self._scene_tree = cKDTree(xyz.reshape(len(ll), 3))
+            self._near_cache = {}
+        near = self._near_cache.get(scene_index)
+        if near is None:
+            pts = self._scene_tree.data[scene_index]
+            near = np.asarray(sorted(self._scene_tree.query_ball_point(pts, self.config.same_place_radius_m)),
+                              dtype=np.int64)
+            self._near_cache[scene_index] = near
+        return near
+
     def _backgrounds(self, photos: np.ndarray, q_desc: np.ndarray, sims: list[np.ndarray]) -> list[np.ndarray | None]:
         """Per shortlisted photo, each query descriptor's best similarity to the shortlisted photos
         of *other places* (scenes farther than ``same_place_radius_m``): the cross-scene ratio test
         (``MatchConfig.cross_scene_ratio``) keeps a match only when it is clearly closer than that.
-        A letter, a logo or a chain-store sign that other scenes have too is not distinctive."""
+        A letter, a logo or a chain-store sign that other scenes have too is not distinctive.
+
+        Linear in the shortlist (the exhaustive baseline verifies every photo): per query
+        descriptor the best few photos are kept, and each photo's background is the first of them
+        at another place (all photos only for the descriptors whose best few are all here)."""
         cfg = self.config
-        if cfg.match.cross_scene_ratio is None or len(photos) < 2:
-            return [None] * len(photos)
-        best = [s.max(axis=1, initial=-1.0) for s in sims]
-        scenes = [self.db.photos[int(p)].scene_index for p in photos]
+        n = len(photos)
+        if cfg.match.cross_scene_ratio is None or n < 2:
+            return [None] * n
+        best = np.stack([s.max(axis=1, initial=-1.0) for s in sims])  # (photos, query descriptors)
+        scenes = self.db.photo_scene_index[np.asarray(photos, dtype=np.int64)]
+        k = min(n, 8)
+        top = np.argpartition(-best, k - 1, axis=0)[:k] if k < n else np.repeat(np.arange(n)[:, None], best.shape[1], 1)
+        top = np.take_along_axis(top, np.argsort(-np.take_along_axis(best, top, 0), axis=0, kind="stable"), 0)
+        top_vals = np.take_along_axis(best, top, 0)
+        top_scenes = scenes[top]
+        cols = np.arange(best.shape[1])
+        per_scene: dict[int, np.ndarray | None] = {}
         out: list[np.ndarray | None] = []
-        for _i, si in enumerate(scenes):
-            others = [
-                best[j]
-                for j, sj in enumerate(scenes)
-                if sj != si and self._scene_distance_m(si, sj) > cfg.same_place_radius_m
-            ]
-            out.append(np.max(others, axis=0) if others else None)
+        for si in scenes.tolist():
+            if si not in per_scene:
+                near = self._near_scenes(si)
+                far_rows = ~np.isin(scenes, near)
+                if not far_rows.any():
+                    per_scene[si] = None
+                else:
+                    far_top = ~np.isin(top_scenes, near)
+                    has = far_top.any(axis=0)
+                    bg = np.where(has, top_vals[far_top.argmax(axis=0), cols], -1.0)
+                    if not has.all():
+                        bg[~has] = best[far_rows][:, ~has].max(axis=0)
+                    per_scene[si] = bg
+            out.append(per_scene[si])
         return out
 
     # -- the query -------------------------------------------------------------------------------
@@ -393,7 +447,10 @@ class Recogniser:
         if len(whole) >= cfg.min_query_keypoints or len(local) >= cfg.min_query_keypoints:
             g = project(vlad(whole.root_sift(), self.db.vocabulary), self.db.pca_mean, self.db.pca_components)
             photos, sims = self.index.search(g, cfg.shortlist_k, allowed)
-        res = self._decide(t0, img, local, photos, sims)
+        res = first = self._decide(t0, img, local, photos, sims)
+        if boxes_px is not None and self.db.box_features and cfg.box_fallback_whole_frame and not res.fix:
+            res = self._decide(t0, img, whole, photos, sims)
+            fine_frame = cfg.frame_match_max_side_px != cfg.features.detect_max_side_px
         if fine_frame and not res.fix:
             # Coarse-to-fine: small signs need the frame's full resolution (a second SIFT pass).
             fine = extract_gray(
@@ -408,7 +465,33 @@ class Recogniser:
                 g = project(vlad(whole.root_sift(), self.db.vocabulary), self.db.pca_mean, self.db.pca_components)
                 photos, sims = self.index.search(g, cfg.shortlist_k, allowed)
             res = self._decide(t0, img, fine, photos, sims)
+        if not res.fix and boxes_px is not None and res is not first:
+            # The reason that concerns the detector's boxes, with the time of every pass.
+            return dataclasses.replace(first, latency_ms=(time.perf_counter() - t0) * 1000.0)
         return res
+
+    def _shared_sign(self, best: Candidate, ranked) -> Candidate | None:
+        """The candidate at another place (farther than ``same_place_radius_m``) whose passed
+        features cover every passed feature of ``best`` in the frame (their inlier boxes overlap by
+        ``MatchConfig.shared_sign_iou``), or None. The same sign in the frame then passes its gate at
+        two places: a sign several places have (a chain store's logo), which says nothing about which
+        of them this is, whichever scores higher. None when ``shared_sign_iou`` is None.
+        (Counting the other place's features with ``min_inliers`` inliers under their gate as well
+        removed the last unfenced wrong fix of worlds 3-5, but cost 1-2 correct unfenced fixes per
+        world: benchmarks/README_scenedb.md.)"""
+        iou_min = self.config.match.shared_sign_iou
+        if iou_min is None:
+            return None
+        mine = [f.query_box_px for f in best.features if f.passed and f.query_box_px is not None]
+        if not mine:
+            return None
+        for c in ranked:
+            if c is best or self._scene_distance_m(best.scene_index, c.scene_index) <= self.config.same_place_radius_m:
+                continue
+            theirs = [f.query_box_px for f in c.features if f.passed and f.query_box_px is not None]
+            if theirs and all(any(_iou(a, b) >= iou_min for b in theirs) for a in mine):
+                return c
+        return None
 
     def _decide(self, t0: float, img, local, photos, sims) -> RecognitionResult:
         """Verify the shortlisted ``photos`` against the query keypoints ``local`` and decide."""
@@ -482,6 +565,16 @@ class Recogniser:
                 f"margin below {cfg.scoring.margin_ratio}",
                 runner_up_scene_id=runner.scene_id,
                 runner_up_score=runner.score,
+                **common,
+            )
+        other = self._shared_sign(best, ranked)
+        if other is not None:
+            return no_fix(
+                AMBIGUOUS,
+                f"the sign(s) that fix scene {best.scene_id!r} pass at {other.scene_id!r} too (another place): "
+                "a sign both places have (a chain store's), not distinctive",
+                runner_up_scene_id=other.scene_id,
+                runner_up_score=other.score,
                 **common,
             )
         scene = self.db.scenes[best.scene_index]
