@@ -58,7 +58,8 @@ def _build_recogniser(scene_cfg):
 
     # the recogniser's own resolutions: retrieval at the database's 320 px, matching on the 640x480 frame
     # (or on upsampled detector box crops)
-    rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints))
+    rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints),
+                          box_fallback_whole_frame=scene_cfg.whole_frame_fallback)
     return Recogniser(scene_cfg.database, rc)
 
 

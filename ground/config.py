@@ -67,6 +67,11 @@ class SceneConfig:
     detector_min_confidence: float = 0.0
     """0 = the model's calibrated per-class thresholds (its metadata); > 0 = one threshold for every class."""
     max_keypoints: int = 1000
+    whole_frame_fallback: bool = False
+    """A frame whose detector boxes give no scene is matched again as a whole frame (a sign the
+    detector missed). Off by default: on simulator frames (geofenced) it added 1 correct fix of 283
+    frames on the tuning worlds and 1 of 416 on the held-out ones, for a p50 recognition time of 86
+    instead of 48-51 ms (benchmarks/README_scenedb.md)."""
     geofence_radius_m: float = 80.0
     """Only scenes within this distance of the estimate (plus its uncertainty) are searched; 0 = off."""
     every_n_frames: int = 1
