@@ -103,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--cache-dir", type=Path, default=Path(os.environ.get("TMPDIR", "/tmp")) / "scenefix_bench"
     )
+    p.add_argument("--build-only", action="store_true",
+                   help="build (or find) the cached databases and stop: time the queries in a later run")
     args = p.parse_args(argv)
     limit_blas_threads(1)
     logging.basicConfig(level=logging.WARNING)
@@ -115,6 +117,11 @@ def main(argv: list[str] | None = None) -> int:
         f"scenefix scene recognition latency; OpenCV {cv2.__version__}, {cv2.getNumThreads()} threads, "
         f"{os.cpu_count()} CPUs; queries 640x480; top-k {args.top_k}"
     )
+    if args.build_only:
+        for n in args.sizes:
+            path, build_s = ensure_db(n, args.cache_dir, BuildConfig())
+            print(f"  {n} scenes: {path} ({'cached' if build_s is None else f'built in {build_s:.0f} s'})")
+        return 0
     rows = []
     for j, n in enumerate(args.sizes):
         path, build_s = ensure_db(n, args.cache_dir, BuildConfig())

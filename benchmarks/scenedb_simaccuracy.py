@@ -19,8 +19,10 @@ Protocol (also used by ``tests/test_scenedb_simaccuracy.py``):
 * Reported: correct / eligible (recall), correct / fixes over every query (precision), the wrong
   fixes, and fixes on non-eligible queries (correct or not).
 * Query paths: ``none`` (whole frame, no boxes), ``truth`` (the renderer's boxes of every visible
-  sign, any scene's, as a perfect detector would give) and ``detector`` (the shipped detector's
-  boxes, ``shared.detector.load_detector()``).
+  sign, any scene's, as a perfect detector would give), ``detector`` (the shipped detector's
+  boxes, ``shared.detector.load_detector()``; a frame where it finds nothing is matched whole, as
+  the ground process does) and ``detector_fb`` (the same, and a frame whose boxes give no fix is
+  matched whole too: ``RecogniserConfig.box_fallback_whole_frame``).
 """
 
 from __future__ import annotations
@@ -227,6 +229,8 @@ class Tally:
     wrong: int = 0
     latency_ms: list = field(default_factory=list)
     wrong_names: list = field(default_factory=list)
+    missed: list = field(default_factory=list)
+    """(query, reason, detail) of the covered queries without a correct fix."""
 
     @property
     def recall(self) -> float:
@@ -255,10 +259,11 @@ def query_boxes(q: SimQuery, mode: str, detector=None):
         return None
     if mode == "truth":
         return [s.box_px for s in q.signs]
-    if mode == "detector":
+    if mode in ("detector", "detector_fb"):
         det = detector.detect(q.image_bgr)
         names = det.names()
-        return [tuple(float(v) for v in b) for b, n in zip(det.boxes, names, strict=True) if n != "ground_vehicle"]
+        boxes = [tuple(float(v) for v in b) for b, n in zip(det.boxes, names, strict=True) if n != "ground_vehicle"]
+        return boxes or None  # as ground.scene_fix: no detection -> the whole frame
     raise ValueError(mode)
 
 
@@ -285,6 +290,9 @@ def evaluate(rec: Recogniser, queries: list[SimQuery], mode: str, detector=None,
             t.correct_covered += ok and q.covered
             if not ok:
                 t.wrong_names.append((q.name, res.scene_id, sorted(q.visible_scenes)))
+        if q.covered and not (res.fix and res.scene_id in q.visible_scenes):
+            t.missed.append((q.name, res.reason if not res.fix else "wrong",
+                             res.detail if not res.fix else res.scene_id))
     return t
 
 
@@ -305,6 +313,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-detector", action="store_true")
     p.add_argument("--geofence-m", type=float, default=None, help="also query with a geofence of this radius")
     p.add_argument("--out", default=None, help="folder for the databases (default: a temporary one)")
+    p.add_argument("--modes", nargs="*", default=None, choices=["none", "truth", "detector", "detector_fb"],
+                   help="query paths to run (default: all)")
+    p.add_argument("--misses", action="store_true", help="list the covered queries without a correct fix")
     args = p.parse_args(argv)
     limit_blas_threads(1)
     import tempfile
@@ -317,7 +328,9 @@ def main(argv: list[str] | None = None) -> int:
         from shared.detector.backends import load_detector
 
         detector = load_detector()
-    modes = ["none", "truth"] + (["detector"] if detector is not None else [])
+    modes = ["none", "truth"] + (["detector", "detector_fb"] if detector is not None else [])
+    if args.modes:
+        modes = [m for m in modes if m in args.modes]
     jobs = [(f"world {s} held-out views", generate_world(s), None) for s in seeds]
     scenarios = [] if args.quick else args.scenario
     jobs += [(f"{Path(d).name} ground frames", world_from_scenario(d), d) for d in scenarios]
@@ -329,14 +342,18 @@ def main(argv: list[str] | None = None) -> int:
         sv = survey(world)
         db = build(sv, out / f"w{world.seed}.sqlite")
         qs = ground_queries(sv, folder, args.every) if folder else jitter_queries(sv)
-        with Recogniser(db, RecogniserConfig()) as rec:
+        with Recogniser(db, RecogniserConfig()) as rec, \
+                Recogniser(db, RecogniserConfig(box_fallback_whole_frame=True)) as rec_fb:
             for mode in modes:
                 for gf in [None] + ([args.geofence_m] if args.geofence_m else []):
-                    t = evaluate(rec, qs, mode, detector, gf)
+                    t = evaluate(rec_fb if mode == "detector_fb" else rec, qs, mode, detector, gf)
                     tag = mode + ("" if gf is None else f"+{gf:g}m")
                     print(f"{label:32s} boxes={tag:12s} {t.line()}", flush=True)
                     for w in t.wrong_names:
                         print(f"    wrong: {w}")
+                    if args.misses:
+                        for m in t.missed:
+                            print(f"    missed: {m}")
                     tot = totals.setdefault(tag, Tally())
                     for k in ("queries", "eligible", "correct_eligible", "covered", "correct_covered", "fixes",
                               "correct", "wrong"):

@@ -58,6 +58,18 @@ def test_geofence_keeps_accuracy(simworld):
     assert t.recall_covered >= RECALL_FLOOR_BOXES and t.precision >= PRECISION_MIN, t.line()
 
 
+def test_with_the_shipped_detector(simworld):
+    # The product path end to end: the shipped detector's boxes (no detection -> the whole frame, as
+    # the ground process does) and the EKF's 60 m geofence. Measured: 95/97 = 97.9 %, 0 wrong (unfenced
+    # 96.9 %; worlds 3-5 pooled 97.1 %, held-out worlds 9 and 13 96.2 %: benchmarks/README_scenedb.md).
+    from shared.detector.backends import load_detector
+
+    _, queries, rec = simworld
+    t = sim.evaluate(rec, queries, "detector", load_detector(), geofence_m=60.0)
+    assert t.recall_covered >= RECALL_FLOOR_BOXES, t.line()
+    assert t.precision >= PRECISION_MIN, (t.line(), t.wrong_names)
+
+
 def test_box_fix_reports_where_the_sign_is(simworld):
     # FeatureMatch.query_box_px (the ground process reads depth there) lies on the sign.
     _, queries, rec = simworld
