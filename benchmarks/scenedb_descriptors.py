@@ -13,7 +13,8 @@ random perspective/scale/rotation with the ground-truth homography known, then p
   exhaustive matching of each view against every scene: share of correct scenes, wrong fixes,
   and time per recognition.
 
-SURF is patented and not built into opencv-python-headless: the output says so. Not a test.
+SURF is patented and not built into PyPI's OpenCV wheels (the contrib build has AKAZE and BRISK in
+``cv2.xfeatures2d`` since OpenCV 5, not SURF): the output says so. Not a test.
 """
 
 from __future__ import annotations
@@ -95,8 +96,9 @@ def surf_status() -> str:
         return "SURF: available (opencv-contrib with non-free modules)"
     except (AttributeError, cv2.error):
         return (
-            "SURF: not available - opencv-python-headless ships without the patented non-free "
-            "xfeatures2d module, so the paper's SURF rows cannot be reproduced here"
+            "SURF: not available - PyPI's OpenCV builds (opencv-contrib-python-headless included) are made "
+            "without the patented non-free code (SURF_create raises 'patented'), so the paper's SURF rows "
+            "cannot be reproduced here"
         )
 
 
