@@ -1,9 +1,15 @@
 """The shipped sign detector (``shared/detector/models/signs.onnx``, onnxruntime, its own
 calibrated thresholds) on a held-out simulator scenario rendered here: seed 13 was never used for
 training (seeds 1-3, 5-7), validation / threshold choice (seed 4) or the README's test set (seed 9).
-The issue's targets: mAP@0.5 >= 0.9 and F1 (Eq. 3) >= 0.9 for both sign classes (a strict xfail
-until a model meets them, beside floors at the shipped model's measured level); the UAV side's
-ground_vehicle class meets them. Labels follow the simulator's label rule (sitl/README.md, labels row)."""
+The issue's targets: mAP@0.5 >= 0.9 and F1 (Eq. 3) >= 0.9 for both sign classes. Two held-out
+sets of that world:
+- still views from every approach of every intersection (``sitl.simviews``, street preset): every
+  road sign of the world (56 labels at 8 intersections, 80 shop-sign labels). The targets are asserted.
+- a 24 s driven scenario: it passes one road sign (22 labels of one sign), so one sign's edge-cut
+  frames decide its road_sign F1. The targets there are a strict xfail, beside floors at the shipped
+  model's measured level.
+The UAV side's ground_vehicle class meets them. Labels follow the simulator's label rule
+(sitl/README.md, labels row)."""
 
 import pytest
 
@@ -11,6 +17,7 @@ from shared.detector.backends import DEFAULT_MODEL, load_detector
 from shared.detector.data import load_data_yaml, load_split
 from shared.detector.evaluation import evaluate_samples
 from sitl.scenario import ScenarioConfig, generate_scenario
+from sitl.simviews import write_views
 
 HELD_OUT_SEED = 13  # see the module docstring; shared/detector/models/README.md lists the seeds used
 TARGET = 0.9
@@ -61,3 +68,21 @@ def test_ground_vehicle_class_for_the_uav_side(report):
     m = report.per_class["ground_vehicle"]
     assert m["n_true"] >= 20
     assert m["map50"] >= TARGET and m["f1"] >= TARGET, m
+
+
+@pytest.fixture(scope="module")
+def views_report(tmp_path_factory):
+    """The same held-out world seen from every approach of every intersection (``sitl.simviews``,
+    street preset): the scenario above drives past one road sign; these views hold all of them."""
+    out = tmp_path_factory.mktemp("heldout_views")
+    counts = write_views(out, HELD_OUT_SEED, "street")
+    spec = load_data_yaml(out / "data.yaml")
+    rep, _ = evaluate_samples(load_detector(), load_split(spec, "train"), spec.names)
+    return counts, rep
+
+
+@pytest.mark.parametrize("name", ["road_sign", "shop_sign"])
+def test_sign_classes_meet_the_issue_targets_on_every_sign_of_the_world(views_report, name):
+    counts, report = views_report
+    assert counts[name] >= 40, counts  # every road sign of the world (measured: 56 road, 80 shop labels)
+    assert report.per_class[name]["map50"] >= TARGET and report.per_class[name]["f1"] >= TARGET, _msg(report, name)

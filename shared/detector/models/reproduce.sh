@@ -77,3 +77,8 @@ $T export --model shared/detector/models/signs.pt --out shared/detector/models/s
 for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
   $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_$s
 done
+# 6. the held-out still views of the test worlds (README "Held-out still views"): every road sign of seeds 9 and 13
+for s in 9 13; do for p in street occluded dark; do
+  .venv/bin/python -m sitl.simviews --out $W/heldout/h${s}_$p --seed $s --preset $p
+  $T eval --model shared/detector/models/signs.onnx --data $W/heldout/h${s}_$p/data.yaml --split train
+done; done
