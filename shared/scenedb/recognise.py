@@ -485,8 +485,9 @@ class Recogniser:
         mine = [f.query_box_px for f in best.features if f.passed and f.query_box_px is not None]
         if not mine:
             return None
+        here = set(self._near_scenes(best.scene_index).tolist())
         for c in ranked:
-            if c is best or self._scene_distance_m(best.scene_index, c.scene_index) <= self.config.same_place_radius_m:
+            if c.scene_index in here:
                 continue
             theirs = [f.query_box_px for f in c.features if f.passed and f.query_box_px is not None]
             if theirs and all(any(_iou(a, b) >= iou_min for b in theirs) for a in mine):
