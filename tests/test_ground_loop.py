@@ -188,6 +188,20 @@ def _render_frame(assets, pos, yaw_rad, K, t_s=0.0, imu=()):
     return Frame(t_s, res.colour_bgr, depth, 0.001, K, tuple(imu))
 
 
+def _survey_views_moved(root, origin, assets, K, keep):
+    """(camera ENU position, heading, rendered frame) for up to 14 survey photos whose feature ranges
+    satisfy ``keep(ranges_m)``: the camera 1 m further along the photo's heading, turned 4 deg."""
+    import csv
+
+    rows = [r for r in csv.DictReader((root / "survey/manifest.csv").open())
+            if keep([f["range_m"] for f in json.loads(r["features"])])][:14]
+    for r in rows:
+        p = enu_from_geodetic(float(r["lat_deg"]), float(r["lon_deg"]), origin.alt_m, origin)
+        hdg = math.radians(float(r["heading_deg"]) + 4.0)
+        pos = np.array([p[0] + math.sin(hdg), p[1] + math.cos(hdg), 1.6])
+        yield pos, hdg, _render_frame(assets, pos, hdg, K)
+
+
 def test_depth_odometer_measures_forward_speed_on_rendered_frames(scenario, rendered_world):
     """Two frames rendered 0.4 m apart along the heading (while the head also turns 3 deg, told by
     the gyro): the odometer's speed against the renderer's truth."""
@@ -226,16 +240,8 @@ def test_scene_fix_on_rendered_frames(scenario, rendered_world):
     scene_cfg = SceneConfig(database=str(db))
     rec = _build_recogniser(scene_cfg)  # what the process builds
     fixer = SceneFixer(rec, scene_cfg, None, load_reference_poses(root / "survey/manifest.csv"))
-    import csv
-
-    rows = [r for r in csv.DictReader((root / "survey/manifest.csv").open())
-            if min(f["range_m"] for f in json.loads(r["features"])) < 12.0][:14]
     errs, hdg_errs = [], []
-    for r in rows:
-        p = enu_from_geodetic(float(r["lat_deg"]), float(r["lon_deg"]), origin.alt_m, origin)
-        hdg = math.radians(float(r["heading_deg"]) + 4.0)
-        pos = np.array([p[0] + math.sin(hdg), p[1] + math.cos(hdg), 1.6])
-        frame = _render_frame(assets, pos, hdg, K)
+    for pos, hdg, frame in _survey_views_moved(root, origin, assets, K, lambda ranges_m: min(ranges_m) < 12.0):
         out = fixer.process(frame, lambda *_: origin, None, None, (hdg, math.radians(1.0)))
         if out.fix is None:
             continue
@@ -269,16 +275,8 @@ def test_scene_fix_from_sign_sizes_when_depth_is_all_invalid(scenario, rendered_
     fixer = SceneFixer(rec, scene_cfg, None, load_reference_poses(root / "survey/manifest.csv"))
     off = SceneFixer(rec, SceneConfig(database=str(db)), None,
                      load_reference_poses(root / "survey/manifest.csv"))
-    import csv
-
-    rows = [r for r in csv.DictReader((root / "survey/manifest.csv").open())
-            if min(f["range_m"] for f in json.loads(r["features"])) > 17.0][:14]
     ratios, errs = [], []
-    for r in rows:
-        p = enu_from_geodetic(float(r["lat_deg"]), float(r["lon_deg"]), origin.alt_m, origin)
-        hdg = math.radians(float(r["heading_deg"]) + 4.0)
-        pos = np.array([p[0] + math.sin(hdg), p[1] + math.cos(hdg), 1.6])
-        frame = _render_frame(assets, pos, hdg, K)
+    for pos, hdg, frame in _survey_views_moved(root, origin, assets, K, lambda ranges_m: min(ranges_m) > 17.0):
         frame = Frame(frame.t_s, frame.color_bgr, np.zeros_like(frame.depth_raw), frame.depth_scale_m,
                       frame.intrinsics, frame.imu)
         out = fixer.process(frame, lambda *_: origin, None, None, (hdg, math.radians(1.0)))
