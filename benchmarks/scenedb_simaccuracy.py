@@ -20,8 +20,9 @@ Protocol (also used by ``tests/test_scenedb_simaccuracy.py``):
   fixes, and fixes on non-eligible queries (correct or not).
 * Query paths: ``none`` (whole frame, no boxes), ``truth`` (the renderer's boxes of every visible
   sign, any scene's, as a perfect detector would give), ``detector`` (the shipped detector's
-  boxes, ``shared.detector.load_detector()``; a frame where it finds nothing is matched whole, as
-  the ground process does) and ``detector_fb`` (the same, and a frame whose boxes give no fix is
+  boxes, ``shared.detector.load_detector()``, taken as the ground process takes them:
+  ``ground.scene_fix.sign_boxes`` with its default confidence floor; a frame where it finds nothing
+  is matched whole, as the ground process does) and ``detector_fb`` (the same, and a frame whose boxes give no fix is
   matched whole too: ``RecogniserConfig.box_fallback_whole_frame``).
 """
 
@@ -254,24 +255,30 @@ class Tally:
         )
 
 
-def query_boxes(q: SimQuery, mode: str, detector=None):
+def query_boxes(q: SimQuery, mode: str, detector=None, conf: float | None = None):
+    """The boxes a query path gives the recogniser. The detector paths are the ground process's
+    (``ground.scene_fix.sign_boxes``): ``conf`` is its ``scene.detector_min_confidence`` (None: the
+    ground's default; 0: the model's per-class thresholds)."""
     if mode == "none":
         return None
     if mode == "truth":
         return [s.box_px for s in q.signs]
     if mode in ("detector", "detector_fb"):
-        det = detector.detect(q.image_bgr)
-        names = det.names()
-        boxes = [tuple(float(v) for v in b) for b, n in zip(det.boxes, names, strict=True) if n != "ground_vehicle"]
+        from ground.config import SceneConfig
+        from ground.scene_fix import sign_boxes
+
+        cfg = SceneConfig()
+        boxes = sign_boxes(detector, q.image_bgr, cfg.detector_min_confidence if conf is None else conf,
+                           cfg.detector_max_regions)
         return boxes or None  # as ground.scene_fix: no detection -> the whole frame
     raise ValueError(mode)
 
 
-def evaluate(rec: Recogniser, queries: list[SimQuery], mode: str, detector=None, geofence_m: float | None = None
-             ) -> Tally:
+def evaluate(rec: Recogniser, queries: list[SimQuery], mode: str, detector=None, geofence_m: float | None = None,
+             conf: float | None = None) -> Tally:
     t = Tally()
     for q in queries:
-        boxes = query_boxes(q, mode, detector)
+        boxes = query_boxes(q, mode, detector, conf)
         kw = {}
         if geofence_m is not None:
             kw = {"prior_lat_deg": q.lat_deg, "prior_lon_deg": q.lon_deg, "radius_m": geofence_m}
@@ -316,6 +323,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="*", default=None, choices=["none", "truth", "detector", "detector_fb"],
                    help="query paths to run (default: all)")
     p.add_argument("--misses", action="store_true", help="list the covered queries without a correct fix")
+    p.add_argument("--detector-conf", type=float, nargs="*", default=[None],
+                   help="detector confidence floors to run (the ground's scene.detector_min_confidence; default: "
+                        "its default; 0: the model's per-class thresholds)")
     args = p.parse_args(argv)
     limit_blas_threads(1)
     import tempfile
@@ -344,11 +354,12 @@ def main(argv: list[str] | None = None) -> int:
         qs = ground_queries(sv, folder, args.every) if folder else jitter_queries(sv)
         with Recogniser(db, RecogniserConfig()) as rec, \
                 Recogniser(db, RecogniserConfig(box_fallback_whole_frame=True)) as rec_fb:
-            for mode in modes:
+            runs = [(m, c) for m in modes for c in (args.detector_conf if m.startswith("detector") else [None])]
+            for mode, conf in runs:
                 for gf in [None] + ([args.geofence_m] if args.geofence_m else []):
-                    t = evaluate(rec_fb if mode == "detector_fb" else rec, qs, mode, detector, gf)
-                    tag = mode + ("" if gf is None else f"+{gf:g}m")
-                    print(f"{label:32s} boxes={tag:12s} {t.line()}", flush=True)
+                    t = evaluate(rec_fb if mode == "detector_fb" else rec, qs, mode, detector, gf, conf)
+                    tag = mode + ("" if conf is None else f"@{conf:g}") + ("" if gf is None else f"+{gf:g}m")
+                    print(f"{label:32s} boxes={tag:18s} {t.line()}", flush=True)
                     for w in t.wrong_names:
                         print(f"    wrong: {w}")
                     if args.misses:
@@ -360,7 +371,7 @@ def main(argv: list[str] | None = None) -> int:
                         setattr(tot, k, getattr(tot, k) + getattr(t, k))
                     tot.latency_ms += t.latency_ms
     for tag, t in totals.items():
-        print(f"{'all':32s} boxes={tag:12s} {t.line()}")
+        print(f"{'all':32s} boxes={tag:18s} {t.line()}")
     return 0
 
 

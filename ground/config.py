@@ -64,8 +64,17 @@ class SceneConfig:
     """On by default: on the street scenario (120 s) it halved the median error (1.1 vs 2.7 m) and cut
     p95 from 7.5 to 5.7 m against whole-frame matching; the first 3D fix came 8 s later."""
     detector_model: str = ""
-    detector_min_confidence: float = 0.0
-    """0 = the model's calibrated per-class thresholds (its metadata); > 0 = one threshold for every class."""
+    detector_min_confidence: float = 0.15
+    """The detector's confidence floor for the boxes handed to the scene recogniser; 0 = the model's
+    calibrated per-class thresholds (its metadata: road 0.46, shop 0.37, each class's F1 peak);
+    > 0 = one threshold for every class. A box is only a place to look for the database's
+    keypoints (every fix is still verified by RANSAC and the Eq. 4 gates), so recall matters more
+    than precision here: 0.15 was chosen on the recogniser's tuning worlds (3-5 and the 120 s
+    scenario of world 11); on the held-out worlds 9 and 13 (geofenced) it took the covered views
+    from 96.2 to 97.3 % correct and the driven frames from 91.9 / 88.6 to 92.8 / 91.9 %, precision
+    100 % throughout (benchmarks/README_scenedb.md)."""
+    detector_max_regions: int = 10
+    """At most this many sign boxes per frame (best first), which bounds the matching time."""
     max_keypoints: int = 1000
     whole_frame_fallback: bool = False
     """A frame whose detector boxes give no scene is matched again as a whole frame (a sign the
@@ -110,6 +119,8 @@ class SceneConfig:
         one_of("detector", self.detector, ("onnx", "off"))
         if not 0.0 <= self.detector_min_confidence < 1.0:
             raise ValueError("detector_min_confidence must be in [0, 1) (0 = the model's per-class thresholds)")
+        if self.detector_max_regions < 1:
+            raise ValueError("detector_max_regions must be >= 1")
         if self.max_keypoints < 50:
             raise ValueError("max_keypoints must be >= 50")
         if self.geofence_radius_m < 0:

@@ -99,6 +99,14 @@ def load_reference_poses(path: str | Path) -> dict[str, float]:
     return out
 
 
+def sign_boxes(detector, image_bgr, min_confidence: float, max_regions: int) -> list[tuple]:
+    """The boxes the scene recogniser gets from the detector: sign regions (one per sign, whichever
+    sign class scores it) from ``min_confidence`` (0: the model's per-class thresholds), best
+    first, at most ``max_regions``."""
+    det = detector.detect(image_bgr, conf=min_confidence or None)
+    return det.sign_regions(SIGN_CLASSES)[:max_regions]
+
+
 class SceneFixer:
     """The stages, built once. ``recogniser``: a :class:`shared.scenedb.Recogniser`;
     ``detector``: an object with ``detect(image_bgr, conf)`` (None = whole-frame matching);
@@ -114,10 +122,8 @@ class SceneFixer:
     def _detect(self, frame: Frame):
         if self.detector is None:
             return None
-        conf = self.cfg.detector_min_confidence or None  # None: the model's calibrated per-class thresholds
-        det = self.detector.detect(frame.color_bgr, conf=conf)
-        names = det.names()
-        boxes = [tuple(float(v) for v in b) for b, n in zip(det.boxes, names, strict=True) if n in SIGN_CLASSES]
+        boxes = sign_boxes(self.detector, frame.color_bgr, self.cfg.detector_min_confidence,
+                           self.cfg.detector_max_regions)
         if not boxes:
             self.counts["no_detection"] += 1
             return None  # whole-frame matching: the detector may miss a sign the matcher finds

@@ -6,6 +6,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from shared.detector.decode import (
+    Detections,
     Letterbox,
     batched_nms,
     centernet_candidates,
@@ -128,3 +129,17 @@ def test_detections_crops_and_yolo_lines(tmp_path):
     c, b, s = read_yolo_labels(p, 2, with_confidence=True)
     np.testing.assert_allclose(b[0] * [160, 120, 160, 120], det.boxes[0], atol=1e-3)
     assert c.tolist() == [0] and s[0] == pytest.approx(0.9, abs=1e-4)
+
+
+def test_sign_regions_merge_one_sign_called_both_classes():
+    # One sign scored as road (0.40) and as shop (0.25): one region, the better box. A second
+    # sign elsewhere and a ground vehicle (not a sign class) on top of the first sign.
+    boxes = np.array([[0, 186, 31, 207], [0, 183, 32, 206], [300, 100, 340, 130], [2, 185, 30, 205]], float)
+    det = Detections(boxes, np.array([0.40, 0.25, 0.30, 0.90]), np.array([0, 1, 1, 2]),
+                     ("road_sign", "shop_sign", "ground_vehicle"), (640, 480))
+    # IoU of the first two: overlap 31 x 20 = 620 of 31 x 21 = 651 and 32 x 23 = 736 -> 620 / 767 = 0.81
+    assert det.sign_regions() == [(0.0, 186.0, 31.0, 207.0), (300.0, 100.0, 340.0, 130.0)]
+    assert det.sign_regions(iou_threshold=0.9) == [(0.0, 186.0, 31.0, 207.0), (300.0, 100.0, 340.0, 130.0),
+                                                   (0.0, 183.0, 32.0, 206.0)]
+    assert det.sign_regions(classes=("shop_sign",)) == [(300.0, 100.0, 340.0, 130.0), (0.0, 183.0, 32.0, 206.0)]
+    assert det.select(np.zeros(4, bool)).sign_regions() == []

@@ -42,7 +42,8 @@ def test_example_config_loads_and_bad_values_are_refused():
     for bad, words in (("autopilot.rate_hz=4.0", "rate_hz"), ("autopilot.satellites_visible=5", "satellites"),
                        ("partner.follow_target_rate_hz=5.0", "follow_target_rate_hz"), ("ekf.bogus=1", "unknown"),
                        ('camera.source="webcam"', "source"), ("ekf.healthy_max_hacc_m=8.0", "healthy_max_hacc_m"),
-                       ("scene.depth_window_px=4", "odd")):
+                       ("scene.depth_window_px=4", "odd"), ("scene.detector_max_regions=0", "max_regions"),
+                       ("scene.detector_min_confidence=1.0", "min_confidence")):
         with pytest.raises(ConfigError, match=words):
             load_ground_config(EXAMPLE, [bad])
     with pytest.raises(ConfigError, match="own system id"):

@@ -114,6 +114,19 @@ class Detections:
         return [{"box": [float(v) for v in self.boxes[i]], "class": self.class_names[int(self.classes[i])],
                  "score": float(self.scores[i])} for i in order if self.class_names[int(self.classes[i])] in classes]
 
+    def sign_regions(self, classes=("road_sign", "shop_sign"), iou_threshold: float = 0.5) -> list[tuple]:
+        """The boxes of ``classes`` as regions for the scene recogniser, best first, as
+        (x0, y0, x1, y1) source pixels: NMS across those classes, so a sign that the detector
+        scores as both a road and a shop sign is one region (the recogniser matches keypoints,
+        not classes). NMS at ``iou_threshold``."""
+        names = self.names()
+        sel = np.array([n in classes for n in names], dtype=bool)
+        if not sel.any():
+            return []
+        idx = np.flatnonzero(sel)
+        keep = idx[nms(self.boxes[idx], self.scores[idx], iou_threshold)]
+        return [tuple(float(v) for v in self.boxes[i]) for i in keep]
+
     def to_yolo_lines(self) -> list[str]:
         """``cls cx cy w h conf`` normalised lines (the format ``scenefix-detector score`` reads)."""
         w, h = self.image_size
