@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.detector.data import DatasetError
+from shared.detector.data import AugmentConfig, DatasetError
 from shared.detector.labels import LabelFormatError, read_yolo_labels
 from shared.detector.meta import CheckpointError
 from shared.metrics import ImageDetections, evaluate
@@ -94,12 +94,15 @@ def _min_side(text: str) -> dict:
 def _cmd_train(args: argparse.Namespace) -> int:
     from shared.detector.train import TrainConfig, train
 
+    if not 0.0 <= args.min_visible < 1.0:
+        raise UsageError(f"--min-visible must be in [0, 1), got {args.min_visible}")
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, imgsz=args.imgsz, crop=args.crop,
                       batch=args.batch, lr=args.lr, seed=args.seed, augment=not args.no_augment,
                       val_max_images=args.val_max, progress=not args.no_progress,
                       repeat_threshold=args.repeat_threshold, min_side=args.min_side or {},
                       calibrate=not args.no_calibrate, init=args.init,
-                      min_side_after_augment=args.min_side_after_augment)
+                      min_side_after_augment=args.min_side_after_augment,
+                      aug=AugmentConfig(min_visible=args.min_visible))
     if args.threads:
         import torch
 
@@ -254,6 +257,10 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--min-side-after-augment", action="store_true",
                     help="apply --min-side to the boxes after scale augmentation and cropping as well (a sign "
                          "made smaller than the rule is no longer a positive)")
+    tr.add_argument("--min-visible", type=float, default=AugmentConfig.min_visible, metavar="F",
+                    help="a box that the affine augmentation or the crop cuts to less than this fraction of its "
+                         f"area is no longer a positive (default {AugmentConfig.min_visible}; 0: kept while the "
+                         "--min-side rule keeps it, as the labels keep a sign cut by the frame's edge)")
     tr.add_argument("--init", default=None, metavar="MODEL.pt",
                     help="start from this checkpoint's weights (same classes and architecture; fine-tuning)")
     tr.add_argument("--no-calibrate", action="store_true",
