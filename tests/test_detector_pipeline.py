@@ -199,6 +199,32 @@ def test_cli_train_and_export(tiny, tmp_path, capsys):
     assert detector_main(["train", "--data", str(bad), "--out", str(tmp_path / "x.pt")]) == 2
     assert "val: 'images/missing'" in capsys.readouterr().err
     assert not (tmp_path / "x.pt").exists()
+    assert detector_main(["train", "--data", str(tiny / "data.yaml"), "--out", str(tmp_path / "x.pt"),
+                          "--min-visible", "1.5"]) == 2
+    assert "--min-visible must be in [0, 1)" in capsys.readouterr().err
+
+
+def test_crop_keeps_a_cut_box_down_to_min_visible():
+    from shared.detector.train import _crop
+
+    img = np.zeros((100, 200, 3), np.uint8)
+    boxes = np.array([[150.0, 10.0, 190.0, 30.0]])  # 40 x 20 px; the 100 x 100 crops cut it at x0 + 100
+
+    def visible_fractions(min_visible):
+        rng = np.random.default_rng(0)  # the same 300 crops for every setting
+        out = []
+        for _ in range(300):
+            crop, b, _ = _crop(img, boxes, np.array([1]), (100, 100), rng, min_visible)
+            assert crop.shape == (100, 100, 3)
+            out.append((b[0, 2] - b[0, 0]) * (b[0, 3] - b[0, 1]) / 800.0 if len(b) else 0.0)
+        return np.array(out)
+
+    default, keep_all = visible_fractions(0.35), visible_fractions(0.0)
+    cut = (keep_all > 0) & (keep_all < 0.35)  # crops that leave 2 px to 35 % of the box
+    assert cut.sum() >= 5  # measured: 9 of the 300
+    assert np.all(default[cut] == 0.0)  # dropped by the default rule: taught as background
+    assert np.all(default[~cut] == keep_all[~cut])  # every other crop the same
+
 
 
 def test_onnx_inference_does_not_import_torch(onnx_path, tiny):
