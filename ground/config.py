@@ -69,8 +69,8 @@ class SceneConfig:
     calibrated per-class thresholds (its metadata: road 0.46, shop 0.37, each class's F1 peak);
     > 0 = one threshold for every class. A box is only a place to look for the database's
     keypoints (every fix is still verified by RANSAC and the Eq. 4 gates), so recall matters more
-    than precision here: 0.15 was chosen on the recogniser's tuning worlds (3-5 and the 120 s
-    scenario of world 11); on the held-out worlds 9 and 13 (geofenced) it took the covered views
+    than precision here: 0.15 was chosen (of 0.15-0.3 and the model's thresholds) on the views of
+    worlds 3-5 and the drives of world 11; on the held-out worlds 9 and 13 (geofenced) it took the covered views
     from 96.2 to 97.3 % correct and the driven frames from 91.9 / 88.6 to 92.8 / 91.9 %, precision
     100 % throughout (benchmarks/README_scenedb.md)."""
     detector_max_regions: int = 10
