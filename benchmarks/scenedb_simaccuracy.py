@@ -323,6 +323,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--modes", nargs="*", default=None, choices=["none", "truth", "detector", "detector_fb"],
                    help="query paths to run (default: all)")
     p.add_argument("--misses", action="store_true", help="list the covered queries without a correct fix")
+    p.add_argument("--detector-model", default=None, help="detector model (default: the shipped one)")
     p.add_argument("--detector-conf", type=float, nargs="*", default=[None],
                    help="detector confidence floors to run (the ground's scene.detector_min_confidence; default: "
                         "its default; 0: the model's per-class thresholds)")
@@ -337,7 +338,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.quick or args.no_detector):
         from shared.detector.backends import load_detector
 
-        detector = load_detector()
+        detector = load_detector(args.detector_model)
     modes = ["none", "truth"] + (["detector", "detector_fb"] if detector is not None else [])
     if args.modes:
         modes = [m for m in modes if m in args.modes]
