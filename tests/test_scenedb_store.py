@@ -104,6 +104,43 @@ def test_corrupted_pages(small_db, tmp_path):
             db.photo_features(i)
 
 
+def _flip_exponent_bit(blob: bytes, offset: int, itemsize: int) -> bytes:
+    # the highest exponent bit of one float (little-endian): 0.2 -> ~7e37 (float32) / 1e4 (float16)
+    b = bytearray(blob)
+    b[offset + itemsize - 1] ^= 0x40
+    return bytes(b)
+
+
+@pytest.mark.parametrize("what", ["vocabulary", "global descriptors", "keypoint coordinates"])
+def test_a_flipped_bit_in_stored_values_is_refused_not_computed_with(small_db, tmp_path, what):
+    # SQLite keeps no checksums: a bit flipped inside a blob leaves a readable database whose
+    # numbers are wrong; the ranges the build guarantees catch it before any arithmetic.
+    dst = _copy(small_db[0], tmp_path)
+    con = sqlite3.connect(dst)
+    if what == "vocabulary":
+        (v,) = con.execute("SELECT value FROM meta WHERE key = 'vocabulary'").fetchone()
+        header = bytes(v).partition(b"\n")[0]
+        con.execute("UPDATE meta SET value = ? WHERE key = 'vocabulary'",
+                    (_flip_exponent_bit(bytes(v), len(header) + 1 + 4 * 10, 4),))
+    elif what == "global descriptors":
+        (g,) = con.execute("SELECT global_desc FROM photos WHERE photo_pk = 1").fetchone()
+        i = int(np.argmax(np.abs(np.frombuffer(g, np.float16))))  # a non-zero value
+        con.execute("UPDATE photos SET global_desc = ? WHERE photo_pk = 1", (_flip_exponent_bit(g, 2 * i, 2),))
+    else:
+        (xy,) = con.execute("SELECT xy_px FROM photos WHERE photo_pk = 1").fetchone()
+        b = bytearray(xy)
+        b[3] |= 0x7F  # the first x: exponent all ones -> inf or NaN
+        b[2] |= 0x80
+        con.execute("UPDATE photos SET xy_px = ? WHERE photo_pk = 1", (bytes(b),))
+    con.commit()
+    con.close()
+    with pytest.raises(SceneDatabaseError, match="corrupted scene database") as err:
+        with SceneDatabase(dst) as db:
+            for i in range(len(db.photos)):
+                db.photo_features(i)
+    assert what.split()[0] in str(err.value) and str(dst) in str(err.value)
+
+
 @pytest.mark.parametrize(
     "content", [b"", b"not a database at all" * 100, b"SQLite format 3\x00" + b"\x00" * 100]
 )

@@ -456,6 +456,14 @@ class SceneDatabase:
         self.schema_version = version
         return con
 
+    def _check_values(self, what: str, a: np.ndarray | None, lo: float, hi: float, tol: float = 2e-3) -> None:
+        if a is None or a.size == 0:
+            return
+        a = np.asarray(a, dtype=np.float64)
+        if not np.isfinite(a).all() or a.min() < lo - tol or a.max() > hi + tol:
+            raise SceneDatabaseError(f"{self.path}: corrupted scene database ({what}: values outside "
+                                     f"[{lo:g}, {hi:g}] or not finite)")
+
     def _load(self) -> None:
         con = self._con
         meta = dict(con.execute("SELECT key, value FROM meta").fetchall())
@@ -526,6 +534,14 @@ class SceneDatabase:
         self.global_matrix = (
             np.stack(globals_).astype(np.float32) if photos else np.zeros((0, dim), np.float32)
         )
+        # Value ranges the build guarantees (SQLite has no checksums: a flipped bit in a blob would
+        # otherwise reach the arithmetic as an overflow or NaN): the vocabulary holds k-means centres
+        # of RootSIFT descriptors (non-negative, unit length), the global descriptors and the PCA mean
+        # are unit-length VLADs (float16), the PCA components are finite.
+        self._check_values("vocabulary", self.vocabulary, 0.0, 1.0)
+        self._check_values("global descriptors", self.global_matrix, -1.0, 1.0)
+        self._check_values("PCA mean", self.pca_mean, -1.0, 1.0)
+        self._check_values("PCA components", self.pca_components, -np.inf, np.inf)
         self.scene_latlon_deg = (
             np.array([[s.lat_deg, s.lon_deg] for s in self.scenes], float)
             if self.scenes
@@ -569,6 +585,9 @@ class SceneDatabase:
             fidx = np.frombuffer(row[2], np.int8).reshape(n)
         except (TypeError, ValueError) as exc:
             raise SceneDatabaseError(f"{self.path}: photo {rec.image!r} has malformed keypoint data") from exc
+        if not np.isfinite(xy).all():
+            raise SceneDatabaseError(f"{self.path}: photo {rec.image!r} has non-finite keypoint coordinates "
+                                     "(corrupted scene database)")
         pf = PhotoFeatures(xy, root_sift(sift), fidx)
         if self._cache_photos:
             self._cache[photo_index] = pf
