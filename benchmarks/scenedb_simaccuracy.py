@@ -324,7 +324,7 @@ def main(argv: list[str] | None = None) -> int:
                    help="query paths to run (default: all)")
     p.add_argument("--misses", action="store_true", help="list the covered queries without a correct fix")
     p.add_argument("--detector-model", default=None, help="detector model (default: the shipped one)")
-    p.add_argument("--detector-conf", type=float, nargs="*", default=[None],
+    p.add_argument("--detector-conf", type=float, nargs="+", default=[None],
                    help="detector confidence floors to run (the ground's scene.detector_min_confidence; default: "
                         "its default; 0: the model's per-class thresholds)")
     args = p.parse_args(argv)

@@ -109,7 +109,8 @@ def sign_boxes(detector, image_bgr, min_confidence: float, max_regions: int) -> 
 
 class SceneFixer:
     """The stages, built once. ``recogniser``: a :class:`shared.scenedb.Recogniser`;
-    ``detector``: an object with ``detect(image_bgr, conf)`` (None = whole-frame matching);
+    ``detector``: an object with ``detect(image_bgr, conf)`` returning
+    :class:`shared.detector.decode.Detections` (None = whole-frame matching);
     ``scene_cfg``: :class:`ground.config.SceneConfig`; ``origin``: the EKF's origin (may be set later)."""
 
     def __init__(self, recogniser, scene_cfg, detector=None, reference_headings: dict | None = None) -> None:

@@ -190,8 +190,12 @@ def test_cli_train_and_export(tiny, tmp_path, capsys):
     _needs_onnx()
     out = tmp_path / "cli.pt"
     assert detector_main(["train", "--data", str(tiny / "data.yaml"), "--out", str(out), "--epochs", "1",
-                          "--imgsz", "64,64", "--seed", "1", "--no-progress", "--threads", "1"]) == 0
+                          "--imgsz", "64,64", "--seed", "1", "--no-progress", "--threads", "1",
+                          "--min-visible", "0.2"]) == 0
     assert "best epoch 1" in capsys.readouterr().out
+    from shared.detector.model import read_checkpoint
+
+    assert read_checkpoint(out)["extra"]["config"]["aug"]["min_visible"] == 0.2  # the recipe is in the model
     assert detector_main(["export", "--model", str(out), "--out", str(tmp_path / "cli.onnx")]) == 0
     assert "max |onnxruntime - torch|" in capsys.readouterr().out
     bad = tmp_path / "bad.yaml"

@@ -227,6 +227,49 @@ def test_depth_odometer_measures_forward_speed_on_rendered_frames(scenario, rend
     assert len(errs) >= 2 and max(abs(e) for e in errs) < 0.5
 
 
+def test_scene_boxes_are_the_shipped_detectors_sign_regions(scenario, rendered_world):
+    """What the recogniser is given on rendered frames near survey viewpoints: the shipped detector's
+    sign boxes from the configured floor (0.15), one region per sign (no two boxes overlap by more
+    than the NMS IoU), at most ``detector_max_regions``, and a superset of the boxes at the model's
+    own thresholds. The floor is there for recall: every sign that SIFT can use (>= 12 px, >= 200
+    visible px) gets a box. Measured on these 14 frames: all 14 such signs boxed, both ways; 29 boxes
+    from the floor (14 at the model's thresholds), 16 of them on a sign and the rest on facades (the
+    recogniser verifies every box). The floor's gain is measured in benchmarks/README_scenedb.md."""
+    from shared.detector.backends import load_detector
+    from shared.detector.decode import nms
+    from shared.metrics import iou_matrix
+    from sitl.assets import SIGN_ID0, TREE_ID0
+    from sitl.render import CameraPose
+    from sitl.scenario import visible_boxes
+
+    root, db = scenario
+    origin, assets = rendered_world
+    K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
+    det = load_detector()
+    floor, own, one = (SceneFixer(None, SceneConfig(database=str(db), **kw), det)
+                       for kw in ({}, {"detector_min_confidence": 0.0}, {"detector_max_regions": 1}))
+    found = {"floor": 0, "own": 0}
+    n_signs = 0
+    for pos, hdg, frame in _survey_views_moved(root, origin, assets, K, lambda ranges_m: True):
+        boxes = floor._detect(frame) or []
+        own_boxes = own._detect(frame) or []
+        assert len(boxes) <= SceneConfig().detector_max_regions
+        b = np.array(boxes, float).reshape(-1, 4)
+        assert len(nms(b, -np.arange(len(b)), 0.5)) == len(b)
+        assert (one._detect(frame) or [])[:1] == boxes[:1]
+        if own_boxes:  # a box at the model's thresholds is also there from the floor
+            assert np.all(iou_matrix(np.array(own_boxes, float), b).max(axis=1) > 0.9), (own_boxes, boxes)
+        res = assets.ground_renderer.render(CameraPose(pos, hdg, 0.0, 0.0), K)
+        usable = np.array([t for t, n in visible_boxes(res.ids, SIGN_ID0, TREE_ID0, 200).values()
+                           if min(t[2] - t[0], t[3] - t[1]) >= 12], float).reshape(-1, 4)
+        n_signs += len(usable)
+        for name, bx in (("floor", b), ("own", np.array(own_boxes, float).reshape(-1, 4))):
+            if len(usable) and len(bx):
+                found[name] += int((iou_matrix(usable, bx).max(axis=1) > 0.3).sum())
+    assert n_signs >= 10
+    assert found["floor"] >= found["own"] and found["floor"] >= 0.9 * n_signs, (found, n_signs)
+
+
 def test_scene_fix_on_rendered_frames(scenario, rendered_world):
     """The scene stages on frames the simulator renders at known poses near survey viewpoints
     (1 m further along the heading, turned 4 deg): real recogniser, real depth ranging, Eq. 8.

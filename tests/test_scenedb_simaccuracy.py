@@ -2,8 +2,9 @@
 database, held-out views (moved 0-4 m, panned +-15 deg from the survey viewpoints, fresh sensor
 noise) as queries. Protocol and eligibility rule: ``benchmarks/scenedb_simaccuracy.py``.
 
-World 5 is used here only: the defaults were tuned on worlds 0 and 11, the benchmark reports
-worlds 3 and 4 as well."""
+World 5 is used here only: the recogniser's defaults were tuned on worlds 0 and 11, the ground's
+detector confidence floor on worlds 3-5 and 11 (so world 5 is not held out for that choice); the
+benchmark reports worlds 3, 4, 9 and 13 as well."""
 
 from __future__ import annotations
 

@@ -33,6 +33,18 @@ def small_db(tmp_path_factory):
     return path, summary
 
 
+@pytest.fixture(scope="module")
+def pca_db(tmp_path_factory):
+    # the PCA path forced on a small database: global descriptors become pca_dim-dimensional
+    from dataclasses import replace
+
+    from shared.scenedb.retrieval import RetrievalConfig
+
+    cfg = BuildConfig(retrieval=replace(RetrievalConfig(), pca_min_photos=4, pca_dim=3))
+    path = tmp_path_factory.mktemp("store_pca") / "pca.sqlite"
+    return path, build_database(_specs(6, seed0=300), path, cfg, progress=False)
+
+
 def test_round_trip(small_db):
     path, summary = small_db
     assert summary.n_scenes == 4 and summary.n_photos == 4 and summary.n_features == 8
@@ -104,40 +116,45 @@ def test_corrupted_pages(small_db, tmp_path):
             db.photo_features(i)
 
 
-def _flip_exponent_bit(blob: bytes, offset: int, itemsize: int) -> bytes:
-    # the highest exponent bit of one float (little-endian): 0.2 -> ~7e37 (float32) / 1e4 (float16)
+def _flip_exponent_bit(blob: bytes, offset: int, itemsize: int, mask: int = 0x40) -> bytes:
+    # one exponent bit of one little-endian float (mask in its top byte). 0x40, the highest: a
+    # float32 under 2 grows by 2^128 (0.2 -> 6.8e37), a float16 under 2 by 2^16 (0.03 -> ~2000);
+    # 0x20: a float32 in [2, 1024) grows by 2^64
     b = bytearray(blob)
-    b[offset + itemsize - 1] ^= 0x40
+    b[offset + itemsize - 1] ^= mask
     return bytes(b)
 
 
-@pytest.mark.parametrize("what", ["vocabulary", "global descriptors", "keypoint coordinates"])
-def test_a_flipped_bit_in_stored_values_is_refused_not_computed_with(small_db, tmp_path, what):
+@pytest.mark.parametrize("what", ["vocabulary", "global descriptors", "PCA components", "keypoint coordinates"])
+def test_a_flipped_bit_in_stored_values_is_refused_not_computed_with(small_db, pca_db, tmp_path, what):
     # SQLite keeps no checksums: a bit flipped inside a blob leaves a readable database whose
     # numbers are wrong; the ranges the build guarantees catch it before any arithmetic.
-    dst = _copy(small_db[0], tmp_path)
+    dst = _copy((pca_db if what == "PCA components" else small_db)[0], tmp_path)
     con = sqlite3.connect(dst)
-    if what == "vocabulary":
-        (v,) = con.execute("SELECT value FROM meta WHERE key = 'vocabulary'").fetchone()
+    if what in ("vocabulary", "PCA components"):
+        key = {"vocabulary": "vocabulary", "PCA components": "pca_components"}[what]
+        (v,) = con.execute("SELECT value FROM meta WHERE key = ?", (key,)).fetchone()
         header = bytes(v).partition(b"\n")[0]
-        con.execute("UPDATE meta SET value = ? WHERE key = 'vocabulary'",
-                    (_flip_exponent_bit(bytes(v), len(header) + 1 + 4 * 10, 4),))
+        vals = np.abs(np.frombuffer(bytes(v)[len(header) + 1:], np.float32))
+        i = int(np.argmax((vals > 1e-3) & (vals < 1.0)))  # such a value flips to > 3e35
+        blob = _flip_exponent_bit(bytes(v), len(header) + 1 + 4 * i, 4)
+        con.execute("UPDATE meta SET value = ? WHERE key = ?", (blob, key))
     elif what == "global descriptors":
         (g,) = con.execute("SELECT global_desc FROM photos WHERE photo_pk = 1").fetchone()
         i = int(np.argmax(np.abs(np.frombuffer(g, np.float16))))  # a non-zero value
         con.execute("UPDATE photos SET global_desc = ? WHERE photo_pk = 1", (_flip_exponent_bit(g, 2 * i, 2),))
     else:
         (xy,) = con.execute("SELECT xy_px FROM photos WHERE photo_pk = 1").fetchone()
-        b = bytearray(xy)
-        b[3] |= 0x7F  # the first x: exponent all ones -> inf or NaN
-        b[2] |= 0x80
-        con.execute("UPDATE photos SET xy_px = ? WHERE photo_pk = 1", (bytes(b),))
+        xs = np.frombuffer(xy, np.float32)
+        i = int(np.argmax((xs >= 2.0) & (xs < 640.0)))  # a coordinate of 2-640 px: the flip makes it > 3e19 px
+        assert 2.0 <= xs[i] < 640.0
+        con.execute("UPDATE photos SET xy_px = ? WHERE photo_pk = 1", (_flip_exponent_bit(xy, 4 * i, 4, 0x20),))
     con.commit()
     con.close()
     with pytest.raises(SceneDatabaseError, match="corrupted scene database") as err:
         with SceneDatabase(dst) as db:
-            for i in range(len(db.photos)):
-                db.photo_features(i)
+            for k in range(len(db.photos)):
+                db.photo_features(k)
     assert what.split()[0] in str(err.value) and str(dst) in str(err.value)
 
 
@@ -199,15 +216,8 @@ def test_application_id_and_version_written(small_db):
     con.close()
 
 
-def test_pca_for_larger_databases(tmp_path):
-    # Force the PCA path on a small database: global descriptors become pca_dim-dimensional.
-    from dataclasses import replace
-
-    from shared.scenedb.retrieval import RetrievalConfig
-
-    cfg = BuildConfig(retrieval=replace(RetrievalConfig(), pca_min_photos=4, pca_dim=3))
-    out = tmp_path / "pca.sqlite"
-    build_database(_specs(6, seed0=300), out, cfg, progress=False)
+def test_pca_for_larger_databases(pca_db):
+    out = pca_db[0]
     with SceneDatabase(out) as db:
         assert db.global_matrix.shape == (6, 3) and db.pca_components.shape[0] == 3
     with Recogniser(out) as rec:

@@ -259,8 +259,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "made smaller than the rule is no longer a positive)")
     tr.add_argument("--min-visible", type=float, default=AugmentConfig.min_visible, metavar="F",
                     help="a box that the affine augmentation or the crop cuts to less than this fraction of its "
-                         f"area is no longer a positive (default {AugmentConfig.min_visible}; 0: kept while the "
-                         "--min-side rule keeps it, as the labels keep a sign cut by the frame's edge)")
+                         f"area is no longer a positive (default {AugmentConfig.min_visible}; 0 with "
+                         "--min-side-after-augment: kept while the --min-side rule keeps it, as the labels keep a "
+                         "sign cut by the frame's edge; 0 without it: kept down to 2 px)")
     tr.add_argument("--init", default=None, metavar="MODEL.pt",
                     help="start from this checkpoint's weights (same classes and architecture; fine-tuning)")
     tr.add_argument("--no-calibrate", action="store_true",

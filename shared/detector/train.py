@@ -306,8 +306,7 @@ def _train(cfg: TrainConfig, resume: bool = False) -> TrainResult:
     log.info("model %s: %d parameters, input %dx%d%s", meta.arch["name"], count_parameters(model), *meta.input_size,
              f", training crops {cfg.crop[0]}x{cfg.crop[1]}" if cfg.crop else "")
     detector = TorchDetector(model, meta)
-    cfg_dict = asdict(cfg)
-    cfg_dict.pop("aug")
+    cfg_dict = asdict(cfg)  # with the augmentation settings (--min-visible among them)
     for epoch in range(start_epoch, cfg.epochs):
         rng = np.random.default_rng([cfg.seed, epoch])
         order = epoch_order(rng, factors)
