@@ -5,9 +5,9 @@ The issue's targets: mAP@0.5 >= 0.9 and F1 (Eq. 3) >= 0.9 for both sign classes.
 sets of that world:
 - still views from every approach of every intersection (``sitl.simviews``, street preset): every
   road sign of the world (56 labels at 8 intersections, 80 shop-sign labels). The targets are asserted.
-- a 24 s driven scenario: it passes one road sign (22 labels of one sign), so one sign's edge-cut
-  frames decide its road_sign F1. The targets there are a strict xfail, beside floors at the shipped
-  model's measured level.
+- a 24 s driven scenario: it passes one road sign (22 labels of one sign), so a few frames of one
+  sign decide its road_sign F1 (the misses: its farthest frames, 12-15 px tall, models/README.md).
+  The targets there are a strict xfail, beside floors at the shipped model's measured level.
 The UAV side's ground_vehicle class meets them. Labels follow the simulator's label rule
 (sitl/README.md, labels row)."""
 

@@ -4,6 +4,7 @@ Eq. 5 position, homography, geofence, ambiguity, detector boxes, result contents
 from __future__ import annotations
 
 import numpy as np
+import pymap3d
 import pytest
 
 from shared.scene_geometry import centroid_geodetic
@@ -157,6 +158,13 @@ def test_box_fallback_whole_frame(synth):
         assert boxed.fix and boxed.n_query_keypoints < r.n_query_keypoints  # the boxes first
 
 
+def _ground_distance_m(a, b) -> float:
+    """Horizontal distance between two scene records: pymap3d, independent of the recogniser's
+    KD-tree over ENU chords."""
+    e, n, _ = pymap3d.geodetic2enu(b.lat_deg, b.lon_deg, 0.0, a.lat_deg, a.lon_deg, 0.0)
+    return float(np.hypot(e, n))
+
+
 @pytest.mark.parametrize("radius_m", [30.0, 120.0, 300.0])
 def test_cross_scene_backgrounds_match_brute_force(synth, radius_m):
     """The cross-scene background of each verified photo (its best similarity at other places),
@@ -177,7 +185,8 @@ def test_cross_scene_backgrounds_match_brute_force(synth, radius_m):
             for i, p in enumerate(photos):
                 si = rec.db.photos[int(p)].scene_index
                 others = [best[j] for j, q in enumerate(photos)
-                          if r._scene_distance_m(si, rec.db.photos[int(q)].scene_index) > radius_m]
+                          if _ground_distance_m(rec.db.scenes[si], rec.db.scenes[rec.db.photos[int(q)].scene_index])
+                          > radius_m]
                 if not others:
                     assert got[i] is None
                 else:

@@ -35,6 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.metrics import iou_matrix
 from shared.scene_geometry import centroid_geodetic
 from shared.scenedb.features import FeatureConfig, extract_boxes, extract_gray
 from shared.scenedb.images import load_gray
@@ -186,16 +187,6 @@ def _no_fix(t0: float, reason: str, detail: str, **kw) -> RecognitionResult:
     return RecognitionResult(False, reason, detail, (time.perf_counter() - t0) * 1000.0, **kw)
 
 
-def _iou(a, b) -> float:
-    """Intersection over union of two (x0, y0, x1, y1) boxes."""
-    w = min(a[2], b[2]) - max(a[0], b[0])
-    h = min(a[3], b[3]) - max(a[1], b[1])
-    if w <= 0 or h <= 0:
-        return 0.0
-    inter = w * h
-    return inter / ((a[2] - a[0]) * (a[3] - a[1]) + (b[2] - b[0]) * (b[3] - b[1]) - inter)
-
-
 def _in_boxes(xy: np.ndarray, boxes_px, margin_frac: float) -> np.ndarray:
     keep = np.zeros(len(xy), bool)
     for box in boxes_px:
@@ -258,12 +249,6 @@ class Recogniser:
         enu = enu_from_geodetic(ll[:, 0], ll[:, 1], np.zeros(len(ll)), origin)
         inside = np.hypot(enu[:, 0], enu[:, 1]) <= radius_m
         return inside[self.db.photo_scene_index]
-
-    def _scene_distance_m(self, a: int, b: int) -> float:
-        la, lb = self.db.scenes[a], self.db.scenes[b]
-        origin = GeodeticOrigin(la.lat_deg, la.lon_deg, 0.0)
-        e = enu_from_geodetic(lb.lat_deg, lb.lon_deg, 0.0, origin)
-        return float(math.hypot(e[0], e[1]))
 
     # -- verification ---------------------------------------------------------------------------
     def _verify(
@@ -490,7 +475,7 @@ class Recogniser:
             if c.scene_index in here:
                 continue
             theirs = [f.query_box_px for f in c.features if f.passed and f.query_box_px is not None]
-            if theirs and all(any(_iou(a, b) >= iou_min for b in theirs) for a in mine):
+            if theirs and bool((iou_matrix(mine, theirs).max(axis=1) >= iou_min).all()):
                 return c
         return None
 
@@ -550,15 +535,8 @@ class Recogniser:
                 score=best.score,
                 **common,
             )
-        runner = next(
-            (
-                c
-                for c in ranked[1:]
-                if c.rank_value > 0
-                and self._scene_distance_m(best.scene_index, c.scene_index) > cfg.same_place_radius_m
-            ),
-            None,
-        )
+        here = set(self._near_scenes(best.scene_index).tolist())
+        runner = next((c for c in ranked[1:] if c.rank_value > 0 and c.scene_index not in here), None)
         if runner is not None and best.rank_value < cfg.scoring.margin_ratio * runner.rank_value:
             return no_fix(
                 AMBIGUOUS,
