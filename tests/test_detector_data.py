@@ -32,6 +32,13 @@ def test_parse_yaml_forms():
     assert parse_data_yaml("names: [x, y]\n")["names"] == ["x", "y"]
     assert parse_data_yaml("names: {0: x, 1: y}\n")["names"] == {0: "x", 1: "y"}
     assert parse_data_yaml("train:\n  - a\n  - b\n")["train"] == ["a", "b"]
+    # block lists at the key's own indentation: what PyYAML's safe_dump writes
+    assert parse_data_yaml("path: /\ntrain:\n- a\n- 'b c'\nval:\n- v\nnames:\n- x\n- y\n") == {
+        "path": "/", "train": ["a", "b c"], "val": ["v"], "names": ["x", "y"]}
+    with pytest.raises(DatasetError, match=r"data.yaml:1: list item"):
+        parse_data_yaml("- a\nnames: [x]\n")
+    with pytest.raises(DatasetError, match=r"data.yaml:2: list item"):
+        parse_data_yaml("val: images/val\n- a\n")
     with pytest.raises(DatasetError, match=r"data.yaml:2"):
         parse_data_yaml("names: [a]\nthis is not yaml\n")
     with pytest.raises(DatasetError, match="duplicate key"):

@@ -117,7 +117,8 @@ def _strip_comment(line: str) -> str:
 
 def parse_data_yaml(text: str, source: str = "data.yaml") -> dict:
     """The subset of YAML that dataset files use: top-level ``key: value`` (scalars, flow lists
-    ``[a, b]`` and maps ``{0: a}``) and one level of block lists (``- a``) or maps (``0: a``)."""
+    ``[a, b]`` and maps ``{0: a}``) and one level of block lists (``- a``, indented or at the key's
+    own indentation) or maps (``0: a``)."""
     out: dict = {}
     key = None
     for lineno, raw in enumerate(text.splitlines(), start=1):
@@ -127,6 +128,14 @@ def parse_data_yaml(text: str, source: str = "data.yaml") -> dict:
             continue
         indented = line[0].isspace()
         s = line.strip()
+        if not indented and (s.startswith("- ") or s == "-"):
+            # a block list at the key's own indentation ("train:\n- a"), as PyYAML writes it
+            if key is None or not (out[key] is None or isinstance(out[key], list)):
+                raise DatasetError(f"{where}: list item {s!r} outside a key that starts a list")
+            if out[key] is None:
+                out[key] = []
+            out[key].append(_scalar(s[1:], where))
+            continue
         if indented:
             if key is None:
                 raise DatasetError(f"{where}: indented line outside a key: {raw.strip()!r}")
