@@ -5,6 +5,7 @@ approach street only), so its frames hold few distinct road signs; these views s
 of a world from the street it faces. Labels by the simulator's own rule (``sitl.scenario.yolo_lines``).
 
     python -m sitl.simviews --out DIR --seed N [--preset street|occluded|dark] [--pans DEG,DEG,...]
+                            [--distances M,M,...]
 
 writes ``DIR/images/train/*.jpg``, ``DIR/labels/train/*.txt`` and ``DIR/data.yaml``: every view that
 shows a road sign, and a seeded ``--other-fraction`` of the views that show only shop signs.
@@ -26,10 +27,11 @@ JPEG_QUALITY = 95
 
 
 def write_views(out, seed: int, preset: str = "street", other_fraction: float = 0.15,
-                max_scenes: int | None = None, pans_deg=PANS_DEG) -> dict:
+                max_scenes: int | None = None, pans_deg=PANS_DEG, distances_m=DISTANCES_M) -> dict:
     """Render and write the views of world ``seed`` (of its first ``max_scenes`` scenes; default all)
-    at the camera pans ``pans_deg`` (whole degrees, default ``PANS_DEG``; the file names carry them);
-    returns counts (views, images, labels per class)."""
+    at the camera pans ``pans_deg`` (whole degrees, default ``PANS_DEG``) and distances before the
+    intersection centre ``distances_m`` (whole metres, default ``DISTANCES_M``; the file names carry
+    both); returns counts (views, images, labels per class)."""
     from sitl.assets import WorldAssets
     from sitl.render import GROUND_INTRINSICS, CameraPose, apply_lighting
     from sitl.scenario import LABEL_CLASSES, yolo_lines
@@ -39,6 +41,8 @@ def write_views(out, seed: int, preset: str = "street", other_fraction: float = 
     out = Path(out)
     if any(float(p) != int(p) or abs(p) > 90 for p in pans_deg):
         raise ValueError(f"pans_deg {pans_deg}: whole degrees in [-90, 90] expected")
+    if not distances_m or any(float(d) != int(d) or not 1 <= d <= 200 for d in distances_m):
+        raise ValueError(f"distances_m {distances_m}: whole metres in [1, 200] expected")
     for sub in ("images/train", "labels/train"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     world = generate_world(seed, preset)
@@ -52,7 +56,7 @@ def write_views(out, seed: int, preset: str = "street", other_fraction: float = 
             d = np.array(d)
             right = np.array([d[1], -d[0]])
             base = math.atan2(d[0], d[1])
-            for dist in DISTANCES_M:
+            for dist in distances_m:
                 cam = node - dist * d + LANE_OFFSET_M * right
                 for pan in pans_deg:
                     counts["views"] += 1
@@ -91,6 +95,9 @@ def main(argv=None) -> int:
     ap.add_argument("--pans", default=None, metavar="DEG,DEG,...",
                     help="camera pans from the approach street, whole degrees (default "
                          + ",".join(f"{p:g}" for p in PANS_DEG) + ")")
+    ap.add_argument("--distances", default=None, metavar="M,M,...",
+                    help="camera distances before the intersection centre, whole metres (default "
+                         + ",".join(f"{d:g}" for d in DISTANCES_M) + "; the route stops at 18 m)")
     args = ap.parse_args(argv)
     pans = PANS_DEG
     if args.pans is not None:
@@ -100,9 +107,17 @@ def main(argv=None) -> int:
             ap.error(f"--pans {args.pans!r}: expected comma-separated whole degrees")
         if not pans or any(abs(p) > 90 for p in pans):
             ap.error("--pans: each pan must lie in [-90, 90] degrees")
+    dists = DISTANCES_M
+    if args.distances is not None:
+        try:
+            dists = tuple(int(v) for v in args.distances.split(","))
+        except ValueError:
+            ap.error(f"--distances {args.distances!r}: expected comma-separated whole metres")
+        if any(not 1 <= d <= 200 for d in dists):
+            ap.error("--distances: each distance must lie in [1, 200] m")
     if not 0.0 <= args.other_fraction <= 1.0:
         ap.error("--other-fraction must lie in [0, 1]")
-    c = write_views(args.out, args.seed, args.preset, args.other_fraction, pans_deg=pans)
+    c = write_views(args.out, args.seed, args.preset, args.other_fraction, pans_deg=pans, distances_m=dists)
     print(f"{args.out}: {c['images']} of {c['views']} views written; labels "
           + ", ".join(f"{k} {v}" for k, v in c.items() if k not in ("views", "images")))
     return 0

@@ -77,3 +77,14 @@ def test_simviews_other_pans(tmp_path):
     assert stems and all(s.endswith(("_040", "_140")) for s in stems)  # pan + 90 in the name
     with pytest.raises(ValueError):
         write_views(tmp_path / "x", seed=1, pans_deg=(10.5,), max_scenes=1)
+
+
+def test_simviews_other_distances(tmp_path):
+    c = write_views(tmp_path, seed=1, preset="street", other_fraction=1.0, max_scenes=1, pans_deg=(0,),
+                    distances_m=(8, 44))
+    assert c["views"] == 4 * 2
+    stems = [f.stem for f in (tmp_path / "images" / "train").glob("*.jpg")]
+    assert stems and all(s.rsplit("_", 2)[1] in ("8", "44") for s in stems)  # distance in the name
+    for bad in ((), (10.5,), (0,)):
+        with pytest.raises(ValueError):
+            write_views(tmp_path / "x", seed=1, distances_m=bad, max_scenes=1)
