@@ -7,7 +7,8 @@ sets of that world:
   road sign of the world (56 labels at 8 intersections, 80 shop-sign labels). The targets are asserted.
 - a 24 s driven scenario: it passes one road sign (22 labels of one sign), so a few frames of one
   sign decide its road_sign F1 (the misses: its farthest frames, 12-15 px tall, models/README.md).
-  The targets there are a strict xfail, beside floors at the shipped model's measured level.
+  The targets are asserted for shop_sign and a strict xfail for road_sign there, beside floors at
+  the shipped model's measured level. (Driven frames with many road signs: benchmarks.detector_drives.)
 The UAV side's ground_vehicle class meets them. Labels follow the simulator's label rule
 (sitl/README.md, labels row)."""
 
@@ -37,10 +38,10 @@ def report(tmp_path_factory):
     return rep
 
 
-# measured for the shipped model on this scenario (models/README.md, stage C of 2026-12-13): road_sign
-# mAP50 0.923, F1 0.821; shop_sign mAP50 0.941, F1 0.860 (the model before: 0.812 / 0.723, 0.916 / 0.835).
-# The floors catch a regression; the issue's F1 target is not met yet on this scenario.
-FLOORS = {"road_sign": (0.89, 0.78), "shop_sign": (0.90, 0.82)}  # (mAP50, F1)
+# measured for the shipped model on this scenario (models/README.md, stage H of 2026-12-13): road_sign
+# mAP50 0.998, F1 0.811; shop_sign mAP50 0.970, F1 0.947 (stage C before it: 0.923 / 0.821, 0.941 / 0.860).
+# The floors catch a regression; the issue's F1 target is not met yet for road_sign on this scenario.
+FLOORS = {"road_sign": (0.93, 0.78), "shop_sign": (0.94, 0.90)}  # (mAP50, F1)
 
 
 def _msg(report, name):
@@ -56,9 +57,11 @@ def test_sign_classes_do_not_regress(report, name):
     assert m["map50"] >= FLOORS[name][0] and m["f1"] >= FLOORS[name][1], _msg(report, name)
 
 
-@pytest.mark.xfail(strict=True, reason="issue #5 targets not met yet by the shipped model (see FLOORS); "
-                                       "remove this mark when a retrained model passes")
-@pytest.mark.parametrize("name", ["road_sign", "shop_sign"])
+@pytest.mark.parametrize("name", [
+    pytest.param("road_sign", marks=pytest.mark.xfail(
+        strict=True, reason="issue #5: road_sign F1 on this scenario's one road sign not met yet by the shipped "
+                            "model (see FLOORS); remove this mark when a retrained model passes")),
+    "shop_sign"])
 def test_sign_classes_meet_the_issue_targets(report, name):
     m = report.per_class[name]
     assert m["map50"] >= TARGET and m["f1"] >= TARGET, _msg(report, name)

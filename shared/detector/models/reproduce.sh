@@ -82,3 +82,50 @@ for s in 9 13; do for p in street occluded dark; do
   .venv/bin/python -m sitl.simviews --out $W/heldout/h${s}_$p --seed $s --preset $p
   $T eval --model shared/detector/models/signs.onnx --data $W/heldout/h${s}_$p/data.yaml --split train
 done; done
+
+# 7. stage H (shipped since 2026-12-13 evening): C fine-tuned on more worlds, driven frames and views of the driven
+#    frames' hard road-sign cases, with cut boxes kept
+# 7a. 12 more training worlds (16-27): still views at the standard pans and 60 s drives, presets in turn
+i=0; for seed in 16 17 18 19 20 21 22 23 24 25 26 27; do
+  p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
+  .venv/bin/python -m sitl.simviews --out $W/views_d/x${seed}_$p --seed $seed --preset $p
+  $S scenario --out $W/data_d/tr_${p}_${seed} --seed $seed --duration-s 60 --altitude-m 50 --preset $p --ground-fps 5 \
+    --uav-fps 2.5 --no-survey -q
+done
+# 7b. the 12 training worlds again, views at the distances of the driven frames' misses: 14-17 m before the
+#     intersection (road signs cut by the frame's edge) and 34-42 m (road signs 16-12 px tall); presets two on
+i=0; for seed in 1 2 3 5 6 7 8 10 11 12 14 15; do
+  p=$(echo dark street occluded | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
+  .venv/bin/python -m sitl.simviews --out $W/views_g/g${seed}_$p --seed $seed --preset $p --pans=-10,0,10,20 \
+    --distances 14,16,17,34,38,42
+done
+# 7c. 180 s drives of the validation world: val frames with road signs in them
+for p in street occluded dark; do
+  $S scenario --out $W/val_long_${p}_4 --seed 4 --duration-s 180 --altitude-m 50 --preset $p --ground-fps 5 \
+    --uav-fps 2.5 --no-survey -q
+done
+# 7d. data.yaml: C's training data + 7a. + 7b.; C's val + 7c. (this order: the sample order)
+{ echo "path: $W"; sed -n '/^train:/,/^val:/p' $W/train_c.yaml | sed '$d'
+  for seed in 16 17 18 19 20 21 22 23 24 25 26 27; do
+    p=$(echo street occluded dark | cut -d' ' -f$(((seed - 16) % 3 + 1))); echo "  - views_d/x${seed}_$p/images"; done
+  for x in dark_18 dark_21 dark_24 dark_27 occluded_17 occluded_20 occluded_23 occluded_26 street_16 street_19 \
+    street_22 street_25; do echo "  - data_d/tr_$x/labels/images"; done
+  i=0; for seed in 1 2 3 5 6 7 8 10 11 12 14 15; do
+    p=$(echo dark street occluded | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1)); echo "  - views_g/g${seed}_$p/images"; done
+  sed -n '/^val:/,/^names/p' $W/train_c.yaml | sed '$d'
+  for p in street occluded dark; do echo "  - val_long_${p}_4/labels/images"; done; echo "$N"; } > $W/train_h.yaml
+# 7e. train from C as shipped by 5.; --min-visible 0: a box cut by a crop border stays a positive while the size rule
+#     keeps it, as the labels keep a sign cut by the frame's edge
+$T train --data $W/train_h.yaml --out $W/signs_h.pt --init shared/detector/models/signs.pt --epochs 4 --imgsz 640,480 \
+  --crop 256,192 --batch 8 --lr 7e-4 --seed 0 --val-max 400 --repeat-threshold 0.4 --threads 1 \
+  --min-side road_sign=12,shop_sign=12 --min-side-after-augment --min-visible 0
+cp $W/signs_h.pt shared/detector/models/signs.pt
+$T calibrate --model shared/detector/models/signs.pt --data $W/train_h.yaml --min-side road_sign=10,shop_sign=11
+$T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
+# 8. measure: step 5's and 6's evaluations again, and the driven frames of fresh worlds (README "Driven frames"):
+#    worlds 41-46 chose the model, 47-55 are its test
+for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
+  $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_h_$s
+done
+.venv/bin/python -m benchmarks.detector_drives --seeds 41-46 --work $W/drives
+.venv/bin/python -m benchmarks.detector_drives --seeds 47-55 --work $W/drives
