@@ -85,6 +85,19 @@ def write_views(out, seed: int, preset: str = "street", other_fraction: float = 
     return counts
 
 
+def _whole_numbers(ap, flag: str, text, default, lo: int, hi: int, unit: str) -> tuple:
+    """``text`` ("a,b,...") as whole numbers in [lo, hi]; ``default`` when the flag was not given."""
+    if text is None:
+        return default
+    try:
+        values = tuple(int(v) for v in text.split(","))
+    except ValueError:
+        ap.error(f"{flag} {text!r}: expected comma-separated whole {unit}")
+    if any(not lo <= v <= hi for v in values):
+        ap.error(f"{flag}: each value must lie in [{lo}, {hi}] {unit}")
+    return values
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl.simviews", description=__doc__.splitlines()[0])
     ap.add_argument("--out", required=True, help="output folder")
@@ -99,22 +112,8 @@ def main(argv=None) -> int:
                     help="camera distances before the intersection centre, whole metres (default "
                          + ",".join(f"{d:g}" for d in DISTANCES_M) + "; the route stops at 18 m)")
     args = ap.parse_args(argv)
-    pans = PANS_DEG
-    if args.pans is not None:
-        try:
-            pans = tuple(int(v) for v in args.pans.split(","))
-        except ValueError:
-            ap.error(f"--pans {args.pans!r}: expected comma-separated whole degrees")
-        if not pans or any(abs(p) > 90 for p in pans):
-            ap.error("--pans: each pan must lie in [-90, 90] degrees")
-    dists = DISTANCES_M
-    if args.distances is not None:
-        try:
-            dists = tuple(int(v) for v in args.distances.split(","))
-        except ValueError:
-            ap.error(f"--distances {args.distances!r}: expected comma-separated whole metres")
-        if any(not 1 <= d <= 200 for d in dists):
-            ap.error("--distances: each distance must lie in [1, 200] m")
+    pans = _whole_numbers(ap, "--pans", args.pans, PANS_DEG, -90, 90, "degrees")
+    dists = _whole_numbers(ap, "--distances", args.distances, DISTANCES_M, 1, 200, "metres")
     if not 0.0 <= args.other_fraction <= 1.0:
         ap.error("--other-fraction must lie in [0, 1]")
     c = write_views(args.out, args.seed, args.preset, args.other_fraction, pans_deg=pans, distances_m=dists)

@@ -88,3 +88,13 @@ def test_simviews_other_distances(tmp_path):
     for bad in ((), (10.5,), (0,)):
         with pytest.raises(ValueError):
             write_views(tmp_path / "x", seed=1, distances_m=bad, max_scenes=1)
+
+
+@pytest.mark.parametrize("flag", ["--pans=-10,x", "--pans=100", "--distances=0", "--distances=5.5", "--distances=,"])
+def test_simviews_cli_refuses_bad_pans_and_distances(tmp_path, flag, capsys):
+    from sitl.simviews import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["--out", str(tmp_path / "v"), "--seed", "1", flag])
+    assert exc.value.code == 2 and flag.split("=")[0] in capsys.readouterr().err
+    assert not (tmp_path / "v").exists()  # refused before anything is written
