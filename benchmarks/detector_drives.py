@@ -17,8 +17,9 @@ survey) and scores each model on them, as the processes run it (its own calibrat
   matched by a road_sign detection (IoU >= 0.5, at the threshold). A pass may hold two signs seen
   together; it then counts once.
 
-Renders are kept in ``--work`` and reused when their labels are there (the scenario generator is
-deterministic for its arguments). Seeds 47-55 are the driven test worlds of
+Renders are kept in ``--work`` and reused when their recorded parameters (``benchmark_drive.json``)
+match (the scenario generator is deterministic for its arguments); a folder holding anything else is
+refused. Seeds 47-55 are the driven test worlds of
 ``shared/detector/models/README.md`` (41-46 chose between models there; neither was ever trained on).
 """
 
@@ -35,6 +36,7 @@ import numpy as np
 PRESETS = ("street", "occluded", "dark")
 SIGN_CLASSES = ("road_sign", "shop_sign")
 PASS_GAP_LABELLED = 3  # labelled frames without a road sign that still continue a pass
+RENDER_MARKER = "benchmark_drive.json"  # the render's parameters, checked before a render is reused
 
 
 def parse_seeds(text: str) -> list[int]:
@@ -69,9 +71,21 @@ def render_drives(work: Path, seeds: list[int], duration_s: float) -> list[tuple
     for i, seed in enumerate(tqdm(seeds, desc="drives", unit="world")):
         preset = PRESETS[i % len(PRESETS)]
         folder = work / f"te_{preset}_{seed}"
-        if not (folder / "labels" / "data.yaml").is_file():
+        params = {"seed": seed, "preset": preset, "duration_s": float(duration_s), "ground_fps": 5.0, "uav_fps": 0.5}
+        marker = folder / RENDER_MARKER
+        if folder.exists():
+            try:
+                held = json.loads(marker.read_text())
+            except (OSError, ValueError):
+                held = None
+            if held != params:
+                raise SystemExit(f"{folder}: holds another render than {params} (no or another {RENDER_MARKER}); "
+                                 "use another --work folder")
+        else:
             generate_scenario(ScenarioConfig(out=folder, seed=seed, duration_s=duration_s, preset=preset,
-                                             ground_fps=5.0, uav_fps=0.5, survey=False), progress=False)
+                                             ground_fps=params["ground_fps"], uav_fps=params["uav_fps"],
+                                             survey=False), progress=False)
+            marker.write_text(json.dumps(params))
         out.append((seed, preset, folder))
     return out
 

@@ -24,3 +24,18 @@ def test_road_sign_passes_split_on_gaps_of_more_than_three_labelled_frames():
     assert road_sign_passes(road) == [[2, 3, 4, 7, 8], [13], [19]]
     assert road_sign_passes(road, gap=0) == [[2, 3, 4], [7, 8], [13], [19]]
     assert road_sign_passes([False] * 20) == []
+
+
+def test_renders_are_reused_only_when_their_parameters_match(tmp_path):
+    from benchmarks.detector_drives import RENDER_MARKER, render_drives
+
+    (drive,) = render_drives(tmp_path, [3], 2.0)
+    assert drive[:2] == (3, "street") and (drive[2] / "labels" / "data.yaml").is_file()
+    stamp = (drive[2] / RENDER_MARKER).stat().st_mtime_ns
+    assert render_drives(tmp_path, [3], 2.0) == [drive]  # reused, not rendered again
+    assert (drive[2] / RENDER_MARKER).stat().st_mtime_ns == stamp
+    with pytest.raises(SystemExit, match="holds another render"):
+        render_drives(tmp_path, [3], 3.0)  # another duration in the same folder
+    (tmp_path / "te_street_4").mkdir()
+    with pytest.raises(SystemExit, match="holds another render"):
+        render_drives(tmp_path, [4], 2.0)  # a folder that is not one of its renders
