@@ -7,6 +7,11 @@ set -euo pipefail
 W=${1:-/tmp/det_work}; D=$W/data; V=$W/views; S=.venv/bin/scenefix-sitl; T=.venv/bin/scenefix-detector
 N="names: [road_sign, shop_sign, ground_vehicle]"
 mkdir -p "$D" "$V"
+eval_test_sets() {  # the shipped model on the seed-9 test sets; plots in $W/plots_<tag>_<set>
+  for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
+    $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_$1_$s
+  done
+}
 
 # 1. driven scenarios (every 4th frame labelled by the simulator's label rule)
 for seed in 1 2 3 5 6 7; do for p in street occluded dark; do
@@ -74,9 +79,7 @@ $T train --data $W/train_c.yaml --out $W/signs_c.pt --init $W/signs_b.pt --epoch
 cp $W/signs_c.pt shared/detector/models/signs.pt
 $T calibrate --model shared/detector/models/signs.pt --data $W/train_c.yaml --min-side road_sign=10,shop_sign=11
 $T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
-for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
-  $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_$s
-done
+eval_test_sets c
 # 6. the held-out still views of the test worlds (README "Held-out still views"): every road sign of seeds 9 and 13
 for s in 9 13; do for p in street occluded dark; do
   .venv/bin/python -m sitl.simviews --out $W/heldout/h${s}_$p --seed $s --preset $p
@@ -124,8 +127,6 @@ $T calibrate --model shared/detector/models/signs.pt --data $W/train_h.yaml --mi
 $T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
 # 8. measure: step 5's and 6's evaluations again, and the driven frames of fresh worlds (README "Driven frames"):
 #    worlds 41-46 chose the model, 47-55 are its test
-for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
-  $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_h_$s
-done
+eval_test_sets h
 .venv/bin/python -m benchmarks.detector_drives --seeds 41-46 --work $W/drives
 .venv/bin/python -m benchmarks.detector_drives --seeds 47-55 --work $W/drives
