@@ -66,7 +66,7 @@ class SceneConfig:
     detector_model: str = ""
     detector_min_confidence: float = 0.15
     """The detector's confidence floor for the boxes handed to the scene recogniser; 0 = the model's
-    calibrated per-class thresholds (its metadata, each class's F1 peak: road 0.53, shop 0.36 for
+    calibrated per-class thresholds (its metadata, each class's F1 peak: road 0.53, shop 0.38 for
     the shipped model); > 0 = one threshold for every class. A box is only a place to look for the
     database's keypoints (every fix is still verified by RANSAC and the Eq. 4 gates), so recall
     matters more than precision here: 0.15 was chosen (of 0.15-0.3 and the model's thresholds), with
@@ -74,7 +74,7 @@ class SceneConfig:
     held-out worlds 9 and 13 (geofenced) it took the covered views from 96.2 to 97.3 % correct and the
     driven frames from 91.9 / 88.6 to 92.8 / 91.9 %, and on three fresh worlds (31-33, run once after
     the choice) from 95.0 to 97.9 %, precision 100 % throughout (benchmarks/README_scenedb.md). With
-    the current detector (stage H, not re-tuned) the views of worlds 3-5, 9 and 13 stay at 97.6 %.
+    the current detector (stage I, not re-tuned) the views of worlds 3-5, 9 and 13 are at 97.4 %.
     With a model of your own whose calibrated thresholds are lower than this, set 0 (its thresholds)
     or a lower floor."""
     detector_max_regions: int = 10

@@ -1,12 +1,12 @@
 """The shipped sign detector (``shared/detector/models/signs.onnx``, onnxruntime, its own
 calibrated thresholds) on a held-out simulator scenario rendered here: seed 13 was never used for
-training (seeds 1-3, 5-7), validation / threshold choice (seed 4) or the README's test set (seed 9).
+training (seeds 1-3, 5-8, 10-12, 14-39), validation / threshold choice (seed 4) or the README's test set (seed 9).
 The issue's targets: mAP@0.5 >= 0.9 and F1 (Eq. 3) >= 0.9 for both sign classes. Two held-out
 sets of that world:
 - still views from every approach of every intersection (``sitl.simviews``, street preset): every
   road sign of the world (56 labels at 8 intersections, 80 shop-sign labels). The targets are asserted.
 - a 24 s driven scenario: it passes one road sign (22 labels of one sign), so a few frames of one
-  sign decide its road_sign F1 (the misses: its farthest frames, 12-15 px tall, models/README.md).
+  sign decide its road_sign F1 (the misses: far frames, 12-17 px tall, models/README.md).
   The targets are asserted for shop_sign and a strict xfail for road_sign there, beside floors at
   the shipped model's measured level. (Driven frames with many road signs: benchmarks.detector_drives.)
 The UAV side's ground_vehicle class meets them. Labels follow the simulator's label rule
@@ -38,9 +38,12 @@ def report(tmp_path_factory):
     return rep
 
 
-# measured for the shipped model on this scenario (models/README.md, stage H of 2026-12-13): road_sign
-# mAP50 0.998, F1 0.811; shop_sign mAP50 0.970, F1 0.947 (stage C before it: 0.923 / 0.821, 0.941 / 0.860).
-# The floors catch a regression; the issue's F1 target is not met yet for road_sign on this scenario.
+# measured for the shipped model on this scenario (models/README.md, stage I of 2026-12-13): road_sign
+# mAP50 0.994, F1 0.811; shop_sign mAP50 0.969, F1 0.948 (stage H before it: 0.998 / 0.811, 0.970 / 0.947;
+# stage C: 0.923 / 0.821, 0.941 / 0.860). The floors catch a regression. road_sign F1 here is one sign's
+# 22 frames, of which 7 far ones (12-17 px tall, near the label rule's 12 px; road_sign 0.34-0.49 against
+# 0.532) are missed; over many road signs on driven frames (benchmarks.detector_drives, fresh worlds
+# 56-64: 316 labels, 37 road-sign passes) it is 0.908.
 FLOORS = {"road_sign": (0.93, 0.78), "shop_sign": (0.94, 0.90)}  # (mAP50, F1)
 
 
@@ -59,8 +62,8 @@ def test_sign_classes_do_not_regress(report, name):
 
 @pytest.mark.parametrize("name", [
     pytest.param("road_sign", marks=pytest.mark.xfail(
-        strict=True, reason="issue #5: road_sign F1 on this scenario's one road sign not met yet by the shipped "
-                            "model (see FLOORS); remove this mark when a retrained model passes")),
+        strict=True, reason="this scenario's one road sign: 7 of its far frames (12-17 px, near the label "
+                            "rule's 12 px) are missed, F1 0.811 (see FLOORS); remove this mark when a model passes")),
     "shop_sign"])
 def test_sign_classes_meet_the_issue_targets(report, name):
     m = report.per_class[name]

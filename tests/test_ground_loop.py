@@ -232,8 +232,8 @@ def test_scene_boxes_are_the_shipped_detectors_sign_regions(scenario, rendered_w
     sign boxes from the configured floor (0.15), one region per sign (no two boxes overlap by more
     than the NMS IoU), at most ``detector_max_regions``, and a superset of the boxes at the model's
     own thresholds. The floor is there for recall: every sign that SIFT can use (>= 12 px, >= 200
-    visible px) gets a box. Measured on these 14 frames (detector stage H): all 14 such signs boxed,
-    both ways; 27 boxes from the floor (14 at the model's thresholds), 14 of them on a sign (IoU > 0.3
+    visible px) gets a box. Measured on these 14 frames (detector stage I): all 14 such signs boxed,
+    both ways; 19 boxes from the floor (14 at the model's thresholds), 14 of them on a sign (IoU > 0.3
     with a visible one) and the rest on facades (the recogniser verifies every box). The floor's gain
     is measured in benchmarks/README_scenedb.md."""
     from shared.detector.backends import load_detector

@@ -62,8 +62,8 @@ def test_geofence_keeps_accuracy(simworld):
 def test_with_the_shipped_detector(simworld):
     # The product path end to end: the shipped detector's boxes as the ground process takes them
     # (ground.scene_fix.sign_boxes from its default confidence floor; no box -> the whole frame) and
-    # the EKF's 60 m geofence. Measured with detector stage H: 95/97 = 97.9 %, 0 wrong (unfenced 93/97;
-    # pooled over worlds 3-5 97.8 %, held-out worlds 9 and 13 97.3 %, all five 97.6 %:
+    # the EKF's 60 m geofence. Measured with detector stage I: 95/97 = 97.9 %, 0 wrong (unfenced 95/97;
+    # pooled over worlds 3-5 97.8 %, held-out worlds 9 and 13 96.7 %, all five 97.4 %:
     # benchmarks/README_scenedb.md).
     from shared.detector.backends import load_detector
 

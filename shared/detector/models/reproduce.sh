@@ -1,12 +1,22 @@
 #!/bin/bash
 # Reproduces shared/detector/models/signs.pt + signs.onnx (see README.md beside this file).
 #   bash shared/detector/models/reproduce.sh [WORKDIR]     (from the repository root; WORKDIR default /tmp/det_work)
-# Seeds: training worlds 1-3, 5-8, 10-12, 14, 15; validation 4; held-out test 9 (README tables) and 13
-# (tests/test_detector_heldout.py). Training starts from the model shipped at git 92f44f8.
+# Seeds: training worlds 1-3, 5-8, 10-12, 14-39; validation 4; held-out test 9 (README tables) and 13
+# (tests/test_detector_heldout.py); driven worlds 41-55 (choices) and 56-64 (stage I's test). Training starts
+# from the model shipped at git 92f44f8.
 set -euo pipefail
 W=${1:-/tmp/det_work}; D=$W/data; V=$W/views; S=.venv/bin/scenefix-sitl; T=.venv/bin/scenefix-detector
 N="names: [road_sign, shop_sign, ground_vehicle]"
 mkdir -p "$D" "$V"
+fine_tune_and_ship() {  # TAG DATA_YAML EPOCHS LR: from the shipped signs.pt, cut boxes kept (--min-visible 0);
+  # then the thresholds on val with the shipped size floor, and the ONNX export
+  $T train --data $2 --out $W/signs_$1.pt --init shared/detector/models/signs.pt --epochs $3 --imgsz 640,480 \
+    --crop 256,192 --batch 8 --lr $4 --seed 0 --val-max 400 --repeat-threshold 0.4 --threads 1 \
+    --min-side road_sign=12,shop_sign=12 --min-side-after-augment --min-visible 0
+  cp $W/signs_$1.pt shared/detector/models/signs.pt
+  $T calibrate --model shared/detector/models/signs.pt --data $2 --min-side road_sign=10,shop_sign=11
+  $T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
+}
 eval_test_sets() {  # the shipped model on the seed-9 test sets; plots in $W/plots_<tag>_<set>
   for s in all all_ground street_ground occluded_ground dark_ground all_uav; do
     $T eval --model shared/detector/models/signs.onnx --data $D/test_$s.yaml --plots $W/plots_$1_$s
@@ -86,7 +96,7 @@ for s in 9 13; do for p in street occluded dark; do
   $T eval --model shared/detector/models/signs.onnx --data $W/heldout/h${s}_$p/data.yaml --split train
 done; done
 
-# 7. stage H (shipped since 2026-12-13 evening): C fine-tuned on more worlds, driven frames and views of the driven
+# 7. stage H (shipped from the evening of 2026-12-13 until stage I, step 9): C fine-tuned on more worlds, driven frames and views of the driven
 #    frames' hard road-sign cases, with cut boxes kept
 # 7a. 12 more training worlds (16-27): still views at the standard pans and 60 s drives, presets in turn
 i=0; for seed in 16 17 18 19 20 21 22 23 24 25 26 27; do
@@ -119,14 +129,28 @@ done
   for p in street occluded dark; do echo "  - val_long_${p}_4/labels/images"; done; echo "$N"; } > $W/train_h.yaml
 # 7e. train from C as shipped by 5.; --min-visible 0: a box cut by a crop border stays a positive while the size rule
 #     keeps it, as the labels keep a sign cut by the frame's edge
-$T train --data $W/train_h.yaml --out $W/signs_h.pt --init shared/detector/models/signs.pt --epochs 4 --imgsz 640,480 \
-  --crop 256,192 --batch 8 --lr 7e-4 --seed 0 --val-max 400 --repeat-threshold 0.4 --threads 1 \
-  --min-side road_sign=12,shop_sign=12 --min-side-after-augment --min-visible 0
-cp $W/signs_h.pt shared/detector/models/signs.pt
-$T calibrate --model shared/detector/models/signs.pt --data $W/train_h.yaml --min-side road_sign=10,shop_sign=11
-$T export --model shared/detector/models/signs.pt --out shared/detector/models/signs.onnx
+fine_tune_and_ship h $W/train_h.yaml 4 7e-4
 # 8. measure: step 5's and 6's evaluations again, and the driven frames of fresh worlds (README "Driven frames"):
 #    worlds 41-46 chose the model, 47-55 are its test
 eval_test_sets h
 .venv/bin/python -m benchmarks.detector_drives --seeds 41-46 --work $W/drives
 .venv/bin/python -m benchmarks.detector_drives --seeds 47-55 --work $W/drives
+# 9. stage I (shipped since the night of 2026-12-13): H fine-tuned on H's data + 240 s drives of 12 more worlds
+#    (28-39, presets in turn, the driven frames' own distribution); chosen on the driven worlds 41-55, tested on 56-64
+# 9a. the drives (ground 5 fps, every 4th frame labelled; UAV 0.5 fps)
+i=0; for seed in 28 29 30 31 32 33 34 35 36 37 38 39; do
+  p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
+  $S scenario --out $W/data_i/dr_${p}_$seed --seed $seed --duration-s 240 --altitude-m 50 --preset $p --ground-fps 5 \
+    --uav-fps 0.5 --no-survey -q
+done
+# 9b. data.yaml: H's training data + 9a. (this order); H's val
+{ echo "path: $W"; sed -n '/^train:/,/^val:/p' $W/train_h.yaml | sed '$d'
+  i=0; for seed in 28 29 30 31 32 33 34 35 36 37 38 39; do
+    p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1)); echo "  - data_i/dr_${p}_$seed/labels/images"; done
+  sed -n '/^val:/,/^names/p' $W/train_h.yaml | sed '$d'; echo "$N"; } > $W/train_i.yaml
+# 9c. train from H as shipped by 7., 3 epochs at lr 5e-4; calibrate and export as before
+fine_tune_and_ship i $W/train_i.yaml 3 5e-4
+# 10. measure: the test sets, and the driven frames (README "Stage I"): worlds 41-55 chose it, 56-64 are its test
+eval_test_sets i
+.venv/bin/python -m benchmarks.detector_drives --seeds 41-55 --work $W/drives
+.venv/bin/python -m benchmarks.detector_drives --seeds 56-64 --work $W/drives2
