@@ -1,6 +1,6 @@
 """Sign detector on driven frames of fresh worlds: per preset, per class and per road-sign pass.
 
-    python -m benchmarks.detector_drives [--seeds 47-55] [--duration-s 240] [--work DIR]
+    python -m benchmarks.detector_drives [--seeds 56-64] [--duration-s 240] [--work DIR]
                                          [--model A.onnx --model B.pt ...] [--json OUT] [--quick]
 
 A driven scenario passes about one road sign a minute (a road sign faces one approach street), so
@@ -19,8 +19,9 @@ survey) and scores each model on them, as the processes run it (its own calibrat
 
 Renders are kept in ``--work`` and reused when their recorded parameters (``benchmark_drive.json``)
 match (the scenario generator is deterministic for its arguments); a folder holding anything else is
-refused. Seeds 47-55 are the driven test worlds of
-``shared/detector/models/README.md`` (41-46 chose between models there; neither was ever trained on).
+refused. Seeds 56-64 are the driven test worlds of the shipped model (stage I) in
+``shared/detector/models/README.md``; 41-55 chose between models there (41-46 chose stage H, 47-55
+were its test). None of them was ever trained on.
 """
 
 from __future__ import annotations
@@ -198,8 +199,8 @@ def _table(results: list[dict]) -> str:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("47-55"),
-                    help="worlds to drive, e.g. 47-55 or 41,43 (presets in turn, in this order; default 47-55)")
+    ap.add_argument("--seeds", type=parse_seeds, default=parse_seeds("56-64"),
+                    help="worlds to drive, e.g. 47-55 or 41,43 (presets in turn, in this order; default 56-64)")
     ap.add_argument("--duration-s", type=float, default=240.0, help="drive length per world, s (default 240)")
     ap.add_argument("--work", type=Path, default=None,
                     help="keep / reuse the renders here (default: a temporary folder, removed at the end)")
