@@ -1,6 +1,7 @@
 """The shipped sign detector (``shared/detector/models/signs.onnx``, onnxruntime, its own
 calibrated thresholds) on a held-out simulator scenario rendered here: seed 13 was never used for
-training (seeds 1-3, 5-8, 10-12, 14-39), validation / threshold choice (seed 4) or the README's test set (seed 9).
+training (seeds 1-3, 5-8, 10-12, 14-39), validation / threshold choice (seed 4) or the README's test
+set (seed 9).
 The issue's targets: mAP@0.5 >= 0.9 and F1 (Eq. 3) >= 0.9 for both sign classes. Two held-out
 sets of that world:
 - still views from every approach of every intersection (``sitl.simviews``, street preset): every

@@ -96,8 +96,8 @@ for s in 9 13; do for p in street occluded dark; do
   $T eval --model shared/detector/models/signs.onnx --data $W/heldout/h${s}_$p/data.yaml --split train
 done; done
 
-# 7. stage H (shipped from the evening of 2026-12-13 until stage I, step 9): C fine-tuned on more worlds, driven frames and views of the driven
-#    frames' hard road-sign cases, with cut boxes kept
+# 7. stage H (shipped from the evening of 2026-12-13 until stage I, step 9): C fine-tuned on more worlds, driven
+#    frames and views of the driven frames' hard road-sign cases, with cut boxes kept
 # 7a. 12 more training worlds (16-27): still views at the standard pans and 60 s drives, presets in turn
 i=0; for seed in 16 17 18 19 20 21 22 23 24 25 26 27; do
   p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
@@ -148,9 +148,13 @@ done
   i=0; for seed in 28 29 30 31 32 33 34 35 36 37 38 39; do
     p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1)); echo "  - data_i/dr_${p}_$seed/labels/images"; done
   sed -n '/^val:/,/^names/p' $W/train_h.yaml | sed '$d'; echo "$N"; } > $W/train_i.yaml
-# 9c. train from H as shipped by 7., 3 epochs at lr 5e-4; calibrate and export as before
+# 9c. train from H as shipped by 7., 3 epochs at lr 5e-4; calibrate and export as before (H kept for step 10)
+cp shared/detector/models/signs.onnx $W/signs_h.onnx
 fine_tune_and_ship i $W/train_i.yaml 3 5e-4
-# 10. measure: the test sets, and the driven frames (README "Stage I"): worlds 41-55 chose it, 56-64 are its test
+# 10. measure: the test sets, and the driven frames (README "Stage I"; H beside I): worlds 41-55 chose it, 56-64
+#     are its test (the renders of 41-55 are step 8's)
 eval_test_sets i
-.venv/bin/python -m benchmarks.detector_drives --seeds 41-55 --work $W/drives
-.venv/bin/python -m benchmarks.detector_drives --seeds 56-64 --work $W/drives2
+for seeds in 41-55 56-64; do
+  .venv/bin/python -m benchmarks.detector_drives --seeds $seeds --work $W/drives --model $W/signs_h.onnx \
+    --model shared/detector/models/signs.onnx
+done
