@@ -39,7 +39,7 @@ def write_views(out, seed: int, preset: str = "street", other_fraction: float = 
     from sitl.world import LANE_OFFSET_M, generate_world
 
     out = Path(out)
-    if any(float(p) != int(p) or abs(p) > 90 for p in pans_deg):
+    if not pans_deg or any(float(p) != int(p) or abs(p) > 90 for p in pans_deg):
         raise ValueError(f"pans_deg {pans_deg}: whole degrees in [-90, 90] expected")
     if not distances_m or any(float(d) != int(d) or not 1 <= d <= 200 for d in distances_m):
         raise ValueError(f"distances_m {distances_m}: whole metres in [1, 200] expected")

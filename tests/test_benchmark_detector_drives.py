@@ -1,11 +1,12 @@
 """The driven-frame detector benchmark's own bookkeeping (``benchmarks.detector_drives``): seed
-lists and road-sign passes, against hand-worked cases."""
+lists, road-sign passes and the label-found rule, against hand-worked cases."""
 
 import argparse
+from types import SimpleNamespace
 
 import pytest
 
-from benchmarks.detector_drives import parse_seeds, road_sign_passes
+from benchmarks.detector_drives import _road_hits, parse_seeds, road_sign_passes
 
 
 def test_parse_seeds_ranges_lists_and_order():
@@ -39,3 +40,20 @@ def test_renders_are_reused_only_when_their_parameters_match(tmp_path):
     (tmp_path / "te_street_4").mkdir()
     with pytest.raises(SystemExit, match="holds another render"):
         render_drives(tmp_path, [4], 2.0)  # a folder that is not one of its renders
+
+
+def test_a_road_sign_label_is_found_by_a_road_sign_box_at_the_threshold_and_iou_half():
+    road, shop = 0, 1
+    im = SimpleNamespace(  # two road-sign labels and one shop-sign label
+        true_boxes=[[100, 100, 140, 120], [300, 100, 320, 112], [500, 50, 560, 80]], true_classes=[road, road, shop],
+        pred_boxes=[[102, 101, 141, 121],   # road_sign on label 0 (IoU ~0.86), score above the threshold
+                    [300, 100, 320, 112],   # road_sign on label 1, but under the threshold
+                    [300, 100, 320, 112],   # shop_sign on label 1: the wrong class
+                    [500, 50, 560, 80]],    # road_sign on the shop-sign label: no road-sign label there
+        pred_classes=[road, road, shop, road], pred_scores=[0.9, 0.4, 0.9, 0.9])
+    assert _road_hits(im, road, 0.5) == 1
+    assert _road_hits(im, road, 0.3) == 2  # label 1 found once its box is over the threshold
+    im.pred_boxes[0] = [120, 100, 160, 120]  # IoU 1/3 with label 0: not a match
+    assert _road_hits(im, road, 0.5) == 0
+    assert _road_hits(SimpleNamespace(true_boxes=[], true_classes=[], pred_boxes=[], pred_classes=[],
+                                      pred_scores=[]), road, 0.5) == 0

@@ -75,8 +75,9 @@ def test_simviews_other_pans(tmp_path):
     assert c["views"] == 4 * 3 * 2
     stems = [f.stem for f in (tmp_path / "images" / "train").glob("*.jpg")]
     assert stems and all(s.endswith(("_040", "_140")) for s in stems)  # pan + 90 in the name
-    with pytest.raises(ValueError):
-        write_views(tmp_path / "x", seed=1, pans_deg=(10.5,), max_scenes=1)
+    for bad in ((), (10.5,), (91,)):
+        with pytest.raises(ValueError):
+            write_views(tmp_path / "x", seed=1, pans_deg=bad, max_scenes=1)
 
 
 def test_simviews_other_distances(tmp_path):
