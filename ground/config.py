@@ -18,14 +18,22 @@ from shared.validation import require_positive
 class CameraConfig:
     """The D435i: ``source`` = ``realsense`` (live, optional ``serial``), ``bag`` (a recording at
     ``bag_path``), ``scenario`` (a simulator scenario folder ``scenario_dir``, paced by the process
-    clock) or ``external`` (handed to the app by the caller). A read that delivers nothing for
-    ``stall_timeout_s`` counts as a stall; a device error closes it and reopens with exponential
+    clock), ``frames`` (a folder of photos ``frames_dir``, no depth and no IMU: a phone walk;
+    ``scenefix-ground --frames DIR``) or ``external`` (handed to the app by the caller). A read that
+    delivers nothing for ``stall_timeout_s`` counts as a stall; a device error closes it and reopens with exponential
     back-off between ``reconnect_min_s`` and ``reconnect_max_s``."""
 
     source: str = "realsense"
     serial: str = ""
     bag_path: str = ""
     scenario_dir: str = ""
+    frames_dir: str = ""
+    frames_timestamps: str = ""
+    """With ``source = 'frames'``: a CSV with ``image,t_s`` columns; empty = ``frames_dir/timestamps.csv``
+    when it exists, else every photo's EXIF DateTimeOriginal, else ``frames_rate_hz``."""
+    frames_rate_hz: float = 1.0
+    frames_hfov_deg: float = 65.0
+    """Horizontal field of view of the photos' camera (intrinsics: a phone's main camera is ~65-70 deg)."""
     width_px: int = 640
     height_px: int = 480
     fps: int = 30
@@ -37,11 +45,15 @@ class CameraConfig:
     """Camera boresight relative to the vehicle's forward axis (clockwise, deg); 0 = looking ahead."""
 
     def __post_init__(self) -> None:
-        one_of("source", self.source, ("realsense", "bag", "scenario", "external"))
+        one_of("source", self.source, ("realsense", "bag", "scenario", "frames", "external"))
         if self.source == "bag" and not self.bag_path:
             raise ValueError("source = 'bag' needs bag_path")
         if self.source == "scenario" and not self.scenario_dir:
             raise ValueError("source = 'scenario' needs scenario_dir (or --scenario DIR)")
+        if self.source == "frames" and not self.frames_dir:
+            raise ValueError("source = 'frames' needs frames_dir (or --frames DIR)")
+        if not (0.01 <= self.frames_rate_hz <= 100.0 and 10.0 <= self.frames_hfov_deg <= 170.0):
+            raise ValueError("frames_rate_hz must be 0.01..100 and frames_hfov_deg 10..170")
         if self.width_px <= 0 or self.height_px <= 0 or not 1 <= self.fps <= 90:
             raise ValueError("width_px/height_px must be > 0 and fps 1..90")
         require_positive(read_timeout_s=self.read_timeout_s, stall_timeout_s=self.stall_timeout_s,
