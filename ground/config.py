@@ -31,7 +31,10 @@ class CameraConfig:
     frames_timestamps: str = ""
     """With ``source = 'frames'``: a CSV with ``image,t_s`` columns; empty = ``frames_dir/timestamps.csv``
     when it exists, else every photo's EXIF DateTimeOriginal, else ``frames_rate_hz``."""
-    frames_rate_hz: float = 1.0
+    frames_rate_hz: float = 0.2
+    """Photos without times are taken this often: one every 5 s (a walker's ~7 m, a survey's spacing).
+    Without an IMU the position sigma grows by ``ekf.blind_speed_mps`` per second between fixes, so
+    the time between photos decides which fixes the estimator can take."""
     frames_hfov_deg: float = 65.0
     """Horizontal field of view of the photos' camera (intrinsics: a phone's main camera is ~65-70 deg)."""
     width_px: int = 640
