@@ -10,7 +10,7 @@ What it speaks (MAVLink2, sysid 1 / compid 1 like an ArduCopter; facts from
 ``../shared/docs/MAVLINK.md``, measured on ArduPilot 4.7 SITL):
 
 - streams HEARTBEAT, SYSTEM_TIME, ATTITUDE, GLOBAL_POSITION_INT, LOCAL_POSITION_NED, GPS_RAW_INT
-  (fix_type 0 in the GPS-denied windows), SCALED_IMU, HIGHRES_IMU, DISTANCE_SENSOR,
+  and GPS2_RAW (see "GPS wiring" below), SCALED_IMU, HIGHRES_IMU, DISTANCE_SENSOR,
   GIMBAL_DEVICE_ATTITUDE_STATUS (flags 44 / 60, quaternion with vehicle-frame yaw, angular
   velocities NaN, ``gimbal_device_id`` 1, sent by the autopilot component like ArduPilot's servo
   mount) and GIMBAL_MANAGER_STATUS; with ``gimbal_device_compid=154`` the gimbal device instead
@@ -24,6 +24,15 @@ What it speaks (MAVLink2, sysid 1 / compid 1 like an ArduCopter; facts from
   GIMBAL_MANAGER_SET_PITCHYAW (rad, rad/s); control (CONFIGURE) is recorded, never enforced, as
   ArduPilot;
 - records every GPS_INPUT, VISION_POSITION_ESTIMATE and ODOMETRY (``received``), answers TIMESYNC.
+
+GPS wiring (``gps1`` / ``gps2``, as ArduPilot's GPS1_TYPE / GPS2_TYPE): by default GPS1 is the
+MAVLink GPS that takes GPS_INPUT (GPS1_TYPE = 14, what scenefix's ``output.mode = "gps_input"``
+needs) and the UAV's simulated receiver is GPS2. As measured on ArduPilot 4.7 SITL, GPS_RAW_INT
+then reports exactly what the last GPS_INPUT with ``gps_id`` 0 said (fix type, position,
+satellites, hdop/vdop, velocity, accuracies): our own feed echoed, fix_type 0 (NO_GPS) before the
+first one and 4 s after the last; a GPS_INPUT with another ``gps_id`` is dropped. The receiver
+reports in GPS2_RAW (fix_type 0 in the GPS-denied windows). ``gps1 = "receiver"`` (and ``gps2 =
+"none"``) is the plain vehicle without a MAVLink GPS: the receiver in GPS_RAW_INT, no GPS2_RAW.
 
 Clock: :meth:`step` advances a simulated clock (deterministic tests); :meth:`start` runs it in a
 thread against the wall clock (a real-time process, ``scenefix-sitl fake-autopilot``).
@@ -53,8 +62,9 @@ log = logging.getLogger(__name__)
 MAV_COMP_ID_GIMBAL = 154
 INVALID_ANGLE_TEXT = "Mount: invalid angle targets"
 BANNER = ("ArduCopter V4.7.0-dev (scenefix fake)", "Frame: QUAD/PLUS")
-EXTRA_STREAM_IDS = {31: "ATTITUDE_QUATERNION", 74: "VFR_HUD", 1: "SYS_STATUS", 193: "EKF_STATUS_REPORT",
-                    286: "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE", 108: "SIM_STATE", 242: "HOME_POSITION"}
+EXTRA_STREAM_IDS = {124: "GPS2_RAW", 31: "ATTITUDE_QUATERNION", 74: "VFR_HUD", 1: "SYS_STATUS",
+                    193: "EKF_STATUS_REPORT", 286: "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE", 108: "SIM_STATE",
+                    242: "HOME_POSITION"}
 """Messages ArduPilot streams on request that this fake builds itself (id -> name)."""
 
 
@@ -289,7 +299,10 @@ class FakeAutopilot:
             every address that sends us a packet is added too (like a ``udpin`` server).
         gimbal_rate_timeout_s: rate targets decay to zero this long after the last rate command;
             ``None`` = keep turning until told otherwise (the measured 4.7 SITL behaviour).
-        gps_denied_windows_s: (t0, t1) windows with GPS_RAW_INT fix_type 0.
+        gps_denied_windows_s: (t0, t1) windows in which the simulated receiver reports fix_type 0.
+        gps1, gps2: what GPS1 / GPS2 are: ``"gps_input"`` (GPS1 only: the MAVLink GPS fed by
+            GPS_INPUT, echoed in GPS_RAW_INT), ``"receiver"`` (the simulated receiver) or
+            ``"none"`` (GPS2 only); default GPS1 = GPS_INPUT, GPS2 = the receiver.
         gimbal_device_compid: 1 (ArduPilot servo mount, the default, as measured) or 154.
         gimbal_report: what GIMBAL_DEVICE_ATTITUDE_STATUS.q carries: ``"stabilised"``
             (horizon-referenced roll/pitch, vehicle-frame yaw: Siyi, Gremsy, ...) or
@@ -300,7 +313,15 @@ class FakeAutopilot:
 
     def __init__(self, truth: Truth, origin, bind=("127.0.0.1", 0), peers=(), gimbal_rate_timeout_s: float | None = 3.0,
                  gps_denied_windows_s=(), streams=telemetry.STREAMS_COPTER, gimbal_device_compid: int = 1,
-                 assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1, gimbal_report: str = "stabilised"):
+                 assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1, gimbal_report: str = "stabilised",
+                 gps1: str = "gps_input", gps2: str = "receiver"):
+        if gps1 not in ("gps_input", "receiver") or gps2 not in ("receiver", "none") or \
+                (gps1 == "receiver") == (gps2 == "receiver"):
+            raise ValueError(f"GPS wiring gps1={gps1!r}, gps2={gps2!r}: need GPS1 'gps_input' or 'receiver', GPS2 "
+                             f"'receiver' or 'none', and exactly one simulated receiver")
+        self.gps1, self.gps2 = gps1, gps2
+        self.gps_input_last: tuple[float, dict] | None = None  # (t_s, GPS_INPUT fields) taken by GPS1
+        self.gps_input_dropped = 0  # GPS_INPUT for an instance that is not type 14
         self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
         self.manager = GimbalManager(self.gimbal, gimbal_report, gimbal_device_compid)
         self.gimbal_report = gimbal_report
@@ -319,6 +340,8 @@ class FakeAutopilot:
         self.parser = mavlink.MAVLink(None)
         self.parser.robust_parsing = True
         self.intervals_s = {name: 1.0 / hz for name, hz in streams}
+        if gps2 == "receiver" and "GPS_RAW_INT" in self.intervals_s:
+            self.intervals_s.setdefault("GPS2_RAW", self.intervals_s["GPS_RAW_INT"])  # EXT_STAT: both GPSes
         self.default_intervals_s = dict(self.intervals_s)
         if gimbal_device_compid != 1:
             self.intervals_s.setdefault("GIMBAL_HEARTBEAT", 1.0)
@@ -451,6 +474,8 @@ class FakeAutopilot:
         device_id = self.gimbal_device_id
         if name == "GIMBAL_DEVICE_ATTITUDE_STATUS" and self.gimbal_device_compid != 1:
             device_id = 0  # MAVLink: 0 when the gimbal device is its own component
+        if name == "GPS2_RAW" and self.gps2 == "none":
+            return  # ArduPilot sends GPS2_RAW only when there is a second GPS
         extra = self._extra_stream(name, s)
         if extra is not None:
             self._send(extra, to=to)
@@ -503,8 +528,13 @@ class FakeAutopilot:
     def _handle(self, m, addr) -> None:
         mtype = m.get_type()
         if mtype in self.received:
-            self.received[mtype].append({"t_s": self.t_s, "src": (m.get_srcSystem(), m.get_srcComponent()),
-                                         **m.to_dict()})
+            fields = m.to_dict()
+            self.received[mtype].append({"t_s": self.t_s, "src": (m.get_srcSystem(), m.get_srcComponent()), **fields})
+            if mtype == "GPS_INPUT":
+                if self.gps1 == "gps_input" and int(m.gps_id) == 0:
+                    self.gps_input_last = (self.t_s, fields)
+                else:
+                    self.gps_input_dropped += 1  # no GPS of type 14 at that instance: dropped, as measured
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             target = getattr(m, "target_system", 0)
@@ -589,10 +619,45 @@ class FakeAutopilot:
         else:
             self._ack(m, UNSUP, addr)
 
+    GPS_TIMEOUT_S = 4.0
+    """ArduPilot's GPS driver timeout: no GPS_INPUT this long -> the instance reports NO_GPS."""
+
+    def gps_echo(self):
+        """GPS_RAW_INT of a MAVLink GPS (GPS1_TYPE 14): the last GPS_INPUT, as ArduPilot reports it."""
+        t_us = telemetry.time_usec(self.t_s)
+        last = self.gps_input_last
+        if last is None or self.t_s - last[0] > self.GPS_TIMEOUT_S:
+            return mavlink.MAVLink_gps_raw_int_message(t_us, 0, 0, 0, 0, 65535, 65535, 0, 0, 0, 0, 0, 0, 0, 0, 0)
+        g = last[1]
+        ign = int(g["ignore_flags"])
+        gs = math.hypot(g["vn"], g["ve"]) if not ign & 8 else 0.0
+        cog = int(round(math.degrees(math.atan2(g["ve"], g["vn"])) * 100)) % 36000 if gs > 0.2 else 0
+        eph = 65535 if ign & 2 else min(int(round(g["hdop"] * 100)), 65535)
+        epv = 65535 if ign & 4 else min(int(round(g["vdop"] * 100)), 65535)
+        return mavlink.MAVLink_gps_raw_int_message(
+            t_us, int(g["fix_type"]), int(g["lat"]), int(g["lon"]), 0 if ign & 1 else int(round(g["alt"] * 1000)),
+            eph, epv, min(int(round(gs * 100)), 65535), cog, int(g["satellites_visible"]), 0,
+            0 if ign & 64 else int(round(g["horiz_accuracy"] * 1000)),
+            0 if ign & 128 else int(round(g["vert_accuracy"] * 1000)),
+            0 if ign & 32 else int(round(g["speed_accuracy"] * 1000)), 0, int(g["yaw"]))
+
+    def _gps_receiver(self, s: VehicleState, instance: int):
+        """The simulated receiver's report as GPS_RAW_INT (instance 1) or GPS2_RAW (instance 2)."""
+        m = self.tel.gps_raw_int(s)
+        if instance == 1:
+            return m
+        return mavlink.MAVLink_gps2_raw_message(m.time_usec, m.fix_type, m.lat, m.lon, m.alt, m.eph, m.epv, m.vel,
+                                                m.cog, m.satellites_visible, 0, 0, 0, m.alt_ellipsoid, m.h_acc,
+                                                m.v_acc, m.vel_acc, m.hdg_acc)
+
     def _extra_stream(self, name: str, s: VehicleState):
         """Streams ArduPilot sends that the shared telemetry builders do not cover (None: not one)."""
         if name == "HOME_POSITION":
             return self._home_position()
+        if name == "GPS_RAW_INT":
+            return self.gps_echo() if self.gps1 == "gps_input" else self._gps_receiver(s, 1)
+        if name == "GPS2_RAW":
+            return self._gps_receiver(s, 2)
         if name not in EXTRA_STREAM_IDS.values():
             return None
         boot_ms = telemetry.time_boot_ms(s.t_s)

@@ -107,9 +107,11 @@ def test_discovery_streams_and_telemetry_match_truth(link, sim):
     assert abs(gp.lat - lat * 1e7) <= 0.51 and abs(gp.lon - lon * 1e7) <= 0.51 and abs(gp.alt - alt * 1000) <= 0.6
     ds = of(msgs, "DISTANCE_SENSOR")[-1]
     assert ds.current_distance == pytest.approx(truth.uav_pos_enu[k, 2] * 100, abs=2)
-    # GPS-denied window: fix_type 0
+    # the receiver is GPS2 (GPS1 takes GPS_INPUT): 3-D fix, then fix_type 0 in the GPS-denied window
+    assert {m.fix_type for m in of(msgs, "GPS2_RAW")} == {3}
+    assert {m.fix_type for m in of(msgs, "GPS_RAW_INT")} == {0}  # no GPS_INPUT yet: NO_GPS
     msgs = run(ap, client, 5.5)
-    fixes = {m.fix_type for m in of(msgs, "GPS_RAW_INT") if 5.0 <= m.time_usec * 1e-6 - 60.0 < 8.0}
+    fixes = {m.fix_type for m in of(msgs, "GPS2_RAW") if 5.0 <= m.time_usec * 1e-6 - 60.0 < 8.0}
     assert fixes == {0}
 
 
@@ -233,3 +235,46 @@ def test_gimbal_device_on_its_own_component(sim):
     finally:
         ap.close()
         client.close()
+
+
+def _gps_input(client, lat_degE7: int, lon_degE7: int, gps_id: int = 0) -> None:
+    client.mav.gps_input_send(0, gps_id, 0, 0, 0, 3, lat_degE7, lon_degE7, 612.5, 0.7, 1.1, 1.0, 2.0, 0.0, 0.3,
+                              0.9, 1.5, 10, 0)
+
+
+def test_gps_input_is_echoed_in_gps_raw_int_as_ardupilot_does(link):
+    """ArduPilot 4.7 SITL with GPS1_TYPE = 14 reports exactly what GPS_INPUT said in GPS_RAW_INT
+    (../shared/docs/MAVLINK.md); a GPS_INPUT for another instance is dropped; 4 s without one:
+    NO_GPS. The receiver stays in GPS2_RAW."""
+    ap, client = link
+    run(ap, client, 0.3)
+    _gps_input(client, -353632620, 1491652370)
+    msgs = run(ap, client, 0.5)
+    echo = of(msgs, "GPS_RAW_INT")[-1]
+    assert (echo.fix_type, echo.lat, echo.lon, echo.alt, echo.satellites_visible) == (3, -353632620, 1491652370,
+                                                                                      612500, 10)
+    assert (echo.eph, echo.epv, echo.h_acc, echo.v_acc, echo.vel_acc) == (70, 110, 900, 1500, 300)
+    assert echo.vel == 224 and echo.cog == pytest.approx(6343, abs=1)
+    assert of(msgs, "GPS2_RAW")[-1].lat != echo.lat  # the receiver is not the echo
+    _gps_input(client, -353000000, 1490000000, gps_id=1)  # no type-14 GPS2: dropped
+    msgs = run(ap, client, 0.5)
+    assert of(msgs, "GPS_RAW_INT")[-1].lat == -353632620 and ap.gps_input_dropped == 1
+    msgs = run(ap, client, 4.0)
+    assert of(msgs, "GPS_RAW_INT")[-1].fix_type == 0
+
+
+def test_gps_wiring_without_a_mavlink_gps(sim):
+    world, truth, _ = sim
+    ap = FakeAutopilot(truth, world.origin, gps1="receiver", gps2="none")
+    client = mavutil.mavlink_connection(f"udpout:127.0.0.1:{ap.port}", source_system=245, source_component=191)
+    try:
+        client.mav.heartbeat_send(6, 8, 0, 0, 0)
+        _gps_input(client, -353632620, 1491652370)
+        msgs = run(ap, client, 1.0)
+        assert {m.fix_type for m in of(msgs, "GPS_RAW_INT")} == {3} and not of(msgs, "GPS2_RAW")
+        assert all(m.lat != -353632620 for m in of(msgs, "GPS_RAW_INT"))
+    finally:
+        ap.close()
+        client.close()
+    with pytest.raises(ValueError, match="exactly one simulated receiver"):
+        FakeAutopilot(truth, world.origin, gps1="receiver", gps2="receiver")
