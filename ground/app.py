@@ -126,7 +126,9 @@ class GroundApp:
         poses = load_reference_poses(cfg.scene.reference_poses) if cfg.scene.reference_poses else None
         self.fixer = SceneFixer(self.recogniser, cfg.scene, detector, poses) if self.recogniser is not None else None
         self.estimator = GroundEstimator(cfg)
-        self.odometer = DepthOdometer(cfg.ekf.max_speed_mps) if cfg.ekf.depth_odometry else None
+        # a photo folder has no depth to run the odometer on
+        self.odometer = DepthOdometer(cfg.ekf.max_speed_mps) if cfg.ekf.depth_odometry and c.source != "frames" \
+            else None
         self.unix = UnixTime(self.clock)
         self.ap_send = SafeSender(self.autopilot_link, "autopilot")
         self.partner_send = SafeSender(self.partner_link, "partner") if self.partner_link is not None else None
@@ -366,7 +368,9 @@ class GroundApp:
     def _degraded_reason(self, now_s, initialised, confirmed, imu_gap_s, sigma_m, last_fix_s) -> str:
         if not self.camera.connected:
             return "camera disconnected"
-        if imu_gap_s > self.cfg.ekf.max_imu_gap_s:
+        if not self.estimator.has_imu and initialised:
+            return "no IMU (photos): position only, between fixes the sigma grows"
+        if self.estimator.has_imu and imu_gap_s > self.cfg.ekf.max_imu_gap_s:
             return f"no IMU for {imu_gap_s:.1f}s"
         if not initialised:
             o = self.last_outcome

@@ -33,6 +33,9 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
 - Relocalisation: a run of consecutive consistent fixes that the gate keeps refusing means the
   filter is confidently wrong (after a long blind stretch); it restarts at the latest fix and the
   ``reset_counter`` for VISION_POSITION_ESTIMATE / ODOMETRY increments.
+- No IMU at all (``camera.source = 'frames'``, a phone walk): nothing predicts; the filter starts
+  on two agreeing fixes without a heading (reported unknown), and between fixes its position sigma
+  grows by ``blind_speed_mps`` per second (the walker may have gone that far). It is never HEALTHY.
 - Health (GPS_INPUT fix_type): HEALTHY when the horizontal accuracy is within the healthy gate,
   a fix was fused within ``max_fix_age_s`` and the IMU is flowing; DEGRADED up to the lost gate;
   LOST beyond. Without IMU the position sigma grows with ``blind_speed_mps``.
@@ -129,6 +132,9 @@ class GroundEstimator:
 
     def __init__(self, cfg) -> None:
         self.cfg = cfg
+        self.has_imu = cfg.camera.source != "frames"
+        """False for a photo folder: a position-only filter (see the module notes)."""
+        self._walk_t_s: float | None = None  # without IMU: process time up to which the sigma has grown
         e = cfg.ekf
         self.noise = InsNoise(e.accel_noise_mps2_rthz, e.gyro_noise_rad_s_rthz, e.accel_bias_rw_mps3_rthz,
                               e.gyro_bias_rw_rad_s2_rthz)
@@ -343,6 +349,7 @@ class GroundEstimator:
                             e.init_sigma_gyro_bias_rad_s)
         self.t_state_cam_s = self._last_gyro_t
         self.last_fix_s = now_s
+        self._walk_t_s = now_s
         self._rejected.clear()
         self.confirmed = confirmed
         self._after_blind = False  # a fresh start: what it stands on is after the blind interval
@@ -354,7 +361,16 @@ class GroundEstimator:
                     + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent fix "
                                             "agrees"))
 
+    def _walk_sigma_m(self, now_s: float) -> float:
+        """Without IMU: how far the vehicle may have gone since the sigma last grew."""
+        if self.has_imu or self._walk_t_s is None:
+            return 0.0
+        return self.cfg.ekf.blind_speed_mps * max(now_s - self._walk_t_s, 0.0)
+
     def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None, key=None) -> bool:
+        if self.ekf.initialised and not self.has_imu:
+            self.ekf.inflate_position(self._walk_sigma_m(now_s))
+            self._walk_t_s = now_s
         res = self.ekf.update_position(pos_ne, cov)
         if res.accepted:
             self._rejected.clear()
@@ -434,6 +450,8 @@ class GroundEstimator:
     def _try_start(self, fix, heading, key, now_s: float) -> bool:
         """One recognition is not trusted to start the filter: a second, agreeing one confirms it. An
         agreeing pair from two photos / scenes starts it confirmed; a pair from one photo, provisional."""
+        if heading is None and not self.has_imu:
+            heading = (0.0, math.pi)  # nothing rotates an IMU: the heading may stay unknown
         if heading is None:
             self._once("init_no_heading", "scene fix without a heading: waiting for one (resection, reference "
                                           "photo or the UAV's course) to start the EKF", logging.INFO)
@@ -644,7 +662,9 @@ class GroundEstimator:
         pos = x[0:2] + x[2:4] * dt
         cov2 = P[0:2, 0:2] + P[2:4, 2:4] * dt * dt
         gap = self.imu_gap_s(now_s)
-        if gap > e.max_imu_gap_s:
+        if not self.has_imu:
+            cov2 = cov2 + np.eye(2) * self._walk_sigma_m(now_s) ** 2
+        elif gap > e.max_imu_gap_s:
             blind = e.blind_speed_mps * min(gap, 3600.0)
             cov2 = cov2 + np.eye(2) * blind ** 2
         if not self.confirmed:

@@ -12,7 +12,13 @@ The heading (the D435i has no magnetometer) comes from the matched reference pho
 plus the rotation between the two views recovered from the homography (decomposed, so that the
 baseline does not leak into it; :func:`shared.scene_fix_geometry.heading_from_reference`) when the
 survey's photo poses are configured, or from a 2-sign resection; it starts the EKF and corrects
-its heading at every fix. Every stage's time is measured (``StageTimes``) for the latency benchmark.
+its heading at every fix.
+
+A database whose matched features carry no coordinate (whole photos, ``scenefix-db build`` from a
+manifest with only ``image``: the scene coordinate is the survey photo's GPS, i.e. where the survey
+camera stood) gives the camera position directly: a ``photo`` fix at the recogniser's position with
+the recogniser's covariance, no depth needed (a phone walk has none). Every stage's time is
+measured (``StageTimes``) for the latency benchmark.
 """
 
 from __future__ import annotations
@@ -57,7 +63,7 @@ class StageTimes:
 class SceneFix:
     """A camera fix at camera time ``t_s``: ``pos_ne_m`` in the EKF's local NED plane with its 2x2
     covariance; ``heading_rad`` / ``sigma_heading_rad`` when the fix observed the heading
-    (resection, reference photo) else None; ``method`` (``resection``, ``eq8``, ``centroid``)."""
+    (resection, reference photo) else None; ``method`` (``resection``, ``eq8``, ``eq8_size``, ``photo``)."""
 
     t_s: float
     pos_ne_m: np.ndarray
@@ -159,6 +165,8 @@ class SceneFixer:
             return done(None, f"no_scene:{res.reason}")
         origin = origin_fn(float(res.lat_deg), float(res.lon_deg))
         ref_heading = self._reference_heading(res, frame)
+        if not any(f.passed and f.lat_deg is not None and f.lon_deg is not None for f in res.features):
+            return done(self._photo_fix(frame.t_s, res, origin, ref_heading), "fix_photo")
         feats = []
         for f in res.features:
             if not f.passed or f.query_box_px is None or f.n_inliers < self.cfg.min_inliers:
@@ -183,6 +191,19 @@ class SceneFixer:
         if fix is not None:
             fix = replace(fix, reference_image=res.reference_image)
         return done(fix, "fix")
+
+    def _photo_fix(self, t_s: float, res, origin, ref_heading) -> SceneFix:
+        """The survey camera's position (the scene coordinate of features without one) as the
+        camera's, with the recogniser's covariance (East/North -> North/East) or, without one,
+        ``sigma_floor_m``; the reference photo's heading when the survey poses are configured."""
+        e, n = enu_from_geodetic(float(res.lat_deg), float(res.lon_deg), origin.alt_m, origin)[:2]
+        c = res.covariance_en_m2
+        cov = np.eye(2) * self.cfg.sigma_floor_m ** 2 if c is None else np.array([[c[1, 1], c[1, 0]],
+                                                                                [c[0, 1], c[0, 0]]], float)
+        hdg = ref_heading
+        return SceneFix(t_s, np.array([n, e], float), cov, None if hdg is None else hdg[0],
+                        None if hdg is None else hdg[1], "photo", res.scene_id, sum(f.passed for f in res.features),
+                        reference_image=res.reference_image)
 
     def _size_ranged(self, res, frame: Frame, origin) -> list:
         """(RangedFeature, sigma_z) of the matched photo's signs ranged by their size (Eq. 10,

@@ -6,6 +6,11 @@ reconnecting wrapper every source runs in, and the factory that opens what the c
   delivered on the process clock (simulated or wall), with the IMU samples since the previous
   frame, like :class:`~ground.camera.RealSenseCamera`. ``faults`` inject what the hardware does
   wrong (unplugged windows, all-invalid depth, NaN IMU samples, a timestamp jump) for tests.
+- :class:`FolderCamera`: a folder of photos (``scenefix-ground --frames DIR``: a survey walk with a
+  phone) played in name order, at the times of ``timestamps.csv`` (``image,t_s``), else of the
+  photos' EXIF DateTimeOriginal, else at a fixed rate; no depth (every pixel invalid) and no IMU.
+  Bad input (no photos, a bad timestamps row) is a :class:`FramesError` naming the file and line;
+  a photo that cannot be decoded is skipped with a log line (``skipped``).
 - :class:`ReconnectingCamera`: a device error closes the camera and reopens it with exponential
   back-off; a stall (no frame for ``stall_timeout_s``) is logged once. Never raises from ``read``.
 """
@@ -14,6 +19,7 @@ from __future__ import annotations
 
 import csv
 import logging
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -164,6 +170,164 @@ class ScenarioCamera:
         self.closed = True
 
 
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+TIMESTAMPS_FILE = "timestamps.csv"
+
+
+class FramesError(ValueError):
+    """A photo folder or timestamps file that cannot be played; the message names the file (and line)."""
+
+
+def list_photos(folder: str | Path) -> list[Path]:
+    """The photos (jpg/jpeg/png, any case) directly in ``folder``, in name order."""
+    root = Path(folder)
+    if not root.is_dir():
+        raise FramesError(f"{root}: not a folder")
+    photos = sorted(p for p in root.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    if not photos:
+        raise FramesError(f"{root}: no photos (*.jpg, *.jpeg, *.png) in it")
+    return photos
+
+
+def read_timestamps(path: str | Path, photos: list[Path]) -> list[float]:
+    """``t_s`` per photo (in ``photos``' order) from a CSV with ``image`` and ``t_s`` columns: every
+    photo needs a row, every row a photo; times finite and increasing in name order."""
+    path = Path(path)
+    names = {p.name: i for i, p in enumerate(photos)}
+    times: list[float | None] = [None] * len(photos)
+    try:
+        with path.open(newline="") as fh:
+            reader = csv.DictReader(fh)
+            cols = [c.strip() for c in reader.fieldnames or []]
+            if "image" not in cols or "t_s" not in cols:
+                raise FramesError(f"{path} line 1: needs the columns image,t_s (got {','.join(cols) or 'nothing'})")
+            for row in reader:
+                where = f"{path} line {reader.line_num}"
+                row = {k.strip(): (v or "").strip() for k, v in row.items() if k is not None}
+                name, t_txt = Path(row["image"]).name, row["t_s"]
+                if name not in names:
+                    raise FramesError(f"{where}: image {row['image']!r} is not a photo in {photos[0].parent}")
+                try:
+                    t_s = float(t_txt)
+                except ValueError:
+                    raise FramesError(f"{where}: t_s {t_txt!r} is not a number") from None
+                if not math.isfinite(t_s):
+                    raise FramesError(f"{where}: t_s {t_txt!r} is not finite")
+                if times[names[name]] is not None:
+                    raise FramesError(f"{where}: {name} is listed twice")
+                times[names[name]] = t_s
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise FramesError(f"{path}: cannot read ({exc})") from None
+    missing = [p.name for p, t in zip(photos, times, strict=True) if t is None]
+    if missing:
+        raise FramesError(f"{path}: no t_s for {', '.join(missing[:5])}" + (" ..." if len(missing) > 5 else ""))
+    for k in range(1, len(photos)):
+        if not times[k] > times[k - 1]:
+            raise FramesError(f"{path}: t_s must increase in name order: {photos[k].name} ({times[k]}) is not after "
+                              f"{photos[k - 1].name} ({times[k - 1]})")
+    return times  # type: ignore[return-value]
+
+
+def exif_time_s(path: Path) -> float | None:
+    """EXIF DateTimeOriginal (+ SubSecTimeOriginal) as seconds on the camera's own clock, or None."""
+    from datetime import datetime
+
+    from PIL import Image, UnidentifiedImageError
+
+    try:
+        with Image.open(path) as im:
+            ifd = im.getexif().get_ifd(0x8769)  # the Exif sub-IFD
+    except (OSError, UnidentifiedImageError, SyntaxError, ValueError):
+        return None
+    text, sub = ifd.get(36867), ifd.get(37521)  # DateTimeOriginal, SubSecTimeOriginal
+    try:
+        t = datetime.strptime(str(text).strip(), "%Y:%m:%d %H:%M:%S").timestamp()
+        frac = float(f"0.{str(sub).strip()}") if sub is not None and str(sub).strip().isdigit() else 0.0
+    except ValueError:
+        return None
+    return t + frac
+
+
+def photo_times_s(photos: list[Path], timestamps: str | Path | None, rate_hz: float) -> tuple[list[float], str]:
+    """Per photo its time (s, from 0 at the first) and where it came from: the timestamps file
+    (``timestamps`` or the folder's ``timestamps.csv``), else the EXIF times when every photo has
+    one and they increase, else ``1 / rate_hz`` apart."""
+    path = Path(timestamps) if timestamps else photos[0].parent / TIMESTAMPS_FILE
+    if timestamps and not path.is_file():
+        raise FramesError(f"{path}: timestamps file not found")
+    if path.is_file():
+        times, source = read_timestamps(path, photos), str(path)
+    else:
+        exif = [exif_time_s(p) for p in photos]
+        if all(t is not None for t in exif) and all(b > a for a, b in zip(exif, exif[1:], strict=False)):
+            times, source = exif, "EXIF DateTimeOriginal"
+        else:
+            if any(t is not None for t in exif):
+                log.warning("%s: EXIF times missing or not increasing in name order: photos played %.3g s apart",
+                            photos[0].parent, 1.0 / rate_hz)
+            times, source = [k / rate_hz for k in range(len(photos))], f"{rate_hz:g} Hz (no timestamps)"
+    return [float(t - times[0]) for t in times], source
+
+
+class FolderCamera:
+    """A folder of photos as the camera (a phone walk): every photo in name order (none dropped:
+    a replay), the photo at time t delivered once ``clock.monotonic_s() - t0_s >= t``; colour only
+    (depth all invalid, no IMU samples), intrinsics from the image size and ``hfov_deg``.
+    ``realtime``: ``read`` waits up to its timeout for the next photo. ``last_image`` names the
+    photo of the last frame; ``skipped`` lists (name, t_s, why) of photos that could not be read."""
+
+    def __init__(self, folder: str | Path, clock, rate_hz: float = 1.0, timestamps: str | Path | None = None,
+                 hfov_deg: float = 65.0, t0_s: float | None = None, realtime: bool = False) -> None:
+        self.photos = list_photos(folder)
+        self.times_s, self.time_source = photo_times_s(self.photos, timestamps, rate_hz)
+        log.info("%s: %d photos over %.1f s (times: %s)", folder, len(self.photos), self.times_s[-1],
+                 self.time_source)
+        self.clock = clock
+        self.t0_s = clock.monotonic_s() if t0_s is None else t0_s
+        self.realtime = realtime
+        self.tan_half_hfov = math.tan(math.radians(hfov_deg) / 2.0)
+        self.next_index = 0
+        self.last_image: str | None = None
+        self.skipped: list[tuple[str, float, str]] = []
+        self.frames_delivered = 0
+
+    def finished(self) -> bool:
+        return self.next_index >= len(self.photos)
+
+    def reopen(self) -> FolderCamera:
+        return self
+
+    def intrinsics(self, width_px: int, height_px: int) -> CameraIntrinsics:
+        f_px = 0.5 * width_px / self.tan_half_hfov
+        return CameraIntrinsics(f_px, f_px, 0.5 * width_px, 0.5 * height_px, width_px, height_px)
+
+    def read(self, timeout_s: float) -> Frame | None:
+        if self.finished():
+            return None
+        t_s = self.times_s[self.next_index]
+        wait_s = t_s - (self.clock.monotonic_s() - self.t0_s)
+        if wait_s > 1e-9:
+            if not self.realtime or wait_s > timeout_s:
+                return None
+            import time
+
+            time.sleep(wait_s)
+        path = self.photos[self.next_index]
+        self.next_index += 1
+        color = cv2.imread(str(path), cv2.IMREAD_COLOR)
+        if color is None or color.size == 0:
+            log.warning("photo %s cannot be decoded: skipped", path)
+            self.skipped.append((path.name, t_s, "unreadable"))
+            return None
+        h, w = color.shape[:2]
+        self.last_image = path.name
+        self.frames_delivered += 1
+        return Frame(t_s, color, np.zeros((h, w), np.uint16), DEPTH_SCALE_M, self.intrinsics(w, h), ())
+
+    def close(self) -> None:
+        pass
+
+
 class ReconnectingCamera:
     """Wraps a camera factory: ``read`` returns a frame or None, never raises. A
     :class:`CameraUnavailable` (or any driver error) closes the camera and schedules a reopen
@@ -265,4 +429,13 @@ def open_camera_factory(cfg, clock) -> Callable[[], object]:
     if cfg.source == "scenario":
         cam = ScenarioCamera(cfg.scenario_dir, clock, realtime=True)
         return cam.reopen
+    if cfg.source == "frames":
+        cam = open_folder_camera(cfg, clock, realtime=True)
+        return cam.reopen
     raise ValueError("camera.source = 'external' needs a camera handed to GroundApp")
+
+
+def open_folder_camera(cfg, clock, t0_s: float | None = None, realtime: bool = False) -> FolderCamera:
+    """The :class:`FolderCamera` that ``cfg`` (``source = 'frames'``) names."""
+    return FolderCamera(cfg.frames_dir, clock, cfg.frames_rate_hz, cfg.frames_timestamps or None, cfg.frames_hfov_deg,
+                        t0_s, realtime)
