@@ -4,7 +4,9 @@
 process (:mod:`ground.app`): D435i frames, depth and IMU -> scene fixes (Eq. 4-8) -> INS EKF ->
 GPS_INPUT / VISION_POSITION_ESTIMATE to the rover autopilot and FOLLOW_TARGET to the UAV.
 ``--scenario DIR`` runs it against a simulator scenario folder (camera, depth and IMU from the
-folder, its survey manifest as the reference poses) in real time; ``--set section.key=value``
+folder, its survey manifest as the reference poses) in real time; ``--frames DIR`` plays a folder
+of photos (a survey walk with a phone: no depth, no IMU) through the whole pipeline with no
+autopilot connected and writes what it would have sent to ``--out`` (:mod:`ground.replay`); ``--set section.key=value``
 overrides a config key; ``--check-config`` prints the effective configuration and exits (0 = it
 would start). The configuration is refused at start-up (exit 2) for unknown keys and bad values.
 
@@ -59,6 +61,17 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                    help="the ground unit's configuration file (ground.toml; see ground/ground.example.toml)")
     p.add_argument("--scenario", metavar="DIR", default=default,
                    help="run against a scenefix-sitl scenario folder (sets camera.source = 'scenario')")
+    p.add_argument("--frames", metavar="DIR", default=default,
+                   help="play a folder of photos (jpg/png, name order; times from DIR/timestamps.csv with image,t_s "
+                        "columns, else EXIF DateTimeOriginal, else camera.frames_rate_hz) through the whole pipeline "
+                        "with no autopilot connected: what it would have sent goes to --out, a summary is printed")
+    p.add_argument("--db", metavar="DB.sqlite", default=default,
+                   help="with --frames: the scene database (default: the config's scene.database)")
+    p.add_argument("--timestamps", metavar="CSV", default=default,
+                   help="with --frames: the timestamps file (image,t_s) if not DIR/timestamps.csv")
+    p.add_argument("--out", metavar="DIR", default="frames_out" if top else argparse.SUPPRESS,
+                   help="with --frames: where autopilot.tlog, positions.jsonl, frames.jsonl and summary.json go "
+                        "(default frames_out)")
     p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
                    default=[] if top else argparse.SUPPRESS,
                    help="override one config key (TOML value syntax), repeatable")
@@ -83,16 +96,39 @@ def _scenario_overrides(folder: str) -> list[str]:
     return out
 
 
+def _frames_overrides(args: argparse.Namespace) -> list[str]:
+    """--frames: the photo folder as the camera, no UAV link (and --db, --timestamps)."""
+    import json
+
+    if args.scenario:
+        raise ValueError("--frames and --scenario are two different cameras: give one")
+    out = ['camera.source="frames"', f"camera.frames_dir={json.dumps(args.frames)}", 'partner.connection=""']
+    if args.db:
+        out.append(f"scene.database={json.dumps(args.db)}")
+    if args.timestamps:
+        out.append(f"camera.frames_timestamps={json.dumps(args.timestamps)}")
+    return out
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from ground.config import load_ground_config
     from shared.config import describe_config
 
-    if args.config is None and args.scenario is None:
-        raise ValueError("run needs --config ground.toml (see ground/ground.example.toml) or --scenario DIR")
-    overrides = (_scenario_overrides(args.scenario) if args.scenario else []) + list(args.overrides)
+    if (args.db or args.timestamps) and not args.frames:
+        raise ValueError("--db and --timestamps go with --frames DIR")
+    if args.config is None and args.scenario is None and args.frames is None:
+        raise ValueError("run needs --config ground.toml (see ground/ground.example.toml), --scenario DIR or "
+                         "--frames DIR")
+    overrides = (_scenario_overrides(args.scenario) if args.scenario else []) \
+        + (_frames_overrides(args) if args.frames else []) + list(args.overrides)
     cfg = load_ground_config(args.config, overrides)
     if args.check_config:
         print("\n".join(describe_config(cfg)))
+        return 0
+    if args.frames:
+        from ground.replay import run_frames, summary_lines
+
+        print("\n".join(summary_lines(run_frames(cfg, args.out))))
         return 0
     from ground.app import GroundApp
 
@@ -114,7 +150,8 @@ def build_parser() -> argparse.ArgumentParser:
             "Rover autopilot); recognises geotagged scenes, ranges their signs from depth and "
             "computes the camera's position (Wang et al. 2025, Eq. 4-8)."
         ),
-        epilog="Run: scenefix-ground --config ground.toml. Tool: scenefix-ground fix --landmark-lat-deg -35.3632 "
+        epilog="Run: scenefix-ground --config ground.toml. A photo walk, dry: scenefix-ground --frames DIR --db "
+               "scenes.sqlite --out frames_out. Tool: scenefix-ground fix --landmark-lat-deg -35.3632 "
                "--landmark-lon-deg 149.1652 --range-m 8.2 --lateral-m 1.5 --heading-deg 270",
     )
     add_verbose(parser)
@@ -151,10 +188,12 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     from ground.camera import CameraUnavailable
     from shared.config import ConfigError
+    from shared.scenedb.errors import SceneDatabaseError
     from shared.signing import SigningKeyError
 
     return run_command(build_parser(), argv, "scenefix-ground",
                        ((ConfigError, 2, "bad configuration"), (SigningKeyError, 2, "signing key"),
+                        (SceneDatabaseError, 2, "scene database"),
                         (ConnectionError, 4, "cannot connect"),
                         (CameraUnavailable, 5, "no camera")))
 
