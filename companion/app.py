@@ -23,6 +23,7 @@ import numpy as np
 
 from companion.config import CompanionConfig
 from companion.control_loop import CompanionLoop
+from companion.echo import EchoDetector
 from companion.fov_status import FovStatusTask, HistoryInputs
 from companion.gimbal_client import GimbalClient
 from companion.link_task import AutopilotLinkTask
@@ -73,12 +74,10 @@ class CompanionApp:
         self.camera = camera
         now = self.clock.monotonic_s
         send = _sender(self.autopilot_link)
-        self.inputs = HistoryInputs(ap_cfg.target_system, cfg.partner.sysid, cfg.fallback.own_fix_message)
         fb = cfg.fallback
-        if cfg.output.mode == "gps_input" and fb.role == "auto" and fb.own_fix_message == "GPS_RAW_INT":
-            log.warning("output.mode = gps_input with the own fix read from GPS_RAW_INT: on ArduPilot GPS_INPUT is "
-                        "GPS1, so GPS_RAW_INT may show our own feed; wire the receiver as GPS2 and set "
-                        "fallback.own_fix_message = 'GPS2_RAW' (fine in the simulator)")
+        # what we send as GPS_INPUT is remembered: an own-fix report at that position is our echo
+        self.echo = EchoDetector(fb.echo_tolerance_m, fb.echo_window_s)
+        self.inputs = HistoryInputs(ap_cfg.target_system, cfg.partner.sysid, fb.own_fix_message, echo=self.echo)
         g = cfg.gimbal
         if g.backend == "mavsdk":
             from companion.gimbal_mavsdk import MavsdkGimbal
@@ -88,7 +87,8 @@ class CompanionApp:
             self.gimbal = GimbalClient(send, now, ap_cfg.source_system, ap_cfg.source_component,
                                        ap_cfg.target_system, ap_cfg.target_component, g.limits, g.answer_timeout_s,
                                        g.retries, g.yaw_lock, g.setpoint_message)
-        self.feed = AutopilotFeed(send, cfg.output.mode, ap_cfg.target_system, cfg.output.satellites_visible)
+        self.feed = AutopilotFeed(self.echo.wrap(send, self.clock), cfg.output.mode, ap_cfg.target_system,
+                                  cfg.output.satellites_visible)
 
         def on_handshake(reason: str) -> None:
             self.gimbal.start()
@@ -110,7 +110,8 @@ class CompanionApp:
         n = cfg.noise
         noise = CrossFixNoise(math.radians(n.sigma_pitch_deg), math.radians(n.sigma_yaw_deg), n.sigma_height_m,
                               n.sigma_partner_position_m)
-        self.solver = PositionSolver(self.inputs, noise, cfg.freshness, t.target_height_m, n.accel_noise_mps2_rthz)
+        self.solver = PositionSolver(self.inputs, noise, cfg.freshness, t.target_height_m, n.accel_noise_mps2_rthz,
+                                     cfg.height.max_disagreement_m, cfg.height.max_disagreement_frac)
         self.roles = RoleSelector(cfg.fallback.role, cfg.fallback.own_fix_lost_s, cfg.fallback.own_fix_back_s)
         self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
                                   self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,

@@ -50,8 +50,10 @@ class StreamsConfig:
 
     attitude_hz: float = 50.0
     global_position_int_hz: float = 10.0
-    gps_raw_int_hz: float = 5.0
-    gps2_raw_hz: float = 0.0
+    gps_raw_int_hz: float = 0.0
+    """GPS1: with ``output.mode = "gps_input"`` that is our own feed echoed back (not asked by default)."""
+    gps2_raw_hz: float = 5.0
+    """GPS2: the UAV's real receiver when scenefix feeds GPS1 (``fallback.own_fix_message``)."""
     highres_imu_hz: float = 50.0
     scaled_imu_hz: float = 0.0
     gimbal_device_attitude_status_hz: float = 20.0
@@ -299,22 +301,50 @@ class FallbackConfig:
     ``uav_positions_ground`` / ``ground_positions_uav``. ``own_fix_lost_s``: the UAV's own fix
     must be bad this long before the ground unit positions the UAV; ``own_fix_back_s``: good this
     long before it switches back. ``own_fix_message``: where the UAV's *own* receiver reports
-    (GPS_RAW_INT = GPS1, GPS2_RAW = GPS2). ArduPilot takes GPS_INPUT only as GPS1 (gps_id 0), so
-    with ``output.mode = "gps_input"`` on a real autopilot GPS_RAW_INT shows our own feed: wire the
-    real receiver as GPS2 and use GPS2_RAW, or the fallback would switch on its own output."""
+    (GPS_RAW_INT = GPS1, GPS2_RAW = GPS2). ArduPilot takes GPS_INPUT only as GPS1 (gps_id 0) and
+    then reports exactly our feed in GPS_RAW_INT (measured on ArduPilot 4.7 SITL), so with
+    ``output.mode = "gps_input"`` and ``role = "auto"`` the receiver must be GPS2 (GPS2_RAW): the
+    other combination is refused at start (:class:`CompanionConfig`). ``echo_tolerance_m`` /
+    ``echo_window_s``: an own-fix sample within this distance of a GPS_INPUT we sent in the last
+    ``echo_window_s`` is our own echo, never taken as the UAV's GPS (logged, counted)."""
 
     role: str = "auto"
     own_fix_lost_s: float = 1.0
     own_fix_back_s: float = 5.0
     min_fix_type: int = 3
-    own_fix_message: str = "GPS_RAW_INT"
+    own_fix_message: str = "GPS2_RAW"
+    echo_tolerance_m: float = 0.05
+    echo_window_s: float = 2.0
 
     def __post_init__(self) -> None:
         one_of("role", self.role, ("auto", "uav_positions_ground", "ground_positions_uav"))
         one_of("own_fix_message", self.own_fix_message, ("GPS_RAW_INT", "GPS2_RAW"))
-        require_positive(own_fix_lost_s=self.own_fix_lost_s, own_fix_back_s=self.own_fix_back_s)
+        require_positive(own_fix_lost_s=self.own_fix_lost_s, own_fix_back_s=self.own_fix_back_s,
+                         echo_tolerance_m=self.echo_tolerance_m, echo_window_s=self.echo_window_s)
         if not 2 <= self.min_fix_type <= 6:
             raise ValueError("min_fix_type must be 2..6")
+        if self.echo_tolerance_m > 5.0 or self.echo_window_s > 10.0:
+            raise ValueError("echo_tolerance_m must be <= 5 and echo_window_s <= 10 (wider would call a real "
+                             "receiver our echo)")
+
+
+@dataclass(frozen=True)
+class HeightConfig:
+    """The Eq. 16 height above the target is cross-checked at every look: the one used (a fresh
+    downward DISTANCE_SENSOR, else GLOBAL_POSITION_INT.alt minus the ground unit's FOLLOW_TARGET
+    altitude, i.e. its ``vehicle.ground_alt_amsl_m`` datum) must agree with another one
+    (GLOBAL_POSITION_INT.relative_alt, the height above home, or the other of the two) within
+    ``max_disagreement_m`` + ``max_disagreement_frac`` of the height; a height no other source
+    confirms is refused (logged why, counted ``height_disagree``). Home and the ground vehicle's
+    street must therefore be within about this of each other in altitude."""
+
+    max_disagreement_m: float = 5.0
+    max_disagreement_frac: float = 0.15
+
+    def __post_init__(self) -> None:
+        require_positive(max_disagreement_m=self.max_disagreement_m)
+        if not (math.isfinite(self.max_disagreement_frac) and 0.0 <= self.max_disagreement_frac <= 0.5):
+            raise ValueError(f"max_disagreement_frac must be in [0, 0.5], got {self.max_disagreement_frac}")
 
 
 @dataclass(frozen=True)
@@ -403,8 +433,17 @@ class CompanionConfig:
     fallback: FallbackConfig = field(default_factory=FallbackConfig)
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     aerial: AerialConfig = field(default_factory=AerialConfig)
+    height: HeightConfig = field(default_factory=HeightConfig)
 
     def __post_init__(self) -> None:
+        if self.output.mode == "gps_input" and self.fallback.role == "auto" \
+                and self.fallback.own_fix_message == "GPS_RAW_INT":
+            raise ValueError(
+                "output.mode = 'gps_input' with fallback.role = 'auto' and fallback.own_fix_message = 'GPS_RAW_INT' "
+                "would take our own feed for the UAV's GPS: ArduPilot takes GPS_INPUT as GPS1 and reports it back "
+                "in GPS_RAW_INT. Wire the real receiver as GPS2 and set fallback.own_fix_message = 'GPS2_RAW' "
+                "(with streams.gps2_raw_hz > 0), or use output.mode = 'vision' / 'odometry', or force "
+                "fallback.role")
         t = self.telemetry
         if t.backend == "mavsdk" and (t.mavsdk_system, t.mavsdk_component) in (
                 (self.autopilot.source_system, self.autopilot.source_component),

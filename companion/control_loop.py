@@ -156,6 +156,9 @@ class CompanionLoop:
 
     def own_fix_ok(self, now_s: float) -> tuple[bool, str]:
         fix, t = self.inputs.gps_fix_type, self.inputs.gps_fix_t_rx_s
+        echo_t = self.inputs.echo_t_rx_s
+        if echo_t is not None and now_s - echo_t <= 1.5 and (t is None or t <= echo_t):
+            return False, f"{self.cfg.fallback.own_fix_message} echoes our GPS_INPUT (not an independent GPS)"
         if fix is None or t is None or now_s - t > 1.5:
             return False, f"no {self.cfg.fallback.own_fix_message}"
         if fix < self.cfg.fallback.min_fix_type:

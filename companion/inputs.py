@@ -33,9 +33,14 @@ class VehicleInputs:
     AUTOPILOT_KINDS = ("ATTITUDE", "GLOBAL_POSITION_INT", "GIMBAL_DEVICE_ATTITUDE_STATUS", "DISTANCE_SENSOR",
                        "SCALED_IMU", "HIGHRES_IMU", "SYSTEM_TIME")
 
-    def __init__(self, autopilot_sysid: int, partner_sysid: int, own_fix_message: str = "GPS_RAW_INT") -> None:
+    def __init__(self, autopilot_sysid: int, partner_sysid: int, own_fix_message: str = "GPS_RAW_INT",
+                 echo=None) -> None:
         self.autopilot_sysid = autopilot_sysid
         self.own_fix_message = own_fix_message
+        self.echo = echo
+        """Optional :class:`companion.echo.EchoDetector`: an own-fix report at a position we sent as
+        GPS_INPUT is our echo, not the UAV's receiver (refused, counted ``<message>.echo``)."""
+        self.echo_t_rx_s: float | None = None
         self.partner_sysid = partner_sysid
         self.latest: dict[str, Stamped] = {}
         self.gps_fix_type: int | None = None
@@ -77,11 +82,27 @@ class VehicleInputs:
         if src != self.autopilot_sysid:
             return
         if kind == self.own_fix_message:  # the UAV's own receiver: only its fix type is used
+            if self._is_our_echo(msg, now_s):
+                self.echo_t_rx_s = now_s
+                self._refuse(self.rejected, f"{kind}.echo",
+                             f"{kind} reports the position of a GPS_INPUT we sent: our own feed echoed by the "
+                             f"autopilot, not an independent GPS (wire the receiver as GPS2, own_fix_message "
+                             f"'GPS2_RAW')")
+                return
             self.gps_fix_type = int(msg.fix_type)
             self.gps_fix_t_rx_s = now_s
             return
         if kind in self.AUTOPILOT_KINDS:
             self._decode(msg, kind, now_s)
+
+    def _is_our_echo(self, msg, now_s: float) -> bool:
+        if self.echo is None or int(getattr(msg, "fix_type", 0)) < 2:
+            return False
+        lat, lon = getattr(msg, "lat", None), getattr(msg, "lon", None)
+        if lat is None or lon is None or (lat == 0 and lon == 0) or abs(lat) > 900_000_000 \
+                or abs(lon) > 1_800_000_000:
+            return False
+        return self.echo.is_echo(int(lat), int(lon), now_s)
 
     def _decode(self, msg, kind: str, now_s: float) -> None:
         try:

@@ -94,6 +94,16 @@ class RelativeFilter:
         self.P = np.eye(6)
         self.t_s: float | None = None
         self.t_look_s: float | None = None
+        self.n_looks = 0
+        """Looks fused since the filter started; it is :attr:`confirmed` from the second, which must
+        agree with the first (else the filter restarts from the second): never one look alone."""
+        self.restarts = 0
+
+    CONFIRM_CHI2_3DOF = 11.34  # 99 %
+
+    @property
+    def confirmed(self) -> bool:
+        return self.n_looks >= 2
 
     def predict(self, t_s: float, accel_rel_ned_mps2=None, target_accel_known: bool = True) -> None:
         """Eq. 17-18: integrate the relative acceleration from the last time to ``t_s``;
@@ -125,9 +135,7 @@ class RelativeFilter:
         R[:2, :2] = cov_ne_m2
         R[2, 2] = sigma_down_m ** 2
         if self.x is None:
-            self.x = np.concatenate([r, np.zeros(3)])
-            self.P = np.diag([*np.diag(R), 4.0, 4.0, 1.0])
-            self.t_s = self.t_look_s = t_s
+            self._start(t_s, r, R)
             return
         self.predict(t_s)
         H = np.hstack([np.eye(3), np.zeros((3, 3))])
@@ -141,10 +149,25 @@ class RelativeFilter:
             H = np.hstack([np.eye(3), -np.eye(3) * back_s])
             R = R + np.eye(3) * self.q * back_s ** 3 / 3.0
         S = H @ self.P @ H.T + R
+        innovation = r - H @ self.x
+        if self.n_looks == 1 and float(innovation @ np.linalg.solve(S, innovation)) > self.CONFIRM_CHI2_3DOF:
+            # the first look is not confirmed by the second: start again from the second
+            self.restarts += 1
+            log.info("relative filter: the second look disagrees with the first (%.1f m): restarted from it",
+                     float(np.linalg.norm(innovation)))
+            self._start(t_s, r, R)
+            return
         K = self.P @ H.T @ np.linalg.inv(S)
-        self.x = self.x + K @ (r - H @ self.x)
+        self.x = self.x + K @ innovation
         self.P = (np.eye(6) - K @ H) @ self.P
         self.t_look_s = t_s
+        self.n_looks += 1
+
+    def _start(self, t_s: float, r: np.ndarray, R: np.ndarray) -> None:
+        self.x = np.concatenate([r, np.zeros(3)])
+        self.P = np.diag([*np.diag(R), 4.0, 4.0, 1.0])
+        self.t_s = self.t_look_s = t_s
+        self.n_looks = 1
 
     def relative_ned_m(self) -> np.ndarray | None:
         return None if self.x is None else self.x[:3].copy()
@@ -178,12 +201,26 @@ class Fix:
     range_m: float
 
 
+class HeightDisagreement(ValueError):
+    """No source confirms the Eq. 16 height above the target: no fix (a wrong datum, e.g. the ground
+    unit's altitude left at 0 m AMSL, would scale the range by the error)."""
+
+
 class PositionSolver:
-    """Eq. 16-18 and the UAV EKF on top of :class:`companion.inputs.VehicleInputs`."""
+    """Eq. 16-18 and the UAV EKF on top of :class:`companion.inputs.VehicleInputs`.
+    ``height_max_disagreement_m`` / ``_frac``: how far two height sources may differ and still
+    confirm each other (``[height]``, :meth:`height_m`)."""
+
+    FIRST_LOOK_MAX_GAP_S = 2.0
+    CONFIRM_CHI2_2DOF = 9.21  # 99 %
 
     def __init__(self, inputs, noise: CrossFixNoise, freshness, target_height_m: float,
-                 accel_noise_mps2_rthz: float = 0.1) -> None:
+                 accel_noise_mps2_rthz: float = 0.1, height_max_disagreement_m: float = 5.0,
+                 height_max_disagreement_frac: float = 0.15) -> None:
         self.inputs = inputs
+        self.height_max_disagreement_m = height_max_disagreement_m
+        self.height_max_disagreement_frac = height_max_disagreement_frac
+        self._first_look: Fix | None = None
         self.noise = noise
         self.fresh = freshness
         self.target_height_m = target_height_m
@@ -191,7 +228,8 @@ class PositionSolver:
         self.relative = RelativeFilter()
         self.ekf = PlanarInsEkf(InsNoise(accel_noise_mps2_rthz=accel_noise_mps2_rthz))
         self.counts = {"looks": 0, "uav_fixes": 0, "ground_fixes": 0, "stale": 0, "horizon": 0, "no_partner": 0,
-                       "ekf_rejected": 0, "propagated_fixes": 0}
+                       "ekf_rejected": 0, "propagated_fixes": 0, "height_disagree": 0, "awaiting_confirmation": 0,
+                       "unconfirmed": 0}
         self.last_fix: Fix | None = None
         self.last_uav_fix_t_s: float | None = None
         self.last_ground_fix: Fix | None = None
@@ -224,21 +262,51 @@ class PositionSolver:
         self._ensure_origin(lat_deg, lon_deg, alt_m)
         return ned_from_geodetic(lat_deg, lon_deg, alt_m, self.origin)
 
-    def height_m(self, now_s: float) -> float:
-        """UAV height above the target (the marker on the roof), from one datum: DISTANCE_SENSOR
-        when fresh, else relative altitude minus the partner's altitude above home."""
+    def height_sources_m(self, now_s: float) -> dict[str, float]:
+        """The UAV's height above the ground (m) from each fresh source: ``rangefinder`` (downward
+        DISTANCE_SENSOR, tilt-corrected), ``datum`` (GLOBAL_POSITION_INT.alt minus FOLLOW_TARGET.alt:
+        the ground unit's ``ground_alt_amsl_m``), ``relative_alt`` (GLOBAL_POSITION_INT, above home)."""
+        out: dict[str, float] = {}
         att = self.inputs.get("ATTITUDE")
         rng = self.inputs.get("DISTANCE_SENSOR")
-        if rng is not None and self.inputs.age_s("DISTANCE_SENSOR", now_s) <= self.fresh.height_max_age_s \
-                and rng.orientation == 25:
+        if rng is not None and att is not None and rng.orientation == 25 \
+                and self.inputs.age_s("DISTANCE_SENSOR", now_s) <= self.fresh.height_max_age_s:
             R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
-            h_ground = height_above_target_m(0.0, 0.0, rng.distance_m, R)
-        else:
-            gp = self.inputs.get("GLOBAL_POSITION_INT")
+            out["rangefinder"] = float(height_above_target_m(0.0, 0.0, rng.distance_m, R))
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        if gp is not None and self.inputs.age_s("GLOBAL_POSITION_INT", now_s) <= self.fresh.position_max_age_s:
+            out["relative_alt"] = float(gp.relative_alt_m)
             ft = self.inputs.get("FOLLOW_TARGET")
+            if ft is not None and self.inputs.age_s("FOLLOW_TARGET", now_s) <= self.fresh.position_max_age_s:
+                out["datum"] = float(gp.alt_amsl_m - ft.alt_amsl_m)
+        return out
+
+    def height_m(self, now_s: float) -> float:
+        """UAV height above the target (the marker on the roof): DISTANCE_SENSOR when fresh, else
+        our altitude minus the partner's (its datum), each used only when another source confirms
+        it (:meth:`height_sources_m`, within ``height_max_disagreement_m`` + ``_frac`` of the
+        height). A disagreeing source is logged (once per source) and not used; with none
+        confirmed, :class:`HeightDisagreement`."""
+        src = self.height_sources_m(now_s)
+        if "rangefinder" not in src and "datum" not in src:
             require_fresh(now_s, self.fresh.position_max_age_s, GLOBAL_POSITION_INT=self.inputs.t_rx(
                 "GLOBAL_POSITION_INT"), FOLLOW_TARGET=self.inputs.t_rx("FOLLOW_TARGET"))
-            h_ground = gp.alt_amsl_m - ft.alt_amsl_m
+        h_ground = None
+        for name in ("rangefinder", "datum"):
+            if name not in src:
+                continue
+            h = src[name]
+            tol = self.height_max_disagreement_m + self.height_max_disagreement_frac * abs(h)
+            if any(abs(v - h) <= tol for k, v in src.items() if k != name):
+                h_ground = h
+                break
+            others = ", ".join(f"{k} {v:.1f} m" for k, v in src.items() if k != name) or "nothing else"
+            hint = " (is the ground unit's vehicle.ground_alt_amsl_m right?)" if name == "datum" else ""
+            self._once(f"height_{name}_unconfirmed", f"height from the {name} {h:.1f} m is not confirmed by "
+                       f"{others} (tolerance {tol:.1f} m){hint}: not used")
+        if h_ground is None:
+            raise HeightDisagreement("no height source confirms another: " +
+                                     ", ".join(f"{k} {v:.1f} m" for k, v in src.items()))
         h = h_ground - self.target_height_m
         if h <= 0:
             raise NoGroundIntersection(f"UAV {h_ground:.1f} m above the ground is not above the target")
@@ -319,6 +387,8 @@ class PositionSolver:
             return self._ground_from_uav(look, h, now_s)
         except StaleInput as exc:
             self._once("stale", str(exc))
+        except HeightDisagreement as exc:
+            self._once("height_disagree", str(exc))
         except NoGroundIntersection as exc:
             self._once("horizon", str(exc))
         return None
@@ -338,7 +408,13 @@ class PositionSolver:
         self._record(fix, p_ground + np.array([0.0, 0.0, -self.target_height_m]) - p_uav)
         att = self.inputs.get("ATTITUDE")
         if not self.ekf.initialised:
+            reason = self._confirm_first_look(fix)
+            if reason is not None:
+                self.counts[reason] += 1
+                return fix
             self.ekf.initialise(p_uav[:2], att.yaw_rad, max(cf.sigma_horizontal_m, 1.0), math.radians(5.0))
+            log.info("UAV EKF started from two agreeing looks (%.2f s apart)", fix.t_s - self._first_look.t_s)
+            self._first_look = None
         else:
             res = self.ekf.update_position(p_uav[:2], cf.cov_ne_m2)
             if not res.accepted:
@@ -350,13 +426,33 @@ class PositionSolver:
         self.counts["uav_fixes"] += 1
         return fix
 
+    def _confirm_first_look(self, fix: Fix) -> str | None:
+        """The UAV EKF never starts from one look: the first is held, the next (within
+        ``FIRST_LOOK_MAX_GAP_S``, moved on by the autopilot's velocity) must agree with it
+        (chi-square, 2 dof, 99 %). None = confirmed; else the count's name."""
+        first, self._first_look = self._first_look, fix
+        if first is None or not 0.0 < fix.t_s - first.t_s <= self.FIRST_LOOK_MAX_GAP_S:
+            return "awaiting_confirmation"
+        dt = fix.t_s - first.t_s
+        gp = self.inputs.get("GLOBAL_POSITION_INT")
+        moved = np.zeros(2) if gp is None else np.asarray(gp.vel_ned_mps[:2], float) * dt
+        d = fix.pos_ned_m[:2] - first.pos_ned_m[:2] - moved
+        S = first.cov_ne_m2 + fix.cov_ne_m2 + np.eye(2) * (2.0 * dt) ** 2  # 2 m/s of velocity error
+        if float(d @ np.linalg.solve(S, d)) > self.CONFIRM_CHI2_2DOF:
+            log.info("first UAV fix not confirmed: the next look is %.1f m away; waiting for two that agree",
+                     float(np.linalg.norm(d)))
+            return "unconfirmed"
+        self._first_look = first
+        return None
+
     def propagated_uav_fix(self, now_s: float, min_look_age_s: float = 0.3) -> bool:
         """Eq. 18 between looks (target lost, camera stalled): the UAV at the partner's fresh
         position minus the relative vector propagated since the last look, as an EKF update whose
         covariance grows with the propagation (the relative filter's), at most ``max_propagation_s``
         after the look. Returns True when an update was made."""
         rel = self.relative
-        if rel.t_look_s is None or not self.ekf.initialised or self.inputs.get("FOLLOW_TARGET") is None:
+        if rel.t_look_s is None or not rel.confirmed or not self.ekf.initialised \
+                or self.inputs.get("FOLLOW_TARGET") is None:
             return False
         age = now_s - rel.t_look_s
         if not min_look_age_s <= age <= self.fresh.max_propagation_s:
@@ -511,7 +607,8 @@ class PositionSolver:
         plus the relative vector propagated since the last look (Eq. 17-18); None when too old."""
         r = self.relative.relative_ned_m()
         gp = self.inputs.get("GLOBAL_POSITION_INT")
-        if r is None or gp is None or self.relative.t_look_s is None or self.origin is None:
+        if r is None or gp is None or self.relative.t_look_s is None or self.origin is None \
+                or not self.relative.confirmed:
             return None
         if now_s - self.relative.t_look_s > self.fresh.max_propagation_s:
             return None

@@ -8,6 +8,7 @@ degrees (``*_deg``) and converted once by ``*_rad`` properties; everything insid
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 from shared.config import load_config, mavlink_ids, one_of, signing_key_file
@@ -217,7 +218,8 @@ class EkfConfig:
 class VehicleConfig:
     """Where the vehicle is vertically and where the EKF origin is. ``ground_alt_amsl_m``: street
     level AMSL (the D435i has no altimeter; without it GPS_INPUT carries no altitude and at most
-    a 2D fix); ``camera_height_m``: camera above the ground reference point. ``origin_*``: the
+    a 2D fix); required whenever ``partner.connection`` is set (the UAV's Eq. 16 height);
+    ``camera_height_m``: camera above the ground reference point. ``origin_*``: the
     local tangent-plane origin announced with SET_GPS_GLOBAL_ORIGIN; unset (lat = lon = 0) =
     the first fix."""
 
@@ -229,6 +231,10 @@ class VehicleConfig:
     def __post_init__(self) -> None:
         if not 0.0 <= self.camera_height_m < 5.0:
             raise ValueError("camera_height_m must be in [0, 5)")
+        if self.ground_alt_amsl_m is not None and not (math.isfinite(self.ground_alt_amsl_m)
+                                                       and -500.0 <= self.ground_alt_amsl_m <= 9000.0):
+            raise ValueError(f"ground_alt_amsl_m must be a street level in [-500, 9000] m AMSL, "
+                             f"got {self.ground_alt_amsl_m}")
         if not (-90 <= self.origin_lat_deg <= 90 and -180 <= self.origin_lon_deg <= 180):
             raise ValueError("origin_lat_deg/origin_lon_deg out of range")
 
@@ -318,6 +324,11 @@ class GroundConfig:
             raise ValueError("partner.connection equals autopilot.connection: give the UAV its own link")
         if self.partner.uav_sysid == self.autopilot.source_system:
             raise ValueError("partner.uav_sysid must differ from our own system id")
+        if self.partner.connection and self.vehicle.ground_alt_amsl_m is None:
+            # FOLLOW_TARGET would carry alt = 0 m AMSL: the UAV's Eq. 16 height would be its whole
+            # altitude above the sea (about 12x too long a range at 50 m above a street at 584 m)
+            raise ValueError("vehicle.ground_alt_amsl_m (street level, m AMSL) is required with partner.connection: "
+                             "the UAV computes its height above us from it (FOLLOW_TARGET.alt)")
 
 
 def load_ground_config(path=None, overrides=()) -> GroundConfig:

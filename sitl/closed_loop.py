@@ -257,6 +257,16 @@ class ClosedLoopRun:
         return [(m["t_s"], "GPS_INPUT", m) for m in self.ap.received["GPS_INPUT"]]
 
 
+def gps_wiring(cfg: CompanionConfig) -> dict:
+    """The fake autopilot's GPS wiring for a companion configuration, as an ArduPilot set up for it:
+    GPS1 = the MAVLink GPS (GPS1_TYPE = 14, echoing GPS_INPUT in GPS_RAW_INT) and the receiver as
+    GPS2, unless the companion reads its own fix from GPS_RAW_INT without feeding GPS_INPUT (then
+    the receiver is GPS1 and there is no GPS2)."""
+    if cfg.output.mode != "gps_input" and cfg.fallback.own_fix_message == "GPS_RAW_INT":
+        return {"gps1": "receiver", "gps2": "none"}
+    return {"gps1": "gps_input", "gps2": "receiver"}
+
+
 def start_closed_loop(world, truth, assets, overrides=(), gps_denied_windows_s=(), fps: float = 10.0,
                       width_px: int = 640, height_px: int = 360, ground_sigma_m: float = 0.5, seed: int = 0,
                       camera_latency_s: float = 0.0, camera_stalls=(), gimbal_rate_timeout_s: float | None = 3.0,
@@ -269,9 +279,10 @@ def start_closed_loop(world, truth, assets, overrides=(), gps_denied_windows_s=(
     varying errors in what the fake autopilot reports (:class:`SensorErrors`); None = exact.
     ``gimbal_report``: how the fake gimbal reports its attitude (see :class:`FakeAutopilot`)."""
     intr = uav_intrinsics(width_px, height_px)
+    wiring = gps_wiring(load_config(CompanionConfig, None, list(overrides)))
     ap = FakeAutopilot(truth, world.origin, assets=assets, uav_intrinsics=intr,
                        gps_denied_windows_s=gps_denied_windows_s, gimbal_rate_timeout_s=gimbal_rate_timeout_s,
-                       seed=seed, gimbal_report=gimbal_report)
+                       seed=seed, gimbal_report=gimbal_report, **wiring)
     if sensor_errors is not None:
         SensorErrors(ap, *sensor_errors, seed=seed)
     partner_port = free_udp_port()
@@ -295,7 +306,8 @@ def run_realtime(world, truth, assets, duration_s: float, overrides=(), fps: flo
     by the fake autopilot's UDP port (e.g. for ``gimbal.mavsdk_connection``). Returns the (closed)
     app and fake autopilot for inspection."""
     intr = uav_intrinsics(width_px, height_px)
-    ap = FakeAutopilot(truth, world.origin, assets=assets, uav_intrinsics=intr)
+    wiring = gps_wiring(load_config(CompanionConfig, None, [o for o in overrides if "{ap_port}" not in o]))
+    ap = FakeAutopilot(truth, world.origin, assets=assets, uav_intrinsics=intr, **wiring)
     clock = SystemClock()
     partner_port = free_udp_port()
     cfg = load_config(CompanionConfig, None, [

@@ -44,7 +44,7 @@ from ground.config import load_ground_config  # noqa: E402
 from ground.sources import ScenarioCamera  # noqa: E402
 from shared.config import load_config  # noqa: E402
 from shared.link import SimClock  # noqa: E402
-from sitl.closed_loop import SimCamera, free_udp_port  # noqa: E402
+from sitl.closed_loop import SimCamera, free_udp_port, gps_wiring  # noqa: E402
 from sitl.evaluate import RUN_VERSION, evaluate_run, format_table  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
 from sitl.fake_rover import FakeRover  # noqa: E402
@@ -144,7 +144,8 @@ class DemoRun:
         intr = uav_intrinsics(cfg.uav_width_px, cfg.uav_height_px)
         self.clock = SimClock(t0_unix_s=EPOCH_UNIX_US * 1e-6, t0_monotonic_s=0.0)
         self.ap = FakeAutopilot(truth, origin, assets=assets, uav_intrinsics=intr, gps_denied_windows_s=self.windows,
-                                seed=cfg.seed)
+                                seed=cfg.seed,
+                                **gps_wiring(load_config(CompanionConfig, None, list(cfg.companion_overrides))))
         self.ap.received.setdefault("SET_GPS_GLOBAL_ORIGIN", [])
         self.rover = FakeRover()
         self.proxies: list[FaultyUdpProxy] = []

@@ -662,6 +662,19 @@ class ReplayTarget:
         pass
 
 
+def companion_gps_wiring(rlog: ReplayLog) -> list[str]:
+    """Companion overrides matching the logged vehicle's GPS: a log without GPS2_RAW had its
+    receiver as GPS1 (GPS_RAW_INT) and a recorded autopilot takes no GPS_INPUT from us, so the
+    companion reads its own fix from GPS_RAW_INT and would feed external navigation (``vision``)
+    instead; the start check refuses GPS_RAW_INT with ``gps_input`` (issue #20). A log with
+    GPS2_RAW keeps the defaults."""
+    if rlog.counts["GPS2_RAW"] > 0 or rlog.counts["GPS_RAW_INT"] == 0:
+        return []
+    log.info("replay: the log has GPS_RAW_INT and no GPS2_RAW: the companion reads its own fix from GPS_RAW_INT "
+             "and would feed VISION_POSITION_ESTIMATE (output.mode = 'vision')")
+    return ['fallback.own_fix_message="GPS_RAW_INT"', "streams.gps_raw_int_hz=5.0", 'output.mode="vision"']
+
+
 class CompanionTarget(ReplayTarget):
     """The UAV companion (:class:`companion.app.CompanionApp`) on the stand-in's socket: its
     ``autopilot.connection`` becomes ``udpout:127.0.0.1:PORT``, the partner shares that link, the
@@ -874,6 +887,8 @@ def run_replay(log_path, target: str | type[ReplayTarget] = "companion", record_
     stand_in = LogAutopilot(rlog, record, sim_gimbal, gimbal_report)
     proc = None
     try:
+        if issubclass(target_cls, CompanionTarget) and config_path is None:
+            overrides = [*companion_gps_wiring(rlog), *overrides]
         proc = target_cls(stand_in.port, clock, config_path, overrides, camera, rlog.autopilot_sysid)
         items, n = rlog.items, len(rlog.items)
         if start_s < 0 or (duration_s is not None and not duration_s > 0):

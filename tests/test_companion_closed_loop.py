@@ -60,7 +60,7 @@ def test_gimbal_taken_with_our_ids_and_target_tracked(main_run):
     cmds = [c for _, c, _ in run.ap.command_log]
     assert "MAV_CMD_REQUEST_MESSAGE" in cmds and "MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE" in cmds
     intervals = {int(p[0]) for _, c, p in run.ap.command_log if c == "MAV_CMD_SET_MESSAGE_INTERVAL"}
-    assert {30, 33, 24, 105, 285, 132, 2} <= intervals
+    assert {30, 33, 124, 105, 285, 132, 2} <= intervals  # the own fix from GPS2_RAW (124): GPS1 is our feed
     err = run.true_pixel_errors_px(3.0)
     err = err[: int(19.0 * 10)]  # 3..22 s, before the knock
     assert np.all(np.isfinite(err)), "target left the image while tracking"
@@ -88,6 +88,9 @@ def test_uav_positioned_from_the_ground_unit_when_gps_goes(main_run):
     run = main_run
     assert run.app.roles.role == GROUND_POSITIONS_UAV
     assert any("GPS fix_type 0" in e for e in run.app.roles.events)
+    # the fake ArduPilot echoed our GPS_INPUT in GPS_RAW_INT (3-D fix) the whole time: not taken for GPS
+    assert run.ap.gps_input_last is not None and run.ap.gps_input_last[1]["fix_type"] == 3
+    assert run.app.roles.switches == 1, run.app.roles.events
     err = run.gps_input_errors_m(DENIED_FROM_S + 2.0)
     err = err[: int((22.0 - DENIED_FROM_S - 2.0) * 10)]
     assert len(err) >= 100

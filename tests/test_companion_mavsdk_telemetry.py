@@ -30,7 +30,7 @@ def test_mavsdk_telemetry_feeds_the_companion_inputs():
         pytest.skip(f"mavsdk native library unavailable: {exc}")
     world = generate_world(0, "street")
     truth = simulate_truth(world, 60.0, 50.0, 0)
-    ap = FakeAutopilot(truth, world.origin)
+    ap = FakeAutopilot(truth, world.origin, gps1="receiver", gps2="none")  # MAVSDK's GPS info is GPS1: the receiver
     ap.start()
     clock = SystemClock()
     # as a companion on the vehicle: the autopilot's sysid, a component id of its own

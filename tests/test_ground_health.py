@@ -40,7 +40,7 @@ def test_key_files_are_checked_at_start(tmp_path):
     generate_key(good)
     for section in ("autopilot", "partner"):
         cfg = load_ground_config(None, [f'{section}.signing_key_file="{good}"',
-                                        'partner.connection="udpin:127.0.0.1:0"'])
+                                        'partner.connection="udpin:127.0.0.1:0"', "vehicle.ground_alt_amsl_m=10.0"])
         assert getattr(cfg, section).signing_key_file == str(good)
         with pytest.raises(ConfigError, match=f"{section}: signing key .*No such file"):
             load_ground_config(None, [f'{section}.signing_key_file="{tmp_path / "missing.key"}"'])
