@@ -233,11 +233,14 @@ def test_a_sign_that_passes_at_two_places_gives_no_fix(tmp_path):
         r = rec.recognise(frame)
         assert not r.fix and r.reason == AMBIGUOUS and r.runner_up_scene_id == "there", (r.reason, r.detail)
         assert "not distinctive" in r.detail
-        # both photos' features passed, over the margin (115 against 33 inliers measured)
+        # Both whole photos pass the frame gate (146 against 84 inliers measured; whole photos skip
+        # the cross-scene ratio test, which took it to 115 against 33 before issue 19) over the
+        # same part of the frame: the shared-view rule decides before the margin is looked at.
         best, other = r.candidates[0], r.candidates[1]
-        assert best.scene_id == "here" and best.rank_value >= 2.0 * other.rank_value > 0
+        assert best.scene_id == "here" and other.scene_id == "there" and best.passed and other.passed
     with Recogniser(out, RecogniserConfig(match=MatchConfig(shared_sign_iou=None))) as rec:
-        assert rec.recognise(frame).scene_id == "here"
+        r = rec.recognise(frame)  # without the rule the margin (2.0) still refuses 146 against 84
+        assert not r.fix and r.reason == AMBIGUOUS and "margin" in r.detail, r.detail
 
 
 def test_exhaustive_mode_agrees(synth):

@@ -31,10 +31,11 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
 from shared.metrics import iou_matrix
 from shared.scene_geometry import centroid_geodetic
 from shared.scenedb.features import FeatureConfig, extract_boxes, extract_gray
@@ -51,6 +52,57 @@ NO_CANDIDATE = "no_candidate"
 BELOW_THRESHOLD = "below_threshold"
 AMBIGUOUS = "ambiguous"
 NO_FIX_REASONS = (NO_FEATURES, NO_CANDIDATE, BELOW_THRESHOLD, AMBIGUOUS)
+
+
+@dataclass(frozen=True)
+class FrameGateConfig:
+    """Whole-photo matches: a reference photo stored without feature boxes (a street walk, an
+    aerial survey) is one big "feature", and Eq. 4's percentage gates, made for sign crops, say
+    nothing about it. Such a match is verified geometrically instead; it passes when its
+    USAC_MAGSAC homography has at least ``min_inliers`` inliers, they are at least
+    ``min_inlier_share`` of the ratio-test matches and their convex hull covers at least
+    ``min_spread`` of the frame (a few inliers on one repeated texture are no scene).
+
+    Calibrated on real photos (benchmarks/README_scenedb.md, "real photos"): wrong-place and
+    open-set pairs (600 German road scenes, 179 storefronts, Arezzo, Berlin, Helsinki against a
+    Lund street walk and a Texas aerial survey) never gave more than 10 homography inliers;
+    correct neighbours 20 to 1000.
+
+    Position (``weight_power``): the passing photos of the chosen place, weighted by
+    inliers ** weight_power, averaged in a local ENU frame; 1-sigma per axis
+    ``sqrt(sigma_floor_m ** 2 + weighted spread ** 2)``."""
+
+    min_inliers: int = 24
+    min_inlier_share: float = 0.15
+    min_spread: float = 0.03
+    weight_power: float = 2.0
+    sigma_floor_m: float = 3.0
+    max_place_extent_m: float = 150.0
+    """Two passing photos farther apart than ``same_place_radius_m`` are still one place when they
+    pass this gate against each other (overlapping views) and lie within this distance."""
+    georef: bool = True
+    """Nadir surveys: map the frame's centre through the homography into a survey photo whose
+    pixel -> ground map (a similarity: scale and rotation) is fitted from its own neighbours."""
+    georef_radius_m: float = 80.0
+    """Neighbours within this distance of a survey photo fit its pixel -> ground map..."""
+    georef_min_neighbours: int = 3
+    georef_max_rotation_deg: float = 45.0
+    """...only those seen with the same heading (the homography turns them by at most this):
+    a camera's GPS lags or leads its photo along the direction of travel, the same for every photo
+    of one flight line and the opposite on the next (measured on the Caliterra survey: fit residuals
+    15-30 m RMS with every neighbour, 2-8 m with same-heading ones)..."""
+    georef_max_rms_frac: float = 0.5
+    """...and the map is used only when it predicts the neighbours' positions to within this share
+    of their distances (RMS): a street photo's homography (a facade, the camera moving forward)
+    does not map ground positions, and fails this test."""
+
+    def __post_init__(self) -> None:
+        if self.min_inliers < 4:
+            raise ValueError(f"frame.min_inliers must be >= 4 (a homography needs 4), got {self.min_inliers}")
+        if not 0.0 <= self.min_inlier_share <= 1.0 or not 0.0 <= self.min_spread <= 1.0:
+            raise ValueError("frame.min_inlier_share and frame.min_spread must be within [0, 1]")
+        if self.weight_power < 0 or self.sigma_floor_m < 0 or self.max_place_extent_m < 0:
+            raise ValueError("frame.weight_power, frame.sigma_floor_m and frame.max_place_extent_m must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -83,6 +135,9 @@ class RecogniserConfig:
     scene. Costs the whole-frame passes on every frame without a fix."""
     cache_photos: int = 4096
     preload: bool = False
+    frame: FrameGateConfig = field(default_factory=lambda: FrameGateConfig())
+    """Reference photos without feature boxes (a survey of whole photos): the geometric gates and
+    the position rule that replace Eq. 4 for them (:class:`FrameGateConfig`)."""
 
     def __post_init__(self) -> None:
         if self.shortlist_k is not None and self.shortlist_k < 1:
@@ -131,6 +186,12 @@ class Candidate:
     """What scenes are ranked and the margin is taken on (``ScoringConfig.rank_by``)."""
     n_cross_rejected: int = 0
     """Ratio-test matches dropped because another place's photo matched them almost as well."""
+    whole_photo: bool = False
+    """The reference photo has no feature boxes: verified by :class:`FrameGateConfig`, not Eq. 4."""
+    inlier_share: float = 0.0
+    """Whole-photo matches: homography inliers / ratio-test matches."""
+    spread: float = 0.0
+    """Whole-photo matches: area of the inliers' convex hull in the frame / the frame's area."""
 
     @property
     def passed(self) -> bool:
@@ -187,6 +248,53 @@ def _no_fix(t0: float, reason: str, detail: str, **kw) -> RecognitionResult:
     return RecognitionResult(False, reason, detail, (time.perf_counter() - t0) * 1000.0, **kw)
 
 
+def _fix(t0: float, best: Candidate, scene, lat_deg: float, lon_deg: float, cov_en_m2: np.ndarray, detail: str,
+         runner: Candidate | None, common: dict) -> RecognitionResult:
+    """A fix from the best candidate ``best`` of ``scene`` at (``lat_deg``, ``lon_deg``)."""
+    return RecognitionResult(
+        True, None, detail, (time.perf_counter() - t0) * 1000.0,
+        scene_id=scene.scene_id,
+        lat_deg=lat_deg,
+        lon_deg=lon_deg,
+        heading_deg=scene.heading_deg,
+        score=best.score,
+        feature_rates_pct=tuple(f.rate_pct for f in best.features),
+        features=best.features,
+        n_inliers=best.n_inliers,
+        H_query_from_ref=best.H_query_from_ref,
+        covariance_en_m2=cov_en_m2,
+        reference_image=best.image,
+        runner_up_scene_id=None if runner is None else runner.scene_id,
+        runner_up_score=None if runner is None else runner.score,
+        **common,
+    )
+
+
+def is_whole_photo(rec) -> bool:
+    """True for a reference photo stored without feature boxes: its single feature is the whole
+    photo (the build's default) and carries no coordinate of its own."""
+    if len(rec.features) != 1:
+        return False
+    f = rec.features[0]
+    x0, y0, x1, y1 = f.box_px
+    return (not f.has_coordinate and x0 <= 0.5 and y0 <= 0.5
+            and x1 >= rec.width_px - 0.5 and y1 >= rec.height_px - 0.5)
+
+
+def homography_rotation_deg(H: np.ndarray) -> float:
+    """The in-plane rotation of a homography's linear part (degrees, counter-clockwise in pixels)."""
+    A = np.asarray(H, float)[:2, :2] / float(H[2, 2])
+    return float(np.degrees(np.arctan2(A[1, 0] - A[0, 1], A[0, 0] + A[1, 1])))
+
+
+def hull_share(xy_px: np.ndarray, width_px: float, height_px: float) -> float:
+    """Area of the convex hull of ``xy_px`` as a share of the ``width_px`` x ``height_px`` frame."""
+    if len(xy_px) < 3 or width_px <= 0 or height_px <= 0:
+        return 0.0
+    hull = cv2.convexHull(np.ascontiguousarray(xy_px, dtype=np.float32).reshape(-1, 1, 2))
+    return float(cv2.contourArea(hull)) / (float(width_px) * float(height_px))
+
+
 def _in_boxes(xy: np.ndarray, boxes_px, margin_frac: float) -> np.ndarray:
     keep = np.zeros(len(xy), bool)
     for box in boxes_px:
@@ -218,7 +326,13 @@ class Recogniser:
             )
             self._owns_db = True
         self.index = GlobalIndex(self.db.global_matrix)
+        self.whole_photo_db = bool(self.db.photos) and all(is_whole_photo(p) for p in self.db.photos)
+        """Every reference photo is a whole photo (no feature boxes): detector boxes of a frame are
+        not used, the whole frame is matched (:class:`FrameGateConfig`)."""
         self._near_cache: dict[int, np.ndarray] | None = None
+        self._covis_cache: dict[tuple[int, int], bool] = {}
+        self._georef_cache: dict[int, tuple[complex, float] | None] = {}
+        self._scene_photos: dict[int, list[int]] | None = None
         self._scene_tree = None
         built = self.db.feature_config
         if built and any(
@@ -260,6 +374,7 @@ class Recogniser:
         threshold_px: float,
         background_sim: np.ndarray | None = None,
         sim: np.ndarray | None = None,
+        frame_size_px: tuple[float, float] = (0.0, 0.0),
     ) -> Candidate:
         cfg = self.config
         rec = self.db.photos[photo_index]
@@ -269,6 +384,8 @@ class Recogniser:
             m = ratio_match_similarity(sim, cfg.match.ratio)
         else:
             m = ratio_match(q_desc, pf.root_sift, cfg.match.ratio)
+        if is_whole_photo(rec):
+            return self._verify_whole(photo_index, m, q_xy, float(similarity), threshold_px, frame_size_px)
         n_cross = 0
         if background_sim is not None and len(m):
             keep = m.dist < cfg.match.cross_scene_ratio * _dist(background_sim[m.query_idx])
@@ -334,6 +451,108 @@ class Recogniser:
             rank_value(sc, cfg.scoring),
             n_cross,
         )
+
+    def _verify_whole(self, photo_index: int, m: Matches, q_xy: np.ndarray, similarity: float,
+                      threshold_px: float, frame_size_px: tuple[float, float]) -> Candidate:
+        """A reference photo without feature boxes, verified by :class:`FrameGateConfig`: one
+        homography over all ratio-test matches, its inliers, their share and their spread. The
+        cross-scene ratio test is not applied: in a survey of overlapping photos the neighbours see
+        the same facades, and the geometry (with the margin between places in :meth:`_decide_frame`)
+        is what tells places apart."""
+        cfg, gate = self.config, self.config.frame
+        rec = self.db.photos[photo_index]
+        scene = self.db.scenes[rec.scene_index]
+        pf = self.db.photo_features(photo_index)
+        f = rec.features[0]
+        n_inl, share, spread, H, box = 0, 0.0, 0.0, None, None
+        if len(m) >= max(cfg.match.min_matches, 4):
+            h = find_homography(pf.xy_px[m.ref_idx], q_xy[m.query_idx], cfg.match, threshold_px)
+            if h is not None:
+                n_inl, H = h.n_inliers, h.H_query_from_ref
+                xy_in = q_xy[m.query_idx][h.inliers]
+                share = n_inl / max(len(m), 1)
+                spread = hull_share(xy_in, *frame_size_px)
+                if len(xy_in):
+                    box = (float(xy_in[:, 0].min()), float(xy_in[:, 1].min()),
+                           float(xy_in[:, 0].max()), float(xy_in[:, 1].max()))
+        passed = n_inl >= gate.min_inliers and share >= gate.min_inlier_share and spread >= gate.min_spread
+        fm = FeatureMatch(f.priority, f.n_keypoints, len(m), n_inl, 100.0 * share, 100.0 * gate.min_inlier_share,
+                          1.0, passed, None, None, box, H)
+        score = n_inl / rec.n_keypoints if passed and rec.n_keypoints else 0.0  # Eq. 4 with one feature
+        return Candidate(rec.scene_index, scene.scene_id, photo_index, rec.image, similarity, score, len(m),
+                         n_inl if passed else 0, (fm,), H, float(n_inl if passed else 0), 0, True, share, spread)
+
+    def _covisible(self, photo_a: int, photo_b: int) -> bool:
+        """True when two whole-photo reference photos pass the frame gate against each other (one
+        homography over their ratio-test matches): they show a common scene, as the overlapping
+        footprints of an aerial survey's neighbouring flight lines do. Cached per pair."""
+        key = (min(photo_a, photo_b), max(photo_a, photo_b))
+        hit = self._covis_cache.get(key)
+        if hit is not None:
+            return hit
+        ok = self._pair_homography(photo_a, photo_b) is not None
+        self._covis_cache[key] = ok
+        return ok
+
+    def _pair_homography(self, photo_ref: int, photo_dst: int):
+        """Homography between two reference photos (``photo_ref`` pixels -> ``photo_dst`` pixels)
+        when they pass the frame gate against each other, else None."""
+        cfg, gate = self.config, self.config.frame
+        fa, fb = self.db.photo_features(photo_ref), self.db.photo_features(photo_dst)
+        rb = self.db.photos[photo_dst]
+        m = ratio_match(fb.root_sift, fa.root_sift, cfg.match.ratio)
+        if len(m) < gate.min_inliers:
+            return None
+        thr = cfg.match.ransac_threshold_px * max(1.0, max(rb.width_px, rb.height_px) / 640.0)
+        h = find_homography(fa.xy_px[m.ref_idx], fb.xy_px[m.query_idx], cfg.match, thr)
+        if h is None:
+            return None
+        xy_in = fb.xy_px[m.query_idx][h.inliers]
+        if (h.n_inliers >= gate.min_inliers and h.n_inliers / len(m) >= gate.min_inlier_share
+                and hull_share(xy_in, rb.width_px, rb.height_px) >= gate.min_spread):
+            return h.H_query_from_ref
+        return None
+
+    def _georef(self, photo_index: int) -> tuple[complex, float] | None:
+        """The pixel -> ground map of a whole-photo survey photo, fitted from its neighbours
+        (:class:`FrameGateConfig` ``georef_*``): ``(z, rms_m)`` with ENU offset (east + i north) =
+        z * (dx - i dy) for a pixel offset (dx, dy) from the photo's centre, or None when the
+        photo has too few same-heading neighbours or the map does not predict them. Cached."""
+        if photo_index in self._georef_cache:
+            return self._georef_cache[photo_index]
+        gate = self.config.frame
+        rec = self.db.photos[photo_index]
+        self._near_scenes(rec.scene_index)  # builds the scene KD-tree
+        tree = self._scene_tree
+        if self._scene_photos is None:
+            self._scene_photos = {}
+            for k, si in enumerate(self.db.photo_scene_index.tolist()):
+                self._scene_photos.setdefault(si, []).append(k)
+        here = tree.data[rec.scene_index]
+        px, dm = [], []
+        for si in tree.query_ball_point(here, gate.georef_radius_m):
+            for j in self._scene_photos.get(si, []):
+                if j == photo_index or not is_whole_photo(self.db.photos[j]):
+                    continue
+                H = self._pair_homography(j, photo_index)
+                if H is None or abs(homography_rotation_deg(H)) > gate.georef_max_rotation_deg:
+                    continue
+                rj = self.db.photos[j]
+                c = H @ np.array([rj.width_px / 2.0, rj.height_px / 2.0, 1.0])
+                if not abs(c[2]) > 1e-9:
+                    continue
+                px.append(complex(c[0] / c[2] - rec.width_px / 2.0, -(c[1] / c[2] - rec.height_px / 2.0)))
+                d = tree.data[si] - here
+                dm.append(complex(d[0], d[1]))
+        out = None
+        if len(px) >= gate.georef_min_neighbours:
+            p, d = np.array(px), np.array(dm)
+            z = complex((np.conj(p) * d).sum() / max(float((np.abs(p) ** 2).sum()), 1e-12))
+            rms_m = float(np.sqrt(np.mean(np.abs(z * p - d) ** 2)))
+            if rms_m <= gate.georef_max_rms_frac * float(np.sqrt(np.mean(np.abs(d) ** 2))):
+                out = (z, rms_m)
+        self._georef_cache[photo_index] = out
+        return out
 
     def _near_scenes(self, scene_index: int) -> np.ndarray:
         """Indices of the scenes within ``same_place_radius_m`` of ``scene_index`` (itself included):
@@ -406,7 +625,8 @@ class Recogniser:
         Args:
             frame: image path or array.
             boxes_px: optional detector boxes (x0, y0, x1, y1) in frame pixels; only keypoints
-                inside them (plus ``box_margin_frac``) are used.
+                inside them (plus ``box_margin_frac``) are used. Ignored by a database of whole
+                photos (``whole_photo_db``).
             prior_lat_deg, prior_lon_deg, radius_m: optional geofence around a prior position.
         """
         t0 = time.perf_counter()
@@ -418,6 +638,8 @@ class Recogniser:
         if len(self.db.photos) == 0:
             return no_fix(NO_CANDIDATE, "the scene database is empty")
         allowed = self._geofence(prior_lat_deg, prior_lon_deg, radius_m)
+        if self.whole_photo_db:
+            boxes_px = None  # the survey has no signs to match inside the boxes: the whole frame is the scene
         img = load_gray(frame, max_side_px=cfg.frame_max_side_px)
         whole = extract_gray(img, cfg.features)
         fine_frame = False
@@ -479,6 +701,130 @@ class Recogniser:
                 return c
         return None
 
+    def _decide_frame(self, t0: float, cands: list[Candidate], nq: int,
+                      frame_size_px: tuple[float, float]) -> RecognitionResult:
+        """The decision for whole-photo references (:class:`FrameGateConfig`).
+
+        Neighbours are one place, not rivals: the passing photos are linked into places by single
+        linkage, two photos closer than ``same_place_radius_m`` being one place (a survey of
+        overlapping photos is a chain: 2-16 m apart on a street walk, 9 m in an aerial survey, so
+        every photo that sees what the frame sees joins the chain, whatever the chain's length).
+        The place of the photo with the most inliers is the fix. Another place is a rival only
+        when it lies farther than ``same_place_radius_m`` from every photo of the fix (that is,
+        well beyond the fix's claimed accuracy) and its best photo has more than 1 / ``margin_ratio``
+        of the best inliers, or when its inliers cover the same part of the frame as the best
+        photo's (``MatchConfig.shared_sign_iou`` of their boxes: a view both places have, as the
+        shared-sign rule of the sign path): then the frame is ``ambiguous``.
+
+        Position: the inlier-weighted mean of the place's photos (weights inliers **
+        ``weight_power``), better than the best photo's own coordinate when the frame lies between
+        survey photos; 1-sigma per axis from the weighted spread and ``sigma_floor_m``."""
+        cfg, gate = self.config, self.config.frame
+        common = {"n_query_keypoints": nq, "candidates": tuple(sorted(cands, key=lambda c: -c.n_inliers))}
+        passing = sorted((c for c in cands if c.passed), key=lambda c: (c.n_inliers, c.spread), reverse=True)
+        if not passing:
+            best = max(cands, key=lambda c: (c.features[0].n_inliers, c.n_matches))
+            fm = best.features[0]
+            return _no_fix(
+                t0, BELOW_THRESHOLD,
+                f"best photo {best.image!r}: {fm.n_inliers} homography inliers of {best.n_matches} matches "
+                f"(share {best.inlier_share:.2f}, spread {best.spread:.3f}); the gate asks >= {gate.min_inliers}, "
+                f">= {gate.min_inlier_share:.2f}, >= {gate.min_spread:.3f}",
+                score=0.0, **common,
+            )
+        ll = self.db.scene_latlon_deg[[c.scene_index for c in passing]]
+        origin = GeodeticOrigin(float(ll[0, 0]), float(ll[0, 1]), 0.0)
+        enu = np.atleast_2d(enu_from_geodetic(ll[:, 0], ll[:, 1], np.zeros(len(ll)), origin))[:, :2]
+        best = passing[0]
+        place = np.zeros(len(passing), bool)
+        place[0] = True
+        rival = None
+        while True:
+            # single linkage: grow the place through every photo within the radius of one of it
+            grew = True
+            while grew:
+                d = np.linalg.norm(enu[:, None, :] - enu[None, place, :], axis=2).min(axis=1)
+                new = (~place) & (d <= cfg.same_place_radius_m)
+                grew = bool(new.any())
+                place |= new
+            k = next((i for i in range(len(passing)) if not place[i]), None)
+            if k is None:
+                rival = None
+                break
+            rival = passing[k]
+            d_best_m = float(np.linalg.norm(enu[k] - enu[0]))
+            if d_best_m <= gate.max_place_extent_m and self._covisible(best.photo_index, rival.photo_index):
+                place[k] = True  # the two survey photos see one another's scene: overlapping views
+                continue
+            break
+        iou_min = cfg.match.shared_sign_iou
+        box_best = best.features[0].query_box_px
+        for c, here in zip(passing, place, strict=True):
+            box = c.features[0].query_box_px
+            if here or iou_min is None or box is None or box_best is None:
+                continue
+            if float(iou_matrix([box_best], [box])[0, 0]) >= iou_min:
+                # the same part of the frame verifies at a place that neither lies near the fix nor
+                # sees it: a view both places have (a repeated facade, a chain store): not distinctive
+                return _no_fix(
+                    t0, AMBIGUOUS,
+                    f"the part of the frame that fixes {best.image!r} ({best.n_inliers} inliers) passes at "
+                    f"{c.image!r} too ({c.n_inliers} inliers), another place: not distinctive",
+                    runner_up_scene_id=c.scene_id, runner_up_score=c.score, score=best.score, **common,
+                )
+        if rival is not None and best.n_inliers < cfg.scoring.margin_ratio * rival.n_inliers:
+            d_m = float(np.linalg.norm(enu[passing.index(rival)] - enu[0]))
+            return _no_fix(
+                t0, AMBIGUOUS,
+                f"photo {best.image!r} ({best.n_inliers} inliers) vs {rival.image!r} ({rival.n_inliers} inliers) "
+                f"{d_m:.0f} m away, not linked by other photos within {cfg.same_place_radius_m:.0f} m nor "
+                f"seeing one another: margin below {cfg.scoring.margin_ratio}",
+                runner_up_scene_id=rival.scene_id, runner_up_score=rival.score, score=best.score, **common,
+            )
+        members = [c for c, here in zip(passing, place, strict=True) if here]
+        xy = enu[place]
+        w = np.array([c.n_inliers for c in members], float) ** gate.weight_power
+        how = "weighted mean of the photos' coordinates"
+        fit_var = 0.0
+        if gate.georef:
+            est, wg, var = [], [], []
+            cx, cy = frame_size_px[0] / 2.0, frame_size_px[1] / 2.0
+            for c, pos, wc in zip(members, xy, w, strict=True):
+                g = None if abs(homography_rotation_deg(c.H_query_from_ref)) > gate.georef_max_rotation_deg \
+                    else self._georef(c.photo_index)
+                if g is None:
+                    continue
+                rc = self.db.photos[c.photo_index]
+                try:
+                    q = np.linalg.solve(c.H_query_from_ref, np.array([cx, cy, 1.0]))
+                except np.linalg.LinAlgError:
+                    continue
+                if not abs(q[2]) > 1e-9:
+                    continue
+                off = g[0] * complex(q[0] / q[2] - rc.width_px / 2.0, -(q[1] / q[2] - rc.height_px / 2.0))
+                if abs(off) > gate.max_place_extent_m:
+                    continue
+                est.append(pos + np.array([off.real, off.imag]))
+                wg.append(wc)
+                var.append(g[1] ** 2 / 2.0)
+            if est:
+                xy, w = np.array(est), np.array(wg)
+                fit_var = float(np.dot(w / w.sum(), var))
+                how = f"the frame's centre through {len(est)} survey photo(s)' fitted ground maps"
+        w = w / w.sum()
+        n_eff = 1.0 / float((w**2).sum())  # Kish's effective number of photos
+        mean = (w[:, None] * xy).sum(axis=0)
+        spread2 = float((w * ((xy - mean) ** 2).sum(axis=1)).sum()) / 2.0  # per axis
+        sigma2 = gate.sigma_floor_m**2 + (spread2 + fit_var) / n_eff
+        scene = self.db.scenes[best.scene_index]
+        if len(xy) == 1 and not fit_var:  # one photo's own coordinate: exactly, not through ENU
+            lat, lon = scene.lat_deg, scene.lon_deg
+        else:
+            lat, lon, _ = geodetic_from_enu(np.array([mean[0], mean[1], 0.0]), origin)
+        return _fix(t0, best, scene, float(lat), float(lon), np.eye(2) * sigma2,
+                    f"ok: {len(members)} photo(s) of one place, best {best.image!r} with {best.n_inliers} inliers; "
+                    f"position: {how}", rival, common)
+
     def _decide(self, t0: float, img, local, photos, sims) -> RecognitionResult:
         """Verify the shortlisted ``photos`` against the query keypoints ``local`` and decide."""
         cfg = self.config
@@ -502,11 +848,15 @@ class Recogniser:
         # One similarity matrix per shortlisted photo, shared by the cross-scene background and
         # the ratio test.
         sim_mats = [q_desc @ self.db.photo_features(int(p)).root_sift.T for p in photos]
-        backgrounds = self._backgrounds(photos, q_desc, sim_mats)
+        whole = [is_whole_photo(self.db.photos[int(p)]) for p in photos]
+        backgrounds = [None] * len(photos) if all(whole) else self._backgrounds(photos, q_desc, sim_mats)
+        frame_size = (float(img.original_width_px), float(img.original_height_px))
         cands = [
-            self._verify(int(p), q_xy, q_desc, float(s), threshold_px, bg, sm)
+            self._verify(int(p), q_xy, q_desc, float(s), threshold_px, bg, sm, frame_size)
             for p, s, bg, sm in zip(photos, sims, backgrounds, sim_mats, strict=True)
         ]
+        if cands and all(c.whole_photo for c in cands):
+            return self._decide_frame(t0, cands, nq, frame_size)
         # Best photo per scene, scenes by their rank value (ScoringConfig.rank_by).
         per_scene: dict[int, Candidate] = {}
         for c in cands:
@@ -569,23 +919,4 @@ class Recogniser:
         sigma_m = cfg.sigma_floor_m + cfg.sigma_scale_m * math.sqrt(
             cfg.scoring.min_inliers / max(best.n_inliers, 1)
         )
-        return RecognitionResult(
-            True,
-            None,
-            "ok",
-            (time.perf_counter() - t0) * 1000.0,
-            scene_id=scene.scene_id,
-            lat_deg=float(lat_deg),
-            lon_deg=float(lon_deg),
-            heading_deg=scene.heading_deg,
-            score=best.score,
-            feature_rates_pct=tuple(f.rate_pct for f in best.features),
-            features=best.features,
-            n_inliers=best.n_inliers,
-            H_query_from_ref=best.H_query_from_ref,
-            covariance_en_m2=np.eye(2) * sigma_m**2,
-            reference_image=best.image,
-            runner_up_scene_id=None if runner is None else runner.scene_id,
-            runner_up_score=None if runner is None else runner.score,
-            **common,
-        )
+        return _fix(t0, best, scene, float(lat_deg), float(lon_deg), np.eye(2) * sigma_m**2, "ok", runner, common)
