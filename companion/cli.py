@@ -3,8 +3,10 @@
 ``scenefix-companion --config uav.toml`` (or ``scenefix-companion run --config uav.toml``) runs the
 process (:mod:`companion.app`): gimbal tracking over MAVLink and positions from Eq. 16-18.
 ``--set section.key=value`` overrides a config key; ``--check-config`` prints the effective
-configuration and exits (0 = it would start). The configuration is refused at start-up (exit 2)
-for unknown keys and bad values.
+configuration and exits: 0 = it would start, 2 = it would not (unknown keys, bad values, a
+configured file that does not exist, a connection string that does not parse; each named on one
+line). The same checks run at start-up. SIGTERM (``systemctl stop``) stops it as Ctrl-C does:
+zero rate and gimbal control released, links closed.
 
 Tools: ``geolocate`` turns a UAV fix plus gimbal yaw/pitch into the ground target's position
 (Eq. 16) and ``locate-uav`` does the reverse. Angles on the command line are degrees, as an
@@ -57,20 +59,46 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                    default=[] if top else argparse.SUPPRESS,
                    help="override one config key (TOML value syntax), repeatable")
     p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
-                   help="print the effective configuration and exit")
+                   help="print the effective configuration, check its files and connection strings, and exit "
+                        "(0 = it would start, 2 = it would not)")
     p.add_argument("--duration-s", type=finite_float, default=None if top else argparse.SUPPRESS,
                    help="stop after this many seconds (default: run until interrupted)")
+
+
+def startup_problems(cfg) -> list[str | None]:
+    """What would stop the companion at start: files it names that do not exist, connection
+    strings that do not parse (:mod:`shared.preflight`)."""
+    from shared.preflight import check_connection, check_file
+
+    out = [check_connection("autopilot.connection", cfg.autopilot.connection)]
+    if cfg.partner.connection:
+        out.append(check_connection("partner.connection", cfg.partner.connection))
+    if cfg.gimbal.backend == "mavsdk":
+        out.append(check_connection("gimbal.mavsdk_connection", cfg.gimbal.mavsdk_connection, mavsdk=True))
+    if cfg.telemetry.backend == "mavsdk":
+        out.append(check_connection("telemetry.mavsdk_connection", cfg.telemetry.mavsdk_connection, mavsdk=True))
+    if cfg.aerial.enabled:
+        out.append(check_file("aerial.database", cfg.aerial.database, label="aerial scene database"))
+        out.append(check_file("aerial.detector_model", cfg.aerial.detector_model, label="detector model"))
+    if cfg.tracker.detector == "vehicle_class":
+        out.append(check_file("tracker.detector_model", cfg.tracker.detector_model, label="detector model"))
+    if cfg.camera.source.startswith("/") and not cfg.camera.source.startswith("/dev/"):
+        out.append(check_file("camera.source", cfg.camera.source, label="video file"))
+    return out
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from companion.config import load_companion_config
     from shared.config import describe_config
+    from shared.preflight import require
 
     if args.config is None:
         raise ValueError("run needs --config uav.toml (see companion/uav.example.toml)")
     cfg = load_companion_config(args.config, args.overrides)
     if args.check_config:
         print("\n".join(describe_config(cfg)))
+    require(startup_problems(cfg))
+    if args.check_config:
         return 0
     from companion.app import CompanionApp
 

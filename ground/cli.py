@@ -7,8 +7,10 @@ GPS_INPUT / VISION_POSITION_ESTIMATE to the rover autopilot and FOLLOW_TARGET to
 folder, its survey manifest as the reference poses) in real time; ``--frames DIR`` plays a folder
 of photos (a survey walk with a phone: no depth, no IMU) through the whole pipeline with no
 autopilot connected and writes what it would have sent to ``--out`` (:mod:`ground.replay`); ``--set section.key=value``
-overrides a config key; ``--check-config`` prints the effective configuration and exits (0 = it
-would start). The configuration is refused at start-up (exit 2) for unknown keys and bad values.
+overrides a config key; ``--check-config`` prints the effective configuration and exits: 0 = it
+would start, 2 = it would not (unknown keys, bad values, a configured file that does not exist, a
+connection string that does not parse; each named on one line). The same checks run at start-up.
+SIGTERM (``systemctl stop``) stops it as Ctrl-C does.
 
 Tools: ``fix`` turns a recognised scene's coordinate, the depth to its features and the camera
 heading into the camera's position (Eq. 8, exact rotation form), and ``centroid`` computes a
@@ -76,7 +78,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                    default=[] if top else argparse.SUPPRESS,
                    help="override one config key (TOML value syntax), repeatable")
     p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
-                   help="print the effective configuration and exit")
+                   help="print the effective configuration, check its files and connection strings, and exit "
+                        "(0 = it would start, 2 = it would not)")
     p.add_argument("--duration-s", type=finite_float, default=None if top else argparse.SUPPRESS,
                    help="stop after this many seconds (default: run until interrupted)")
 
@@ -110,9 +113,34 @@ def _frames_overrides(args: argparse.Namespace) -> list[str]:
     return out
 
 
+def startup_problems(cfg, dry: bool = False) -> list[str | None]:
+    """What would stop the ground unit at start: files and folders it names that do not exist,
+    connection strings that do not parse (:mod:`shared.preflight`). ``dry`` (``--frames``): no
+    links are opened."""
+    from shared.preflight import check_connection, check_file
+
+    c, s = cfg.camera, cfg.scene
+    out = [check_file("scene.database", s.database, label="scene database"),
+           check_file("scene.reference_poses", s.reference_poses, label="reference poses (survey CSV)"),
+           check_file("scene.detector_model", s.detector_model, label="detector model")]
+    if c.source == "bag":
+        out.append(check_file("camera.bag_path", c.bag_path, label="RealSense recording"))
+    elif c.source == "scenario":
+        out.append(check_file("camera.scenario_dir", c.scenario_dir, "folder", label="scenario folder"))
+    elif c.source == "frames":
+        out.append(check_file("camera.frames_dir", c.frames_dir, "folder", label="photo folder"))
+        out.append(check_file("camera.frames_timestamps", c.frames_timestamps, label="timestamps file"))
+    if not dry:
+        out.append(check_connection("autopilot.connection", cfg.autopilot.connection))
+        if cfg.partner.connection:
+            out.append(check_connection("partner.connection", cfg.partner.connection))
+    return out
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     from ground.config import load_ground_config
     from shared.config import describe_config
+    from shared.preflight import require
 
     if (args.db or args.timestamps) and not args.frames:
         raise ValueError("--db and --timestamps go with --frames DIR")
@@ -124,6 +152,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     cfg = load_ground_config(args.config, overrides)
     if args.check_config:
         print("\n".join(describe_config(cfg)))
+    if args.check_config or not args.frames:  # a photo walk names its own bad input, in order
+        require(startup_problems(cfg, dry=bool(args.frames)))
+    if args.check_config:
         return 0
     if args.frames:
         from ground.replay import run_frames, summary_lines

@@ -1,14 +1,25 @@
-"""What every scenefix command line shares: finite-number arguments, text-or-JSON output, logging
-set-up (only in entry points) and the error-to-exit-status mapping."""
+"""What every scenefix command line shares: finite-number arguments, text-or-JSON output, one
+convention for ``-v`` / ``-q`` (before or after the subcommand) and ``--version``, logging set-up
+(only in entry points), SIGTERM handled like Ctrl-C (only when run as a program, never when a
+test or a library calls ``main(argv)``), negative numbers as option values, and the
+error-to-exit-status mapping."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import logging
 import math
+import re
+import signal
 import sys
-from collections.abc import Callable
+import threading
+from collections.abc import Callable, Iterator, Sequence
+
+from shared import __version__
+
+_NEGATIVE_VALUE = re.compile(r"^-\.?\d")
 
 
 def finite_float(text: str) -> float:
@@ -30,24 +41,98 @@ def emit(result: dict, as_json: bool) -> None:
         print(" ".join(f"{k}={v:.7f}" if isinstance(v, float) else f"{k}={v}" for k, v in result.items()))
 
 
-def add_verbose(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+def add_verbose(parser: argparse.ArgumentParser, version: bool = True, sub: bool = False) -> None:
+    """``-v`` (repeatable: more detail) and ``-q`` (warnings and errors only), and ``--version`` on
+    the top-level parser. ``sub``: for a subcommand's parser (accepted after the subcommand too;
+    a value given there wins)."""
+    default = argparse.SUPPRESS if sub else 0
+    parser.add_argument("-v", "--verbose", action="count", default=default,
+                        help="more log output (debug messages, the effective configuration)")
+    names = [n for n in ("-q", "--quiet") if n not in parser._option_string_actions]
+    if names:
+        parser.add_argument(*names, dest="quiet_log", action="count", default=default,
+                            help="only warnings and errors in the log")
+    if version and not sub:
+        parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
 
 
-def configure_logging(verbose: bool) -> None:
-    logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO,
+def add_verbose_to_subcommands(parser: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """:func:`add_verbose` on every subcommand of ``parser`` that lacks it (``-v`` / ``-q`` after
+    the subcommand too); :func:`run_command` does it for every parser it runs."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for p in dict.fromkeys(action.choices.values()):
+                if not any(a.dest == "verbose" for a in p._actions):
+                    add_verbose(p, sub=True)
+    return parser
+
+
+def log_level(verbose: int = 0, quiet: int = 0, default: int = logging.INFO) -> int:
+    """INFO for normal events (the default), DEBUG with ``-v``, WARNING with ``-q``."""
+    if quiet:
+        return max(default, logging.WARNING) + 10 * (quiet - 1)
+    return max(default - 10 * int(verbose), logging.DEBUG)
+
+
+def configure_logging(verbose: int = 0, quiet: int = 0) -> None:
+    logging.basicConfig(level=log_level(int(verbose or 0), int(quiet or 0)),
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+def negative_values(argv: Sequence[str]) -> list[str]:
+    """``--feature -35.36,149.16`` -> ``--feature=-35.36,149.16``: argparse takes a value that
+    starts with ``-`` for an option unless it is a plain number (the southern and western
+    hemispheres). Only a token right after a ``--long`` option without ``=`` is joined."""
+    out: list[str] = []
+    for tok in argv:
+        prev = out[-1] if out else ""
+        if _NEGATIVE_VALUE.match(tok) and prev.startswith("--") and "=" not in prev and len(prev) > 2:
+            out[-1] = f"{prev}={tok}"
+        else:
+            out.append(tok)
+    return out
+
+
+@contextlib.contextmanager
+def sigterm_as_interrupt(enabled: bool = True) -> Iterator[None]:
+    """While inside: SIGTERM (what ``systemctl stop`` and ``docker stop`` send) raises
+    KeyboardInterrupt in the main thread, so a process shuts down as on Ctrl-C (its ``finally``
+    blocks run). The previous handler is restored on exit. ``enabled`` False, or not the main
+    thread: nothing is installed (a library or a test calling ``main(argv)`` keeps its own)."""
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def _raise(signum, frame):  # noqa: ARG001
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, _raise)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
                 exit_codes: tuple[tuple[type[BaseException], int, str], ...] = ()) -> int:
     """Parse, set up logging, run ``args.func(args)``; map the given exception types to exit
-    statuses with a one-line message (``(ExcType, status, label)``), and any other ValueError to 2."""
-    args = parser.parse_args(argv)
-    configure_logging(getattr(args, "verbose", False))
+    statuses with a one-line message (``(ExcType, status, label)``), and any other ValueError to 2.
+    ``argv`` None (the real command line): SIGTERM is handled like Ctrl-C for the run."""
+    as_program = argv is None
+    add_verbose_to_subcommands(parser)
+    args = parser.parse_args(negative_values(sys.argv[1:] if argv is None else argv))
+    configure_logging(getattr(args, "verbose", 0), getattr(args, "quiet_log", 0))
     func: Callable = args.func
     try:
-        return int(func(args) or 0)
+        with sigterm_as_interrupt(as_program):
+            return int(func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"{prog}: stopped", file=sys.stderr)
+        return 130
+    except FileNotFoundError as exc:
+        print(f"{prog}: error: {exc.strerror or exc}: {exc.filename}" if exc.filename else f"{prog}: error: {exc}",
+              file=sys.stderr)
+        return 2
     except tuple(e for e, _, _ in exit_codes) as exc:
         for exc_type, status, label in exit_codes:
             if isinstance(exc, exc_type):

@@ -53,8 +53,16 @@ def test_example_config_loads_and_bad_values_are_refused():
 def test_cli_check_config_exit_codes(tmp_path, capsys):
     from ground.cli import main
 
-    assert main(["--config", str(EXAMPLE), "--check-config"]) == 0
-    assert "autopilot.mode = 'gps_input'" in capsys.readouterr().out
+    # the example names a database and a serial port this machine does not have: it would not start
+    assert main(["--config", str(EXAMPLE), "--check-config"]) == 2
+    captured = capsys.readouterr()
+    assert "autopilot.mode = 'gps_input'" in captured.out
+    assert "scene database not found: /var/lib/scenefix/scenes.sqlite (scene.database)" in captured.err
+    assert "serial device /dev/ttyACM0 does not exist" in captured.err and "Traceback" not in captured.err
+    db = tmp_path / "scenes.sqlite"
+    db.write_bytes(b"")
+    ok = ["--set", f'scene.database="{db}"', "--set", 'autopilot.connection="udpout:127.0.0.1:14550"']
+    assert main(["--config", str(EXAMPLE), "--check-config", *ok]) == 0
     bad = tmp_path / "bad.toml"
     bad.write_text("[ekf]\ngate_probability = 2.0\n")
     assert main(["--config", str(bad), "--check-config"]) == 2

@@ -102,7 +102,9 @@ def test_locate_missing_image_is_an_error_but_others_run(built, capsys):
     cap = capsys.readouterr()
     assert rc == 1
     assert "nope.jpg" in cap.err and "not found" in cap.err
-    assert json.loads(cap.out.strip())["fix"] is True
+    missing, found = (json.loads(line) for line in cap.out.strip().splitlines())
+    assert missing["image"].endswith("nope.jpg") and missing["fix"] is False and missing["reason"] == "not_found"
+    assert found["fix"] is True
 
 
 def test_locate_bad_databases(built, tmp_path, capsys):

@@ -5,19 +5,20 @@
     scenefix-db locate --db DB.sqlite [--json] IMAGE [IMAGE ...]
 
 Exit status: 0 on success (also when some images have no fix), 1 on errors (unreadable
-database, missing or unreadable image, bad manifest), 2 on usage errors.
+database, missing or unreadable image, bad manifest), 2 on usage errors, 130 when interrupted
+(Ctrl-C or SIGTERM: an interrupted build leaves no file behind). ``-v`` / ``-q`` go before or after
+the subcommand. Called as a library (``main(argv)``) it installs no signal handler.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import logging
-import signal
 import sys
 from dataclasses import replace
 
+from shared.cli_common import add_verbose, add_verbose_to_subcommands, log_level, negative_values, sigterm_as_interrupt
 from shared.scenedb.build import BuildConfig, build_from_manifest
 from shared.scenedb.errors import SceneDBError
 from shared.scenedb.features import FeatureConfig
@@ -55,7 +56,7 @@ def _parser() -> argparse.ArgumentParser:
         description="Geotagged scene database: build it from photos, inspect it, and locate frames "
         "(RootSIFT + VLAD retrieval + MAGSAC verification, Eq. 4 score, Eq. 5 centroid).",
     )
-    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v info, -vv debug)")
+    add_verbose(p)
     sub = p.add_subparsers(dest="command", required=True, metavar="{build,info,locate}")
 
     b = sub.add_parser(
@@ -117,13 +118,10 @@ def _parser() -> argparse.ArgumentParser:
     loc.add_argument("--prior-lon-deg", type=float, help="geofence centre longitude")
     loc.add_argument("--radius-m", type=float, help="geofence radius (m) around the prior")
     loc.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
-    return p
+    return add_verbose_to_subcommands(p)
 
 
 def _cmd_build(args) -> int:
-    # SIGTERM -> SystemExit, so an interrupted build still removes its temporary file.
-    with contextlib.suppress(ValueError):  # not in the main thread: leave signals alone
-        signal.signal(signal.SIGTERM, lambda signum, frame: sys.exit(128 + signum))
     cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
     summary = build_from_manifest(args.manifest, args.out, args.images_root, cfg, progress=not args.quiet,
                                   sizes_from=args.sizes_from, view="aerial" if args.aerial else "ground")
@@ -162,6 +160,10 @@ def _cmd_locate(args) -> int:
             except (FileNotFoundError, SceneDBError) as exc:
                 print(f"scenefix-db locate: {image}: {exc}", file=sys.stderr)
                 status = 1
+                if args.json:  # every image gets its line
+                    reason = "not_found" if isinstance(exc, FileNotFoundError) else "unreadable"
+                    print(json.dumps({"image": image, "fix": False, "reason": reason, "detail": str(exc)}),
+                          flush=True)
                 continue
             if args.json:
                 print(json.dumps(res.to_json_dict(image)), flush=True)
@@ -177,16 +179,18 @@ def _cmd_locate(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
-    level = logging.WARNING if args.verbose == 0 else logging.INFO if args.verbose == 1 else logging.DEBUG
+    args = _parser().parse_args(negative_values(sys.argv[1:] if argv is None else argv))
+    level = log_level(args.verbose, args.quiet_log, default=logging.WARNING)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     limit_blas_threads(1)  # small matrix products: one BLAS thread is faster, esp. on a busy CPU
     try:
-        if args.command == "build":
-            return _cmd_build(args)
-        if args.command == "info":
-            return _cmd_info(args)
-        return _cmd_locate(args)
+        # SIGTERM like Ctrl-C (an interrupted build removes its temporary file), only as a program
+        with sigterm_as_interrupt(argv is None):
+            if args.command == "build":
+                return _cmd_build(args)
+            if args.command == "info":
+                return _cmd_info(args)
+            return _cmd_locate(args)
     except (SceneDBError, FileNotFoundError) as exc:
         print(f"scenefix-db {args.command}: error: {exc}", file=sys.stderr)
         return 1

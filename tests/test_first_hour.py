@@ -1,0 +1,159 @@
+"""Issue #24, a new user's first hour: start-up checks (files, connection strings) with one-line
+errors, SIGTERM handled like Ctrl-C only when run as a program, negative option values, one
+``-v`` / ``-q`` / ``--version`` convention, and product processes that start without torch."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import pytest
+
+from shared.cli_common import add_verbose_to_subcommands, negative_values, sigterm_as_interrupt
+from shared.preflight import check_connection, check_file
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+# --- connection strings and files ------------------------------------------------------------------
+@pytest.mark.parametrize("text", ["udpin:0.0.0.0:14550", "udp:127.0.0.1:14550", "udpout:192.168.1.10:14550",
+                                  "tcp:127.0.0.1:5760", "tcpin:0.0.0.0:5760", "udpbcast:192.168.1.255:14550"])
+def test_good_connection_strings_pass(text):
+    assert check_connection("autopilot.connection", text) is None
+
+
+@pytest.mark.parametrize("text", ["blah://nonsense", "udpout:host", "tcp:127.0.0.1:99999", "udpout::14550",
+                                  "/dev/ttyACM0,fast", ""])
+def test_bad_connection_strings_name_the_key_and_the_accepted_forms(text):
+    why = check_connection("autopilot.connection", text)
+    assert why.startswith("autopilot.connection = ")
+    if "baud" not in why:
+        assert "accepted forms: udpin:HOST:PORT" in why and "/dev/SERIAL,BAUD" in why
+
+
+def test_serial_needs_pyserial_and_an_existing_device():
+    import serial  # noqa: F401 - a dependency now (pymavlink opens serial ports with it)
+
+    why = check_connection("autopilot.connection", "/dev/ttyNOPE0,921600")
+    assert why == "autopilot.connection = '/dev/ttyNOPE0,921600': serial device /dev/ttyNOPE0 does not exist"
+    assert check_connection("gimbal.mavsdk_connection", "udpout://127.0.0.1:14540", mavsdk=True) is None
+    assert "accepted forms: udp://" in check_connection("gimbal.mavsdk_connection", "udpout:1.2.3.4:5", mavsdk=True)
+
+
+def test_missing_files_are_one_line_naming_key_and_path(tmp_path):
+    assert check_file("scene.database", "") is None
+    assert check_file("scene.database", str(tmp_path), label="scene database").startswith(
+        f"scene database {tmp_path} is not a file")
+    why = check_file("scene.database", "nope.sqlite", label="scene database")
+    assert why.startswith("scene database not found: nope.sqlite (scene.database; a relative path is taken from")
+
+
+def test_ground_check_config_fails_for_missing_files_and_bad_connections(tmp_path, capsys):
+    from ground.cli import main
+
+    cfg = tmp_path / "ground.toml"
+    cfg.write_text(textwrap.dedent(f"""
+        [camera]
+        source = "bag"
+        bag_path = "{tmp_path / 'drive.bag'}"
+        [scene]
+        database = "{tmp_path / 'scenes.sqlite'}"
+        reference_poses = "{tmp_path / 'survey.csv'}"
+        [autopilot]
+        connection = "blah://nonsense"
+        """))
+    assert main(["--config", str(cfg), "--check-config"]) == 2
+    err = capsys.readouterr().err
+    assert "4 problems" in err and "Traceback" not in err
+    for words in ("scene database not found", "reference poses (survey CSV) not found",
+                  "RealSense recording not found", "autopilot.connection = 'blah://nonsense'"):
+        assert words in err
+    # the same checks stop the process itself, before anything is opened
+    assert main(["--config", str(cfg)]) == 2
+    assert "RealSense recording not found" in capsys.readouterr().err
+    for name in ("drive.bag", "scenes.sqlite", "survey.csv"):
+        (tmp_path / name).write_bytes(b"")
+    assert main(["--config", str(cfg), "--check-config", "--set", 'autopilot.connection="tcp:127.0.0.1:5760"']) == 0
+
+
+def test_companion_check_config_checks_the_aerial_database_and_connections(tmp_path, capsys):
+    from companion.cli import main
+
+    cfg = tmp_path / "uav.toml"
+    cfg.write_text('[autopilot]\nconnection = "udpin:0.0.0.0:14550"\n[aerial]\nenabled = true\n'
+                   f'database = "{tmp_path / "aerial.sqlite"}"\n')
+    assert main(["--config", str(cfg), "--check-config"]) == 2
+    assert "aerial scene database not found" in capsys.readouterr().err
+    assert main(["--config", str(cfg), "--check-config", "--set", "aerial.enabled=false",
+                 "--set", 'autopilot.connection="udpin:0.0.0.0"']) == 2
+    assert "expected HOST:PORT" in capsys.readouterr().err
+    assert main(["--config", str(cfg), "--check-config", "--set", "aerial.enabled=false"]) == 0
+
+
+# --- command-line conventions -----------------------------------------------------------------------
+def test_negative_numbers_as_option_values(capsys):
+    from ground.cli import main
+
+    assert negative_values(["--feature", "-35.36,149.16", "--json", "-v"]) == ["--feature=-35.36,149.16", "--json",
+                                                                               "-v"]
+    assert main(["centroid", "--feature", "-35.36,149.16", "--feature", "-35.37,149.17", "--json"]) == 0
+    assert '"scene_lat_deg": -35.36' in capsys.readouterr().out
+
+
+def test_verbose_quiet_after_the_subcommand_and_version(capsys):
+    from companion.cli import build_parser
+    from shared.scenedb.cli import _parser
+
+    p = add_verbose_to_subcommands(build_parser())
+    assert p.parse_args(["geolocate", "-v", "--uav-lat-deg", "1", "--uav-lon-deg", "2", "--uav-alt-m", "3",
+                         "--ground-alt-m", "0", "--gimbal-yaw-deg", "0", "--gimbal-pitch-deg", "-45"]).verbose == 1
+    assert p.parse_args(["-q", "run", "--config", "x"]).quiet_log == 1
+    assert _parser().parse_args(["info", "db", "-vv"]).verbose == 2
+    with pytest.raises(SystemExit) as exc:
+        p.parse_args(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith("scenefix-companion 0.")
+
+
+# --- signals ----------------------------------------------------------------------------------------
+def test_no_handler_is_left_installed_when_called_as_a_library(tmp_path):
+    from shared.scenedb.cli import main
+
+    before = signal.getsignal(signal.SIGTERM)
+    main(["info", str(tmp_path / "none.sqlite")])
+    assert signal.getsignal(signal.SIGTERM) is before
+    with sigterm_as_interrupt(enabled=False):
+        assert signal.getsignal(signal.SIGTERM) is before
+    with sigterm_as_interrupt():
+        assert signal.getsignal(signal.SIGTERM) is not before
+        with pytest.raises(KeyboardInterrupt):
+            os.kill(os.getpid(), signal.SIGTERM)  # the handler runs in the main thread, here
+            for _ in range(1000):
+                pass
+    assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_product_processes_import_without_torch_onnx_matplotlib():
+    """A Raspberry Pi installs without the [train] and [report] extras: the processes must start."""
+    code = textwrap.dedent("""
+        import sys
+
+        class Blocker:  # as if not installed
+            def find_spec(self, name, path=None, target=None):
+                if name.split(".")[0] in ("torch", "onnx", "matplotlib"):
+                    raise ModuleNotFoundError(f"No module named {name!r} (blocked)")
+
+        sys.meta_path.insert(0, Blocker())
+        import companion.app, companion.cli, ground.app, ground.cli, shared.scenedb.cli  # noqa
+        import shared.detector.backends, shared.detector.cli  # noqa
+        from shared.detector.backends import load_detector
+        load_detector(None)  # the shipped ONNX model through onnxruntime
+        for p in (companion.cli.build_parser(), ground.cli.build_parser()):
+            p.format_help()
+        print("ok")
+        """)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
