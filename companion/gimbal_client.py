@@ -10,8 +10,9 @@ clock), which emits MAVLink through an injected ``send(msg_name, fields)``:
 
 In MANAGER mode rate setpoints go out as GIMBAL_MANAGER_SET_ATTITUDE (rad/s); in MOUNT_FALLBACK
 the rates are integrated into angle targets sent with DO_MOUNT_CONTROL (degrees). Every switch is
-logged with its reason and kept in ``events``. ``stop`` sends an explicit zero rate (the 4.7 SITL
-kept turning after a rate stream stopped).
+logged with its reason and kept in ``events``. ``stop`` (shutdown: Ctrl-C, SIGTERM) sends an
+explicit zero rate (the 4.7 SITL kept turning after a rate stream stopped) and hands primary control
+back (DO_GIMBAL_MANAGER_CONFIGURE -3), so the pilot's ground station can point the gimbal again.
 """
 
 from __future__ import annotations
@@ -181,6 +182,9 @@ class GimbalClient:
                               self.limits.clamp_yaw(math.remainder(yaw_vehicle_rad, 2 * math.pi))]
 
     def stop(self) -> None:
-        """An explicit zero rate (do not rely on the autopilot's rate timeout)."""
+        """An explicit zero rate (do not rely on the autopilot's rate timeout), then release
+        primary control of the gimbal manager."""
         if self.mode is GimbalMode.MANAGER:
             self.command_rates(0.0, 0.0)
+            self._send("COMMAND_LONG", gc.release_gimbal_control_command(*self.target, self.gimbal_device_id))
+            self._switch(GimbalMode.DISCOVERING, "stopped: gimbal control released")

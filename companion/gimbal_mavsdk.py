@@ -119,8 +119,16 @@ class MavsdkGimbal:
         return True
 
     def stop(self) -> None:
+        """Zero rate, then hand primary control back."""
         if self.mode is GimbalMode.MANAGER:
             self.command_rates(0.0, 0.0)
+            with self._lock:
+                gimbal, gid = self._gimbal, self._gimbal_id
+            try:
+                gimbal.release_control(gid)
+            except Exception as exc:  # noqa: BLE001 - shutting down: say so, go on closing
+                log.warning("mavsdk gimbal release_control failed: %s", exc)
+            self.mode = GimbalMode.DISCOVERING
 
     def close(self) -> None:
         destroy = getattr(self._drone, "destroy", None)

@@ -1,17 +1,23 @@
 """The companion as a real process: threads on the wall clock against the fake autopilot running in
-real time over UDP. A vision stage slower than the frame rate must not delay the gimbal setpoints
-(they keep their rate; frames are dropped instead)."""
+real time over UDP. A vision stage that never returns must not stop the gimbal setpoints (frames
+are dropped instead). No assertion here is on wall-clock time: how regular the setpoints are under
+a slow vision stage is measured by ``python -m benchmarks.companion_timing``."""
 
 from __future__ import annotations
 
+import os
+import signal
+import subprocess
+import sys
+import threading
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from companion.app import CompanionApp
 from companion.config import CompanionConfig
-from companion.gimbal_client import GimbalMode
 from companion.ports import Frame
 from shared.config import load_config
 from shared.link import SystemClock
@@ -33,15 +39,18 @@ class BlankCamera:
         pass
 
 
-class SlowDetector:
-    """0.3 s per frame: slower than the camera and far slower than the setpoint period."""
+class BlockedDetector:
+    """Blocks inside ``detect`` until released: a vision stage as slow as it gets."""
 
     def __init__(self):
         self.calls = 0
+        self.inside = threading.Event()
+        self.release = threading.Event()
 
     def detect(self, image):
         self.calls += 1
-        time.sleep(0.3)
+        self.inside.set()
+        self.release.wait(60.0)
         return []
 
 
@@ -51,28 +60,42 @@ def truth_world():
     return world, simulate_truth(world, 10.0, 50.0, 5)
 
 
-def test_slow_vision_does_not_delay_setpoints(truth_world):
+def test_blocked_vision_does_not_stop_setpoints(truth_world):
     world, truth = truth_world
     ap = FakeAutopilot(truth, world.origin)
     clock = SystemClock()
     cfg = load_config(CompanionConfig, None, [f'autopilot.connection="udpout:127.0.0.1:{ap.port}"',
                                               'camera.source="external"', "gimbal.setpoint_rate_hz=25.0"])
-    detector = SlowDetector()
+    detector = BlockedDetector()
     app = CompanionApp(cfg, clock, BlankCamera(clock), detector=detector)
+    during = []
+
+    def watch():  # while the detector is stuck in its first frame, count the setpoints that still go out
+        if not detector.inside.wait(60.0):
+            app.stop()
+            return
+        n0 = len(app.loop.setpoint_times_s)
+        deadline = time.monotonic() + 60.0  # a generous time-out, not a measurement
+        while len(app.loop.setpoint_times_s) < n0 + 25 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        during.append(len(app.loop.setpoint_times_s) - n0)
+        detector.release.set()
+        app.stop()
+
+    watcher = threading.Thread(target=watch, daemon=True)
     ap.start()
+    watcher.start()
     try:
-        app.run(duration_s=3.0)
+        app.run(duration_s=120.0)
     finally:
+        detector.release.set()
+        watcher.join(5.0)
         ap.stop()
         app.close()
         ap.close()
-    assert app.gimbal.mode is GimbalMode.MANAGER
-    t = np.asarray(app.loop.setpoint_times_s)
-    assert len(t) >= 0.8 * 25 * (t[-1] - t[0]) and t[-1] - t[0] > 1.5
-    gaps = np.diff(t)
-    assert gaps.max() < 0.15, f"a setpoint gap of {gaps.max() * 1000:.0f} ms while vision took 300 ms per frame"
-    assert 3 <= detector.calls <= 12 and app.loop.dropped_results == 0
-    assert ap.gimbal.commands >= len(t) - 2  # the fake gimbal got them
+    assert during and during[0] >= 25, f"only {during} setpoints while vision was blocked"
+    assert detector.calls >= 1 and app.loop.dropped_results == 0
+    assert ap.gimbal.commands >= 25  # the fake gimbal got them
 
 
 def test_cli_runs_the_process_from_a_config_file(truth_world, tmp_path):
@@ -87,11 +110,47 @@ def test_cli_runs_the_process_from_a_config_file(truth_world, tmp_path):
     ap.start()
     try:
         assert cli.main(["--config", str(f), "--duration-s", "2.0"]) == 0
+        deadline = time.monotonic() + 10.0  # the fake autopilot's thread reads the last command
+        while ap.primary_control != (0, 0) and time.monotonic() < deadline:
+            time.sleep(0.05)
     finally:
         ap.close()
     cmds = {c for _, c, _ in ap.command_log}
     assert {"MAV_CMD_SET_MESSAGE_INTERVAL", "MAV_CMD_REQUEST_MESSAGE", "MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE"} <= cmds
-    assert ap.primary_control == (1, 191)
+    configures = [p[:2] for _, c, p in ap.command_log if c == "MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE"]
+    assert configures[0] == (1, 191) and configures[-1] == (-3, -3)  # taken, then released at the end
+    assert ap.primary_control == (0, 0)
+
+
+def test_sigterm_stops_the_process_cleanly_and_releases_the_gimbal(truth_world, tmp_path):
+    """``systemctl stop`` sends SIGTERM: the real process shuts down as on Ctrl-C (exit 0, the
+    gimbal's primary control handed back) instead of dying mid-loop."""
+    world, truth = truth_world
+    ap = FakeAutopilot(truth, world.origin)
+    f = tmp_path / "uav.toml"
+    f.write_text(f'[autopilot]\nconnection = "udpout:127.0.0.1:{ap.port}"\n[camera]\nsource = "none"\n')
+    ap.start()
+    proc = subprocess.Popen([sys.executable, "-m", "companion", "--config", str(f)], cwd=Path(__file__).parents[1],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        deadline = time.monotonic() + 120.0  # start-up on a loaded machine; a time-out, not a measurement
+        while ap.primary_control != (1, 191) and proc.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert ap.primary_control == (1, 191), "the companion never took the gimbal"
+        proc.send_signal(signal.SIGTERM)
+        out, err = proc.communicate(timeout=60.0)
+        deadline = time.monotonic() + 10.0
+        while ap.primary_control != (0, 0) and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+        ap.close()
+    assert proc.returncode == 0, err[-3000:]
+    assert "Traceback" not in err and "gimbal control released" in err
+    assert ap.primary_control == (0, 0)
 
 
 def test_mavsdk_gimbal_backend_takes_the_gimbal_and_tracks(truth_world):
@@ -112,6 +171,7 @@ def test_mavsdk_gimbal_backend_takes_the_gimbal_and_tracks(truth_world):
                            ["gimbal.backend='mavsdk'", "gimbal.rate_max_deg_s=90.0",
                             'gimbal.mavsdk_connection="udpout://127.0.0.1:{ap_port}"'], fps=10.0)
     assert any("take_control accepted" in e for e in app.gimbal.events), app.gimbal.events
-    assert ap.primary_control == (1, 190)
+    configures = [p[:2] for _, c, p in ap.command_log if c == "MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE"]
+    assert (1, 190) in configures  # taken by the plugin's ids (and released at the end)
     assert len(app.loop.setpoint_times_s) > 50 and ap.gimbal.mode == "rate"  # >= 2 s of 25 Hz rates
     assert app.tracker.detections >= 10, f"{app.tracker.detections} detections of {app.tracker.frames} frames"

@@ -87,3 +87,21 @@ def test_messages_from_other_systems_are_ignored():
         other.gimbal_manager_information_encode(1000, 0, 1, -0.5, 0.5, -1.5, 0.3, -3.1, 3.1).pack(other))
     client.handle(msg)
     assert client.mode is GimbalMode.DISCOVERING
+
+
+def test_stop_sends_a_zero_rate_then_releases_primary_control():
+    clock = SimClock()
+    client, sent = make_client(clock)
+    client.start()
+    client.handle(parse(AP.gimbal_manager_information_encode(1000, 0, 1, -0.5, 0.5, -1.5, 0.3, -3.1, 3.1)))
+    client.handle(parse(AP.command_ack_encode(1001, 0, 0, 0, 245, 191)))
+    assert client.mode is GimbalMode.MANAGER
+    n = len(sent)
+    client.stop()
+    (rate_name, rate), (cmd_name, release) = sent[n:]
+    assert rate_name == "GIMBAL_MANAGER_SET_ATTITUDE" and rate["angular_velocity_y"] == rate["angular_velocity_z"] == 0
+    assert cmd_name == "COMMAND_LONG" and release["command"] == 1001
+    assert (release["param1"], release["param2"], release["param7"]) == (-3.0, -3.0, 1.0)
+    assert client.mode is GimbalMode.DISCOVERING
+    client.stop()  # twice: nothing more
+    assert len(sent) == n + 2
