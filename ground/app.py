@@ -27,6 +27,7 @@ import threading
 import time
 from collections import Counter, deque
 
+from ground.camera import EndOfRecording, FinalCameraError
 from ground.config import GroundConfig
 from ground.estimator import GroundEstimator
 from ground.odometry import DepthOdometer
@@ -149,6 +150,8 @@ class GroundApp:
         self.published: deque = deque(maxlen=3000)  # (now_s, PositionEstimate): the last 10 min at 5 Hz
         self.published_count = 0
         self._stop = threading.Event()
+        self.ended: str | None = None  # "end of recording ..." once a recording has played to its end
+        self._fatal: Exception | None = None
         self._rejected_logged: set[str] = set()
         self.last_outcome = None
 
@@ -410,12 +413,20 @@ class GroundApp:
 
     # --- real time ---------------------------------------------------------------------------------
     def _vision_thread(self) -> None:
-        while not self._stop.is_set():
-            frame = self.camera.read(self.cfg.camera.read_timeout_s)
-            if frame is None:
-                self._stop.wait(0.01 if self.camera.connected else 0.1)
-                continue
-            self.process_frame(frame, self.clock.monotonic_s())
+        try:
+            while not self._stop.is_set():
+                frame = self.camera.read(self.cfg.camera.read_timeout_s)
+                if frame is None:
+                    self._stop.wait(0.01 if self.camera.connected else 0.1)
+                    continue
+                self.process_frame(frame, self.clock.monotonic_s())
+        except EndOfRecording as exc:
+            log.info("%s: stopping", exc)
+            self.ended = str(exc)
+            self._stop.set()
+        except FinalCameraError as exc:  # e.g. the recording is not there: no retrying for ever
+            self._fatal = exc
+            self._stop.set()
 
     def run(self, duration_s: float | None = None) -> None:
         """Run until :meth:`stop` (or ``duration_s``): vision in a thread, links and outputs here."""
@@ -436,6 +447,8 @@ class GroundApp:
         finally:
             self._stop.set()
             vision.join(timeout=5.0)
+        if self._fatal is not None:
+            raise self._fatal
 
     def stop(self) -> None:
         self._stop.set()

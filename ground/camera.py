@@ -29,6 +29,15 @@ class CameraUnavailable(RuntimeError):
     """The camera cannot be opened (library missing, no device, unreadable recording)."""
 
 
+class FinalCameraError(CameraUnavailable):
+    """A camera that reopening will not bring back (a recording that is not there): the process
+    stops with this message instead of retrying."""
+
+
+class EndOfRecording(FinalCameraError):
+    """A recording (``camera.source = "bag"``) has no more frames: the process says so and stops."""
+
+
 @dataclass(frozen=True)
 class ImuSample:
     """One IMU reading on the camera's clock: ``t_s``; specific force (m/s^2) or rate (rad/s)
@@ -120,7 +129,7 @@ class RealSenseCamera:
         if bag is not None:
             path = Path(bag)
             if not path.is_file():
-                raise CameraUnavailable(f"RealSense recording not found: {path}")
+                raise FinalCameraError(f"RealSense recording not found: {path}")
             cfg.enable_device_from_file(str(path), repeat_playback=False)
         else:
             if serial:
@@ -132,8 +141,11 @@ class RealSenseCamera:
         except RuntimeError as exc:
             raise CameraUnavailable(f"cannot start RealSense pipeline: {exc}") from exc
         device = profile.get_device()
+        self._playback = None
+        self._bag = bag
         if bag is not None:
-            device.as_playback().set_real_time(False)
+            self._playback = device.as_playback()
+            self._playback.set_real_time(False)
         self.depth_scale_m = float(device.first_depth_sensor().get_depth_scale())
         self._align = rs.align(rs.stream.color) if align else None
         self._imu: collections.deque = collections.deque(maxlen=imu_buffer)
@@ -173,6 +185,8 @@ class RealSenseCamera:
         except RuntimeError as exc:
             raise CameraUnavailable(f"RealSense stream failed: {exc}") from exc
         if not ok:
+            if self._playback is not None and self._playback.current_status() == rs.playback_status.stopped:
+                raise EndOfRecording(f"end of recording {self._bag}")
             return None
         if self._align is not None:
             frames = self._align.process(frames)

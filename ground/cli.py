@@ -170,6 +170,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
         pass
     finally:
         app.close()
+    if app.ended:
+        print(f"scenefix-ground: {app.ended}", file=sys.stderr)
     return 0
 
 

@@ -27,7 +27,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ground.camera import CameraUnavailable, Frame, ImuSample
+from ground.camera import CameraUnavailable, FinalCameraError, Frame, ImuSample
 from shared.camera import CameraIntrinsics
 
 log = logging.getLogger(__name__)
@@ -332,7 +332,9 @@ class ReconnectingCamera:
     """Wraps a camera factory: ``read`` returns a frame or None, never raises. A
     :class:`CameraUnavailable` (or any driver error) closes the camera and schedules a reopen
     after ``min_s``, doubling up to ``max_s`` while it keeps failing. ``connected`` says whether a
-    camera is open; ``disconnects`` / ``reconnects`` / ``stalls`` count events."""
+    camera is open; ``disconnects`` / ``reconnects`` / ``stalls`` count events. A
+    :class:`~ground.camera.FinalCameraError` (a recording missing or at its end) is not retried:
+    it propagates."""
 
     def __init__(self, open_fn: Callable[[], object], now_s: Callable[[], float], min_s: float = 0.5,
                  max_s: float = 10.0, stall_timeout_s: float = 2.0) -> None:
@@ -361,6 +363,8 @@ class ReconnectingCamera:
             return
         try:
             self.camera = self._open_fn()
+        except FinalCameraError:
+            raise
         except CameraUnavailable as exc:
             self.failed_opens += 1
             self.next_try_s = now + self.backoff_s
@@ -383,6 +387,8 @@ class ReconnectingCamera:
                 return None
         try:
             frame = self.camera.read(timeout_s)
+        except FinalCameraError:
+            raise
         except Exception as exc:  # noqa: BLE001 - a driver error must not stop the process
             self.disconnects += 1
             log.error("camera: lost (%s: %s); the EKF coasts, reconnecting", type(exc).__name__, exc)

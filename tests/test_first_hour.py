@@ -157,3 +157,68 @@ def test_product_processes_import_without_torch_onnx_matplotlib():
         """)
     out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert out.returncode == 0 and out.stdout.strip().endswith("ok"), out.stderr[-2000:]
+
+
+# --- recordings: no retrying for ever, a clear end -------------------------------------------------
+class _EndedRecording:
+    def __init__(self, exc):
+        self.exc, self.reads = exc, 0
+
+    def read(self, timeout_s):
+        self.reads += 1
+        raise self.exc
+
+    def close(self):
+        pass
+
+
+def test_reconnecting_camera_does_not_retry_a_final_error():
+    from ground.camera import CameraUnavailable, EndOfRecording, FinalCameraError
+    from ground.sources import ReconnectingCamera
+
+    def missing():
+        raise FinalCameraError("RealSense recording not found: /nope.bag")
+
+    with pytest.raises(FinalCameraError, match="not found"):
+        ReconnectingCamera(missing, lambda: 0.0).read(0.0)
+    cam = ReconnectingCamera(lambda: _EndedRecording(EndOfRecording("end of recording x.bag")), lambda: 0.0)
+    with pytest.raises(EndOfRecording):
+        cam.read(0.0)
+
+    def flaky():
+        raise CameraUnavailable("unplugged")
+
+    cam = ReconnectingCamera(flaky, lambda: 0.0)
+    assert cam.read(0.0) is None and cam.failed_opens == 1  # an ordinary outage is still retried
+
+
+def _ground_app(camera):
+    from ground.app import GroundApp
+    from ground.config import load_ground_config
+
+    cfg = load_ground_config(None, ['camera.source="external"', 'autopilot.connection="udpout:127.0.0.1:9"',
+                                    'partner.connection=""'])
+    return GroundApp(cfg, camera=camera)
+
+
+def test_ground_process_stops_at_the_end_of_a_recording():
+    from ground.camera import EndOfRecording
+
+    app = _ground_app(_EndedRecording(EndOfRecording("end of recording drive.bag")))
+    try:
+        app.run(duration_s=600.0)  # returns at the end of the recording, not after 600 s
+    finally:
+        app.close()
+    assert app.ended == "end of recording drive.bag"
+
+
+def test_ground_process_fails_on_a_missing_recording():
+    from ground.camera import FinalCameraError
+
+    app = _ground_app(_EndedRecording(FinalCameraError("RealSense recording not found: /nope.bag")))
+    try:
+        with pytest.raises(FinalCameraError, match="not found"):
+            app.run(duration_s=600.0)
+    finally:
+        app.close()
+    assert app.ended is None

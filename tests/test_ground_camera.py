@@ -6,7 +6,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from ground.camera import CameraUnavailable, Frame, NumpyCamera, RealSenseCamera, optical_to_frd
+from ground.camera import CameraUnavailable, EndOfRecording, Frame, NumpyCamera, RealSenseCamera, optical_to_frd
 from shared.camera import CameraIntrinsics
 from shared.scene_geometry import depth_at_box_m
 
@@ -15,7 +15,8 @@ BAG = DATA / "realsense" / "d435_single_depth_color_640x480.bag"
 
 
 def _rs_or_skip():
-    pytest.importorskip("pyrealsense2", reason="the realsense extra is not installed")
+    pytest.importorskip("pyrealsense2", reason="the realsense extra is not installed or lacks libusb-1.0",
+                        exc_type=ImportError)
     if not BAG.exists():
         pytest.skip(f"real recording not present: {BAG}")
 
@@ -44,7 +45,10 @@ def test_real_d435_bag_aligned_to_colour():
     cam = RealSenseCamera(bag=BAG, align=True)
     try:
         frame = cam.read(timeout_s=5.0)
-        assert cam.read(timeout_s=1.0) is None  # the recording holds one colour frame: a timeout, no crash
+        try:  # the recording holds one colour frame: a timeout or its end, no crash
+            assert cam.read(timeout_s=1.0) is None
+        except EndOfRecording:
+            pass
     finally:
         cam.close()
     assert frame.color_bgr.shape == (480, 640, 3)
@@ -54,7 +58,8 @@ def test_real_d435_bag_aligned_to_colour():
 
 
 def test_missing_bag_is_a_clear_error(tmp_path):
-    pytest.importorskip("pyrealsense2", reason="the realsense extra is not installed")
+    pytest.importorskip("pyrealsense2", reason="the realsense extra is not installed or lacks libusb-1.0",
+                        exc_type=ImportError)
     with pytest.raises(CameraUnavailable, match="not found"):
         RealSenseCamera(bag=tmp_path / "nope.bag")
 
