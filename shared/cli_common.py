@@ -113,14 +113,20 @@ def sigterm_as_interrupt(enabled: bool = True) -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def parse_command_line(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
+    """``parser.parse_args`` with the shared conventions: ``-v`` / ``-q`` after any subcommand too,
+    negative numbers as option values. ``argv`` None: the real command line."""
+    add_verbose_to_subcommands(parser)
+    return parser.parse_args(negative_values(sys.argv[1:] if argv is None else argv))
+
+
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
                 exit_codes: tuple[tuple[type[BaseException], int, str], ...] = ()) -> int:
     """Parse, set up logging, run ``args.func(args)``; map the given exception types to exit
     statuses with a one-line message (``(ExcType, status, label)``), and any other ValueError to 2.
     ``argv`` None (the real command line): SIGTERM is handled like Ctrl-C for the run."""
     as_program = argv is None
-    add_verbose_to_subcommands(parser)
-    args = parser.parse_args(negative_values(sys.argv[1:] if argv is None else argv))
+    args = parse_command_line(parser, argv)
     configure_logging(getattr(args, "verbose", 0), getattr(args, "quiet_log", 0))
     func: Callable = args.func
     try:

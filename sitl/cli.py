@@ -10,6 +10,8 @@ import logging
 import sys
 from pathlib import Path
 
+from shared.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
+
 log = logging.getLogger("sitl")
 
 
@@ -139,7 +141,7 @@ def build_parser() -> argparse.ArgumentParser:
             "ground truth, used to exercise and measure the positioning pipeline without hardware."
         ),
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_verbose(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 
@@ -269,11 +271,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
-    return int(args.func(args) or 0)
+    """Ctrl-C (and SIGTERM, when run as a program) stops any subcommand with one line, exit 130."""
+    args = parse_command_line(build_parser(), argv)
+    configure_logging(args.verbose, args.quiet_log)
+    try:
+        with sigterm_as_interrupt(argv is None):
+            return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print(f"scenefix-sitl {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

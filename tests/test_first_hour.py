@@ -112,7 +112,7 @@ def test_verbose_quiet_after_the_subcommand_and_version(capsys):
     assert p.parse_args(["geolocate", "-v", "--uav-lat-deg", "1", "--uav-lon-deg", "2", "--uav-alt-m", "3",
                          "--ground-alt-m", "0", "--gimbal-yaw-deg", "0", "--gimbal-pitch-deg", "-45"]).verbose == 1
     assert p.parse_args(["-q", "run", "--config", "x"]).quiet_log == 1
-    assert _parser().parse_args(["info", "db", "-vv"]).verbose == 2
+    assert add_verbose_to_subcommands(_parser()).parse_args(["info", "db", "-vv"]).verbose == 2
     with pytest.raises(SystemExit) as exc:
         p.parse_args(["--version"])
     assert exc.value.code == 0 and capsys.readouterr().out.startswith("scenefix-companion 0.")
@@ -222,3 +222,23 @@ def test_ground_process_fails_on_a_missing_recording():
     finally:
         app.close()
     assert app.ended is None
+
+
+def test_ctrl_c_during_the_demo_is_one_line_not_a_traceback(tmp_path):
+    """SIGINT while the demo generates its scenario: 'interrupted', exit 130, no traceback."""
+    proc = subprocess.Popen([sys.executable, "-m", "sitl", "demo", "--out", str(tmp_path / "run"), "--duration-s", "20"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    try:
+        for _ in range(200):  # the geometry tables come first: then the closed loop starts
+            line = proc.stdout.readline()
+            if not line or "Eq. 16" in line:
+                break
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 130, err[-3000:]
+    assert "Traceback" not in err and "scenefix-sitl demo: interrupted" in err

@@ -18,8 +18,8 @@ import logging
 import sys
 from dataclasses import replace
 
-from shared.cli_common import add_verbose, add_verbose_to_subcommands, log_level, negative_values, sigterm_as_interrupt
-from shared.scenedb.build import BuildConfig, build_from_manifest
+from shared.cli_common import add_verbose, log_level, parse_command_line, sigterm_as_interrupt
+from shared.scenedb.build import BuildConfig
 from shared.scenedb.errors import SceneDBError
 from shared.scenedb.features import FeatureConfig
 from shared.scenedb.recognise import Recogniser, RecogniserConfig
@@ -84,6 +84,21 @@ def _parser() -> argparse.ArgumentParser:
                    help="take feature coordinates, altitudes, sizes and normals from this (ground) database, "
                    "by feature id")
     b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--workers", type=int, default=None, metavar="N",
+                   help="extract photos on a local Dask cluster of N worker processes (0: in this process; "
+                   "default: one per CPU from 64 photos on, else in this process)")
+    b.add_argument("--scheduler", metavar="tcp://HOST:8786",
+                   help="extract on a running dask.distributed cluster (its workers need scenefix and the photos)")
+    b.add_argument("--tiles", action="store_true",
+                   help="write a tiled database: --out is a folder (catalogue.json, tiles/*.sqlite); an existing "
+                   "one keeps its retrieval model and gets only the tiles these photos fall in rebuilt")
+    b.add_argument("--tile-deg", type=float, default=None, metavar="DEG",
+                   help="tile size in degrees of latitude / longitude (default 0.01, about 1 km)")
+    b.add_argument("--resume-dir", metavar="DIR",
+                   help="where extracted photos are kept until the build succeeds (default OUT.parts): a failed or "
+                   "interrupted build run again extracts only what is missing")
+    b.add_argument("--skip-failed", action="store_true",
+                   help="leave photos that cannot be read out (each named) instead of refusing the build")
 
     i = sub.add_parser(
         "info",
@@ -118,18 +133,53 @@ def _parser() -> argparse.ArgumentParser:
     loc.add_argument("--prior-lon-deg", type=float, help="geofence centre longitude")
     loc.add_argument("--radius-m", type=float, help="geofence radius (m) around the prior")
     loc.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
-    return add_verbose_to_subcommands(p)
+    return p
 
 
 def _cmd_build(args) -> int:
+    from shared.scenedb.build import parse_manifest
+    from shared.scenedb.parallel import build_parallel
+
+    if args.workers is not None and args.workers < 0:
+        print("scenefix-db build: --workers must be >= 0", file=sys.stderr)
+        return 2
+    if args.tile_deg is not None and not 1e-5 <= args.tile_deg <= 1.0:
+        print("scenefix-db build: --tile-deg must be within [0.00001, 1] degrees", file=sys.stderr)
+        return 2
     cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
-    summary = build_from_manifest(args.manifest, args.out, args.images_root, cfg, progress=not args.quiet,
-                                  sizes_from=args.sizes_from, view="aerial" if args.aerial else "ground")
-    print("\n".join(summary.lines()))
+    photos = parse_manifest(args.manifest, args.images_root)
+    summary, report = build_parallel(
+        photos, args.out, cfg, workers=args.workers, scheduler=args.scheduler, tiles=args.tiles,
+        tile_deg=args.tile_deg, resume_dir=args.resume_dir, skip_failed=args.skip_failed, progress=not args.quiet,
+        sizes_from=args.sizes_from, view="aerial" if args.aerial else "ground")
+    for label, why in report.failures:
+        print(f"left out: {label}: {why}", file=sys.stderr)
+    if args.tiles:
+        print(f"tiled database {args.out}: {len(summary.tiles)} tile(s) of {summary.tile_deg} deg, "
+              f"{sum(t.n_scenes for t in summary.tiles.values())} scenes, "
+              f"{sum(t.n_photos for t in summary.tiles.values())} photos")
+    else:
+        print("\n".join(summary.lines()))
+    print(f"extracted {len(photos) - len(report.failures)} photo(s) with {report.workers} worker(s)"
+          f"{f', {report.from_cache} from the resume folder' if report.from_cache else ''}"
+          f"{f', {len(report.failures)} left out' if report.failures else ''}")
     return 0
 
 
 def _cmd_info(args) -> int:
+    from shared.scenedb.tiles import Catalogue, is_tiled, open_tiles
+
+    if is_tiled(args.db):
+        cat = Catalogue.load(args.db)
+        with open_tiles(args.db, cache_photos=0) as db:
+            s = db.summary()
+        d = {**s.to_dict(), "path": str(args.db), "tiles": len(cat.tiles), "tile_deg": cat.tile_deg}
+        if args.json:
+            print(json.dumps(d))
+        else:
+            print(f"tiled database {args.db}: {len(cat.tiles)} tile(s) of {cat.tile_deg} deg")
+            print("\n".join(s.lines()[1:]))
+        return 0
     with SceneDatabase(args.db, cache_photos=0) as db:
         s = db.summary()
     print(json.dumps(s.to_dict()) if args.json else "\n".join(s.lines()))
@@ -148,7 +198,16 @@ def _cmd_locate(args) -> int:
         return 2
     cfg = replace(RecogniserConfig(), shortlist_k=None if args.top_k == 0 else args.top_k)
     status = 0
-    with Recogniser(args.db, cfg) as rec:
+    from shared.scenedb.tiles import is_tiled, open_tiles, tiles_within
+
+    database = args.db
+    if is_tiled(args.db) and args.radius_m is not None:  # only the tiles the geofence touches
+        from shared.scenedb.tiles import Catalogue
+
+        cat = Catalogue.load(args.db)
+        keys = tiles_within(args.prior_lat_deg, args.prior_lon_deg, args.radius_m, cat.tile_deg)
+        database = open_tiles(args.db, keys)
+    with Recogniser(database, cfg) as rec:
         for image in args.images:
             try:
                 res = rec.recognise(
@@ -179,7 +238,7 @@ def _cmd_locate(args) -> int:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(negative_values(sys.argv[1:] if argv is None else argv))
+    args = parse_command_line(_parser(), argv)
     level = log_level(args.verbose, args.quiet_log, default=logging.WARNING)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
     limit_blas_threads(1)  # small matrix products: one BLAS thread is faster, esp. on a busy CPU
