@@ -315,38 +315,48 @@ def test_aerial_config_is_off_by_default_and_strict():
 
 # --- threading ---------------------------------------------------------------------------------------
 
-class _SlowRecogniser:
+class _BlockedRecogniser:
+    """Blocks in ``measure`` until released: a recognition as slow as it gets."""
+
     def __init__(self):
         from collections import Counter
 
         self.counts = Counter()
         self.thread_names = []
+        self.inside = threading.Event()
+        self.release = threading.Event()
 
     def measure(self, t_s, image, prior):
         self.thread_names.append(threading.current_thread().name)
-        time.sleep(0.3)
+        self.inside.set()
+        self.release.wait(60.0)
         return AerialMeasurement(t_s, (), None, 300.0, "no_usable_sign")
 
     def close(self):
-        pass
+        self.release.set()
 
 
 def test_worker_runs_off_the_calling_thread_and_never_blocks():
-    rec = _SlowRecogniser()
+    rec = _BlockedRecogniser()
     w = AerialWorker(rec, rate_hz=100.0, threaded=True)
     try:
-        t0 = time.perf_counter()
-        for i in range(5):
-            w.submit(i * 0.1, np.zeros((4, 4, 3), np.uint8))
-        assert time.perf_counter() - t0 < 0.05  # submit never waits for a recognition
-        deadline = time.time() + 3.0
+        w.submit(0.0, np.zeros((4, 4, 3), np.uint8))
+        assert rec.inside.wait(30.0)  # the worker is now stuck in a recognition
+        submitter = threading.Thread(target=lambda: [w.submit(i * 0.1, np.zeros((4, 4, 3), np.uint8))
+                                                     for i in range(1, 5)], daemon=True)
+        submitter.start()
+        submitter.join(30.0)  # a time-out, not a measurement: submit must return while measure is stuck
+        assert not submitter.is_alive(), "submit waited for a recognition"
+        rec.release.set()
+        deadline = time.monotonic() + 30.0
         got = []
-        while time.time() < deadline and not got:
+        while time.monotonic() < deadline and not got:
             got = w.poll()
             time.sleep(0.02)
         assert got and set(rec.thread_names) == {"companion-aerial"}
         assert w.replaced >= 1  # a newer frame replaced a waiting one
     finally:
+        rec.release.set()
         w.close()
 
 

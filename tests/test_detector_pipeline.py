@@ -298,18 +298,29 @@ def test_calibrated_thresholds_and_min_side_are_carried_and_used(trained, onnx_p
     rep = evaluate_at(images, meta.class_names, [meta.conf_thresholds[n] for n in meta.class_names])
     for n, (c, f1) in cal.items():
         assert rep.per_class[n]["f1"] == pytest.approx(f1, abs=1e-9) and rep.per_class[n]["conf"] == c
-    # a minimum side (px per 640 px of frame width) drops smaller boxes of that class only
-    all_d = ort_det.detect(img, conf=0.05)
+    # a minimum side (px per 640 px of frame width) drops smaller boxes of that class only; the cut and
+    # the boxes it is checked on come from the same backend (torch and onnxruntime boxes differ in
+    # the last float32 digits, and a box at the cut would land on either side)
+    all_d = TorchDetector(model, meta).detect(img, conf=0.05, min_size=False)
     side = np.minimum(all_d.boxes[:, 2] - all_d.boxes[:, 0], all_d.boxes[:, 3] - all_d.boxes[:, 1])
+    shop = list(meta.class_names).index("shop_sign")
     cut = float(np.median(side)) * 640.0 / img.shape[1]
     strict = dataclasses.replace(meta, min_side_per_640_px={"shop_sign": cut})
     save_checkpoint(tmp_path / "strict.pt", model, strict, extra)
     sd = TorchDetector.from_checkpoint(tmp_path / "strict.pt")
     got = sd.detect(img, conf=0.05)
     gside = np.minimum(got.boxes[:, 2] - got.boxes[:, 0], got.boxes[:, 3] - got.boxes[:, 1])
-    shop = list(meta.class_names).index("shop_sign")
-    assert all(s >= cut * img.shape[1] / 640.0 - 1e-6 for s, c in zip(gside, got.classes, strict=True) if c == shop)
-    assert (got.classes != shop).sum() == (all_d.classes != shop).sum()
+    cut_px = cut * img.shape[1] / 640.0
+    # the cut applies to the model's boxes before they are clipped to the frame: a smaller kept box
+    # must be one the frame's border clipped
+    h, w = img.shape[:2]
+    b = got.boxes
+    at_border = (b[:, 0] <= 1) | (b[:, 1] <= 1) | (b[:, 2] >= w - 1) | (b[:, 3] >= h - 1)
+    small = (gside < cut_px * (1 - 1e-4)) & (got.classes == shop)
+    assert not (small & ~at_border).any(), gside[small]
+    assert (got.classes != shop).sum() == (all_d.classes != shop).sum()  # other classes untouched
+    if (side[all_d.classes == shop] < cut_px * 0.99).any():
+        assert (got.classes == shop).sum() < (all_d.classes == shop).sum()
     assert len(sd.detect(img, conf=0.05, min_size=False)) == len(all_d)
     # the CLI: calibrate rewrites the thresholds; eval reports P/R/F1 at them
     assert detector_main(["calibrate", "--model", str(trained.out), "--data", str(tiny / "overfit.yaml"),

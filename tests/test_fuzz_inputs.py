@@ -148,7 +148,7 @@ def test_corrupted_streams_never_break_the_link(seed, mode):
         # arrives meanwhile; once that much has arrived, good messages must come through again.
         for _ in range(25):
             s.sendto(_marker(), ("127.0.0.1", port))
-        got, t_end = [], time.monotonic() + 1.0
+        got, t_end = [], time.monotonic() + 20.0  # a time-out on a loaded machine, not a measurement
         while time.monotonic() < t_end and not any(m.get_type() == "STATUSTEXT" for m in got):
             got += rx.poll()
             time.sleep(0.005)
