@@ -13,13 +13,13 @@ $(STAMP): pyproject.toml
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
 	$(BIN)/python -m pip install --upgrade pip >/dev/null
 	$(BIN)/python -m pip install "$(TORCH_PIN)"
-	$(BIN)/python -m pip install -e ".[test,train,report]"
+	$(BIN)/python -m pip install -e ".[test,train,report,city]"
 	@# an older .venv holds opencv-python-headless too: it and the contrib build share the cv2 folder
 	if $(BIN)/python -m pip show -q opencv-python-headless >/dev/null 2>&1; then \
 	  $(BIN)/python -m pip uninstall -y -q opencv-python-headless && \
 	  $(BIN)/python -m pip install -q --force-reinstall --no-deps opencv-contrib-python-headless; fi
 	@# optional: the RealSense extra lets the tests play the real D435 recording (needs libusb-1.0-0)
-	-$(BIN)/python -m pip install -e ".[test,train,report,realsense]" || echo "note: pyrealsense2 unavailable, its tests will skip"
+	-$(BIN)/python -m pip install -e ".[test,train,report,city,realsense]" || echo "note: pyrealsense2 unavailable, its tests will skip"
 	touch $(STAMP)
 
 install: $(STAMP)

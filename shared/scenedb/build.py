@@ -438,9 +438,103 @@ def _with_feature_data(records: list[FeatureRecord], data: dict[str, dict]) -> l
     return out
 
 
+@dataclass(frozen=True)
+class PhotoExtract:
+    """The per-photo work of a build (decode, SIFT, feature boxes): what one worker returns.
+    ``stored`` are the keypoints the database keeps (the feature boxes' own SIFT, or the whole
+    photo's), ``owner`` the feature of each, ``retrieval`` the whole-photo keypoints for the
+    vocabulary and the global descriptor when they differ from ``stored`` (else None)."""
+
+    label: str
+    stored: LocalFeatures
+    owner: np.ndarray
+    features: tuple[FeatureRecord, ...]
+    retrieval: LocalFeatures | None = None
+
+    @property
+    def whole(self) -> LocalFeatures:
+        return self.stored if self.retrieval is None else self.retrieval
+
+
+def extract_photo(p: PhotoSpec, config: BuildConfig) -> PhotoExtract:
+    """Decode one photo and extract what the database stores of it (no I/O besides reading it).
+    Raises :class:`ImageError` naming the photo and its scene."""
+    try:
+        source = p.image() if callable(p.image) else p.image
+        img = load_gray(source, max_side_px=config.max_side_px, name=p.label)
+    except (ImageError, FileNotFoundError) as exc:
+        raise ImageError(f"photo {p.label} (scene {p.scene_id!r}): {exc}") from exc
+    local = extract_gray(img, config.features)
+    owner, feats = _assign_features(local, p.features, p.label)
+    if p.features and config.box_features:
+        stored, owner = extract_boxes(img, [f.box_px for f in p.features], config.features, clip_to_box=True)
+        counts = np.bincount(owner.astype(np.int64), minlength=len(feats)) if len(owner) else None
+        feats = [dataclasses.replace(f, n_keypoints=0 if counts is None else int(counts[j]))
+                 for j, f in enumerate(feats)]
+        return PhotoExtract(p.label, stored, owner, tuple(feats), local)
+    return PhotoExtract(p.label, local, owner, tuple(feats), None)
+
+
+class VocabularySampler:
+    """The RootSIFT sample the vocabulary is trained on, drawn photo by photo (bounded memory):
+    up to ``kmeans_sample`` descriptors spread evenly over ``n_photos`` photos, seeded, so the same
+    photos added in the same order give the same sample whichever process extracted them."""
+
+    def __init__(self, n_photos: int, config: BuildConfig) -> None:
+        self.config = config
+        self.rng = np.random.default_rng(config.retrieval.seed)
+        self.per_photo = max(32, math.ceil(config.retrieval.kmeans_sample / max(1, n_photos)))
+        self.parts: list[np.ndarray] = []
+
+    def add(self, local: LocalFeatures) -> None:
+        if len(local):
+            k = min(self.per_photo, len(local))
+            self.parts.append(local.subset(self.rng.choice(len(local), k, replace=False)).root_sift())
+
+    def vocabulary(self) -> np.ndarray:
+        """The k-means vocabulary of the sample (a single zero word without descriptors)."""
+        r = self.config.retrieval
+        if not self.parts:
+            return np.zeros((1, 128), np.float32)
+        desc = np.concatenate(self.parts)
+        if desc.shape[0] > r.kmeans_sample:
+            desc = desc[self.rng.choice(desc.shape[0], r.kmeans_sample, replace=False)]
+        return train_vocabulary(desc, r.vocabulary_words, r.kmeans_iterations, r.seed)
+
+
+def fit_pca_if_large(vlads: list[np.ndarray], config: BuildConfig) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """The whitened PCA of the photos' VLADs from ``pca_min_photos`` photos on, else (None, None)."""
+    r = config.retrieval
+    if len(vlads) < r.pca_min_photos:
+        return None, None
+    return fit_pca(np.stack(vlads), r.pca_dim, r.pca_fit_photos, r.seed, r.pca_whiten)
+
+
+@dataclass(frozen=True)
+class RetrievalModel:
+    """A build's global-descriptor model: the vocabulary and the optional PCA (mean, components).
+    Shared by every tile of a tiled database so that their global descriptors compare."""
+
+    vocabulary: np.ndarray
+    pca_mean: np.ndarray | None = None
+    pca_components: np.ndarray | None = None
+
+
+def fit_retrieval_model(wholes: list[LocalFeatures], config: BuildConfig) -> RetrievalModel:
+    """The model a single-file build of these photos (in this order) would fit: the vocabulary of
+    their :class:`VocabularySampler` sample and the PCA of their VLADs (:func:`fit_pca_if_large`)."""
+    sampler = VocabularySampler(len(wholes), config)
+    for w in wholes:
+        sampler.add(w)
+    vocab = sampler.vocabulary()
+    mean, comps = fit_pca_if_large([vlad(w.root_sift(), vocab) for w in wholes], config)
+    return RetrievalModel(vocab, mean, comps)
+
+
 def build_database(
     photos: list[PhotoSpec], out: str | Path, config: BuildConfig | None = None, progress: bool = True,
-    sizes_from: str | Path | None = None, view: str = "ground",
+    sizes_from: str | Path | None = None, view: str = "ground", extracts: list[PhotoExtract] | None = None,
+    retrieval_model: RetrievalModel | None = None,
 ) -> DatabaseSummary:
     """Extract, index and write ``photos`` into a new database at ``out`` (replaced atomically).
 
@@ -457,12 +551,13 @@ def build_database(
     if size_report.unsized:
         log.warning("%d feature ids have no size (aerial ranging will skip them): %s", len(size_report.unsized),
                     ", ".join(size_report.unsized[:10]) + (" ..." if len(size_report.unsized) > 10 else ""))
-    rng = np.random.default_rng(config.retrieval.seed)
+    if extracts is not None and len(extracts) != len(photos):
+        raise ValueError("extracts must have one entry per photo")
+    by_photo = {id(p): (extracts[k] if extracts is not None else None) for k, p in enumerate(photos)}
     scenes: dict[str, list[PhotoSpec]] = {}
     for p in photos:
         scenes.setdefault(p.scene_id, []).append(p)
-    per_photo_sample = max(32, math.ceil(config.retrieval.kmeans_sample / max(1, len(photos))))
-    sample: list[np.ndarray] = []
+    sampler = VocabularySampler(len(photos), config)
     with DatabaseWriter(out) as writer:
         for sid, group in scenes.items():
             lat = float(np.mean([g.lat_deg for g in group]))
@@ -478,46 +573,18 @@ def build_database(
         bar = tqdm(total=len(photos), desc="extracting", unit="photo", disable=not progress)
         for sid, group in scenes.items():
             for p in group:
-                try:
-                    source = p.image() if callable(p.image) else p.image
-                    img = load_gray(source, max_side_px=config.max_side_px, name=p.label)
-                except (ImageError, FileNotFoundError) as exc:
-                    raise ImageError(f"photo {p.label} (scene {sid!r}): {exc}") from exc
-                local = extract_gray(img, config.features)
-                owner, feats = _assign_features(local, p.features, p.label)
-                if p.features and config.box_features:
-                    boxes = [f.box_px for f in p.features]
-                    stored, owner = extract_boxes(img, boxes, config.features, clip_to_box=True)
-                    counts = np.bincount(owner.astype(np.int64), minlength=len(feats)) if len(owner) else None
-                    feats = [
-                        dataclasses.replace(f, n_keypoints=0 if counts is None else int(counts[j]))
-                        for j, f in enumerate(feats)
-                    ]
-                else:
-                    stored = local
-                if len(stored) == 0:
+                ex = by_photo[id(p)] or extract_photo(p, config)
+                if len(ex.stored) == 0:
                     log.warning("photo %s: no keypoints (blank or featureless image)", p.label)
-                pk = writer.add_photo(sid, p.label, stored, owner, _with_feature_data(list(feats), feature_data))
-                if stored is not local:
-                    writer.add_retrieval_descriptors(pk, local.sift_u8)
-                if len(local):
-                    k = min(per_photo_sample, len(local))
-                    idx = rng.choice(len(local), k, replace=False)
-                    sample.append(local.subset(idx).root_sift())
+                pk = writer.add_photo(sid, p.label, ex.stored, ex.owner,
+                                      _with_feature_data(list(ex.features), feature_data))
+                if ex.retrieval is not None:
+                    writer.add_retrieval_descriptors(pk, ex.retrieval.sift_u8)
+                if retrieval_model is None:
+                    sampler.add(ex.whole)
                 bar.update(1)
         bar.close()
-        if sample:
-            desc = np.concatenate(sample)
-            if desc.shape[0] > config.retrieval.kmeans_sample:
-                desc = desc[rng.choice(desc.shape[0], config.retrieval.kmeans_sample, replace=False)]
-            vocab = train_vocabulary(
-                desc,
-                config.retrieval.vocabulary_words,
-                config.retrieval.kmeans_iterations,
-                config.retrieval.seed,
-            )
-        else:
-            vocab = np.zeros((1, 128), np.float32)
+        vocab = sampler.vocabulary() if retrieval_model is None else retrieval_model.vocabulary
         pks, vlads = [], []
         for pk, d in tqdm(
             writer.iter_photo_descriptors(),
@@ -528,15 +595,11 @@ def build_database(
         ):
             pks.append(pk)
             vlads.append(vlad(d, vocab))
-        mean = comps = None
-        if len(vlads) >= config.retrieval.pca_min_photos:
-            mean, comps = fit_pca(
-                np.stack(vlads),
-                config.retrieval.pca_dim,
-                config.retrieval.pca_fit_photos,
-                config.retrieval.seed,
-                config.retrieval.pca_whiten,
-            )
+        if retrieval_model is None:
+            mean, comps = fit_pca_if_large(vlads, config)
+        else:
+            mean, comps = retrieval_model.pca_mean, retrieval_model.pca_components
+        if mean is not None and comps is not None:
             writer.set_meta("pca_mean", mean)
             writer.set_meta("pca_components", comps)
         for pk, v in zip(pks, vlads, strict=True):

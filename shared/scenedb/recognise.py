@@ -44,6 +44,7 @@ from shared.scenedb.matching import MatchConfig, Matches, find_homography, ratio
 from shared.scenedb.retrieval import GlobalIndex, project, vlad
 from shared.scenedb.scoring import SceneScore, ScoringConfig, rank_value, scene_score
 from shared.scenedb.store import SceneDatabase
+from shared.scenedb.tiles import is_tiled, open_tiles
 
 log = logging.getLogger(__name__)
 
@@ -315,16 +316,20 @@ class Recogniser:
     Not thread-safe: use one Recogniser per thread (they can share nothing but the file).
     """
 
-    def __init__(self, database: SceneDatabase | str | Path, config: RecogniserConfig | None = None) -> None:
+    def __init__(self, database, config: RecogniserConfig | None = None) -> None:
+        """``database``: a path (an SQLite scene database, or a tiled database's folder: all its
+        tiles), an open :class:`SceneDatabase` (not closed by :meth:`close`), or a
+        :class:`~shared.scenedb.tiles.MergedDatabase` (closed by :meth:`close`)."""
         self.config = config or RecogniserConfig()
-        if isinstance(database, SceneDatabase):
-            self.db = database
-            self._owns_db = False
-        else:
-            self.db = SceneDatabase(
-                database, cache_photos=self.config.cache_photos, preload=self.config.preload
-            )
+        if isinstance(database, (str, Path)):
+            if is_tiled(database):
+                self.db = open_tiles(database, cache_photos=self.config.cache_photos, preload=self.config.preload)
+            else:
+                self.db = SceneDatabase(database, cache_photos=self.config.cache_photos, preload=self.config.preload)
             self._owns_db = True
+        else:  # an open SceneDatabase, or a MergedDatabase of tiles (closed with the recogniser)
+            self.db = database
+            self._owns_db = not isinstance(database, SceneDatabase)
         self.index = GlobalIndex(self.db.global_matrix)
         self.whole_photo_db = bool(self.db.photos) and all(is_whole_photo(p) for p in self.db.photos)
         """Every reference photo is a whole photo (no feature boxes): detector boxes of a frame are

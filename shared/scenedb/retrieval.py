@@ -113,21 +113,32 @@ def project(v: np.ndarray, mean: np.ndarray | None, components: np.ndarray | Non
 
 
 class GlobalIndex:
-    """Cosine-similarity search over the database's global descriptors."""
+    """Cosine-similarity search over the database's global descriptors.
 
-    def __init__(self, matrix: np.ndarray, faiss_min_photos: int = 50000) -> None:
+    Below ``faiss_min_photos`` photos: the exact scan (one matrix-vector product; 1.5 ms at 10 000
+    photos of 256 dims). From there on, when ``faiss`` (``faiss-cpu``, the ``city`` extra) is
+    installed: an HNSW graph (``IndexHNSWFlat``, inner product, M = 32, efSearch
+    ``faiss_ef_search``), whose search time grows with log N; recall@k against the exact scan is
+    measured by ``benchmarks.scenedb_cityscale``. A geofenced search (``allowed``) and ``k=None``
+    always scan the allowed rows exactly (a geofence keeps few)."""
+
+    def __init__(self, matrix: np.ndarray, faiss_min_photos: int = 50000, faiss_ef_search: int = 128) -> None:
         self.matrix = np.ascontiguousarray(matrix, dtype=np.float32)
         self._faiss = None
-        if self.matrix.shape[0] >= faiss_min_photos:
+        self.backend = "exact"
+        if self.matrix.shape[0] >= faiss_min_photos and self.matrix.shape[0] > 0:
             try:  # optional accelerator
                 import faiss  # type: ignore[import-not-found]
 
-                index = faiss.IndexFlatIP(self.matrix.shape[1])
+                index = faiss.IndexHNSWFlat(self.matrix.shape[1], 32, faiss.METRIC_INNER_PRODUCT)
+                index.hnsw.efConstruction = 80
                 index.add(self.matrix)
+                index.hnsw.efSearch = int(faiss_ef_search)
                 self._faiss = index
-                log.info("global index: faiss IndexFlatIP over %d photos", self.matrix.shape[0])
+                self.backend = "faiss-hnsw"
+                log.info("global index: faiss HNSW over %d photos", self.matrix.shape[0])
             except ImportError:
-                log.info("faiss not installed: numpy search over %d photos", self.matrix.shape[0])
+                log.info("faiss not installed: exact numpy search over %d photos", self.matrix.shape[0])
 
     def __len__(self) -> int:
         return int(self.matrix.shape[0])
@@ -142,7 +153,7 @@ class GlobalIndex:
             return np.zeros(0, np.int64), np.zeros(0, np.float32)
         q = np.asarray(query, dtype=np.float32).ravel()
         if self._faiss is not None and allowed is None and k is not None:
-            sims, idx = self._faiss.search(q[None, :], min(k, n))
+            sims, idx = self._faiss.search(q[None, :].copy(), min(k, n))
             keep = idx[0] >= 0
             return idx[0][keep].astype(np.int64), sims[0][keep]
         sims = self.matrix @ q

@@ -1,0 +1,218 @@
+"""City scale (issue 26): the per-photo build work on a real dask.distributed LocalCluster, failed
+photos reported and a build resumed, a tiled database that gives the single-file build's fixes,
+the tile window swapping tiles in the background while frames keep being recognised, and the
+FAISS index against the exact scan."""
+
+from __future__ import annotations
+
+import csv
+import json
+import threading
+
+import cv2
+import numpy as np
+import pytest
+
+from shared.scenedb.build import FeatureSpec, PhotoSpec, build_database
+from shared.scenedb.cli import main as db_main
+from shared.scenedb.errors import ImageError
+from shared.scenedb.parallel import build_parallel, dask_client, extract_photos
+from shared.scenedb.recognise import Recogniser
+from shared.scenedb.retrieval import GlobalIndex
+from shared.scenedb.store import SceneDatabase
+from shared.scenedb.synthetic import render_scene, render_view
+from shared.scenedb.tiles import Catalogue, TiledRecogniser, TileWindow, open_tiles, tile_index
+
+N_SCENES = 24
+TILE_DEG = 0.002  # ~220 m: the scenes, 55 m apart, fall in 6 tiles
+
+
+def _lat(i: int) -> float:
+    return 43.46 + 0.0005 * i
+
+
+@pytest.fixture(scope="module")
+def survey(tmp_path_factory):
+    root = tmp_path_factory.mktemp("city")
+    scenes, specs = [], []
+    for i in range(N_SCENES):
+        s = render_scene(5000 + i, n_signs=1 + i % 3)
+        path = root / f"s{i:02d}.png"
+        cv2.imwrite(str(path), s.image_bgr)
+        feats = tuple(FeatureSpec(b, _lat(i), 11.88) for b in s.boxes_px)
+        scenes.append(s)
+        specs.append(PhotoSpec(str(path), f"s{i}", _lat(i), 11.88, None, feats, name=path.name))
+    serial = root / "serial.sqlite"
+    build_database(specs, serial, progress=False)
+    with dask_client(workers=2) as client:
+        assert len(client.scheduler_info()["workers"]) == 2
+        report = extract_photos(specs, build_config(), client)
+    assert not report.failures and report.workers == 2
+    return root, scenes, specs, serial, report
+
+
+def build_config():
+    from shared.scenedb.build import BuildConfig
+
+    return BuildConfig()
+
+
+def test_dask_extraction_writes_the_serial_database(survey, tmp_path):
+    root, _, specs, serial, report = survey
+    out = tmp_path / "dask.sqlite"
+    build_database(specs, out, progress=False, extracts=report.extracts)
+    with SceneDatabase(serial) as a, SceneDatabase(out) as b:
+        assert np.array_equal(a.global_matrix, b.global_matrix)
+        assert np.array_equal(a.vocabulary, b.vocabulary)
+        for i in range(len(a.photos)):
+            fa, fb = a.photo_features(i), b.photo_features(i)
+            assert np.array_equal(fa.xy_px, fb.xy_px) and np.array_equal(fa.root_sift, fb.root_sift)
+
+
+def test_tiled_database_gives_the_single_file_fixes(survey, tmp_path):
+    root, scenes, specs, serial, report = survey
+    from shared.scenedb.tiles import build_tiled
+
+    cat = build_tiled(specs, report.extracts, tmp_path / "tiled", tile_deg=TILE_DEG)
+    assert len(cat.tiles) == len({tile_index(_lat(i), 11.88, TILE_DEG) for i in range(N_SCENES)}) >= 5
+    assert sum(t.n_scenes for t in cat.tiles.values()) == N_SCENES
+    same = 0
+    with Recogniser(serial) as one, Recogniser(tmp_path / "tiled") as tiled:
+        assert len(tiled.db.photos) == N_SCENES
+        for i, s in enumerate(scenes):
+            frame = render_view(s, 77 + i)[0]
+            a, b = one.recognise(frame), tiled.recognise(frame)
+            assert (a.fix, a.scene_id, a.reason) == (b.fix, b.scene_id, b.reason), i
+            if a.fix:
+                assert (a.lat_deg, a.lon_deg) == pytest.approx((b.lat_deg, b.lon_deg), abs=1e-12)
+                same += a.scene_id == f"s{i}"
+    assert same >= N_SCENES - 2
+    # one tile rebuilt alone keeps the others (and the shared retrieval model) untouched
+    before = {k: (tmp_path / "tiled" / t.file).stat().st_mtime_ns for k, t in cat.tiles.items()}
+    key = tile_index(_lat(3), 11.88, TILE_DEG)
+    idx = [i for i in range(N_SCENES) if tile_index(_lat(i), 11.88, TILE_DEG) == key]
+    cat2 = build_tiled([specs[i] for i in idx], [report.extracts[i] for i in idx], tmp_path / "tiled")
+    after = {k: (tmp_path / "tiled" / t.file).stat().st_mtime_ns for k, t in cat2.tiles.items()}
+    assert set(after) == set(before)
+    assert [k for k in before if before[k] != after[k]] == [key]
+    with Recogniser(tmp_path / "tiled") as tiled:
+        assert tiled.recognise(render_view(scenes[3], 5)[0]).scene_id == "s3"
+
+
+def test_a_failed_photo_is_named_and_the_build_resumes(survey, tmp_path):
+    root, _, specs, _, _ = survey
+    bad = tmp_path / "broken.png"
+    bad.write_bytes(b"\x89PNG\r\n\x1a\n not really a png")
+    photos = list(specs[:6]) + [PhotoSpec(str(bad), "broken", 43.0, 11.0, name="broken.png")]
+    out, parts = tmp_path / "db.sqlite", tmp_path / "parts"
+    with pytest.raises(ImageError, match="broken.png") as exc:
+        build_parallel(photos, out, workers=0, resume_dir=parts, progress=False)
+    assert "1 photo(s) failed" in str(exc.value) and not out.exists()
+    assert len(list(parts.glob("*.npz"))) == 6  # the extracted ones are kept
+    cv2.imwrite(str(bad), render_scene(9, n_signs=1).image_bgr)  # the photo fixed: the build resumes
+    summary, report = build_parallel(photos, out, workers=0, resume_dir=parts, progress=False)
+    assert report.from_cache == 6 and not report.failures and summary.n_photos == 7
+    assert not parts.exists()
+    # with --skip-failed a broken photo is left out and listed, the rest is built
+    bad.write_bytes(b"garbage")
+    summary, report = build_parallel(photos, tmp_path / "skip.sqlite", workers=0, resume_dir=tmp_path / "p2",
+                                     skip_failed=True, progress=False)
+    assert summary.n_photos == 6 and [f[0] for f in report.failures] == ["broken.png"]
+
+
+def test_tile_window_swaps_in_the_background_without_missing_a_frame(survey, tmp_path):
+    root, scenes, specs, _, report = survey
+    from shared.scenedb.tiles import build_tiled
+
+    build_tiled(specs, report.extracts, tmp_path / "tiled", tile_deg=TILE_DEG)
+    window = TileWindow(tmp_path / "tiled", 150.0, Recogniser)
+    window.update(_lat(0), 11.88, wait=True)
+    assert window.recogniser() is not None and len(window.tiles) <= 2
+    frames = [render_view(scenes[i], 300 + i)[0] for i in range(N_SCENES)]
+    results, errors, stop = [], [], threading.Event()
+
+    def frame_loop():
+        k = 0
+        while not stop.is_set() and k < 400:
+            with window.use() as rec:
+                try:
+                    results.append(rec is not None and rec.recognise(frames[k % N_SCENES]) is not None)
+                except Exception as exc:  # noqa: BLE001 - any failure is the test's finding
+                    errors.append(repr(exc))
+            k += 1
+
+    t = threading.Thread(target=frame_loop)
+    t.start()
+    for i in range(0, N_SCENES, 4):  # the vehicle drives along the survey
+        window.update(_lat(i), 11.88, wait=True)
+    stop.set()
+    t.join()
+    window.close()
+    assert not errors, errors[:3]
+    assert results and all(results)
+    assert window.swaps >= 4
+
+
+def test_tiled_recogniser_follows_the_prior(survey, tmp_path):
+    root, scenes, specs, _, report = survey
+    from shared.scenedb.tiles import build_tiled
+
+    build_tiled(specs, report.extracts, tmp_path / "tiled", tile_deg=TILE_DEG)
+    with TiledRecogniser(tmp_path / "tiled", 120.0, Recogniser, start_latlon=(_lat(0), 11.88)) as rec:
+        far = N_SCENES - 1
+        first = rec.recognise(render_view(scenes[far], 1)[0])  # not loaded yet: no fix there
+        assert not first.fix or first.scene_id != f"s{far}"
+        rec.recognise(render_view(scenes[far], 1)[0], prior_lat_deg=_lat(far), prior_lon_deg=11.88, radius_m=60.0)
+        rec.window._thread.join()
+        res = rec.recognise(render_view(scenes[far], 2)[0], prior_lat_deg=_lat(far), prior_lon_deg=11.88,
+                            radius_m=60.0)
+        assert res.fix and res.scene_id == f"s{far}"
+
+
+def test_cli_builds_a_tiled_database_on_two_workers(survey, tmp_path, capsys):
+    root, _, specs, _, _ = survey
+    manifest = tmp_path / "m.csv"
+    with open(manifest, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["image", "lat_deg", "lon_deg"])
+        for s in specs[:8]:
+            w.writerow([s.image, s.lat_deg, s.lon_deg])
+    out = tmp_path / "city"
+    assert db_main(["build", "--manifest", str(manifest), "--out", str(out), "--tiles", "--tile-deg",
+                    str(TILE_DEG), "--workers", "2", "--quiet"]) == 0
+    text = capsys.readouterr().out
+    assert "with 2 worker(s)" in text and "tiled database" in text
+    cat = Catalogue.load(out)
+    assert sum(t.n_photos for t in cat.tiles.values()) == 8
+    assert db_main(["info", str(out), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert info["photos"] == 8 and info["tiles"] == len(cat.tiles)
+    assert db_main(["locate", "--db", str(out), "--json", "--prior-lat-deg", str(_lat(2)), "--prior-lon-deg",
+                    "11.88", "--radius-m", "80", specs[2].image]) == 0
+    line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    assert line["fix"] and line["scene_id"] == specs[2].image
+    with open_tiles(out) as merged:
+        assert len(merged.photos) == 8
+
+
+def test_faiss_index_matches_the_exact_scan():
+    pytest.importorskip("faiss")
+    rng = np.random.default_rng(0)
+    base = rng.normal(size=(3000, 64)).astype(np.float32)
+    base /= np.linalg.norm(base, axis=1, keepdims=True)
+    q = base[:50] + 0.05 * rng.normal(size=(50, 64)).astype(np.float32)
+    exact = GlobalIndex(base, faiss_min_photos=10**9)
+    approx = GlobalIndex(base, faiss_min_photos=1000)
+    assert approx.backend.startswith("faiss")
+    hits = 0
+    for v in q:
+        e, _ = exact.search(v, 6)
+        a, _ = approx.search(v, 6)
+        hits += len(set(e.tolist()) & set(a.tolist()))
+    assert hits / (6 * len(q)) >= 0.95
+    # a geofence (allowed mask) is searched exactly, whatever the index
+    allowed = np.zeros(len(base), bool)
+    allowed[100:200] = True
+    a, _ = approx.search(q[0], 6, allowed)
+    e, _ = exact.search(q[0], 6, allowed)
+    assert a.tolist() == e.tolist()
