@@ -51,8 +51,8 @@ class CompanionApp:
                  detector=None) -> None:
         self.cfg = cfg
         self.clock = clock or SystemClock()
-        for line in describe_config(cfg):
-            log.info("config: %s", line)
+        for line in describe_config(cfg):  # -v shows it; --check-config prints it
+            log.debug("config: %s", line)
         ap_cfg = cfg.autopilot
         self.autopilot_link = autopilot_link or MavLink(
             ap_cfg.connection, ap_cfg.source_system, ap_cfg.source_component, self.clock,

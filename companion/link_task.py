@@ -45,8 +45,9 @@ class AutopilotLinkTask:
         self._boot_s: float | None = None
         self.reboots = 0
 
-    def _event(self, text: str) -> None:
-        log.warning("autopilot link: %s", text)
+    def _event(self, text: str, level: int = logging.WARNING) -> None:
+        """Kept in ``events``; logged at ``level`` (INFO for normal events, WARNING for faults)."""
+        log.log(level, "autopilot link: %s", text)
         self.events.append(text)
 
     def request_streams(self, names=None) -> None:
@@ -78,7 +79,7 @@ class AutopilotLinkTask:
                 self.link_up = True
                 first = gap is None
                 self._event("autopilot heartbeat received" if first else
-                            f"autopilot heartbeat back after {gap:.1f} s: redoing handshakes")
+                            f"autopilot heartbeat back after {gap:.1f} s: redoing handshakes", logging.INFO)
                 self.handshake("first heartbeat" if first else "link back")
         t_boot_ms = getattr(msg, "time_boot_ms", None)
         if t_boot_ms is not None and msg.get_srcComponent() == self.target[1]:

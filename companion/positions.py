@@ -73,7 +73,7 @@ class RoleSelector:
         if now_s - self._since >= hold:
             new = GROUND_POSITIONS_UAV if self.role == UAV_POSITIONS_GROUND else UAV_POSITIONS_GROUND
             text = f"role: {self.role} -> {new} at t={now_s:.2f} s: {reason} for {now_s - self._since:.1f} s"
-            log.warning(text)
+            log.info(text)  # a designed hand-over, not a fault: the status line and STATUSTEXT say it too
             self.events.append(text)
             self.role = new
             self.switches += 1

@@ -196,7 +196,8 @@ class MavLink:
         now = self.clock.monotonic_s()
         if msg.get_type() == "HEARTBEAT":
             if peer.last_heartbeat_s is not None and now - peer.last_heartbeat_s > self.heartbeat_timeout_s:
-                self._event(f"peer {key[0]}/{key[1]}: heartbeat back after {now - peer.last_heartbeat_s:.1f} s")
+                self._event(f"peer {key[0]}/{key[1]}: heartbeat back after {now - peer.last_heartbeat_s:.1f} s",
+                            logging.INFO)
             peer.last_heartbeat_s = now
             peer.mav_type, peer.autopilot = msg.type, msg.autopilot
         t_boot_ms = getattr(msg, "time_boot_ms", None)
@@ -217,8 +218,8 @@ class MavLink:
             seen.add(kind)
             log.warning(text)
 
-    def _event(self, text: str) -> None:
-        log.warning(text)
+    def _event(self, text: str, level: int = logging.WARNING) -> None:
+        log.log(level, text)
         self.events.append(text)
 
     def heartbeat_age_s(self, sysid: int, compid: int) -> float | None:

@@ -226,8 +226,8 @@ def test_ground_process_fails_on_a_missing_recording():
 
 def test_ctrl_c_during_the_demo_is_one_line_not_a_traceback(tmp_path):
     """SIGINT while the demo generates its scenario: 'interrupted', exit 130, no traceback."""
-    proc = subprocess.Popen([sys.executable, "-m", "sitl", "demo", "--out", str(tmp_path / "run"), "--duration-s", "20"],
-                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+    cmd = [sys.executable, "-m", "sitl", "demo", "--out", str(tmp_path / "run"), "--duration-s", "20"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                             env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         for _ in range(200):  # the geometry tables come first: then the closed loop starts
@@ -242,3 +242,32 @@ def test_ctrl_c_during_the_demo_is_one_line_not_a_traceback(tmp_path):
             proc.communicate()
     assert proc.returncode == 130, err[-3000:]
     assert "Traceback" not in err and "scenefix-sitl demo: interrupted" in err
+
+
+# --- log levels: normal events are INFO, the configuration dump DEBUG --------------------------------
+def test_a_role_change_is_info_not_a_warning(caplog):
+    import logging
+
+    from companion.positions import GROUND_POSITIONS_UAV, RoleSelector
+
+    roles = RoleSelector("auto", lost_s=1.0, back_s=5.0)
+    with caplog.at_level(logging.DEBUG, logger="companion.positions"):
+        roles.update(0.0, False, "own GPS lost")
+        assert roles.update(1.5, False, "own GPS lost") == GROUND_POSITIONS_UAV
+    switch = [r for r in caplog.records if "role:" in r.getMessage()]
+    assert switch and all(r.levelno == logging.INFO for r in switch)
+
+
+def test_a_clean_companion_start_logs_no_warning_and_the_config_only_at_debug(caplog):
+    import logging
+
+    from companion.app import CompanionApp
+    from companion.config import load_companion_config
+
+    cfg = load_companion_config(None, ['autopilot.connection="udpout:127.0.0.1:9"', 'camera.source="none"'])
+    with caplog.at_level(logging.DEBUG):
+        app = CompanionApp(cfg)
+        app.close()
+    dump = [r for r in caplog.records if r.getMessage().startswith("config: ")]
+    assert len(dump) > 20 and all(r.levelno == logging.DEBUG for r in dump)
+    assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
