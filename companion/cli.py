@@ -19,8 +19,8 @@ import argparse
 import sys
 
 from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
-from shared.conversion import NoGroundIntersection, target_geodetic_from_uav, uav_geodetic_from_target
-from shared.units import heading_rad_from_deg, rad_from_deg
+
+# numpy and the geometry are imported by the commands, not here: --help stays fast
 
 
 def _add_gimbal_args(p: argparse.ArgumentParser) -> None:
@@ -37,6 +37,9 @@ def _add_gimbal_args(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_geolocate(args: argparse.Namespace) -> int:
+    from shared.conversion import target_geodetic_from_uav
+    from shared.units import heading_rad_from_deg, rad_from_deg
+
     lat, lon, alt = target_geodetic_from_uav(args.uav_lat_deg, args.uav_lon_deg, args.uav_alt_m,
                                              args.ground_alt_m, heading_rad_from_deg(args.gimbal_yaw_deg),
                                              rad_from_deg(args.gimbal_pitch_deg))
@@ -45,6 +48,9 @@ def _cmd_geolocate(args: argparse.Namespace) -> int:
 
 
 def _cmd_locate_uav(args: argparse.Namespace) -> int:
+    from shared.conversion import uav_geodetic_from_target
+    from shared.units import heading_rad_from_deg, rad_from_deg
+
     lat, lon, alt = uav_geodetic_from_target(args.target_lat_deg, args.target_lon_deg, args.ground_alt_m,
                                              args.uav_alt_m, heading_rad_from_deg(args.gimbal_yaw_deg),
                                              rad_from_deg(args.gimbal_pitch_deg))
@@ -152,14 +158,17 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _exit_codes():
     from shared.config import ConfigError
+    from shared.conversion import NoGroundIntersection
     from shared.signing import SigningKeyError
 
-    return run_command(build_parser(), argv, "scenefix-companion",
-                       ((NoGroundIntersection, 3, "no position"), (ConfigError, 2, "bad configuration"),
-                        (SigningKeyError, 2, "signing key"),
-                        (ConnectionError, 4, "cannot connect")))
+    return ((NoGroundIntersection, 3, "no position"), (ConfigError, 2, "bad configuration"),
+            (SigningKeyError, 2, "signing key"), (ConnectionError, 4, "cannot connect"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(build_parser(), argv, "scenefix-companion", _exit_codes)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -24,9 +24,8 @@ import argparse
 import sys
 
 from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
-from shared.scene_geometry import camera_position_from_landmark, centroid_geodetic
-from shared.units import heading_rad_from_deg
+
+# numpy, the geometry and the pipeline are imported by the commands, not here: --help stays fast
 
 
 def _latlon(text: str) -> tuple[float, float]:
@@ -40,6 +39,10 @@ def _latlon(text: str) -> tuple[float, float]:
 
 
 def _cmd_fix(args: argparse.Namespace) -> int:
+    from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+    from shared.scene_geometry import camera_position_from_landmark
+    from shared.units import heading_rad_from_deg
+
     origin = GeodeticOrigin(args.landmark_lat_deg, args.landmark_lon_deg, 0.0)
     landmark_en = enu_from_geodetic(args.landmark_lat_deg, args.landmark_lon_deg, 0.0, origin)[:2]
     cam_en = camera_position_from_landmark(landmark_en, args.range_m, args.lateral_m,
@@ -50,6 +53,8 @@ def _cmd_fix(args: argparse.Namespace) -> int:
 
 
 def _cmd_centroid(args: argparse.Namespace) -> int:
+    from shared.scene_geometry import centroid_geodetic
+
     lats = [p[0] for p in args.feature]
     lons = [p[1] for p in args.feature]
     lat, lon = centroid_geodetic(lats, lons)
@@ -218,17 +223,19 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _exit_codes():
     from ground.camera import CameraUnavailable
     from shared.config import ConfigError
     from shared.scenedb.errors import SceneDatabaseError
     from shared.signing import SigningKeyError
 
-    return run_command(build_parser(), argv, "scenefix-ground",
-                       ((ConfigError, 2, "bad configuration"), (SigningKeyError, 2, "signing key"),
-                        (SceneDatabaseError, 2, "scene database"),
-                        (ConnectionError, 4, "cannot connect"),
-                        (CameraUnavailable, 5, "no camera")))
+    return ((ConfigError, 2, "bad configuration"), (SigningKeyError, 2, "signing key"),
+            (SceneDatabaseError, 2, "scene database"), (ConnectionError, 4, "cannot connect"),
+            (CameraUnavailable, 5, "no camera"))
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_command(build_parser(), argv, "scenefix-ground", _exit_codes)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -121,12 +121,15 @@ def parse_command_line(parser: argparse.ArgumentParser, argv: Sequence[str] | No
 
 
 def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: str,
-                exit_codes: tuple[tuple[type[BaseException], int, str], ...] = ()) -> int:
+                exit_codes: tuple[tuple[type[BaseException], int, str], ...] | Callable[[], tuple] = ()) -> int:
     """Parse, set up logging, run ``args.func(args)``; map the given exception types to exit
-    statuses with a one-line message (``(ExcType, status, label)``), and any other ValueError to 2.
+    statuses with a one-line message (``(ExcType, status, label)``; or a function returning them,
+    called after parsing so that ``--help`` imports nothing), and any other ValueError to 2.
     ``argv`` None (the real command line): SIGTERM is handled like Ctrl-C for the run."""
     as_program = argv is None
     args = parse_command_line(parser, argv)
+    if callable(exit_codes):
+        exit_codes = exit_codes()
     configure_logging(getattr(args, "verbose", 0), getattr(args, "quiet_log", 0))
     func: Callable = args.func
     try:

@@ -63,9 +63,15 @@ def _positive_float(text: str) -> float:
 def _cmd_scenario(args: argparse.Namespace) -> int:
     from shared.geodesy import GeodeticOrigin
     from sitl.scenario import ScenarioConfig, generate_scenario, validate_config
+    from sitl.world import DEFAULT_ORIGIN
+
+    def _or(value, default):
+        return default if value is None else value
 
     try:
-        origin = GeodeticOrigin(args.origin_lat_deg, args.origin_lon_deg, args.origin_alt_m)
+        origin = GeodeticOrigin(_or(args.origin_lat_deg, DEFAULT_ORIGIN.lat_deg),
+                                _or(args.origin_lon_deg, DEFAULT_ORIGIN.lon_deg),
+                                _or(args.origin_alt_m, DEFAULT_ORIGIN.alt_m))
         cfg = ScenarioConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s,
                              altitude_m=args.altitude_m, preset=args.preset, ground_fps=args.ground_fps,
                              uav_fps=args.uav_fps, uav_width_px=args.uav_width, uav_height_px=args.uav_height,
@@ -133,6 +139,23 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def add_demo_arguments(p) -> None:
+    """``demo``'s options (here, so that --help imports nothing heavy)."""
+    p.add_argument("--out", default="demo_out", help="run folder (default demo_out/)")
+    p.add_argument("--duration-s", type=float, default=120.0,
+                   help="scenario length, s (default 120; 0 = only the geometry tables)")
+    p.add_argument("--preset", default="street", choices=("street", "occluded", "dark"),
+                   help="street (default), occluded (trees hide the signs: the UAV positions the ground) or dark")
+    p.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
+    p.add_argument("--ground-fps", type=float, default=5.0, help="ground camera frame rate (default 5)")
+    p.add_argument("--uav-fps", type=float, default=5.0, help="UAV camera frame rate (default 5)")
+    p.add_argument("--loss", type=float, default=0.0, help="fault injection: datagram loss probability on both links")
+    p.add_argument("--jitter-ms", type=float, default=0.0, help="fault injection: uniform extra delay up to this, ms")
+    p.add_argument("--duplicate", type=float, default=0.0, help="fault injection: duplicate probability")
+    p.add_argument("--corrupt", type=float, default=0.0, help="fault injection: bit-flip probability per datagram")
+    p.add_argument("--no-reuse", action="store_true", help="regenerate the scenario even if RUN_DIR has it")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scenefix-sitl",
@@ -158,8 +181,6 @@ def build_parser() -> argparse.ArgumentParser:
             "exit 1 when a threshold of the preset is broken."
         ),
     )
-    from sitl.demo_run import add_demo_arguments
-
     add_demo_arguments(demo)
     demo.set_defaults(func=_cmd_demo)
 
@@ -183,14 +204,12 @@ def build_parser() -> argparse.ArgumentParser:
     sc.add_argument("--uav-fps", type=_positive_float, default=5.0, help="UAV frame rate (default 5)")
     sc.add_argument("--uav-width", type=int, default=1280, help="UAV frame width px (default 1280)")
     sc.add_argument("--uav-height", type=int, default=720, help="UAV frame height px (default 720)")
-    from sitl.world import DEFAULT_ORIGIN
-
-    sc.add_argument("--origin-lat-deg", type=float, default=DEFAULT_ORIGIN.lat_deg,
-                    help=f"WGS84 latitude of the local ENU origin (default {DEFAULT_ORIGIN.lat_deg})")
-    sc.add_argument("--origin-lon-deg", type=float, default=DEFAULT_ORIGIN.lon_deg,
-                    help=f"WGS84 longitude of the local ENU origin (default {DEFAULT_ORIGIN.lon_deg})")
-    sc.add_argument("--origin-alt-m", type=float, default=DEFAULT_ORIGIN.alt_m,
-                    help=f"street level AMSL at the origin, m (default {DEFAULT_ORIGIN.alt_m})")
+    sc.add_argument("--origin-lat-deg", type=float, default=None,
+                    help="WGS84 latitude of the local ENU origin (default: sitl.world.DEFAULT_ORIGIN's)")
+    sc.add_argument("--origin-lon-deg", type=float, default=None,
+                    help="WGS84 longitude of the local ENU origin (default: DEFAULT_ORIGIN's)")
+    sc.add_argument("--origin-alt-m", type=float, default=None,
+                    help="street level AMSL at the origin, m (default: DEFAULT_ORIGIN's)")
     sc.add_argument("--no-survey", action="store_true", help="skip the scene-database survey photos")
     sc.add_argument("--survey-depth", action="store_true",
                     help="also write the survey camera's depth (photos/*_depth.png + manifest 'depth' column): "

@@ -339,22 +339,6 @@ def _fault_config(args) -> FaultConfig | None:
                        corrupt=args.corrupt)
 
 
-def add_demo_arguments(p) -> None:
-    p.add_argument("--out", default="demo_out", help="run folder (default demo_out/)")
-    p.add_argument("--duration-s", type=float, default=120.0,
-                   help="scenario length, s (default 120; 0 = only the geometry tables)")
-    p.add_argument("--preset", default="street", choices=("street", "occluded", "dark"),
-                   help="street (default), occluded (trees hide the signs: the UAV positions the ground) or dark")
-    p.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
-    p.add_argument("--ground-fps", type=float, default=5.0, help="ground camera frame rate (default 5)")
-    p.add_argument("--uav-fps", type=float, default=5.0, help="UAV camera frame rate (default 5)")
-    p.add_argument("--loss", type=float, default=0.0, help="fault injection: datagram loss probability on both links")
-    p.add_argument("--jitter-ms", type=float, default=0.0, help="fault injection: uniform extra delay up to this, ms")
-    p.add_argument("--duplicate", type=float, default=0.0, help="fault injection: duplicate probability")
-    p.add_argument("--corrupt", type=float, default=0.0, help="fault injection: bit-flip probability per datagram")
-    p.add_argument("--no-reuse", action="store_true", help="regenerate the scenario even if RUN_DIR has it")
-
-
 def cmd_demo(args, out) -> int:
     """The closed-loop part of ``scenefix-sitl demo``: exit 0 when the scenario's thresholds
     hold, 1 when one is broken (the report says which)."""

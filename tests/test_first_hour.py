@@ -271,3 +271,30 @@ def test_a_clean_companion_start_logs_no_warning_and_the_config_only_at_debug(ca
     dump = [r for r in caplog.records if r.getMessage().startswith("config: ")]
     assert len(dump) > 20 and all(r.levelno == logging.DEBUG for r in dump)
     assert not [r.getMessage() for r in caplog.records if r.levelno >= logging.WARNING]
+
+
+# --- --help is fast: no heavy import before a command runs ------------------------------------------
+def test_help_imports_no_heavy_library():
+    code = textwrap.dedent("""
+        import sys
+        import companion.cli, ground.cli, shared.scenedb.cli, sitl.cli, shared.detector.cli
+        for p in (companion.cli.build_parser(), ground.cli.build_parser(), shared.scenedb.cli._parser(),
+                  sitl.cli.build_parser(), shared.detector.cli.build_parser()):
+            p.format_help()
+        heavy = ("numpy", "cv2", "scipy", "torch", "onnxruntime", "matplotlib", "pymavlink", "sqlite3")
+        print(sorted(m for m in heavy if m in sys.modules))
+        """)
+    out = subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "[]", (out.stdout, out.stderr[-2000:])
+
+
+def test_help_defaults_agree_with_the_configs():
+    from shared.detector import cli as detector_cli
+    from shared.detector.data import AugmentConfig
+    from shared.scenedb import cli as db_cli
+    from shared.scenedb.features import FeatureConfig
+    from shared.scenedb.recognise import RecogniserConfig
+
+    assert db_cli.DEFAULT_MAX_KEYPOINTS == FeatureConfig.max_keypoints
+    assert db_cli.DEFAULT_TOP_K == RecogniserConfig.shortlist_k
+    assert detector_cli.DEFAULT_MIN_VISIBLE == AugmentConfig.min_visible

@@ -11,16 +11,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import logging
 import sys
 from pathlib import Path
 
-import numpy as np
+from shared.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
 
-from shared.detector.data import AugmentConfig, DatasetError
-from shared.detector.labels import LabelFormatError, read_yolo_labels
-from shared.detector.meta import CheckpointError
-from shared.metrics import ImageDetections, evaluate
+# numpy, OpenCV and the detector are imported by the commands, not here: --help stays fast
+DEFAULT_MIN_VISIBLE = 0.35  # AugmentConfig.min_visible (a test checks that they agree)
 
 DEFAULT_NAMES = "road_sign,shop_sign,ground_vehicle"
 
@@ -30,6 +27,11 @@ class UsageError(ValueError):
 
 
 def _cmd_score(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from shared.detector.labels import read_yolo_labels
+    from shared.metrics import ImageDetections, evaluate
+
     names = [n.strip() for n in args.names.split(",") if n.strip()]
     truth_dir, pred_dir = Path(args.truth), Path(args.pred)
     for d, what in ((truth_dir, "--truth"), (pred_dir, "--pred")):
@@ -92,6 +94,7 @@ def _min_side(text: str) -> dict:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
+    from shared.detector.data import AugmentConfig
     from shared.detector.train import TrainConfig, train
 
     if not 0.0 <= args.min_visible < 1.0:
@@ -214,7 +217,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="scenefix sign detector tools: finds shop signs and road signs so that scene matching "
                     "only looks where the distinctive features are (Wang et al. 2025, Sect. 2.1).",
     )
-    parser.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    add_verbose(parser)
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
     score = sub.add_parser(
@@ -257,9 +260,9 @@ def build_parser() -> argparse.ArgumentParser:
     tr.add_argument("--min-side-after-augment", action="store_true",
                     help="apply --min-side to the boxes after scale augmentation and cropping as well (a sign "
                          "made smaller than the rule is no longer a positive)")
-    tr.add_argument("--min-visible", type=float, default=AugmentConfig.min_visible, metavar="F",
+    tr.add_argument("--min-visible", type=float, default=DEFAULT_MIN_VISIBLE, metavar="F",
                     help="a box that the affine augmentation or the crop cuts to less than this fraction of its "
-                         f"area is no longer a positive (default {AugmentConfig.min_visible}; 0 with "
+                         f"area is no longer a positive (default {DEFAULT_MIN_VISIBLE}; 0 with "
                          "--min-side-after-augment: kept while the --min-side rule keeps it, as the labels keep a "
                          "sign cut by the frame's edge; 0 without it: kept down to 2 px)")
     tr.add_argument("--init", default=None, metavar="MODEL.pt",
@@ -323,15 +326,21 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.DEBUG if args.verbose else logging.INFO,
-                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    args = parse_command_line(build_parser(), argv)
+    configure_logging(args.verbose, args.quiet_log)
+    from shared.detector.data import DatasetError
+    from shared.detector.labels import LabelFormatError
+    from shared.detector.meta import CheckpointError
+
     try:
-        return int(args.func(args) or 0)
+        with sigterm_as_interrupt(argv is None):
+            return int(args.func(args) or 0)
     except (LabelFormatError, DatasetError, CheckpointError, UsageError) as exc:
         print(f"scenefix-detector: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"scenefix-detector {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":  # pragma: no cover

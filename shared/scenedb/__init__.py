@@ -7,11 +7,25 @@ Stages, one module each: :mod:`~shared.scenedb.images` (any image -> 8-bit gray)
 :mod:`~shared.scenedb.recognise` (frame -> fix), :mod:`~shared.scenedb.cli` (``scenefix-db``).
 """
 
-from shared.scenedb.build import BuildConfig, FeatureSpec, PhotoSpec, build_database, build_from_manifest
-from shared.scenedb.errors import ImageError, ManifestError, SceneDatabaseError, SceneDBError
-from shared.scenedb.recognise import Recogniser, RecogniserConfig, RecognitionResult
-from shared.scenedb.scoring import ScoringConfig
-from shared.scenedb.store import SCHEMA_VERSION, SceneDatabase
+import importlib
+
+# Imported on first use (PEP 562): ``from shared.scenedb.errors import ...`` or ``--help`` must not
+# pull in OpenCV, SciPy and SQLite.
+_EXPORTS = {
+    "BuildConfig": "build", "FeatureSpec": "build", "PhotoSpec": "build", "build_database": "build",
+    "build_from_manifest": "build", "ImageError": "errors", "ManifestError": "errors",
+    "SceneDatabaseError": "errors", "SceneDBError": "errors", "Recogniser": "recognise",
+    "RecogniserConfig": "recognise", "RecognitionResult": "recognise", "ScoringConfig": "scoring",
+    "SCHEMA_VERSION": "store", "SceneDatabase": "store",
+}
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'shared.scenedb' has no attribute {name!r}")
+    return getattr(importlib.import_module(f"shared.scenedb.{module}"), name)
+
 
 __all__ = [
     "SCHEMA_VERSION",

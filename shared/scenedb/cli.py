@@ -19,12 +19,13 @@ import sys
 from dataclasses import replace
 
 from shared.cli_common import add_verbose, log_level, parse_command_line, sigterm_as_interrupt
-from shared.scenedb.build import BuildConfig
 from shared.scenedb.errors import SceneDBError
-from shared.scenedb.features import FeatureConfig
-from shared.scenedb.recognise import Recogniser, RecogniserConfig
-from shared.scenedb.store import SceneDatabase
-from shared.scenedb.threads import limit_blas_threads
+
+# OpenCV, SciPy and the pipeline are imported by the commands, not here: --help stays fast. The
+# defaults shown in --help are FeatureConfig.max_keypoints and RecogniserConfig.shortlist_k (a test
+# checks that they agree).
+DEFAULT_MAX_KEYPOINTS = 1000
+DEFAULT_TOP_K = 6
 
 log = logging.getLogger("scenefix-db")
 
@@ -74,7 +75,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument(
         "--max-keypoints",
         type=int,
-        default=FeatureConfig.max_keypoints,
+        default=DEFAULT_MAX_KEYPOINTS,
         metavar="N",
         help="keypoints kept per photo (default %(default)s)",
     )
@@ -125,7 +126,7 @@ def _parser() -> argparse.ArgumentParser:
     loc.add_argument(
         "--top-k",
         type=int,
-        default=RecogniserConfig.shortlist_k,
+        default=DEFAULT_TOP_K,
         metavar="K",
         help="candidates verified after retrieval (default %(default)s; 0 = all, exhaustive)",
     )
@@ -137,7 +138,8 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cmd_build(args) -> int:
-    from shared.scenedb.build import parse_manifest
+    from shared.scenedb.build import BuildConfig, parse_manifest
+    from shared.scenedb.features import FeatureConfig
     from shared.scenedb.parallel import build_parallel
 
     if args.workers is not None and args.workers < 0:
@@ -180,6 +182,8 @@ def _cmd_info(args) -> int:
             print(f"tiled database {args.db}: {len(cat.tiles)} tile(s) of {cat.tile_deg} deg")
             print("\n".join(s.lines()[1:]))
         return 0
+    from shared.scenedb.store import SceneDatabase
+
     with SceneDatabase(args.db, cache_photos=0) as db:
         s = db.summary()
     print(json.dumps(s.to_dict()) if args.json else "\n".join(s.lines()))
@@ -196,6 +200,8 @@ def _cmd_locate(args) -> int:
     if args.top_k is not None and args.top_k < 0:
         print("scenefix-db locate: --top-k must be >= 0", file=sys.stderr)
         return 2
+    from shared.scenedb.recognise import Recogniser, RecogniserConfig
+
     cfg = replace(RecogniserConfig(), shortlist_k=None if args.top_k == 0 else args.top_k)
     status = 0
     from shared.scenedb.tiles import is_tiled, open_tiles, tiles_within
@@ -241,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parse_command_line(_parser(), argv)
     level = log_level(args.verbose, args.quiet_log, default=logging.WARNING)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s")
+    from shared.scenedb.threads import limit_blas_threads
+
     limit_blas_threads(1)  # small matrix products: one BLAS thread is faster, esp. on a busy CPU
     try:
         # SIGTERM like Ctrl-C (an interrupted build removes its temporary file), only as a program
