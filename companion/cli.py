@@ -18,7 +18,16 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
+from shared.cli_common import (
+    add_keygen_command,
+    add_verbose,
+    emit,
+    finite_float,
+    latitude_deg,
+    longitude_deg,
+    pitch_deg,
+    run_command,
+)
 
 # numpy and the geometry are imported by the commands, not here: --help stays fast
 
@@ -27,7 +36,7 @@ def _add_gimbal_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--gimbal-yaw-deg", type=finite_float, required=True,
                    help="boresight azimuth in the earth frame, degrees clockwise from North "
                         "(for ArduPilot's vehicle-frame yaw, add the vehicle's heading)")
-    p.add_argument("--gimbal-pitch-deg", type=finite_float, required=True,
+    p.add_argument("--gimbal-pitch-deg", type=pitch_deg, required=True,
                    help="boresight elevation, degrees, negative looking down (MAVLink convention)")
     p.add_argument("--ground-alt-m", type=finite_float, required=True,
                    help="altitude of the ground plane the target stands on, m, same datum as the UAV's")
@@ -141,16 +150,16 @@ def build_parser() -> argparse.ArgumentParser:
     geo = sub.add_parser("geolocate", help="ground target position from the UAV's fix and gimbal angles (Eq. 16)",
                          description="Eq. 16, target from UAV: the point on the ground that the gimbal's "
                                      "boresight hits, on a flat ground plane at --ground-alt-m.")
-    geo.add_argument("--uav-lat-deg", type=finite_float, required=True, help="UAV latitude, WGS84 degrees")
-    geo.add_argument("--uav-lon-deg", type=finite_float, required=True, help="UAV longitude, WGS84 degrees")
+    geo.add_argument("--uav-lat-deg", type=latitude_deg, required=True, help="UAV latitude, WGS84 degrees")
+    geo.add_argument("--uav-lon-deg", type=longitude_deg, required=True, help="UAV longitude, WGS84 degrees")
     geo.add_argument("--uav-alt-m", type=finite_float, required=True, help="UAV altitude, m (same datum as ground)")
     _add_gimbal_args(geo)
     geo.set_defaults(func=_cmd_geolocate)
     loc = sub.add_parser("locate-uav", help="UAV position from the ground vehicle's fix and gimbal angles (Eq. 16)",
                          description="Eq. 16, UAV from target: where the UAV must be for its gimbal, at "
                                      "the given angles and altitude, to look at the target.")
-    loc.add_argument("--target-lat-deg", type=finite_float, required=True, help="target latitude, WGS84 degrees")
-    loc.add_argument("--target-lon-deg", type=finite_float, required=True, help="target longitude, WGS84 degrees")
+    loc.add_argument("--target-lat-deg", type=latitude_deg, required=True, help="target latitude, WGS84 degrees")
+    loc.add_argument("--target-lon-deg", type=longitude_deg, required=True, help="target longitude, WGS84 degrees")
     loc.add_argument("--uav-alt-m", type=finite_float, required=True, help="UAV altitude, m (same datum as ground)")
     _add_gimbal_args(loc)
     loc.set_defaults(func=_cmd_locate_uav)

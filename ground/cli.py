@@ -23,6 +23,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from shared import cli_common
 from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
 
 # numpy, the geometry and the pipeline are imported by the commands, not here: --help stays fast
@@ -31,9 +32,10 @@ from shared.cli_common import add_keygen_command, add_verbose, emit, finite_floa
 def _latlon(text: str) -> tuple[float, float]:
     try:
         lat_s, lon_s = text.split(",")
-        return finite_float(lat_s), finite_float(lon_s)
+        return cli_common.latitude_deg(lat_s), cli_common.longitude_deg(lon_s)
     except (ValueError, argparse.ArgumentTypeError) as exc:
-        raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees, got {text!r}") from exc
+        raise argparse.ArgumentTypeError(f"expected LAT,LON in degrees (latitude within [-90, 90], longitude "
+                                         f"within [-180, 180]), got {text!r}") from exc
 
 
 
@@ -203,8 +205,10 @@ def build_parser() -> argparse.ArgumentParser:
     fix = sub.add_parser("fix", help="camera position from a scene coordinate, depth and heading (Eq. 8)",
                          description="Eq. 8 (exact rotation form): camera = landmark - R(heading) "
                                      "[lateral, range]. Range is the depth along the level optical axis.")
-    fix.add_argument("--landmark-lat-deg", type=finite_float, required=True, help="scene/landmark latitude, degrees")
-    fix.add_argument("--landmark-lon-deg", type=finite_float, required=True, help="scene/landmark longitude, degrees")
+    fix.add_argument("--landmark-lat-deg", type=cli_common.latitude_deg, required=True,
+                     help="scene/landmark latitude, degrees")
+    fix.add_argument("--landmark-lon-deg", type=cli_common.longitude_deg, required=True,
+                     help="scene/landmark longitude, degrees")
     fix.add_argument("--range-m", type=finite_float, required=True, help="forward depth z to the landmark, m")
     fix.add_argument("--lateral-m", type=finite_float, default=0.0,
                      help="landmark offset to the right of the optical axis, m (default 0)")

@@ -33,6 +33,25 @@ def finite_float(text: str) -> float:
     return value
 
 
+def degrees_within(lo: float, hi: float) -> Callable[[str], float]:
+    """argparse type: a finite angle in degrees within [lo, hi]; the message is in degrees, as
+    typed (``argument --gimbal-pitch-deg: must be within [-90, 90] degrees, got -100``)."""
+
+    def parse(text: str) -> float:
+        value = finite_float(text)
+        if not lo <= value <= hi:
+            raise argparse.ArgumentTypeError(f"must be within [{lo:g}, {hi:g}] degrees, got {text}")
+        return value
+
+    parse.__name__ = "degrees"
+    return parse
+
+
+latitude_deg = degrees_within(-90.0, 90.0)
+longitude_deg = degrees_within(-180.0, 180.0)
+pitch_deg = degrees_within(-90.0, 90.0)
+
+
 def emit(result: dict, as_json: bool) -> None:
     """Print a result as one JSON object, or as ``key=value`` pairs (floats with 7 decimals)."""
     if as_json:

@@ -298,3 +298,19 @@ def test_help_defaults_agree_with_the_configs():
     assert db_cli.DEFAULT_MAX_KEYPOINTS == FeatureConfig.max_keypoints
     assert db_cli.DEFAULT_TOP_K == RecogniserConfig.shortlist_k
     assert detector_cli.DEFAULT_MIN_VISIBLE == AugmentConfig.min_visible
+
+
+def test_degrees_in_degrees_out(capsys):
+    from companion.cli import main as companion_main
+    from ground.cli import main as ground_main
+
+    args = ["geolocate", "--uav-lat-deg", "-35.36", "--uav-lon-deg", "149.16", "--uav-alt-m", "634",
+            "--ground-alt-m", "584", "--gimbal-yaw-deg", "90", "--gimbal-pitch-deg"]
+    with pytest.raises(SystemExit):
+        companion_main([*args, "-100"])
+    assert "argument --gimbal-pitch-deg: must be within [-90, 90] degrees, got -100" in capsys.readouterr().err
+    assert companion_main([*args, "-45", "--json"]) == 0
+    with pytest.raises(SystemExit):
+        ground_main(["fix", "--landmark-lat-deg", "100", "--landmark-lon-deg", "1", "--range-m", "5",
+                     "--heading-deg", "0"])
+    assert "argument --landmark-lat-deg: must be within [-90, 90] degrees, got 100" in capsys.readouterr().err

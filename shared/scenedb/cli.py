@@ -18,6 +18,7 @@ import logging
 import sys
 from dataclasses import replace
 
+from shared import cli_common
 from shared.cli_common import add_verbose, log_level, parse_command_line, sigterm_as_interrupt
 from shared.scenedb.errors import SceneDBError
 
@@ -130,8 +131,8 @@ def _parser() -> argparse.ArgumentParser:
         metavar="K",
         help="candidates verified after retrieval (default %(default)s; 0 = all, exhaustive)",
     )
-    loc.add_argument("--prior-lat-deg", type=float, help="geofence centre latitude")
-    loc.add_argument("--prior-lon-deg", type=float, help="geofence centre longitude")
+    loc.add_argument("--prior-lat-deg", type=cli_common.latitude_deg, help="geofence centre latitude")
+    loc.add_argument("--prior-lon-deg", type=cli_common.longitude_deg, help="geofence centre longitude")
     loc.add_argument("--radius-m", type=float, help="geofence radius (m) around the prior")
     loc.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
     return p
