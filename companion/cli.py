@@ -164,6 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     _add_gimbal_args(loc)
     loc.set_defaults(func=_cmd_locate_uav)
     add_keygen_command(sub)
+    from shared.service_install import add_install_service_command
+
+    add_install_service_command(sub, "scenefix-companion", "companion", "uav.toml")
     return parser
 
 

@@ -224,6 +224,9 @@ def build_parser() -> argparse.ArgumentParser:
     cen.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     cen.set_defaults(func=_cmd_centroid)
     add_keygen_command(sub)
+    from shared.service_install import add_install_service_command
+
+    add_install_service_command(sub, "scenefix-ground", "ground", "ground.toml")
     return parser
 
 

@@ -314,3 +314,20 @@ def test_degrees_in_degrees_out(capsys):
         ground_main(["fix", "--landmark-lat-deg", "100", "--landmark-lon-deg", "1", "--range-m", "5",
                      "--heading-deg", "0"])
     assert "argument --landmark-lat-deg: must be within [-90, 90] degrees, got 100" in capsys.readouterr().err
+
+
+# --- systemd units ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("module,program", [("companion.cli", "scenefix-companion"), ("ground.cli", "scenefix-ground")])
+def test_install_service_writes_the_unit_for_this_machine(module, program, tmp_path, capsys):
+    import importlib
+
+    main = importlib.import_module(module).main
+    cfg = tmp_path / "etc" / "x.toml"
+    assert main(["install-service", "--config", str(cfg), "--user", "nobody-here-42", "--workdir",
+                 str(tmp_path / "var"), "--dest", str(tmp_path)]) == 0
+    unit = (tmp_path / f"{program}.service").read_text()
+    out = capsys.readouterr().out
+    assert f"ExecStart={Path(sys.executable).parent.absolute() / program} --config {cfg}" in unit
+    assert "User=nobody-here-42" in unit and f"WorkingDirectory={tmp_path / 'var'}" in unit
+    assert "[Install]" in unit and "Restart=on-failure" in unit and "/opt/scenefix" not in unit
+    assert "no user 'nobody-here-42' yet" in out and "no config" in out and "systemctl enable --now" in out
