@@ -35,9 +35,13 @@ def test_parse_yaml_forms():
     # block lists at the key's own indentation: what PyYAML's safe_dump writes
     assert parse_data_yaml("path: /\ntrain:\n- a\n- 'b c'\nval:\n- v\nnames:\n- x\n- y\n") == {
         "path": "/", "train": ["a", "b c"], "val": ["v"], "names": ["x", "y"]}
-    with pytest.raises(DatasetError, match=r"data.yaml:1: list item"):
-        parse_data_yaml("- a\nnames: [x]\n")
-    with pytest.raises(DatasetError, match=r"data.yaml:2: list item"):
+    # what the old hand-written subset refused: anchors, multi-line flow lists, block scalars
+    assert parse_data_yaml("base: &b images\ntrain: *b\nnames: [\n  x,\n  y]\nnote: |\n  free text\n") == {
+        "base": "images", "train": "images", "names": ["x", "y"], "note": "free text\n"}
+    assert parse_data_yaml("") == {}
+    with pytest.raises(DatasetError, match=r"data.yaml:1: expected 'key: value'"):
+        parse_data_yaml("- a\n- b\n")
+    with pytest.raises(DatasetError, match=r"data.yaml:2"):
         parse_data_yaml("val: images/val\n- a\n")
     with pytest.raises(DatasetError, match=r"data.yaml:2"):
         parse_data_yaml("names: [a]\nthis is not yaml\n")

@@ -12,10 +12,8 @@ no label file at all is an error.
 
 from __future__ import annotations
 
-import ast
 import logging
 import math
-import re
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -33,136 +31,43 @@ class DatasetError(ValueError):
     """A data.yaml, folder, image or label file that cannot be used; the message names it."""
 
 
-# ---------------------------------------------------------------- data.yaml (a YAML subset)
-
-
-def _scalar(text: str, where: str):
-    t = text.strip()
-    if not t:
-        return None
-    if t[0] in "[{":
-        return _flow(t, where)
-    if t[0] in "'\"":
-        try:
-            return ast.literal_eval(t)
-        except (ValueError, SyntaxError) as exc:
-            raise DatasetError(f"{where}: bad quoted string {t!r}") from exc
-    if t.lower() in ("null", "~"):
-        return None
-    if t.lower() in ("true", "false"):
-        return t.lower() == "true"
-    try:
-        return int(t)
-    except ValueError:
-        pass
-    try:
-        return float(t)
-    except ValueError:
-        return t
-
-
-def _split_flow(body: str) -> list[str]:
-    items, depth, quote, cur = [], 0, None, ""
-    for ch in body:
-        if quote:
-            cur += ch
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-            cur += ch
-        elif ch in "[{":
-            depth += 1
-            cur += ch
-        elif ch in "]}":
-            depth -= 1
-            cur += ch
-        elif ch == "," and depth == 0:
-            items.append(cur)
-            cur = ""
-        else:
-            cur += ch
-    if cur.strip():
-        items.append(cur)
-    return items
-
-
-def _flow(t: str, where: str):
-    if (t[0], t[-1]) not in (("[", "]"), ("{", "}")):
-        raise DatasetError(f"{where}: unterminated flow collection {t!r}")
-    items = _split_flow(t[1:-1])
-    if t[0] == "[":
-        return [_scalar(i, where) for i in items]
-    out = {}
-    for i in items:
-        k, sep, v = i.partition(":")
-        if not sep:
-            raise DatasetError(f"{where}: expected 'key: value' in {t!r}")
-        out[_scalar(k, where)] = _scalar(v, where)
-    return out
-
-
-def _strip_comment(line: str) -> str:
-    quote = None
-    for i, ch in enumerate(line):
-        if quote:
-            if ch == quote:
-                quote = None
-        elif ch in "'\"":
-            quote = ch
-        elif ch == "#" and (i == 0 or line[i - 1].isspace()):
-            return line[:i]
-    return line
+# ---------------------------------------------------------------- data.yaml (PyYAML)
 
 
 def parse_data_yaml(text: str, source: str = "data.yaml") -> dict:
-    """The subset of YAML that dataset files use: top-level ``key: value`` (scalars, flow lists
-    ``[a, b]`` and maps ``{0: a}``) and one level of block lists (``- a``, indented or at the key's
-    own indentation) or maps (``0: a``)."""
-    out: dict = {}
-    key = None
-    for lineno, raw in enumerate(text.splitlines(), start=1):
-        where = f"{source}:{lineno}"
-        line = _strip_comment(raw).rstrip()
-        if not line.strip() or line.strip() in ("---", "..."):
-            continue
-        indented = line[0].isspace()
-        s = line.strip()
-        if not indented and (s.startswith("- ") or s == "-"):
-            # a block list at the key's own indentation ("train:\n- a"), as PyYAML writes it
-            if key is None or not (out[key] is None or isinstance(out[key], list)):
-                raise DatasetError(f"{where}: list item {s!r} outside a key that starts a list")
-            if out[key] is None:
-                out[key] = []
-            out[key].append(_scalar(s[1:], where))
-            continue
-        if indented:
-            if key is None:
-                raise DatasetError(f"{where}: indented line outside a key: {raw.strip()!r}")
-            if s.startswith("- ") or s == "-":
-                if out[key] is None:
-                    out[key] = []
-                if not isinstance(out[key], list):
-                    raise DatasetError(f"{where}: list item under {key!r}, which already holds a map")
-                out[key].append(_scalar(s[1:], where))
-            else:
-                k, sep, v = s.partition(":")
-                if not sep:
-                    raise DatasetError(f"{where}: expected '- item' or 'key: value' under {key!r}, got {s!r}")
-                if out[key] is None:
-                    out[key] = {}
-                if not isinstance(out[key], dict):
-                    raise DatasetError(f"{where}: map entry under {key!r}, which already holds a list")
-                out[key][_scalar(k, where)] = _scalar(v, where)
-            continue
-        m = re.match(r"^([A-Za-z_][\w\-]*)\s*:(.*)$", s)
-        if not m:
-            raise DatasetError(f"{where}: expected 'key: value', got {s!r}")
-        key, value = m.group(1), m.group(2)
-        if key in out:
-            raise DatasetError(f"{where}: duplicate key {key!r}")
-        out[key] = _scalar(value, where)
-    return out
+    """A data.yaml's mapping, read with PyYAML's safe loader (any YAML a user writes); a
+    document that is not a mapping, a syntax error or a duplicate key is a :class:`DatasetError`
+    naming ``source`` and the line."""
+    import yaml
+
+    class _Loader(yaml.SafeLoader):
+        pass
+
+    def _mapping(loader, node, deep=False):
+        seen = set()
+        for key_node, _ in node.value:
+            key = loader.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise DatasetError(f"{source}:{key_node.start_mark.line + 1}: duplicate key {key!r}")
+            seen.add(key)
+        return loader.construct_mapping(node, deep)
+
+    _Loader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _mapping)
+    try:
+        data = yaml.load(text, Loader=_Loader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.MarkedYAMLError as exc:
+        mark = exc.problem_mark
+        if mark is None or mark.line >= len(text.splitlines()):  # found only at the end: where it began
+            mark = exc.context_mark or mark
+        line = f":{mark.line + 1}" if mark is not None else ""
+        raise DatasetError(f"{source}{line}: not valid YAML: {exc.problem or exc}") from None
+    except yaml.YAMLError as exc:
+        raise DatasetError(f"{source}: not valid YAML: {exc}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise DatasetError(f"{source}:1: expected 'key: value' lines (a mapping), got a {type(data).__name__}")
+    return data
 
 
 # ---------------------------------------------------------------- dataset spec and samples
