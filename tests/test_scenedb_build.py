@@ -80,6 +80,9 @@ def test_manifest_errors_name_the_row(tmp_path):
     with pytest.raises(ManifestError, match=r"b\.csv, line 3: image file not found: .*nope\.png"):
         parse_manifest(missing)
     no_image_col = _manifest(tmp_path / "c.csv", ["file", "lat_deg", "lon_deg"], [[names[0], 1, 2]])
+    with pytest.raises(ManifestError, match="unknown column 'file': did you mean 'image'"):
+        parse_manifest(no_image_col)
+    no_image_col = _manifest(tmp_path / "c2.csv", ["photo", "lat_deg", "lon_deg"], [[names[0], 1, 2]])
     with pytest.raises(ManifestError, match="'image' column"):
         parse_manifest(no_image_col)
     half = _manifest(tmp_path / "d.csv", ["image", "lat_deg"], [[names[0], 1]])
@@ -90,6 +93,20 @@ def test_manifest_errors_name_the_row(tmp_path):
         parse_manifest(no_gps)
     with pytest.raises(ManifestError, match="manifest not found"):
         parse_manifest(tmp_path / "zzz.csv")
+
+
+def test_manifest_columns_with_the_wrong_name_are_refused_or_warned(tmp_path, caplog):
+    """``lat`` / ``lon`` were silently ignored and the photo's EXIF GPS won (issue #24)."""
+    names = _write_images(tmp_path, 1)
+    wrong = _manifest(tmp_path / "w.csv", ["image", "lat", "lon"], [[names[0], 43.0, 11.0]])
+    with pytest.raises(ManifestError, match="unknown column 'lat': did you mean 'lat_deg'"):
+        parse_manifest(wrong)
+    extra = _manifest(tmp_path / "x.csv", ["image", "lat_deg", "lon_deg", "heading_dg", "notes"],
+                      [[names[0], 43.0, 11.0, 90, "x"]])
+    with caplog.at_level("WARNING", logger="shared.scenedb.build"):
+        assert len(parse_manifest(extra)) == 1
+    assert "'heading_dg' is not a manifest column and is ignored (did you mean 'heading_deg'?)" in caplog.text
+    assert "'notes' is not a manifest column" in caplog.text
 
 
 def test_build_groups_scenes_and_stores_features(tmp_path):

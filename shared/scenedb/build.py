@@ -222,6 +222,33 @@ def _feature_extras(item: dict, where: str) -> dict:
     return out
 
 
+MANIFEST_COLUMNS = ("image", "lat_deg", "lon_deg", "heading_deg", "scene_id", "features", "depth", "fx_px", "fy_px",
+                    "cx_px", "cy_px", "depth_scale_m")
+# the names people write for our columns: refused with the right name (a silently ignored "lat" would
+# let the EXIF GPS win)
+MANIFEST_ALIASES = {"lat": "lat_deg", "latitude": "lat_deg", "lon": "lon_deg", "lng": "lon_deg", "long": "lon_deg",
+                    "longitude": "lon_deg", "heading": "heading_deg", "yaw": "heading_deg", "yaw_deg": "heading_deg",
+                    "bearing": "heading_deg", "file": "image", "filename": "image", "path": "image",
+                    "scene": "scene_id"}
+
+
+def _check_columns(cols: list[str], mpath: Path) -> None:
+    """Refuse the usual misnamings of our columns naming the right one; warn about any other
+    unknown column (it is ignored)."""
+    import difflib
+
+    for c in cols:
+        if c in MANIFEST_COLUMNS:
+            continue
+        right = MANIFEST_ALIASES.get(c.lower())
+        if right is not None and right not in cols:
+            raise ManifestError(f"{mpath}: unknown column {c!r}: did you mean {right!r}? (columns: "
+                                f"{', '.join(MANIFEST_COLUMNS)})")
+        near = difflib.get_close_matches(c, MANIFEST_COLUMNS, n=1)
+        log.warning("%s: column %r is not a manifest column and is ignored%s", mpath, c,
+                    f" (did you mean {near[0]!r}?)" if near else "")
+
+
 def parse_manifest(manifest: str | Path, images_root: str | Path | None = None) -> list[PhotoSpec]:
     """Read and validate a manifest; returns one :class:`PhotoSpec` per row."""
     mpath = Path(manifest)
@@ -234,6 +261,7 @@ def parse_manifest(manifest: str | Path, images_root: str | Path | None = None) 
     with open(mpath, newline="", encoding="utf-8-sig") as fh:
         reader = csv.DictReader(fh)
         cols = [c.strip() for c in (reader.fieldnames or [])]
+        _check_columns(cols, mpath)
         if "image" not in cols:
             raise ManifestError(f"{mpath}: the header must have an 'image' column (got {cols})")
         if ("lat_deg" in cols) != ("lon_deg" in cols):
