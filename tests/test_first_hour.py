@@ -331,3 +331,11 @@ def test_install_service_writes_the_unit_for_this_machine(module, program, tmp_p
     assert "User=nobody-here-42" in unit and f"WorkingDirectory={tmp_path / 'var'}" in unit
     assert "[Install]" in unit and "Restart=on-failure" in unit and "/opt/scenefix" not in unit
     assert "no user 'nobody-here-42' yet" in out and "no config" in out and "systemctl enable --now" in out
+
+
+def test_scenefix_db_info_takes_db_as_everywhere_else(tmp_path, capsys):
+    from shared.scenedb.cli import main
+
+    assert main(["info", "--db", str(tmp_path / "none.sqlite")]) == 1
+    assert "none.sqlite" in capsys.readouterr().err
+    assert main(["info"]) == 2 and "give the database once" in capsys.readouterr().err

@@ -107,7 +107,8 @@ def _parser() -> argparse.ArgumentParser:
         help="print a database summary",
         description="Print the summary of a scene database (scenes, features, keypoints, size).",
     )
-    i.add_argument("db", metavar="DB", help="scene database file")
+    i.add_argument("db", metavar="DB", nargs="?", help="scene database file (or --db DB, as in locate)")
+    i.add_argument("--db", dest="db_option", metavar="DB.sqlite", help="scene database file")
     i.add_argument("--json", action="store_true", help="one JSON object instead of text")
 
     loc = sub.add_parser(
@@ -171,6 +172,11 @@ def _cmd_build(args) -> int:
 
 def _cmd_info(args) -> int:
     from shared.scenedb.tiles import Catalogue, is_tiled, open_tiles
+
+    if (args.db is None) == (args.db_option is None):
+        print("scenefix-db info: give the database once: info DB or info --db DB", file=sys.stderr)
+        return 2
+    args.db = args.db or args.db_option
 
     if is_tiled(args.db):
         cat = Catalogue.load(args.db)
