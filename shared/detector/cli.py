@@ -211,6 +211,18 @@ def _cmd_predict(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from shared.detector.convert import coco_to_yolo, gtsdb_to_yolo, parse_class_map
+
+    names = [n.strip() for n in args.names.split(",") if n.strip()]
+    cmap = parse_class_map(args.map, names) if args.map else None
+    fn = coco_to_yolo if args.format == "coco" else gtsdb_to_yolo
+    res = fn(args.source, args.images, args.out, names, cmap, copy=args.copy)
+    print(f"{res.out}: {res.images} images, {res.boxes} boxes ({res.skipped} annotations skipped: class not "
+          f"mapped, crowd or empty) -> {res.data_yaml}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="scenefix-detector",
@@ -309,6 +321,24 @@ def build_parser() -> argparse.ArgumentParser:
     ex.add_argument("--model", required=True, help="model.pt")
     ex.add_argument("--out", required=True, help="model.onnx")
     ex.set_defaults(func=_cmd_export)
+
+    cv = sub.add_parser(
+        "convert", help="convert COCO JSON or GTSDB gt.txt labels to the YOLO folders the other commands read",
+        description="Write OUT/images (links to the source images, or copies with --copy), OUT/labels (one "
+                    "'cls cx cy w h' file per image, empty for a background) and OUT/data.yaml. COCO: bbox "
+                    "[x, y, w, h] pixels; categories map to classes by name unless --map. GTSDB: "
+                    "'file;x0;y0;x1;y1;class' lines with inclusive corners, every class -> road_sign unless "
+                    "--map; images without a line are backgrounds; a .ppm name matches any image of that stem.")
+    cv.add_argument("format", choices=("coco", "gtsdb"), help="the source form")
+    cv.add_argument("source", help="the COCO .json or the GTSDB gt.txt")
+    cv.add_argument("--images", required=True, help="folder of the source images")
+    cv.add_argument("--out", required=True, help="output folder (YOLO layout)")
+    cv.add_argument("--names", default=DEFAULT_NAMES, help=f"class names in id order (default {DEFAULT_NAMES})")
+    cv.add_argument("--map", action="append", metavar="SRC=CLASS",
+                    help="map a source category (COCO name or id, GTSDB class id, or * for the rest) to a "
+                         "class; repeatable; unmapped categories are skipped")
+    cv.add_argument("--copy", action="store_true", help="copy the images instead of linking them")
+    cv.set_defaults(func=_cmd_convert)
 
     pr = sub.add_parser("predict", help="detect signs in images; print boxes or write YOLO prediction files",
                         description="With --out, writes one 'cls cx cy w h conf' file per image, the format "
