@@ -139,6 +139,35 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_ardupilot(args: argparse.Namespace) -> int:
+    from sitl.ardupilot import cmd_ardupilot
+
+    if not args.speedup > 0:
+        args.parser.error(f"--speedup must be > 0, got {args.speedup}")
+    return cmd_ardupilot(args, sys.stdout)
+
+
+def add_ardupilot_arguments(p) -> None:
+    """``ardupilot``'s options (here, so that --help imports nothing heavy)."""
+    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (created): run.json, tlogs, SITL log")
+    p.add_argument("--ardupilot-bin", metavar="DIR", default=None,
+                   help="folder with the SITL binaries (default $SCENEFIX_ARDUPILOT_BIN, else "
+                        "../shared/tools/ardupilot-sitl/bin beside the repository)")
+    p.add_argument("--scenario", metavar="DIR", default=None,
+                   help="an existing scenefix-sitl scenario (default: generate one into RUN_DIR/scenario)")
+    p.add_argument("--duration-s", type=_positive_float, default=60.0, help="scenario / run length, s (default 60)")
+    p.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
+    p.add_argument("--ground-fps", type=_positive_float, default=5.0,
+                   help="ground frame rate of a generated scenario (default 5)")
+    p.add_argument("--speedup", type=float, default=10.0,
+                   help="SITL's pacing limit (lock-step: it never runs ahead of the ground process; default 10)")
+    p.add_argument("--no-uav", action="store_true", help="no UAV cross fixes on the partner link (scene fixes only)")
+    p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="ground config override, repeatable")
+    p.add_argument("--json", action="store_true",
+                   help="print the evaluate record (with the autopilot_* keys per vehicle) as one JSON object")
+
+
 def add_demo_arguments(p) -> None:
     """``demo``'s options (here, so that --help imports nothing heavy)."""
     p.add_argument("--out", default="demo_out", help="run folder (default demo_out/)")
@@ -286,6 +315,22 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--json", action="store_true",
                     help='one JSON object: {"ground": {...}, "uav": {...}, "conformance": {...}}')
     ev.set_defaults(func=_cmd_evaluate, parser=ev)
+
+    ap = sub.add_parser(
+        "ardupilot",
+        help="the ground unit on the real ArduRover SITL firmware (truth-driven), with its EKF's verdict",
+        description=(
+            "Launches the real ArduPilot 4.7 ArduRover SITL binary (--ardupilot-bin) in its own temporary "
+            "folder, its home at the scenario's origin and its physics (JSON backend, lock-step) replaying "
+            "the scenario's ground trajectory; runs scenefix-ground connected to it over TCP (SITL serial 1) "
+            "as on a vehicle, the UAV's cross fixes on the partner link. RUN_DIR is a 'scenefix-sitl "
+            "evaluate' folder; per vehicle also autopilot_accepted, autopilot_accept_s and "
+            "autopilot_median_error_m (the autopilot's own GLOBAL_POSITION_INT against the truth while "
+            "its EKF uses our position). Exit 1 when the EKF never accepted it, 2 without binaries."
+        ),
+    )
+    add_ardupilot_arguments(ap)
+    ap.set_defaults(func=_cmd_ardupilot, parser=ap)
     return parser
 
 

@@ -10,6 +10,14 @@ same layout) holds:
 - ``*_autopilot.tlog``: everything the vehicle's (fake) autopilot received from our process; tlog
   timestamps = the scenario's epoch + ``t_s``.
 - ``timeline.csv`` (optional): ``t_s, ground_source, uav_source, gimbal_px_err`` from the harness.
+- ``ardupilot`` (optional, ``scenefix-sitl ardupilot`` runs on the real firmware): ``{vehicle:
+  {"tlog": FILE}}``, what the firmware itself reported (EKF_STATUS_REPORT, GLOBAL_POSITION_INT) on
+  the same clock. Then per vehicle :data:`AUTOPILOT_KEYS`: ``autopilot_accepted`` (EKF3 used our
+  position: EKF_STATUS_REPORT flags bit 16 POS_HORIZ_ABS set and bit 128 CONST_POS_MODE clear, at
+  least once), ``autopilot_accept_s`` (scenario time of the first such report, s from the window
+  start; None when never), ``autopilot_median_error_m`` (the autopilot's own GLOBAL_POSITION_INT
+  against the truth at arrival, while accepted), and ``autopilot_kept_share`` (share of the EKF
+  reports after the first acceptance that still accept).
 
 The errors are measured the way the autopilot sees them: each estimate it accepts as a fix
 (GPS_INPUT with ``fix_type >= 3``; VISION_POSITION_ESTIMATE / ODOMETRY around the announced
@@ -37,6 +45,10 @@ FIX_MAX_AGE_S = 0.5
 VEHICLES = ("ground", "uav")
 METRIC_KEYS = ("median_error_m", "p95_error_m", "max_error_m", "fix_share")
 ESTIMATE_TYPES = ("GPS_INPUT", "VISION_POSITION_ESTIMATE", "ODOMETRY", "SET_GPS_GLOBAL_ORIGIN")
+AUTOPILOT_KEYS = ("autopilot_accepted", "autopilot_accept_s", "autopilot_median_error_m")
+FIRMWARE_TYPES = ("EKF_STATUS_REPORT", "GLOBAL_POSITION_INT")
+EKF_POS_HORIZ_ABS = 16
+EKF_CONST_POS_MODE = 128
 
 
 class RunError(ValueError):
@@ -159,6 +171,30 @@ def vehicle_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTr
     return m, t, err
 
 
+def autopilot_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTrack, t0_s: float,
+                      t1_s: float) -> dict:
+    """The firmware's own view (see the module notes): acceptance by its EKF and the error of its
+    GLOBAL_POSITION_INT while it uses our position."""
+    ekf = [(t, int(f["flags"])) for t, kind, f in stream if kind == "EKF_STATUS_REPORT" and t0_s <= t <= t1_s]
+    accepts = [(t, bool(fl & EKF_POS_HORIZ_ABS) and not fl & EKF_CONST_POS_MODE) for t, fl in ekf]
+    first = next((t for t, ok in accepts if ok), None)
+    errs = []
+    for t, kind, f in stream:
+        if kind != "GLOBAL_POSITION_INT" or not t0_s <= t <= t1_s or first is None or t < first:
+            continue
+        k = int(np.searchsorted([a[0] for a in accepts], t, side="right")) - 1
+        if k < 0 or not accepts[k][1]:
+            continue
+        ned = ned_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)
+        errs.append(float(np.hypot(*(ned[:2] - truth.at(vehicle, t)))))
+    after = [ok for t, ok in accepts if first is not None and t >= first]
+    return {"autopilot_accepted": first is not None,
+            "autopilot_accept_s": None if first is None else float(first - t0_s),
+            "autopilot_median_error_m": float(np.median(errs)) if errs else None,
+            "autopilot_kept_share": float(np.mean(after)) if after else 0.0,
+            "autopilot_p95_error_m": float(np.percentile(errs, 95)) if errs else None}
+
+
 def load_run(run_dir: Path) -> dict:
     path = run_dir / "run.json"
     try:
@@ -192,6 +228,10 @@ def evaluate_run(run_dir: str | Path) -> dict:
         out["conformance"][vehicle] = not violations
         out["violations"][vehicle] = violations
         out["pauses"][vehicle] = pauses(stream)
+        fw = run.get("ardupilot", {}).get(vehicle)
+        if fw is not None:
+            fw_stream = read_tlog(run_dir / fw["tlog"], epoch_us, FIRMWARE_TYPES)
+            out[vehicle].update(autopilot_metrics(vehicle, fw_stream, origin, truth, t0, t1))
     out["thresholds_broken"] = broken_thresholds(out, run.get("thresholds", {}))
     return out
 
@@ -221,8 +261,10 @@ def broken_thresholds(result: dict, thresholds: dict) -> list[str]:
 
 
 def json_record(result: dict) -> dict:
-    """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys, ``conformance``."""
-    rec = {v: {k: result[v][k] for k in METRIC_KEYS} for v in VEHICLES if v in result}
+    """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys (+ the ``autopilot_*``
+    keys of a run on the real firmware), ``conformance``."""
+    rec = {v: {k: result[v][k] for k in METRIC_KEYS + AUTOPILOT_KEYS + ("autopilot_kept_share",) if k in result[v]}
+           for v in VEHICLES if v in result}
     rec["conformance"] = dict(result["conformance"])
     return rec
 
@@ -239,6 +281,16 @@ def format_table(result: dict) -> str:
         lines.append(f"{v:<8} {f(m['median_error_m']):>9} {f(m['p95_error_m']):>8} {f(m['max_error_m']):>8} "
                      f"{f(m['fix_share'], '{:.1%}'):>10} {m['n_estimates']:>6}  "
                      f"{'ok' if result['conformance'][v] else 'FAIL: ' + '; '.join(result['violations'][v][:3])}")
+    for v in VEHICLES:
+        m = result.get(v, {})
+        if "autopilot_accepted" not in m:
+            continue
+        if not m["autopilot_accepted"]:
+            lines.append(f"{v}: the autopilot's EKF never accepted our position")
+            continue
+        lines.append(f"{v}: the autopilot's EKF accepted our position at {f(m['autopilot_accept_s'], '{:.1f}')} s, "
+                     f"kept it {f(m['autopilot_kept_share'], '{:.0%}')} of the reports after; its own position "
+                     f"{f(m['autopilot_median_error_m'])} m median from truth")
     for v, ps in result.get("pauses", {}).items():
         if ps:
             lines.append(f"{v}: pauses >= 2 s (the sender stopped: nothing to send or nothing it was sure of): "

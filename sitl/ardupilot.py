@@ -1,0 +1,561 @@
+"""The real ArduPilot firmware in the loop: ArduRover 4.7 SITL fed by the real ground process.
+
+``scenefix-sitl ardupilot --out RUN`` (see :func:`run_ardupilot`): the ground vehicle of a
+``scenefix-sitl scenario`` on the real ArduRover binary (``../shared/tools/ardupilot-sitl/bin``, or
+``--ardupilot-bin DIR`` / ``$SCENEFIX_ARDUPILOT_BIN``), *truth-driven*:
+
+- SITL runs with ``--model JSON:127.0.0.1`` and ``--home`` at the scenario's origin: its physics is
+  :class:`TruthPhysics`, which replays the scenario's ground trajectory (position, velocity,
+  heading, body rates, specific force) in lock-step (SITL waits for each reply), so the firmware's
+  IMU, compass and baro agree with the frames the ground process sees. Deterministic up to the
+  firmware's own noise, and as fast as the ground process allows.
+- The ground process (:class:`ground.app.GroundApp`, the same code as on the vehicle) talks to the
+  firmware over TCP to SITL's serial 1, exactly as over the rover's telemetry port: GPS_INPUT in,
+  HEARTBEAT both ways. Its camera is the scenario's D435i (frames, depth, IMU) on a simulated clock
+  that is the firmware's physics clock (scenario time ``t`` = physics time).
+- A monitor (serial 0, as a ground station) records what the firmware says about itself:
+  EKF_STATUS_REPORT (acceptance: flags bit 16 POS_HORIZ_ABS set and bit 128 CONST_POS_MODE clear),
+  GLOBAL_POSITION_INT (the autopilot's own position), GPS_RAW_INT, STATUSTEXT.
+
+The run folder is a ``scenefix-sitl evaluate`` folder (:mod:`sitl.evaluate`) plus an ``ardupilot``
+section in ``run.json``: ``ground_autopilot.tlog`` (what the ground process sent to the firmware),
+``ground_ardupilot.tlog`` (what the firmware reported), ``ground_sitl.log`` (its console).
+
+Each SITL instance gets its own temporary working directory and a free instance number (ports
+5760 + 10 I ...); :class:`ArduPilotSitl` always ends its process group (context manager, atexit, and
+PR_SET_PDEATHSIG so that a killed test run leaves no orphan).
+"""
+
+from __future__ import annotations
+
+import atexit
+import ctypes
+import json
+import logging
+import math
+import os
+import shutil
+import signal
+import socket
+import struct
+import subprocess
+import tempfile
+import time
+import weakref
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from shared.link import MavLink  # noqa: E402
+
+log = logging.getLogger(__name__)
+
+REPO_ROOT = Path(__file__).resolve().parent.parent
+DEFAULT_BIN = REPO_ROOT.parent / "shared" / "tools" / "ardupilot-sitl" / "bin"
+ENV_BIN = "SCENEFIX_ARDUPILOT_BIN"
+GRAVITY_MPS2 = 9.80665
+ROVER_SYSID = 2
+MONITOR_SYSID = 255
+EKF_POS_HORIZ_ABS = 16
+EKF_CONST_POS_MODE = 128
+ROVER_PARAMS = {
+    "SYSID_THISMAV": ROVER_SYSID,  # the ground config's autopilot.target_system
+    "SIM_RATE_HZ": 200,  # physics steps/s (default 1200; the rover loop runs at 50 Hz): fewer lock-step round trips
+    "SR0_POSITION": 10, "SR0_EXTRA3": 5, "SR0_RAW_SENS": 5, "SR0_EXTENDED_STATUS": 2,  # to the monitor
+}
+
+
+def ekf_accepts(flags: int) -> bool:
+    """EKF3 uses an absolute horizontal position (our GPS): POS_HORIZ_ABS set, CONST_POS_MODE clear."""
+    return bool(flags & EKF_POS_HORIZ_ABS) and not flags & EKF_CONST_POS_MODE
+
+
+def find_ardupilot_bin(path: str | os.PathLike | None = None) -> Path | None:
+    """The SITL binaries folder: ``path``, else ``$SCENEFIX_ARDUPILOT_BIN``, else
+    ``../shared/tools/ardupilot-sitl/bin`` beside the repository; None when it has no ``ardurover``."""
+    for cand in (path, os.environ.get(ENV_BIN), DEFAULT_BIN):
+        if cand:
+            p = Path(cand)
+            if (p / "ardurover").is_file() and os.access(p / "ardurover", os.X_OK):
+                return p
+            if path is not None and cand == path:
+                return None
+    return None
+
+
+def _port_free(port: int, kind=socket.SOCK_STREAM) -> bool:
+    s = socket.socket(socket.AF_INET, kind)
+    try:
+        s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        s.bind(("127.0.0.1", port))
+        return True
+    except OSError:
+        return False
+    finally:
+        s.close()
+
+
+def free_instance(first: int = 0, last: int = 40) -> int:
+    """A SITL instance number whose ports (TCP 5760-5763 + 10 I, UDP 9002/9003 + 10 I) are free."""
+    for i in range(first, last):
+        tcp = [5760 + 10 * i + k for k in (0, 2, 3)]
+        udp = [9002 + 10 * i, 9003 + 10 * i]
+        if all(_port_free(p) for p in tcp) and all(_port_free(p, socket.SOCK_DGRAM) for p in udp):
+            return i
+    raise RuntimeError(f"no free SITL instance among {first}..{last - 1}")
+
+
+_LIVE: weakref.WeakSet = weakref.WeakSet()
+
+
+@atexit.register
+def _close_all() -> None:  # pragma: no cover - the safety net
+    for s in list(_LIVE):
+        s.close()
+
+
+def _die_with_parent() -> None:  # runs in the child before exec
+    try:
+        ctypes.CDLL("libc.so.6", use_errno=True).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+class ArduPilotSitl:
+    """One SITL process: ``binary`` (``ardurover`` / ``arducopter``) in its own temporary working
+    directory, ``home`` = (lat, lon, alt AMSL m, heading deg), ``defaults`` parameter files plus
+    ``params`` (written to ``extra.parm``), ``model`` (``rover``, ``JSON:127.0.0.1`` ...).
+    :meth:`close` ends the process group (SIGTERM, then SIGKILL) and removes the directory after
+    copying the console log to ``keep_log``."""
+
+    def __init__(self, binary: str | os.PathLike, home: tuple, defaults=(), params: dict | None = None,
+                 model: str = "rover", speedup: float = 1.0, instance: int | None = None,
+                 keep_log: str | os.PathLike | None = None) -> None:
+        self.binary = Path(binary)
+        if not self.binary.is_file():
+            raise FileNotFoundError(f"{self.binary}: no SITL binary")
+        self.home = tuple(float(v) for v in home)
+        self.defaults = [Path(d) for d in defaults]
+        self.params = dict(params or {})
+        self.model = model
+        self.speedup = float(speedup)
+        self.instance = free_instance() if instance is None else int(instance)
+        self.keep_log = Path(keep_log) if keep_log else None
+        self.workdir: Path | None = None
+        self.proc: subprocess.Popen | None = None
+        self._log_fh = None
+
+    def port(self, serial: int) -> int:
+        """TCP port of SITL serial ``serial`` (0, 1, 2)."""
+        return 5760 + 10 * self.instance + {0: 0, 1: 2, 2: 3}[serial]
+
+    @property
+    def json_port(self) -> int:
+        return 9002 + 10 * self.instance
+
+    def start(self) -> ArduPilotSitl:
+        self.workdir = Path(tempfile.mkdtemp(prefix=f"scenefix-sitl-{self.binary.name}-I{self.instance}-"))
+        extra = self.workdir / "extra.parm"
+        extra.write_text("".join(f"{k} {v}\n" for k, v in self.params.items()))
+        lat, lon, alt, hdg = self.home
+        cmd = [str(self.binary), "--model", self.model, "--speedup", f"{self.speedup:g}", "-w",
+               f"-I{self.instance}", "--home", f"{lat:.9f},{lon:.9f},{alt:.3f},{hdg:.1f}",
+               "--defaults", ",".join([*(str(d) for d in self.defaults), str(extra)])]
+        self._log_fh = open(self.workdir / "sitl.log", "wb")  # noqa: SIM115 - closed in close()
+        log.info("SITL: %s (in %s)", " ".join(cmd), self.workdir)
+        self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdout=self._log_fh, stderr=subprocess.STDOUT,
+                                     stdin=subprocess.DEVNULL, start_new_session=True, preexec_fn=_die_with_parent)
+        _LIVE.add(self)
+        return self
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def console(self) -> str:
+        """SITL's console output so far."""
+        try:
+            return (self.workdir / "sitl.log").read_text(errors="replace") if self.workdir else ""
+        except OSError:
+            return ""
+
+    def wait_for_console(self, text: str, timeout_s: float = 20.0) -> None:
+        """Until SITL printed ``text`` (e.g. ``SERIAL1 on TCP port``); RuntimeError when it exits."""
+        t_end = time.monotonic() + timeout_s
+        while text not in self.console():
+            if not self.alive():
+                raise RuntimeError(f"SITL exited: {self.console()[-2000:]}")
+            if time.monotonic() > t_end:
+                raise TimeoutError(f"SITL did not print {text!r} within {timeout_s:.0f} s")
+            time.sleep(0.05)
+
+    def close(self) -> None:
+        proc, self.proc = self.proc, None
+        if proc is not None:
+            if proc.poll() is None:
+                for sig, wait_s in ((signal.SIGTERM, 1.0), (signal.SIGKILL, 5.0)):  # SITL may ignore SIGTERM
+                    try:
+                        os.killpg(proc.pid, sig)
+                    except ProcessLookupError:
+                        break
+                    try:
+                        proc.wait(timeout=wait_s)
+                        break
+                    except subprocess.TimeoutExpired:
+                        continue
+            proc.wait(timeout=5.0)
+        if self._log_fh is not None:
+            self._log_fh.close()
+            self._log_fh = None
+        if self.workdir is not None:
+            if self.keep_log is not None and (self.workdir / "sitl.log").is_file():
+                self.keep_log.parent.mkdir(parents=True, exist_ok=True)
+                shutil.copyfile(self.workdir / "sitl.log", self.keep_log)
+            shutil.rmtree(self.workdir, ignore_errors=True)
+            self.workdir = None
+        _LIVE.discard(self)
+
+    def __enter__(self) -> ArduPilotSitl:
+        return self.start() if self.proc is None else self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+class TruthPhysics:
+    """SITL's JSON physics backend replaying the ground vehicle's truth (``truth.csv`` at 100 Hz):
+    NED position relative to home = the scenario origin, NED velocity, attitude (level, the vehicle's
+    heading), body rates and specific force (finite differences of the truth). Before ``t = 0`` and
+    after the end the vehicle stands where the truth starts / ends."""
+
+    def __init__(self, scenario_dir: str | os.PathLike, port: int) -> None:
+        import csv
+
+        with (Path(scenario_dir) / "truth.csv").open(newline="") as fh:
+            rows = list(csv.DictReader(fh))
+        self.t = np.array([float(r["t_s"]) for r in rows])
+        self.n = np.array([float(r["ground_n_m"]) for r in rows])
+        self.e = np.array([float(r["ground_e_m"]) for r in rows])
+        self.vn = np.array([float(r["ground_vn_mps"]) for r in rows])
+        self.ve = np.array([float(r["ground_ve_mps"]) for r in rows])
+        self.yaw = np.unwrap(np.array([float(r["ground_yaw_rad"]) for r in rows]))
+        self.an = np.gradient(self.vn, self.t)
+        self.ae = np.gradient(self.ve, self.t)
+        self.yaw_rate = np.gradient(self.yaw, self.t)
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = port
+        self.frame_count: int | None = None
+        self.frame_rate_hz: float = 0.0
+        self.t_s = 0.0
+        self.steps = 0
+        self.t0_ground_s = math.inf
+        """Physics time at which scenario time 0 starts (SITL's boot before it: the vehicle stands)."""
+
+    def state(self, t_s: float) -> dict:
+        moving = self.t[0] <= t_s <= self.t[-1]
+
+        def at(a):
+            return float(np.interp(t_s, self.t, a))
+
+        yaw = at(self.yaw)
+        an, ae = (at(self.an), at(self.ae)) if moving else (0.0, 0.0)
+        c, s = math.cos(yaw), math.sin(yaw)
+        f_body = [c * an + s * ae, -s * an + c * ae, -GRAVITY_MPS2]  # level: specific force = a - g
+        return {"timestamp": t_s,
+                "imu": {"gyro": [0.0, 0.0, at(self.yaw_rate) if moving else 0.0], "accel_body": f_body},
+                "position": [at(self.n), at(self.e), 0.0],
+                "attitude": [0.0, 0.0, math.remainder(yaw, 2 * math.pi)],
+                "velocity": [at(self.vn) if moving else 0.0, at(self.ve) if moving else 0.0, 0.0]}
+
+    def step(self, timeout_s: float = 10.0) -> float:
+        """Wait for SITL's servo packet, advance one physics step when it is a new frame, reply
+        with the state at the new time; returns the physics time (s). A SITL restart (frame count
+        going back) restarts the clock."""
+        self.sock.settimeout(timeout_s)
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(256)
+            except TimeoutError:
+                raise TimeoutError(f"SITL sent no servo packet for {timeout_s:.0f} s") from None
+            if len(data) < 8:
+                continue
+            magic, rate, count = struct.unpack("<HHI", data[:8])
+            if magic not in (18458, 29569) or rate <= 0:
+                continue
+            break
+        if self.frame_count is None or count < self.frame_count:
+            self.t_s = 0.0
+        elif count > self.frame_count:
+            self.t_s += (count - self.frame_count) / rate
+            self.steps += 1
+        self.frame_count, self.frame_rate_hz = count, float(rate)
+        st = self.state(self.t_s - self.t0_ground_s)
+        st["timestamp"] = round(self.t_s, 9)
+        pkt = json.dumps(st, separators=(",", ":"))
+        self.sock.sendto(("\n" + pkt + "\n").encode(), addr)
+        return self.t_s
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class TlogWriter:
+    """A .tlog (8-byte big-endian µs timestamp + the MAVLink frame) on the scenario's clock."""
+
+    def __init__(self, path: str | os.PathLike, epoch_us: float) -> None:
+        self.fh = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self.epoch_us = epoch_us
+
+    def write(self, t_s: float, msg) -> None:
+        buf = msg.get_msgbuf()
+        if buf:
+            self.fh.write(struct.pack(">Q", int(round(self.epoch_us + t_s * 1e6))) + bytes(buf))
+
+    def close(self) -> None:
+        self.fh.close()
+
+
+class RecordingMavLink(MavLink):
+    """The ground process's autopilot link, recording every message it sends (``tlog``, on
+    ``time_fn``'s scenario time): what the firmware received from us."""
+
+    def __init__(self, *args, tlog: TlogWriter, time_fn, **kwargs) -> None:
+        super().__init__(*args, **kwargs)
+        self.tlog, self.time_fn = tlog, time_fn
+
+    def send(self, msg_name: str, **fields) -> None:
+        msg = getattr(self.mav, f"{msg_name.lower()}_encode")(**fields)
+        self.conn.mav.send(msg)
+        self.sent[msg_name.upper()] += 1
+        self.tlog.write(self.time_fn(), msg)
+
+
+def connect_tcp(port: int, source_system: int, timeout_s: float = 20.0, proc_alive=lambda: True):
+    """A pymavlink TCP connection to SITL, retried until it listens (it binds at start-up)."""
+    t_end = time.monotonic() + timeout_s
+    while True:
+        try:
+            return mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=source_system,
+                                              source_component=190, autoreconnect=False)
+        except OSError:
+            if time.monotonic() > t_end or not proc_alive():
+                raise
+            time.sleep(0.1)
+
+
+MONITOR_TYPES = ("EKF_STATUS_REPORT", "GLOBAL_POSITION_INT", "GPS_RAW_INT", "STATUSTEXT", "HEARTBEAT")
+
+
+@dataclass
+class FirmwareMonitor:
+    """What the firmware reports on serial 0, with the scenario time it arrived at."""
+
+    conn: object
+    tlog: TlogWriter
+    ekf: list = field(default_factory=list)  # (t_s, flags)
+    positions: list = field(default_factory=list)  # (t_s, lat_deg, lon_deg)
+    texts: list = field(default_factory=list)  # (t_s, text)
+
+    def poll(self, t_s: float) -> None:
+        while True:
+            m = self.conn.recv_match(blocking=False)
+            if m is None:
+                return
+            kind = m.get_type()
+            if kind not in MONITOR_TYPES or m.get_srcSystem() != ROVER_SYSID:
+                continue
+            self.tlog.write(t_s, m)
+            if kind == "EKF_STATUS_REPORT":
+                self.ekf.append((t_s, int(m.flags)))
+            elif kind == "GLOBAL_POSITION_INT":
+                self.positions.append((t_s, m.lat * 1e-7, m.lon * 1e-7))
+            elif kind == "STATUSTEXT":
+                self.texts.append((t_s, m.text))
+                log.info("ArduRover @%.1f s: %s", t_s, m.text)
+
+    def heartbeat(self) -> None:
+        self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+
+    def first_accept_s(self) -> float | None:
+        return next((t for t, f in self.ekf if ekf_accepts(f)), None)
+
+
+def rover_defaults(bin_dir: Path) -> list[Path]:
+    """ArduRover's parameter files beside the binaries: rover.parm and gps-input.parm (GPS1_TYPE 14,
+    EK3_SRC1_POSXY/VELXY = GPS, compass yaw)."""
+    params = bin_dir.parent / "params"
+    return [params / "rover.parm", params / "gps-input.parm"]
+
+
+def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
+                  scenario_dir: str | os.PathLike | None = None, duration_s: float = 60.0, seed: int = 0,
+                  ground_fps: float = 5.0, speedup: float = 10.0, overrides=(), uav_fixes: bool = True,
+                  progress: bool = False) -> dict:
+    """The truth-driven ArduRover run into folder ``out``; returns the evaluate record with the
+    ``autopilot_*`` keys (:func:`sitl.evaluate.evaluate_run`). ``scenario_dir``: an existing
+    scenario (else one is generated into ``out/scenario`` with ``duration_s``, ``seed``,
+    ``ground_fps``); ``speedup``: SITL's pacing limit (the lock-step means it never runs ahead of
+    the ground process); ``overrides``: ground config ``section.key=value``; ``uav_fixes``: the UAV
+    companion's CAMERA_TRACKING_GEO_STATUS (:class:`sitl.ground_loop.UavEmulator`, the scheme's
+    partner: truth + a ~1-2 m slowly varying error) on the partner link, as in the demo."""
+    from ground.app import GroundApp
+    from ground.config import load_ground_config
+    from ground.sources import ScenarioCamera
+    from shared.geodesy import GeodeticOrigin
+    from shared.link import SimClock
+    from sitl.closed_loop import free_udp_port
+    from sitl.evaluate import RUN_VERSION, evaluate_run
+    from sitl.ground_loop import ScenarioTruth, UavEmulator, ensure_database
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    bins = find_ardupilot_bin(bin_dir)
+    if bins is None:
+        where = bin_dir or os.environ.get(ENV_BIN) or DEFAULT_BIN
+        raise FileNotFoundError(f"no ArduPilot SITL binaries (ardurover) in {where}")
+    if scenario_dir is None:
+        from sitl.scenario import ScenarioConfig, generate_scenario
+
+        scenario_dir = out / "scenario"
+        if not (scenario_dir / "truth.csv").is_file():
+            generate_scenario(ScenarioConfig(out=scenario_dir, seed=seed, duration_s=duration_s, ground_fps=ground_fps,
+                                             uav_fps=1.0, uav_width_px=320, uav_height_px=180),
+                              progress=progress)
+    scenario_dir = Path(scenario_dir)
+    world = json.loads((scenario_dir / "world.json").read_text())
+    o = world["origin"]
+    epoch_us = float(world["scenario"]["epoch_unix_us"])
+    db = ensure_database(scenario_dir)
+    import csv
+
+    with (scenario_dir / "truth.csv").open(newline="") as fh:
+        rows = list(csv.DictReader(fh))
+    t_end_truth = float(rows[-1]["t_s"])
+    duration = min(duration_s, t_end_truth)
+    first = rows[0]
+    home = (float(o["lat_deg"]), float(o["lon_deg"]), float(o["alt_m"]),
+            math.degrees(float(first["ground_yaw_rad"])) % 360)
+    sitl = ArduPilotSitl(bins / "ardurover", home, rover_defaults(bins), ROVER_PARAMS, model="JSON:127.0.0.1",
+                         speedup=speedup, keep_log=out / "ground_sitl.log")
+    physics = monitor = app = uav = None
+    tlog_sent = TlogWriter(out / "ground_autopilot.tlog", epoch_us)
+    tlog_fw = TlogWriter(out / "ground_ardupilot.tlog", epoch_us)
+    clock = SimClock(t0_unix_s=EPOCH_UNIX_US * 1e-6, t0_monotonic_s=0.0)
+    wall0 = time.monotonic()
+    try:
+        physics = TruthPhysics(scenario_dir, sitl.json_port)
+        sitl.start()
+        monitor = FirmwareMonitor(connect_tcp(sitl.port(0), MONITOR_SYSID, proc_alive=sitl.alive), tlog_fw)
+        base = ['camera.source="external"', f"vehicle.ground_alt_amsl_m={float(o['alt_m'])!r}",
+                f'scene.database="{db.as_posix()}"', f"autopilot.target_system={ROVER_SYSID}",
+                'autopilot.mode="gps_input"']
+        if uav_fixes:
+            partner_port = free_udp_port()
+            base.append(f'partner.connection="udpin:127.0.0.1:{partner_port}"')
+            uav = UavEmulator(ScenarioTruth(scenario_dir), GeodeticOrigin(float(o["lat_deg"]), float(o["lon_deg"]),
+                                                                          float(o["alt_m"])), partner_port, seed=seed)
+        else:
+            base.append('partner.connection=""')
+        manifest = scenario_dir / "survey" / "manifest.csv"
+        if manifest.is_file():
+            base.append(f'scene.reference_poses="{manifest.as_posix()}"')
+        base.append(f'autopilot.connection="tcp:127.0.0.1:{sitl.port(1)}"')
+        cfg = load_ground_config(None, base + list(overrides))
+        ap = cfg.autopilot
+
+        def start_ground():  # SITL opens serial 1 once its physics runs
+            link = RecordingMavLink(ap.connection, ap.source_system, ap.source_component, clock,
+                                    heartbeat_timeout_s=ap.heartbeat_timeout_s, tlog=tlog_sent,
+                                    time_fn=clock.monotonic_s)
+            return GroundApp(cfg, clock, ScenarioCamera(scenario_dir, clock, t0_s=0.0), autopilot_link=link)
+
+        next_ground = 0.0
+        next_hb = 0.0
+        last_report = 0.0
+        while True:
+            t = physics.step()
+            if app is None:
+                if not sitl.alive():
+                    raise RuntimeError(f"SITL exited: {sitl.console()[-2000:]}")
+                if t < next_ground:
+                    continue
+                next_ground = t + 0.05
+                if f"SERIAL1 on TCP port {sitl.port(1)}" not in sitl.console():
+                    continue
+                physics.t0_ground_s = t
+                app = start_ground()
+                next_ground = 0.0
+            t = t - physics.t0_ground_s
+            if t + 1e-9 >= next_ground:
+                next_ground = round(next_ground + 0.01, 6)
+                clock.set(t)
+                if uav is not None:
+                    uav.step(t)
+                app.step()
+                monitor.poll(t)
+                if t >= next_hb:
+                    next_hb += 1.0
+                    monitor.heartbeat()
+                if progress and t - last_report >= 10.0:
+                    last_report = t
+                    acc = monitor.first_accept_s()
+                    print(f"  t {t:5.1f} s  wall {time.monotonic() - wall0:5.1f} s  EKF flags "
+                          f"{monitor.ekf[-1][1] if monitor.ekf else '-'}  accepted at "
+                          f"{'-' if acc is None else f'{acc:.1f} s'}", flush=True)
+            if t >= duration:
+                break
+            if not sitl.alive():
+                raise RuntimeError(f"SITL exited: {sitl.console()[-2000:]}")
+        wall_s = time.monotonic() - wall0
+        summary = {"duration_s": duration, "wall_s": wall_s, "frames": app.counts["frames"],
+                   "physics_steps": physics.steps, "sitl_rate_hz": physics.frame_rate_hz,
+                   "scene_outcomes": dict(app.fixer.counts) if app.fixer else {},
+                   "estimator": {k: int(v) for k, v in app.estimator.counts.items()},
+                   "statustext": [[round(t, 2), s] for t, s in monitor.texts]}
+    finally:
+        for part in (app, uav, monitor and monitor.conn, physics):
+            if part is not None:
+                try:
+                    part.close()
+                except Exception:  # noqa: BLE001 - the SITL process must still go
+                    log.exception("closing %r", part)
+        sitl.close()
+        tlog_sent.close()
+        tlog_fw.close()
+    try:
+        rel = os.path.relpath(scenario_dir, out)
+    except ValueError:
+        rel = str(scenario_dir.resolve())
+    run = {"version": RUN_VERSION, "scenario_dir": rel, "t_start_s": 0.0, "t_end_s": duration,
+           "vehicles": {"ground": {"autopilot_tlog": "ground_autopilot.tlog"}},
+           "ardupilot": {"ground": {"tlog": "ground_ardupilot.tlog", "binary": str(bins / "ardurover"),
+                                    "mode": "truth-driven (JSON physics)", "speedup": speedup,
+                                    "params": [str(p) for p in rover_defaults(bins)], "extra_params": ROVER_PARAMS}},
+           "uav_fixes": uav_fixes, "thresholds": {}, "summary": summary}
+    (out / "run.json").write_text(json.dumps(run, indent=1))
+    return evaluate_run(out)
+
+
+def cmd_ardupilot(args, out) -> int:
+    """``scenefix-sitl ardupilot``: exit 2 without binaries, 1 when the EKF never accepted us."""
+    from sitl.evaluate import format_table, json_record
+
+    try:
+        result = run_ardupilot(args.out, args.ardupilot_bin, args.scenario, args.duration_s, args.seed,
+                               args.ground_fps, args.speedup, args.set, uav_fixes=not args.no_uav,
+                               progress=not args.json)
+    except FileNotFoundError as exc:
+        import sys
+
+        print(f"scenefix-sitl ardupilot: {exc}", file=sys.stderr)
+        return 2
+    if args.json:
+        print(json.dumps(json_record(result)), file=out)
+    else:
+        print(format_table(result), file=out)
+    return 0 if result.get("ground", {}).get("autopilot_accepted") else 1
