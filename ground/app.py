@@ -133,7 +133,10 @@ class GroundApp:
         self.unix = UnixTime(self.clock)
         self.ap_send = SafeSender(self.autopilot_link, "autopilot")
         self.partner_send = SafeSender(self.partner_link, "partner") if self.partner_link is not None else None
-        self.output = AutopilotFeed(self.ap_send, ap.mode, ap.target_system, ap.satellites_visible)
+        # GPS_INPUT yaw: the EKF's heading is the camera head's (it pans at stops), not the vehicle's:
+        # sent as 0 = unknown. Vision estimates: withheld while LOST (ArduPilot ignores their covariance)
+        self.output = AutopilotFeed(self.ap_send, ap.mode, ap.target_system, ap.satellites_visible, gps_id=ap.gps_id,
+                                    send_yaw=False, withhold_vision_when_lost=True)
         self.lock = threading.RLock()
         self.counts: Counter = Counter()
         self.frame_index = 0

@@ -261,6 +261,9 @@ class AutopilotConfig:
     rate_hz: float = 10.0
     satellites_visible: int = 10
     heartbeat_timeout_s: float = 3.0
+    gps_id: int = 0
+    """GPS_INPUT.gps_id: 0 when scenefix is the autopilot's GPS1 (GPS1_TYPE = 14), 1 when GPS2
+    (GPS2_TYPE = 14); ArduPilot drops a GPS_INPUT whose gps_id is not a GPS of type 14."""
     signing_key_file: str = ""
     """MAVLink 2 signing towards the autopilot (its key file, 0600; ``scenefix-ground keygen FILE``);
     empty = unsigned (ArduPilot accepts unsigned messages until a key is set on its side)."""
@@ -277,6 +280,8 @@ class AutopilotConfig:
                              f"got {self.rate_hz}")
         if not 6 <= self.satellites_visible <= 255:
             raise ValueError("satellites_visible must be >= 6 (EKF3 alignment check)")
+        if self.gps_id not in (0, 1):
+            raise ValueError(f"gps_id must be 0 (GPS1_TYPE = 14) or 1 (GPS2_TYPE = 14), got {self.gps_id}")
         require_positive(heartbeat_timeout_s=self.heartbeat_timeout_s)
 
 

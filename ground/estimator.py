@@ -19,6 +19,19 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
   with the state (position and heading), or a UAV fix with its velocity is accepted while moving.
   An independent fix that disagrees with a provisional start restarts the filter on it (still
   provisional; ``reset_counter`` increments).
+- Standing still, the start's own photo again: a vehicle that keeps re-recognising the same
+  scene from the same photo while the depth odometer says it stands (``STILL_SPEED_MPS``) is
+  evidence that the recognition is no one-off false match and that the ranging is consistent, but
+  one view's heading error is shared by all of its fixes. The start is confirmed when at least
+  ``STILL_CONFIRM_FIXES`` such fixes over ``STILL_CONFIRM_S`` all agree with each other (each
+  within 3 sigma of their mean, their ranges within 3 sigma of the depth noise) and their headings
+  (tag + each view's own homography) follow the gyro-propagated heading over at least
+  ``STILL_CONFIRM_PAN_RAD`` of camera rotation (the head pans at stops), each view's change from
+  the first within ``STILL_CONFIRM_TRACK_RAD`` of the gyro's (the homography decomposition is
+  right: a wrong one does not follow the gyro); then their mean position is fused once,
+  with the covariance of one fix (not N: their errors are shared). Any disagreement or motion
+  starts the count again. What repetition cannot reveal (the survey photo's heading tag itself
+  wrong) is left to the gate: consistent refused fixes relocalise the filter.
 - The same photo's heading is fused at most once in ``REF_HEADING_REPEAT_S``: consecutive frames
   matched to it share its error, and fusing each would shrink the heading sigma around it.
 - Blind intervals (camera and its IMU unplugged): measured on the process clock (a reconnected
@@ -70,6 +83,20 @@ of a heading ~35 deg off at the ~10 m range of a sign (what one photo's homograp
 MIN_CONFIRM_SPEED_MPS = 1.5
 """A UAV fix confirms the heading only through its velocity while the vehicle moves this fast."""
 MAX_SIGMA_YAW_RAD = math.radians(10.0)
+STILL_SPEED_MPS = 0.15
+"""Standing: every depth-odometer speed within 3 sigma (at least 0.3 m/s) of zero, their mean below this."""
+STILL_CONFIRM_FIXES = 3
+"""Agreeing fixes of the start's own photo, standing, that confirm a provisional start ..."""
+STILL_CONFIRM_S = 0.3
+"""... spread over at least this long (consecutive frames of one instant are one look) ..."""
+STILL_CONFIRM_PAN_RAD = math.radians(8.0)
+"""... and over at least this much camera rotation (the gyro's): each view's heading (the photo's
+tag + that view's homography) must follow the gyro. A camera that does not turn sees one view: the
+same homography every time, whose heading error repetition cannot reveal; it stays provisional."""
+STILL_CONFIRM_TRACK_RAD = math.radians(2.0)
+"""How closely each view's heading change (from the first view) must equal the gyro's: a wrong
+homography decomposition does not follow the gyro (measured on the street scenario: within 0.1 deg
+over 11 deg of pan)."""
 REF_HEADING_REPEAT_S = 30.0
 """A survey photo's heading (reference heading + homography) is fused at most once in this time:
 consecutive frames matched to one photo share its error (its tag, the parallax of the view), and
@@ -170,6 +197,9 @@ class GroundEstimator:
         self.confirmed = False
         """False while the EKF runs on fixes of one survey photo only (published as DEGRADED)."""
         self._init_keys: set = set()
+        self._still_since_s: float | None = None  # process time since which the odometer says "standing"
+        self._still_speeds: list = []  # the odometer's speeds since then
+        self._still_fixes: list = []  # standing fixes of the start's photo: (now_s, pos, cov, heading, ranges)
         self.events: list[str] = []
         self._logged: set[str] = set()
 
@@ -437,7 +467,10 @@ class GroundEstimator:
             if key not in self._init_keys:
                 return self._check_provisional(fix, heading, key, now_s)
             # the start's own photo again: the same error again (fused, N such fixes would shrink the
-            # covariance around a position biased by a wrong heading): counted, not fused
+            # covariance around a position biased by a wrong heading): counted, not fused, unless
+            # the vehicle stands and they keep agreeing (the standing confirmation)
+            if self._standing_confirm(fix, heading, now_s):
+                return True
             self.counts["provisional_same_photo"] += 1
             return False
         if heading is not None and fix.method != "resection" and self._photo_heading_repeat(key, now_s):
@@ -446,6 +479,69 @@ class GroundEstimator:
         if ok:
             self.last_scene_fix_s = now_s
         return ok
+
+    def standing(self, now_s: float) -> bool:
+        """The depth odometer has said "standing" for its last readings and the IMU is live."""
+        return (self._still_since_s is not None and self.imu_live(now_s) and not self._after_blind
+                and abs(float(np.mean(self._still_speeds))) <= STILL_SPEED_MPS)
+
+    def _standing_confirm(self, fix, heading, now_s: float) -> bool:
+        """See the module notes: True when this fix completed the standing confirmation."""
+        if not self.standing(now_s) or heading is None:
+            self._still_fixes.clear()
+            return False
+        e = self.ekf
+        ranges = tuple(fix.ranges_m) if fix.ranges_m else ()
+        entry = (now_s, np.asarray(fix.pos_ne_m, float), np.asarray(fix.cov_ne_m2, float), heading, ranges,
+                 float(e.yaw_rad))
+        dh = abs(math.remainder(heading[0] - e.yaw_rad, 2 * math.pi))
+        if dh > 3.0 * math.hypot(heading[1], e.sigma_yaw_rad):
+            self.counts["still_confirm_heading_disagrees"] += 1
+            self._still_fixes.clear()
+            return False
+        self._still_fixes = [f for f in self._still_fixes if f[0] >= self._still_since_s] + [entry]
+        fixes = list(self._still_fixes)
+        if len(fixes) < STILL_CONFIRM_FIXES or fixes[-1][0] - fixes[0][0] < STILL_CONFIRM_S:
+            return False
+        yaws = np.unwrap([f[5] for f in fixes])
+        if float(np.ptp(yaws)) < STILL_CONFIRM_PAN_RAD:
+            self.counts["still_confirm_one_view"] += 1
+            return False
+        for f in fixes[1:]:
+            d_photo = math.remainder(f[3][0] - fixes[0][3][0], 2 * math.pi)
+            d_gyro = math.remainder(f[5] - fixes[0][5], 2 * math.pi)
+            if abs(d_photo - d_gyro) > STILL_CONFIRM_TRACK_RAD:
+                self.counts["still_confirm_not_tracking"] += 1
+                self._still_fixes = [fixes[-1]]
+                return False
+        mean = np.mean([f[1] for f in fixes], axis=0)
+        for _, p, c, _, _, _ in fixes:
+            d = p - mean
+            if float(d @ np.linalg.solve(c, d)) > 9.0 * 2:  # chi-square 2 dof, ~3 sigma
+                self.counts["still_confirm_spread"] += 1
+                self._still_fixes = [fixes[-1]]
+                return False
+        lens = {len(f[4]) for f in fixes}
+        if len(lens) == 1 and lens != {0}:  # the same signs ranged every time: their depth must agree
+            z = np.array([f[4] for f in fixes], float)
+            sig = np.maximum(self.cfg.scene.depth_sigma_at_1m_m * z.mean(axis=0) ** 2, 0.05)
+            if np.any(np.abs(z - z.mean(axis=0)) > 3.0 * sig):
+                self.counts["still_confirm_ranges"] += 1
+                self._still_fixes = [fixes[-1]]
+                return False
+        cov = fixes[-1][2]
+        if not self._position_update(mean, cov, now_s, "scene"):
+            self._still_fixes.clear()
+            return False
+        self.confirmed = True
+        self.counts["confirmed_starts"] += 1
+        self.counts["confirmed_standing"] += 1
+        self.last_scene_fix_s = now_s
+        self._still_fixes = []
+        self._event(f"provisional start confirmed standing: {len(fixes)} agreeing fixes of one photo over "
+                    f"{fixes[-1][0] - fixes[0][0]:.1f} s, consistent ranges, headings following the gyro over "
+                    f"{math.degrees(float(np.ptp(yaws))):.0f} deg of camera rotation")
+        return True
 
     def _try_start(self, fix, heading, key, now_s: float) -> bool:
         """One recognition is not trusted to start the filter: a second, agreeing one confirms it. An
@@ -529,6 +625,15 @@ class GroundEstimator:
 
     def add_forward_speed(self, speed_mps: float, sigma_mps: float) -> bool:
         """The depth odometer's speed along the boresight, at the frame's time (= the state's)."""
+        now_s = self.last_imu_rx_s
+        if abs(speed_mps) <= max(3.0 * sigma_mps, 2 * STILL_SPEED_MPS) and sigma_mps <= 2 * STILL_SPEED_MPS:
+            if self._still_since_s is None:
+                self._still_since_s, self._still_speeds = now_s, []
+            self._still_speeds.append(speed_mps)
+            del self._still_speeds[:-50]
+        else:
+            self._still_since_s = None
+            self._still_fixes.clear()
         if not self.ekf.initialised:
             return False
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)

@@ -133,19 +133,26 @@ class GpsInputConfig:
     healthy fix must claim at least that (default 10, a value that passes and is not absurd).
     ``uere_m``: user equivalent range error used to turn accuracy into DOP (hdop = DRMS / uere);
     with 1 m, ArduPilot's HDOP gate of 2.5 equals a 2.5 m DRMS and Copter's arming 1.4 equals 1.4 m.
-    ``gps_id`` must be 0 (a second instance, gps_id 1, gave no fix at all in SITL).
+    ``gps_id``: the instance of the autopilot's MAVLink GPS (GPSn_TYPE = 14) minus one: ArduPilot
+    drops a GPS_INPUT whose gps_id is not the instance of a GPS of type 14 (measured on 4.7 SITL);
+    0 = GPS1 (the usual wiring: scenefix as GPS1, a real receiver as GPS2).
+    ``send_yaw``: fill ``yaw`` from the estimate's heading; False = 0 (unknown), for a sender whose
+    heading is not the vehicle's (a camera on a pan head).
     """
 
     satellites_visible: int = 10
     uere_m: float = 1.0
     gps_id: int = 0
     leap_seconds: int = GPS_LEAP_SECONDS
+    send_yaw: bool = True
 
     def __post_init__(self) -> None:
         if not 0 <= self.satellites_visible <= 255:
             raise ValueError(f"satellites_visible must be 0..255, got {self.satellites_visible}")
         if not (math.isfinite(self.uere_m) and self.uere_m > 0):
             raise ValueError(f"uere_m must be > 0, got {self.uere_m}")
+        if not 0 <= self.gps_id <= 1:
+            raise ValueError(f"gps_id must be 0 (GPS1) or 1 (GPS2), got {self.gps_id}")
 
 
 def gps_input_fields(est: PositionEstimate, config: GpsInputConfig = GpsInputConfig()) -> dict:
@@ -173,7 +180,7 @@ def gps_input_fields(est: PositionEstimate, config: GpsInputConfig = GpsInputCon
     else:
         alt = float(est.alt_amsl_m)
     yaw_cdeg = 0
-    if est.yaw_rad is not None:
+    if est.yaw_rad is not None and config.send_yaw:
         cdeg = units.cdeg_from_rad(units.wrap_2pi(est.yaw_rad))
         yaw_cdeg = 36000 if cdeg in (0, 36000) else cdeg
     fix_type = int(est.health)
@@ -294,11 +301,19 @@ class AutopilotFeed:
     counted (``refused``), never sent; the origin counts as announced only once it went out, and
     :meth:`reset` (the autopilot rebooted: its EKF lost the origin) announces it again."""
 
-    def __init__(self, send, mode: str, target_system: int, satellites_visible: int = 10) -> None:
+    def __init__(self, send, mode: str, target_system: int, satellites_visible: int = 10, gps_id: int = 0,
+                 send_yaw: bool = True, withhold_vision_when_lost: bool = False) -> None:
         self._send = send
         self.mode = mode
         self.target_system = target_system
-        self.gps_config = GpsInputConfig(satellites_visible=satellites_visible)
+        self.gps_config = GpsInputConfig(satellites_visible=satellites_visible, gps_id=gps_id, send_yaw=send_yaw)
+        self.withhold_vision_when_lost = withhold_vision_when_lost
+        """ArduPilot ignores the covariance of VISION_POSITION_ESTIMATE / ODOMETRY (measured on 4.7
+        SITL: used at full weight at a 9-14 m sigma): with this, nothing is sent while the estimate is
+        LOST, and the first estimate after it bumps ``reset_counter`` (the position may have jumped)."""
+        self.withheld = 0
+        self._reset_offset = 0
+        self._was_withheld = False
         self.origin_sent = False
         self.sent = 0
         self.refused = 0
@@ -325,6 +340,14 @@ class AutopilotFeed:
             return
         if self.mode not in ("vision", "odometry"):
             return
+        if self.withhold_vision_when_lost and est.health is FixHealth.LOST:
+            self.withheld += 1
+            self._was_withheld = True
+            return
+        if self._was_withheld:
+            self._was_withheld = False
+            self._reset_offset += 1
+        reset_counter += self._reset_offset
         if not self.origin_sent:
             self.origin_sent = self._checked_send("SET_GPS_GLOBAL_ORIGIN", set_gps_global_origin_fields(
                 self.target_system, origin.lat_deg, origin.lon_deg, origin.alt_m, est.t_boot_us))

@@ -126,7 +126,17 @@ def test_bad_input_camera_unplugged_depth_nan_imu_link_down(scenario):
         assert app.estimator.counts["imu_nonfinite"] > 100
         vpe = run.rover.received["VISION_POSITION_ESTIMATE"]
         assert run.rover.received["SET_GPS_GLOBAL_ORIGIN"][0]["seq"] < vpe[0]["seq"]
-        assert check_stream([r for r in run.rover.stream() if r[0] < 16.0]) == []
+        # while the estimate is LOST (the camera away) nothing is sent: ArduPilot ignores the covariance
+        # of a vision estimate and would fuse it at full weight (measured on 4.7 SITL, issue #21)
+        stream = [r for r in run.rover.stream() if r[0] < 16.0]
+        t_vpe = [m["t_s"] for m in vpe if m["t_s"] < 16.0]
+        gaps = [(a, b) for a, b in zip(t_vpe, t_vpe[1:], strict=False) if b - a > 0.3]
+        assert app.output.withheld > 0 and len(gaps) == 1 and 11.0 <= gaps[0][0] and gaps[0][1] <= 16.0
+        a, b = gaps[0]
+        origin = [r for r in stream if r[1] == "SET_GPS_GLOBAL_ORIGIN"]
+        assert check_stream([r for r in stream if r[0] <= a]) == []
+        assert check_stream(origin + [r for r in stream if r[0] >= b and r[1] != "SET_GPS_GLOBAL_ORIGIN"]) == []
+        assert [m["reset_counter"] for m in vpe if m["t_s"] >= b][0] > vpe[0]["reset_counter"]  # the jump flagged
         assert any(m["t_s"] > 17.0 for m in vpe)  # sending again after the link came back
         all_vals = [v for m in vpe for v in [m["x"], m["y"], *m["covariance"]]]
         assert np.all(np.isfinite(all_vals))

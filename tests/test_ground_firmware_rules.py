@@ -1,0 +1,157 @@
+"""What the real ArduRover 4.7 firmware needs from the ground unit (issue #21, measured on SITL):
+a start that does not stay provisional while the vehicle stands and looks around, ``gps_id`` from
+the config, GPS_INPUT ``yaw`` not the camera head's, and no vision estimate at full weight once the
+estimate is lost (ArduPilot ignores its covariance)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+
+import numpy as np
+import pytest
+
+os.environ.setdefault("MAVLINK20", "1")
+
+from ground.camera import ImuSample  # noqa: E402
+from ground.config import load_ground_config  # noqa: E402
+from ground.estimator import GroundEstimator  # noqa: E402
+from ground.scene_fix import SceneFix  # noqa: E402
+from shared.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
+from shared.config import ConfigError  # noqa: E402
+from shared.geodesy import GeodeticOrigin  # noqa: E402
+
+
+def _imu(t0, n, gyro_z=0.0, dt=0.005):
+    out = []
+    for i in range(n):
+        out += [ImuSample(t0 + i * dt, "accel", (0.0, 0.0, -9.80665)),
+                ImuSample(t0 + i * dt, "gyro", (0.0, 0.0, gyro_z))]
+    return out
+
+
+def _estimator(*over) -> GroundEstimator:
+    return GroundEstimator(load_ground_config(None, ["vehicle.ground_alt_amsl_m=10.0", "vehicle.origin_lat_deg=32.06",
+                                                     "vehicle.origin_lon_deg=118.79", *over]))
+
+
+def _standing_pan(follow_gyro: bool, pan_rate=0.6, views=6):
+    """Provisional start on two fixes of one photo, then the camera pans while the vehicle stands
+    (odometer ~0) and each 0.1 s frame re-recognises the same photo: its heading follows the gyro
+    (``follow_gyro``) or stays put (a homography that does not see the rotation)."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    h0 = math.radians(35.0)
+    fix = SceneFix(1.25, np.array([2.0, 1.0]), np.eye(2) * 0.09, h0, math.radians(6.0), "eq8", "SC03", 2,
+                   ranges_m=(8.0,), reference_image="SC03_E_035.jpg")
+    est.add_scene_fix(fix, 1.25)
+    est.add_imu(_imu(1.25, 20), 1.35)
+    est.add_scene_fix(dataclasses.replace(fix, t_s=1.35), 1.35)
+    assert est.initialised and not est.confirmed
+    t, yaw = 1.35, h0
+    results = []
+    for _ in range(views):
+        est.add_imu(_imu(t + 0.005, 20, gyro_z=pan_rate), t + 0.1)
+        t, yaw = round(t + 0.1, 6), yaw + pan_rate * 0.1
+        est.add_forward_speed(0.02, 0.1)
+        view = dataclasses.replace(fix, t_s=t, heading_rad=yaw if follow_gyro else h0,
+                                   pos_ne_m=fix.pos_ne_m + 0.05, ranges_m=(8.01,))
+        results.append(est.add_scene_fix(view, t))
+    return est, results, t
+
+
+def test_standing_views_of_one_photo_that_follow_the_gyro_confirm_the_start():
+    est, results, t = _standing_pan(follow_gyro=True)
+    assert est.confirmed and est.counts["confirmed_standing"] == 1 and any(results)
+    e = est.estimate(t, 1.7e9)
+    assert e.health is FixHealth.HEALTHY  # a 3-D fix the autopilot can take, while standing
+
+
+def test_standing_views_whose_heading_does_not_follow_the_gyro_stay_provisional():
+    est, results, t = _standing_pan(follow_gyro=False)
+    assert not est.confirmed and not any(results)
+    assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED
+
+
+def test_one_view_standing_still_is_one_observation():
+    est, results, t = _standing_pan(follow_gyro=True, pan_rate=0.0, views=8)
+    assert not est.confirmed and est.counts["still_confirm_one_view"] >= 1
+    assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED
+
+
+def test_a_moving_vehicle_is_not_confirmed_by_one_photo():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    fix = SceneFix(1.25, np.array([2.0, 1.0]), np.eye(2) * 0.09, 0.6, math.radians(6.0), "eq8", "S", 2,
+                   ranges_m=(8.0,), reference_image="p.jpg")
+    est.add_scene_fix(fix, 1.25)
+    est.add_scene_fix(dataclasses.replace(fix, t_s=1.35), 1.35)
+    t = 1.35
+    for _ in range(6):
+        est.add_imu(_imu(t + 0.005, 20, gyro_z=0.6), t + 0.1)
+        t = round(t + 0.1, 6)
+        est.add_forward_speed(2.0, 0.1)  # driving
+        est.add_scene_fix(dataclasses.replace(fix, t_s=t), t)
+    assert not est.confirmed
+
+
+def _estimate(health=FixHealth.HEALTHY) -> PositionEstimate:
+    return PositionEstimate(1.74e9, 5_000_000, 32.0613, 118.7976, 10.0, (1.0, 2.0, 0.0), np.diag([0.3, 0.4, 0.25]),
+                            (1.5, -0.5, 0.0), np.eye(3) * 0.01, 0.0, 0.0, math.radians(100.0), 0.05, health)
+
+
+@pytest.mark.parametrize("gps_id", [0, 1])
+def test_gps_input_gps_id_comes_from_the_config(gps_id):
+    cfg = load_ground_config(None, [f"autopilot.gps_id={gps_id}"])
+    sent = []
+    AutopilotFeed(lambda n, f: sent.append((n, f)), "gps_input", 2, gps_id=cfg.autopilot.gps_id).publish(
+        _estimate(), None)
+    assert sent[0][1]["gps_id"] == gps_id
+
+
+def test_gps_id_beyond_two_receivers_is_refused():
+    with pytest.raises(ConfigError, match="gps_id"):
+        load_ground_config(None, ["autopilot.gps_id=2"])
+
+
+def test_the_ground_units_gps_input_yaw_is_unknown_not_the_camera_heads():
+    """The EKF's heading is the D435i head's (it pans at stops): GPS_INPUT yaw 0 = unknown."""
+    from ground.app import GroundApp
+
+    class _Link:
+        sent = []
+
+        def send(self, name, **fields):
+            self.sent.append((name, fields))
+
+        def poll(self):
+            return []
+
+        def close(self):
+            pass
+
+    link = _Link()
+    cfg = load_ground_config(None, ['camera.source="external"', 'partner.connection=""',
+                                    "vehicle.ground_alt_amsl_m=10"])
+    app = GroundApp(cfg, camera=object(), autopilot_link=link, recogniser=False)
+    app.output.publish(_estimate(), None)
+    g = [f for n, f in link.sent if n == "GPS_INPUT"][0]
+    assert g["yaw"] == 0 and g["fix_type"] == 3
+
+
+def test_vision_is_withheld_while_lost_and_resumes_with_a_reset():
+    sent = []
+    feed = AutopilotFeed(lambda n, f: sent.append((n, f)), "vision", 2, withhold_vision_when_lost=True)
+    o = GeodeticOrigin(32.06, 118.79, 10.0)
+    feed.publish(_estimate(), o, 0)
+    feed.publish(_estimate(FixHealth.LOST), o, 0)
+    feed.publish(_estimate(FixHealth.LOST), o, 0)
+    feed.publish(_estimate(FixHealth.DEGRADED), o, 0)
+    vpe = [f for n, f in sent if n == "VISION_POSITION_ESTIMATE"]
+    assert len(vpe) == 2 and feed.withheld == 2
+    assert vpe[0]["reset_counter"] == 0 and vpe[1]["reset_counter"] == 1  # the position may have jumped
+    # the companion's feed (default) is unchanged
+    sent.clear()
+    AutopilotFeed(lambda n, f: sent.append((n, f)), "vision", 1).publish(_estimate(FixHealth.LOST), o, 0)
+    assert [n for n, _ in sent] == ["SET_GPS_GLOBAL_ORIGIN", "VISION_POSITION_ESTIMATE"]
