@@ -128,7 +128,17 @@ def dask_client(scheduler: str | None = None, workers: int | None = None):
     n = max(1, int(workers or os.cpu_count() or 1))
     with LocalCluster(n_workers=n, threads_per_worker=1, processes=True, dashboard_address=None,
                       silence_logs=logging.ERROR) as cluster, Client(cluster) as client:
+        client.run(_one_thread)  # N workers on N cores: each worker's OpenCV and BLAS on one thread
         yield client
+
+
+def _one_thread() -> None:
+    import cv2
+
+    from shared.scenedb.threads import limit_blas_threads
+
+    cv2.setNumThreads(1)
+    limit_blas_threads(1)
 
 
 def extract_photos(

@@ -714,16 +714,20 @@ class Recogniser:
         linkage, two photos closer than ``same_place_radius_m`` being one place (a survey of
         overlapping photos is a chain: 2-16 m apart on a street walk, 9 m in an aerial survey, so
         every photo that sees what the frame sees joins the chain, whatever the chain's length).
+        Two photos farther apart are one place too when they pass the gate against each other
+        and lie within ``max_place_extent_m`` (overlapping views: neighbouring flight lines).
         The place of the photo with the most inliers is the fix. Another place is a rival only
-        when it lies farther than ``same_place_radius_m`` from every photo of the fix (that is,
-        well beyond the fix's claimed accuracy) and its best photo has more than 1 / ``margin_ratio``
+        when it is linked to no photo of the fix (so it lies well beyond the fix's claimed
+        accuracy) and its best photo has more than 1 / ``margin_ratio``
         of the best inliers, or when its inliers cover the same part of the frame as the best
         photo's (``MatchConfig.shared_sign_iou`` of their boxes: a view both places have, as the
         shared-sign rule of the sign path): then the frame is ``ambiguous``.
 
-        Position: the inlier-weighted mean of the place's photos (weights inliers **
-        ``weight_power``), better than the best photo's own coordinate when the frame lies between
-        survey photos; 1-sigma per axis from the weighted spread and ``sigma_floor_m``."""
+        Position: the frame's centre mapped through each photo's homography and fitted
+        pixel -> ground map where the photo has one (:meth:`_georef`, nadir surveys), else the
+        photos' own coordinates; averaged with weights inliers ** ``weight_power`` (better than the
+        best photo's coordinate when the frame lies between survey photos). 1-sigma per axis:
+        ``sqrt(sigma_floor_m ** 2 + (weighted spread + the maps' residual variance) / n_eff)``."""
         cfg, gate = self.config, self.config.frame
         common = {"n_query_keypoints": nq, "candidates": tuple(sorted(cands, key=lambda c: -c.n_inliers))}
         passing = sorted((c for c in cands if c.passed), key=lambda c: (c.n_inliers, c.spread), reverse=True)
