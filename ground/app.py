@@ -157,6 +157,9 @@ class GroundApp:
         self._fatal: Exception | None = None
         self._rejected_logged: set[str] = set()
         self.last_outcome = None
+        self._scene_async = False  # real time (run): frames handed to the scene thread
+        self._scene_cond = threading.Condition()
+        self._scene_slot = None
 
     # --- inputs ----------------------------------------------------------------------------------
     def _poll_links(self, now_s: float) -> None:
@@ -245,11 +248,38 @@ class GroundApp:
                     self.estimator.add_forward_speed(*speed)
             t, stages["odometry_s"] = time.perf_counter(), time.perf_counter() - t
         if self.fixer is not None and (self.frame_index - 1) % self.cfg.scene.every_n_frames == 0:
-            self._scene_fix(frame, now_s, stages)
+            if self._scene_async:  # real time: the scene thread takes it when free (newest wins)
+                with self.lock:
+                    snap = self.estimator.motion_snapshot()
+                with self._scene_cond:
+                    if self._scene_slot is not None:
+                        self.counts["scene_frames_superseded"] += 1
+                    self._scene_slot = (frame, now_s, snap)
+                    self._scene_cond.notify()
+            else:
+                self._scene_fix(frame, now_s, stages)
         stages["frame_total_s"] = time.perf_counter() - t_arrival
         self._pending_latency.append((t_arrival, stages))
 
-    def _scene_fix(self, frame, now_s: float, stages: dict) -> None:
+    def _scene_thread(self) -> None:
+        """Real time: the scene stages (detector, recogniser, ranging: the slow part) on the newest
+        frame handed over, beside the vision thread, which keeps feeding every frame's IMU and
+        odometer at the camera's rate. A fix made on an older frame is brought forward by what the
+        INS says the vehicle did meanwhile (:meth:`GroundEstimator.bring_forward`)."""
+        while not self._stop.is_set():
+            with self._scene_cond:
+                while self._scene_slot is None and not self._stop.is_set():
+                    self._scene_cond.wait(0.1)
+                if self._stop.is_set():
+                    return
+                frame, t_frame_s, snap = self._scene_slot
+                self._scene_slot = None
+            self.counts["scene_async"] += 1
+            self._scene_fix(frame, t_frame_s, {}, snap)
+
+    def _scene_fix(self, frame, now_s: float, stages: dict, snapshot=False) -> None:
+        """``snapshot``: False = inline (the EKF is at the frame's time); else the estimator's
+        motion snapshot at the frame (None: not initialised then), and the fix is brought forward."""
         with self.lock:
             est = self.estimator.estimate(now_s, self.unix.now())
             e = self.estimator.ekf
@@ -268,7 +298,11 @@ class GroundApp:
         t = time.perf_counter()
         with self.lock:
             if outcome.fix is not None:
-                self.estimator.add_scene_fix(outcome.fix, now_s)
+                if snapshot is False:
+                    self.estimator.add_scene_fix(outcome.fix, now_s)
+                else:
+                    self.estimator.add_scene_fix(self.estimator.bring_forward(outcome.fix, snapshot),
+                                                 self.clock.monotonic_s())
             elif outcome.heading_only is not None:
                 self.estimator.add_heading(*outcome.heading_only, key=outcome.reference_key, now_s=now_s)
         stages.update(detect_s=outcome.times.detect_s, recognise_s=outcome.times.recognise_s,
@@ -434,6 +468,11 @@ class GroundApp:
     def run(self, duration_s: float | None = None) -> None:
         """Run until :meth:`stop` (or ``duration_s``): vision in a thread, links and outputs here."""
         sys.setswitchinterval(min(sys.getswitchinterval(), 0.001))
+        scene = None
+        if self.fixer is not None:
+            self._scene_async = True
+            scene = threading.Thread(target=self._scene_thread, name="ground-scene", daemon=True)
+            scene.start()
         vision = threading.Thread(target=self._vision_thread, name="ground-vision", daemon=True)
         vision.start()
         t_end = None if duration_s is None else self.clock.monotonic_s() + duration_s
@@ -449,7 +488,12 @@ class GroundApp:
                 self._stop.wait(max(min(wake - self.clock.monotonic_s(), 0.005), 0.0))
         finally:
             self._stop.set()
+            with self._scene_cond:
+                self._scene_cond.notify_all()
             vision.join(timeout=5.0)
+            if scene is not None:
+                scene.join(timeout=5.0)
+            self._scene_async = False
         if self._fatal is not None:
             raise self._fatal
 

@@ -197,6 +197,7 @@ class GroundEstimator:
         self.confirmed = False
         """False while the EKF runs on fixes of one survey photo only (published as DEGRADED)."""
         self._init_keys: set = set()
+        self._starts = 0  # initialisations so far (a fix made before one is not brought past it)
         self._still_since_s: float | None = None  # process time since which the odometer says "standing"
         self._still_speeds: list = []  # the odometer's speeds since then
         self._still_fixes: list = []  # standing fixes of the start's photo: (now_s, pos, cov, heading, ranges)
@@ -381,6 +382,7 @@ class GroundEstimator:
         self.last_fix_s = now_s
         self._walk_t_s = now_s
         self._rejected.clear()
+        self._starts += 1
         self.confirmed = confirmed
         self._after_blind = False  # a fresh start: what it stands on is after the blind interval
         self._init_keys = set(keys)
@@ -390,6 +392,32 @@ class GroundEstimator:
                     f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
                     + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent fix "
                                             "agrees"))
+
+    def motion_snapshot(self):
+        """Where the state is now (a frame's time, its IMU fused): for :meth:`bring_forward`."""
+        if not self.ekf.initialised:
+            return None
+        return (self._starts, np.array(self.ekf.position_ne_m, float), float(self.ekf.yaw_rad),
+                np.array(self.ekf.P[0:2, 0:2], float))
+
+    def bring_forward(self, fix, snapshot):
+        """A scene fix made on an older frame (real time: the scene stages run beside the IMU) moved
+        to the state's time by the INS's displacement and heading change since ``snapshot``, its
+        covariance grown by what the position covariance grew meanwhile. Unchanged when the filter
+        was not running then or restarted since (nothing links the two times)."""
+        if snapshot is None or not self.ekf.initialised or snapshot[0] != self._starts:
+            self.counts["scene_fix_not_brought_forward"] += 1
+            return fix
+        from dataclasses import replace
+
+        _, pos0, yaw0, P0 = snapshot
+        d = np.array(self.ekf.position_ne_m, float) - pos0
+        growth = np.diag(np.maximum(np.diag(np.array(self.ekf.P[0:2, 0:2], float) - P0), 0.0))
+        heading = None if fix.heading_rad is None else \
+            float(fix.heading_rad + math.remainder(self.ekf.yaw_rad - yaw0, 2 * math.pi))
+        self.counts["scene_fix_brought_forward"] += 1
+        return replace(fix, pos_ne_m=np.asarray(fix.pos_ne_m, float) + d,
+                       cov_ne_m2=np.asarray(fix.cov_ne_m2, float) + growth, heading_rad=heading)
 
     def _walk_sigma_m(self, now_s: float) -> float:
         """Without IMU: how far the vehicle may have gone since the sigma last grew."""

@@ -122,8 +122,8 @@ def test_the_ground_units_gps_input_yaw_is_unknown_not_the_camera_heads():
     class _Link:
         sent = []
 
-        def send(self, name, **fields):
-            self.sent.append((name, fields))
+        def send(self, _msg, **fields):
+            self.sent.append((_msg, fields))
 
         def poll(self):
             return []
@@ -155,3 +155,86 @@ def test_vision_is_withheld_while_lost_and_resumes_with_a_reset():
     sent.clear()
     AutopilotFeed(lambda n, f: sent.append((n, f)), "vision", 1).publish(_estimate(FixHealth.LOST), o, 0)
     assert [n for n, _ in sent] == ["SET_GPS_GLOBAL_ORIGIN", "VISION_POSITION_ESTIMATE"]
+
+
+def test_a_fix_of_an_older_frame_is_brought_forward_by_the_ins():
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    fix = SceneFix(1.25, np.array([2.0, 1.0]), np.eye(2) * 0.09, 0.6, math.radians(6.0), "eq8", "S", 2,
+                   reference_image="p.jpg")
+    assert est.bring_forward(fix, est.motion_snapshot()) is fix  # not running: nothing to bring it by
+    est.add_scene_fix(fix, 1.25)
+    est.add_scene_fix(dataclasses.replace(fix, reference_image="q.jpg"), 1.25)
+    snap = est.motion_snapshot()
+    est.ekf._ekf.x[0:2, 0] += (0.8, -0.3)  # the INS moved meanwhile (as the IMU of the next frames would)
+    est.ekf._ekf.x[4, 0] += 0.05
+    moved = est.bring_forward(fix, snap)
+    assert moved.pos_ne_m == pytest.approx(fix.pos_ne_m + (0.8, -0.3)) and moved.heading_rad == pytest.approx(0.65)
+    assert np.all(np.diag(moved.cov_ne_m2) >= np.diag(fix.cov_ne_m2))
+    est._initialise(np.zeros(2), 1.0, 0.0, 0.1, 2.0, "a restart")
+    assert est.bring_forward(fix, snap) is fix  # a restart in between: the two times are not linked
+
+
+def test_in_real_time_slow_scene_stages_do_not_hold_up_the_imu_and_odometer():
+    """The scene stages run in their own thread on the newest frame: every frame still goes
+    through the IMU path (the issue measured 3.4 of 5 frames/s processed in real time)."""
+    import threading
+    import time
+
+    from ground.app import GroundApp
+    from ground.camera import Frame
+    from ground.scene_fix import FrameOutcome, StageTimes
+
+    class _Camera:
+        connected = True
+
+        def __init__(self):
+            self.t, self.delivered = 0.0, 0
+
+        def read(self, timeout_s):
+            time.sleep(0.02)
+            self.t += 0.02
+            self.delivered += 1
+            return Frame(self.t, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), 0.001, None,
+                         tuple(_imu(self.t - 0.02, 4)))
+
+        def close(self):
+            pass
+
+    class _SlowFixer:
+        counts: dict = {}
+
+        def __init__(self):
+            self.calls, self.threads = 0, set()
+
+        def process(self, frame, origin_for, prior, prior_sigma, heading):
+            self.calls += 1
+            self.threads.add(threading.current_thread().name)
+            time.sleep(0.2)
+            return FrameOutcome(None, "no_scene", StageTimes())
+
+    class _Link:
+        peers: dict = {}
+
+        def send(self, _msg, **fields):
+            pass
+
+        def send_heartbeat(self):
+            pass
+
+        def poll(self):
+            return []
+
+        def close(self):
+            pass
+
+    cfg = load_ground_config(None, ['camera.source="external"', 'partner.connection=""',
+                                    "vehicle.ground_alt_amsl_m=10", "ekf.depth_odometry=false"])
+    cam = _Camera()
+    app = GroundApp(cfg, camera=cam, autopilot_link=_Link(), recogniser=False)
+    app.fixer = _SlowFixer()
+    app.run(1.0)
+    app.close()
+    assert app.fixer.threads == {"ground-scene"}
+    assert app.counts["frames"] >= 4 * app.fixer.calls  # 20 ms frames vs 200 ms scene stages
+    assert app.counts["scene_frames_superseded"] > 0  # the scene thread always took the newest frame
