@@ -130,34 +130,68 @@ def _print_report(report, n_images: int, conf: float | None) -> None:
           f"{report.map50:6.3f} {report.map50_95:8.3f}")
 
 
+def _print_side_by_side(rows: list[tuple[str, object, int]]) -> None:
+    """One table, a column block per evaluated set: n, conf, P, R, F1, mAP50 per class."""
+    names = list(rows[0][1].per_class)
+    w = 34
+    print(f"{'':<16} " + " | ".join(f"{label[:w]:^{w}}" for label, _r, _n in rows))
+    sub = f"{'n':>4} {'conf':>5} {'P':>5} {'R':>5} {'F1':>5} {'mAP50':>5}"
+    print(f"{'class':<16} " + " | ".join(f"{sub:>{w}}" for _ in rows))
+    for name in names:
+        cells = []
+        for _label, rep, _n in rows:
+            m = rep.per_class[name]
+            cell = (f"{m['n_true']:>4} {m.get('conf', 0):5.3f} {m['precision']:5.3f} {m['recall']:5.3f} "
+                    f"{m['f1']:5.3f} {m['map50']:5.3f}") if m["n_true"] else f"{'-':>4}"
+            cells.append(f"{cell:>{w}}")
+        print(f"{name:<16} " + " | ".join(cells))
+    print(f"{'images':<16} " + " | ".join(f"{n:>{w}}" for _label, _r, n in rows))
+
+
 def _cmd_eval(args: argparse.Namespace) -> int:
     from shared.detector.backends import load_detector
     from shared.detector.data import check_images, load_data_yaml, load_split
     from shared.detector.evaluation import evaluate_samples
 
-    spec = load_data_yaml(args.data)
-    split = args.split or ("test" if "test" in spec.splits else "val")
-    samples = load_split(spec, split)
-    check_images(samples)
+    datas = args.data if isinstance(args.data, list) else [args.data]
     names = [n.strip() for n in args.names.split(",")] if args.names else None
-    det = load_detector(args.model, class_names=names or spec.names, threads=args.threads)
-    if list(det.class_names) != list(spec.names):
-        print(f"scenefix-detector: the model's classes {list(det.class_names)} differ from {spec.yaml_path}'s "
-              f"{spec.names}", file=sys.stderr)
-        return 2
-    report, images = evaluate_samples(det, samples, spec.names, conf_threshold=args.conf,
-                                      progress=not args.json and sys.stderr.isatty())
-    if args.plots:
-        from shared.detector.plots import write_plots
+    det = None
+    rows, results = [], []
+    for data in datas:
+        spec = load_data_yaml(data)
+        split = args.split or ("test" if "test" in spec.splits else "val")
+        samples = load_split(spec, split)
+        check_images(samples)
+        if det is None:
+            det = load_detector(args.model, class_names=names or spec.names, threads=args.threads)
+            if args.tile:
+                from shared.detector.tiling import TiledDetector
 
-        paths = write_plots(images, spec.names, args.plots, title=f"({Path(args.model).name}, {split})")
-        if not args.json:
-            print("plots: " + ", ".join(map(str, paths)))
+                det = TiledDetector(det)
+        if list(det.class_names) != list(spec.names):
+            print(f"scenefix-detector: the model's classes {list(det.class_names)} differ from {spec.yaml_path}'s "
+                  f"{spec.names}", file=sys.stderr)
+            return 2
+        report, images = evaluate_samples(det, samples, spec.names, conf_threshold=args.conf,
+                                          progress=not args.json and sys.stderr.isatty())
+        if args.plots:
+            from shared.detector.plots import write_plots
+
+            pdir = Path(args.plots) / Path(data).stem if len(datas) > 1 else args.plots
+            paths = write_plots(images, spec.names, pdir, title=f"({Path(args.model).name}, {split})")
+            if not args.json:
+                print("plots: " + ", ".join(map(str, paths)))
+        rows.append((f"{Path(data).stem} ({split})", report, len(images)))
+        results.append({"data": str(data), "split": split, "images": len(images), **report.to_dict()})
+        if not args.json and len(datas) == 1:
+            print(f"model {args.model} ({det.backend}), {spec.yaml_path} split {split}")
+            _print_report(report, len(images), args.conf)
     if args.json:
-        print(json.dumps(report.to_dict()))
-    else:
-        print(f"model {args.model} ({det.backend}), {spec.yaml_path} split {split}")
-        _print_report(report, len(images), args.conf)
+        print(json.dumps(rows[0][1].to_dict() if len(datas) == 1 else {"model": str(args.model), "sets": results}))
+    elif len(datas) > 1:
+        print(f"model {args.model} ({det.backend}); conf: "
+              f"{args.conf if args.conf is not None else 'the model thresholds'}")
+        _print_side_by_side(rows)
     return 0
 
 
@@ -168,7 +202,7 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     spec = load_data_yaml(args.data)
     samples = load_split(spec, args.split)
     check_images(samples)
-    cal = calibrate_checkpoint(args.model, samples, args.out, args.min_side)
+    cal = calibrate_checkpoint(args.model, samples, args.out, args.min_side, tile=args.tile)
     print(f"{args.out or args.model}: confidence thresholds from the F1 peak on {len(samples)} {args.split} images: "
           + ", ".join(f"{k} {c:.3f} (F1 {f:.3f})" for k, (c, f) in cal.items()))
     return 0
@@ -197,6 +231,10 @@ def _cmd_predict(args: argparse.Namespace) -> int:
         return 2
     names = [n.strip() for n in args.names.split(",")] if args.names else None
     det = load_detector(args.model, class_names=names, threads=args.threads)
+    if args.tile:
+        from shared.detector.tiling import TiledDetector
+
+        det = TiledDetector(det)
     out = Path(args.out) if args.out else None
     if out:
         out.mkdir(parents=True, exist_ok=True)
@@ -296,6 +334,9 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--min-side", type=_min_side, default=None, metavar="CLASS=PX[,CLASS=PX]",
                     help="first replace the model's minimum box sides (px per 640 px of frame width; detections "
                          "smaller are dropped), e.g. a little under the labels' rule to absorb box-size error")
+    ca.add_argument("--tile", action="store_true",
+                    help="frames larger than the network input: the whole frame plus overlapping native-resolution "
+                         "tiles, merged by NMS (small signs keep their pixels; about 7 passes for 1360x800)")
     ca.set_defaults(func=_cmd_calibrate)
 
     ev = sub.add_parser(
@@ -304,13 +345,17 @@ def build_parser() -> argparse.ArgumentParser:
                     "the test split of data.yaml (val if there is none) and report P/R/F1 at --conf and "
                     "mAP@0.5, mAP@0.5:0.95 per class; --plots writes F1-vs-confidence and PR curves.")
     ev.add_argument("--model", required=True, help="model.pt or model.onnx")
-    ev.add_argument("--data", required=True, help="data.yaml")
+    ev.add_argument("--data", required=True, action="append",
+                    help="data.yaml; repeat it for several sets (real and simulator) in one side-by-side table")
     ev.add_argument("--split", choices=("train", "val", "test"), default=None, help="split (default test, else val)")
     ev.add_argument("--conf", type=float, default=None,
                     help="confidence threshold for P/R/F1 (default: the model's per-class thresholds, else 0.25)")
     ev.add_argument("--plots", default=None, metavar="DIR", help="write f1_confidence.png and pr_curve.png here")
     ev.add_argument("--names", default=None, help="class names for a YOLOv8 export without names metadata")
     ev.add_argument("--threads", type=int, default=None, help="inference threads (default: all cores)")
+    ev.add_argument("--tile", action="store_true",
+                    help="frames larger than the network input: the whole frame plus overlapping native-resolution "
+                         "tiles, merged by NMS (small signs keep their pixels; about 7 passes for 1360x800)")
     ev.add_argument("--json", action="store_true",
                     help="one JSON object: precision, recall, f1, map50, map50_95, per_class")
     ev.set_defaults(func=_cmd_eval)
@@ -351,6 +396,9 @@ def build_parser() -> argparse.ArgumentParser:
     pr.add_argument("--iou", type=float, default=0.5, help="NMS IoU threshold (default 0.5)")
     pr.add_argument("--names", default=None, help="class names for a YOLOv8 export without names metadata")
     pr.add_argument("--threads", type=int, default=None, help="inference threads (default: all cores)")
+    pr.add_argument("--tile", action="store_true",
+                    help="frames larger than the network input: the whole frame plus overlapping native-resolution "
+                         "tiles, merged by NMS (small signs keep their pixels; about 7 passes for 1360x800)")
     pr.set_defaults(func=_cmd_predict)
     return parser
 

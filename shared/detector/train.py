@@ -169,11 +169,14 @@ def epoch_order(rng: np.random.Generator, factors: np.ndarray) -> np.ndarray:
     return rng.permutation(np.repeat(np.arange(len(factors)), reps))
 
 
-def calibrate_checkpoint(path, samples: list[Sample], out=None, min_side: dict | None = None) -> dict:
+def calibrate_checkpoint(path, samples: list[Sample], out=None, min_side: dict | None = None,
+                         tile: bool = False) -> dict:
     """Choose each class's confidence threshold where its F1 peaks on ``samples`` (validation
     data, never the test set) and store the thresholds in the checkpoint's metadata (``out``,
     default in place), so that ``detect()`` uses them by default; ``min_side`` first replaces the
-    model's minimum box sides (``ModelMeta.min_side_per_640_px``). Returns ``{class: (conf, f1)}``."""
+    model's minimum box sides (``ModelMeta.min_side_per_640_px``); ``tile``: frames larger than the
+    input are run as :class:`shared.detector.tiling.TiledDetector` does (as ``eval --tile`` will).
+    Returns ``{class: (conf, f1)}``."""
     from shared.detector.evaluation import best_f1_thresholds, predict_samples
     from shared.detector.model import load_checkpoint
 
@@ -183,11 +186,17 @@ def calibrate_checkpoint(path, samples: list[Sample], out=None, min_side: dict |
         if unknown:
             raise CheckpointError(f"{path}: min_side names {unknown}, which are not its classes {meta.class_names}")
         meta = dataclasses.replace(meta, min_side_per_640_px={k: float(v) for k, v in min_side.items()})
-    images = predict_samples(TorchDetector(model, meta), samples)
+    det = TorchDetector(model, meta)
+    if tile:
+        from shared.detector.tiling import TiledDetector
+
+        det = TiledDetector(det)
+    images = predict_samples(det, samples)
     cal = best_f1_thresholds(images, meta.class_names)
     meta = dataclasses.replace(meta, conf_thresholds={k: c for k, (c, _f) in cal.items()})
     extra = dict(extra)
-    extra["calibration"] = {"images": len(samples), "f1_peak": {k: [c, round(f, 4)] for k, (c, f) in cal.items()}}
+    extra["calibration"] = {"images": len(samples), "tiled": bool(tile),
+                            "f1_peak": {k: [c, round(f, 4)] for k, (c, f) in cal.items()}}
     save_checkpoint(out or path, model, meta, extra)
     return cal
 
