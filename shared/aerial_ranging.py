@@ -267,8 +267,12 @@ def aerial_range_m_from_outline(outline_px, intrinsics: CameraIntrinsics, R_ned_
     area = _poly_area_px2(q)
     if min(p_w, p_h) < 1e-6 or math.sqrt(area) < min_size_px:
         raise NoAerialSolution(f"sign outline too small ({p_w:.1f} x {p_h:.1f} px, need sqrt(area) >= {min_size_px})")
-    z_w = width_m * f_px / p_w  # Eq. 10 per dimension
-    z_h = height_m * f_px / p_h
+    # Eq. 10 per dimension: S * f / p is the sign's depth along the optical axis (its image scale
+    # is f / z for a sign parallel to the image plane); the range along the line of sight to its
+    # centre is that depth / cos(angle off the axis) = z / ray_cam[2] (6 % more at 20 deg off axis)
+    off_axis = float(ray_cam[2])
+    z_w = width_m * f_px / p_w / off_axis
+    z_h = height_m * f_px / p_h / off_axis
     if normal_ned is None:
         z = min(z_w, z_h)
         return AerialRange(float(z), ray, centre, float(p_w if z_w <= z_h else p_h), None, depression,

@@ -193,6 +193,22 @@ def _square_outline(u=640.0, v=500.0, half=30.0):
     return np.array([[u - half, v - half], [u + half, v - half], [u + half, v + half], [u - half, v + half]])
 
 
+@pytest.mark.parametrize("off_axis_deg", [0.0, 10.0, 20.0, 30.0])
+def test_eq10_without_a_normal_returns_the_slant_range_off_axis(off_axis_deg):
+    """Closed form: a 2 x 2 m sign parallel to the image plane at depth z and off_axis_deg from the
+    optical axis images at exactly 2 f / z px; its range along the line of sight is
+    z / cos(off_axis) (issue 20: the fallback used to return z, 6 % short at 20 deg)."""
+    z = 30.0
+    x = z * math.tan(math.radians(off_axis_deg))
+    corners_cam = np.array([[x - 1, -1, z], [x + 1, -1, z], [x + 1, 1, z], [x - 1, 1, z]])  # TL TR BR BL
+    uv = np.column_stack([INTR.fx_px * corners_cam[:, 0] / z + INTR.cx_px,
+                          INTR.fy_px * corners_cam[:, 1] / z + INTR.cy_px])
+    R = R_ned_from_camera(0.0, math.radians(-45.0))
+    r = aerial_range_m_from_outline(uv, INTR, R, 2.0, 2.0)
+    assert r.method == "less_foreshortened"
+    assert r.range_m == pytest.approx(math.hypot(x, z), rel=2e-3)
+
+
 def test_line_of_sight_at_or_above_the_horizon_has_no_solution():
     for pitch_deg in (0.0, 10.0):
         R = R_ned_from_camera(0.0, math.radians(pitch_deg))
