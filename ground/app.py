@@ -55,13 +55,15 @@ def _build_recogniser(scene_cfg):
         log.warning("scene.database is empty: no scene fixes, only the UAV's cross fixes")
         return None
     from shared.scenedb.features import FeatureConfig
-    from shared.scenedb.recognise import Recogniser, RecogniserConfig
+    from shared.scenedb.recognise import RecogniserConfig
+    from shared.scenedb.tiles import open_recogniser
 
     # the recogniser's own resolutions: retrieval at the database's 320 px, matching on the 640x480 frame
     # (or on upsampled detector box crops)
     rc = RecogniserConfig(features=FeatureConfig(max_keypoints=scene_cfg.max_keypoints),
                           box_fallback_whole_frame=scene_cfg.whole_frame_fallback)
-    return Recogniser(scene_cfg.database, rc)
+    # a tiled database: a window of tiles around the estimate, swapped in the background
+    return open_recogniser(scene_cfg.database, rc, window_radius_m=scene_cfg.tile_window_m or None)
 
 
 class UnixTime:

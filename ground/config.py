@@ -103,6 +103,10 @@ class SceneConfig:
     instead of 48-51 ms (benchmarks/README_scenedb.md)."""
     geofence_radius_m: float = 80.0
     """Only scenes within this distance of the estimate (plus its uncertainty) are searched; 0 = off."""
+    tile_window_m: float = 600.0
+    """A tiled ``database`` (a folder from ``scenefix-db build --tiles``): the tiles within this
+    distance of the estimate stay loaded, swapped in the background as the vehicle moves; with no
+    estimate yet every tile is loaded. 0 = load every tile once (no window)."""
     every_n_frames: int = 1
     depth_window_px: int = 7
     min_depth_m: float = 0.3
@@ -145,6 +149,9 @@ class SceneConfig:
             raise ValueError("max_keypoints must be >= 50")
         if self.geofence_radius_m < 0:
             raise ValueError("geofence_radius_m must be >= 0 (0 = off)")
+        if self.tile_window_m < 0 or (0 < self.tile_window_m < self.geofence_radius_m):
+            raise ValueError("tile_window_m must be 0 (off) or >= geofence_radius_m (the window must hold the "
+                             "geofence)")
         if self.every_n_frames < 1:
             raise ValueError("every_n_frames must be >= 1")
         if self.depth_window_px < 1 or self.depth_window_px % 2 == 0:
