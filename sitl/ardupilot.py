@@ -394,14 +394,17 @@ def rover_defaults(bin_dir: Path) -> list[Path]:
 def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
                   scenario_dir: str | os.PathLike | None = None, duration_s: float = 60.0, seed: int = 0,
                   ground_fps: float = 5.0, speedup: float = 10.0, overrides=(), uav_fixes: bool = True,
-                  progress: bool = False) -> dict:
+                  preroll_s: float = 30.0, progress: bool = False) -> dict:
     """The truth-driven ArduRover run into folder ``out``; returns the evaluate record with the
     ``autopilot_*`` keys (:func:`sitl.evaluate.evaluate_run`). ``scenario_dir``: an existing
     scenario (else one is generated into ``out/scenario`` with ``duration_s``, ``seed``,
     ``ground_fps``); ``speedup``: SITL's pacing limit (the lock-step means it never runs ahead of
     the ground process); ``overrides``: ground config ``section.key=value``; ``uav_fixes``: the UAV
     companion's CAMERA_TRACKING_GEO_STATUS (:class:`sitl.ground_loop.UavEmulator`, the scheme's
-    partner: truth + a ~1-2 m slowly varying error) on the partner link, as in the demo."""
+    partner: truth + a ~1-2 m slowly varying error) on the partner link, as in the demo;
+    ``preroll_s``: the firmware runs this long (physics time, the vehicle standing where the scenario
+    starts) before the ground process starts, as a rover powered up before it drives: EKF3 learns its
+    gyro biases meanwhile (it uses a GPS only then; from a cold boot that took ~50 s here)."""
     from ground.app import GroundApp
     from ground.config import load_ground_config
     from ground.sources import ScenarioCamera
@@ -485,11 +488,15 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
                 if t < next_ground:
                     continue
                 next_ground = t + 0.05
-                if f"SERIAL1 on TCP port {sitl.port(1)}" not in sitl.console():
+                monitor.poll(t - preroll_s)  # before the scenario: negative scenario time
+                if t >= next_hb:
+                    next_hb += 1.0
+                    monitor.heartbeat()
+                if t < preroll_s or f"SERIAL1 on TCP port {sitl.port(1)}" not in sitl.console():
                     continue
                 physics.t0_ground_s = t
                 app = start_ground()
-                next_ground = 0.0
+                next_ground = next_hb = 0.0
             t = t - physics.t0_ground_s
             if t + 1e-9 >= next_ground:
                 next_ground = round(next_ground + 0.01, 6)
@@ -535,6 +542,7 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
            "vehicles": {"ground": {"autopilot_tlog": "ground_autopilot.tlog"}},
            "ardupilot": {"ground": {"tlog": "ground_ardupilot.tlog", "binary": str(bins / "ardurover"),
                                     "mode": "truth-driven (JSON physics)", "speedup": speedup,
+                                    "preroll_s": preroll_s,
                                     "params": [str(p) for p in rover_defaults(bins)], "extra_params": ROVER_PARAMS}},
            "uav_fixes": uav_fixes, "thresholds": {}, "summary": summary}
     (out / "run.json").write_text(json.dumps(run, indent=1))
@@ -548,7 +556,7 @@ def cmd_ardupilot(args, out) -> int:
     try:
         result = run_ardupilot(args.out, args.ardupilot_bin, args.scenario, args.duration_s, args.seed,
                                args.ground_fps, args.speedup, args.set, uav_fixes=not args.no_uav,
-                               progress=not args.json)
+                               preroll_s=args.preroll_s, progress=not args.json)
     except FileNotFoundError as exc:
         import sys
 

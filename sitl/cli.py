@@ -144,6 +144,8 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
 
     if not args.speedup > 0:
         args.parser.error(f"--speedup must be > 0, got {args.speedup}")
+    if not args.preroll_s >= 0:
+        args.parser.error(f"--preroll-s must be >= 0, got {args.preroll_s}")
     return cmd_ardupilot(args, sys.stdout)
 
 
@@ -162,6 +164,9 @@ def add_ardupilot_arguments(p) -> None:
     p.add_argument("--speedup", type=float, default=10.0,
                    help="SITL's pacing limit (lock-step: it never runs ahead of the ground process; default 10)")
     p.add_argument("--no-uav", action="store_true", help="no UAV cross fixes on the partner link (scene fixes only)")
+    p.add_argument("--preroll-s", type=float, default=30.0,
+                   help="the firmware runs this long (simulated s, standing) before the ground process starts, "
+                        "as a rover powered up before it drives: its EKF learns its gyro biases (default 30)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
                    help="ground config override, repeatable")
     p.add_argument("--json", action="store_true",

@@ -22,8 +22,10 @@ BIN = find_ardupilot_bin()
 needs_sitl = pytest.mark.skipif(
     BIN is None, reason="ArduPilot SITL binaries not found (../shared/tools/ardupilot-sitl/bin or "
                         "$SCENEFIX_ARDUPILOT_BIN): the real-firmware tests need them")
-DURATION_S = 66.0
-"""The street scenario's vehicle drives 37-60 s; ArduRover's EKF3 took our stream at 53-54 s (measured)."""
+DURATION_S = 40.0
+"""The street scenario's vehicle stands 0-7 s, drives 7-30 s, stands 30-37 s. After a 30 s pre-roll (the
+firmware booted and standing, as a rover powered up before it drives) ArduRover's EKF3 took our stream
+19.3 s into the scenario (measured), 10 s after our first fix_type 3 (its GPS-alignment delay)."""
 
 
 def test_ekf_acceptance_is_pos_horiz_abs_without_const_pos_mode():
@@ -81,7 +83,7 @@ def test_ardurovers_ekf3_accepts_scenefix_ground_and_keeps_it_while_moving(sitl_
     g = result["ground"]
     assert g["autopilot_accepted"], json.dumps(json.loads((out / "run.json").read_text())["summary"])[:3000]
     accept_s = g["autopilot_accept_s"]
-    assert accept_s < 60.0 - 2.0  # while it still drives
+    assert accept_s < 30.0 - 3.0  # while it still drives
     # the firmware's own position while it uses ours, against the truth (ArduPilot's autotest asks 25 m)
     assert g["autopilot_median_error_m"] < 3.0
     # kept: every EKF report after the acceptance still accepts, and the vehicle was moving then
