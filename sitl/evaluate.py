@@ -46,6 +46,9 @@ VEHICLES = ("ground", "uav")
 METRIC_KEYS = ("median_error_m", "p95_error_m", "max_error_m", "fix_share")
 ESTIMATE_TYPES = ("GPS_INPUT", "VISION_POSITION_ESTIMATE", "ODOMETRY", "SET_GPS_GLOBAL_ORIGIN")
 AUTOPILOT_KEYS = ("autopilot_accepted", "autopilot_accept_s", "autopilot_median_error_m")
+ACCURACY_KEYS = ("error_over_accuracy_median", "beyond_2x_accuracy_share")
+"""Honesty of the claimed accuracy: every GPS_INPUT with fix_type >= 3 against the truth at its own
+time_usec, error / horiz_accuracy (a consistent 2-D estimator: median ~0.83, ~2 % beyond 2x)."""
 FIRMWARE_TYPES = ("EKF_STATUS_REPORT", "GLOBAL_POSITION_INT")
 EKF_POS_HORIZ_ABS = 16
 EKF_CONST_POS_MODE = 128
@@ -171,6 +174,27 @@ def vehicle_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTr
     return m, t, err
 
 
+def accuracy_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTrack, epoch_us: float,
+                     t0_s: float, t1_s: float) -> dict:
+    """:data:`ACCURACY_KEYS` of one vehicle (None without a 3-D GPS_INPUT in [t0, t1]), and
+    ``n_accuracy``: how many were compared. The truth is taken at each message's time_usec (its
+    time of validity), not at its arrival."""
+    ratios = []
+    for t, kind, f in stream:
+        if kind != "GPS_INPUT" or f["fix_type"] < 3 or not t0_s <= t <= t1_s:
+            continue
+        acc = float(f.get("horiz_accuracy", 0.0))
+        if not acc > 0:
+            continue
+        t_valid = f["time_usec"] * 1e-6 - epoch_us * 1e-6
+        ned = ned_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)
+        ratios.append(float(np.hypot(*(ned[:2] - truth.at(vehicle, t_valid)))) / acc)
+    r = np.asarray(ratios, float)
+    return {"error_over_accuracy_median": float(np.median(r)) if r.size else None,
+            "beyond_2x_accuracy_share": float((r > 2.0).mean()) if r.size else None,
+            "n_accuracy": int(r.size)}
+
+
 def autopilot_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTrack, t0_s: float,
                       t1_s: float) -> dict:
     """The firmware's own view (see the module notes): acceptance by its EKF and the error of its
@@ -223,6 +247,7 @@ def evaluate_run(run_dir: str | Path) -> dict:
             continue
         stream = read_tlog(run_dir / spec["autopilot_tlog"], epoch_us)
         metrics, _, _ = vehicle_metrics(vehicle, stream, origin, truth, t0, t1)
+        metrics.update(accuracy_metrics(vehicle, stream, origin, truth, epoch_us, t0, t1))
         out[vehicle] = metrics
         violations = check_stream(stream)
         out["conformance"][vehicle] = not violations
@@ -263,8 +288,8 @@ def broken_thresholds(result: dict, thresholds: dict) -> list[str]:
 def json_record(result: dict) -> dict:
     """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys (+ the ``autopilot_*``
     keys of a run on the real firmware), ``conformance``."""
-    rec = {v: {k: result[v][k] for k in METRIC_KEYS + AUTOPILOT_KEYS + ("autopilot_kept_share",) if k in result[v]}
-           for v in VEHICLES if v in result}
+    keys = METRIC_KEYS + ACCURACY_KEYS + AUTOPILOT_KEYS + ("autopilot_kept_share",)
+    rec = {v: {k: result[v][k] for k in keys if k in result[v]} for v in VEHICLES if v in result}
     rec["conformance"] = dict(result["conformance"])
     return rec
 
@@ -281,6 +306,12 @@ def format_table(result: dict) -> str:
         lines.append(f"{v:<8} {f(m['median_error_m']):>9} {f(m['p95_error_m']):>8} {f(m['max_error_m']):>8} "
                      f"{f(m['fix_share'], '{:.1%}'):>10} {m['n_estimates']:>6}  "
                      f"{'ok' if result['conformance'][v] else 'FAIL: ' + '; '.join(result['violations'][v][:3])}")
+    for v in VEHICLES:
+        m = result.get(v, {})
+        if m.get("error_over_accuracy_median") is not None:
+            lines.append(f"{v}: error / claimed horiz_accuracy median {m['error_over_accuracy_median']:.2f}, "
+                         f"{m['beyond_2x_accuracy_share']:.1%} beyond 2x (of {m['n_accuracy']} 3-D fixes; a consistent "
+                         "estimator: ~0.83 and ~2 %)")
     for v in VEHICLES:
         m = result.get(v, {})
         if "autopilot_accepted" not in m:

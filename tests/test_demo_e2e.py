@@ -52,7 +52,8 @@ def test_evaluate_cli_json_contract(demo_dir, capsys):
     assert rc == 0
     assert set(rec) == {"ground", "uav", "conformance"}
     for v in VEHICLES:
-        assert set(rec[v]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share"}
+        assert set(rec[v]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share",
+                               "error_over_accuracy_median", "beyond_2x_accuracy_share"}
     assert rec["conformance"] == {"ground": True, "uav": True}
 
 

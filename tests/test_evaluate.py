@@ -86,7 +86,13 @@ def test_errors_fix_share_and_conformance_from_recorded_streams(tmp_path):
     assert res["thresholds_broken"] == []
     rec = json_record(res)
     assert set(rec) == {"ground", "uav", "conformance"}
-    assert set(rec["ground"]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share"}
+    assert set(rec["ground"]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share",
+                                  "error_over_accuracy_median", "beyond_2x_accuracy_share"}
+    # hand-worked: 0.5 m off against a claimed DRMS of sqrt(0.25 + 0.25) = 0.707 m; the UAV sends
+    # vision estimates only (no claimed accuracy to check)
+    assert rec["ground"]["error_over_accuracy_median"] == pytest.approx(0.5 / np.sqrt(0.5), abs=0.02)
+    assert rec["ground"]["beyond_2x_accuracy_share"] == 0.0
+    assert rec["uav"]["error_over_accuracy_median"] is None
     files = write_report(tmp_path, res)
     assert {p.name for p in files} >= {"map.png", "errors.png", "report.html"}
     assert "0.50" in (tmp_path / "report.html").read_text()
@@ -97,6 +103,9 @@ def test_thresholds_broken_are_named(tmp_path):
         "ground": {"median_error_m": 1.0, "fix_share": 0.99}, "uav": {"fix_share": 0.99}, "conformance": True}))
     broken = res["thresholds_broken"]
     assert any(b.startswith("ground.median_error_m = 2.99") for b in broken)
+    # 3 m off against 0.707 m claimed: every fix beyond 2x its claim (the honesty figures say so)
+    assert res["ground"]["beyond_2x_accuracy_share"] == 1.0
+    assert res["ground"]["error_over_accuracy_median"] == pytest.approx(3.0 / np.sqrt(0.5), abs=0.05)
     assert any(b.startswith("uav.fix_share") for b in broken)
     assert any(b.startswith("conformance: uav") for b in broken)  # a 1 s stall while streaming
     assert not any(b.startswith("ground.fix_share") for b in broken)
