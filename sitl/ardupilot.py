@@ -546,7 +546,71 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
                                     "params": [str(p) for p in rover_defaults(bins)], "extra_params": ROVER_PARAMS}},
            "uav_fixes": uav_fixes, "thresholds": {}, "summary": summary}
     (out / "run.json").write_text(json.dumps(run, indent=1))
-    return evaluate_run(out)
+    result = evaluate_run(out)
+    try:
+        plot_run(out)
+    except ImportError:  # matplotlib is the report extra
+        log.info("matplotlib not installed: no ardupilot.png")
+    return result
+
+
+def plot_run(run_dir: str | os.PathLike) -> Path:
+    """``RUN_DIR/ardupilot.png``: the truth, what we sent (GPS_INPUT, by fix type) and the autopilot's
+    own track (GLOBAL_POSITION_INT) on the map, and both errors over time with the EKF's acceptance."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from shared.geodesy import ned_from_geodetic
+    from sitl.evaluate import FIRMWARE_TYPES, load_run, read_tlog, read_truth
+
+    run_dir = Path(run_dir)
+    run = load_run(run_dir)
+    origin, epoch_us, truth = read_truth(run_dir / run["scenario_dir"])
+    t0, t1 = float(run["t_start_s"]), float(run["t_end_s"])
+    sent = [(t, f) for t, k, f in read_tlog(run_dir / run["vehicles"]["ground"]["autopilot_tlog"], epoch_us,
+                                            ("GPS_INPUT",)) if t0 <= t <= t1]
+    fw = read_tlog(run_dir / run["ardupilot"]["ground"]["tlog"], epoch_us, FIRMWARE_TYPES)
+
+    def ne(f):
+        return ned_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)[:2]
+
+    ours = np.array([[t, *ne(f), f["fix_type"]] for t, f in sent]).reshape(-1, 4)
+    # lat = lon = 0 until the firmware has a position at all
+    ap = np.array([[t, *ne(f)] for t, k, f in fw if k == "GLOBAL_POSITION_INT" and t0 <= t <= t1
+                   and (f["lat"] or f["lon"])]).reshape(-1, 3)
+    acc = [(t, ekf_accepts(int(f["flags"]))) for t, k, f in fw if k == "EKF_STATUS_REPORT" and t0 <= t <= t1]
+    sel = (truth.t_s >= t0) & (truth.t_s <= t1)
+    fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))
+    ax1.plot(truth.ground_ne_m[sel, 1], truth.ground_ne_m[sel, 0], "k-", lw=2, label="truth")
+    for ft, colour in ((3, "tab:green"), (2, "tab:orange"), (1, "tab:red")):
+        m = ours[:, 3] == ft
+        if m.any():
+            ax1.plot(ours[m, 2], ours[m, 1], ".", ms=2, color=colour, label=f"scenefix GPS_INPUT fix_type {ft}")
+    if len(ap):
+        ax1.plot(ap[:, 2], ap[:, 1], "-", color="tab:blue", lw=1, label="ArduRover GLOBAL_POSITION_INT")
+    ax1.set_xlabel("East (m)")
+    ax1.set_ylabel("North (m)")
+    ax1.axis("equal")
+    ax1.legend(loc="best", fontsize=8)
+    ax1.set_title("truth, our feed and the autopilot's own track")
+    for arr, label, colour in ((ours[:, :3], "scenefix GPS_INPUT", "tab:green"), (ap, "ArduRover", "tab:blue")):
+        if len(arr):
+            err = [float(np.hypot(*(arr[i, 1:3] - truth.at("ground", arr[i, 0])))) for i in range(len(arr))]
+            ax2.plot(arr[:, 0], err, "-", lw=1, color=colour, label=label)
+    first = next((t for t, ok in acc if ok), None)
+    if first is not None:
+        ax2.axvline(first, color="k", ls="--", lw=1, label=f"EKF3 uses our position ({first:.1f} s)")
+    ax2.set_ylim(0, 10)
+    ax2.set_xlabel("scenario time (s)")
+    ax2.set_ylabel("horizontal error vs truth (m)")
+    ax2.legend(loc="best", fontsize=8)
+    fig.tight_layout()
+    path = run_dir / "ardupilot.png"
+    fig.savefig(path, dpi=100, metadata={"Software": None})
+    plt.close(fig)
+    return path
 
 
 def cmd_ardupilot(args, out) -> int:
