@@ -93,7 +93,8 @@ def _parser() -> argparse.ArgumentParser:
                    help="extract on a running dask.distributed cluster (its workers need scenefix and the photos)")
     b.add_argument("--tiles", action="store_true",
                    help="write a tiled database: --out is a folder (catalogue.json, tiles/*.sqlite); an existing "
-                   "one keeps its retrieval model and gets only the tiles these photos fall in rebuilt")
+                   "one keeps its retrieval model and gets only the tiles these photos fall in rebuilt, each from "
+                   "these photos alone (a re-survey of a tile lists all of its photos)")
     b.add_argument("--tile-deg", type=float, default=None, metavar="DEG",
                    help="tile size in degrees of latitude / longitude (default 0.01, about 1 km)")
     b.add_argument("--resume-dir", metavar="DIR",
