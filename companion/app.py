@@ -26,6 +26,7 @@ from companion.control_loop import CompanionLoop
 from companion.echo import EchoDetector
 from companion.fov_status import FovStatusTask, HistoryInputs
 from companion.gimbal_client import GimbalClient
+from companion.gimbal_model_detect import GimbalModelSource
 from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
 from companion.positions import GROUND_POSITIONS_UAV, PositionSolver, RoleSelector
@@ -87,11 +88,15 @@ class CompanionApp:
             self.gimbal = GimbalClient(send, now, ap_cfg.source_system, ap_cfg.source_component,
                                        ap_cfg.target_system, ap_cfg.target_component, g.limits, g.answer_timeout_s,
                                        g.retries, g.yaw_lock, g.setpoint_message)
+        # which attitude model the gimbal's reports need: configured, or asked of the autopilot ("auto")
+        self.gimbal_model = GimbalModelSource(g.model, send, now, ap_cfg.target_system, ap_cfg.target_component,
+                                              g.answer_timeout_s, g.retries)
         self.feed = AutopilotFeed(self.echo.wrap(send, self.clock), cfg.output.mode, ap_cfg.target_system,
                                   cfg.output.satellites_visible)
 
         def on_handshake(reason: str) -> None:
             self.gimbal.start()
+            self.gimbal_model.start()
             if reason == "reboot":
                 self.feed.reset()
 
@@ -115,7 +120,7 @@ class CompanionApp:
         self.roles = RoleSelector(cfg.fallback.role, cfg.fallback.own_fix_lost_s, cfg.fallback.own_fix_back_s)
         self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
                                   self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,
-                                  self.feed)
+                                  self.feed, self.gimbal_model)
         self.telemetry = None
         if cfg.telemetry.backend == "mavsdk":
             from companion.telemetry_mavsdk import MavsdkTelemetry
@@ -132,7 +137,7 @@ class CompanionApp:
             self.loop.aerial_noise = self._aerial_noise(cfg)
         self.fov = None
         if cfg.camera.fov_status_hz > 0:
-            self.fov = FovStatusTask(self.inputs, cfg.gimbal.attitude_model, cfg.camera.intrinsics, cfg.freshness,
+            self.fov = FovStatusTask(self.inputs, self.gimbal_model, cfg.camera.intrinsics, cfg.freshness,
                                      cfg.camera.fov_status_hz, send)
         self._stop = threading.Event()
 

@@ -80,7 +80,8 @@ class StreamsConfig:
 
 @dataclass(frozen=True)
 class GimbalConfig:
-    """Gimbal control: attitude model of the reports (``stabilised`` | ``servo_joints``), the
+    """Gimbal control: attitude model of the reports (``auto``: asked of the autopilot, see
+    :mod:`companion.gimbal_model_detect`; or ``stabilised`` | ``servo_joints``), the
     setpoint message (``set_attitude`` = GIMBAL_MANAGER_SET_ATTITUDE, ArduPilot and PX4;
     ``set_pitchyaw`` = GIMBAL_MANAGER_SET_PITCHYAW, ArduPilot >= 4.4), setpoint rate 20-50 Hz,
     angle and rate limits (deg, deg/s), yaw lock (earth-frame yaw, flags 28) or follow (12).
@@ -92,7 +93,7 @@ class GimbalConfig:
     mavsdk_connection: str = "udpout://127.0.0.1:14540"
     mavsdk_system: int = 1
     mavsdk_component: int = 190
-    model: str = "stabilised"
+    model: str = "auto"
     setpoint_message: str = "set_attitude"
     setpoint_rate_hz: float = 25.0
     pitch_min_deg: float = -90.0
@@ -109,7 +110,11 @@ class GimbalConfig:
         mavlink_ids("mavsdk ids", self.mavsdk_system, self.mavsdk_component)
         if self.backend == "mavsdk" and self.setpoint_message != "set_attitude":
             raise ValueError("the mavsdk backend sends GIMBAL_MANAGER_SET_ATTITUDE only (setpoint_message)")
-        GimbalAttitudeModel.parse(self.model)
+        if self.model != "auto":
+            try:
+                GimbalAttitudeModel.parse(self.model)
+            except ValueError as exc:
+                raise ValueError(f"{exc} (or \"auto\": asked of the autopilot)") from None
         one_of("setpoint_message", self.setpoint_message, ("set_attitude", "set_pitchyaw"))
         if not 20.0 <= self.setpoint_rate_hz <= 50.0:
             raise ValueError(f"setpoint_rate_hz must be 20..50 (ArduPilot zeroes rate targets after a gap), "
@@ -125,8 +130,9 @@ class GimbalConfig:
             raise ValueError("retries must be >= 1")
 
     @property
-    def attitude_model(self) -> GimbalAttitudeModel:
-        return GimbalAttitudeModel.parse(self.model)
+    def attitude_model(self) -> GimbalAttitudeModel | None:
+        """The configured model; None for ``auto`` (decided at run time from the autopilot)."""
+        return None if self.model == "auto" else GimbalAttitudeModel.parse(self.model)
 
     @property
     def limits(self) -> GimbalLimits:

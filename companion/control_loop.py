@@ -65,7 +65,7 @@ class CompanionLoop:
     """Wired by :mod:`companion.app`; every collaborator is injected."""
 
     def __init__(self, cfg, clock, autopilot_link, partner_link, inputs, link_task, gimbal, tracker, detector,
-                 solver, roles, feed) -> None:
+                 solver, roles, feed, gimbal_model=None) -> None:
         self.cfg = cfg
         self.clock = clock
         self.ap = autopilot_link
@@ -78,7 +78,14 @@ class CompanionLoop:
         self.solver = solver
         self.roles = roles
         self.feed = feed
-        self.model = cfg.gimbal.attitude_model
+        if gimbal_model is None:
+            from companion.gimbal_model_detect import GimbalModelSource
+
+            gimbal_model = GimbalModelSource(cfg.gimbal.model, lambda name, fields: None, clock.monotonic_s,
+                                             cfg.autopilot.target_system, cfg.autopilot.target_component)
+        self.gimbal_model = gimbal_model
+        """:class:`companion.gimbal_model_detect.GimbalModelSource`: the attitude model in use."""
+        self._model_in_history = None
         self.results: queue.Queue = queue.Queue(maxsize=4)
         self.dropped_results = 0
         self.setpoints = Periodic(cfg.gimbal.setpoint_rate_hz)
@@ -126,6 +133,11 @@ class CompanionLoop:
             return None
         return best[1]
 
+    @property
+    def model(self):
+        """The gimbal attitude model in use (configured, or decided from the autopilot)."""
+        return self.gimbal_model.model
+
     telemetry = None
     """Optional second source of the UAV's state (:class:`companion.telemetry_mavsdk.MavsdkTelemetry`):
     when set, the same kinds from the pymavlink link are not used (no double counting)."""
@@ -144,9 +156,13 @@ class CompanionLoop:
             return
         self.link_task.dispatch(msg)
         self.gimbal.handle(msg)
+        self.gimbal_model.handle(msg)
         self._gimbal_history_update(msg, now)
 
     def _gimbal_history_update(self, msg, now: float) -> None:
+        if self._model_in_history is not self.model:  # rotations read with another model: not reused
+            self.gimbal_history.clear()
+            self._model_in_history = self.model
         kind = msg.get_type()
         if kind == "GIMBAL_DEVICE_ATTITUDE_STATUS" and msg.get_srcSystem() == self.cfg.autopilot.target_system:
             g, att = self.inputs.get(kind), self.inputs.get("ATTITUDE")
@@ -182,6 +198,7 @@ class CompanionLoop:
         self.link_task.tick()
         if self.link_task.link_up:
             self.gimbal.tick()
+            self.gimbal_model.tick()
         self._watch_gimbal_mode()
         ok, why = self.own_fix_ok(now)
         role = self.roles.update(now, ok, why if not ok else "own fix back")

@@ -89,10 +89,12 @@ class HistoryInputs(VehicleInputs):
 class FovStatusTask:
     """Publishes CAMERA_FOV_STATUS at ``rate_hz`` through ``send(msg_name, fields)``."""
 
-    def __init__(self, inputs: HistoryInputs, model: GimbalAttitudeModel, intrinsics, freshness, rate_hz: float,
+    def __init__(self, inputs: HistoryInputs, model, intrinsics, freshness, rate_hz: float,
                  send: Callable[[str, dict], None], camera_device_id: int = 0) -> None:
         self.inputs = inputs
-        self.model = model
+        self._model = model
+        """A :class:`GimbalAttitudeModel`, or a :class:`companion.gimbal_model_detect.GimbalModelSource`
+        (``gimbal.model = "auto"``: nothing is sent until it knows the model)."""
         self.fresh = freshness
         self.period_s = 1.0 / rate_hz
         self._send = send
@@ -105,6 +107,10 @@ class FovStatusTask:
         self.skipped: Counter = Counter()
         self._logged: set[str] = set()
         self._last_gimbal_t_boot_s: float | None = None
+
+    @property
+    def model(self) -> GimbalAttitudeModel:
+        return self._model if isinstance(self._model, GimbalAttitudeModel) else self._model.model
 
     def _skip(self, key: str, text: str) -> None:
         self.skipped[key] += 1
@@ -137,6 +143,9 @@ class FovStatusTask:
         g_age = self.inputs.age_s("GIMBAL_DEVICE_ATTITUDE_STATUS", now_s)
         if g_age is None or g_age > self.fresh.gimbal_status_max_age_s:
             self._skip("no_gimbal", "no fresh GIMBAL_DEVICE_ATTITUDE_STATUS")
+            return None
+        if not isinstance(self._model, GimbalAttitudeModel) and not self._model.known:
+            self._skip("no_model", "the gimbal attitude model is not known yet (gimbal.model = \"auto\")")
             return None
         g = self.inputs.get("GIMBAL_DEVICE_ATTITUDE_STATUS")
         att_s = self.inputs.closest("ATTITUDE", g.t_boot_s)

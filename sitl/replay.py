@@ -13,7 +13,7 @@
 - **The stand-in autopilot** (:class:`LogAutopilot`): one UDP socket that sends the log's packets
   (their original bytes) to the process and answers what the process sends as the recorded
   autopilot would: COMMAND_ACK to SET_MESSAGE_INTERVAL (the recorded rates are what they are),
-  REQUEST_MESSAGE from the log's own copies, TIMESYNC; gimbal commands through
+  REQUEST_MESSAGE and PARAM_REQUEST_READ from the log's own copies, TIMESYNC; gimbal commands through
   :class:`sitl.fake_autopilot.GimbalManager` (ArduPilot 4.7's measured ACK results). Where the log
   has its own gimbal (GIMBAL_DEVICE_ATTITUDE_STATUS), that recording is the truth of where the
   camera looked: commands are answered, the recorded attitude is played unchanged. Where it has
@@ -297,6 +297,11 @@ class TlogRecord:
         self._f.close()
 
 
+def _param_name(msg) -> str:
+    pid = msg.param_id
+    return (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)).rstrip("\x00")
+
+
 class _Attitude:
     def __init__(self, roll_rad: float, pitch_rad: float, yaw_rad: float) -> None:
         self.roll_rad, self.pitch_rad, self.yaw_rad = roll_rad, pitch_rad, yaw_rad
@@ -342,8 +347,12 @@ class LogAutopilot:
         self._next_manager_s = 0.0
         self._logged: set[str] = set()
         self._first_of = {}
+        self._params: dict[str, object] = {}  # the log's PARAM_VALUEs by name (first of each)
+        self._params_played: dict[str, object] = {}
         for it in replay_log.items:  # one-shot replies the log holds (sent once on request)
             self._first_of.setdefault(it.msg.get_type(), it.msg)
+            if it.msg.get_type() == "PARAM_VALUE":
+                self._params.setdefault(_param_name(it.msg), it.msg)
 
     @property
     def port(self) -> int:
@@ -397,6 +406,8 @@ class LogAutopilot:
         self.t_boot_s = item.t_boot_s
         self._boot_ref = (item.t_s, item.t_boot_s)
         self.latest[item.msg.get_type()] = item.msg
+        if item.msg.get_type() == "PARAM_VALUE":
+            self._params_played[_param_name(item.msg)] = item.msg
         self._sendto_peers(item.buf)
         self.sent_log += 1
 
@@ -496,9 +507,28 @@ class LogAutopilot:
             else:
                 self._once("setpoints", "gimbal setpoints from the process are received but the log's own gimbal "
                                         "attitude is played unchanged (a recording cannot be steered)")
+        elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.log.autopilot_sysid):
+            self._param(m, addr)
         elif mtype == "TIMESYNC" and m.tc1 == 0:
             self._send_new(mavlink.MAVLink_timesync_message(int(round(self.t_boot_s * 1e9)), m.ts1,
                                                             m.get_srcSystem(), m.get_srcComponent()), to=addr)
+
+    def _param(self, m, addr) -> None:
+        """PARAM_REQUEST_READ by name: the log's recorded PARAM_VALUE of that parameter (the
+        latest played, else the first in the log); ArduPilot sends nothing for a parameter it does
+        not have, and neither does the replay."""
+        pid = m.param_id.decode("ascii", "replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+        pid = pid.rstrip("\x00")
+        msg = self._params_played.get(pid) or self._params.get(pid)
+        if msg is None:
+            self._once(f"param:{pid}", f"PARAM_REQUEST_READ {pid}: not in the log, not answered")
+            return
+        self.answered[("PARAM_VALUE", pid)] += 1
+        try:
+            self.sock.sendto(bytes(msg.get_msgbuf()), addr)
+        except OSError:
+            pass
+        self._unfenced = True
 
     def _reply_from_log(self, name: str, addr) -> bool:
         msg = self.latest.get(name) or self._first_of.get(name)

@@ -2,12 +2,15 @@
 flight over UDP into the real companion, which publishes CAMERA_FOV_STATUS from telemetry alone;
 the test reads OUT.tlog. In the ROI window (boot 131-165 s) the autopilot pointed its servo
 gimbal at a known ground point: the image centre's ground points must land on it with the
-``servo_joints`` model, and must not with ``stabilised`` (the wrong model for a servo mount)."""
+``servo_joints`` model, and must not with ``stabilised`` (the wrong model for a servo mount).
+Issue #21 item 3: with NO config (``gimbal.model = "auto"``, the default) the companion reads
+``servo_joints`` from the recorded MNT1_TYPE = 1 PARAM_VALUE and gets the same accuracy."""
 
 from __future__ import annotations
 
 import contextlib
 import io
+import logging
 import math
 import os
 from pathlib import Path
@@ -57,22 +60,47 @@ def _roi_errors_m(msgs, home_alt_m: float) -> np.ndarray:
     return np.asarray(errs)
 
 
+class _Lines(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record) -> None:
+        self.lines.append(record.getMessage())
+
+
 @pytest.fixture(scope="module")
 def servo_run(tmp_path_factory):
+    """The whole flight with no config at all: the model comes from the autopilot."""
     tmp = tmp_path_factory.mktemp("fov")
-    cfg = tmp / "uav.toml"
-    cfg.write_text('[gimbal]\nmodel = "servo_joints"\n')
     out = tmp / "OUT.tlog"
     buf = io.StringIO()
-    with contextlib.redirect_stdout(buf):  # scenefix-sitl's entry point, in this process
-        rc = sitl_main(["replay", str(GIMBAL), "--to", "companion", "--fast", "--config", str(cfg),
-                        "--record", str(out)])
+    lines = _Lines()
+    logger = logging.getLogger("companion.gimbal_model_detect")
+    old_level = logger.level
+    logger.setLevel(logging.INFO)
+    logger.addHandler(lines)
+    try:
+        with contextlib.redirect_stdout(buf):  # scenefix-sitl's entry point, in this process
+            rc = sitl_main(["replay", str(GIMBAL), "--to", "companion", "--fast", "--record", str(out)])
+    finally:
+        logger.removeHandler(lines)
+        logger.setLevel(old_level)
     assert rc == 0
-    return out, buf.getvalue()
+    return out, buf.getvalue(), lines.lines
+
+
+def test_no_config_detects_the_servo_mount_once_with_the_reason(servo_run):
+    _, _, lines = servo_run
+    decided = [t for t in lines if t.startswith("gimbal model ")]
+    assert decided == ["gimbal model servo_joints: MNT1_TYPE = 1 (ArduPilot servo mount: its reports are "
+                       "body-frame servo demands)"]
 
 
 def test_servo_joints_boresight_lands_on_the_roi(servo_run):
-    out, stdout = servo_run
+    """No config: the issue measured 30.8 m median / 117.8 m p95 with the old default
+    ``stabilised``; measured here 0.67 m median, 1.65 m p95 (auto -> servo_joints)."""
+    out, stdout, _ = servo_run
     msgs = _fov_messages(out)
     home = _home_alt_m()
     errs = _roi_errors_m(msgs, home)
@@ -83,7 +111,7 @@ def test_servo_joints_boresight_lands_on_the_roi(servo_run):
 
 
 def test_fov_status_fields_rate_and_no_ground_sentinel(servo_run):
-    out, _ = servo_run
+    out, _, _ = servo_run
     msgs = _fov_messages(out)
     home = _home_alt_m()
     t = np.array([m.time_boot_ms * 1e-3 for m in msgs])
@@ -127,3 +155,18 @@ def test_stabilised_model_fails_the_threshold_on_a_servo_mount(tmp_path):
     assert len(errs) >= 34
     assert not (np.median(errs) < 1.0 and np.percentile(errs, 95) < 2.5)
     assert np.median(errs) > 5.0 and np.percentile(errs, 95) > 20.0
+
+
+def test_auto_mid_flight_asks_the_autopilot_and_the_replay_answers_from_the_log(tmp_path):
+    """Replayed from 126 s, the recorded PARAM_VALUE (2.7 s) is not played: the companion's own
+    PARAM_REQUEST_READ(MNT1_TYPE) is answered with the log's copy, and the model is servo_joints."""
+    from sitl.replay import run_replay
+
+    out = tmp_path / "OUT.tlog"
+    summary = run_replay(GIMBAL, "companion", out, start_s=126.0, duration_s=38.0)
+    app = summary.process.app
+    assert app.gimbal_model.model.value == "servo_joints" and app.gimbal_model.decisive
+    assert "MNT1_TYPE = 1" in app.gimbal_model.reason
+    errs = _roi_errors_m(_fov_messages(out), _home_alt_m())
+    assert len(errs) >= 30
+    assert np.median(errs) < 1.0, np.median(errs)
