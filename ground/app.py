@@ -96,7 +96,7 @@ class GroundApp:
         self.cfg = cfg
         self.clock = clock or SystemClock()
         for line in describe_config(cfg):
-            log.info("config: %s", line)
+            log.debug("config: %s", line)  # -v shows it; --check-config prints it
         ap = cfg.autopilot
         self.autopilot_link = autopilot_link or MavLink(
             ap.connection, ap.source_system, ap.source_component, self.clock,

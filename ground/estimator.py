@@ -211,8 +211,9 @@ class GroundEstimator:
             self._logged.add(key)
             log.log(level, "%s (logged once; counted)", text)
 
-    def _event(self, text: str) -> None:
-        log.warning(text)
+    def _event(self, text: str, level: int = logging.WARNING) -> None:
+        """Kept in ``events``; logged at ``level`` (INFO for normal events, WARNING for faults)."""
+        log.log(level, text)
         self.events.append(text)
         del self.events[:-200]
 
@@ -391,7 +392,7 @@ class GroundEstimator:
         self._event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
                     f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
                     + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent fix "
-                                            "agrees"))
+                                            "agrees"), logging.INFO)
 
     def motion_snapshot(self):
         """Where the state is now (a frame's time, its IMU fused): for :meth:`bring_forward`."""
@@ -568,7 +569,7 @@ class GroundEstimator:
         self._still_fixes = []
         self._event(f"provisional start confirmed standing: {len(fixes)} agreeing fixes of one photo over "
                     f"{fixes[-1][0] - fixes[0][0]:.1f} s, consistent ranges, headings following the gyro over "
-                    f"{math.degrees(float(np.ptp(yaws))):.0f} deg of camera rotation")
+                    f"{math.degrees(float(np.ptp(yaws))):.0f} deg of camera rotation", logging.INFO)
         return True
 
     def _try_start(self, fix, heading, key, now_s: float) -> bool:
@@ -639,7 +640,8 @@ class GroundEstimator:
             self.confirmed = True
             self.counts["confirmed_starts"] += 1
             self.last_scene_fix_s = now_s
-            self._event(f"provisional start confirmed by an independent fix (scene {key[0]}, photo {key[1]})")
+            self._event(f"provisional start confirmed by an independent fix (scene {key[0]}, photo {key[1]})",
+                        logging.INFO)
             return True
         self.counts["provisional_restarts"] += 1
         self.reset_counter += 1
@@ -748,7 +750,7 @@ class GroundEstimator:
                     self.confirmed = True
                     self._after_blind = False
                     self.counts["confirmed_starts"] += 1
-                    self._event("provisional start confirmed by the UAV's fix and velocity")
+                    self._event("provisional start confirmed by the UAV's fix and velocity", logging.INFO)
         return ok
 
     # --- outputs -------------------------------------------------------------------------------

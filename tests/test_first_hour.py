@@ -339,3 +339,13 @@ def test_scenefix_db_info_takes_db_as_everywhere_else(tmp_path, capsys):
     assert main(["info", "--db", str(tmp_path / "none.sqlite")]) == 1
     assert "none.sqlite" in capsys.readouterr().err
     assert main(["info"]) == 2 and "give the database once" in capsys.readouterr().err
+
+
+def test_the_ground_configuration_dump_is_debug(caplog):
+    import logging
+
+    with caplog.at_level(logging.DEBUG):
+        app = _ground_app(_EndedRecording(RuntimeError("unused")))
+        app.close()
+    dump = [r for r in caplog.records if r.getMessage().startswith("config: ")]
+    assert len(dump) > 20 and all(r.levelno == logging.DEBUG for r in dump)
