@@ -106,6 +106,13 @@ class RateCommand:
 
 
 class TargetTracker:
+    """States: ``waiting`` (no command yet), ``tracking`` (the target in view), ``cued`` (not in
+    view, the partner's reported position known: aimed at it), ``searching`` (neither: a widening
+    sweep around the last line of sight)."""
+
+    CUE_HOLD_S = 1.0
+    """A cue is kept this long after the last one (a late FOLLOW_TARGET does not start a search)."""
+
     def __init__(self, intrinsics: CameraIntrinsics, gains: PiGains, rate_max_rad_s: float, loop_delay_s: float,
                  lost_after_s: float = 1.0, feed_forward: bool = True, los_rate_tau_s: float = 0.3,
                  search_sweep_rate_rad_s: float = math.radians(15.0),
@@ -123,6 +130,7 @@ class TargetTracker:
         self.last_los: tuple[float, np.ndarray] | None = None  # t, unit LOS (NED)
         self.lost_since_s: float | None = None
         self.state = "waiting"
+        self._cue: tuple[float, tuple[float, float]] | None = None  # (t, cue) last given
         self.events: list[str] = []
         self._last_cmd_t: float | None = None
         self.detections = 0
@@ -174,8 +182,14 @@ class TargetTracker:
         if R_ned_from_gimbal_ is None:
             return RateCommand(0.0, 0.0, "no_gimbal_status", None)
         R = np.asarray(R_ned_from_gimbal_, float)
+        if cue is not None:
+            self._cue = (now_s, cue)
+        elif self._cue is not None and now_s - self._cue[0] <= self.CUE_HOLD_S:
+            cue = self._cue[1]  # a late FOLLOW_TARGET is not a lost partner (no flapping)
         if self.state == "tracking" and self.track.lost(now_s):
-            self._set_state("searching", now_s, f"no detection for {self.track.lost_after_s:.1f} s")
+            self._set_state("cued" if cue is not None else "searching", now_s,
+                            f"no detection for {self.track.lost_after_s:.1f} s"
+                            + (": aiming at the partner's reported position" if cue is not None else ""))
         if self.state == "tracking" and self.last_los is not None:
             t0, d0 = self.last_los
             omega = self.los_rate.omega_rad_s if self.feed_forward else np.zeros(3)
@@ -187,13 +201,17 @@ class TargetTracker:
             out = self.controller.step(err, dt, ff)
             return RateCommand(float(out[0]), float(out[1]), "tracking", t0)
         sweep, half, period, kp = self.search
-        if self.state == "waiting" and cue is not None:
-            ty, tp = cue  # slew to where the partner says it is
+        if cue is not None:
+            # nothing in view and the partner's position known: aim at it, whenever it became known
+            # (the first FOLLOW_TARGET may arrive after the first ticks)
+            self._set_state("cued", now_s, "aiming at the partner's reported position (FOLLOW_TARGET)")
+            ty, tp = cue
         else:
-            if self.state == "waiting":
-                self._set_state("searching", now_s, "no target yet and no cue")
+            if self.state in ("waiting", "cued"):
+                self._set_state("searching", now_s, "no target yet and no cue" if self.state == "waiting"
+                                else "the partner's position is no longer known")
             yaw_now, _ = yaw_pitch_from_ned(R[:, 0])
-            centre = cue if cue is not None else (self.last_los_angles() or (yaw_now, -1.05))
+            centre = self.last_los_angles() or (self._cue[1] if self._cue is not None else (yaw_now, -1.05))
             ty, tp = search_pattern(now_s - self.lost_since_s, centre[0], centre[1], sweep, half, period)
         ey, ep = gimbal_axis_errors(R, direction_ned(ty, tp))
         lim = self.rate_max_rad_s

@@ -238,7 +238,9 @@ def test_link_loss_and_return_redo_the_handshakes(sim):
 
 
 def test_camera_stall_coasts_then_searches_then_recovers(sim):
-    """With GIMBAL_MANAGER_SET_PITCHYAW setpoints (ArduPilot >= 4.4) instead of SET_ATTITUDE."""
+    """With GIMBAL_MANAGER_SET_PITCHYAW setpoints (ArduPilot >= 4.4) instead of SET_ATTITUDE. The
+    partner's FOLLOW_TARGET is known during the stall, so the tracker aims at it ("cued", issue
+    #21 item 4) rather than sweeping a search pattern."""
     world, truth, assets = sim
     run = start_closed_loop(world, truth, assets, camera_stalls=[(6.0, 8.5)],
                             overrides=["gimbal.rate_max_deg_s=90.0", "gimbal.setpoint_message='set_pitchyaw'"])
@@ -247,7 +249,7 @@ def test_camera_stall_coasts_then_searches_then_recovers(sim):
         assert run.ap.gimbal.commands > 250 and run.app.autopilot_link.sent["GIMBAL_MANAGER_SET_PITCHYAW"] > 250
         assert run.app.autopilot_link.sent["GIMBAL_MANAGER_SET_ATTITUDE"] == 0
         ev = run.app.tracker.events
-        assert any("tracking -> searching" in e for e in ev)
+        assert any("tracking -> cued" in e for e in ev)
         assert ev[-1].endswith("target detected") and run.app.tracker.state == "tracking"
         err = run.true_pixel_errors_px(11.0)
         assert np.all(np.isfinite(err)) and float(np.percentile(err, 95)) <= 0.10 * WIDTH_PX
