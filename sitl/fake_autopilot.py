@@ -23,7 +23,13 @@ What it speaks (MAVLink2, sysid 1 / compid 1 like an ArduCopter; facts from
 - obeys GIMBAL_MANAGER_SET_ATTITUDE (quaternion, or NaN quaternion + rates, rad/s) and
   GIMBAL_MANAGER_SET_PITCHYAW (rad, rad/s); control (CONFIGURE) is recorded, never enforced, as
   ArduPilot;
-- records every GPS_INPUT, VISION_POSITION_ESTIMATE and ODOMETRY (``received``), answers TIMESYNC.
+- records every GPS_INPUT, VISION_POSITION_ESTIMATE and ODOMETRY (``received``), answers TIMESYNC;
+- answers PARAM_REQUEST_READ(MNT1_TYPE): 1 for a ``servo_joints`` gimbal (the servo mount), else a
+  stabilised mount type (what ``gimbal.model = "auto"`` reads);
+- decides, by the rules measured on SITL (:class:`EkfSources`), whether its EKF would use our feed:
+  GPS_INPUT only after a steady 3-D fix of ``gps_accept_delay_s`` (2-D fixes ignored, accuracy
+  checks), VISION_POSITION_ESTIMATE after 0.2 s whatever its covariance; EKF_STATUS_REPORT flags
+  831 / 167 follow it. The flown trajectory is the scenario's truth either way.
 
 GPS wiring (``gps1`` / ``gps2``, as ArduPilot's GPS1_TYPE / GPS2_TYPE): by default GPS1 is the
 MAVLink GPS that takes GPS_INPUT (GPS1_TYPE = 14, what scenefix's ``output.mode = "gps_input"``
@@ -289,6 +295,87 @@ def gimbal_from_truth(truth: Truth, k: int) -> _GimbalSnapshot:
                            float(truth.gimbal_yaw_body_rad[k]), truth.gimbal_flags[k])
 
 
+
+class EkfSources:
+    """Which external position the fake's EKF3 would use, as measured on ArduPilot 4.7 SITL
+    (``../shared/tools/ardupilot-sitl/README.md``, ``../shared/docs/MAVLINK.md``, ``sitl/README.md``):
+
+    - GPS_INPUT (GPS1_TYPE 14): used only after a steady 3-D fix of ``gps_accept_delay_s`` (the EKF's
+      alignment checks must pass for 10 s; ~10 s from our first fix_type 3 once the biases are
+      learned, after a 30 s pre-roll, ``sitl/README.md``; 31 s for an ideal stream from a cold boot,
+      SITL README): every message fix_type >= 3, horiz_accuracy <= 5 m, hdop <= 2.5, >= 6
+      satellites, no gap > ``GPS_GAP_S``. A 2-D fix (fix_type 2) is never used and restarts the
+      count; a gap of GPS_TIMEOUT_S (4 s, the driver's NO_GPS timeout) stops the use.
+    - VISION_POSITION_ESTIMATE (VISO_TYPE 1): used ~0.2 s after the first estimate, its covariance
+      ignored (fused at full weight even when the sender calls it lost), "stopped aiding" ~8 s
+      after the last one.
+
+    EKF_STATUS_REPORT flags: 831 (POS_HORIZ_ABS set, CONST_POS_MODE clear) while a source is used,
+    167 before (measured 167 -> 831)."""
+
+    FLAGS_USING = 831
+    FLAGS_NOT_USING = 167
+    GPS_GAP_S = 1.0
+    GPS_TIMEOUT_S = 4.0
+    VISION_ACCEPT_S = 0.2
+    VISION_STOP_S = 8.0
+
+    def __init__(self, gps_accept_delay_s: float = 10.0) -> None:
+        self.gps_accept_delay_s = gps_accept_delay_s
+        self.gps_steady_since_s: float | None = None
+        self.gps_last_s: float | None = None
+        self.gps_accepted_at_s: float | None = None  # first time the EKF took GPS_INPUT
+        self.gps_using = False
+        self.gps_ignored_2d = 0
+        self.vision_first_s: float | None = None
+        self.vision_last_s: float | None = None
+        self.vision_fused_weights: list[float] = []  # 1.0 each: the covariance is ignored
+
+    def on_gps_input(self, t_s: float, fields: dict) -> None:
+        ok = int(fields["fix_type"]) >= 3
+        if not ok:
+            self.gps_ignored_2d += 1
+        ign = int(fields.get("ignore_flags", 0))
+        if ok and not ign & 64 and float(fields.get("horiz_accuracy", 0.0)) > 5.0:
+            ok = False
+        if ok and not ign & 2 and float(fields.get("hdop", 0.0)) > 2.5:
+            ok = False
+        if ok and int(fields.get("satellites_visible", 0)) < 6:
+            ok = False
+        gap = self.gps_last_s is not None and t_s - self.gps_last_s > self.GPS_GAP_S
+        self.gps_last_s = t_s
+        if not ok:
+            self.gps_steady_since_s = None
+            self.gps_using = False  # a 2-D (or failing) fix is not used
+            return
+        if self.gps_steady_since_s is None or (gap and not self.gps_using):
+            self.gps_steady_since_s = t_s
+        if not self.gps_using and t_s - self.gps_steady_since_s >= self.gps_accept_delay_s:
+            self.gps_using = True
+            if self.gps_accepted_at_s is None:
+                self.gps_accepted_at_s = t_s
+                log.info("fake EKF3: is using GPS (GPS_INPUT) at t=%.2f s", t_s)
+
+    def on_vision(self, t_s: float, fields: dict) -> None:
+        if self.vision_first_s is None:
+            self.vision_first_s = t_s
+        self.vision_last_s = t_s
+        if t_s - self.vision_first_s >= self.VISION_ACCEPT_S:
+            self.vision_fused_weights.append(1.0)  # whatever the covariance says
+
+    def step(self, t_s: float) -> None:
+        if self.gps_using and (self.gps_last_s is None or t_s - self.gps_last_s > self.GPS_TIMEOUT_S):
+            self.gps_using = False
+            self.gps_steady_since_s = None
+
+    def vision_using(self, t_s: float) -> bool:
+        return self.vision_first_s is not None and t_s - self.vision_first_s >= self.VISION_ACCEPT_S \
+            and t_s - self.vision_last_s <= self.VISION_STOP_S
+
+    def using_external(self, t_s: float) -> bool:
+        return self.gps_using or self.vision_using(t_s)
+
+
 class FakeAutopilot:
     """Fake ArduCopter + gimbal manager on UDP ``bind`` (host, port; port 0 = any free port).
 
@@ -314,7 +401,7 @@ class FakeAutopilot:
     def __init__(self, truth: Truth, origin, bind=("127.0.0.1", 0), peers=(), gimbal_rate_timeout_s: float | None = 3.0,
                  gps_denied_windows_s=(), streams=telemetry.STREAMS_COPTER, gimbal_device_compid: int = 1,
                  assets=None, uav_intrinsics=None, seed: int = 0, sysid: int = 1, gimbal_report: str = "stabilised",
-                 gps1: str = "gps_input", gps2: str = "receiver"):
+                 gps1: str = "gps_input", gps2: str = "receiver", gps_accept_delay_s: float = 10.0):
         if gps1 not in ("gps_input", "receiver") or gps2 not in ("receiver", "none") or \
                 (gps1 == "receiver") == (gps2 == "receiver"):
             raise ValueError(f"GPS wiring gps1={gps1!r}, gps2={gps2!r}: need GPS1 'gps_input' or 'receiver', GPS2 "
@@ -322,6 +409,7 @@ class FakeAutopilot:
         self.gps1, self.gps2 = gps1, gps2
         self.gps_input_last: tuple[float, dict] | None = None  # (t_s, GPS_INPUT fields) taken by GPS1
         self.gps_input_dropped = 0  # GPS_INPUT for an instance that is not type 14
+        self.ekf = EkfSources(gps_accept_delay_s)  # what the EKF would use of our feed (measured rules)
         self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
         self.manager = GimbalManager(self.gimbal, gimbal_report, gimbal_device_compid)
         self.gimbal_report = gimbal_report
@@ -453,6 +541,7 @@ class FakeAutopilot:
                     lat, lon, alt = geodetic_from_enu(self.truth.uav_pos_enu[k], self.origin)
                     self.manager.steer_to_roi(float(lat), float(lon), float(alt), self.origin.alt_m)
                 self.gimbal.step(self.t_s, dt, yaw, yaw_rate)
+            self.ekf.step(self.t_s)
             self._emit_streams()
 
     def _emit_streams(self) -> None:
@@ -533,8 +622,11 @@ class FakeAutopilot:
             if mtype == "GPS_INPUT":
                 if self.gps1 == "gps_input" and int(m.gps_id) == 0:
                     self.gps_input_last = (self.t_s, fields)
+                    self.ekf.on_gps_input(self.t_s, fields)
                 else:
                     self.gps_input_dropped += 1  # no GPS of type 14 at that instance: dropped, as measured
+            elif mtype == "VISION_POSITION_ESTIMATE":
+                self.ekf.on_vision(self.t_s, fields)
             return
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             target = getattr(m, "target_system", 0)
@@ -547,6 +639,10 @@ class FakeAutopilot:
             self._handle_command(m, params, addr)
         elif self.manager.message(m, self.t_s):
             return
+        elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.sysid):
+            pid = m.param_id.decode("ascii", "replace") if isinstance(m.param_id, bytes) else str(m.param_id)
+            if pid.rstrip("\x00") == "MNT1_TYPE":  # the only parameter this fake has
+                self._send(mavlink.MAVLink_param_value_message(b"MNT1_TYPE", float(self.mnt1_type), 2, 1, 0), to=addr)
         elif mtype == "TIMESYNC":
             if m.tc1 == 0:
                 now_ns = int(round((telemetry.BOOT_OFFSET_S + self.t_s) * 1e9))
@@ -674,7 +770,7 @@ class FakeAutopilot:
         if name == "SYS_STATUS":
             return mavlink.MAVLink_sys_status_message(0, 0, 0, 100, 12600, 1000, 90, 0, 0, 0, 0, 0, 0)
         if name == "EKF_STATUS_REPORT":
-            return mavlink.MAVLink_ekf_status_report_message(831, 0.01, 0.01, 0.01, 0.01, 0.0, 0.0)
+            return mavlink.MAVLink_ekf_status_report_message(self.ekf_flags(s.t_s), 0.01, 0.01, 0.01, 0.01, 0.0, 0.0)
         if name == "AUTOPILOT_STATE_FOR_GIMBAL_DEVICE":
             return mavlink.MAVLink_autopilot_state_for_gimbal_device_message(
                 0, 0, telemetry.time_usec(s.t_s), q, 0, *v_ned, 0, w[2], 0, 2, w[2])
@@ -683,6 +779,20 @@ class FakeAutopilot:
         return mavlink.MAVLink_sim_state_message(*q, s.roll_rad, s.pitch_rad, s.yaw_rad, *a, *w, float(lat),
                                                  float(lon), float(alt), 0.0, 0.0, *v_ned,
                                                  int(round(float(lat) * 1e7)), int(round(float(lon) * 1e7)))
+
+    def ekf_flags(self, t_s: float) -> int:
+        """EKF_STATUS_REPORT flags: 831 while the EKF has an absolute position (the simulated
+        receiver with a fix, or our feed once :class:`EkfSources` says it is used), else 167."""
+        receiver_ok = self._gps_receiver(self.state(t_s), 1).fix_type >= 3
+        return EkfSources.FLAGS_USING if receiver_ok or self.ekf.using_external(t_s) else EkfSources.FLAGS_NOT_USING
+
+    @property
+    def mnt1_type(self) -> int:
+        """ArduPilot's mount type for this fake's gimbal: 1 = servo mount (``servo_joints`` reports),
+        6 = a MAVLink gimbal device (own component), 8 = Siyi (stabilised, via the autopilot)."""
+        if self.gimbal_report == "servo_joints":
+            return 1
+        return 6 if self.gimbal_device_compid != 1 else 8
 
     def _gimbal_device_information(self):
         lim = self.gimbal.limits
