@@ -271,8 +271,21 @@ def open_tiles(root: str | Path, keys: Iterable[tuple[int, int]] | None = None, 
     keys = sorted(cat.tiles if keys is None else (k for k in keys if k in cat.tiles))
     if not keys:
         raise SceneDatabaseError(f"{root}: no tile there")
-    return MergedDatabase([SceneDatabase(cat.path_of(k), cache_photos=cache_photos, preload=preload) for k in keys],
-                          [cat.tiles[k].tile for k in keys])
+    dbs: list[SceneDatabase] = []
+    try:
+        for k in keys:
+            d = SceneDatabase(cat.path_of(k), cache_photos=cache_photos, preload=preload)
+            if dbs:  # every tile stores the shared retrieval model: keep one copy in memory (8 MB with PCA)
+                for name in ("vocabulary", "pca_mean", "pca_components"):
+                    a, b = getattr(dbs[0], name), getattr(d, name)
+                    if a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b):
+                        setattr(d, name, a)
+            dbs.append(d)
+    except BaseException:
+        for d in dbs:
+            d.close()
+        raise
+    return MergedDatabase(dbs, [cat.tiles[k].tile for k in keys])
 
 
 class TileWindow:
