@@ -294,6 +294,25 @@ def json_record(result: dict) -> dict:
     return rec
 
 
+def autopilot_lines(result: dict) -> list[str]:
+    """What the real firmware did with our stream (runs on ArduPilot SITL), one line per vehicle."""
+    def f(x, fmt="{:.2f}"):
+        return "-" if x is None else fmt.format(x)
+
+    lines = []
+    for v in VEHICLES:
+        m = result.get(v, {})
+        if "autopilot_accepted" not in m:
+            continue
+        if not m["autopilot_accepted"]:
+            lines.append(f"{v}: the autopilot's EKF never accepted our position")
+            continue
+        lines.append(f"{v}: the autopilot's EKF accepted our position at {f(m['autopilot_accept_s'], '{:.1f}')} s, "
+                     f"kept it {f(m['autopilot_kept_share'], '{:.0%}')} of the reports after; its own position "
+                     f"{f(m['autopilot_median_error_m'])} m median from truth")
+    return lines
+
+
 def format_table(result: dict) -> str:
     def f(x, fmt="{:.2f}"):
         return "-" if x is None else fmt.format(x)
@@ -312,16 +331,7 @@ def format_table(result: dict) -> str:
             lines.append(f"{v}: error / claimed horiz_accuracy median {m['error_over_accuracy_median']:.2f}, "
                          f"{m['beyond_2x_accuracy_share']:.1%} beyond 2x (of {m['n_accuracy']} 3-D fixes; a consistent "
                          "estimator: ~0.83 and ~2 %)")
-    for v in VEHICLES:
-        m = result.get(v, {})
-        if "autopilot_accepted" not in m:
-            continue
-        if not m["autopilot_accepted"]:
-            lines.append(f"{v}: the autopilot's EKF never accepted our position")
-            continue
-        lines.append(f"{v}: the autopilot's EKF accepted our position at {f(m['autopilot_accept_s'], '{:.1f}')} s, "
-                     f"kept it {f(m['autopilot_kept_share'], '{:.0%}')} of the reports after; its own position "
-                     f"{f(m['autopilot_median_error_m'])} m median from truth")
+    lines += autopilot_lines(result)
     for v, ps in result.get("pauses", {}).items():
         if ps:
             lines.append(f"{v}: pauses >= 2 s (the sender stopped: nothing to send or nothing it was sure of): "

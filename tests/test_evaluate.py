@@ -132,3 +132,50 @@ def test_bad_run_folders_are_named(tmp_path):
     (run / "scenario" / "truth.csv").write_text("t_s\n")
     with pytest.raises(RunError, match="truth"):
         evaluate_run(run)
+
+
+def test_report_page_says_which_thresholds_and_what_the_pauses_are(tmp_path):
+    run_dir = make_run(tmp_path)
+    run = json.loads((run_dir / "run.json").read_text())
+    run["gps_denied_windows_s"] = [[2.0, 8.0]]
+    (run_dir / "run.json").write_text(json.dumps(run))
+    res = evaluate_run(run_dir)
+    write_report(run_dir, res)
+    page = (run_dir / "report.html").read_text()
+    assert "ground median_error_m" in page and "uav median_error_m" in page  # each threshold named
+    assert page.count(">met<") == 2 and "BROKEN" not in page
+    assert "UAV GPS denied: 2-8 s" in page
+    # the UAV's 3 s pause at 10-13 s lies outside its GPS-denied window: said as expected, not as a fault
+    assert "the UAV on its own GPS: nothing to send (expected)" in page
+    assert page.count("<th>median m</th>") == 1  # the accuracy table once (it used to appear twice)
+    assert "error / claimed accuracy" in page
+
+
+def test_report_renders_in_a_real_browser(tmp_path):
+    import shutil
+    import subprocess
+
+    import cv2
+
+    browser = shutil.which("chromium") or shutil.which("chromium-browser")
+    if browser is None:
+        pytest.skip("no headless Chromium here (Debian package chromium)")
+    run_dir = make_run(tmp_path / "run")
+    files = write_report(run_dir, evaluate_run(run_dir))
+
+    def blue_pixels(name: str) -> int:
+        shot = tmp_path / name
+        subprocess.run([browser, "--headless", "--no-sandbox", "--disable-gpu", "--hide-scrollbars",
+                        f"--screenshot={shot}", "--window-size=1000,2400", (run_dir / "report.html").as_uri()],
+                       check=True, capture_output=True, timeout=120)
+        img = cv2.imread(str(shot))
+        assert img is not None and img.shape[:2] == (2400, 1000)
+        # the ground vehicle's blue (#1f77b4 = BGR 180 119 31) of the plots
+        return int((np.abs(img.astype(int) - np.array([180, 119, 31])).max(axis=2) < 40).sum())
+
+    with_plots = blue_pixels("page.png")
+    for f in files:
+        if f.suffix == ".png":
+            f.rename(f.with_suffix(".hidden"))
+    without = blue_pixels("page_without_plots.png")
+    assert with_plots > 10 * (without + 10), (with_plots, without)  # the page really shows its plots
