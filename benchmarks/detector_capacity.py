@@ -33,13 +33,15 @@ def _frames(n: int, w: int, h: int) -> list[np.ndarray]:
     return [rng.integers(0, 255, size=(h, w, 3), dtype=np.uint8) for _ in range(n)]
 
 
-def _ms(det, frames) -> float:
+def _ms(det, frames) -> tuple[float, float]:
+    """(wall ms, CPU ms of this process) per frame: on a shared machine the CPU time is the steadier
+    measure of what the frame costs (a quiet 2-core target runs it in about CPU / threads ... CPU)."""
     for f in frames[:2]:
         det.detect(f)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for f in frames:
         det.detect(f)
-    return (time.perf_counter() - t0) / len(frames) * 1000.0
+    return ((time.perf_counter() - t0) / len(frames) * 1000.0, (time.process_time() - c0) / len(frames) * 1000.0)
 
 
 def _real_map(model: str, real_dir: Path, threads: int) -> dict:
@@ -76,7 +78,8 @@ def main(argv=None) -> int:
     trained = dict(e.split("=", 1) for e in args.eval)
     f640, f1360, f1280 = _frames(args.frames, 640, 480), _frames(8, 1360, 800), _frames(8, 1280, 720)
     print(f"onnxruntime, {args.threads} thread(s), {os.cpu_count()} CPU(s), load {os.getloadavg()[0]:.1f}")
-    print(f"{'size':<12} {'params':>7} {'ms 640x480':>10} {'ms 1360x800 tiled':>17} {'ms 1280x720 tiled':>17} "
+    print("ms: wall / CPU per frame (CPU: both threads' time; wall is inflated by other jobs on a shared machine)")
+    print(f"{'size':<12} {'params':>7} {'ms 640x480':>12} {'ms 1360x800 tiled':>17} {'ms 1280x720 tiled':>17} "
           f"{'road mAP50':>10} {'road tiled':>10} {'shop street':>11}")
     for name, (widths, depths, neck, head) in SIZES.items():
         arch = {"widths": widths, "depths": depths, "neck_ch": neck, "head_ch": head}
@@ -94,7 +97,8 @@ def main(argv=None) -> int:
         if key:
             m = _real_map(trained[key], Path(args.real_dir), args.threads)
             cols = [f"{m['road']:.3f}", f"{m['road tiled']:.3f}", f"{m['shop street']:.3f}"]
-        print(f"{name:<12} {count_parameters(model) / 1e6:>6.2f}M {ms:>10.1f} {ms_big:>17.1f} {ms_uav:>17.1f} "
+        ms, ms_big, ms_uav = (f"{a:.0f} / {b:.0f}" for a, b in (ms, ms_big, ms_uav))
+        print(f"{name:<12} {count_parameters(model) / 1e6:>6.2f}M {ms:>12} {ms_big:>17} {ms_uav:>17} "
               f"{cols[0]:>10} {cols[1]:>10} {cols[2]:>11}")
     print(f"tiled passes: 1360x800 {TiledDetector(det).n_passes(1360, 800)}, "
           f"1280x720 {TiledDetector(det).n_passes(1280, 720)} (whole frame + 640x480 tiles)")

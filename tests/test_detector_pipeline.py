@@ -331,6 +331,19 @@ def test_calibrated_thresholds_and_min_side_are_carried_and_used(trained, onnx_p
                           "--json"]) == 0
     ev = json.loads(capsys.readouterr().out)
     assert {n: ev["per_class"][n]["conf"] for n in meta.class_names} == meta.conf_thresholds
+    # --classes: only those thresholds are chosen, the others kept (and --tile on frames the input's size)
+    import dataclasses
+
+    from shared.detector.model import save_checkpoint
+
+    model, _m, extra = load_checkpoint(tmp_path / "cal.pt")
+    odd = {n: 0.9 for n in meta.class_names}
+    save_checkpoint(tmp_path / "odd.pt", model, dataclasses.replace(meta, conf_thresholds=odd), extra)
+    one = meta.class_names[0]
+    assert detector_main(["calibrate", "--model", str(tmp_path / "odd.pt"), "--data", str(tiny / "overfit.yaml"),
+                          "--classes", one, "--tile"]) == 0
+    capsys.readouterr()
+    assert load_checkpoint(tmp_path / "odd.pt")[1].conf_thresholds == {**odd, one: meta.conf_thresholds[one]}
 
 
 def test_metadata_without_thresholds_reads_and_bad_values_are_refused():

@@ -202,7 +202,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     spec = load_data_yaml(args.data)
     samples = load_split(spec, args.split)
     check_images(samples)
-    cal = calibrate_checkpoint(args.model, samples, args.out, args.min_side, tile=args.tile)
+    classes = [c.strip() for c in args.classes.split(",") if c.strip()] if args.classes else None
+    cal = calibrate_checkpoint(args.model, samples, args.out, args.min_side, tile=args.tile, classes=classes)
     print(f"{args.out or args.model}: confidence thresholds from the F1 peak on {len(samples)} {args.split} images: "
           + ", ".join(f"{k} {c:.3f} (F1 {f:.3f})" for k, (c, f) in cal.items()))
     return 0
@@ -337,6 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--tile", action="store_true",
                     help="frames larger than the network input: the whole frame plus overlapping native-resolution "
                          "tiles, merged by NMS (small signs keep their pixels; about 7 passes for 1360x800)")
+    ca.add_argument("--classes", default=None, metavar="A,B",
+                    help="choose only these classes' thresholds and keep the others (another data set per class)")
     ca.set_defaults(func=_cmd_calibrate)
 
     ev = sub.add_parser(

@@ -170,13 +170,14 @@ def epoch_order(rng: np.random.Generator, factors: np.ndarray) -> np.ndarray:
 
 
 def calibrate_checkpoint(path, samples: list[Sample], out=None, min_side: dict | None = None,
-                         tile: bool = False) -> dict:
+                         tile: bool = False, classes=None) -> dict:
     """Choose each class's confidence threshold where its F1 peaks on ``samples`` (validation
     data, never the test set) and store the thresholds in the checkpoint's metadata (``out``,
     default in place), so that ``detect()`` uses them by default; ``min_side`` first replaces the
     model's minimum box sides (``ModelMeta.min_side_per_640_px``); ``tile``: frames larger than the
     input are run as :class:`shared.detector.tiling.TiledDetector` does (as ``eval --tile`` will).
-    Returns ``{class: (conf, f1)}``."""
+    ``classes``: only these classes' thresholds are chosen, the others kept (e.g. ground_vehicle on
+    UAV frames without tiles after the sign classes on tiled road scenes). Returns ``{class: (conf, f1)}``."""
     from shared.detector.evaluation import best_f1_thresholds, predict_samples
     from shared.detector.model import load_checkpoint
 
@@ -193,10 +194,22 @@ def calibrate_checkpoint(path, samples: list[Sample], out=None, min_side: dict |
         det = TiledDetector(det)
     images = predict_samples(det, samples)
     cal = best_f1_thresholds(images, meta.class_names)
-    meta = dataclasses.replace(meta, conf_thresholds={k: c for k, (c, _f) in cal.items()})
+    if classes:
+        unknown = sorted(set(classes) - set(meta.class_names))
+        if unknown:
+            raise CheckpointError(f"{path}: --classes names {unknown}, which are not its classes {meta.class_names}")
+        cal = {k: v for k, v in cal.items() if k in classes}
+        kept = {**meta.conf_thresholds, **{k: c for k, (c, _f) in cal.items()}}
+        meta = dataclasses.replace(meta, conf_thresholds=kept)
+    else:
+        meta = dataclasses.replace(meta, conf_thresholds={k: c for k, (c, _f) in cal.items()})
     extra = dict(extra)
-    extra["calibration"] = {"images": len(samples), "tiled": bool(tile),
-                            "f1_peak": {k: [c, round(f, 4)] for k, (c, f) in cal.items()}}
+    peaks = {k: [c, round(f, 4)] for k, (c, f) in cal.items()}
+    if classes and isinstance(extra.get("calibration"), dict):  # the other classes' record stays
+        extra["calibration"] = {**extra["calibration"], "f1_peak": {**extra["calibration"].get("f1_peak", {}), **peaks},
+                                f"images_{'_'.join(sorted(classes))}": len(samples)}
+    else:
+        extra["calibration"] = {"images": len(samples), "tiled": bool(tile), "f1_peak": peaks}
     save_checkpoint(out or path, model, meta, extra)
     return cal
 
