@@ -158,3 +158,52 @@ for seeds in 41-55 56-64; do
   .venv/bin/python -m benchmarks.detector_drives --seeds $seeds --work $W/drives --model $W/signs_h.onnx \
     --model shared/detector/models/signs.onnx
 done
+
+# 11. stage R (issue #22, 2026-12-20): real photos beside the simulator. Data: ../shared/data/real_signs (README there;
+#     read-only, never copied into the repository): GTSDB (free to use, cite Houben et al., IJCNN 2013) and the
+#     SignBoard-Detection photos (MIT, vodailuong2510/SignBoard-Detection); models/README.md "Real photos".
+#     Fixed split by image: GTSDB 00000-00479 train / 00480-00599 val; signboards IMG_0001-0144 train / 0145-0180 val.
+#     Simulator data: a SUBSET of the earlier stages' (views of 6 training worlds, one 60 s drive, seed 4's views
+#     for val): regenerating all of steps 1-9 takes hours on 2 cores.
+R=${REAL_SIGNS:-../shared/data/real_signs}; WR=$W/stage_r
+.venv/bin/python -m shared.detector.realdata --src "$R" --out $WR/real --seed 0
+i=0; for seed in 1 2 3 5 6 7; do
+  p=$(echo street occluded dark | cut -d' ' -f$((i % 3 + 1))); i=$((i + 1))
+  .venv/bin/python -m sitl.simviews --out $WR/sim/v${seed}_$p --seed $seed --preset $p
+done
+for p in street dark; do .venv/bin/python -m sitl.simviews --out $WR/sim/val4_$p --seed 4 --preset $p; done
+for x in street_28; do
+  $S scenario --out $WR/sim/dr_$x --seed ${x#*_} --duration-s 60 --altitude-m 50 --preset ${x%_*} --ground-fps 5 \
+    --uav-fps 2.5 --no-survey -q
+done
+{ echo "path: $WR"; echo "train:"
+  for d in gtsdb_train_tiles gtsdb_train_full signboards_train_street signboards_train; do echo "  - real/$d/images"; done
+  for v in v1_street v2_occluded v3_dark v5_street v6_occluded v7_dark; do echo "  - sim/$v/images"; done
+  for x in street_28; do echo "  - sim/dr_$x/labels/images"; done
+  echo "val:"; for d in gtsdb_val_tiles signboards_val_street; do echo "  - real/$d/images"; done
+  for p in street dark; do echo "  - sim/val4_$p/images"; done; echo "$N"; } > $WR/train_r.yaml
+# 11b. train from stage I (the model at git 0c479d0), 4 epochs; thresholds: the sign classes on the real val split and
+#      seed 4's views together (GTSDB tiled), ground_vehicle on a 30 s drive of seed 4 (untiled)
+git show 0c479d0:shared/detector/models/signs.pt > $WR/init_stage_i.pt
+$T train --data $WR/train_r.yaml --out $WR/signs_r.pt --init $WR/init_stage_i.pt --epochs 4 --imgsz 640,480 \
+  --crop 256,192 --batch 8 --lr 1.5e-3 --seed 0 --repeat-threshold 0.4 --threads 1 \
+  --min-side road_sign=12,shop_sign=12 --min-side-after-augment --min-visible 0 --no-calibrate
+$S scenario --out $WR/sim/val_street_4 --seed 4 --duration-s 30 --altitude-m 50 --preset street --ground-fps 5 \
+  --uav-fps 2.5 --no-survey -q
+{ echo "path: $WR"; echo "val:"; for d in real/gtsdb_val real/signboards_val_street sim/val4_street sim/val4_dark; do
+  echo "  - $d/images"; done; echo "$N"; } > $WR/cal.yaml
+printf "path: $WR/sim/val_street_4/labels\nval: images\n$N\n" > $WR/cal_uav.yaml
+$T calibrate --model $WR/signs_r.pt --data $WR/cal.yaml --min-side road_sign=10,shop_sign=11 --tile
+$T calibrate --model $WR/signs_r.pt --data $WR/cal_uav.yaml --classes ground_vehicle
+$T export --model $WR/signs_r.pt --out $WR/signs_r.onnx
+# 11c. measure (models/README.md "Real photos"): real and simulator sets side by side, capacity against speed.
+#      Stage R is NOT shipped (it falls under the simulator held-out floors): shared/detector/models/ stays stage I.
+.venv/bin/python -m sitl.simviews --out $WR/sim/h9_street --seed 9 --preset street
+printf "path: $WR/sim/h9_street\ntest: images\n$N\n" > $WR/h9_street.yaml
+printf "path: $WR/sim\ntest:\n  - val4_street/images\n  - val4_dark/images\n$N\n" > $WR/sim_val4.yaml
+for m in $WR/signs_r.onnx shared/detector/models/signs.onnx; do
+  $T eval --model $m --tile --data $WR/real/gtsdb_val.yaml --data $WR/real/signboards_val_street.yaml \
+    --data $WR/real/signboards_val.yaml --data $WR/sim_val4.yaml --data $WR/h9_street.yaml
+  $T eval --model $m --data $WR/real/gtsdb_val.yaml
+done
+.venv/bin/python -m benchmarks.detector_capacity --threads 2 --real-dir $WR/real --eval S=$WR/signs_r.onnx
