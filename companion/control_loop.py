@@ -125,13 +125,18 @@ class CompanionLoop:
 
     # --- control side ------------------------------------------------------------------------
     def _gimbal_R_at(self, t_s: float):
+        # the history is in receive order (non-decreasing t_rx): walk back from the newest while
+        # getting closer (ties: the earlier sample, as a forward scan would pick)
         best = None
-        for t_rx, R in self.gimbal_history:
-            if best is None or abs(t_rx - t_s) < abs(best[0] - t_s):
-                best = (t_rx, R)
-        if best is None or abs(best[0] - t_s) > self.cfg.freshness.gimbal_status_max_age_s:
+        best_d = math.inf
+        for t_rx, R in reversed(self.gimbal_history):
+            d = abs(t_rx - t_s)
+            if d > best_d:
+                break
+            best, best_d = R, d
+        if best is None or best_d > self.cfg.freshness.gimbal_status_max_age_s:
             return None
-        return best[1]
+        return best
 
     @property
     def model(self):

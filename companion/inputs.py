@@ -105,6 +105,11 @@ class VehicleInputs:
         return self.echo.is_echo(int(lat), int(lon), now_s)
 
     def _decode(self, msg, kind: str, now_s: float) -> None:
+        if kind == "SCALED_IMU":  # the same IMU as HIGHRES_IMU: not even decoded while that one flows
+            hi = self.latest.get("HIGHRES_IMU")
+            if hi is not None and now_s - hi.t_rx_s < 1.0:
+                self.duplicate_imu += 1  # not a refusal: the same IMU twice
+                return
         try:
             sample = DECODERS[kind](msg)
         except Rejected as exc:

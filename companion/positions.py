@@ -236,6 +236,7 @@ class PositionSolver:
         self._logged: set[str] = set()
         self._last_imu_t_boot_s: float | None = None
         self._last_heading_t_s: float | None = None
+        self._imu_reset()
         self._last_own_pos_update_s: float | None = None
         self.fixes: list[Fix] = []
         self.last_uav_fix_source: str | None = None
@@ -338,12 +339,77 @@ class PositionSolver:
         return float(yaw), float(pitch)
 
     # --- IMU (Eq. 17-18 and the EKF prediction) -----------------------------------------------
+    imu_predict_period_s = 0.05
+    """IMU samples are integrated (mean specific force and yaw rate over the samples, weighted by
+    their dt) and both filters predicted once per this period of samples (issue #25: a predict per
+    sample cost most of the companion's telemetry CPU); every read of the filters flushes first.
+    0 = a predict at every sample (the code path before, kept for the benchmark's baseline)."""
+
+    def _imu_reset(self) -> None:
+        self._imu_f_sum = [0.0, 0.0, 0.0]  # sum of specific force * dt (EKF) and of samples (relative)
+        self._imu_rel_sum = [0.0, 0.0, 0.0]
+        self._imu_n = 0
+        self._imu_gz_sum = 0.0
+        self._imu_dt = 0.0
+        self._imu_now_s: float | None = None
+        self._imu_att = None
+        self._imu_t0_s: float | None = None
+
     def on_imu(self, kind: str, imu, now_s: float) -> None:
         att = self.inputs.get("ATTITUDE")
         if att is None or self.inputs.age_s("ATTITUDE", now_s) > self.fresh.attitude_max_age_s:
             return
+        if self.imu_predict_period_s <= 0:
+            self._on_imu_each(imu, att, now_s)
+            return
+        f = imu.specific_force_frd_mps2
+        dt = None if self._last_imu_t_boot_s is None else imu.t_s - self._last_imu_t_boot_s
+        self._last_imu_t_boot_s = imu.t_s
+        if not (math.isfinite(f[0]) and math.isfinite(f[1]) and math.isfinite(f[2])):
+            self.flush_imu()
+            self._on_imu_each(imu, att, now_s, dt)  # the per-sample path counts and drops it
+            return
+        if dt is not None and 0 < dt <= 0.5:
+            fs = self._imu_f_sum
+            fs[0] += f[0] * dt
+            fs[1] += f[1] * dt
+            fs[2] += f[2] * dt
+            self._imu_gz_sum += float(imu.gyro_frd_rad_s[2]) * dt
+            self._imu_dt += dt
+        elif self._imu_dt > 0:  # a gap: what was integrated before it is predicted on its own
+            self.flush_imu()
+        rs = self._imu_rel_sum
+        rs[0] += f[0]
+        rs[1] += f[1]
+        rs[2] += f[2]
+        self._imu_n += 1
+        self._imu_now_s = now_s
+        self._imu_att = att
+        if self._imu_t0_s is None:
+            self._imu_t0_s = now_s
+        if now_s - self._imu_t0_s >= self.imu_predict_period_s - 1e-9 or self._imu_dt >= self.imu_predict_period_s:
+            self.flush_imu()
+
+    def flush_imu(self) -> None:
+        """Predict both filters with the IMU samples integrated since the last flush."""
+        n = self._imu_n
+        if n == 0:
+            return
+        att, now_s, dt = self._imu_att, self._imu_now_s, self._imu_dt
+        rs, fs, gz = self._imu_rel_sum, self._imu_f_sum, self._imu_gz_sum
+        self._imu_reset()
         R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
-        a_uav = accel_ned_from_imu(imu.specific_force_frd_mps2, R)
+        a_uav = accel_ned_from_imu((rs[0] / n, rs[1] / n, rs[2] / n), R)
+        self._predict_relative(a_uav, now_s)
+        if self.ekf.initialised and dt > 0:
+            self.ekf.predict(level_specific_force((fs[0] / dt, fs[1] / dt, fs[2] / dt), att.roll_rad, att.pitch_rad),
+                             gz / dt, dt)
+            if self._last_heading_t_s is None or now_s - self._last_heading_t_s >= 0.2:
+                self._last_heading_t_s = now_s
+                self.ekf.update_heading(att.yaw_rad, math.radians(3.0))
+
+    def _predict_relative(self, a_uav, now_s: float) -> None:
+        """Eq. 17-18 prediction with the UAV's acceleration and the partner's (when fresh)."""
         ft = self.inputs.get("FOLLOW_TARGET")
         a_ground = np.zeros(3)
         known = ft is not None and ft.acc_ned_mps2 is not None and \
@@ -351,8 +417,14 @@ class PositionSolver:
         if known:
             a_ground = np.asarray(ft.acc_ned_mps2)
         self.relative.predict(now_s, a_ground - a_uav, target_accel_known=known)
-        dt = None if self._last_imu_t_boot_s is None else imu.t_s - self._last_imu_t_boot_s
-        self._last_imu_t_boot_s = imu.t_s
+
+    def _on_imu_each(self, imu, att, now_s: float, dt: float | None | bool = False) -> None:
+        R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
+        a_uav = accel_ned_from_imu(imu.specific_force_frd_mps2, R)
+        self._predict_relative(a_uav, now_s)
+        if dt is False:
+            dt = None if self._last_imu_t_boot_s is None else imu.t_s - self._last_imu_t_boot_s
+            self._last_imu_t_boot_s = imu.t_s
         if self.ekf.initialised and dt is not None and 0 < dt <= 0.5:
             self.ekf.predict(level_specific_force(imu.specific_force_frd_mps2, att.roll_rad, att.pitch_rad),
                              float(imu.gyro_frd_rad_s[2]), dt)
@@ -369,6 +441,7 @@ class PositionSolver:
         if self._last_own_pos_update_s is not None and now_s - self._last_own_pos_update_s < 0.5:
             return
         self._last_own_pos_update_s = now_s
+        self.flush_imu()
         p = self.ned(gp.lat_deg, gp.lon_deg, gp.alt_amsl_m)
         if not self.ekf.initialised:
             self.ekf.initialise(p[:2], att.yaw_rad, 2.0, math.radians(5.0), gp.vel_ned_mps[:2], 0.5)
@@ -378,6 +451,7 @@ class PositionSolver:
     # --- Eq. 16 at a look -------------------------------------------------------------------------
     def on_look(self, look, role: str, now_s: float) -> Fix | None:
         """Eq. 16 for one detection (``look`` from the tracker) in the direction ``role`` says."""
+        self.flush_imu()
         self.counts["looks"] += 1
         try:
             require_fresh(look.t_s, self.fresh.attitude_max_age_s, ATTITUDE=self.inputs.t_rx("ATTITUDE"))
@@ -450,6 +524,7 @@ class PositionSolver:
         position minus the relative vector propagated since the last look, as an EKF update whose
         covariance grows with the propagation (the relative filter's), at most ``max_propagation_s``
         after the look. Returns True when an update was made."""
+        self.flush_imu()
         rel = self.relative
         if rel.t_look_s is None or not rel.confirmed or not self.ekf.initialised \
                 or self.inputs.get("FOLLOW_TARGET") is None:
@@ -512,6 +587,7 @@ class PositionSolver:
         (``role``), after the gates: horizontal 1-sigma <= ``max_sigma_m``, height within
         ``altitude_gate_m`` (or 3 sigma) of the autopilot's. Every fix is recorded in
         ``aerial_fixes`` (with whether it was fused); every refusal is counted in ``aerial_counts``."""
+        self.flush_imu()
         c = self.aerial_counts
         c["frames"] += 1
         out = []
@@ -605,6 +681,7 @@ class PositionSolver:
     def target_estimate(self, now_s: float):
         """(lat, lon, alt, cov_ne, vel_ned, range) of the ground vehicle now: the UAV's own position
         plus the relative vector propagated since the last look (Eq. 17-18); None when too old."""
+        self.flush_imu()
         r = self.relative.relative_ned_m()
         gp = self.inputs.get("GLOBAL_POSITION_INT")
         if r is None or gp is None or self.relative.t_look_s is None or self.origin is None \
@@ -622,6 +699,7 @@ class PositionSolver:
 
     def uav_estimate(self, now_s: float, t_unix_s: float, max_fix_age_s: float) -> PositionEstimate | None:
         """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix."""
+        self.flush_imu()
         if not self.ekf.initialised or self.last_uav_fix_t_s is None or self.origin is None:
             return None
         pne = self.ekf.position_ne_m

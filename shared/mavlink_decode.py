@@ -38,6 +38,10 @@ class Rejected(ValueError):
 
 def _finite(msg_type: str, **fields) -> None:
     for name, value in fields.items():
+        if type(value) is float or type(value) is int:  # the common case, without the generic checks
+            if not math.isfinite(value):
+                raise Rejected(f"{msg_type}.nonfinite", f"{name} = {value!r}")
+            continue
         vals = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
         for v in vals:
             if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(float(v)):
