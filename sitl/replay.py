@@ -335,6 +335,7 @@ class LogAutopilot:
         self.mav = telemetry.new_encoder(sysid, 1)
         self.sim_gimbal = (not replay_log.has_gimbal) if sim_gimbal is None else sim_gimbal
         self.manager = GimbalManager(GimbalModel(rate_timeout_s=None), gimbal_report)
+        self.gimbal_report = gimbal_report
         self.received: Counter = Counter()
         self.answered: Counter = Counter()
         self.sent_log = 0
@@ -520,6 +521,14 @@ class LogAutopilot:
         pid = m.param_id.decode("ascii", "replace") if isinstance(m.param_id, bytes) else str(m.param_id)
         pid = pid.rstrip("\x00")
         msg = self._params_played.get(pid) or self._params.get(pid)
+        if msg is None and self.sim_gimbal and pid in ("MNT1_TYPE", "MNT_TYPE"):
+            # the simulated gimbal's mount type, as ArduPilot would report it: 1 = servo mount (its
+            # reports are servo demands), 6 = a MAVLink Gimbal Protocol v2 device (it stabilises itself)
+            self.answered[("PARAM_VALUE", pid)] += 1
+            self._send_new(mavlink.MAVLink_param_value_message(
+                pid.encode(), 1.0 if self.gimbal_report == "servo_joints" else 6.0, mavlink.MAV_PARAM_TYPE_INT8, 1, 0),
+                to=addr)
+            return
         if msg is None:
             self._once(f"param:{pid}", f"PARAM_REQUEST_READ {pid}: not in the log, not answered")
             return

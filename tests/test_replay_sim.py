@@ -49,7 +49,10 @@ def _read(path: Path, kind: str | None = None) -> list:
 @pytest.fixture(scope="module")
 def golden_run(tmp_path_factory):
     out = tmp_path_factory.mktemp("sim") / "OUT.tlog"
-    assert sitl_main(["replay", str(SIM), "--to", "companion", "--fast", "--record", str(out)]) == 0
+    # the recording's gimbal is the simulator's stabilised one, and the recording carries no MNT1_TYPE
+    # (gimbal.model "auto" could only guess after its retries): said, as a user of such a log would
+    assert sitl_main(["replay", str(SIM), "--to", "companion", "--fast", "--record", str(out),
+                      "--set", 'gimbal.model="stabilised"']) == 0
     return out
 
 
@@ -82,7 +85,8 @@ def test_fov_status_lands_on_the_tracked_vehicle(golden_run):
 
 def test_replay_is_deterministic_whatever_the_pacing(golden_run, tmp_path):
     out = tmp_path / "paced.tlog"
-    assert sitl_main(["replay", str(SIM), "--to", "companion", "--speed", "40", "--record", str(out)]) == 0
+    assert sitl_main(["replay", str(SIM), "--to", "companion", "--speed", "40", "--record", str(out),
+                      "--set", 'gimbal.model="stabilised"']) == 0
     assert out.read_bytes() == golden_run.read_bytes()
     kinds = {m.get_type() for m in _read(out)}
     assert {"HEARTBEAT", "COMMAND_LONG", "CAMERA_FOV_STATUS"} <= kinds
@@ -157,7 +161,8 @@ def test_damaged_logs_replay_what_can_be_replayed(tmp_path, capsys):
     d = load_log(tmp_path / "dup.tlog")
     assert d.duplicates == 35 and d.out_of_order == 1 and len(d.items) == len(recs) - 1
     for name in cases:
-        assert _cli_replay(tmp_path / f"{name}.tlog", tmp_path / f"{name}_out.tlog") == 0, name
+        assert _cli_replay(tmp_path / f"{name}.tlog", tmp_path / f"{name}_out.tlog",
+                           "--set", 'gimbal.model="stabilised"') == 0, name  # the recording has no MNT1_TYPE
         text = capsys.readouterr().out
         assert "replayed" in text
         assert {"garbage": "unreadable record", "truncated": "truncated", "dup": "duplicate packet"}[name] in text
