@@ -97,6 +97,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
     from shared.detector.data import AugmentConfig
     from shared.detector.train import TrainConfig, train
 
+    if args.stop_after is not None and not 1 <= args.stop_after <= args.epochs:
+        raise UsageError(f"--stop-after must be in [1, --epochs {args.epochs}], got {args.stop_after}")
     if not 0.0 <= args.min_visible < 1.0:
         raise UsageError(f"--min-visible must be in [0, 1), got {args.min_visible}")
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, imgsz=args.imgsz, crop=args.crop,
@@ -105,7 +107,8 @@ def _cmd_train(args: argparse.Namespace) -> int:
                       repeat_threshold=args.repeat_threshold, min_side=args.min_side or {},
                       calibrate=not args.no_calibrate, init=args.init,
                       min_side_after_augment=args.min_side_after_augment,
-                      aug=AugmentConfig(min_visible=args.min_visible))
+                      aug=AugmentConfig(min_visible=args.min_visible),
+                      stop_after_epoch=None if args.stop_after is None else args.stop_after - 1)
     if args.threads:
         import torch
 
@@ -318,6 +321,9 @@ def build_parser() -> argparse.ArgumentParser:
                          "sign cut by the frame's edge; 0 without it: kept down to 2 px)")
     tr.add_argument("--init", default=None, metavar="MODEL.pt",
                     help="start from this checkpoint's weights (same classes and architecture; fine-tuning)")
+    tr.add_argument("--stop-after", type=int, default=None, metavar="N",
+                    help="end this run after epoch N (1-based) as if interrupted: the schedule stays that of --epochs "
+                         "and --resume continues it")
     tr.add_argument("--no-calibrate", action="store_true",
                     help="do not choose per-class confidence thresholds (F1 peak on the val split) at the end")
     tr.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -207,3 +207,15 @@ for m in $WR/signs_r.onnx shared/detector/models/signs.onnx; do
   $T eval --model $m --data $WR/real/gtsdb_val.yaml
 done
 .venv/bin/python -m benchmarks.detector_capacity --threads 2 --real-dir $WR/real --eval S=$WR/signs_r.onnx
+# 11d. stage R2 (tried, not shipped): R with the simulator data three times over in the sample order, epoch 1 of a
+#      2-epoch schedule at lr 5e-4 (stopped there for the session's time), calibrated and measured as R
+{ sed -n '1,/^val:/p' $WR/train_r.yaml | sed '$d'; for r in 1 2; do grep "  - sim/" $WR/train_r.yaml | grep -v val4; done
+  sed -n '/^val:/,$p' $WR/train_r.yaml; } > $WR/train_r2.yaml
+$T train --data $WR/train_r2.yaml --out $WR/signs_r2.pt --init $WR/signs_r.pt --epochs 2 --stop-after 1 \
+  --imgsz 640,480 --crop 256,192 --batch 8 --lr 5e-4 --seed 2 --repeat-threshold 0.4 --threads 1 \
+  --min-side road_sign=12,shop_sign=12 --min-side-after-augment --min-visible 0 --no-calibrate
+$T calibrate --model $WR/signs_r2.pt --data $WR/cal.yaml --min-side road_sign=10,shop_sign=11 --tile
+$T calibrate --model $WR/signs_r2.pt --data $WR/cal_uav.yaml --classes ground_vehicle
+$T export --model $WR/signs_r2.pt --out $WR/signs_r2.onnx
+$T eval --model $WR/signs_r2.onnx --tile --data $WR/real/gtsdb_val.yaml --data $WR/real/signboards_val_street.yaml \
+  --data $WR/real/signboards_val.yaml --data $WR/sim_val4.yaml --data $WR/h9_street.yaml
