@@ -27,12 +27,15 @@ def _final_state(period_s: float, monkeypatch) -> tuple[np.ndarray, dict]:
 
 @pytest.fixture(scope="module")
 def legacy():
-    logging.getLogger().setLevel(logging.ERROR)
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # the replay's INFO lines, for this fixture only
     mp = pytest.MonkeyPatch()
     try:
         return _final_state(0.0, mp)
     finally:
         mp.undo()
+        root.setLevel(level)  # left at ERROR it hid every later test's warnings from caplog
 
 
 def test_period_below_the_imu_rate_is_the_per_sample_path(legacy, monkeypatch):

@@ -9,6 +9,7 @@ depends on how many real photos the recogniser fixes (being reworked, issue #19)
 from __future__ import annotations
 
 import json
+import logging
 import math
 from pathlib import Path
 
@@ -101,6 +102,7 @@ def test_a_bad_timestamps_file_names_the_file_and_line(tmp_path, text, message):
 
 
 def test_an_unreadable_photo_in_the_middle_is_skipped(tmp_path, caplog):
+    caplog.set_level(logging.WARNING, logger="ground.sources")
     _photos(tmp_path, ["01.jpg", "03.jpg"])
     (tmp_path / "02.jpg").write_bytes(b"\xff\xd8 not a jpeg at all")
     clock = SimClock()
