@@ -163,7 +163,7 @@ def test_tiled_recogniser_follows_the_prior(survey, tmp_path):
         first = rec.recognise(render_view(scenes[far], 1)[0])  # not loaded yet: no fix there
         assert not first.fix or first.scene_id != f"s{far}"
         rec.recognise(render_view(scenes[far], 1)[0], prior_lat_deg=_lat(far), prior_lon_deg=11.88, radius_m=60.0)
-        rec.window._thread.join()
+        rec.window.update(_lat(far), 11.88, wait=True)
         res = rec.recognise(render_view(scenes[far], 2)[0], prior_lat_deg=_lat(far), prior_lon_deg=11.88,
                             radius_m=60.0)
         assert res.fix and res.scene_id == f"s{far}"

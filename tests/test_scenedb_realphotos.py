@@ -78,7 +78,7 @@ def test_caliterra_aerial_survey_beats_the_naive_matcher(caliterra):
 
 def test_claimed_accuracy_is_not_overconfident_on_real_photos(lund, caliterra):
     # error / DRMS: a consistent 2-D estimator has a median ~0.83 and ~2 % beyond 2x. Measured:
-    # 0.44 / 0.50 and 0 % (conservative, see benchmarks/README_scenedb.md); what must never happen
+    # 0.51 / 0.54 and 0 / 3 % (conservative, see benchmarks/README_scenedb.md); what must never happen
     # is a claim tighter than the error.
     ratios = []
     for rec, _, queries in (lund, caliterra):
@@ -140,7 +140,7 @@ def test_street_photos_get_no_ground_map_aerial_photos_do(lund, caliterra):
     rec, _, _ = caliterra
     fitted = [rec._georef(i) for i in range(len(rec.db.photos))]
     ok = [g for g in fitted if g is not None]
-    assert len(ok) >= 8  # measured: 11 of 38 (the others: < 3 same-heading neighbours passing the gate)
+    assert len(ok) >= 12  # measured: 23 of 38 (the others: < 3 same-heading neighbours passing the gate)
     scales = np.array([abs(g[0]) for g in ok])  # metres per pixel, one survey altitude
     assert np.percentile(scales, 90) < 2.0 * np.percentile(scales, 10), np.round(scales, 3)
 

@@ -66,12 +66,11 @@ class FrameGateConfig:
 
     Calibrated on real photos (benchmarks/README_scenedb.md, "real photos"): wrong-place and
     open-set pairs (600 German road scenes, 179 storefronts, Arezzo, Berlin, Helsinki against a
-    Lund street walk and a Texas aerial survey) never gave more than 10 homography inliers;
-    correct neighbours 20 to 1000.
+    Lund street walk and a Texas aerial survey) never gave more than 5 homography inliers with the
+    product's features (9 in a full-resolution prototype); correct neighbours 20 to 1000.
 
-    Position (``weight_power``): the passing photos of the chosen place, weighted by
-    inliers ** weight_power, averaged in a local ENU frame; 1-sigma per axis
-    ``sqrt(sigma_floor_m ** 2 + weighted spread ** 2)``."""
+    Position (``weight_power``, the ``georef_*`` map): see :meth:`Recogniser._decide_frame`;
+    1-sigma per axis ``sqrt(sigma_floor_m ** 2 + (weighted spread + map residual variance) / n_eff)``."""
 
     min_inliers: int = 24
     min_inlier_share: float = 0.15

@@ -323,19 +323,37 @@ class TileWindow:
         until it is done (start-up, tests)."""
         keys = self.wanted(lat_deg, lon_deg)
         with self._lock:
+            running = None
             if keys == self._current_keys or keys == self._loading or not keys:
                 busy = self._thread
                 started = False
             else:
                 if self._thread is not None and self._thread.is_alive():
-                    return False  # one load at a time; the next update asks again
-                self._loading = keys
-                self._thread = threading.Thread(target=self._load, args=(keys,), name="tile-window", daemon=True)
-                self._thread.start()
-                busy, started = self._thread, True
+                    running = self._thread
+                    if not wait:
+                        return False  # one load at a time; the next update asks again
+                    busy = None
+                else:
+                    running = None
+                if running is None:
+                    self._loading = keys
+                    self._thread = threading.Thread(target=self._load, args=(keys,), name="tile-window",
+                                                    daemon=True)
+                    self._thread.start()
+                    busy, started = self._thread, True
+        if wait and running is not None:  # another load first, then this one
+            running.join()
+            return self.update(lat_deg, lon_deg, wait=True)
         if wait and busy is not None:
             busy.join()
         return started
+
+    def load_all(self) -> None:
+        """Load every tile of the catalogue, here and now (a vehicle with no position yet)."""
+        keys = frozenset(self.catalogue.tiles)
+        with self._lock:
+            self._loading = keys
+        self._load(keys)
 
     def _load(self, keys: frozenset) -> None:
         try:
@@ -416,9 +434,7 @@ class TiledRecogniser:
         if start_latlon is not None:
             self.window.update(float(start_latlon[0]), float(start_latlon[1]), wait=True)
         if self.window.recogniser() is None:
-            keys = frozenset(self.window.catalogue.tiles)
-            self.window._loading = keys
-            self.window._load(keys)
+            self.window.load_all()
         if self.window.recogniser() is None:
             raise SceneDatabaseError(f"{root}: no tile could be loaded ({self.window.last_error})")
 
