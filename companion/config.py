@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from shared.config import load_config, mavlink_ids, one_of, signing_key_file
 from shared.gimbal_commands import GimbalLimits
@@ -425,6 +426,13 @@ class AerialConfig:
             raise ValueError(f"min_facing_cos must be in (0, 1], got {self.min_facing_cos}")
 
 
+def video_file_name(source: str) -> bool:
+    """Whether a ``camera.source`` names a video file (taken from the config file's folder when
+    relative), not an OpenCV device index, a URL, a GStreamer pipeline or a keyword."""
+    return not (source.isdigit() or source in ("external", "none") or "://" in source or "!" in source
+                or source.startswith("/dev/"))
+
+
 @dataclass(frozen=True)
 class CompanionConfig:
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
@@ -440,6 +448,13 @@ class CompanionConfig:
     telemetry: TelemetryConfig = field(default_factory=TelemetryConfig)
     aerial: AerialConfig = field(default_factory=AerialConfig)
     height: HeightConfig = field(default_factory=HeightConfig)
+
+    config_path_keys: ClassVar[tuple] = (
+        "autopilot.signing_key_file", "partner.signing_key_file", "tracker.detector_model",
+        "aerial.database", "aerial.detector_model", ("camera.source", video_file_name))
+    """The keys that are paths: relative ones in the TOML file are taken from the file's folder
+    (:func:`shared.config.resolve_config_paths`), those on the command line from the current one;
+    ``camera.source`` only when it names a video file (not a device index, URL or pipeline)."""
 
     def __post_init__(self) -> None:
         if self.output.mode == "gps_input" and self.fallback.role == "auto" \

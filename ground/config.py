@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 from shared.config import load_config, mavlink_ids, one_of, signing_key_file
 from shared.validation import require_positive
@@ -330,6 +331,13 @@ class GroundConfig:
     vehicle: VehicleConfig = field(default_factory=VehicleConfig)
     autopilot: AutopilotConfig = field(default_factory=AutopilotConfig)
     partner: PartnerConfig = field(default_factory=PartnerConfig)
+
+    config_path_keys: ClassVar[tuple[str, ...]] = (
+        "camera.bag_path", "camera.scenario_dir", "camera.frames_dir", "camera.frames_timestamps",
+        "scene.database", "scene.detector_model", "scene.reference_poses",
+        "autopilot.signing_key_file", "partner.signing_key_file")
+    """The keys that are paths: relative ones in the TOML file are taken from the file's folder
+    (:func:`shared.config.resolve_config_paths`), those on the command line from the current one."""
 
     def __post_init__(self) -> None:
         if self.partner.connection and self.partner.connection == self.autopilot.connection:

@@ -5,12 +5,18 @@ A process declares its configuration as (nested) dataclasses with type annotatio
 syntax), and refuses at start-up, with the file and key named, anything it does not understand:
 unknown keys, wrong types, values a dataclass's ``__post_init__`` rejects. Safety limits have no
 silent fallback. :func:`describe_config` renders the effective configuration for the log.
+
+Paths: a relative path written in the TOML file is taken from the file's folder (so a config and
+its database can move together, and a service finds them whatever its working directory); the
+keys that are paths are the root dataclass's ``config_path_keys``. An absolute path (or ``~/...``)
+is kept; a path given on the command line (an override, ``--db``) is taken from the current folder.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
+import os
 import sys
 import types
 import typing
@@ -121,8 +127,47 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return path, value
 
 
+def _path_field_type(cls, keys: list[str]):
+    """The annotation of the field ``keys`` names in ``cls`` (nested dataclasses), or None."""
+    tp = cls
+    for k in keys:
+        if not dataclasses.is_dataclass(tp):
+            return None
+        hints = typing.get_type_hints(tp)
+        if k not in hints:
+            return None
+        tp = hints[k]
+    return tp
+
+
+def resolve_config_paths(cls, table: dict, base_dir: Path) -> None:
+    """Make the relative paths of ``table`` (a TOML file's content, before the overrides) relative
+    to ``base_dir``, the file's folder, in place. ``cls.config_path_keys`` lists the dotted keys
+    that are paths; an entry ``(key, is_path)`` is a path only when ``is_path(value)`` (a camera
+    source that may also be a device index or a URL). Empty values mean "not configured" and stay."""
+    for entry in getattr(cls, "config_path_keys", ()):
+        key, is_path = (entry, None) if isinstance(entry, str) else entry
+        keys = key.split(".")
+        if _path_field_type(cls, keys) is not str:
+            raise TypeError(f"{cls.__name__}.config_path_keys: {key} is not a str field")  # a programming error
+        node = table
+        for k in keys[:-1]:
+            node = node.get(k)
+            if not isinstance(node, dict):
+                break
+        else:
+            value = node.get(keys[-1])
+            if isinstance(value, str) and value and (is_path is None or is_path(value)):
+                expanded = os.path.expanduser(value)
+                if not os.path.isabs(expanded):
+                    expanded = os.path.normpath(os.path.join(base_dir.absolute(), expanded))
+                node[keys[-1]] = expanded
+
+
 def load_config(cls: type[T], path: str | Path | None = None, overrides: list[str] | tuple = ()) -> T:
-    """Build ``cls`` from the TOML file at ``path`` (optional) and the overrides."""
+    """Build ``cls`` from the TOML file at ``path`` (optional) and the overrides. Relative paths in
+    the file are taken from its folder (``cls.config_path_keys``); those in overrides stay as given
+    (the current folder)."""
     table: dict = {}
     if path is not None:
         p = Path(path)
@@ -134,6 +179,7 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: list[st
             raise ConfigError(f"cannot read config file {p}: {exc}") from exc
         except tomllib.TOMLDecodeError as exc:
             raise ConfigError(f"{p}: not valid TOML: {exc}") from exc
+        resolve_config_paths(cls, table, p.parent)
     for text in overrides:
         keys, value = parse_override(text)
         node = table

@@ -1,6 +1,7 @@
 """``install-service``: the packaged systemd unit (``companion/scenefix-companion.service``,
 ``ground/scenefix-ground.service``) written with this machine's values: the user it runs as, its
-working directory (relative paths in the config are taken from there), and ``ExecStart`` naming the
+working directory (where it writes what it writes; relative paths in the config are taken from
+the config file's folder), and ``ExecStart`` naming the
 program of the virtual environment that runs this command, with the config as an absolute path.
 It writes one file and says what is missing (user, folder, config) and what to run next; it
 creates no user and starts nothing."""
@@ -77,7 +78,8 @@ def add_install_service_command(sub, program: str, package: str, example_config:
                    help=f"the configuration the service runs with (e.g. /etc/scenefix/{example_config})")
     p.add_argument("--user", default="scenefix", help="the user it runs as (default scenefix)")
     p.add_argument("--workdir", default="/var/lib/scenefix",
-                   help="its working directory: relative paths in the config start here (default /var/lib/scenefix)")
+                   help="its working directory (default /var/lib/scenefix; relative paths in the config are "
+                        "taken from the config file's folder, not from here)")
     p.add_argument("--dest", default="/etc/systemd/system", metavar="DIR",
                    help="where the unit goes (default /etc/systemd/system)")
     p.add_argument("--print", action="store_true", help="print the unit instead of writing it")

@@ -4,11 +4,13 @@ errors, SIGTERM handled like Ctrl-C only when run as a program, negative option 
 
 from __future__ import annotations
 
+import dataclasses
 import os
 import signal
 import subprocess
 import sys
 import textwrap
+import typing
 from pathlib import Path
 
 import pytest
@@ -349,3 +351,116 @@ def test_the_ground_configuration_dump_is_debug(caplog):
         app.close()
     dump = [r for r in caplog.records if r.getMessage().startswith("config: ")]
     assert len(dump) > 20 and all(r.levelno == logging.DEBUG for r in dump)
+
+
+# --- paths in a config file ---------------------------------------------------------------------------
+def test_relative_paths_in_a_ground_config_are_taken_from_its_folder(tmp_path, monkeypatch, capsys):
+    """A config and its files moved together work from any current folder (a service's
+    WorkingDirectory, a shell elsewhere); absolute paths are kept; command-line paths stay as given."""
+    from ground.cli import main
+    from ground.config import load_ground_config
+    from shared.signing import generate_key
+
+    site = tmp_path / "site"
+    (site / "survey").mkdir(parents=True)
+    (tmp_path / "rec").mkdir()
+    for name in ("scenes.sqlite", "survey/manifest.csv", "../rec/drive.bag"):
+        (site / name).write_bytes(b"")
+    generate_key(site / "partner.key")
+    model = tmp_path / "abs_model.onnx"
+    model.write_bytes(b"")
+    cfg = site / "ground.toml"
+    cfg.write_text(textwrap.dedent(f"""
+        [camera]
+        source = "bag"
+        bag_path = "../rec/drive.bag"
+        [scene]
+        database = "scenes.sqlite"
+        reference_poses = "survey/manifest.csv"
+        detector_model = "{model}"
+        [vehicle]
+        ground_alt_amsl_m = 584.0
+        [autopilot]
+        connection = "tcp:127.0.0.1:5760"
+        [partner]
+        connection = "udpout:127.0.0.1:14551"
+        signing_key_file = "partner.key"
+        """))
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    monkeypatch.chdir(elsewhere)
+    loaded = load_ground_config(os.path.relpath(cfg, elsewhere))  # the config itself named relative to the cwd
+    assert loaded.scene.database == str(site / "scenes.sqlite")
+    assert loaded.scene.reference_poses == str(site / "survey" / "manifest.csv")
+    assert loaded.camera.bag_path == str(tmp_path / "rec" / "drive.bag")  # ".." normalised
+    assert loaded.partner.signing_key_file == str(site / "partner.key")  # checked (0600) at load, found
+    assert loaded.scene.detector_model == str(model) and loaded.autopilot.signing_key_file == ""
+    assert main(["--config", str(cfg), "--check-config"]) == 0
+    assert f"scene.database = '{site / 'scenes.sqlite'}'" in capsys.readouterr().out
+    # on the command line a path is the user's, from the current folder
+    over = load_ground_config(cfg, ['scene.database="here.sqlite"'])
+    assert over.scene.database == "here.sqlite" and over.scene.reference_poses == str(site / "survey" / "manifest.csv")
+    assert main(["--config", str(cfg), "--check-config", "--set", 'scene.database="here.sqlite"']) == 2
+    assert f"scene database not found: here.sqlite (scene.database; a relative path is taken from the current " \
+           f"folder, {elsewhere})" in capsys.readouterr().err
+    # a missing file named relative in the config is reported where it was looked for
+    cfg.write_text(cfg.read_text().replace('"scenes.sqlite"', '"gone.sqlite"'))
+    assert main(["--config", str(cfg), "--check-config"]) == 2
+    assert f"scene database not found: {site / 'gone.sqlite'} (scene.database)" in capsys.readouterr().err
+
+
+def test_relative_paths_in_a_companion_config_are_taken_from_its_folder(tmp_path, monkeypatch):
+    from companion.config import load_companion_config
+
+    site = tmp_path / "uav"
+    site.mkdir()
+    (site / "aerial.sqlite").write_bytes(b"")
+    cfg = site / "uav.toml"
+    body = ('[camera]\nsource = "{src}"\n[aerial]\nenabled = true\ndatabase = "aerial.sqlite"\n'
+            '[tracker]\ndetector_model = "models/car.onnx"\n')
+    monkeypatch.chdir(tmp_path)
+    cfg.write_text(body.format(src="flight.mp4"))
+    loaded = load_companion_config(cfg)
+    assert loaded.aerial.database == str(site / "aerial.sqlite")
+    assert loaded.tracker.detector_model == str(site / "models" / "car.onnx")
+    assert loaded.camera.source == str(site / "flight.mp4")  # a video file
+    for src in ("0", "none", "rtsp://10.0.0.2/live", "v4l2src ! videoconvert ! appsink", "/dev/video0",
+                "/data/flight.mp4"):  # device index, keyword, URL, pipeline, device, absolute: as written
+        cfg.write_text(body.format(src=src))
+        assert load_companion_config(cfg).camera.source == src
+
+
+def test_every_path_key_of_both_configs_is_resolved_and_names_a_real_field():
+    """A new path key (..._file, ..._dir, ..._path, database, model, poses) must be in
+    config_path_keys, or a relative value would silently be taken from the current folder."""
+    from companion.config import CompanionConfig
+    from ground.config import GroundConfig
+    from shared.config import resolve_config_paths
+
+    def str_keys(root):
+        for f in dataclasses.fields(root):
+            sub = typing.get_type_hints(root)[f.name]
+            for g in dataclasses.fields(sub):
+                if typing.get_type_hints(sub)[g.name] is str:
+                    yield f"{f.name}.{g.name}"
+
+    for root in (GroundConfig, CompanionConfig):
+        listed = {e if isinstance(e, str) else e[0] for e in root.config_path_keys}
+        pathlike = {k for k in str_keys(root)
+                    if k.endswith(("_file", "_dir", "_path", "database", "_model", "_poses", "_timestamps"))}
+        assert pathlike and pathlike <= listed, pathlike - listed
+        assert listed <= set(str_keys(root)) | {"camera.source"}
+    with pytest.raises(TypeError, match="sub.n is not a str field"):
+        resolve_config_paths(_BadPathKeys, {}, Path("."))
+
+
+@dataclasses.dataclass(frozen=True)
+class _Sub:
+    path: str = ""
+    n: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class _BadPathKeys:
+    sub: _Sub = dataclasses.field(default_factory=_Sub)
+    config_path_keys: typing.ClassVar[tuple] = ("sub.n",)
