@@ -79,8 +79,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
     p.add_argument("--timestamps", metavar="CSV", default=default,
                    help="with --frames: the timestamps file (image,t_s) if not DIR/timestamps.csv")
     p.add_argument("--out", metavar="DIR", default="frames_out" if top else argparse.SUPPRESS,
-                   help="with --frames: where autopilot.tlog, positions.jsonl, frames.jsonl and summary.json go "
-                        "(default frames_out)")
+                   help="with --frames: the folder (created) where autopilot.tlog, positions.jsonl, frames.jsonl "
+                        "and summary.json go (default frames_out)")
     p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
                    default=[] if top else argparse.SUPPRESS,
                    help="override one config key (TOML value syntax), repeatable")

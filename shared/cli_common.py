@@ -21,6 +21,14 @@ from shared import __version__
 
 _NEGATIVE_VALUE = re.compile(r"^-\.?\d")
 
+CONVENTIONS = (
+    "Every scenefix command: -v (debug) / -q (warnings only, no progress lines) before or after the subcommand, "
+    "--version; --db DB.sqlite names a scene database (a file, or a tiled database's folder); --out is what the "
+    "command writes, as its metavar says: a folder (DIR, RUN_DIR) where it writes several files, the file itself "
+    "(DB.sqlite, MODEL.pt, MODEL.onnx) where it writes one, and a missing folder is created either way. Paths on "
+    "the command line are taken from the current folder, relative paths in a config file from the file's folder.")
+"""The command-line conventions, at the end of every scenefix command's ``--help`` (:func:`parse_command_line`)."""
+
 
 def finite_float(text: str) -> float:
     """argparse type: a finite number (NaN and infinity refused before any work starts)."""
@@ -134,8 +142,11 @@ def sigterm_as_interrupt(enabled: bool = True) -> Iterator[None]:
 
 def parse_command_line(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
     """``parser.parse_args`` with the shared conventions: ``-v`` / ``-q`` after any subcommand too,
-    negative numbers as option values. ``argv`` None: the real command line."""
+    negative numbers as option values, :data:`CONVENTIONS` at the end of the top-level ``--help``.
+    ``argv`` None: the real command line."""
     add_verbose_to_subcommands(parser)
+    if CONVENTIONS not in (parser.epilog or ""):
+        parser.epilog = f"{parser.epilog} {CONVENTIONS}" if parser.epilog else CONVENTIONS
     return parser.parse_args(negative_values(sys.argv[1:] if argv is None else argv))
 
 

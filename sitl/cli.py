@@ -81,7 +81,7 @@ def _cmd_scenario(args: argparse.Namespace) -> int:
         validate_config(cfg)
     except ValueError as exc:
         args.parser.error(str(exc))
-    summary = generate_scenario(cfg, progress=not args.quiet)
+    summary = generate_scenario(cfg, progress=not (args.quiet or args.quiet_log))
     print(summary.format())
     return 0
 
@@ -151,7 +151,8 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
 
 def add_ardupilot_arguments(p) -> None:
     """``ardupilot``'s options (here, so that --help imports nothing heavy)."""
-    p.add_argument("--out", required=True, metavar="RUN_DIR", help="run folder (created): run.json, tlogs, SITL log")
+    p.add_argument("--out", required=True, metavar="RUN_DIR",
+                   help="the run folder (created): run.json, tlogs, SITL log")
     p.add_argument("--ardupilot-bin", metavar="DIR", default=None,
                    help="folder with the SITL binaries (default $SCENEFIX_ARDUPILOT_BIN, else "
                         "../shared/tools/ardupilot-sitl/bin beside the repository)")
@@ -175,7 +176,8 @@ def add_ardupilot_arguments(p) -> None:
 
 def add_demo_arguments(p) -> None:
     """``demo``'s options (here, so that --help imports nothing heavy)."""
-    p.add_argument("--out", default="demo_out", help="run folder (default demo_out/)")
+    p.add_argument("--out", default="demo_out", metavar="RUN_DIR",
+                   help="the run folder (created; default demo_out): report.html, run.json, tlogs, the scenario")
     p.add_argument("--duration-s", type=float, default=120.0,
                    help="scenario length, s (default 120; 0 = only the geometry tables)")
     p.add_argument("--preset", default="street", choices=("street", "occluded", "dark"),
@@ -227,7 +229,7 @@ def build_parser() -> argparse.ArgumentParser:
             "Deterministic: the same arguments give byte-identical files. See sitl/README.md."
         ),
     )
-    sc.add_argument("--out", required=True, metavar="DIR", help="output folder (created)")
+    sc.add_argument("--out", required=True, metavar="DIR", help="the scenario folder (created)")
     sc.add_argument("--seed", type=int, default=0, help="world and noise seed (default 0)")
     sc.add_argument("--duration-s", type=_positive_float, default=120.0, help="scenario length, s (default 120)")
     sc.add_argument("--altitude-m", type=float, default=50.0,
@@ -253,7 +255,7 @@ def build_parser() -> argparse.ArgumentParser:
                     "photos, for 'scenefix-db build --aerial --sizes-from GROUND.sqlite' (aerial ranging, Eq. 10)")
     sc.add_argument("--gimbal-keeps-turning", action="store_true",
                     help="gimbal rate targets never time out (the measured 4.7 SITL behaviour)")
-    sc.add_argument("-q", "--quiet", action="store_true", help="no progress bars")
+    sc.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only in the log")
     sc.set_defaults(func=_cmd_scenario, parser=sc)
 
     fa = sub.add_parser(
@@ -342,7 +344,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     """Ctrl-C (and SIGTERM, when run as a program) stops any subcommand with one line, exit 130."""
     args = parse_command_line(build_parser(), argv)
-    configure_logging(args.verbose, args.quiet_log)
+    configure_logging(args.verbose, args.quiet_log or int(bool(getattr(args, "quiet", False))))
     try:
         with sigterm_as_interrupt(argv is None):
             return int(args.func(args) or 0)

@@ -306,7 +306,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--mode", default="gps_input", choices=("gps_input", "vision", "odometry"))
     p.add_argument("--duration-s", type=float, default=None)
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="SECTION.KEY=VALUE")
-    p.add_argument("--out", default=None, help="folder for ground_loop.png / ground_loop.json")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="the folder (created) for ground_loop.png / ground_loop.json")
     p.add_argument("-v", "--verbose", action="store_true")
     args = p.parse_args(argv)
     import logging

@@ -100,7 +100,7 @@ def _whole_numbers(ap, flag: str, text, default, lo: int, hi: int, unit: str) ->
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl.simviews", description=__doc__.splitlines()[0])
-    ap.add_argument("--out", required=True, help="output folder")
+    ap.add_argument("--out", required=True, metavar="DIR", help="the output folder (created)")
     ap.add_argument("--seed", type=int, required=True, help="world seed (as scenefix-sitl scenario --seed)")
     ap.add_argument("--preset", choices=("street", "occluded", "dark"), default="street")
     ap.add_argument("--other-fraction", type=float, default=0.15,

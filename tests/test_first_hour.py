@@ -464,3 +464,56 @@ class _Sub:
 class _BadPathKeys:
     sub: _Sub = dataclasses.field(default_factory=_Sub)
     config_path_keys: typing.ClassVar[tuple] = ("sub.n",)
+
+
+# --- one convention for every command ------------------------------------------------------------------
+_CLIS = [("ground.cli", "build_parser", "scenefix-ground"), ("companion.cli", "build_parser", "scenefix-companion"),
+         ("sitl.cli", "build_parser", "scenefix-sitl"), ("shared.scenedb.cli", "_parser", "scenefix-db"),
+         ("shared.detector.cli", "build_parser", "scenefix-detector")]
+
+
+@pytest.mark.parametrize("module,factory,prog", _CLIS)
+def test_every_command_follows_one_convention(module, factory, prog, capsys):
+    """-v / -q after every subcommand, --version, and every --out says in its metavar and help whether
+    it is a folder (DIR) or the file written (NAME.ext); the top-level --help states the convention."""
+    import argparse
+    import importlib
+
+    from shared.cli_common import CONVENTIONS
+
+    mod = importlib.import_module(module)
+    with pytest.raises(SystemExit) as exc:
+        mod.main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out.startswith(f"{prog} 0.")
+    with pytest.raises(SystemExit):
+        mod.main(["--help"])
+    assert " ".join(CONVENTIONS.split()) in " ".join(capsys.readouterr().out.split())
+    top = add_verbose_to_subcommands(getattr(mod, factory)())
+    subs = {name: p for a in top._actions if isinstance(a, argparse._SubParsersAction) for name, p in a.choices.items()}
+    assert subs
+    outs = 0
+    for name, p in [("", top), *subs.items()]:
+        opts = {s: a for a in p._actions for s in a.option_strings}
+        assert {"-v", "-q"} <= set(opts), f"{prog} {name}"
+        assert opts["-v"].dest == "verbose"
+        if "--out" in opts:
+            outs += 1
+            meta, words = opts["--out"].metavar or "", opts["--out"].help or ""
+            folder = "DIR" in meta
+            assert folder or meta.rsplit(".", 1)[-1] in ("sqlite", "pt", "onnx"), f"{prog} {name} --out {meta!r}"
+            assert ("folder" if folder else "file") in words, f"{prog} {name} --out: {words!r}"
+    assert outs or prog == "scenefix-companion"
+
+
+def test_minus_q_after_a_subcommand_quiets_its_progress(tmp_path):
+    """-q means warnings only and no progress lines, wherever it is given (the scenario's own -q was
+    progress only, the top-level one log only: each left half of the output)."""
+    for i, argv in enumerate((["-q", "scenario"], ["scenario", "-q"], ["scenario"])):
+        r = subprocess.run([sys.executable, "-m", "sitl", *argv, "--out", str(tmp_path / f"sc{i}"), "--duration-s",
+                            "2", "--ground-fps", "1", "--uav-fps", "1", "--no-survey"],
+                           cwd=ROOT, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr
+        if "-q" in argv:
+            assert r.stderr.strip() == "", (argv, r.stderr)
+        else:
+            assert "ground frames" in r.stderr and "scenario written" in r.stderr

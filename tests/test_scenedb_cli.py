@@ -154,3 +154,12 @@ def test_help_and_python_m(capsys):
         timeout=60,
     )
     assert r.returncode == 0 and "--json" in r.stdout
+
+
+def test_build_takes_the_database_as_db_too_and_creates_its_folder(built, tmp_path, capsys):
+    """The command-line convention: the database is --db (build's --out, kept); a missing folder is created."""
+    folder, _ = built
+    out = tmp_path / "new" / "site" / "scenes.sqlite"
+    assert main(["build", "--manifest", str(folder / "m.csv"), "--db", str(out), "-q"]) == 0
+    assert main(["info", "--db", str(out), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out.splitlines()[-1])["scenes"] == 3

@@ -103,7 +103,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--min-visible must be in [0, 1), got {args.min_visible}")
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, imgsz=args.imgsz, crop=args.crop,
                       batch=args.batch, lr=args.lr, seed=args.seed, augment=not args.no_augment,
-                      val_max_images=args.val_max, progress=not args.no_progress,
+                      val_max_images=args.val_max, progress=not (args.no_progress or args.quiet_log),
                       repeat_threshold=args.repeat_threshold, min_side=args.min_side or {},
                       calibrate=not args.no_calibrate, init=args.init,
                       min_side_after_augment=args.min_side_after_augment,
@@ -293,7 +293,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "validation fitness (0.1 mAP50 + 0.9 mAP50-95) at --out and the last state at "
                     "<out stem>.last.pt for --resume. Deterministic for a seed, dataset and thread count.")
     tr.add_argument("--data", required=True, help="data.yaml with train and val splits and names")
-    tr.add_argument("--out", required=True, help="best checkpoint path (.pt)")
+    tr.add_argument("--out", required=True, metavar="MODEL.pt",
+                    help="the best checkpoint, a file (its folder is created)")
     tr.add_argument("--epochs", type=int, default=30, help="epochs (default 30)")
     tr.add_argument("--imgsz", type=_size, default=(640, 480), help="network input W,H (default 640,480)")
     tr.add_argument("--crop", type=_size, default=None,
@@ -337,7 +338,8 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--model", required=True, help="model.pt (rewritten unless --out)")
     ca.add_argument("--data", required=True, help="data.yaml")
     ca.add_argument("--split", choices=("train", "val", "test"), default="val", help="split (default val)")
-    ca.add_argument("--out", default=None, help="write the calibrated checkpoint here instead")
+    ca.add_argument("--out", default=None, metavar="MODEL.pt",
+                    help="write the calibrated checkpoint to this file instead (its folder is created)")
     ca.add_argument("--min-side", type=_min_side, default=None, metavar="CLASS=PX[,CLASS=PX]",
                     help="first replace the model's minimum box sides (px per 640 px of frame width; detections "
                          "smaller are dropped), e.g. a little under the labels' rule to absorb box-size error")
@@ -373,7 +375,7 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Export the network (decoding stays outside the graph) with the model "
                                     "metadata, and check it against torch.")
     ex.add_argument("--model", required=True, help="model.pt")
-    ex.add_argument("--out", required=True, help="model.onnx")
+    ex.add_argument("--out", required=True, metavar="MODEL.onnx", help="the ONNX model file (its folder is created)")
     ex.set_defaults(func=_cmd_export)
 
     cv = sub.add_parser(
@@ -386,7 +388,7 @@ def build_parser() -> argparse.ArgumentParser:
     cv.add_argument("format", choices=("coco", "gtsdb"), help="the source form")
     cv.add_argument("source", help="the COCO .json or the GTSDB gt.txt")
     cv.add_argument("--images", required=True, help="folder of the source images")
-    cv.add_argument("--out", required=True, help="output folder (YOLO layout)")
+    cv.add_argument("--out", required=True, metavar="DIR", help="the output folder, YOLO layout (created)")
     cv.add_argument("--names", default=DEFAULT_NAMES, help=f"class names in id order (default {DEFAULT_NAMES})")
     cv.add_argument("--map", action="append", metavar="SRC=CLASS",
                     help="map a source category (COCO name or id, GTSDB class id, or * for the rest) to a "
@@ -399,7 +401,8 @@ def build_parser() -> argparse.ArgumentParser:
                                     "'score --pred' reads.")
     pr.add_argument("--model", default=None, help="model .pt/.onnx (default: the shipped model)")
     pr.add_argument("--source", required=True, help="an image or a folder of images")
-    pr.add_argument("--out", default=None, help="folder for prediction .txt files (default: print)")
+    pr.add_argument("--out", default=None, metavar="DIR",
+                    help="the folder for prediction .txt files (created; default: print)")
     pr.add_argument("--conf", type=float, default=None,
                     help="confidence threshold (default: the model's per-class thresholds, else 0.25)")
     pr.add_argument("--iou", type=float, default=0.5, help="NMS IoU threshold (default 0.5)")

@@ -70,7 +70,8 @@ def _parser() -> argparse.ArgumentParser:
     )
     b.add_argument("--manifest", required=True, metavar="M.csv", help="manifest CSV (see below)")
     b.add_argument(
-        "--out", required=True, metavar="DB.sqlite", help="database to write (replaced atomically)"
+        "--out", "--db", dest="out", required=True, metavar="DB.sqlite",
+        help="the database file to write (replaced atomically; its folder is created); with --tiles a folder",
     )
     b.add_argument("--images-root", metavar="DIR", help="folder the manifest's image paths are relative to")
     b.add_argument(
@@ -85,7 +86,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--sizes-from", metavar="GROUND.sqlite",
                    help="take feature coordinates, altitudes, sizes and normals from this (ground) database, "
                    "by feature id")
-    b.add_argument("--quiet", action="store_true", help="no progress bar")
+    b.add_argument("--quiet", action="store_true", help="no progress bar (so does -q)")
     b.add_argument("--workers", type=int, default=None, metavar="N",
                    help="extract photos on a local Dask cluster of N worker processes (0: in this process; "
                    "default: one per CPU from 64 photos on, else in this process)")
@@ -152,10 +153,14 @@ def _cmd_build(args) -> int:
         print("scenefix-db build: --tile-deg must be within [0.00001, 1] degrees", file=sys.stderr)
         return 2
     cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
+    from pathlib import Path
+
+    Path(args.out).absolute().parent.mkdir(parents=True, exist_ok=True)  # --out's convention: folders are created
     photos = parse_manifest(args.manifest, args.images_root)
     summary, report = build_parallel(
         photos, args.out, cfg, workers=args.workers, scheduler=args.scheduler, tiles=args.tiles,
-        tile_deg=args.tile_deg, resume_dir=args.resume_dir, skip_failed=args.skip_failed, progress=not args.quiet,
+        tile_deg=args.tile_deg, resume_dir=args.resume_dir, skip_failed=args.skip_failed,
+        progress=not (args.quiet or args.quiet_log),
         sizes_from=args.sizes_from, view="aerial" if args.aerial else "ground")
     for label, why in report.failures:
         print(f"left out: {label}: {why}", file=sys.stderr)
