@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.aerial_ranging import AerialNoise, NoAerialSolution, aerial_range_m_from_outline, uav_camera_from_sign
-from shared.autopilot_feed import FixHealth, PositionEstimate
+from shared.autopilot_feed import ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW, FixHealth, PositionEstimate
 from shared.camera import yaw_pitch_from_ned
 from shared.conversion import NoGroundIntersection, accel_ned_from_imu
 from shared.cross_fix import (
@@ -45,6 +45,13 @@ log = logging.getLogger(__name__)
 
 UAV_POSITIONS_GROUND = "uav_positions_ground"
 GROUND_POSITIONS_UAV = "ground_positions_uav"
+UNKNOWN_SPEED_SIGMA_MPS = 10.0
+"""Velocity prior (1-sigma per axis) of an EKF started from looks or aerial signs: a flying UAV may
+do ~10 m/s (ArduCopter's WPNAV_SPEED default) and the looks do not say yet; a 1 m/s prior around 0
+would claim "nearly stationary" and keep pulling the estimate there (issue #20 item 4)."""
+MAX_SIGMA_VEL_MPS = 0.7
+"""Above this velocity sigma (per axis) the velocity is reported unknown (GPS_INPUT ignore flags):
+only fixes spread over time shrink it from the prior (as the ground's ``MAX_SIGMA_VEL_MPS``)."""
 
 
 class RoleSelector:
@@ -486,7 +493,8 @@ class PositionSolver:
             if reason is not None:
                 self.counts[reason] += 1
                 return fix
-            self.ekf.initialise(p_uav[:2], att.yaw_rad, max(cf.sigma_horizontal_m, 1.0), math.radians(5.0))
+            self.ekf.initialise(p_uav[:2], att.yaw_rad, max(cf.sigma_horizontal_m, 1.0), math.radians(5.0),
+                                sigma_vel_mps=UNKNOWN_SPEED_SIGMA_MPS)
             log.info("UAV EKF started from two agreeing looks (%.2f s apart)", fix.t_s - self._first_look.t_s)
             self._first_look = None
         else:
@@ -660,7 +668,7 @@ class PositionSolver:
             if float(d @ np.linalg.solve(S, d)) > 9.21:
                 return "unconfirmed"
             self.ekf.initialise(fix.camera_ned_m[:2], att.yaw_rad, max(fix.sigma_horizontal_m, 1.0),
-                                math.radians(5.0))
+                                math.radians(5.0), sigma_vel_mps=UNKNOWN_SPEED_SIGMA_MPS)
         else:
             # the frame is older than the state (recognition runs on its own thread, ~1 frame/s):
             # bring the fix to now with the UAV's velocity, and say how uncertain that is
@@ -730,9 +738,14 @@ class PositionSolver:
         else:
             health = FixHealth.LOST
         att = self.inputs.get("ATTITUDE")
+        # What is the autopilot's own and goes back marked so (shared.autopilot_feed.gps_input_fields):
+        # the altitude and vertical speed (GLOBAL_POSITION_INT) and the yaw (the EKF's heading follows
+        # ATTITUDE.yaw). A velocity whose sigma is still the start's prior is no evidence: unknown.
+        echoed = {ECHO_YAW} | ({ECHO_ALT, ECHO_VEL_DOWN} if alt is not None else set())
+        vel_known = math.sqrt(max(cov_v[0, 0], cov_v[1, 1])) <= MAX_SIGMA_VEL_MPS
         return PositionEstimate(t_unix_s=t_unix_s, t_boot_us=int(round(now_s * 1e6)), lat_deg=float(lat),
                                 lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(float(pne[0]), float(pne[1]), down),
-                                cov_pos_ned_m2=cov, vel_ned_mps=(float(v[0]), float(v[1]), vd),
-                                cov_vel_ned_m2ps2=cov_v, roll_rad=att.roll_rad if att else 0.0,
+                                cov_pos_ned_m2=cov, vel_ned_mps=(float(v[0]), float(v[1]), vd) if vel_known else None,
+                                cov_vel_ned_m2ps2=cov_v if vel_known else None, roll_rad=att.roll_rad if att else 0.0,
                                 pitch_rad=att.pitch_rad if att else 0.0, yaw_rad=self.ekf.yaw_rad,
-                                sigma_yaw_rad=self.ekf.sigma_yaw_rad, health=health)
+                                sigma_yaw_rad=self.ekf.sigma_yaw_rad, health=health, echoed=frozenset(echoed))

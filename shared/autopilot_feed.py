@@ -43,6 +43,15 @@ MAV_FRAME_BODY_FRD = 12
 MAV_ESTIMATOR_TYPE_VISION = 6
 
 
+ECHO_ALT = "alt"
+"""``alt_amsl_m`` is the autopilot's own altitude (GLOBAL_POSITION_INT), not measured by us."""
+ECHO_VEL_DOWN = "vel_down"
+"""The down component of ``vel_ned_mps`` is the autopilot's own vertical speed."""
+ECHO_YAW = "yaw"
+"""``yaw_rad`` follows the autopilot's own attitude yaw (ATTITUDE fused as a heading)."""
+ECHOABLE = frozenset({ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW})
+
+
 class FixHealth(IntEnum):
     """The filter's own verdict, mapped to GPS_INPUT.fix_type (3D fix, 2D fix, no fix)."""
 
@@ -55,16 +64,21 @@ class FixHealth(IntEnum):
 class PositionEstimate:
     """One fused estimate, SI units.
 
-    ``t_unix_s``: UTC time of validity (s); ``t_boot_us``: monotonic time of validity on our
-    clock (µs, for VISION_POSITION_ESTIMATE / ODOMETRY); ``lat_deg``, ``lon_deg``: WGS84;
+    ``t_unix_s``: UTC time of validity (s), None when no clock knows UTC
+    (:class:`shared.utc_clock.UtcClock`: GPS_INPUT then says its time is unknown); ``t_boot_us``:
+    monotonic time of validity on our clock (µs, for VISION_POSITION_ESTIMATE / ODOMETRY);
+    ``lat_deg``, ``lon_deg``: WGS84;
     ``alt_amsl_m``: altitude above mean sea level or None when unknown; ``pos_ned_m``: position
     in the local NED frame of the announced EKF origin; ``cov_pos_ned_m2``: 3x3 covariance of
     that position; ``vel_ned_mps`` / ``cov_vel_ned_m2ps2``: velocity and its covariance or None;
     ``roll_rad``, ``pitch_rad``, ``yaw_rad``: attitude (yaw None when unknown) with
-    ``sigma_yaw_rad``; ``health``: the filter's verdict.
+    ``sigma_yaw_rad``; ``health``: the filter's verdict. ``echoed``: the fields that are the
+    receiving autopilot's own estimate handed back, not measured by us (:data:`ECHO_ALT`,
+    :data:`ECHO_VEL_DOWN`, :data:`ECHO_YAW`): the builders never send them as measurements
+    (:func:`gps_input_fields`).
     """
 
-    t_unix_s: float
+    t_unix_s: float | None
     t_boot_us: int
     lat_deg: float
     lon_deg: float
@@ -78,11 +92,15 @@ class PositionEstimate:
     yaw_rad: float | None = None
     sigma_yaw_rad: float = math.pi
     health: FixHealth = FixHealth.HEALTHY
+    echoed: frozenset = frozenset()
 
     def __post_init__(self) -> None:
-        require_finite(t_unix_s=self.t_unix_s, t_boot_us=self.t_boot_us, lat_deg=self.lat_deg,
-                       lon_deg=self.lon_deg, roll_rad=self.roll_rad, pitch_rad=self.pitch_rad,
-                       sigma_yaw_rad=self.sigma_yaw_rad)
+        require_finite(t_boot_us=self.t_boot_us, lat_deg=self.lat_deg, lon_deg=self.lon_deg,
+                       roll_rad=self.roll_rad, pitch_rad=self.pitch_rad, sigma_yaw_rad=self.sigma_yaw_rad)
+        if self.t_unix_s is not None:
+            require_finite(t_unix_s=self.t_unix_s)
+        if not frozenset(self.echoed) <= ECHOABLE:
+            raise ValueError(f"echoed must be a subset of {sorted(ECHOABLE)}, got {sorted(self.echoed)}")
         as_vector("pos_ned_m", self.pos_ned_m, 3)
         cov = np.asarray(self.cov_pos_ned_m2, dtype=float)
         if cov.shape != (3, 3):
@@ -155,17 +173,48 @@ class GpsInputConfig:
             raise ValueError(f"gps_id must be 0 (GPS1) or 1 (GPS2), got {self.gps_id}")
 
 
+def gps_time_fields(t_unix_s: float | None, t_boot_us: int, leap_seconds: int = GPS_LEAP_SECONDS) -> dict:
+    """GPS_INPUT's time fields. UTC known: ``time_usec`` UNIX µs, GPS week and ms of the week. UTC
+    unknown (None, or before the GPS epoch): ``time_week`` 0 and ``time_week_ms`` 0, which
+    ArduPilot reads as "no time": it still takes the fix, only without the jitter correction of its
+    timestamp (``AP_GPS_MAV.cpp``: ``fix_type >= 3 && time_week > 0``), and does not set its clock
+    from it (``AP_GPS::time_epoch_usec`` is 0 for week 0); ``time_usec`` is then our boot time
+    (MAVLink: "UNIX epoch time or time since system boot"). Never raises on a time value."""
+    if t_unix_s is not None and math.isfinite(t_unix_s) and t_unix_s - GPS_EPOCH_UNIX_S + leap_seconds >= 0:
+        week, week_ms = gps_week_from_unix(t_unix_s, leap_seconds)
+        return {"time_usec": int(round(t_unix_s * 1e6)), "time_week_ms": week_ms, "time_week": week}
+    return {"time_usec": max(int(t_boot_us), 0), "time_week_ms": 0, "time_week": 0}
+
+
 def gps_input_fields(est: PositionEstimate, config: GpsInputConfig = GpsInputConfig()) -> dict:
     """GPS_INPUT (232) fields for ArduPilot (GPS1_TYPE = 14).
 
     Velocity is sent when known, otherwise its ignore flags are set (sending zeros would assert
     "stationary"). Altitude unknown -> ALT/VDOP/VERTICAL_ACCURACY ignored. Yaw in cdeg with
-    0 = unknown, so North is sent as 36000. ``fix_type`` follows the filter's health.
+    0 = unknown, so North is sent as 36000. ``fix_type`` follows the filter's health. Time:
+    :func:`gps_time_fields` (unknown UTC -> week 0).
+
+    Fields the autopilot gave us (``est.echoed``) are never sent as measurements, as ArduPilot's
+    GPS_INPUT handler (``libraries/AP_GPS/AP_GPS_MAV.cpp``) reads the flags:
+
+    - ``yaw``: sent as 0 (no yaw): a non-zero yaw is taken as a GPS heading (``have_gps_yaw``),
+      which EKF3 fuses where EK3_SRC1_YAW names the GPS: its own yaw back as evidence.
+    - vertical velocity: IGNORE_VEL_VERT. ArduPilot then keeps ``have_vertical_velocity`` false
+      and EKF3 does not fuse a GPS vertical velocity (``useGpsVertVel``), even with EK3_SRC1_VELZ
+      = 3; without the flag it would fuse its own vertical speed back at our speed accuracy.
+    - altitude: the value is still sent, only VDOP and VERTICAL_ACCURACY are ignored (we claim no
+      vertical accuracy: we measured none). Not IGNORE_ALT: ArduPilot does not keep a previous
+      altitude then, it sets the GPS altitude to 0 m AMSL (``Location loc = {}``, ``loc.alt`` only
+      filled when the flag is clear) with the fix type unchanged, and EKF3 takes its origin height
+      from the GPS (``readGpsData``: ``setOrigin(gpsloc)``, ``ekfGpsRefHgt``) when it has none:
+      an origin at 0 m AMSL. Its own altitude is what it believes anyway; with EK3_SRC1_POSZ = 1
+      (baro, as the README configures) EKF3 does not fuse the GPS height. A 3-D fix keeps an
+      altitude (fix_type 3 needs one).
     """
-    week, week_ms = gps_week_from_unix(est.t_unix_s, config.leap_seconds)
     cov = np.asarray(est.cov_pos_ned_m2, dtype=float)
     h_acc = horizontal_accuracy_m(cov)
     v_acc = float(math.sqrt(max(cov[2, 2], 0.0)))
+    echoed = est.echoed
     ignore = 0
     vn = ve = vd = 0.0
     speed_acc = 0.0
@@ -173,25 +222,32 @@ def gps_input_fields(est: PositionEstimate, config: GpsInputConfig = GpsInputCon
         ignore |= IGNORE_VEL_HORIZ | IGNORE_VEL_VERT | IGNORE_SPEED_ACCURACY
     else:
         vn, ve, vd = (float(v) for v in est.vel_ned_mps)
-        speed_acc = float(math.sqrt(max(np.trace(np.asarray(est.cov_vel_ned_m2ps2, dtype=float)), 0.0)))
+        cov_v = np.asarray(est.cov_vel_ned_m2ps2, dtype=float)
+        var_v = float(np.trace(cov_v))
+        if ECHO_VEL_DOWN in echoed:
+            ignore |= IGNORE_VEL_VERT
+            vd = 0.0
+            var_v = float(cov_v[0, 0] + cov_v[1, 1])  # the accuracy of what is sent: the horizontal part
+        speed_acc = float(math.sqrt(max(var_v, 0.0)))
     alt = 0.0
     if est.alt_amsl_m is None:
         ignore |= IGNORE_ALT | IGNORE_VDOP | IGNORE_VERTICAL_ACCURACY
     else:
         alt = float(est.alt_amsl_m)
+        if ECHO_ALT in echoed:
+            ignore |= IGNORE_VDOP | IGNORE_VERTICAL_ACCURACY
+            v_acc = 0.0
     yaw_cdeg = 0
-    if est.yaw_rad is not None and config.send_yaw:
+    if est.yaw_rad is not None and config.send_yaw and ECHO_YAW not in echoed:
         cdeg = units.cdeg_from_rad(units.wrap_2pi(est.yaw_rad))
         yaw_cdeg = 36000 if cdeg in (0, 36000) else cdeg
     fix_type = int(est.health)
     if fix_type == 3 and est.alt_amsl_m is None:
         fix_type = 2
     return {
-        "time_usec": int(round(est.t_unix_s * 1e6)),
+        **gps_time_fields(est.t_unix_s, est.t_boot_us, config.leap_seconds),
         "gps_id": config.gps_id,
         "ignore_flags": ignore,
-        "time_week_ms": week_ms,
-        "time_week": week,
         "fix_type": fix_type,
         "lat": units.degE7_from_deg(est.lat_deg),
         "lon": units.degE7_from_deg(est.lon_deg),
@@ -218,7 +274,8 @@ def _pose_covariance(est: PositionEstimate) -> np.ndarray:
     cov6[:3, :3] = np.asarray(est.cov_pos_ned_m2, dtype=float)
     # roll/pitch come from the IMU (well known); yaw from the filter or unknown (pi^2).
     cov6[3, 3] = cov6[4, 4] = math.radians(2.0) ** 2
-    cov6[5, 5] = est.sigma_yaw_rad ** 2 if est.yaw_rad is not None else math.pi ** 2
+    # the autopilot's own yaw handed back (est.echoed) is no measurement: unknown (pi^2)
+    cov6[5, 5] = est.sigma_yaw_rad ** 2 if est.yaw_rad is not None and ECHO_YAW not in est.echoed else math.pi ** 2
     return cov6
 
 
@@ -336,7 +393,14 @@ class AutopilotFeed:
         """``origin``: the local frame's origin (lat_deg, lon_deg, alt_m attributes) announced for
         the vision modes; ``reset_counter``: increments on relocalisation jumps."""
         if self.mode == "gps_input":
-            self._checked_send("GPS_INPUT", gps_input_fields(est, self.gps_config))
+            try:
+                fields = gps_input_fields(est, self.gps_config)
+            except ValueError as exc:  # a bad estimate must not stop the loop: refused, counted, said once
+                self.refused += 1
+                if self.refused == 1:
+                    log.error("GPS_INPUT not sent: %s (logged once; counted in refused)", exc)
+                return
+            self._checked_send("GPS_INPUT", fields)
             return
         if self.mode not in ("vision", "odometry"):
             return
