@@ -26,6 +26,7 @@ from companion.tracking_task import gimbal_rotation
 from shared.camera import R_GIMBAL_FROM_CAMERA
 from shared.geodesy import geodetic_from_ned
 from shared.tracking import gimbal_yaw_rad
+from shared.utc_clock import UtcClock
 
 log = logging.getLogger(__name__)
 
@@ -78,6 +79,9 @@ class CompanionLoop:
         self.solver = solver
         self.roles = roles
         self.feed = feed
+        self.utc = UtcClock(clock)
+        """UTC for GPS_INPUT: the host clock, or the autopilot's SYSTEM_TIME when the host's is not set
+        or is off it; unknown -> GPS_INPUT says so (:mod:`shared.utc_clock`)."""
         if gimbal_model is None:
             from companion.gimbal_model_detect import GimbalModelSource
 
@@ -154,6 +158,10 @@ class CompanionLoop:
             self.link_task.dispatch(msg)
             return
         self.inputs.handle(msg, now)
+        if from_autopilot and msg.get_type() == "SYSTEM_TIME":
+            st = self.inputs.latest.get("SYSTEM_TIME")
+            if st is not None and st.t_rx_s == now:  # decoded (from our autopilot) just now
+                self.utc.on_system_time(st.sample.unix_s, now)
         if from_telemetry:
             self._gimbal_history_update(msg, now)
             return
@@ -224,7 +232,7 @@ class CompanionLoop:
         if self.output.due(now) and role == GROUND_POSITIONS_UAV and self.cfg.output.mode != "none" \
                 and self.link_task.link_up:
             self.solver.propagated_uav_fix(now)  # Eq. 18 between looks (no-op right after a look)
-            est = self.solver.uav_estimate(now, self.clock.unix_s(), self.cfg.output.max_fix_age_s)
+            est = self.solver.uav_estimate(now, self.utc.now_unix_s(now), self.cfg.output.max_fix_age_s)
             if est is not None:
                 self.feed.publish(est, self.solver.origin)
         if self.publish.due(now) and role == UAV_POSITIONS_GROUND:

@@ -39,8 +39,9 @@ from shared.autopilot_feed import AutopilotFeed, FixHealth
 from shared.config import describe_config
 from shared.health import HealthReporter, HealthSnapshot
 from shared.link import MavLink, SystemClock
-from shared.mavlink_decode import Rejected
+from shared.mavlink_decode import Rejected, decode_system_time
 from shared.signing import load_key
+from shared.utc_clock import UtcClock
 
 log = logging.getLogger(__name__)
 
@@ -48,6 +49,8 @@ HEALTH_RECENT_FIX_S = 3.0
 """A fix (scene or UAV) fused within this long makes it the reported fix source; older = coasting."""
 IMU_CHUNK = 8
 """IMU samples per lock hold in the vision thread (the output loop interleaves between chunks)."""
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MSG_ID_SYSTEM_TIME = 2
 
 
 def _build_recogniser(scene_cfg):
@@ -64,27 +67,6 @@ def _build_recogniser(scene_cfg):
                           box_fallback_whole_frame=scene_cfg.whole_frame_fallback)
     # a tiled database: a window of tiles around the estimate, swapped in the background
     return open_recogniser(scene_cfg.database, rc, window_radius_m=scene_cfg.tile_window_m or None)
-
-
-class UnixTime:
-    """UTC for GPS_INPUT, anchored on the monotonic clock: a wall-clock step (NTP, RTC) of more
-    than ``jump_s`` is logged and counted, then adopted (GPS time must be right, and it only moves
-    once)."""
-
-    def __init__(self, clock, jump_s: float = 1.0) -> None:
-        self.clock = clock
-        self.jump_s = jump_s
-        self.offset_s = clock.unix_s() - clock.monotonic_s()
-        self.jumps = 0
-
-    def now(self) -> float:
-        mono = self.clock.monotonic_s()
-        off = self.clock.unix_s() - mono
-        if abs(off - self.offset_s) > self.jump_s:
-            self.jumps += 1
-            log.warning("wall clock stepped by %.3f s: GPS time re-anchored", off - self.offset_s)
-            self.offset_s = off
-        return mono + self.offset_s
 
 
 class GroundApp:
@@ -132,7 +114,9 @@ class GroundApp:
         # a photo folder has no depth to run the odometer on
         self.odometer = DepthOdometer(cfg.ekf.max_speed_mps) if cfg.ekf.depth_odometry and c.source != "frames" \
             else None
-        self.unix = UnixTime(self.clock)
+        # UTC for GPS_INPUT: the host clock, or the rover autopilot's SYSTEM_TIME when the host's is
+        # not set or is off it (shared.utc_clock); unknown -> GPS_INPUT says so (time_week 0)
+        self.unix = UtcClock(self.clock)
         self.ap_send = SafeSender(self.autopilot_link, "autopilot")
         self.partner_send = SafeSender(self.partner_link, "partner") if self.partner_link is not None else None
         # GPS_INPUT yaw: the EKF's heading is the camera head's (it pans at stops), not the vehicle's:
@@ -173,8 +157,15 @@ class GroundApp:
             msgs = []
         tgt = self.cfg.autopilot.target_system
         for m in msgs:
-            if m.get_srcSystem() == tgt and m.get_type() == "HEARTBEAT":
+            if m.get_srcSystem() != tgt:
+                continue
+            kind = m.get_type()
+            if kind == "HEARTBEAT":
                 self.counts["autopilot_heartbeats"] += 1
+            elif kind == "SYSTEM_TIME":
+                self.unix.on_system_time(decode_system_time(m).unix_s, now_s)
+        if self.unix.autopilot_time_wanted(now_s):  # ArduPilot streams it only where SRn_EXTRA3 asks
+            self._request_system_time()
         reboots = sum(p.reboots for (s, _), p in self.autopilot_link.peers.items() if s == tgt)
         if reboots != self._ap_reboots:
             self._ap_reboots = reboots
@@ -210,6 +201,14 @@ class GroundApp:
             self._last_uav_fix_s = now_s
             with self.lock:
                 self.estimator.add_uav_fix(fix, now_s)
+
+    def _request_system_time(self) -> None:
+        ap = self.cfg.autopilot
+        self.counts["system_time_requests"] += 1
+        self.ap_send("COMMAND_LONG", {"target_system": ap.target_system, "target_component": ap.target_component,
+                                      "command": MAV_CMD_SET_MESSAGE_INTERVAL, "confirmation": 0,
+                                      "param1": float(MSG_ID_SYSTEM_TIME), "param2": 1e6, "param3": 0.0,
+                                      "param4": 0.0, "param5": 0.0, "param6": 0.0, "param7": 0.0})
 
     def _refuse(self, kind: str, text: str) -> None:
         self.counts[kind] += 1
@@ -283,7 +282,7 @@ class GroundApp:
         """``snapshot``: False = inline (the EKF is at the frame's time); else the estimator's
         motion snapshot at the frame (None: not initialised then), and the fix is brought forward."""
         with self.lock:
-            est = self.estimator.estimate(now_s, self.unix.now())
+            est = self.estimator.estimate(now_s, self.unix.now_unix_s(now_s))
             e = self.estimator.ekf
             # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading
             heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and self.estimator.confirmed \
@@ -335,7 +334,7 @@ class GroundApp:
         if not (out_due or follow_due):
             return
         with self.lock:
-            est = self.estimator.estimate(now_s, self.unix.now())
+            est = self.estimator.estimate(now_s, self.unix.now_unix_s(now_s))
             origin = self.estimator.origin
             reset_counter = self.estimator.reset_counter
             acc = self.estimator.accel_ned_mps2(now_s)

@@ -24,6 +24,10 @@ What it speaks (MAVLink2, sysid 1 / compid 1 like an ArduCopter; facts from
   GIMBAL_MANAGER_SET_PITCHYAW (rad, rad/s); control (CONFIGURE) is recorded, never enforced, as
   ArduPilot;
 - records every GPS_INPUT, VISION_POSITION_ESTIMATE and ODOMETRY (``received``), answers TIMESYNC;
+- SYSTEM_TIME as ArduPilot sends it (``GCS_MAVLINK::send_system_time``: its RTC, 0 while unset): the
+  RTC (AP_RTC, RTC_TYPES default = GPS only) is set by the first GPS with a 3-D fix and a time,
+  the simulated receiver (the scenario's UTC) or a GPS_INPUT of fix_type >= 3 with time_week > 0
+  (the time it says: a wrong week stays), and then kept (armed, ArduPilot never sets it again);
 - answers PARAM_REQUEST_READ(MNT1_TYPE): 1 for a ``servo_joints`` gimbal (the servo mount), else a
   stabilised mount type (what ``gimbal.model = "auto"`` reads);
 - decides, by the rules measured on SITL (:class:`EkfSources`), whether its EKF would use our feed:
@@ -54,6 +58,7 @@ import time
 
 import numpy as np
 
+from shared.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
 from shared.conversion import GRAVITY_MPS2
 from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic
 from shared.gimbal_models import servo_joint_quaternion
@@ -409,6 +414,9 @@ class FakeAutopilot:
         self.gps1, self.gps2 = gps1, gps2
         self.gps_input_last: tuple[float, dict] | None = None  # (t_s, GPS_INPUT fields) taken by GPS1
         self.gps_input_dropped = 0  # GPS_INPUT for an instance that is not type 14
+        self.rtc_offset_us: int | None = None
+        """AP_RTC: UTC (µs) minus the simulated time (µs); None = unset (SYSTEM_TIME.time_unix_usec 0)."""
+        self.rtc_source: str | None = None  # "receiver" or "gps_input"
         self.ekf = EkfSources(gps_accept_delay_s)  # what the EKF would use of our feed (measured rules)
         self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
         self.manager = GimbalManager(self.gimbal, gimbal_report, gimbal_device_compid)
@@ -542,7 +550,22 @@ class FakeAutopilot:
                     self.manager.steer_to_roi(float(lat), float(lon), float(alt), self.origin.alt_m)
                 self.gimbal.step(self.t_s, dt, yaw, yaw_rate)
             self.ekf.step(self.t_s)
+            if self.rtc_offset_us is None and not self.tel.gps_denied(self.t_s):
+                self._set_rtc(telemetry.unix_us(self.t_s), "receiver")  # the receiver's 3-D fix and time
             self._emit_streams()
+
+    def _set_rtc(self, utc_us: int, source: str) -> None:
+        if self.rtc_offset_us is not None:  # AP_RTC: set once (armed it never moves again)
+            return
+        self.rtc_offset_us = int(utc_us) - int(round(self.t_s * 1e6))
+        self.rtc_source = source
+        log.info("fake RTC set from the %s at t=%.2f s", source, self.t_s)
+
+    def system_time(self):
+        """SYSTEM_TIME: the RTC's UTC, 0 while it is unset (as ArduPilot)."""
+        t_us = int(round(self.t_s * 1e6))
+        unix_us = 0 if self.rtc_offset_us is None else t_us + self.rtc_offset_us
+        return mavlink.MAVLink_system_time_message(unix_us, telemetry.time_boot_ms(self.t_s))
 
     def _emit_streams(self) -> None:
         s = self.state()
@@ -623,6 +646,10 @@ class FakeAutopilot:
                 if self.gps1 == "gps_input" and int(m.gps_id) == 0:
                     self.gps_input_last = (self.t_s, fields)
                     self.ekf.on_gps_input(self.t_s, fields)
+                    if int(m.fix_type) >= 3 and int(m.time_week) > 0:
+                        utc_s = GPS_EPOCH_UNIX_S + int(m.time_week) * 604_800 + int(m.time_week_ms) * 1e-3 \
+                            - GPS_LEAP_SECONDS
+                        self._set_rtc(int(round(utc_s * 1e6)), "gps_input")
                 else:
                     self.gps_input_dropped += 1  # no GPS of type 14 at that instance: dropped, as measured
             elif mtype == "VISION_POSITION_ESTIMATE":
@@ -750,6 +777,8 @@ class FakeAutopilot:
         """Streams ArduPilot sends that the shared telemetry builders do not cover (None: not one)."""
         if name == "HOME_POSITION":
             return self._home_position()
+        if name == "SYSTEM_TIME":
+            return self.system_time()
         if name == "GPS_RAW_INT":
             return self.gps_echo() if self.gps1 == "gps_input" else self._gps_receiver(s, 1)
         if name == "GPS2_RAW":

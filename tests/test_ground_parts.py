@@ -353,18 +353,19 @@ class _SteppingClock:
 
 
 def test_wall_clock_step_is_logged_counted_and_adopted_once():
-    from ground.app import UnixTime
+    from shared.utc_clock import UtcClock
 
     clock = _SteppingClock()
-    ut = UnixTime(clock)
-    t0 = ut.now()
+    clock.unix_offset = 1.8e9  # 2027 (1.7e9 is 2023-11: before the build floor, a clock not set)
+    ut = UtcClock(clock)
+    t0 = ut.now_unix_s()
     clock.mono += 0.1
-    assert ut.now() == pytest.approx(t0 + 0.1)
+    assert ut.now_unix_s() == pytest.approx(t0 + 0.1)
     clock.unix_offset -= 3600.0  # NTP / RTC step back by an hour
     clock.mono += 0.1
-    assert ut.now() == pytest.approx(t0 + 0.2 - 3600.0) and ut.jumps == 1
+    assert ut.now_unix_s() == pytest.approx(t0 + 0.2 - 3600.0) and ut.host_jumps == 1
     clock.mono += 0.1
-    assert ut.now() == pytest.approx(t0 + 0.3 - 3600.0) and ut.jumps == 1
+    assert ut.now_unix_s() == pytest.approx(t0 + 0.3 - 3600.0) and ut.host_jumps == 1
 
 
 def test_consistent_refused_fixes_relocalise_and_bump_the_reset_counter():
