@@ -25,12 +25,12 @@ import math
 from pathlib import Path
 
 import numpy as np
-from tqdm import tqdm
 
 from shared.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
 from shared.geodesy import geodetic_from_enu, ned_from_enu
 from shared.scenedb.build import build_from_manifest
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
+from sitl.progress import track
 from sitl.render import CameraPose, apply_lighting
 from sitl.scenario import MANIFEST_COLUMNS, _frame_rng, _write_image, visible_boxes, write_survey
 from sitl.world import World
@@ -79,8 +79,7 @@ def write_aerial_survey(folder: Path, world: World, assets: WorldAssets, altitud
     (folder / "photos").mkdir(parents=True, exist_ok=True)
     rows = []
     views = aerial_viewpoints(world, altitude_m, depressions_deg, offsets_deg, scene_ids)
-    for i, (sc, _sign, pose, name) in enumerate(tqdm(views, desc="aerial survey", disable=not progress,
-                                                       unit="view")):
+    for i, (sc, _sign, pose, name) in enumerate(track(views, "scenario render: aerial survey", "views", progress)):
         res = assets.uav_renderer.render(pose, intrinsics, want_depth=False)
         boxes = visible_boxes(res.ids, SIGN_ID0, TREE_ID0, min_px)
         by_sign = {assets.id_info[pid][1]: (b, cnt) for pid, (b, cnt) in boxes.items()}

@@ -25,9 +25,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         return 0
     from sitl.demo_run import cmd_demo
 
-    quiet = () if args.verbose else ("companion", "ground", "shared", "sitl.fake_autopilot", "sitl.fake_rover")
+    quiet = () if args.verbose else ("companion", "ground", "shared", "sitl.fake_autopilot", "sitl.fake_rover",
+                                     "distributed")
     levels = {name: logging.getLogger(name).level for name in quiet}
-    for name in quiet:  # the processes' INFO lines would drown the progress bar; the run folder keeps the facts
+    for name in quiet:  # the processes' (and the database build's Dask cluster's) INFO lines would drown the
+        # progress; the run folder keeps the facts
         logging.getLogger(name).setLevel(logging.WARNING)
     try:
         return cmd_demo(args, sys.stdout)

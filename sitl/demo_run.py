@@ -27,6 +27,7 @@ import json
 import logging
 import math
 import os
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -50,6 +51,7 @@ from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
 from sitl.fake_rover import FakeRover  # noqa: E402
 from sitl.faults import FaultConfig, FaultyUdpProxy  # noqa: E402
 from sitl.ground_loop import ensure_database  # noqa: E402
+from sitl.progress import Progress, duration_text  # noqa: E402
 from sitl.render import uav_intrinsics  # noqa: E402
 from sitl.report import write_report  # noqa: E402
 from sitl.scenario import ScenarioConfig, generate_scenario, gps_denied_windows, validate_config  # noqa: E402
@@ -65,6 +67,11 @@ DEFAULT_THRESHOLDS = {
     "dark": {"ground": {"median_error_m": 3.0}, "uav": {"median_error_m": 3.0}, "conformance": True},
 }
 SOURCE_RECENT_S = 2.0
+QUIET_WALL_S_PER_SIM_S = 1.25
+"""The demo's wall time per simulated second on 2 quiet cores, scenario render included (120 s
+simulated took about 2.5 min); a busy machine takes several times longer (README, "What make demo
+shows"). Only said to the user, before the run."""
+BUSY_FACTOR = 6
 
 
 @dataclass
@@ -116,6 +123,8 @@ def prepare_scenario(cfg: DemoConfig, progress: bool) -> Path:
     stamp = scen / "demo_params.json"
     params = _scenario_params(cfg)
     if cfg.reuse_scenario and stamp.is_file() and json.loads(stamp.read_text()) == params:
+        if progress:
+            print(f"scenario render: reusing {scen} (same parameters; --no-reuse renders it again)", file=sys.stderr)
         return scen
     generate_scenario(ScenarioConfig(out=scen, seed=cfg.seed, duration_s=cfg.duration_s, altitude_m=cfg.altitude_m,
                                      preset=cfg.preset, ground_fps=cfg.ground_fps, uav_fps=0.5, uav_width_px=320,
@@ -224,10 +233,10 @@ class DemoRun:
         return math.hypot(uv[0] - intr.cx_px, uv[1] - intr.cy_px)
 
     def run(self, t_end_s: float, progress: bool = True) -> None:
-        from tqdm import tqdm
-
+        """Step everything to ``t_end_s`` (simulated). ``progress``: the simulated time done, the
+        total and an ETA on stderr (:class:`sitl.progress.Progress`; the run does not depend on it)."""
         dt = self.cfg.dt_s
-        bar = tqdm(total=int(round(t_end_s)), unit="sim s", desc="closed loop", disable=not progress)
+        bar = Progress("closed loop", t_end_s, "sim s", enabled=progress)
         shown = 0
         while self.t_s < t_end_s - 1e-9:
             self.t_s = round(self.t_s + dt, 6)
@@ -248,8 +257,8 @@ class DemoRun:
                 self.timeline.append((self.t_s, self.ground_source(self.t_s), self.uav_source(self.t_s),
                                       self.gimbal_px_error()))
             if int(self.t_s) > shown:
-                bar.update(int(self.t_s) - shown)
                 shown = int(self.t_s)
+                bar.update(shown)
         bar.close()
 
     def close(self) -> None:
@@ -296,7 +305,9 @@ def run_demo(cfg: DemoConfig, progress: bool = True, report: bool = True) -> dic
     cfg.out.mkdir(parents=True, exist_ok=True)
     scen = prepare_scenario(cfg, progress)
     t_scen = time.perf_counter() - t0
-    db = ensure_database(scen, cfg.out / "scenes.sqlite")
+    if progress and not (cfg.out / "scenes.sqlite").is_file():
+        print("scene database: building it from the scenario's survey ...", file=sys.stderr, flush=True)
+    db = ensure_database(scen, cfg.out / "scenes.sqlite", progress=progress and sys.stderr.isatty())
     t_db = time.perf_counter() - t0 - t_scen
     run = DemoRun(cfg, scen, db)
     try:
@@ -349,11 +360,14 @@ def cmd_demo(args, out) -> int:
     cfg = DemoConfig(out=Path(args.out), seed=args.seed, duration_s=args.duration_s, preset=args.preset,
                      ground_fps=args.ground_fps, uav_fps=args.uav_fps, faults=_fault_config(args),
                      reuse_scenario=not args.no_reuse)
-    import sys
-
+    quiet = bool(getattr(args, "quiet_log", 0))
+    quiet_s = QUIET_WALL_S_PER_SIM_S * cfg.duration_s
     print(f"\nclosed loop: {cfg.duration_s:g} s '{cfg.preset}' scenario (seed {cfg.seed}), both processes and "
-          f"both fake autopilots over UDP, into {cfg.out}/ ...", file=out, flush=True)
-    result = run_demo(cfg, progress=sys.stderr.isatty())
+          f"both fake autopilots over UDP, into {cfg.out}/ ...\n"
+          f"cost: about {duration_text(quiet_s)} on 2 quiet cores (the scenario render about a quarter of it, "
+          f"reused by a second run with the same parameters), up to {BUSY_FACTOR}x that on a busy machine; "
+          f"progress on stderr{' (off: -q)' if quiet else ''}", file=out, flush=True)
+    result = run_demo(cfg, progress=not quiet)
     print_result(result, out)
     print(f"report: {cfg.out / 'report.html'}", file=out)
     return 1 if result["thresholds_broken"] else 0

@@ -283,15 +283,16 @@ def start_ground_loop(scenario_dir: str | Path, database: str | Path | None, ove
     return GroundLoopRun(app, rover, camera, clock, truth, origin, uav)
 
 
-def ensure_database(scenario_dir: str | Path, out: str | Path | None = None) -> Path:
-    """The scene database of a scenario's survey (built once, next to it by default)."""
+def ensure_database(scenario_dir: str | Path, out: str | Path | None = None, progress: bool = True) -> Path:
+    """The scene database of a scenario's survey (built once, next to it by default; ``progress``:
+    the build's progress bar)."""
     root = Path(scenario_dir)
     db = Path(out) if out else root / "scenes.sqlite"
     if not db.is_file():
         from shared.scenedb.cli import main as db_main
 
         rc = db_main(["build", "--manifest", str(root / "survey" / "manifest.csv"), "--out", str(db),
-                      "--images-root", str(root / "survey")])
+                      "--images-root", str(root / "survey"), *([] if progress else ["--quiet"])])
         if rc:
             raise RuntimeError(f"scenefix-db build failed ({rc})")
     return db

@@ -21,7 +21,6 @@ from pathlib import Path
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from shared.camera import yaw_pitch_from_ned
 from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_enu
@@ -29,6 +28,7 @@ from sitl import telemetry
 from sitl.assets import SIGN_ID0, TREE_ID0, VEHICLE_HEIGHT_M, VEHICLE_ID0, WorldAssets
 from sitl.gimbal import GimbalModel
 from sitl.imu import ImuNoise, simulate_imu
+from sitl.progress import track
 from sitl.render import (
     DEPTH_MAX_M,
     GROUND_INTRINSICS,
@@ -351,7 +351,7 @@ def generate_scenario(cfg: ScenarioConfig, progress: bool = True) -> ScenarioSum
     g_idx = list(range(0, len(truth.t_s), g_step))
     u_idx = list(range(0, len(truth.t_s), u_step))
     index_rows = []
-    for fi, k in enumerate(tqdm(g_idx, desc="ground frames", disable=not progress, unit="fr")):
+    for fi, k in enumerate(track(g_idx, "scenario render: ground frames", "frames", progress)):
         pose = ground_camera_pose(truth, k)
         res = assets.ground_renderer.render(pose, GROUND_INTRINSICS)
         rng = _frame_rng(cfg.seed, 1, fi)
@@ -369,7 +369,7 @@ def generate_scenario(cfg: ScenarioConfig, progress: bool = True) -> ScenarioSum
 
     t0 = time.perf_counter()
     index_rows = []
-    for fi, k in enumerate(tqdm(u_idx, desc="UAV frames", disable=not progress, unit="fr")):
+    for fi, k in enumerate(track(u_idx, "scenario render: UAV frames", "frames", progress)):
         pose = uav_camera_pose(truth, k)
         vp = assets.vehicle_planes(truth.ground_pos_enu[k], float(truth.ground_yaw_rad[k]))
         res = assets.uav_renderer.render(pose, uav_intr, vp, want_depth=False)
@@ -547,7 +547,7 @@ def write_survey(folder: Path, world: World, assets: WorldAssets, pans_deg=SURVE
     """
     rows = []
     views = survey_viewpoints(world, pans_deg)
-    for i, (sc, name, cam, heading, pan) in enumerate(tqdm(views, desc="survey", disable=not progress, unit="view")):
+    for i, (sc, name, cam, heading, pan) in enumerate(track(views, "scenario render: survey", "views", progress)):
         if scene_ids is not None and sc["scene_id"] not in scene_ids:
             continue
         pose = CameraPose(np.array([cam[0], cam[1], CAMERA_HEIGHT_M]), heading, 0.0, 0.0)

@@ -7,7 +7,10 @@ the numbers quoted in the README come from the full 120 s run.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
+import re
 from pathlib import Path
 
 import pytest
@@ -19,7 +22,11 @@ from sitl.evaluate import VEHICLES, evaluate_run
 @pytest.fixture(scope="module")
 def demo_dir(tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("demo") / "run"
-    rc = sitl_main(["demo", "--out", str(out), "--duration-s", "24", "--seed", "0"])
+    stdout, stderr = io.StringIO(), io.StringIO()  # not a terminal: progress comes as lines, as in a log
+    with contextlib.redirect_stdout(stdout), contextlib.redirect_stderr(stderr):
+        rc = sitl_main(["demo", "--out", str(out), "--duration-s", "24", "--seed", "0"])
+    (out.parent / "stdout.txt").write_text(stdout.getvalue())
+    (out.parent / "stderr.txt").write_text(stderr.getvalue())
     assert rc in (0, 1)  # 1 = a threshold broken: the assertions below say which
     return out
 
@@ -30,6 +37,19 @@ def test_demo_writes_the_run_folder_and_report(demo_dir):
         assert (demo_dir / name).is_file(), name
     html = (demo_dir / "report.html").read_text()
     assert "ground" in html and "uav" in html and "errors.png" in html
+
+
+def test_demo_says_its_cost_and_its_progress_in_a_log(demo_dir):
+    """Issue #24: in a log (no terminal) the demo said nothing during the render and the loop."""
+    said = (demo_dir.parent / "stdout.txt").read_text()
+    progress = (demo_dir.parent / "stderr.txt").read_text().splitlines()
+    assert re.search(r"cost: about \d+ s on 2 quiet cores .*up to \d+x that on a busy machine", said), said
+    loop_wall_s = float(re.search(r"closed loop (\d+) s, total", said).group(1))
+    assert "scenario render: ground frames: 121 / 121 frames (100 %), done in" in " ".join(progress)
+    loop = [line for line in progress if line.startswith("closed loop: ")]
+    assert loop[-1].startswith("closed loop: 24 / 24 sim s (100 %), done in")
+    assert all(re.fullmatch(r"closed loop: \d+ / 24 sim s \(\d+ %\), .* so far, ETA .*", line) for line in loop[:-1])
+    assert len(loop) <= loop_wall_s / 10 + 2  # a line per 10 s at most: no flood
 
 
 def test_demo_accuracy_and_conformance(demo_dir):

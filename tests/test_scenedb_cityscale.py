@@ -169,7 +169,9 @@ def test_tiled_recogniser_follows_the_prior(survey, tmp_path):
         assert res.fix and res.scene_id == f"s{far}"
 
 
-def test_cli_builds_a_tiled_database_on_two_workers(survey, tmp_path, capsys):
+def test_cli_builds_a_tiled_database_on_two_workers(survey, tmp_path, capsys, caplog):
+    import logging
+
     root, _, specs, _, _ = survey
     manifest = tmp_path / "m.csv"
     with open(manifest, "w", newline="") as fh:
@@ -178,8 +180,11 @@ def test_cli_builds_a_tiled_database_on_two_workers(survey, tmp_path, capsys):
         for s in specs[:8]:
             w.writerow([s.image, s.lat_deg, s.lon_deg])
     out = tmp_path / "city"
-    assert db_main(["build", "--manifest", str(manifest), "--out", str(out), "--tiles", "--tile-deg",
-                    str(TILE_DEG), "--workers", "2", "--quiet"]) == 0
+    with caplog.at_level(logging.INFO):
+        assert db_main(["build", "--manifest", str(manifest), "--out", str(out), "--tiles", "--tile-deg",
+                        str(TILE_DEG), "--workers", "2", "--quiet"]) == 0
+    # the cluster's start and stop (about 40 INFO lines of dask's scheduler) only with -v
+    assert not [r for r in caplog.records if r.name.startswith("distributed") and r.levelno < logging.WARNING]
     text = capsys.readouterr().out
     assert "with 2 worker(s)" in text and "tiled database" in text
     cat = Catalogue.load(out)

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from shared.scenedb.build import BuildConfig, PhotoExtract, PhotoSpec, extract_photo
-from shared.scenedb.errors import ImageError
+from shared.scenedb.errors import ImageError, SceneDBError
 from shared.scenedb.features import LocalFeatures
 from shared.scenedb.store import FeatureRecord
 
@@ -115,8 +115,14 @@ def load_extract(path: Path) -> PhotoExtract | None:
 def dask_client(scheduler: str | None = None, workers: int | None = None):
     """A ``dask.distributed`` client: connected to ``scheduler`` when given, else to a new
     ``LocalCluster`` of ``workers`` single-threaded worker processes (default: one per CPU),
-    closed on exit."""
-    from distributed import Client, LocalCluster
+    closed on exit. Its scheduler's INFO chatter (start, workers, clients: 40 lines a build) is
+    logged only with ``-v``."""
+    try:
+        from distributed import Client, LocalCluster
+    except ImportError as exc:
+        raise SceneDBError("--workers and --scheduler need dask.distributed: pip install 'scenefix[city]'") from exc
+    if not log.isEnabledFor(logging.DEBUG):
+        logging.getLogger("distributed").setLevel(logging.WARNING)  # set to INFO by its import
 
     if scheduler:
         client = Client(scheduler)
@@ -201,6 +207,13 @@ def extract_photos(
     return report
 
 
+def _have_distributed() -> bool:
+    """dask.distributed is the ``city`` extra: without it an automatic build runs in this process."""
+    import importlib.util
+
+    return importlib.util.find_spec("distributed") is not None
+
+
 AUTO_CLUSTER_MIN_PHOTOS = 64
 """``workers=None`` (auto): a LocalCluster only from this many photos on; below it the cluster's
 start (worker processes importing OpenCV, 3-5 s here) costs more than it saves."""
@@ -242,7 +255,8 @@ def build_parallel(
     if tiles and sizes_from is not None:
         raise ValueError("--sizes-from is for a single-file aerial database, not --tiles")
     cache = Path(resume_dir) if resume_dir is not None else out.with_name(out.name + ".parts")
-    use_cluster = scheduler is not None or (workers is None and len(photos) >= AUTO_CLUSTER_MIN_PHOTOS) or bool(workers)
+    auto = workers is None and len(photos) >= AUTO_CLUSTER_MIN_PHOTOS and _have_distributed()
+    use_cluster = scheduler is not None or auto or bool(workers)
     bar = tqdm(total=len(photos), desc="extracting", unit="photo", disable=not progress)
 
     def tick(done: int, total: int) -> None:
