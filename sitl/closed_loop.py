@@ -299,12 +299,14 @@ def start_closed_loop(world, truth, assets, overrides=(), gps_denied_windows_s=(
 
 
 def run_realtime(world, truth, assets, duration_s: float, overrides=(), fps: float = 10.0, width_px: int = 640,
-                 height_px: int = 360) -> tuple[CompanionApp, FakeAutopilot]:
+                 height_px: int = 360, until=None) -> tuple[CompanionApp, FakeAutopilot]:
     """The companion as a real process for ``duration_s`` of wall-clock time: the fake autopilot in
     its thread, the ground unit's FOLLOW_TARGET from a thread, the companion's vision thread on a
     :class:`WallClockCamera` and its control loop here. ``{ap_port}`` in an override is replaced
-    by the fake autopilot's UDP port (e.g. for ``gimbal.mavsdk_connection``). Returns the (closed)
-    app and fake autopilot for inspection."""
+    by the fake autopilot's UDP port (e.g. for ``gimbal.mavsdk_connection``). ``until(app, ap)``:
+    stop as soon as it holds (checked every 0.1 s), ``duration_s`` then being a time-out, so that a
+    test waits for what it checks instead of for a wall time a loaded machine may not meet. Returns
+    the (closed) app and fake autopilot for inspection."""
     intr = uav_intrinsics(width_px, height_px)
     wiring = gps_wiring(load_config(CompanionConfig, None, [o for o in overrides if "{ap_port}" not in o]))
     ap = FakeAutopilot(truth, world.origin, assets=assets, uav_intrinsics=intr, **wiring)
@@ -322,8 +324,16 @@ def run_realtime(world, truth, assets, duration_s: float, overrides=(), fps: flo
         while not done.wait(0.02):
             ground.step(ap.t_s)
 
+    def watch():
+        while not done.wait(0.1):
+            if until(app, ap):
+                app.stop()
+                return
+
     ap.start()
     threading.Thread(target=ground_loop, name="ground-unit", daemon=True).start()
+    if until is not None:
+        threading.Thread(target=watch, name="until", daemon=True).start()
     try:
         app.run(duration_s)
     finally:

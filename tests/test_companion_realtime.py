@@ -165,13 +165,19 @@ def test_mavsdk_gimbal_backend_takes_the_gimbal_and_tracks(truth_world):
     from sitl.closed_loop import run_realtime
 
     world, truth = truth_world
-    # 12 s: MAVSDK's gimbal discovery waits ~6 s on the servo mount's FAILED answer to
-    # REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION), as with the recorded ArduPilot 4.7
-    app, ap = run_realtime(world, truth, WorldAssets(world), 12.0,
+
+    def tracked(app, ap):  # what the assertions below check: then stop, whatever the wall time it took
+        return (any("take_control accepted" in e for e in app.gimbal.events) and len(app.loop.setpoint_times_s) > 50
+                and ap.gimbal.mode == "rate" and app.tracker.detections >= 10)
+
+    # MAVSDK's gimbal discovery waits ~6 s on the servo mount's FAILED answer to
+    # REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION), as with the recorded ArduPilot 4.7; 120 s is a
+    # time-out on a loaded machine, not a measurement (the run stops once it has tracked)
+    app, ap = run_realtime(world, truth, WorldAssets(world), 120.0,
                            ["gimbal.backend='mavsdk'", "gimbal.rate_max_deg_s=90.0",
-                            'gimbal.mavsdk_connection="udpout://127.0.0.1:{ap_port}"'], fps=10.0)
+                            'gimbal.mavsdk_connection="udpout://127.0.0.1:{ap_port}"'], fps=10.0, until=tracked)
     assert any("take_control accepted" in e for e in app.gimbal.events), app.gimbal.events
     configures = [p[:2] for _, c, p in ap.command_log if c == "MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE"]
     assert (1, 190) in configures  # taken by the plugin's ids (and released at the end)
-    assert len(app.loop.setpoint_times_s) > 50 and ap.gimbal.mode == "rate"  # >= 2 s of 25 Hz rates
+    assert len(app.loop.setpoint_times_s) > 50 and ap.gimbal.mode == "rate"  # rate setpoints, not one angle
     assert app.tracker.detections >= 10, f"{app.tracker.detections} detections of {app.tracker.frames} frames"

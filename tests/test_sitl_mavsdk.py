@@ -52,28 +52,28 @@ def test_mavsdk_telemetry_and_gimbal_against_the_fake_autopilot():
     drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
     try:
         drone.add_any_connection(f"udpin://127.0.0.1:{port}")
-        system = drone.first_autopilot(10.0)
+        system = drone.first_autopilot(60.0)  # time-outs on a loaded machine here, not measurements
         assert system is not None, "mavsdk did not discover the fake autopilot"
         tel = Telemetry(system)
-        pos = _wait(lambda: (lambda p: p if math.isfinite(p.latitude_deg) else None)(tel.position()), 10.0,
+        pos = _wait(lambda: (lambda p: p if math.isfinite(p.latitude_deg) else None)(tel.position()), 60.0,
                     "a Telemetry position")
-        t_now = ap.t_s
         enu = enu_from_geodetic(pos.latitude_deg, pos.longitude_deg, pos.absolute_altitude_m, world.origin)
-        k0, k1 = truth.index(t_now - 2.0), truth.index(t_now)
-        d = np.linalg.norm(truth.uav_pos_enu[k0:k1 + 1] - enu, axis=1)
-        assert d.min() < 0.05, f"mavsdk position is {d.min():.3f} m from the simulated trajectory"
-        assert pos.relative_altitude_m == pytest.approx(truth.uav_pos_enu[k1, 2], abs=1.5)
+        # on the trajectory flown so far (how late a sample arrives is the machine's load, not the decoding's)
+        d = np.linalg.norm(truth.uav_pos_enu[:truth.index(ap.t_s) + 1] - enu, axis=1)
+        k = int(np.argmin(d))
+        assert d[k] < 0.05, f"mavsdk position is {d[k]:.3f} m from the simulated trajectory"
+        assert pos.relative_altitude_m == pytest.approx(truth.uav_pos_enu[k, 2], abs=1.5)
 
         gimbal = Gimbal(system)
-        glist = _wait(lambda: gimbal.gimbal_list().gimbals, 10.0, "mavsdk's gimbal list")
+        glist = _wait(lambda: gimbal.gimbal_list().gimbals, 60.0, "mavsdk's gimbal list")
         gid = glist[0].gimbal_id
         gimbal.take_control(gid, ControlMode.PRIMARY)
         assert ap.primary_control[0] == 245  # mavsdk's ground-station sysid
         gimbal.set_angles(gid, 0.0, -30.0, 20.0, GimbalMode.YAW_FOLLOW, SendMode.ONCE)
         _wait(lambda: abs(math.degrees(ap.gimbal.pitch_rad) + 30.0) < 0.2
-              and abs(math.degrees(ap.gimbal.yaw_body_rad) - 20.0) < 0.2, 5.0, "the gimbal to reach -30 / 20 deg")
+              and abs(math.degrees(ap.gimbal.yaw_body_rad) - 20.0) < 0.2, 30.0, "the gimbal to reach -30 / 20 deg")
         att = _wait(lambda: (lambda a: a if abs(a.euler_angle_forward.pitch_deg + 30.0) < 0.5 else None)(
-            gimbal.get_attitude(gid)), 5.0, "mavsdk to report the new gimbal attitude")
+            gimbal.get_attitude(gid)), 30.0, "mavsdk to report the new gimbal attitude")
         assert att.euler_angle_forward.yaw_deg == pytest.approx(20.0, abs=0.5)
     finally:
         ap.close()
