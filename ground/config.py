@@ -47,7 +47,9 @@ class CameraConfig:
     reconnect_min_s: float = 0.5
     reconnect_max_s: float = 2.0
     mount_yaw_deg: float = 0.0
-    """Camera boresight relative to the vehicle's forward axis (clockwise, deg); 0 = looking ahead."""
+    """Camera boresight relative to the vehicle's forward axis (clockwise, deg); 0 = looking ahead. The
+    EKF's heading is the camera's; its no-side-slip constraint holds across heading - mount_yaw, and
+    the depth odometer (``ekf.depth_odometry``) needs it within ``MAX_ODOMETRY_MOUNT_YAW_DEG``."""
 
     def __post_init__(self) -> None:
         one_of("source", self.source, ("realsense", "bag", "scenario", "frames", "external"))
@@ -167,6 +169,11 @@ class SceneConfig:
             raise ValueError("need 0 <= size_range_min_m < size_range_max_m")
         require_positive(size_range_max_m=self.size_range_max_m, size_range_min_px=self.size_range_min_px,
                          size_range_sigma_px=self.size_range_sigma_px)
+
+
+MAX_ODOMETRY_MOUNT_YAW_DEG = 30.0
+"""The depth odometer only with the camera within this of the vehicle's axis (measured on rendered
+frames: up to 30 deg its speeds are as good as at 0; at 45-150 deg most are wrong)."""
 
 
 @dataclass(frozen=True)
@@ -349,6 +356,15 @@ class GroundConfig:
             # altitude above the sea (about 12x too long a range at 50 m above a street at 584 m)
             raise ValueError("vehicle.ground_alt_amsl_m (street level, m AMSL) is required with partner.connection: "
                              "the UAV computes its height above us from it (FOLLOW_TARGET.alt)")
+        if self.ekf.depth_odometry and self.camera.source != "frames" \
+                and abs(self.camera.mount_yaw_deg) > MAX_ODOMETRY_MOUNT_YAW_DEG:
+            # the odometer's 1-D search assumes the camera moves along its optical axis; turned further,
+            # its speeds were measured wrong by up to 4 m/s at a claimed 0.2 (tests/test_mount_yaw.py)
+            raise ValueError(f"ekf.depth_odometry with camera.mount_yaw_deg = {self.camera.mount_yaw_deg:g}: the "
+                             f"depth odometer measures motion along the camera's axis, which is more than "
+                             f"{MAX_ODOMETRY_MOUNT_YAW_DEG:g} deg off the vehicle's: set ekf.depth_odometry = false, "
+                             f"or mount the camera looking ahead (the no-side-slip constraint takes the mount yaw "
+                             f"into account either way)")
 
 
 def load_ground_config(path=None, overrides=()) -> GroundConfig:

@@ -325,7 +325,8 @@ class GroundEstimator:
             # linearised around a heading that may be off by anything (after a blind interval), the
             # constraint would rotate the velocity onto the wrong axis: wait for a heading first
             if self.ekf.sigma_yaw_rad <= COURSE_RESET_SIGMA_YAW_RAD:
-                self.ekf.update_no_sideslip(self.cfg.ekf.no_sideslip_sigma_mps)
+                self.ekf.update_no_sideslip(self.cfg.ekf.no_sideslip_sigma_mps,
+                                            math.radians(self.cfg.camera.mount_yaw_deg))
             else:
                 self.counts["no_sideslip_skipped_no_heading"] += 1
 

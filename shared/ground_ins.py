@@ -2,11 +2,16 @@
 the two constraints a wheeled vehicle gives for free, and the two non-GPS fixes it fuses.
 
 - Non-holonomic constraint: a wheeled vehicle does not slide sideways, so the velocity across
-  the camera's boresight is ~0 (the D435i looks along the vehicle's axis; while the simulator's
-  head pans the vehicle is stopped, so the constraint still holds). It ties the velocity direction
-  to the heading and stops lateral drift between scene fixes.
+  the *vehicle's* axis is ~0. The state's yaw is the camera's (the IMU is the D435i's), and the
+  camera may be mounted turned by ``mount_yaw_rad`` (clockwise from the vehicle's forward axis:
+  ``camera.mount_yaw_deg``), so the vehicle's axis is yaw - mount_yaw. (While the simulator's head
+  pans the vehicle is stopped, so the constraint still holds.) It ties the velocity direction to
+  the heading and stops lateral drift between scene fixes.
 - Forward speed: from the depth camera itself (:mod:`shared.depth_odometry`), like a wheel
-  odometer; with the constraint above it observes the whole velocity (and the accelerometer bias).
+  odometer; it measures the speed along the camera's optical axis (v . boresight, at any mount);
+  with the constraint above it observes the whole velocity (and the accelerometer bias). The
+  odometer's own model assumes that motion is along its axis (see ``ground.config``: refused
+  with a camera turned more than 30 degrees off the vehicle's axis).
 - Zero-velocity update: while the vehicle is known to be stopped.
 - Scene fixes (Eq. 8 / the 2-sign resection) and cross fixes from the UAV (Eq. 16) are plain
   position updates with their covariance (:meth:`PlanarInsEkf.update_position`).
@@ -28,16 +33,20 @@ from shared.validation import require_positive
 class GroundInsEkf(PlanarInsEkf):
     """:class:`PlanarInsEkf` with a non-holonomic (no side-slip) velocity constraint."""
 
-    def update_no_sideslip(self, sigma_mps: float) -> UpdateResult:
-        """Velocity across the boresight = 0 with 1-sigma ``sigma_mps``.
+    def update_no_sideslip(self, sigma_mps: float, mount_yaw_rad: float = 0.0) -> UpdateResult:
+        """Velocity across the vehicle's axis = 0 with 1-sigma ``sigma_mps``; the camera (whose
+        heading the state's yaw is) is mounted ``mount_yaw_rad`` clockwise off that axis.
 
-        h(x) = -sin(yaw) v_N + cos(yaw) v_E (the velocity along the body's right axis); the
-        Jacobian is taken at the current state and the innovation uses the exact h(x)."""
+        h(x) = -sin(psi) v_N + cos(psi) v_E with psi = yaw - mount_yaw (the velocity along the
+        vehicle's right axis); the Jacobian is taken at the current state and the innovation uses
+        the exact h(x)."""
         require_positive(sigma_mps=sigma_mps)
+        if not math.isfinite(mount_yaw_rad):
+            raise ValueError(f"mount_yaw_rad must be finite, got {mount_yaw_rad}")
         x = self.x
-        yaw = float(x[IX_YAW])
+        psi = float(x[IX_YAW]) - mount_yaw_rad  # the vehicle's heading (d psi / d yaw = 1)
         vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
-        s, c = math.sin(yaw), math.cos(yaw)
+        s, c = math.sin(psi), math.cos(psi)
         h_x = -s * vn + c * ve
         H = np.zeros((1, DIM_X))
         H[0, 2], H[0, 3] = -s, c
