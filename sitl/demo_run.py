@@ -67,10 +67,11 @@ DEFAULT_THRESHOLDS = {
     "dark": {"ground": {"median_error_m": 3.0}, "uav": {"median_error_m": 3.0}, "conformance": True},
 }
 SOURCE_RECENT_S = 2.0
-QUIET_WALL_S_PER_SIM_S = 1.25
-"""The demo's wall time per simulated second on 2 quiet cores, scenario render included (120 s
-simulated took about 2.5 min); a busy machine takes several times longer (README, "What make demo
-shows"). Only said to the user, before the run."""
+QUIET_FIXED_S, QUIET_WALL_S_PER_SIM_S = 15.0, 1.1
+"""The demo's wall time on 2 quiet cores, about ``QUIET_FIXED_S`` (start, geometry tables, the
+database) plus this per simulated second (render and closed loop): 120 s simulated took about
+2.5 min; on 2 loaded cores 40 s took 79 s and 120 s 184 s. A busy machine takes several times
+longer (README, "What make demo shows"). Only said to the user, before the run."""
 BUSY_FACTOR = 6
 
 
@@ -361,7 +362,7 @@ def cmd_demo(args, out) -> int:
                      ground_fps=args.ground_fps, uav_fps=args.uav_fps, faults=_fault_config(args),
                      reuse_scenario=not args.no_reuse)
     quiet = bool(getattr(args, "quiet_log", 0))
-    quiet_s = QUIET_WALL_S_PER_SIM_S * cfg.duration_s
+    quiet_s = QUIET_FIXED_S + QUIET_WALL_S_PER_SIM_S * cfg.duration_s
     print(f"\nclosed loop: {cfg.duration_s:g} s '{cfg.preset}' scenario (seed {cfg.seed}), both processes and "
           f"both fake autopilots over UDP, into {cfg.out}/ ...\n"
           f"cost: about {duration_text(quiet_s)} on 2 quiet cores (the scenario render about a quarter of it, "
