@@ -97,7 +97,9 @@ def test_the_host_clock_is_used_only_when_set_and_agreeing_with_the_autopilot(ca
     utc = UtcClock(SimClock(t0_unix_s=EPOCH_S + 0.4))
     utc.on_system_time(EPOCH_S, 0.0)
     assert utc.now_unix_s() == pytest.approx(EPOCH_S + 0.4) and utc.source == "host"
-    assert BUILD_FLOOR_UNIX_S == 1_704_067_200.0  # 2024-01-01
+    # the floor: a host clock that reads a minute before it is not set, a minute after it is
+    for dt_s, ok in ((-60.0, False), (60.0, True)):
+        assert (UtcClock(SimClock(t0_unix_s=BUILD_FLOOR_UNIX_S + dt_s)).now_unix_s() is not None) is ok
 
 
 # --- the ground process against the fake rover, over UDP -----------------------------------------
