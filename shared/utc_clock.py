@@ -3,14 +3,14 @@ host's monotonic clock, from the host's wall clock or the autopilot's SYSTEM_TIM
 
 Why it matters (ArduPilot source, ``libraries/AP_GPS`` and ``libraries/AP_RTC``): a GPS_INPUT
 with fix_type >= 3 and ``time_week`` > 0 sets the autopilot's real-time clock (``AP_GPS::
-update_instance`` -> ``AP_RTC::set_utc_usec``), and that clock never goes backwards and, armed,
-is never set again: a wrong week from a companion without RTC or NTP stays in the autopilot (its
-logs, MAVLink signing) for the flight. ``time_week`` = 0 is how GPS_INPUT says "no time": ArduPilot
-then still takes the fix (``state.status`` is ``fix_type``), skips only the jitter correction of
-the timestamp (``AP_GPS_MAV.cpp``: ``fix_type >= 3 && time_week > 0``) and does not set its
-clock (``AP_GPS::time_epoch_usec`` returns 0 for week 0).
+update_instance`` -> ``AP_RTC::set_utc_usec``), and in ArduPilot 4.x that clock never goes
+backwards and, armed, is not set again by a GPS: a wrong week from a companion without RTC or NTP
+stays in the autopilot (its logs, MAVLink signing) for the flight. ``time_week`` = 0 is how
+GPS_INPUT says "no time": ArduPilot then still takes the fix (``state.status`` is ``fix_type``),
+skips only the jitter correction of the timestamp (``AP_GPS_MAV.cpp``: ``fix_type >= 3 &&
+time_week > 0``) and does not set its clock (``AP_GPS::time_epoch_usec`` returns 0 for week 0).
 
-The rule (:meth:`UtcClock.source`):
+The rule (:meth:`UtcClock.now_unix_s`, :attr:`UtcClock.source`):
 
 - the host's wall clock is *plausible* when it reads at least ``floor_unix_s`` (the build floor,
   2024-01-01: a board without RTC boots at 1970, or before this software existed);
