@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from shared.detector.backends import DetectorBase
+from shared.detector.base import DetectorBase
 from shared.detector.decode import centernet_candidates
 from shared.detector.meta import ModelMeta
 from shared.detector.model import load_checkpoint
