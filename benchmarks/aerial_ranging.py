@@ -35,7 +35,8 @@ from sitl.aerial_survey import build_survey_databases, scenes_near
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
 from sitl.closed_loop import start_closed_loop
 from sitl.render import uav_intrinsics
-from sitl.scenario import track_with_gimbal, uav_camera_pose, visible_boxes
+from sitl.scenario import track_with_gimbal, uav_camera_pose
+from sitl.survey import visible_boxes
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world
 

@@ -5,7 +5,7 @@ held-out views as queries, with and without detector boxes.
 
 Protocol (also used by ``tests/test_scenedb_simaccuracy.py``):
 
-* Database: the full scene-database survey of a world (``sitl.scenario.write_survey``: every scene,
+* Database: the full scene-database survey of a world (``sitl.survey.write_survey``: every scene,
   4 approach stop points, pans -55..55 deg), built with the production ``build_database``.
 * Queries, never in the database:
   - ``jitter``: one view per survey viewpoint, moved 0-4 m back along the approach street and
@@ -99,9 +99,10 @@ class SimSurvey:
 
 def _sitl():
     # sitl sits above shared; imported lazily so the module loads without it for --help.
-    from sitl import assets, render, scenario, world
+    from sitl import assets, render, world
+    from sitl import survey as survey_m
 
-    return assets, render, scenario, world
+    return assets, render, survey_m, world
 
 
 def world_from_scenario(folder: str | Path):
@@ -118,9 +119,9 @@ def world_from_scenario(folder: str | Path):
 
 def sign_views(res, assets, world) -> list[SignView]:
     """Every sign visible (>= VISIBLE_PX pixels) in a render, from its plane ids."""
-    assets_m, _, scenario, _ = _sitl()
+    assets_m, _, survey_m, _ = _sitl()
     out = []
-    for pid, (box, cnt) in scenario.visible_boxes(res.ids, assets_m.SIGN_ID0, assets_m.TREE_ID0, VISIBLE_PX).items():
+    for pid, (box, cnt) in survey_m.visible_boxes(res.ids, assets_m.SIGN_ID0, assets_m.TREE_ID0, VISIBLE_PX).items():
         _kind, sid = assets.id_info[pid]
         s = world.sign_by_id(sid)
         out.append(SignView(sid, s.get("scene_id") or "", bool(s["chain"]), tuple(box), cnt))
@@ -129,18 +130,18 @@ def sign_views(res, assets, world) -> list[SignView]:
 
 def survey(world, progress: bool = False) -> SimSurvey:
     """Render the survey of ``world`` in memory (same viewpoints and truth as ``write_survey``)."""
-    assets_m, render, scenario, _ = _sitl()
+    assets_m, render, survey_m, _ = _sitl()
     assets = assets_m.WorldAssets(world)
     specs = []
     seen: set[str] = set()
     views: dict[str, list] = {}
-    for i, (sc, name, cam, heading, pan) in enumerate(scenario.survey_viewpoints(world)):
-        pose = render.CameraPose(np.array([cam[0], cam[1], scenario.CAMERA_HEIGHT_M]), heading, 0.0, 0.0)
+    for i, (sc, name, cam, heading, pan) in enumerate(survey_m.survey_viewpoints(world)):
+        pose = render.CameraPose(np.array([cam[0], cam[1], survey_m.CAMERA_HEIGHT_M]), heading, 0.0, 0.0)
         res = assets.ground_renderer.render(pose, render.GROUND_INTRINSICS)
-        feats = scenario.sign_features(res, assets, world, sc, pose)
+        feats = survey_m.sign_features(res, assets, world, sc, pose)
         if not feats:
             continue
-        colour = render.apply_lighting(res.colour_bgr, "light", scenario._frame_rng(world.seed, 3, i))
+        colour = render.apply_lighting(res.colour_bgr, "light", survey_m.frame_rng(world.seed, 3, i))
         ok, buf = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_QUALITY, 95])
         colour = cv2.imdecode(buf, cv2.IMREAD_COLOR)
         lat, lon, _ = geodetic_from_enu(pose.position_enu_m, world.origin)
@@ -186,15 +187,15 @@ def _query(sv: SimSurvey, name: str, colour: np.ndarray, res, position_enu_m) ->
 
 def jitter_queries(sv: SimSurvey, seed: int = 1, lighting: str = "light") -> list[SimQuery]:
     """One held-out view per survey viewpoint (see the module docstring)."""
-    _, render, scenario, _ = _sitl()
+    _, render, survey_m, _ = _sitl()
     rng = np.random.default_rng([sv.world.seed, seed])
     out = []
-    for sc, name, cam, heading, pan in scenario.survey_viewpoints(sv.world):
+    for sc, name, cam, heading, pan in survey_m.survey_viewpoints(sv.world):
         d = np.array({"N": (0.0, 1.0), "E": (1.0, 0.0), "S": (0.0, -1.0), "W": (-1.0, 0.0)}[name])
         right = np.array([d[1], -d[0]])
         pos = np.asarray(cam, float) - rng.uniform(0.0, 4.0) * d + rng.uniform(-1.0, 1.0) * right
         yaw = heading + math.radians(rng.uniform(-15.0, 15.0))
-        pose = render.CameraPose(np.array([pos[0], pos[1], scenario.CAMERA_HEIGHT_M]), yaw, 0.0, 0.0)
+        pose = render.CameraPose(np.array([pos[0], pos[1], survey_m.CAMERA_HEIGHT_M]), yaw, 0.0, 0.0)
         res = sv.assets.ground_renderer.render(pose, render.GROUND_INTRINSICS)
         colour = render.apply_lighting(res.colour_bgr, lighting, rng)
         ok, buf = cv2.imencode(".jpg", colour, [cv2.IMWRITE_JPEG_QUALITY, 95])

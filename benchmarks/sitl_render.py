@@ -14,7 +14,8 @@ import cv2
 
 from sitl.assets import WorldAssets
 from sitl.render import GROUND_INTRINSICS, apply_lighting, depth_to_z16, uav_intrinsics
-from sitl.scenario import JPEG_PARAMS, PNG_PARAMS, ground_camera_pose, track_with_gimbal, uav_camera_pose
+from sitl.scenario import ground_camera_pose, track_with_gimbal, uav_camera_pose
+from sitl.survey import JPEG_PARAMS, PNG_PARAMS
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world
 

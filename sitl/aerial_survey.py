@@ -32,7 +32,7 @@ from shared.scenedb.build import build_from_manifest
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
 from sitl.progress import track
 from sitl.render import CameraPose, apply_lighting
-from sitl.scenario import MANIFEST_COLUMNS, _frame_rng, _write_image, visible_boxes, write_survey
+from sitl.survey import MANIFEST_COLUMNS, frame_rng, visible_boxes, write_image, write_survey
 from sitl.world import World
 
 AERIAL_DEPRESSIONS_DEG = (45.0, 60.0)
@@ -101,9 +101,9 @@ def write_aerial_survey(folder: Path, world: World, assets: WorldAssets, altitud
                           "visible_px": cnt})
         if not feats:
             continue
-        colour = apply_lighting(res.colour_bgr, "light", _frame_rng(world.seed, 5, i))
+        colour = apply_lighting(res.colour_bgr, "light", frame_rng(world.seed, 5, i))
         fname = f"photos/{name}.jpg"
-        _write_image(folder / fname, colour)
+        write_image(folder / fname, colour)
         lat, lon, _ = geodetic_from_enu(np.array([*sc["node_en_m"], 0.0]), world.origin)
         rows.append([fname, f"{float(lat):.9f}", f"{float(lon):.9f}", f"{math.degrees(pose.yaw_rad) % 360.0:.3f}",
                      sc["scene_id"], json.dumps(feats, separators=(",", ":"))])

@@ -11,7 +11,6 @@ from __future__ import annotations
 import csv
 import dataclasses
 import io
-import json
 import logging
 import math
 import shutil
@@ -19,7 +18,6 @@ import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from shared.camera import yaw_pitch_from_ned
@@ -39,19 +37,16 @@ from sitl.render import (
     depth_to_z16,
     uav_intrinsics,
 )
+from sitl.survey import frame_rng, visible_boxes, write_image, write_survey
 from sitl.trajectory import CAMERA_HEIGHT_M, DT_S, Truth, simulate_truth
-from sitl.world import DEFAULT_ORIGIN, LANE_OFFSET_M, PRESETS, STOP_BEFORE_NODE_M, World, generate_world
+from sitl.world import DEFAULT_ORIGIN, PRESETS, World, generate_world
 
 log = logging.getLogger(__name__)
 
-PNG_PARAMS = [cv2.IMWRITE_PNG_COMPRESSION, 1]
-JPEG_PARAMS = [cv2.IMWRITE_JPEG_QUALITY, 95]
-"""Colour frames are JPEG (quality 95, deterministic), depth frames 16-bit PNG (fixed settings)."""
 BASE_RATE_HZ = round(1.0 / DT_S)
 LABEL_CLASSES = ("road_sign", "shop_sign", "ground_vehicle")
 MIN_LABEL_PX = 60
 MIN_LABEL_SIDE_PX = 6
-MIN_FEATURE_PX = 150
 
 
 @dataclass
@@ -198,25 +193,6 @@ def uav_camera_pose(truth: Truth, k: int) -> CameraPose:
 
 # ---- labels -----------------------------------------------------------------------------------
 
-def visible_boxes(ids: np.ndarray, lo: int, hi: int, min_px: int) -> dict[int, tuple[list[int], int]]:
-    """Plane id -> ([x1, y1, x2, y2] pixel-edge box of its visible pixels, pixel count) for ids in
-    [lo, hi) with at least ``min_px`` visible pixels."""
-    sel = (ids >= lo) & (ids < hi)
-    if not sel.any():
-        return {}
-    rows, cols = np.nonzero(sel)
-    vals = ids[rows, cols]
-    out = {}
-    for v in np.unique(vals):
-        m = vals == v
-        cnt = int(m.sum())
-        if cnt < min_px:
-            continue
-        r, c = rows[m], cols[m]
-        out[int(v)] = ([int(c.min()), int(r.min()), int(c.max()) + 1, int(r.max()) + 1], cnt)
-    return out
-
-
 def yolo_lines(res: RenderResult, assets: WorldAssets, include_vehicle: bool, min_side_per_640_px: float = 12.0,
                min_fill: float = 0.5) -> list[str]:
     """The frame's YOLO label lines. A sign is labelled only where it is a detectable object: at
@@ -249,66 +225,7 @@ def _yolo(cls: int, b, W: int, H: int) -> str:
     return f"{cls} {(x1 + x2) / 2 / W:.6f} {(y1 + y2) / 2 / H:.6f} {(x2 - x1) / W:.6f} {(y2 - y1) / H:.6f}"
 
 
-# ---- survey -----------------------------------------------------------------------------------
-
-SURVEY_PANS_DEG = (-55.0, -30.0, 0.0, 30.0, 55.0)
-
-
-def survey_viewpoints(world: World, pans_deg=SURVEY_PANS_DEG):
-    """(scene, approach name, camera E/N, heading rad, pan deg) for every scene, every approach street
-    and every pan in ``pans_deg``: the stop points of the ground vehicle's route, from all four
-    directions."""
-    out = []
-    for sc in world.scenes:
-        node = np.array(sc["node_en_m"], float)
-        for name, d in (("N", (0.0, 1.0)), ("E", (1.0, 0.0)), ("S", (0.0, -1.0)), ("W", (-1.0, 0.0))):
-            d = np.array(d)
-            right = np.array([d[1], -d[0]])
-            cam = node - STOP_BEFORE_NODE_M * d + LANE_OFFSET_M * right
-            base = math.atan2(d[0], d[1])
-            for pan in pans_deg:
-                out.append((sc, name, cam, (base + math.radians(pan)) % (2 * math.pi), pan))
-    return out
-
-
-def sign_features(res: RenderResult, assets: WorldAssets, world: World, scene: dict, pose: CameraPose,
-                  min_px: int = MIN_FEATURE_PX) -> list[dict]:
-    """The scene's signs visible in ``res``, in the scene's priority order (``features`` column)."""
-    boxes = visible_boxes(res.ids, SIGN_ID0, TREE_ID0, min_px)
-    by_sign = {assets.id_info[pid][1]: (pid, b, cnt) for pid, (b, cnt) in boxes.items()}
-    feats = []
-    for sid in scene["sign_ids"]:
-        if sid not in by_sign:
-            continue
-        s = world.sign_by_id(sid)
-        _pid, b, cnt = by_sign[sid]
-        lat, lon, alt = geodetic_from_enu(np.array(s["centre_enu_m"]), world.origin)
-        rng = float(np.linalg.norm(np.array(s["centre_enu_m"]) - pose.position_enu_m))
-        feats.append({"box": b, "sign_id": sid, "class": s["kind"], "priority": s["priority"],
-                      "lat_deg": round(float(lat), 9), "lon_deg": round(float(lon), 9), "alt_m": round(float(alt), 3),
-                      "width_m": s["width_m"], "height_m": s["height_m"], "range_m": round(rng, 3),
-                      "visible_px": cnt})
-    return feats
-
-
 # ---- main ------------------------------------------------------------------------------------
-
-def _write_image(path: Path, img: np.ndarray) -> bytes:
-    """Encode by extension (.jpg colour, .png depth) with fixed parameters; returns the bytes."""
-    if path.suffix == ".jpg":
-        ok, buf = cv2.imencode(".jpg", img, JPEG_PARAMS)
-    else:
-        ok, buf = cv2.imencode(".png", img, PNG_PARAMS)
-    if not ok:
-        raise OSError(f"PNG encoding failed for {path}")
-    data = buf.tobytes()
-    path.write_bytes(data)
-    return data
-
-
-def _frame_rng(seed: int, stream: int, k: int) -> np.random.Generator:
-    return np.random.default_rng([int(seed), stream, int(k)])
-
 
 def generate_scenario(cfg: ScenarioConfig, progress: bool = True) -> ScenarioSummary:
     """Write the scenario folder ``cfg.out``; returns its summary. Raises ``ValueError`` (from
@@ -354,12 +271,12 @@ def generate_scenario(cfg: ScenarioConfig, progress: bool = True) -> ScenarioSum
     for fi, k in enumerate(track(g_idx, "scenario render: ground frames", "frames", progress)):
         pose = ground_camera_pose(truth, k)
         res = assets.ground_renderer.render(pose, GROUND_INTRINSICS)
-        rng = _frame_rng(cfg.seed, 1, fi)
+        rng = frame_rng(cfg.seed, 1, fi)
         colour = apply_lighting(res.colour_bgr, lighting, rng)
         depth = depth_to_z16(res.depth_m, rng)
         name = f"{fi:06d}"
-        data = _write_image(out / "frames/ground" / f"color_{name}.jpg", colour)
-        _write_image(out / "frames/ground" / f"depth_{name}.png", depth)
+        data = write_image(out / "frames/ground" / f"color_{name}.jpg", colour)
+        write_image(out / "frames/ground" / f"depth_{name}.png", depth)
         t_s = float(truth.t_s[k])
         index_rows.append([name, f"{t_s:.3f}", telemetry.time_usec(t_s), *_pose_cols(pose, world.origin)])
         if fi % cfg.label_every == 0:
@@ -373,9 +290,9 @@ def generate_scenario(cfg: ScenarioConfig, progress: bool = True) -> ScenarioSum
         pose = uav_camera_pose(truth, k)
         vp = assets.vehicle_planes(truth.ground_pos_enu[k], float(truth.ground_yaw_rad[k]))
         res = assets.uav_renderer.render(pose, uav_intr, vp, want_depth=False)
-        colour = apply_lighting(res.colour_bgr, lighting, _frame_rng(cfg.seed, 2, fi))
+        colour = apply_lighting(res.colour_bgr, lighting, frame_rng(cfg.seed, 2, fi))
         name = f"{fi:06d}"
-        data = _write_image(out / "frames/uav" / f"uav_{name}.jpg", colour)
+        data = write_image(out / "frames/uav" / f"uav_{name}.jpg", colour)
         t_s = float(truth.t_s[k])
         index_rows.append([name, f"{t_s:.3f}", telemetry.time_usec(t_s), *_pose_cols(pose, world.origin)])
         if fi % cfg.label_every == 0:
@@ -520,57 +437,6 @@ def write_imu_csv(path: Path, imu) -> None:
         buf.write(f"{t:.3f},{telemetry.time_usec(float(t))},{g[0]:.6f},{g[1]:.6f},{g[2]:.6f},"
                   f"{a[0]:.5f},{a[1]:.5f},{a[2]:.5f}\n")
     path.write_text(buf.getvalue())
-
-
-MANIFEST_COLUMNS = ("image", "lat_deg", "lon_deg", "heading_deg", "scene_id", "features")
-
-
-DEPTH_MANIFEST_COLUMNS = ("depth", "fx_px", "fy_px", "cx_px", "cy_px", "depth_scale_m")
-
-
-def write_survey(folder: Path, world: World, assets: WorldAssets, pans_deg=SURVEY_PANS_DEG,
-                 progress: bool = False, depth: bool = False, scene_ids=None) -> int:
-    """Render the scene-database survey into ``folder/photos`` and write ``folder/manifest.csv``.
-
-    ``features`` (JSON, one list per photo, the scene's visible signs in priority order): objects
-    ``{"box": [x1, y1, x2, y2], "sign_id", "class", "priority", "lat_deg", "lon_deg", "alt_m",
-    "width_m", "height_m", "range_m", "visible_px"}``; ``box`` is in pixels, pixel-edge coordinates
-    (the sign covers columns x1 <= u < x2 and rows y1 <= v < y2), lat/lon/alt are the sign centre's
-    WGS84 position (alt AMSL). Photos where none of the scene's signs is visible are not written.
-    The survey is always rendered in daylight (the database is built once, in good light), whatever
-    the scenario's preset; trees of the ``occluded`` preset are in it.
-
-    ``depth``: also the survey camera's noisy 16-bit depth (mm, the D435 model of the frames),
-    ``photos/<stem>_depth.png``, in the manifest's ``depth`` column with the camera's intrinsics
-    (``fx_px, fy_px, cx_px, cy_px, depth_scale_m``): the database sizes the signs by Eq. 9.
-    ``scene_ids``: only these scenes (None = all).
-    """
-    rows = []
-    views = survey_viewpoints(world, pans_deg)
-    for i, (sc, name, cam, heading, pan) in enumerate(track(views, "scenario render: survey", "views", progress)):
-        if scene_ids is not None and sc["scene_id"] not in scene_ids:
-            continue
-        pose = CameraPose(np.array([cam[0], cam[1], CAMERA_HEIGHT_M]), heading, 0.0, 0.0)
-        res = assets.ground_renderer.render(pose, GROUND_INTRINSICS)
-        feats = sign_features(res, assets, world, sc, pose)
-        if not feats:
-            continue
-        colour = apply_lighting(res.colour_bgr, "light", _frame_rng(world.seed, 3, i))
-        fname = f"photos/{sc['scene_id']}_{name}_{int(pan) + 90:03d}.jpg"
-        _write_image(folder / fname, colour)
-        lat, lon, _ = geodetic_from_enu(pose.position_enu_m, world.origin)
-        rows.append([fname, f"{float(lat):.9f}", f"{float(lon):.9f}", f"{math.degrees(heading) % 360.0:.3f}",
-                     sc["scene_id"], json.dumps(feats, separators=(",", ":"))])
-        if depth:
-            dname = fname[:-4] + "_depth.png"
-            _write_image(folder / dname, depth_to_z16(res.depth_m, _frame_rng(world.seed, 4, i)))
-            g = GROUND_INTRINSICS
-            rows[-1] += [dname, f"{g.fx_px:g}", f"{g.fy_px:g}", f"{g.cx_px:g}", f"{g.cy_px:g}", "0.001"]
-    with open(folder / "manifest.csv", "w", newline="") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(MANIFEST_COLUMNS + (DEPTH_MANIFEST_COLUMNS if depth else ()))
-        w.writerows(rows)
-    return len(rows)
 
 
 def write_tlogs(out: Path, truth: Truth, world: World, windows, seed: int) -> tuple[int, int]:

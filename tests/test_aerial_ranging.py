@@ -35,7 +35,8 @@ from sitl.aerial_survey import build_survey_databases, scenes_near
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
 from sitl.closed_loop import start_closed_loop
 from sitl.render import GROUND_INTRINSICS, apply_lighting, uav_intrinsics
-from sitl.scenario import track_with_gimbal, uav_camera_pose, visible_boxes, write_survey
+from sitl.scenario import track_with_gimbal, uav_camera_pose
+from sitl.survey import visible_boxes, write_survey
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world
 
@@ -114,7 +115,7 @@ def test_eq9_single_photo_is_exact_on_clean_depth(world):
     """Eq. 9 per pixel on noiseless rendered depth: width and height within 2 %."""
     w, assets = world
     from sitl.render import CameraPose
-    from sitl.scenario import sign_features, survey_viewpoints
+    from sitl.survey import sign_features, survey_viewpoints
     from sitl.trajectory import CAMERA_HEIGHT_M
 
     n = 0

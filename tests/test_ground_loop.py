@@ -251,7 +251,7 @@ def test_scene_boxes_are_the_shipped_detectors_sign_regions(scenario, rendered_w
     from shared.metrics import iou_matrix
     from sitl.assets import SIGN_ID0, TREE_ID0
     from sitl.render import CameraPose
-    from sitl.scenario import visible_boxes
+    from sitl.survey import visible_boxes
 
     root, db = scenario
     origin, assets = rendered_world

@@ -23,7 +23,7 @@ from sitl.render import (
     depth_to_z16,
     uav_intrinsics,
 )
-from sitl.scenario import survey_viewpoints
+from sitl.survey import survey_viewpoints
 from sitl.world import generate_world, vertical_quad
 
 QUAD_COLOURS = ((0, 0, 255), (0, 255, 0), (255, 0, 0), (0, 255, 255))  # TL, TR, BL, BR quadrants
