@@ -58,8 +58,7 @@ def _build_recogniser(scene_cfg):
         log.warning("scene.database is empty: no scene fixes, only the UAV's cross fixes")
         return None
     from shared.scenedb.features import FeatureConfig
-    from shared.scenedb.recognise import RecogniserConfig
-    from shared.scenedb.tiles import open_recogniser
+    from shared.scenedb.recognise import RecogniserConfig, open_recogniser
 
     # the recogniser's own resolutions: retrieval at the database's 320 px, matching on the 640x480 frame
     # (or on upsampled detector box crops)

@@ -44,7 +44,7 @@ from shared.scenedb.matching import MatchConfig, Matches, find_homography, ratio
 from shared.scenedb.retrieval import GlobalIndex, project, vlad
 from shared.scenedb.scoring import SceneScore, ScoringConfig, rank_value, scene_score
 from shared.scenedb.store import SceneDatabase
-from shared.scenedb.tiles import is_tiled, open_tiles
+from shared.scenedb.tiles import TiledRecogniser, is_tiled, open_tiles
 
 log = logging.getLogger(__name__)
 
@@ -928,3 +928,13 @@ class Recogniser:
             cfg.scoring.min_inliers / max(best.n_inliers, 1)
         )
         return _fix(t0, best, scene, float(lat_deg), float(lon_deg), np.eye(2) * sigma_m**2, "ok", runner, common)
+
+
+def open_recogniser(database: str | Path, config=None, window_radius_m: float | None = None,
+                    start_latlon: tuple | None = None):
+    """What a vehicle opens for ``scene.database``: a :class:`Recogniser` on a database file, or on a
+    tiled folder a :class:`~shared.scenedb.tiles.TiledRecogniser` whose window holds the tiles within
+    ``window_radius_m`` of the vehicle (None: every tile, one recogniser)."""
+    if is_tiled(database) and window_radius_m is not None:
+        return TiledRecogniser(database, window_radius_m, lambda db: Recogniser(db, config), start_latlon)
+    return Recogniser(database, config)

@@ -461,15 +461,3 @@ class TiledRecogniser:
 
     def __exit__(self, *exc) -> None:
         self.close()
-
-
-def open_recogniser(database: str | Path, config=None, window_radius_m: float | None = None,
-                    start_latlon: tuple | None = None):
-    """What a vehicle opens for ``scene.database``: a :class:`~shared.scenedb.recognise.Recogniser`
-    on a database file, or on a tiled folder a :class:`TiledRecogniser` whose window holds the tiles
-    within ``window_radius_m`` of the vehicle (None: every tile, one recogniser)."""
-    from shared.scenedb.recognise import Recogniser
-
-    if is_tiled(database) and window_radius_m is not None:
-        return TiledRecogniser(database, window_radius_m, lambda db: Recogniser(db, config), start_latlon)
-    return Recogniser(database, config)
