@@ -1,0 +1,172 @@
+"""The house rules, read from the source with ``ast`` (nothing is imported or run):
+
+- no import circle among the project's own modules (``shared``, ``ground``, ``companion``, ``sitl``);
+- the layers: ``sitl -> companion, ground -> shared``; ``shared`` imports nothing above it and the
+  two vehicles never import each other; no product package imports ``sitl``, ``benchmarks`` or
+  ``tests``.
+
+How imports are counted. Every ``import`` / ``from ... import`` statement of a module counts,
+wherever it stands: at module level (also under a module-level ``if`` or ``try``, e.g. an optional
+dependency) and inside a function or method (a lazy import). A lazy import defers *when* a module
+is loaded (torch only for a ``.pt``, onnxruntime only when a detector is built, a sub-command's
+libraries only when it runs); it does not change *what depends on what*, and a circle closed by a
+lazy import is still a circle: neither module can be read, tested or moved without the other, and
+it fails the first time someone hoists the import to the top. So a circle through a lazy import
+fails this test too. The one exception is a block under ``if TYPE_CHECKING:`` (annotations only,
+never executed); none exists today.
+
+``from pkg import name`` counts as an import of ``pkg.name`` when that is a module of the project,
+else of ``pkg`` (its ``__init__``); relative imports are resolved against the importing module.
+"""
+
+from __future__ import annotations
+
+import ast
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("shared", "ground", "companion", "sitl")
+OURS = PACKAGES + ("benchmarks", "tests")
+MAY_IMPORT = {
+    "shared": {"shared"},
+    "ground": {"shared", "ground"},
+    "companion": {"shared", "companion"},
+    "sitl": {"shared", "ground", "companion", "sitl"},
+}
+"""Top-level package -> the project's packages it may import (``sitl -> companion, ground -> shared``)."""
+
+
+def _module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    if parts[-1] == "__init__":
+        parts.pop()
+    return ".".join(parts)
+
+
+def _modules() -> dict[str, Path]:
+    return {_module_name(p): p for pkg in PACKAGES for p in sorted((ROOT / pkg).rglob("*.py"))}
+
+
+def _is_type_checking(node: ast.AST) -> bool:
+    return isinstance(node, ast.If) and (
+        (isinstance(node.test, ast.Name) and node.test.id == "TYPE_CHECKING")
+        or (isinstance(node.test, ast.Attribute) and node.test.attr == "TYPE_CHECKING"))
+
+
+def _import_nodes(tree: ast.AST) -> Iterator[ast.Import | ast.ImportFrom]:
+    """Every import statement of the module, module level and lazy alike, except under
+    ``if TYPE_CHECKING:``."""
+    todo = [tree]
+    while todo:
+        node = todo.pop()
+        if _is_type_checking(node):
+            todo.extend(node.orelse)
+            continue
+        if isinstance(node, (ast.Import, ast.ImportFrom)):
+            yield node
+        todo.extend(ast.iter_child_nodes(node))
+
+
+def _imported(module: str, is_package: bool, node: ast.Import | ast.ImportFrom, known) -> set[str]:
+    """The project modules (and foreign top-level names of ours, e.g. ``benchmarks``) ``node`` imports."""
+    if isinstance(node, ast.Import):
+        names = [a.name for a in node.names]
+    else:
+        if node.level:
+            base = module.split(".") if is_package else module.split(".")[:-1]
+            base = base[:len(base) - (node.level - 1)]
+            prefix = ".".join(base + ([node.module] if node.module else []))
+        else:
+            prefix = node.module or ""
+        names = [f"{prefix}.{a.name}" if f"{prefix}.{a.name}" in known else prefix for a in node.names]
+    out = set()
+    for name in names:
+        if name.split(".")[0] not in OURS:
+            continue
+        while name not in known and "." in name:  # import a.b.c -> the deepest project module of it
+            name = name.rsplit(".", 1)[0]
+        out.add(name)
+    return out
+
+
+def import_graph() -> dict[str, set[str]]:
+    """Module -> the project modules it imports (module-level and lazy imports; see the docstring)."""
+    mods = _modules()
+    graph = {}
+    for name, path in mods.items():
+        tree = ast.parse(path.read_text(encoding="utf-8"), str(path))
+        deps: set[str] = set()
+        for node in _import_nodes(tree):
+            deps |= _imported(name, path.name == "__init__.py", node, mods)
+        deps.discard(name)
+        graph[name] = deps
+    return graph
+
+
+def _circles(graph: dict[str, set[str]]) -> list[list[str]]:
+    """The strongly connected components with more than one module (Tarjan), each as a closed path."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    comps: list[list[str]] = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.get(v, ())):
+            if w not in graph:
+                continue
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while True:
+                w = stack.pop()
+                on_stack.discard(w)
+                comp.append(w)
+                if w == v:
+                    break
+            if len(comp) > 1:
+                comps.append(sorted(comp))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return comps
+
+
+def test_the_scan_sees_the_imports_it_must():
+    """The scanner itself can fail: edges it must see, module level and lazy, are found."""
+    g = import_graph()
+    assert len(g) > 100
+    assert "shared.detector.base" in g["shared.detector.torch_backend"]  # module level
+    assert "shared.detector.torch_backend" in g["shared.detector.backends"]  # lazy, inside load_detector
+    assert "sitl.survey" in g["sitl.aerial_survey"]
+    assert "sitl.aerial_survey" in g["sitl.scenario"]  # lazy, inside generate_scenario
+
+
+def test_the_circle_finder_finds_a_circle():
+    assert _circles({"a": {"b"}, "b": {"c"}, "c": {"a"}, "d": {"a"}}) == [["a", "b", "c"]]
+    assert _circles({"a": {"b"}, "b": set()}) == []
+
+
+def test_no_import_circle_among_our_modules():
+    circles = _circles(import_graph())
+    assert not circles, ("import circles (lazy in-function imports count, see the module docstring): "
+                         + "; ".join(" <-> ".join(c) for c in circles))
+
+
+@pytest.mark.parametrize("package", PACKAGES)
+def test_layers(package):
+    """``sitl -> companion, ground -> shared``: nothing imports upwards or sideways."""
+    bad = sorted(f"{m} imports {d}" for m, deps in import_graph().items() if m.split(".")[0] == package
+                 for d in deps if d.split(".")[0] not in MAY_IMPORT[package])
+    assert not bad, f"{package} may import only {sorted(MAY_IMPORT[package])}:\n" + "\n".join(bad)
