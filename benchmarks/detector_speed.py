@@ -19,7 +19,7 @@ MODELS = Path(__file__).resolve().parents[1] / "shared" / "detector" / "models"
 
 
 def _frames(n: int, w: int = 640, h: int = 480) -> list[np.ndarray]:
-    from shared.detector.synthetic import render_image
+    from sitl.synthetic_signs import render_image
 
     rng = np.random.default_rng(0)
     return [render_image(rng, (w, h), max_objects=5, min_px=16)[0] for _ in range(n)]

@@ -3,7 +3,7 @@ scenes (exact scan against FAISS HNSW, in one run), memory of a vehicle's tile w
 
     python -m benchmarks.scenedb_cityscale [--photos 120] [--sizes 1000 10000 100000] [--tile-photos 600]
 
-* **Build**: ``--photos`` synthetic survey photos (``shared.scenedb.synthetic``, 640x480, 1-3 signs,
+* **Build**: ``--photos`` synthetic survey photos (``sitl.synthetic_scenes``, 640x480, 1-3 signs,
   written to disk first) extracted in this process, then on a ``dask.distributed`` LocalCluster
   of 1 and of 2 worker processes (the cluster's start-up timed apart). Photos per second.
 * **Retrieval**: the global descriptors of the cached synthetic databases of
@@ -40,8 +40,8 @@ from shared.scenedb.parallel import dask_client, extract_photos
 from shared.scenedb.recognise import Recogniser
 from shared.scenedb.retrieval import GlobalIndex, project, vlad
 from shared.scenedb.store import SceneDatabase
-from shared.scenedb.synthetic import render_scene, render_view
 from shared.scenedb.threads import limit_blas_threads
+from sitl.synthetic_scenes import render_scene, render_view
 
 
 def rss_mb() -> float:

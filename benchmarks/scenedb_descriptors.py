@@ -2,7 +2,7 @@
 
     python -m benchmarks.scenedb_descriptors [--quick] [--scenes 20]
 
-Images: synthetic street scenes (:mod:`shared.scenedb.synthetic`), each re-photographed under a
+Images: synthetic street scenes (:mod:`sitl.synthetic_scenes`), each re-photographed under a
 random perspective/scale/rotation with the ground-truth homography known, then put through the
 "dark" or "light" lighting preset (reference and view alike).
 
@@ -29,8 +29,8 @@ from shared.scenedb.features import FeatureConfig, extract_gray
 from shared.scenedb.images import load_gray
 from shared.scenedb.matching import MatchConfig, find_homography, reprojection_error_px
 from shared.scenedb.scoring import ScoringConfig, scene_score
-from shared.scenedb.synthetic import preset, render_scene, render_view
 from shared.scenedb.threads import limit_blas_threads
+from sitl.synthetic_scenes import preset, render_scene, render_view
 
 RATIO = 0.75
 CORRECT_PX = 3.0

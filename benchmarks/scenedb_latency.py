@@ -2,7 +2,7 @@
 
     python -m benchmarks.scenedb_latency [--quick] [--sizes 100 1000 10000] [--queries 100]
 
-Databases are synthesised (:mod:`shared.scenedb.synthetic`: facades with 1-3 signs) and cached in
+Databases are synthesised (:mod:`sitl.synthetic_scenes`: facades with 1-3 signs) and cached in
 ``--cache-dir`` so reruns skip the build. Queries are 640x480 re-photographs of database scenes
 (random perspective, scale, rotation, brightness, blur, noise). Per size it prints p50/p95
 latency and the share of correct fixes for
@@ -27,8 +27,8 @@ import numpy as np
 from shared.scenedb.build import BuildConfig, FeatureSpec, PhotoSpec, build_database
 from shared.scenedb.recognise import Recogniser, RecogniserConfig
 from shared.scenedb.store import SceneDatabase
-from shared.scenedb.synthetic import render_scene, render_view
 from shared.scenedb.threads import limit_blas_threads
+from sitl.synthetic_scenes import render_scene, render_view
 
 SEED0 = 100_000
 

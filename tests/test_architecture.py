@@ -3,7 +3,9 @@
 - no import circle among the project's own modules (``shared``, ``ground``, ``companion``, ``sitl``);
 - the layers: ``sitl -> companion, ground -> shared``; ``shared`` imports nothing above it and the
   two vehicles never import each other; no product package imports ``sitl``, ``benchmarks`` or
-  ``tests``.
+  ``tests``;
+- the test-data generators (:data:`GENERATORS`) live outside the product and no product module
+  (``shared``, ``ground``, ``companion``) imports them.
 
 How imports are counted. Every ``import`` / ``from ... import`` statement of a module counts,
 wherever it stands: at module level (also under a module-level ``if`` or ``try``, e.g. an optional
@@ -37,6 +39,10 @@ MAY_IMPORT = {
     "sitl": {"shared", "ground", "companion", "sitl"},
 }
 """Top-level package -> the project's packages it may import (``sitl -> companion, ground -> shared``)."""
+PRODUCT = ("shared", "ground", "companion")
+GENERATORS = ("sitl.synthetic_scenes", "sitl.synthetic_signs")
+"""Test-data generators (synthetic street scenes for the scene database, a toy YOLO dataset for the
+detector): tests and benchmarks use them, a vehicle never does."""
 
 
 def _module_name(path: Path) -> str:
@@ -170,3 +176,15 @@ def test_layers(package):
     bad = sorted(f"{m} imports {d}" for m, deps in import_graph().items() if m.split(".")[0] == package
                  for d in deps if d.split(".")[0] not in MAY_IMPORT[package])
     assert not bad, f"{package} may import only {sorted(MAY_IMPORT[package])}:\n" + "\n".join(bad)
+
+
+def test_test_data_generators_stay_out_of_the_product():
+    g = import_graph()
+    for gen in GENERATORS:
+        assert gen in g, f"{gen} is gone: update GENERATORS"
+        assert gen.split(".")[0] not in PRODUCT
+    stray = sorted(p.relative_to(ROOT).as_posix() for pkg in PRODUCT for p in (ROOT / pkg).rglob("synthetic*.py"))
+    assert not stray, f"a generator inside the product package: {stray} (put it in sitl/)"
+    bad = sorted(f"{m} imports {d}" for m, deps in g.items() if m.split(".")[0] in PRODUCT
+                 for d in deps if d in GENERATORS)
+    assert not bad, "product modules import test-data generators:\n" + "\n".join(bad)

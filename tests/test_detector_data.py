@@ -21,7 +21,7 @@ from shared.detector.data import (
     random_affine,
 )
 from shared.detector.labels import LabelFormatError
-from shared.detector.synthetic import write_dataset
+from sitl.synthetic_signs import write_dataset
 
 
 def test_parse_yaml_forms():

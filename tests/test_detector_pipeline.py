@@ -17,9 +17,9 @@ from shared.detector.data import load_data_yaml, load_split, read_image
 from shared.detector.export import export_module, export_onnx
 from shared.detector.meta import FORMAT_VERSION, CheckpointError
 from shared.detector.model import load_checkpoint
-from shared.detector.synthetic import write_dataset
 from shared.detector.torch_backend import TorchDetector
 from shared.detector.train import TrainConfig, last_path, train
+from sitl.synthetic_signs import write_dataset
 
 SIZE = (128, 96)
 

@@ -17,7 +17,7 @@ from shared.scenedb.build import FeatureSpec, PhotoSpec, build_database
 from shared.scenedb.errors import SceneDatabaseError
 from shared.scenedb.recognise import Recogniser
 from shared.scenedb.store import SceneDatabase
-from shared.scenedb.synthetic import render_scene
+from sitl.synthetic_scenes import render_scene
 
 
 @pytest.fixture(scope="module")

@@ -12,7 +12,7 @@ from shared.scenedb.build import build_from_manifest, parse_features, parse_mani
 from shared.scenedb.errors import ManifestError
 from shared.scenedb.exif import read_exif_gps
 from shared.scenedb.store import SceneDatabase
-from shared.scenedb.synthetic import render_scene
+from sitl.synthetic_scenes import render_scene
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 GEOTAGGED = DATA / "geotagged"

@@ -20,8 +20,8 @@ from shared.scenedb.parallel import build_parallel, dask_client, extract_photos
 from shared.scenedb.recognise import Recogniser
 from shared.scenedb.retrieval import GlobalIndex
 from shared.scenedb.store import SceneDatabase
-from shared.scenedb.synthetic import render_scene, render_view
 from shared.scenedb.tiles import Catalogue, TiledRecogniser, TileWindow, open_tiles, tile_index
+from sitl.synthetic_scenes import render_scene, render_view
 
 N_SCENES = 24
 TILE_DEG = 0.002  # ~220 m: the scenes, 55 m apart, fall in 6 tiles

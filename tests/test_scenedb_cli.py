@@ -15,7 +15,7 @@ import pytest
 
 from shared.scenedb.cli import main
 from shared.scenedb.store import SCHEMA_VERSION
-from shared.scenedb.synthetic import render_scene, render_view
+from sitl.synthetic_scenes import render_scene, render_view
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -9,7 +9,7 @@ import pytest
 from shared.scenedb.errors import ImageError
 from shared.scenedb.features import FeatureConfig, extract, root_sift
 from shared.scenedb.images import load_gray, to_gray_u8
-from shared.scenedb.synthetic import render_scene
+from sitl.synthetic_scenes import render_scene
 
 
 @pytest.fixture(scope="module")

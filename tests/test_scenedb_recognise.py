@@ -18,7 +18,7 @@ from shared.scenedb.recognise import (
     Recogniser,
     RecogniserConfig,
 )
-from shared.scenedb.synthetic import render_scene, render_view
+from sitl.synthetic_scenes import render_scene, render_view
 
 N_SCENES = 60
 VIEWS_PER_SCENE = 2

@@ -12,7 +12,7 @@ from shared.scenedb.build import BuildConfig, FeatureSpec, PhotoSpec, build_data
 from shared.scenedb.errors import ImageError, SceneDatabaseError
 from shared.scenedb.recognise import NO_CANDIDATE, Recogniser
 from shared.scenedb.store import APPLICATION_ID, SCHEMA_VERSION, SceneDatabase
-from shared.scenedb.synthetic import render_scene
+from sitl.synthetic_scenes import render_scene
 
 
 def _specs(n: int, seed0: int = 100) -> list[PhotoSpec]:

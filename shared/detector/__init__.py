@@ -2,8 +2,9 @@
 scene matching only looks where the distinctive features are (Wang et al. 2025, Sect. 2.1).
 
 Modules: ``labels`` and ``data`` (YOLO datasets), ``decode`` (letterbox, decoding, NMS; numpy),
-``backends`` (onnxruntime: ours and YOLOv8/YOLO11 exports; :func:`load_detector`),
-``torch_backend``, ``model``, ``train``, ``export`` (torch), ``evaluation`` and ``plots``
-(Eq. 1-3 and mAP via :mod:`shared.metrics`), ``synthetic`` (a toy dataset generator), ``cli``.
+``base`` (the interface every backend shares), ``backends`` (onnxruntime: ours and YOLOv8/YOLO11
+exports; :func:`load_detector`), ``torch_backend``, ``model``, ``train``, ``export`` (torch),
+``evaluation`` and ``plots`` (Eq. 1-3 and mAP via :mod:`shared.metrics`), ``cli``. The toy dataset
+generator the tests train on is :mod:`sitl.synthetic_signs` (test data, not product).
 Only ``model``, ``train``, ``export`` and ``torch_backend`` import torch.
 """

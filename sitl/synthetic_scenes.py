@@ -1,5 +1,8 @@
 """Synthetic street scenes for tests and benchmarks (no data files needed).
 
+Test data, not product: it lives in ``sitl`` (it was ``shared.scenedb.synthetic``), and no product
+module (``shared``, ``ground``, ``companion``) may import it (``tests/test_architecture.py``).
+
 A scene is a facade (plaster noise, a grid of windows - deliberately alike across scenes, as real
 streets are) with 1..n distinctive signs: coloured panels with random text, logos and stripes.
 :func:`render_scene` draws the reference photo and returns the sign boxes in priority order;

@@ -2,7 +2,10 @@
 backgrounds. Dataset-generic (any class list; a class's look is picked from its name: ``*sign``
 with ``road`` -> round/triangular/square road signs, other ``*sign`` -> wide lettered panels,
 ``*vehicle`` / ``car`` -> cars, anything else -> textured patches). Used by the tests and as a
-stand-in when no simulator data is available; it is not the simulator."""
+stand-in when no simulator data is available; it is not the simulator.
+
+Test data, not product: it lives in ``sitl`` (it was ``shared.detector.synthetic``), and no product
+module (``shared``, ``ground``, ``companion``) may import it (``tests/test_architecture.py``)."""
 
 from __future__ import annotations
 
