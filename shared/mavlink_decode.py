@@ -16,15 +16,15 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared import units
+from shared.units import GRAVITY_MPS2
 
-GRAVITY_MPS2 = 9.80665
 UINT16_MAX = 65535
 INT32_MAX = 2**31 - 1
 MAV_SENSOR_ROTATION_PITCH_270 = 25  # downward-facing rangefinder
 MAX_RATE_RAD_S = 35.0  # beyond any MEMS gyro's range (2000 deg/s)
 ALT_AMSL_RANGE_M = (-1_000.0, 30_000.0)  # the Dead Sea shore to the stratosphere
 MAX_SPEED_MPS = 150.0
-MAX_ACCEL_MPS2 = 16 * 9.80665
+MAX_ACCEL_MPS2 = 16 * GRAVITY_MPS2
 
 
 class Rejected(ValueError):

@@ -15,6 +15,9 @@ import numpy as np
 from shared.validation import require_finite
 
 TWO_PI = 2.0 * math.pi
+GRAVITY_MPS2 = 9.80665
+"""Standard gravity (m/s^2): milli-g <-> m/s^2 at the MAVLink boundary, the specific force at rest.
+The one definition; everything else imports it."""
 
 
 def deg_from_degE7(value_degE7):

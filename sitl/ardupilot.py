@@ -51,13 +51,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from shared.link import MavLink  # noqa: E402
+from shared.units import GRAVITY_MPS2  # noqa: E402
 
 log = logging.getLogger(__name__)
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
 DEFAULT_BIN = REPO_ROOT.parent / "shared" / "tools" / "ardupilot-sitl" / "bin"
 ENV_BIN = "SCENEFIX_ARDUPILOT_BIN"
-GRAVITY_MPS2 = 9.80665
 ROVER_SYSID = 2
 MONITOR_SYSID = 255
 EKF_POS_HORIZ_ABS = 16

@@ -59,10 +59,10 @@ import time
 import numpy as np
 
 from shared.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
-from shared.conversion import GRAVITY_MPS2
 from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic
 from shared.gimbal_models import servo_joint_quaternion
 from shared.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
+from shared.units import GRAVITY_MPS2
 from sitl import telemetry
 from sitl.gimbal import GimbalLimits, GimbalModel
 from sitl.telemetry import MSG_IDS, MSG_NAMES, VehicleState, mavlink

@@ -17,6 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.units import GRAVITY_MPS2
+
 
 @dataclass(frozen=True)
 class ImuNoise:
@@ -58,5 +60,5 @@ def expected_position_drift_m(noise: ImuNoise, dt_s: float, duration_s: float) -
     the gyro's tilt random walk times gravity (``g sigma_g sqrt(dt) T^2.5 / sqrt(20)``), combined."""
     T = float(duration_s)
     acc = noise.accel_sigma_mps2 * np.sqrt(dt_s) * T ** 1.5 / np.sqrt(3.0)
-    tilt = 9.80665 * noise.gyro_sigma_rad_s * np.sqrt(dt_s) * T ** 2.5 / np.sqrt(20.0)
+    tilt = GRAVITY_MPS2 * noise.gyro_sigma_rad_s * np.sqrt(dt_s) * T ** 2.5 / np.sqrt(20.0)
     return float(np.hypot(acc, tilt))

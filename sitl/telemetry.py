@@ -28,7 +28,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.geodesy import GeodeticOrigin, geodetic_from_enu  # noqa: E402
-from shared.units import cdeg_from_rad, cmps_from_mps, degE7_from_deg, mm_from_m, wrap_2pi  # noqa: E402
+from shared.units import GRAVITY_MPS2, cdeg_from_rad, cmps_from_mps, degE7_from_deg, mm_from_m, wrap_2pi  # noqa: E402
 
 EPOCH_UNIX_US = 1_736_942_400_000_000
 """Scenario start: 2025-01-15T12:00:00Z, in microseconds since the Unix epoch."""
@@ -150,7 +150,7 @@ class VehicleTelemetry:
 
     def scaled_imu(self, s: VehicleState):
         f, w = s.f_body_mps2, s.omega_body_rad_s
-        mg = [int(round(v / 9.80665 * 1000.0)) for v in f]
+        mg = [int(round(v / GRAVITY_MPS2 * 1000.0)) for v in f]
         mrad = [int(round(v * 1000.0)) for v in w]
         return mavlink.MAVLink_scaled_imu_message(time_boot_ms(s.t_s), *mg, *mrad, 0, 0, 0, 2500)
 
