@@ -40,6 +40,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from shared.accuracy import horizontal_accuracy_m
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic
 from shared.scenedb.build import PhotoSpec, build_database
 from shared.scenedb.exif import read_exif_gps
@@ -131,7 +132,7 @@ def run_product(rec: Recogniser, queries: list[GeoPhoto]) -> Row:
         row.fixes += 1
         e = error_m(res.lat_deg, res.lon_deg, q)
         row.errors_m.append(e)
-        row.ratios.append(e / float(np.sqrt(np.trace(res.covariance_en_m2))))
+        row.ratios.append(e / horizontal_accuracy_m(res.covariance_en_m2))
     return row
 
 

@@ -19,8 +19,6 @@ import sys
 import threading
 import time
 
-import numpy as np
-
 from companion.config import CompanionConfig
 from companion.control_loop import CompanionLoop
 from companion.echo import EchoDetector
@@ -31,6 +29,7 @@ from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
 from companion.positions import GROUND_POSITIONS_UAV, PositionSolver, RoleSelector
 from companion.tracking_task import MarkerTargetDetector, TargetTracker, VehicleClassTargetDetector
+from shared.accuracy import horizontal_accuracy_m
 from shared.config import describe_config
 from shared.cross_fix import CrossFixNoise
 from shared.health import HealthReporter, HealthSnapshot
@@ -244,7 +243,7 @@ class CompanionApp:
         roles, solver = self.roles, self.solver
         sigma = None
         if solver.ekf.initialised:
-            sigma = float(math.sqrt(max(float(np.trace(solver.ekf.cov_position_ne_m2)), 0.0)))
+            sigma = horizontal_accuracy_m(solver.ekf.cov_position_ne_m2)
         if roles.role == GROUND_POSITIONS_UAV:
             fresh = solver.last_uav_fix_t_s is not None and now_s - solver.last_uav_fix_t_s < 2.0
             source = (solver.last_uav_fix_source or "other_vehicle") if fresh else \

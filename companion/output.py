@@ -7,9 +7,8 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from shared import units
+from shared.accuracy import horizontal_accuracy_m
 from shared.autopilot_feed import AutopilotFeed, all_finite
 
 __all__ = ["AutopilotFeed", "all_finite", "camera_tracking_geo_status_fields"]
@@ -22,8 +21,7 @@ def camera_tracking_geo_status_fields(lat_deg: float, lon_deg: float, alt_amsl_m
                                       vel_ned_mps, dist_m: float, coasting: bool) -> dict:
     """CAMERA_TRACKING_GEO_STATUS (276) for the tracked ground vehicle: degE7, m, m/s; heading
     unknown is sent as 0 with a pi accuracy (finite, never NaN)."""
-    cov = np.asarray(cov_ne_m2, float)
-    h_acc = float(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
+    h_acc = horizontal_accuracy_m(cov_ne_m2)
     v = [float(c) for c in vel_ned_mps]
     return {"tracking_status": CAMERA_TRACKING_STATUS_FLAGS_ACTIVE | (CAMERA_TRACKING_STATUS_FLAGS_COASTING
                                                                       if coasting else 0),

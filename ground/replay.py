@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import json
 import logging
-import math
 import struct
 from collections import Counter
 from pathlib import Path
@@ -32,6 +31,7 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from ground.sources import open_folder_camera
+from shared.accuracy import horizontal_accuracy_m
 from shared.geodesy import geodetic_from_ned
 from shared.link import MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE, MAV_TYPE_ONBOARD_CONTROLLER, SimClock
 
@@ -105,7 +105,7 @@ def _sent_record(app, now_s: float) -> dict | None:
     if not app.published or abs(app.published[-1][0] - now_s) > 1e-9:
         return None
     est = app.published[-1][1]
-    h_acc = math.sqrt(max(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1], 0.0))
+    h_acc = horizontal_accuracy_m(est.cov_pos_ned_m2)
     return {"lat_deg": est.lat_deg, "lon_deg": est.lon_deg, "h_acc_m": round(h_acc, 3),
             "fix_type": int(est.health.value), "health": est.health.name.lower()}
 
@@ -117,7 +117,7 @@ def _fix_record(app, outcome) -> dict:
         lat, lon, _ = geodetic_from_ned(np.array([fix.pos_ne_m[0], fix.pos_ne_m[1], 0.0]), app.estimator.origin)
         rec.update(fix_lat_deg=float(lat), fix_lon_deg=float(lon), fix_method=fix.method, scene_id=fix.scene_id,
                    reference_image=fix.reference_image,
-                   fix_sigma_m=round(math.sqrt(max(float(np.trace(fix.cov_ne_m2)), 0.0)), 3))
+                   fix_sigma_m=round(horizontal_accuracy_m(fix.cov_ne_m2), 3))
     return rec
 
 

@@ -30,6 +30,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.accuracy import horizontal_accuracy_m
 from shared.camera import CameraIntrinsics
 from shared.validation import as_vector, require_finite, require_positive
 
@@ -340,7 +341,7 @@ class AerialFix:
 
     @property
     def sigma_horizontal_m(self) -> float:
-        return math.sqrt(max(float(self.cov_ned_m2[0, 0] + self.cov_ned_m2[1, 1]), 0.0))
+        return horizontal_accuracy_m(self.cov_ned_m2)
 
 
 def range_sigma_m(rng: AerialRange, noise: AerialNoise, intrinsics: CameraIntrinsics) -> float:

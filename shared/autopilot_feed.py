@@ -19,6 +19,7 @@ from enum import IntEnum
 import numpy as np
 
 from shared import units
+from shared.accuracy import horizontal_accuracy_m
 from shared.rotations import R_ned_from_body_euler, quat_from_euler
 from shared.validation import as_vector, require_finite
 
@@ -134,13 +135,6 @@ def gps_week_from_unix(t_unix_s: float, leap_seconds: int = GPS_LEAP_SECONDS) ->
     if week_ms >= SECONDS_PER_WEEK * 1000:
         week, week_ms = week + 1, week_ms - SECONDS_PER_WEEK * 1000
     return week, week_ms
-
-
-def horizontal_accuracy_m(cov_pos_ned_m2) -> float:
-    """Horizontal accuracy reported to the autopilot: DRMS = sqrt(var_N + var_E) (m), a
-    conservative 1-sigma radius (>= the major semi-axis / sqrt(2), >= each axis sigma)."""
-    cov = np.asarray(cov_pos_ned_m2, dtype=float)
-    return float(math.sqrt(max(cov[0, 0] + cov[1, 1], 0.0)))
 
 
 @dataclass(frozen=True)

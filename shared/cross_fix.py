@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.accuracy import horizontal_accuracy_m
 from shared.camera import yaw_pitch_from_ned
 from shared.conversion import (
     NoGroundIntersection,
@@ -56,7 +57,7 @@ class CrossFix:
 
     @property
     def sigma_horizontal_m(self) -> float:
-        return float(math.sqrt(np.trace(self.cov_ne_m2)))
+        return horizontal_accuracy_m(self.cov_ne_m2)
 
 
 def height_above_target_m(relative_alt_m: float, target_alt_rel_home_m: float, range_down_m: float | None = None,
