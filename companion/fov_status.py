@@ -31,6 +31,7 @@ from companion.inputs import Stamped, VehicleInputs
 from shared import units
 from shared.cross_fix import height_above_target_m
 from shared.gimbal_models import GimbalAttitudeModel, R_ned_from_gimbal, boresight_ground_point
+from shared.log_once import log_once
 from shared.mavlink_decode import Rejected
 from shared.rotations import R_ned_from_body_euler, quat_from_R
 
@@ -114,9 +115,8 @@ class FovStatusTask:
 
     def _skip(self, key: str, text: str) -> None:
         self.skipped[key] += 1
-        if key not in self._logged:
-            self._logged.add(key)
-            log.warning("CAMERA_FOV_STATUS not sent: %s (logged once per reason; counted as %s)", text, key)
+        log_once(log, self._logged, key, logging.WARNING,
+                 "CAMERA_FOV_STATUS not sent: %s (logged once per reason; counted as %s)", text, key)
 
     def tick(self, now_s: float) -> None:
         if self.next_s is not None and now_s + 1e-9 < self.next_s:

@@ -14,6 +14,7 @@ import logging
 from collections import Counter
 from dataclasses import dataclass
 
+from shared.log_once import log_once
 from shared.mavlink_decode import DECODERS, Rejected
 
 log = logging.getLogger(__name__)
@@ -65,9 +66,8 @@ class VehicleInputs:
 
     def _refuse(self, counter: Counter, kind: str, text: str) -> None:
         counter[kind] += 1
-        if kind not in self._logged:
-            self._logged.add(kind)
-            log.warning("input ignored (%s): %s (logged once per kind; counted)", kind, text)
+        log_once(log, self._logged, kind, logging.WARNING, "input ignored (%s): %s (logged once per kind; counted)",
+                 kind, text)
 
     def handle(self, msg, now_s: float) -> None:
         kind = msg.get_type()

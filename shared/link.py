@@ -24,6 +24,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire proto
 
 from pymavlink import mavutil  # noqa: E402
 
+from shared.log_once import log_once  # noqa: E402
 from shared.mavlink_decode import BootClock  # noqa: E402
 from shared.signing import KEY_BYTES, key_id, signing_timestamp  # noqa: E402
 
@@ -213,10 +214,7 @@ class MavLink:
         return int(getattr(sg, "reject_count", 0)), int(sg.badsig_count)
 
     def _once_per_kind(self, kind: str, text: str) -> None:
-        seen = self.__dict__.setdefault("_logged_kinds", set())
-        if kind not in seen:
-            seen.add(kind)
-            log.warning(text)
+        log_once(log, self.__dict__.setdefault("_logged_kinds", set()), kind, logging.WARNING, text)
 
     def _event(self, text: str, level: int = logging.WARNING) -> None:
         log.log(level, text)

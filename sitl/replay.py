@@ -52,6 +52,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
+from shared.log_once import log_once  # noqa: E402
 from sitl import telemetry  # noqa: E402
 from sitl.fake_autopilot import GimbalManager, ReportedGimbal, _autopilot_version  # noqa: E402
 from sitl.gimbal import GimbalModel  # noqa: E402
@@ -360,9 +361,7 @@ class LogAutopilot:
         return self.sock.getsockname()[1]
 
     def _once(self, key: str, text: str) -> None:
-        if key not in self._logged:
-            self._logged.add(key)
-            log.info("replay: %s", text)
+        log_once(log, self._logged, key, logging.INFO, "replay: %s", text)
 
     # --- output ------------------------------------------------------------------------------
     def _sendto_peers(self, buf: bytes) -> None:
