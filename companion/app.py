@@ -44,8 +44,9 @@ def _sender(link):
 
 
 class CompanionApp:
-    """Builds every part from ``cfg``. ``camera``: a :class:`~companion.ports.CameraPort` (None =
-    open ``cfg.camera.source`` with OpenCV); links and detector may be injected for tests."""
+    """Builds every part from ``cfg``. ``camera``: a :class:`~shared.ports.CameraPort` of
+    :class:`~companion.ports.Frame` (None = open ``cfg.camera.source`` with OpenCV); links and
+    detector may be injected for tests."""
 
     def __init__(self, cfg: CompanionConfig, clock=None, camera=None, autopilot_link=None, partner_link=None,
                  detector=None) -> None:

@@ -1,8 +1,9 @@
 """The companion's ports: the small interfaces its tasks talk through, so that a real camera, a
 simulated one (``sitl``) or a test fake plug in without the tasks knowing which.
 
-- :class:`CameraPort`: ``read(timeout_s) -> Frame | None``; frames carry their capture time on
-  the companion's clock (freshness is data).
+- the camera: :class:`shared.ports.CameraPort` of :class:`Frame` (``read(timeout_s) -> Frame | None``,
+  the one definition both processes share); frames carry their capture time on the companion's
+  clock (freshness is data).
 - :class:`TargetDetector`: ``detect(image) -> list[(u_px, v_px)]``.
 - :class:`MessageLink`: what :class:`shared.link.MavLink` offers (send, poll, heartbeat).
 """
@@ -21,13 +22,6 @@ class Frame:
 
     t_s: float
     image: np.ndarray
-
-
-class CameraPort(Protocol):
-    def read(self, timeout_s: float) -> Frame | None:
-        """The next frame, or None when none arrived within ``timeout_s`` (a stalled camera)."""
-
-    def close(self) -> None: ...
 
 
 class TargetDetector(Protocol):

@@ -1,4 +1,5 @@
-"""The ground unit's camera port and its adapters: a live Intel RealSense D435i, a RealSense
+"""The ground unit's camera frames and the adapters of its camera port
+(:class:`shared.ports.CameraPort` of :class:`Frame`): a live Intel RealSense D435i, a RealSense
 ``.bag`` recording, and frames handed over by a simulator scenario.
 
 pyrealsense2 is optional (``pip install scenefix[realsense]``, plus Debian's ``libusb-1.0-0``) and
@@ -16,7 +17,6 @@ import threading
 from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Protocol
 
 import numpy as np
 
@@ -69,16 +69,6 @@ class Frame:
                              f"{self.depth_raw.shape} {self.depth_raw.dtype}")
         if not self.depth_scale_m > 0:
             raise ValueError(f"depth_scale_m must be > 0, got {self.depth_scale_m}")
-
-
-class CameraPort(Protocol):
-    """What the ground pipeline needs from a camera."""
-
-    def read(self, timeout_s: float) -> Frame | None:
-        """The next frame, or None when none arrived within ``timeout_s``."""
-
-    def close(self) -> None:
-        """Release the device."""
 
 
 def optical_to_frd(xyz) -> tuple:
