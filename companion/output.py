@@ -10,11 +10,9 @@ import math
 from shared import units
 from shared.accuracy import horizontal_accuracy_m
 from shared.autopilot_feed import AutopilotFeed, all_finite
+from shared.mavlink_decode import CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, CAMERA_TRACKING_STATUS_FLAGS_COASTING
 
 __all__ = ["AutopilotFeed", "all_finite", "camera_tracking_geo_status_fields"]
-
-CAMERA_TRACKING_STATUS_FLAGS_ACTIVE = 1
-CAMERA_TRACKING_STATUS_FLAGS_COASTING = 8
 
 
 def camera_tracking_geo_status_fields(lat_deg: float, lon_deg: float, alt_amsl_m: float, cov_ne_m2,

@@ -16,12 +16,16 @@ import numpy as np
 from ground.estimator import UavFix
 from shared import units
 from shared.autopilot_feed import FixHealth, PositionEstimate
-from shared.mavlink_decode import Rejected
+from shared.mavlink_decode import (
+    CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
+    CAMERA_TRACKING_STATUS_FLAGS_ERROR,
+    FOLLOW_ACCEL,
+    FOLLOW_ATT_RATES,
+    FOLLOW_POS,
+    FOLLOW_VEL,
+    Rejected,
+)
 from shared.rotations import quat_from_euler
-
-FOLLOW_POS, FOLLOW_VEL, FOLLOW_ACCEL, FOLLOW_ATT_RATES = 1, 2, 4, 8
-CAMERA_TRACKING_STATUS_FLAGS_ACTIVE = 1
-CAMERA_TRACKING_STATUS_FLAGS_ERROR = 4
 
 
 def follow_target_fields(est: PositionEstimate, accel_ned_mps2, rates_frd_rad_s, t_boot_s: float,

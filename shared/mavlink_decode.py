@@ -214,6 +214,14 @@ class FollowTarget:
 
 
 FOLLOW_POS, FOLLOW_VEL, FOLLOW_ACCEL, FOLLOW_ATT_RATES = 1, 2, 4, 8
+"""FOLLOW_TARGET ``est_capabilities`` bits (common.xml): position, velocity, acceleration, attitude
+and rates. The one definition: the ground unit sends with them, the companion decodes with them."""
+CAMERA_TRACKING_STATUS_FLAGS_ACTIVE = 1
+CAMERA_TRACKING_STATUS_FLAGS_ERROR = 2
+CAMERA_TRACKING_STATUS_FLAGS_COASTING = 8
+"""CAMERA_TRACKING_STATUS_FLAGS (common.xml, a bitmask; 4 is MTI, moving-target indicators, unused
+here): tracking, tracking in error, target obscured and predicted. The companion sends them in
+CAMERA_TRACKING_GEO_STATUS, the ground unit decodes them."""
 
 
 def decode_follow_target(msg) -> FollowTarget:

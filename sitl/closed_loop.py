@@ -28,6 +28,7 @@ from shared.camera import pixel_from_ned_point  # noqa: E402
 from shared.config import load_config  # noqa: E402
 from shared.geodesy import geodetic_from_enu, ned_from_enu, ned_from_geodetic  # noqa: E402
 from shared.link import SimClock, SystemClock  # noqa: E402
+from shared.mavlink_decode import FOLLOW_ACCEL, FOLLOW_POS, FOLLOW_VEL  # noqa: E402
 from shared.rotations import euler_from_quat, quat_from_euler  # noqa: E402
 from sitl.assets import VEHICLE_HEIGHT_M  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
@@ -114,7 +115,8 @@ class GroundUnit:
         p = self.truth.ground_pos_enu[k] + np.r_[self.rng.normal(0.0, self.sigma_m, 2), 0.0]
         lat, lon, alt = geodetic_from_enu(p, self.origin)
         v, a = ned_from_enu(self.truth.ground_vel_enu[k]), ned_from_enu(self.truth.ground_acc_enu[k])
-        return {"timestamp": int(round((BOOT_OFFSET_S + t_s) * 1000)), "est_capabilities": 1 | 2 | 4,
+        return {"timestamp": int(round((BOOT_OFFSET_S + t_s) * 1000)),
+                "est_capabilities": FOLLOW_POS | FOLLOW_VEL | FOLLOW_ACCEL,
                 "lat": int(round(float(lat) * 1e7)), "lon": int(round(float(lon) * 1e7)), "alt": float(alt),
                 "vel": [float(c) for c in v], "acc": [float(c) for c in a], "attitude_q": [1.0, 0.0, 0.0, 0.0],
                 "rates": [0.0, 0.0, 0.0], "position_cov": [self.sigma_m ** 2] * 3, "custom_state": 0}

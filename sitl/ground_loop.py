@@ -35,6 +35,7 @@ from ground.sources import ScenarioCamera, ScenarioFaults  # noqa: E402
 from shared.feed_conformance import check_stream  # noqa: E402
 from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic  # noqa: E402
 from shared.link import SimClock  # noqa: E402
+from shared.mavlink_decode import CAMERA_TRACKING_STATUS_FLAGS_ACTIVE  # noqa: E402
 from sitl.closed_loop import free_udp_port  # noqa: E402
 from sitl.fake_rover import FakeRover  # noqa: E402
 from sitl.telemetry import BOOT_OFFSET_S, EPOCH_UNIX_US  # noqa: E402
@@ -98,7 +99,8 @@ class UavEmulator:
         ve, vn = self.truth.vel_en[k] + self.rng.normal(0.0, 0.3, 2)
         h_acc = math.sqrt(2.0 * (self.sigma_m ** 2 + self.white_m ** 2))
         self.conn.mav.send(self.conn.mav.camera_tracking_geo_status_encode(
-            tracking_status=1, lat=int(round(float(lat) * 1e7)), lon=int(round(float(lon) * 1e7)), alt=float(alt),
+            tracking_status=CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, lat=int(round(float(lat) * 1e7)),
+            lon=int(round(float(lon) * 1e7)), alt=float(alt),
             h_acc=h_acc, v_acc=1.0, vel_n=float(vn), vel_e=float(ve), vel_d=0.0, vel_acc=0.5, dist=50.0, hdg=0.0,
             hdg_acc=math.pi, camera_device_id=0))
         self.sent += 1

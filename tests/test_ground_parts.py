@@ -167,6 +167,15 @@ def test_camera_tracking_geo_status_as_the_companion_sends_it():
         msg = mavlink.MAVLink(None).parse_buffer(buf)[0]
         with pytest.raises(Rejected):
             decode_camera_tracking_geo_status(msg, 3.0)
+    # CAMERA_TRACKING_STATUS_FLAGS is a bitmask: ERROR (2) refuses, MTI (4) and COASTING (8) do not
+    for status, ok in ((1 | 2, False), (1 | 4, True), (1 | 8, True), (1 | 4 | 8, True)):
+        msg = mavlink.MAVLink(None).parse_buffer(
+            mav.camera_tracking_geo_status_encode(**{**fields, "tracking_status": status}).pack(mav))[0]
+        if ok:
+            assert decode_camera_tracking_geo_status(msg, 3.0).lat_deg == pytest.approx(32.06, abs=1e-7)
+        else:
+            with pytest.raises(Rejected, match="not tracking"):
+                decode_camera_tracking_geo_status(msg, 3.0)
 
 
 # --- estimator: bad input ----------------------------------------------------------------------------

@@ -26,6 +26,17 @@ BENCH_TLOG = DATA / "apm_real_quad_2014_magfit.tlog"
 MAV = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
 
 
+def test_flag_constants_are_common_xml_values():
+    """The one definition of the FOLLOW_TARGET capability bits and tracking-status flags against
+    pymavlink's generated enums (CAMERA_TRACKING_STATUS_FLAGS_ERROR is 2; 4 is MTI)."""
+    from shared import mavlink_decode as d
+
+    for name in ("CAMERA_TRACKING_STATUS_FLAGS_ACTIVE", "CAMERA_TRACKING_STATUS_FLAGS_ERROR",
+                 "CAMERA_TRACKING_STATUS_FLAGS_COASTING"):
+        assert getattr(d, name) == getattr(mavlink2, name), name
+    assert (d.FOLLOW_POS, d.FOLLOW_VEL, d.FOLLOW_ACCEL, d.FOLLOW_ATT_RATES) == (1, 2, 4, 8)
+
+
 def _decode_all(path):
     log = mavutil.mavlink_connection(str(path), dialect="ardupilotmega")
     ok, rejected, samples = Counter(), Counter(), {}
