@@ -204,6 +204,14 @@ class EkfConfig:
     depth_odometry: bool = True
     """Forward speed from consecutive RGB-D frames + gyro (a visual wheel odometer) as an EKF update."""
     max_speed_mps: float = 10.0
+    odometry_correlation_s: float = 1.5
+    """How long the depth odometer's speed errors stay correlated (s): each speed is fused with its
+    variance times (this / the time since the previous speed), one independent speed's information
+    per correlation time (:class:`shared.ins_ekf.CorrelatedStream`). Measured against the truth on
+    the street scenario's rendered frames (seed 0, 120 s): accepted speeds err 0.15 m/s rms,
+    autocorrelation 0.55 at 0.2 s, 0.36 at 1 s, 0.18 at 2 s; their 5 s means spread 0.082 m/s
+    where white errors would give 0.030 (a variance 7.6x larger: about 1.5 s at 5 Hz). Fused as white
+    the velocity's NEES was 4.2 (2 expected) and the published accuracy about 2x too small. 0 = white."""
     tilt_calibration_s: float = 1.0
     """Roll/pitch of the camera head from the mean specific force over the first seconds of IMU
     (the vehicle standing); afterwards the accelerometer bias state absorbs slow tilt changes."""
@@ -221,6 +229,8 @@ class EkfConfig:
                   max_fix_age_s=self.max_fix_age_s, max_imu_gap_s=self.max_imu_gap_s,
                   blind_speed_mps=self.blind_speed_mps, max_speed_mps=self.max_speed_mps,
                   tilt_calibration_s=self.tilt_calibration_s)
+        if not (math.isfinite(self.odometry_correlation_s) and 0.0 <= self.odometry_correlation_s <= 60.0):
+            raise ValueError("odometry_correlation_s must be 0..60 s (0 = white errors)")
         if not 0.5 < self.gate_probability < 1.0:
             raise ValueError("gate_probability must be in (0.5, 1)")
         if self.lost_max_hacc_m <= self.healthy_max_hacc_m:
@@ -316,6 +326,11 @@ class PartnerConfig:
     uav_fix_min_interval_s: float = 0.2
     uav_fix_min_sigma_m: float = 0.5
     uav_fix_max_sigma_m: float = 10.0
+    uav_fix_correlation_s: float = 5.0
+    """How long the UAV's cross-fix errors stay correlated (s; the same gimbal attitude error, height
+    and UAV position error in consecutive looks, smoothed by the UAV's relative filter): each fix is
+    fused with its covariance times (this / the time since the previous one). Measured on the street
+    scenario (seed 0): the fixes' error autocorrelation 0.94 at 5 s, 0.75 at 10 s. 0 = white."""
     signing_key_file: str = ""
     """MAVLink 2 signing on the vehicle-to-vehicle link (the same key file on both vehicles, 0600):
     unsigned, wrongly signed and replayed messages are then dropped and counted."""
@@ -326,6 +341,8 @@ class PartnerConfig:
             raise ValueError("uav_sysid must be 1..255")
         if not 10.0 <= self.follow_target_rate_hz <= 50.0:
             raise ValueError("follow_target_rate_hz must be 10..50 (the UAV needs our acceleration at >= 10 Hz)")
+        if not (math.isfinite(self.uav_fix_correlation_s) and 0.0 <= self.uav_fix_correlation_s <= 120.0):
+            raise ValueError("uav_fix_correlation_s must be 0..120 s (0 = white errors)")
         require_positive(uav_fix_min_interval_s=self.uav_fix_min_interval_s,
                   uav_fix_min_sigma_m=self.uav_fix_min_sigma_m, uav_fix_max_sigma_m=self.uav_fix_max_sigma_m)
 

@@ -66,7 +66,7 @@ import numpy as np
 from shared.autopilot_feed import FixHealth, PositionEstimate
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.ground_ins import GroundInsEkf
-from shared.ins_ekf import InsNoise, level_specific_force
+from shared.ins_ekf import CorrelatedStream, InsNoise, level_specific_force
 
 log = logging.getLogger(__name__)
 
@@ -185,6 +185,8 @@ class GroundEstimator:
         self.tilt_ready = False
         self._accel_level: np.ndarray = np.zeros(2)
         self._since_nhc = 0.0
+        self._speed_stream = CorrelatedStream(e.odometry_correlation_s)
+        self._uav_stream = CorrelatedStream(cfg.partner.uav_fix_correlation_s)
         self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
         self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
         self._after_blind = False  # blind (no IMU) for seconds: heading and position in doubt
@@ -418,8 +420,17 @@ class GroundEstimator:
         heading = None if fix.heading_rad is None else \
             float(fix.heading_rad + math.remainder(self.ekf.yaw_rad - yaw0, 2 * math.pi))
         self.counts["scene_fix_brought_forward"] += 1
+        landmark = getattr(fix, "landmark", None)
+        if landmark is not None:
+            # L = p_then + R(yaw_then) m = p_now - d + R(yaw_now) R(-dyaw) m: the landmark moves with
+            # the displacement, the offset turns back by the heading change
+            L, m, c0 = landmark
+            dpsi = math.remainder(self.ekf.yaw_rad - yaw0, 2 * math.pi)
+            cd, sd = math.cos(dpsi), math.sin(dpsi)
+            m2 = np.array([cd * m[0] + sd * m[1], -sd * m[0] + cd * m[1]])
+            landmark = (np.asarray(L, float) + d, m2, np.asarray(c0, float) + growth)
         return replace(fix, pos_ne_m=np.asarray(fix.pos_ne_m, float) + d,
-                       cov_ne_m2=np.asarray(fix.cov_ne_m2, float) + growth, heading_rad=heading)
+                       cov_ne_m2=np.asarray(fix.cov_ne_m2, float) + growth, heading_rad=heading, landmark=landmark)
 
     def _walk_sigma_m(self, now_s: float) -> float:
         """Without IMU: how far the vehicle may have gone since the sigma last grew."""
@@ -427,11 +438,16 @@ class GroundEstimator:
             return 0.0
         return self.cfg.ekf.blind_speed_mps * max(now_s - self._walk_t_s, 0.0)
 
-    def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None, key=None) -> bool:
+    def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None, key=None, landmark=None) -> bool:
+        """``landmark``: (L, m, cov) of an Eq. 8 fix made with the EKF's heading, fused as a landmark
+        measurement (:meth:`shared.ins_ekf.PlanarInsEkf.update_landmark`) instead of ``pos_ne``."""
         if self.ekf.initialised and not self.has_imu:
             self.ekf.inflate_position(self._walk_sigma_m(now_s))
             self._walk_t_s = now_s
-        res = self.ekf.update_position(pos_ne, cov)
+        if landmark is not None:
+            res = self.ekf.update_landmark(*landmark)
+        else:
+            res = self.ekf.update_position(pos_ne, cov)
         if res.accepted:
             self._rejected.clear()
             self.last_fix_s = now_s
@@ -505,7 +521,8 @@ class GroundEstimator:
             return False
         if heading is not None and fix.method != "resection" and self._photo_heading_repeat(key, now_s):
             heading = None
-        ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key)
+        ok = self._position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key,
+                                   getattr(fix, "landmark", None))
         if ok:
             self.last_scene_fix_s = now_s
         return ok
@@ -670,7 +687,9 @@ class GroundEstimator:
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)
             self.counts["speed_skipped_no_heading"] += 1
             return False
-        r = self.ekf.update_forward_speed(speed_mps, sigma_mps)
+        # consecutive speeds share their error (see EkfConfig.odometry_correlation_s)
+        k = self._speed_stream.variance_factor(now_s) if now_s is not None else 1.0
+        r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k))
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
         return r.accepted
 
@@ -726,6 +745,8 @@ class GroundEstimator:
         v_est = self.ekf.velocity_ne_mps
         pos_at_state = pos - v_est * lag
         cov = cov + np.eye(2) * (0.5 * lag) ** 2
+        # consecutive cross fixes share their error (see PartnerConfig.uav_fix_correlation_s)
+        cov = cov * self._uav_stream.variance_factor(now_s)
         ok = self._position_update(pos_at_state, cov, now_s, "uav")
         if ok and p.fuse_uav_velocity and fix.vel_ne_mps is not None and fix.vel_acc_mps is not None:
             sv = max(fix.vel_acc_mps, 0.2)

@@ -77,6 +77,11 @@ class SceneFix:
     reference_image: str | None = None
     """The survey photo the match was made against: two fixes from the same photo are not
     independent (the same homography gives the same heading, right or wrong)."""
+    landmark: tuple | None = None
+    """For an Eq. 8 fix computed with the EKF's own heading: (mean landmark NE m, mean camera
+    offset (forward, right) m, NE covariance without the heading's share m^2), fused by
+    :meth:`shared.ins_ekf.PlanarInsEkf.update_landmark` (position and heading) instead of as an
+    independent position whose covariance counts the filter's heading error again."""
 
 
 @dataclass
@@ -256,9 +261,15 @@ class SceneFixer:
         e, n = mean_eq8_position_en(L, z, xb, yaw)
         cov = eq8_fix_covariance_ne(z, xb, yaw, s_yaw, c.depth_sigma_at_1m_m, c.sigma_floor_m,
                                     range_sigmas_m=range_sigmas_m)
+        landmark = None
+        if heading is not None:  # the EKF's heading: a landmark measurement of position and heading
+            cov0 = eq8_fix_covariance_ne(z, xb, yaw, 0.0, c.depth_sigma_at_1m_m, c.sigma_floor_m,
+                                         range_sigmas_m=range_sigmas_m)
+            L_mean = L.mean(axis=0)
+            landmark = (np.array([L_mean[1], L_mean[0]]), np.array([float(np.mean(z)), float(np.mean(xb))]), cov0)
         hdg = ref_heading  # an independent, absolute heading observation: fused as such
         return SceneFix(t_s, np.array([n, e]), cov, None if hdg is None else hdg[0], None if hdg is None else hdg[1],
-                        method, scene_id, len(ranged), tuple(z))
+                        method, scene_id, len(ranged), tuple(z), landmark=landmark)
 
     def _reference_heading(self, res, frame: Frame) -> tuple | None:
         """(heading_rad, sigma_rad) of the camera from the reference photo + homography."""

@@ -74,6 +74,38 @@ class InsNoise:
                          gyro_bias_rw_rad_s2_rthz=self.gyro_bias_rw_rad_s2_rthz)
 
 
+class CorrelatedStream:
+    """How much one measurement of a stream with time-correlated errors is worth.
+
+    A stream sampled every ``dt`` whose errors stay correlated over ``tau_s`` carries about one
+    independent measurement per ``tau_s``: fused as white, N = tau / dt samples would shrink the
+    covariance N times around an error they share. :meth:`variance_factor` is the multiplier for
+    the measurement's variance (N, at least 1) that gives the information of one independent
+    sample per correlation time without throwing samples away ("decimation to the correlation
+    time", spread over the samples). Keyed: independent sub-streams (e.g. two scenes) each have
+    their own clock. ``tau_s`` = 0: white (factor 1)."""
+
+    def __init__(self, tau_s: float) -> None:
+        if not (math.isfinite(tau_s) and tau_s >= 0):
+            raise ValueError(f"tau_s must be finite and >= 0, got {tau_s}")
+        self.tau_s = tau_s
+        self._last_s: dict = {}
+
+    def variance_factor(self, t_s: float, key=None) -> float:
+        """N = tau / (time since this key's previous sample), in [1, tau / 0.01 s]; 1 for the first
+        sample, after a pause of at least tau, or with a clock that went backwards."""
+        last = self._last_s.get(key)
+        self._last_s[key] = t_s
+        if len(self._last_s) > 256:
+            self._last_s = {k: t for k, t in self._last_s.items() if t_s - t < self.tau_s}
+        if self.tau_s <= 0 or last is None:
+            return 1.0
+        dt = t_s - last
+        if not 0.0 < dt < self.tau_s:
+            return 1.0
+        return self.tau_s / max(dt, 0.01)
+
+
 @dataclass(frozen=True)
 class UpdateResult:
     """Outcome of one measurement update: ``accepted``, the squared Mahalanobis distance of the
@@ -211,6 +243,36 @@ class PlanarInsEkf:
         H = np.zeros((2, DIM_X))
         H[0, 0] = H[1, 1] = 1.0
         return self._update(z, H, R, lambda a, b: a - b)
+
+    def update_landmark(self, landmark_ne_m, offset_fr_m, cov_ne_m2) -> UpdateResult:
+        """Eq. 8 as a measurement of position *and* heading: a landmark at ``landmark_ne_m`` (N, E)
+        seen at ``offset_fr_m`` (forward, right; m) from the camera in its level frame, with the
+        2x2 NE covariance of landmark + offset errors (no heading term: the heading is the state's).
+
+        h(x) = p + R(yaw) m, R(yaw) m = (f cos - r sin, f sin + r cos); the Jacobian has
+        dh/dyaw = (-f sin - r cos, f cos - r sin), and the innovation uses the exact h(x). An Eq. 8
+        fix computed with the filter's own heading and fused as an independent position (its
+        covariance holding the heading's share) counts the heading's error as if it were new each
+        time; this form lets the filter know the fix moves with its own heading."""
+        L = as_vector("landmark_ne_m", landmark_ne_m, 2)
+        m = as_vector("offset_fr_m", offset_fr_m, 2)
+        R = np.asarray(cov_ne_m2, dtype=float)
+        if R.shape != (2, 2):
+            raise ValueError(f"cov_ne_m2 must be 2x2, got shape {R.shape}")
+        require_finite(cov_ne_m2=R)
+        x = self.x
+        s, c = math.sin(float(x[IX_YAW])), math.cos(float(x[IX_YAW]))
+        f, r = float(m[0]), float(m[1])
+        h_x = x[IX_P] + np.array([f * c - r * s, f * s + r * c])
+        H = np.zeros((2, DIM_X))
+        H[0, 0] = H[1, 1] = 1.0
+        H[0, IX_YAW] = -f * s - r * c
+        H[1, IX_YAW] = f * c - r * s
+
+        def residual(z, _hx):
+            return z - h_x.reshape(-1, 1)
+
+        return self._update(L, H, R, residual)
 
     def update_heading(self, yaw_rad: float, sigma_rad: float) -> UpdateResult:
         """A heading observation (e.g. the matched scene's photo heading + feature bearing)."""

@@ -58,6 +58,14 @@ def uav_run(scenario):
     run.close()
 
 
+def accuracy_ratios(run) -> np.ndarray:
+    """Horizontal error / claimed horiz_accuracy of every 3-D GPS_INPUT the rover received."""
+    ts, errs = run.errors_m(min_fix_type=3)
+    acc = np.array([m["horiz_accuracy"] for m in run.gps_input() if m["fix_type"] >= 3])
+    assert len(acc) == len(errs) > 20
+    return errs / acc
+
+
 def test_street_with_uav_fixes_error_and_conformance(uav_run):
     run = uav_run
     ts, errs = run.errors_m()
@@ -73,6 +81,11 @@ def test_street_with_uav_fixes_error_and_conformance(uav_run):
     assert np.diff([m["t_s"] for m in g]).max() <= 0.2
     hacc = np.array([m["horiz_accuracy"] for m in g])
     assert np.all((hacc > 0.2) & (hacc < 2.5))
+    # honest (issue #20): the fake UAV's errors are a Gauss-Markov process (1 m, 5 s) plus white
+    # 0.7 m, fused at 5 Hz; fused as white they made the claimed accuracy about 2x too small
+    ratio = accuracy_ratios(run)
+    print(f"error / horiz_accuracy: median {np.median(ratio):.2f}, beyond 2x {np.mean(ratio > 2.0):.1%}")
+    assert np.median(ratio) <= 1.0 and np.mean(ratio > 2.0) <= 0.05
     # our HEARTBEAT as an onboard controller with the configured ids
     hb = run.rover.received["HEARTBEAT"]
     assert hb and hb[0]["type"] == 18 and hb[0]["src"] == (2, 191)

@@ -91,7 +91,9 @@ def test_consistency_nees():
             if r[0] == "out" and r[1] > 10.0:
                 nees.append(float(r[2] @ np.linalg.solve(r[3], r[2])))
     mean = float(np.mean(nees))
-    assert 0.5 < mean < 4.0, mean  # 2 degrees of freedom: ideal 2
+    # 2 degrees of freedom: ideal 2 (measured 1.62). The band was 0.5-4, which passed a filter
+    # 1.4x overconfident in sigma; now it fails one 1.25x overconfident or 1.4x underconfident (issue #20)
+    assert 1.0 < mean < 3.0, mean
 
 
 def test_outlier_is_gated():
@@ -122,3 +124,69 @@ def test_level_specific_force():
     a_true_level = np.array([0.4, -0.3, 0.0])
     f_body = R.T @ (a_true_level - [0, 0, 9.80665])
     np.testing.assert_allclose(level_specific_force(f_body, 0.1, -0.2), a_true_level[:2], atol=1e-12)
+
+
+def _eq8_trials(landmark: bool, n_trials: int = 400) -> np.ndarray:
+    """A standing camera (yaw 0.3 rad) fixes itself 10 times on one landmark 15 m ahead, 3 m right
+    (offset noise 0.2 m per axis), its EKF started 0.5 m / 5 deg off (drawn from its own sigmas).
+    ``landmark``: Eq. 8 fused by ``update_landmark``; else as the product did before issue #20:
+    the fix computed with the filter's heading, fused as a position whose covariance holds the
+    heading's share. Returns per trial (position NEES, heading NEES) against the truth."""
+    out = []
+    p, yaw, m_true, sm, sy = np.array([3.0, -2.0]), 0.3, np.array([15.0, 3.0]), 0.2, math.radians(5.0)
+
+    def rot(a, m):
+        return np.array([m[0] * math.cos(a) - m[1] * math.sin(a), m[0] * math.sin(a) + m[1] * math.cos(a)])
+
+    L = p + rot(yaw, m_true)
+    for seed in range(n_trials):
+        rng = np.random.default_rng(seed)
+        ekf = PlanarInsEkf()
+        ekf.initialise(p + rng.normal(0.0, 0.5, 2), yaw + rng.normal(0.0, sy), 0.5, sy)
+        for _ in range(10):
+            m = m_true + rng.normal(0.0, sm, 2)
+            if landmark:
+                ekf.update_landmark(L, m, np.eye(2) * sm ** 2)  # a few of 4000 beyond the 99.9 % gate
+            else:
+                ye = ekf.yaw_rad
+                J = np.array([-m[0] * math.sin(ye) - m[1] * math.cos(ye), m[0] * math.cos(ye) - m[1] * math.sin(ye)])
+                ekf.update_position(L - rot(ye, m), np.eye(2) * sm ** 2 + np.outer(J, J) * ekf.sigma_yaw_rad ** 2)
+        e = ekf.position_ne_m - p
+        ey = math.remainder(ekf.yaw_rad - yaw, 2 * math.pi)
+        out.append((float(e @ np.linalg.solve(ekf.cov_position_ne_m2, e)), ey ** 2 / ekf.sigma_yaw_rad ** 2))
+    return np.array(out)
+
+
+def test_eq8_landmark_update_is_consistent_where_the_independent_fix_was_not():
+    """Issue #20: an Eq. 8 fix made with the filter's own heading, fused as an independent position,
+    counts the heading's error again at every fix (measured: position NEES 10.2 over 400 trials, 2
+    expected). As a landmark measurement with the heading in its Jacobian the filter knows the fix
+    moves with its heading (measured 2.21 and heading NEES 1.15)."""
+    new = _eq8_trials(landmark=True)
+    old = _eq8_trials(landmark=False)
+    assert 1.6 < new[:, 0].mean() < 2.6 and 0.75 < new[:, 1].mean() < 1.35, new.mean(axis=0)
+    assert old[:, 0].mean() > 5.0, old.mean(axis=0)
+
+
+def test_eq8_landmark_update_jacobian_matches_a_numeric_derivative():
+    ekf = PlanarInsEkf()
+    ekf.initialise((1.0, 2.0), 1.1, 0.5, 0.1)
+    x0 = ekf.x
+    m = np.array([12.0, -4.0])
+
+    def h(yaw):
+        c, s = math.cos(yaw), math.sin(yaw)
+        return x0[:2] + np.array([m[0] * c - m[1] * s, m[0] * s + m[1] * c])
+
+    # a measurement exactly at h(x): no innovation, the state stays; the heading's sigma shrinks
+    # only through the Jacobian's yaw column (numeric: (h(yaw + e) - h(yaw - e)) / 2e)
+    num = (h(1.1 + 1e-6) - h(1.1 - 1e-6)) / 2e-6
+    P0 = ekf.P
+    assert ekf.update_landmark(h(1.1), m, np.eye(2) * 0.04).accepted
+    np.testing.assert_allclose(ekf.x, x0, atol=1e-9)
+    H = np.zeros((2, 8))
+    H[0, 0] = H[1, 1] = 1.0
+    H[:, 4] = num
+    S = H @ P0 @ H.T + np.eye(2) * 0.04
+    P_expected = P0 - P0 @ H.T @ np.linalg.solve(S, H @ P0)
+    np.testing.assert_allclose(ekf.P, P_expected, atol=1e-9)
