@@ -76,11 +76,6 @@ class PixelTrack:
         dt = max(t_s - self.t_s, 0.0)
         return self.x[:2] + self.x[2:] * dt
 
-    def compensate_gimbal_motion(self, du_px: float, dv_px: float) -> None:
-        """Shift the track by the image motion the gimbal's own rotation caused (px)."""
-        self.x[0] += du_px
-        self.x[1] += dv_px
-
 
 @dataclass(frozen=True)
 class PiGains:

@@ -51,12 +51,6 @@ def m_from_cm(value_cm):
     return value_cm * 1e-2
 
 
-def cm_from_m(value_m):
-    """Metres -> integer centimetres, rounded to nearest."""
-    require_finite(value_m=value_m)
-    return int(round(value_m * 1e2))
-
-
 def mps_from_cmps(value_cmps):
     """cm/s (e.g. ``GLOBAL_POSITION_INT.vx``) -> m/s."""
     return value_cmps * 1e-2

@@ -182,16 +182,6 @@ class ArduPilotSitl:
         except OSError:
             return ""
 
-    def wait_for_console(self, text: str, timeout_s: float = 20.0) -> None:
-        """Until SITL printed ``text`` (e.g. ``SERIAL1 on TCP port``); RuntimeError when it exits."""
-        t_end = time.monotonic() + timeout_s
-        while text not in self.console():
-            if not self.alive():
-                raise RuntimeError(f"SITL exited: {self.console()[-2000:]}")
-            if time.monotonic() > t_end:
-                raise TimeoutError(f"SITL did not print {text!r} within {timeout_s:.0f} s")
-            time.sleep(0.05)
-
     def close(self) -> None:
         proc, self.proc = self.proc, None
         if proc is not None:

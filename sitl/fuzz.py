@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 import tempfile
 import traceback
 from dataclasses import dataclass, field
@@ -177,8 +176,3 @@ def fuzz_once(base_log: Path, target: str, seed: int, mode: str, workdir: Path |
             res.crashed = traceback.format_exc(limit=6)
         res.non_finite = non_finite_outputs(out)
     return res
-
-
-def tlog_bytes_ok(data: bytes) -> bool:
-    """True when ``data`` starts like a tlog record (8-byte timestamp + MAVLink magic)."""
-    return len(data) > 9 and data[8] in (0xFD, 0xFE) and struct.unpack(">Q", data[:8])[0] > 0

@@ -47,12 +47,6 @@ def uav_intrinsics(width_px: int = 1280, height_px: int = 720, hfov_rad: float =
     return CameraIntrinsics.from_hfov(width_px, height_px, hfov_rad)
 
 
-def scaled_intrinsics(intr: CameraIntrinsics, width_px: int, height_px: int) -> CameraIntrinsics:
-    """The same camera at another resolution (focal lengths and principal point scaled)."""
-    sx, sy = width_px / intr.width_px, height_px / intr.height_px
-    return CameraIntrinsics(intr.fx_px * sx, intr.fy_px * sy, intr.cx_px * sx, intr.cy_px * sy, width_px, height_px)
-
-
 @dataclass(frozen=True)
 class CameraPose:
     """Camera at ``position_enu_m`` with earth-frame gimbal angles (rad)."""
@@ -289,15 +283,6 @@ class Renderer:
         row = (1 - t) * self.horizon_bgr + t * self.sky_bgr
         col = row.astype(np.uint8)[:, None, :]
         return cv2.resize(col, (intr.width_px, intr.height_px), interpolation=cv2.INTER_NEAREST)
-
-
-def project_points(points_enu_m, pose: CameraPose, intr: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
-    """ENU points (N, 3) -> pixels (N, 2) and camera z (N,) for ``pose`` (z <= 0: behind)."""
-    p = (np.asarray(points_enu_m, float) - np.asarray(pose.position_enu_m, float)) @ pose.R_enu_from_cam
-    with np.errstate(divide="ignore", invalid="ignore"):
-        u = intr.fx_px * p[:, 0] / p[:, 2] + intr.cx_px
-        v = intr.fy_px * p[:, 1] / p[:, 2] + intr.cy_px
-    return np.stack([u, v], axis=1), p[:, 2]
 
 
 # ---- sensor effects --------------------------------------------------------------------------

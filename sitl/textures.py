@@ -51,11 +51,6 @@ def _rand_colour(rng: np.random.Generator, lo: int = 0, hi: int = 256) -> tuple[
     return int(c[0]), int(c[1]), int(c[2])
 
 
-def _contrast(colour) -> tuple[int, int, int]:
-    lum = 0.114 * colour[0] + 0.587 * colour[1] + 0.299 * colour[2]
-    return (20, 20, 20) if lum > 128 else (245, 245, 245)
-
-
 def sign_texture(spec: dict, seed: int) -> np.ndarray:
     """BGR texture of a sign from its spec (``text``, ``bg_bgr``, ``fg_bgr``, ``pattern``,
     ``logo``, ``width_m``, ``height_m``, ``kind``). Deterministic in (spec, seed).

@@ -2,7 +2,7 @@
 
 Layout of a tiled database (a folder)::
 
-    catalogue.json        schema, tile size, one entry per tile (file, bounds, counts, build time)
+    catalogue.json        schema, tile size, one entry per tile (grid row and column, file, counts, build time)
     retrieval.npz         the shared retrieval model: vocabulary and optional PCA
     tiles/<TILE>.sqlite   one ordinary scene database (store.SCHEMA_VERSION) per tile
 
@@ -63,11 +63,6 @@ def tile_index(lat_deg: float, lon_deg: float, tile_deg: float = DEFAULT_TILE_DE
 def tile_id(row: int, col: int) -> str:
     """A tile's file-safe name, e.g. ``r+5569_c+1319``."""
     return f"r{row:+d}_c{col:+d}"
-
-
-def tile_bounds_deg(row: int, col: int, tile_deg: float) -> tuple[float, float, float, float]:
-    """(lat_min, lon_min, lat_max, lon_max) of a tile."""
-    return row * tile_deg, col * tile_deg, (row + 1) * tile_deg, (col + 1) * tile_deg
 
 
 def tiles_within(lat_deg: float, lon_deg: float, radius_m: float, tile_deg: float) -> set[tuple[int, int]]:
