@@ -131,11 +131,6 @@ class GimbalConfig:
             raise ValueError("retries must be >= 1")
 
     @property
-    def attitude_model(self) -> GimbalAttitudeModel | None:
-        """The configured model; None for ``auto`` (decided at run time from the autopilot)."""
-        return None if self.model == "auto" else GimbalAttitudeModel.parse(self.model)
-
-    @property
     def limits(self) -> GimbalLimits:
         return GimbalLimits(math.radians(self.pitch_min_deg), math.radians(self.pitch_max_deg),
                             math.radians(self.yaw_min_deg), math.radians(self.yaw_max_deg),

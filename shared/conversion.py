@@ -209,48 +209,6 @@ def _check_times(t_s) -> np.ndarray:
     return t
 
 
-@dataclass(frozen=True)
-class RelativeMotion:
-    """Eq. 17 increments since t0, per sample: ``dv_mps`` (N, 3) relative velocity change,
-    ``dyaw_rad`` and ``dpitch_rad`` (N,) relative yaw / pitch angle changes."""
-
-    dv_mps: np.ndarray
-    dyaw_rad: np.ndarray
-    dpitch_rad: np.ndarray
-
-
-def relative_motion_increments(t_s, accel_ground_mps2, accel_aerial_mps2, yaw_rate_ground_rad_s,
-                               yaw_rate_aerial_rad_s, pitch_rate_ground_rad_s,
-                               pitch_rate_aerial_rad_s) -> RelativeMotion:
-    """Eq. 17: from t0 = t_s[0] to each t_s[k] (trapezoidal rule),
-    dv = integral(a_ground - a_aerial) dt, dtheta_y = integral(w_y,ground - w_y,aerial) dt,
-    dtheta_p = integral(w_p,ground - w_p,aerial) dt.
-
-    Accelerations are (N, 3) in one common world frame (NED, m/s^2, see
-    :func:`accel_ned_from_imu`); rates are (N,) in rad/s. Times in s, strictly increasing.
-    """
-    t = _check_times(t_s)
-    ag = as_vector("accel_ground_mps2", accel_ground_mps2, 3)
-    aa = as_vector("accel_aerial_mps2", accel_aerial_mps2, 3)
-    rates = {}
-    for name, val in (("yaw_rate_ground_rad_s", yaw_rate_ground_rad_s),
-                      ("yaw_rate_aerial_rad_s", yaw_rate_aerial_rad_s),
-                      ("pitch_rate_ground_rad_s", pitch_rate_ground_rad_s),
-                      ("pitch_rate_aerial_rad_s", pitch_rate_aerial_rad_s)):
-        arr = np.asarray(val, dtype=float)
-        require_finite(**{name: arr})
-        if arr.shape != t.shape:
-            raise ValueError(f"{name} must have shape {t.shape}, got {arr.shape}")
-        rates[name] = arr
-    if ag.shape != (t.size, 3) or aa.shape != (t.size, 3):
-        raise ValueError("accelerations must have shape (len(t_s), 3)")
-    return RelativeMotion(
-        dv_mps=_cumtrapz(t, ag - aa),
-        dyaw_rad=_cumtrapz(t, rates["yaw_rate_ground_rad_s"] - rates["yaw_rate_aerial_rad_s"]),
-        dpitch_rad=_cumtrapz(t, rates["pitch_rate_ground_rad_s"] - rates["pitch_rate_aerial_rad_s"]),
-    )
-
-
 def propagate_relative_position(r0_ned_m, v_rel0_ned_mps, t_s, accel_rel_ned_mps2) -> tuple[np.ndarray,
                                                                                             np.ndarray]:
     """Eq. 18, implemented as intended: propagate r = p_target - p_UAV from the last look.
@@ -276,23 +234,6 @@ def propagate_relative_position(r0_ned_m, v_rel0_ned_mps, t_s, accel_rel_ned_mps
     v = v0 + _cumtrapz(t, a)
     r = r0 + _cumtrapz(t, v)
     return r, v
-
-
-def relative_velocity_from_looks(t0_s: float, r0_ned_m, t1_s: float, r1_ned_m,
-                                 accel_rel_ned_mps2=None) -> np.ndarray:
-    """Relative velocity (NED, m/s) at ``t1_s`` from two Eq. 16 looks, with the mean relative
-    acceleration between them (NED, m/s^2, optional) correcting the finite difference:
-    ``v1 = (r1 - r0) / dt + a_mean * dt / 2`` (exact for constant acceleration)."""
-    require_finite(t0_s=t0_s, t1_s=t1_s)
-    dt = t1_s - t0_s
-    if dt <= 0:
-        raise ValueError(f"t1_s must be after t0_s, got dt = {dt}")
-    r0 = as_vector("r0_ned_m", r0_ned_m, 3)
-    r1 = as_vector("r1_ned_m", r1_ned_m, 3)
-    v = (r1 - r0) / dt
-    if accel_rel_ned_mps2 is not None:
-        v = v + as_vector("accel_rel_ned_mps2", accel_rel_ned_mps2, 3) * dt / 2.0
-    return v
 
 
 # --- Sensitivity of Eq. 16 -------------------------------------------------------------------

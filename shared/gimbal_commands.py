@@ -3,9 +3,9 @@ acts as a gimbal-manager client (``../shared/docs/MAVLINK.md``).
 
 Builders return dicts named as the MAVLink XML names the fields, ready for
 ``mav.command_long_encode(**fields)`` or ``mav.gimbal_manager_set_attitude_encode(**fields)``.
-Units are converted here, once: the *command* MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW and
-MAV_CMD_DO_MOUNT_CONTROL take degrees and deg/s; the *messages* GIMBAL_MANAGER_SET_ATTITUDE and
-GIMBAL_MANAGER_SET_PITCHYAW take radians and rad/s. Angles are clamped to the configured limits.
+Units are converted here, once: the *command* MAV_CMD_DO_MOUNT_CONTROL takes degrees; the
+*messages* GIMBAL_MANAGER_SET_ATTITUDE and GIMBAL_MANAGER_SET_PITCHYAW take radians and rad/s.
+Angles are clamped to the configured limits.
 """
 
 from __future__ import annotations
@@ -19,7 +19,6 @@ from shared.validation import require_finite
 MAV_CMD_DO_MOUNT_CONTROL = 205
 MAV_CMD_REQUEST_MESSAGE = 512
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW = 1000
 MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE = 1001
 MAV_MOUNT_MODE_MAVLINK_TARGETING = 2
 MSG_GIMBAL_MANAGER_INFORMATION = 280
@@ -125,28 +124,6 @@ def gimbal_manager_set_pitchyaw_rates(target_system: int, target_component: int,
             "flags": FLAGS_YAW_LOCK if yaw_lock else FLAGS_YAW_FOLLOW, "gimbal_device_id": gimbal_device_id,
             "pitch": NAN, "yaw": NAN, "pitch_rate": limits.clamp_rate(pitch_rate_rad_s),
             "yaw_rate": limits.clamp_rate(yaw_rate_rad_s)}
-
-
-def gimbal_manager_set_pitchyaw_angles(target_system: int, target_component: int, pitch_rad: float,
-                                       yaw_rad: float, limits: GimbalLimits, yaw_lock: bool = False,
-                                       gimbal_device_id: int = 0) -> dict:
-    """GIMBAL_MANAGER_SET_PITCHYAW (287), angle form: pitch (negative down) and yaw (vehicle
-    frame, or earth frame with ``yaw_lock``) in rad, clamped; rates NaN."""
-    return {"target_system": target_system, "target_component": target_component,
-            "flags": FLAGS_YAW_LOCK if yaw_lock else FLAGS_YAW_FOLLOW, "gimbal_device_id": gimbal_device_id,
-            "pitch": limits.clamp_pitch(pitch_rad), "yaw": limits.clamp_yaw(yaw_rad), "pitch_rate": NAN,
-            "yaw_rate": NAN}
-
-
-def do_gimbal_manager_pitchyaw_command(target_system: int, target_component: int, pitch_rad: float,
-                                       yaw_rad: float, limits: GimbalLimits, yaw_lock: bool = False,
-                                       gimbal_device_id: int = 0) -> dict:
-    """MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW (1000): the command form, in *degrees* (angles) with
-    rates NaN (unused)."""
-    flags = GIMBAL_MANAGER_FLAGS_YAW_LOCK if yaw_lock else 0
-    return _command_long(target_system, target_component, MAV_CMD_DO_GIMBAL_MANAGER_PITCHYAW,
-                         [deg_from_rad(limits.clamp_pitch(pitch_rad)), deg_from_rad(limits.clamp_yaw(yaw_rad)), NAN,
-                          NAN, flags, 0, gimbal_device_id])
 
 
 def do_mount_control_command(target_system: int, target_component: int, pitch_rad: float, yaw_rad: float,

@@ -93,13 +93,6 @@ def R_ned_from_gimbal(model: GimbalAttitudeModel | str, q_gimbal_wxyz, flags: in
     return R_ned_from_gimbal_stabilised(q_gimbal_wxyz, flags, vehicle_yaw_rad)
 
 
-def boresight_ned(model: GimbalAttitudeModel | str, q_gimbal_wxyz, flags: int, vehicle_roll_rad: float,
-                  vehicle_pitch_rad: float, vehicle_yaw_rad: float) -> np.ndarray:
-    """Unit line of sight (NED) of the camera on the gimbal: the gimbal frame's x axis."""
-    return R_ned_from_gimbal(model, q_gimbal_wxyz, flags, vehicle_roll_rad, vehicle_pitch_rad,
-                             vehicle_yaw_rad)[:, 0].copy()
-
-
 def servo_joint_quaternion(R_ned_from_gimbal_, R_ned_from_body) -> np.ndarray:
     """What an ArduPilot servo mount reports for a camera attitude: the body-frame joint demand
     (yaw -> roll -> pitch) packed as ZYX Euler angles in a (w, x, y, z) quaternion — the inverse

@@ -48,8 +48,10 @@ def _source(configured="auto"):
 
 
 def test_auto_is_the_default_and_parses():
-    assert GimbalConfig().model == "auto" and CompanionConfig().gimbal.attitude_model is None
-    assert GimbalConfig(model="servo_joints").attitude_model is GimbalAttitudeModel.SERVO_JOINTS
+    assert GimbalConfig().model == "auto" and CompanionConfig().gimbal.model == "auto"
+    src, sent, _ = _source(GimbalConfig(model="servo_joints").model)  # configured: known at once, nothing asked
+    src.start()
+    assert src.known and src.model is GimbalAttitudeModel.SERVO_JOINTS and sent == []
     with pytest.raises(ValueError, match="auto"):
         GimbalConfig(model="servo")
 

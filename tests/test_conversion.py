@@ -21,9 +21,7 @@ from shared.conversion import (
     horizontal_range_m,
     propagate_relative_position,
     ray_ground_intersection_ned,
-    relative_motion_increments,
     relative_position_ned_from_look,
-    relative_velocity_from_looks,
     target_geodetic_from_uav,
     target_ne_from_uav,
     uav_geodetic_from_target,
@@ -219,31 +217,6 @@ def test_eq18_propagation_between_looks_matches_truth():
     assert err.max() < 5e-3
     # Static Eq. 16 alone (no propagation) would be metres off after 2 s:
     assert np.linalg.norm(truth_rel[-1] - r0) > 1.0
-
-
-def test_relative_velocity_from_two_looks():
-    t0, t1 = 2.0, 3.0
-    tgt, uav = _truth(np.array([t0, t1]))
-    at, au = _truth_acc(np.linspace(t0, t1, 101))
-    v = relative_velocity_from_looks(t0, tgt[0] - uav[0], t1, tgt[1] - uav[1], (at - au).mean(axis=0))
-    vt, vu = _truth_vel(np.array([t1]))
-    np.testing.assert_allclose(v, (vt - vu)[0], atol=0.05)
-
-
-def test_eq17_increments_closed_form():
-    t = np.linspace(0, 2, 201)
-    ag = np.tile([0.5, 0.0, 0.0], (t.size, 1))
-    aa = np.tile([0.0, -0.25, 0.0], (t.size, 1))
-    m = relative_motion_increments(t, ag, aa, 0.1 + 0 * t, -0.05 + 0 * t, 0.02 * t, 0 * t)
-    np.testing.assert_allclose(m.dv_mps[-1], [1.0, 0.5, 0.0], atol=1e-12)
-    assert m.dyaw_rad[-1] == pytest.approx(0.3)
-    assert m.dpitch_rad[-1] == pytest.approx(0.04, abs=1e-6)  # integral of 0.02 t over [0, 2]
-    with pytest.raises(ValueError, match="t_s"):
-        relative_motion_increments(t[::-1], ag, aa, 0 * t, 0 * t, 0 * t, 0 * t)
-    with pytest.raises(ValueError, match="accel_ground_mps2"):
-        bad = ag.copy()
-        bad[3, 1] = np.nan
-        relative_motion_increments(t, bad, aa, 0 * t, 0 * t, 0 * t, 0 * t)
 
 
 def test_accel_at_rest_is_zero():

@@ -121,9 +121,6 @@ def test_detections_crops_and_yolo_lines(tmp_path):
     img = np.zeros((120, 160, 3), np.uint8)
     (crop,) = det.crops(img, margin=0.0)
     assert crop.shape == (12, 16, 3)
-    (f,) = det.feature_boxes()
-    assert f["class"] == "road_sign" and f["box"] == pytest.approx(det.boxes[0].tolist())
-    assert det.feature_boxes(classes=("shop_sign",)) == []
     p = tmp_path / "p.txt"
     p.write_text("\n".join(det.to_yolo_lines()) + "\n")
     c, b, s = read_yolo_labels(p, 2, with_confidence=True)

@@ -12,10 +12,14 @@ from shared.geodesy import GeodeticOrigin, ned_from_geodetic
 from shared.gimbal_models import (
     GimbalAttitudeModel,
     R_ned_from_gimbal,
-    boresight_ned,
     yaw_is_earth_frame,
 )
 from shared.rotations import quat_from_euler
+
+
+def boresight_ned(model, q_gimbal_wxyz, flags, roll_rad, pitch_rad, yaw_rad):
+    """The camera's line of sight (NED): the gimbal frame's x axis."""
+    return R_ned_from_gimbal(model, q_gimbal_wxyz, flags, roll_rad, pitch_rad, yaw_rad)[:, 0]
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mavlink"
 GIMBAL_TLOG = DATA / "ardupilot_sitl_copter_gimbal_flight.tlog"

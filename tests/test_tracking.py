@@ -12,11 +12,10 @@ from shared.gimbal_commands import (
     FLAGS_YAW_FOLLOW,
     FLAGS_YAW_LOCK,
     GimbalLimits,
-    do_gimbal_manager_pitchyaw_command,
     do_mount_control_command,
     gimbal_manager_configure_command,
     gimbal_manager_set_attitude_rates,
-    gimbal_manager_set_pitchyaw_angles,
+    gimbal_manager_set_pitchyaw_rates,
     set_message_interval_command,
 )
 from shared.rotations import R_ned_from_body_euler
@@ -156,10 +155,9 @@ def test_command_builders_units_and_limits():
     assert att["flags"] == FLAGS_YAW_FOLLOW == 12 and all(math.isnan(q) for q in att["q"])
     assert att["angular_velocity_x"] == 0.0 and att["angular_velocity_y"] == pytest.approx(-math.radians(30))
     assert gimbal_manager_set_attitude_rates(1, 1, 0, 0, lim, yaw_lock=True)["flags"] == FLAGS_YAW_LOCK == 28
-    py = gimbal_manager_set_pitchyaw_angles(1, 1, math.radians(-120), 0.5, lim)
-    assert py["pitch"] == pytest.approx(math.radians(-90)) and math.isnan(py["pitch_rate"])  # radians, clamped
-    cmd = do_gimbal_manager_pitchyaw_command(1, 1, math.radians(-45), math.radians(30), lim)
-    assert cmd["command"] == 1000 and cmd["param1"] == pytest.approx(-45.0) and cmd["param2"] == pytest.approx(30.0)
+    py = gimbal_manager_set_pitchyaw_rates(1, 1, -1.0, 0.2, lim)  # rad/s, clamped; angles NaN
+    assert py["pitch_rate"] == pytest.approx(-math.radians(30)) and py["yaw_rate"] == pytest.approx(0.2)
+    assert math.isnan(py["pitch"]) and math.isnan(py["yaw"]) and py["flags"] == FLAGS_YAW_FOLLOW
     mount = do_mount_control_command(1, 1, math.radians(-45), math.radians(10), lim)
     assert mount["command"] == 205 and mount["param1"] == pytest.approx(-45.0) and mount["param7"] == 2
     assert set_message_interval_command(1, 1, 285, 20.0)["param2"] == pytest.approx(50_000.0)

@@ -106,14 +106,6 @@ class Detections:
             out.append(image[b:max(d, b + 1), a:max(c, a + 1)])
         return out
 
-    def feature_boxes(self, classes=("road_sign", "shop_sign")) -> list[dict]:
-        """The frame's distinctive features for the scene recogniser: ``[{"box": [x0, y0, x1, y1],
-        "class": name, "score": s}, ...]`` in pixels, best first, only the given classes (the
-        box shape the scene database's manifests use)."""
-        order = np.argsort(-self.scores, kind="stable")
-        return [{"box": [float(v) for v in self.boxes[i]], "class": self.class_names[int(self.classes[i])],
-                 "score": float(self.scores[i])} for i in order if self.class_names[int(self.classes[i])] in classes]
-
     def sign_regions(self, classes=("road_sign", "shop_sign"), iou_threshold: float = 0.5) -> list[tuple]:
         """The boxes of ``classes`` as regions for the scene recogniser, best first, as
         (x0, y0, x1, y1) source pixels: NMS across those classes, so a sign that the detector
