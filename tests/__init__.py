@@ -1,0 +1,1 @@
+"""scenefix tests: may import every package of the project, benchmarks included."""

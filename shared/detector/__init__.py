@@ -7,4 +7,8 @@ exports; :func:`load_detector`), ``torch_backend``, ``model``, ``train``, ``expo
 ``evaluation`` and ``plots`` (Eq. 1-3 and mAP via :mod:`shared.metrics`), ``cli``. The toy dataset
 generator the tests train on is :mod:`sitl.synthetic_signs` (test data, not product).
 Only ``model``, ``train``, ``export`` and ``torch_backend`` import torch.
+
+May import: :mod:`shared` (:mod:`shared.metrics`), numpy, OpenCV, onnxruntime (the vehicles' run
+time), torch and onnx (training and export, the ``[train]`` extra). Never ``ground``,
+``companion`` or ``sitl``.
 """

@@ -4,7 +4,12 @@ Stages, one module each: :mod:`~shared.scenedb.images` (any image -> 8-bit gray)
 :mod:`~shared.scenedb.features` (RootSIFT), :mod:`~shared.scenedb.retrieval` (VLAD),
 :mod:`~shared.scenedb.matching` (ratio test + MAGSAC homography), :mod:`~shared.scenedb.scoring`
 (Eq. 4), :mod:`~shared.scenedb.store` (SQLite), :mod:`~shared.scenedb.build` (manifest -> DB),
-:mod:`~shared.scenedb.recognise` (frame -> fix), :mod:`~shared.scenedb.cli` (``scenefix-db``).
+:mod:`~shared.scenedb.recognise` (frame -> fix), :mod:`~shared.scenedb.tiles` (a city as tiles),
+:mod:`~shared.scenedb.cli` (``scenefix-db``).
+
+May import: :mod:`shared` (geodesy, scene geometry) and OpenCV, SciPy, SQLite, numpy; dask and
+FAISS only where a city-scale build or index asks for them. Never ``ground``, ``companion`` or
+``sitl``; the synthetic scenes the tests build databases from are :mod:`sitl.synthetic_scenes`.
 """
 
 import importlib
