@@ -659,11 +659,7 @@ class FakeAutopilot:
             target = getattr(m, "target_system", 0)
             if target not in (0, self.sysid):
                 return
-            if mtype == "COMMAND_INT":
-                params = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
-            else:
-                params = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
-            self._handle_command(m, params, addr)
+            self._handle_command(m, command_params(m), addr)
         elif self.manager.message(m, self.t_s):
             return
         elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.sysid):
@@ -844,6 +840,14 @@ def _yaw_earth(flags: int) -> bool:
     if flags & 32:
         return False
     return bool(flags & 16 or flags & 64)
+
+
+def command_params(m) -> list:
+    """A COMMAND_LONG's or COMMAND_INT's seven parameters (COMMAND_INT's x, y as floats), as a
+    command handler reads them."""
+    if m.get_type() == "COMMAND_INT":
+        return [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
+    return [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
 
 
 def _autopilot_version():

@@ -54,7 +54,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.log_once import log_once  # noqa: E402
 from sitl import telemetry  # noqa: E402
-from sitl.fake_autopilot import GimbalManager, ReportedGimbal, _autopilot_version  # noqa: E402
+from sitl.fake_autopilot import GimbalManager, ReportedGimbal, _autopilot_version, command_params  # noqa: E402
 from sitl.gimbal import GimbalModel  # noqa: E402
 
 log = logging.getLogger(__name__)
@@ -496,11 +496,7 @@ class LogAutopilot:
         if mtype in ("COMMAND_LONG", "COMMAND_INT"):
             if getattr(m, "target_system", 0) not in (0, self.log.autopilot_sysid):
                 return
-            if mtype == "COMMAND_INT":
-                p = [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
-            else:
-                p = [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
-            self._command(m, p, addr)
+            self._command(m, command_params(m), addr)
         elif mtype in ("GIMBAL_MANAGER_SET_ATTITUDE", "GIMBAL_MANAGER_SET_PITCHYAW"):
             if self.sim_gimbal:
                 self.manager.message(m, self.t_s)
