@@ -246,7 +246,7 @@ class CompanionApp:
         if solver.ekf.initialised:
             sigma = horizontal_accuracy_m(solver.ekf.cov_position_ne_m2)
         if roles.role == GROUND_POSITIONS_UAV:
-            fresh = solver.last_uav_fix_t_s is not None and now_s - solver.last_uav_fix_t_s < 2.0
+            fresh = solver.last_measured_uav_fix_t_s is not None and now_s - solver.last_measured_uav_fix_t_s < 2.0
             source = (solver.last_uav_fix_source or "other_vehicle") if fresh else \
                 ("coasting" if solver.ekf.initialised else "none")
             reason = "own GPS lost: positioned from aerial signs (Eq. 10)" if source == "aerial_signs" else \
@@ -259,7 +259,7 @@ class CompanionApp:
         for link in (self.autopilot_link, self.partner_link):
             if link is not None:
                 dropped += sum(link.rejected.values())
-        meas = None if solver.last_uav_fix_t_s is None else now_s - solver.last_uav_fix_t_s
+        meas = None if solver.last_measured_uav_fix_t_s is None else now_s - solver.last_measured_uav_fix_t_s
         return HealthSnapshot("companion", now_s, source, sigma, meas, ap_age,
                               self.inputs.age_s("FOLLOW_TARGET", now_s), dropped,
                               {"role": roles.role, "gimbal": self.gimbal.mode.value}, reason)

@@ -15,6 +15,7 @@ from typing import ClassVar
 from shared.config import load_config, mavlink_ids, one_of, signing_key_file
 from shared.gimbal_commands import GimbalLimits
 from shared.gimbal_models import GimbalAttitudeModel
+from shared.health import FixHealthPolicy
 from shared.tracking import PiGains
 from shared.validation import require_positive
 
@@ -253,8 +254,22 @@ class OutputConfig:
     rate_hz: float = 10.0
     satellites_visible: int = 10
     max_fix_age_s: float = 2.0
+    """Beyond this age of the last measured UAV fix nothing is claimed (LOST)."""
+    healthy_max_hacc_m: float = 2.5
+    """A 3-D fix only within this DRMS (m; EKF3's HDOP gate is 2.5 at 1 m per HDOP unit)."""
+    lost_max_hacc_m: float = 10.0
+    healthy_max_fix_age_s: float = 1.0
+    """A 3-D fix only while a measured UAV fix (a look at the ground unit, an aerial sign) is at most
+    this old; positions propagated between looks (Eq. 18) do not make it younger."""
+
+    @property
+    def health_policy(self) -> FixHealthPolicy:
+        """The fix-type rule both processes share (:class:`shared.health.FixHealthPolicy`)."""
+        return FixHealthPolicy(self.healthy_max_hacc_m, self.lost_max_hacc_m, self.healthy_max_fix_age_s,
+                               self.max_fix_age_s)
 
     def __post_init__(self) -> None:
+        self.health_policy  # noqa: B018 - validates (shared.health.FixHealthPolicy says what is wrong)
         one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
         if not 5.0 <= self.rate_hz <= 50.0:
             raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks slower feeds unhealthy), got {self.rate_hz}")

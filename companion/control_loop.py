@@ -232,7 +232,7 @@ class CompanionLoop:
         if self.output.due(now) and role == GROUND_POSITIONS_UAV and self.cfg.output.mode != "none" \
                 and self.link_task.link_up:
             self.solver.propagated_uav_fix(now)  # Eq. 18 between looks (no-op right after a look)
-            est = self.solver.uav_estimate(now, self.utc.now_unix_s(now), self.cfg.output.max_fix_age_s)
+            est = self.solver.uav_estimate(now, self.utc.now_unix_s(now), self.cfg.output.health_policy)
             if est is not None:
                 self.feed.publish(est, self.solver.origin)
         if self.publish.due(now) and role == UAV_POSITIONS_GROUND:

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.aerial_ranging import AerialNoise, NoAerialSolution, aerial_range_m_from_outline, uav_camera_from_sign
-from shared.autopilot_feed import ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW, FixHealth, PositionEstimate
+from shared.autopilot_feed import ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW, PositionEstimate
 from shared.camera import yaw_pitch_from_ned
 from shared.conversion import NoGroundIntersection, accel_ned_from_imu
 from shared.cross_fix import (
@@ -38,7 +38,8 @@ from shared.cross_fix import (
     uav_from_target,
 )
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_from_geodetic
-from shared.ins_ekf import InsNoise, PlanarInsEkf, level_specific_force
+from shared.health import FixHealthPolicy
+from shared.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
 from shared.rotations import R_ned_from_body_euler
 
 log = logging.getLogger(__name__)
@@ -239,10 +240,14 @@ class PositionSolver:
                        "unconfirmed": 0}
         self.last_fix: Fix | None = None
         self.last_uav_fix_t_s: float | None = None
+        """Companion time of the last fix fused into the UAV EKF (measured or propagated)."""
+        self.last_measured_uav_fix_t_s: float | None = None
+        """... of the last *measured* one (a look, an aerial sign): the age the health rule uses."""
         self.last_ground_fix: Fix | None = None
         self._logged: set[str] = set()
         self._last_imu_t_boot_s: float | None = None
         self._last_heading_t_s: float | None = None
+        self._heading_stream = CorrelatedStream(self.AUTOPILOT_YAW_CORRELATION_S)
         self._imu_reset()
         self._last_own_pos_update_s: float | None = None
         self.fixes: list[Fix] = []
@@ -413,7 +418,19 @@ class PositionSolver:
                              gz / dt, dt)
             if self._last_heading_t_s is None or now_s - self._last_heading_t_s >= 0.2:
                 self._last_heading_t_s = now_s
-                self.ekf.update_heading(att.yaw_rad, math.radians(3.0))
+                self._autopilot_heading(att.yaw_rad, now_s)
+
+    AUTOPILOT_YAW_SIGMA_RAD = math.radians(3.0)
+    AUTOPILOT_YAW_CORRELATION_S = 60.0
+    """The autopilot's yaw (compass / GSF) is wrong by the same few degrees for minutes: fused every
+    0.2 s as white it shrank the EKF's heading sigma to a tenth of a degree around that error. Each
+    one is fused as worth one independent look per correlation time
+    (:class:`shared.ins_ekf.CorrelatedStream`): the heading is as good as the autopilot's, not
+    better (issue #20)."""
+
+    def _autopilot_heading(self, yaw_rad: float, now_s: float) -> None:
+        k = self._heading_stream.variance_factor(now_s)
+        self.ekf.update_heading(yaw_rad, self.AUTOPILOT_YAW_SIGMA_RAD * math.sqrt(k))
 
     def _predict_relative(self, a_uav, now_s: float) -> None:
         """Eq. 17-18 prediction with the UAV's acceleration and the partner's (when fresh)."""
@@ -437,7 +454,7 @@ class PositionSolver:
                              float(imu.gyro_frd_rad_s[2]), dt)
             if self._last_heading_t_s is None or now_s - self._last_heading_t_s >= 0.2:
                 self._last_heading_t_s = now_s
-                self.ekf.update_heading(att.yaw_rad, math.radians(3.0))
+                self._autopilot_heading(att.yaw_rad, now_s)
 
     def on_own_position(self, now_s: float) -> None:
         """While the UAV has its own fix, keep the EKF on it (a smooth hand-over when GPS goes)."""
@@ -504,6 +521,7 @@ class PositionSolver:
                 log.debug("EKF refused a UAV fix: %s", res.reason)
                 return fix
         self.last_uav_fix_t_s = now_s
+        self.last_measured_uav_fix_t_s = now_s
         self.last_uav_fix_source = "other_vehicle"
         self.counts["uav_fixes"] += 1
         return fix
@@ -682,6 +700,7 @@ class PositionSolver:
                 log.debug("EKF refused an aerial-sign fix: %s", res.reason)
                 return "ekf_rejected"
         self.last_uav_fix_t_s = now_s
+        self.last_measured_uav_fix_t_s = now_s
         self.last_uav_fix_source = "aerial_signs"
         return None
 
@@ -705,8 +724,9 @@ class PositionSolver:
         v = np.asarray(gp.vel_ned_mps) + self.relative.relative_velocity_ned_mps()
         return float(lat), float(lon), float(alt), self.relative.P[:2, :2].copy(), v, float(np.linalg.norm(r))
 
-    def uav_estimate(self, now_s: float, t_unix_s: float, max_fix_age_s: float) -> PositionEstimate | None:
-        """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix."""
+    def uav_estimate(self, now_s: float, t_unix_s: float, health_policy) -> PositionEstimate | None:
+        """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix;
+        ``health_policy``: :class:`shared.health.FixHealthPolicy` (or the LOST age in s)."""
         self.flush_imu()
         if not self.ekf.initialised or self.last_uav_fix_t_s is None or self.origin is None:
             return None
@@ -729,14 +749,12 @@ class PositionSolver:
         v = self.ekf.velocity_ne_mps
         vd = float(gp.vel_ned_mps[2]) if alt is not None else 0.0
         cov_v = np.diag([*np.diag(self.ekf.P)[2:4], 0.25])
-        age = now_s - self.last_uav_fix_t_s
+        # the age of a measured fix: an Eq. 18 propagation between looks does not make it younger
+        age = now_s - (self.last_measured_uav_fix_t_s if self.last_measured_uav_fix_t_s is not None else -math.inf)
         hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
-        if age <= 1.0 and hacc <= 5.0:
-            health = FixHealth.HEALTHY
-        elif age <= max_fix_age_s:
-            health = FixHealth.DEGRADED
-        else:
-            health = FixHealth.LOST
+        if not isinstance(health_policy, FixHealthPolicy):  # a bare number: the LOST age, the rest defaults
+            health_policy = FixHealthPolicy(2.5, 10.0, min(1.0, float(health_policy)), float(health_policy))
+        health = health_policy.classify(hacc, age)
         att = self.inputs.get("ATTITUDE")
         # What is the autopilot's own and goes back marked so (shared.autopilot_feed.gps_input_fields):
         # the altitude and vertical speed (GLOBAL_POSITION_INT) and the yaw (the EKF's heading follows

@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from shared.config import load_config, mavlink_ids, one_of, signing_key_file
+from shared.health import FixHealthPolicy
 from shared.validation import require_positive
 
 
@@ -233,10 +234,14 @@ class EkfConfig:
             raise ValueError("odometry_correlation_s must be 0..60 s (0 = white errors)")
         if not 0.5 < self.gate_probability < 1.0:
             raise ValueError("gate_probability must be in (0.5, 1)")
-        if self.lost_max_hacc_m <= self.healthy_max_hacc_m:
-            raise ValueError("lost_max_hacc_m must be > healthy_max_hacc_m")
-        if self.healthy_max_hacc_m > 5.0:
-            raise ValueError("healthy_max_hacc_m must be <= 5 m (ArduPilot's EKF gate; a 3D fix must be believed)")
+        self.health_policy  # noqa: B018 - validates (shared.health.FixHealthPolicy says what is wrong)
+
+    @property
+    def health_policy(self) -> FixHealthPolicy:
+        """The fix-type rule both processes share (:class:`shared.health.FixHealthPolicy`): a measured
+        fix within ``max_fix_age_s`` for HEALTHY; DEGRADED whatever the age up to ``lost_max_hacc_m``
+        (the IMU-propagated covariance says how far it may have gone)."""
+        return FixHealthPolicy(self.healthy_max_hacc_m, self.lost_max_hacc_m, self.max_fix_age_s)
 
 
 @dataclass(frozen=True)

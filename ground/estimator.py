@@ -63,7 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.autopilot_feed import FixHealth, PositionEstimate
+from shared.autopilot_feed import PositionEstimate
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.ground_ins import GroundInsEkf
 from shared.ins_ekf import CorrelatedStream, InsNoise, level_specific_force
@@ -828,13 +828,8 @@ class GroundEstimator:
             cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
         hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
         fix_age = math.inf if self.last_fix_s is None else now_s - self.last_fix_s
-        if hacc <= e.healthy_max_hacc_m and fix_age <= e.max_fix_age_s and gap <= e.max_imu_gap_s \
-                and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and self.confirmed:
-            health = FixHealth.HEALTHY
-        elif hacc <= e.lost_max_hacc_m:
-            health = FixHealth.DEGRADED
-        else:
-            health = FixHealth.LOST
+        trusted = gap <= e.max_imu_gap_s and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and self.confirmed
+        health = e.health_policy.classify(hacc, fix_age, trusted)
         alt = self.cfg.vehicle.ground_alt_amsl_m
         down = 0.0 if alt is None else self.origin.alt_m - alt
         lat, lon, _ = geodetic_from_ned(np.array([pos[0], pos[1], down]), self.origin)

@@ -21,9 +21,54 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
+from shared.autopilot_feed import FixHealth
+
 SOURCE_CODES = {"none": 0, "own_fix": 1, "other_vehicle": 2, "coasting": 3, "aerial_signs": 4}
 MAV_SEVERITY = {"error": 3, "warning": 4, "notice": 5, "info": 6}
 STATUSTEXT_MAX = 50
+
+
+EKF3_HDOP_GATE = 2.5
+"""ArduPilot EKF3's GPS check refuses an HDOP above 2.5 (EK3_CHECK_SCALE 100 %); with GPS_INPUT's
+HDOP = DRMS / 1 m (``GpsInputConfig.uere_m``) a 3-D fix must claim at most this DRMS to be used."""
+
+
+@dataclass(frozen=True)
+class FixHealthPolicy:
+    """One rule for what both processes tell their autopilot (GPS_INPUT fix_type): HEALTHY (3-D) when
+    the horizontal accuracy (DRMS) is within ``healthy_max_hacc_m``, a measured fix is at most
+    ``healthy_max_fix_age_s`` old and the process's own conditions hold (``trusted``: IMU flowing,
+    heading known, start confirmed ...); DEGRADED (2-D: ArduPilot does not fuse it) up to
+    ``lost_max_hacc_m`` and ``lost_max_fix_age_s``; LOST beyond. The fix age is that of a
+    *measurement* (a scene fix, a look at the other vehicle, an aerial sign): a position propagated
+    from an old one does not make it younger."""
+
+    healthy_max_hacc_m: float = EKF3_HDOP_GATE
+    lost_max_hacc_m: float = 10.0
+    healthy_max_fix_age_s: float = 10.0
+    lost_max_fix_age_s: float = math.inf
+
+    def __post_init__(self) -> None:
+        for name in ("healthy_max_hacc_m", "lost_max_hacc_m", "healthy_max_fix_age_s", "lost_max_fix_age_s"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and not math.isnan(v) and v > 0):
+                raise ValueError(f"{name} must be > 0, got {v!r}")
+        if self.healthy_max_hacc_m > 5.0:
+            raise ValueError(f"healthy_max_hacc_m must be <= 5 m (EKF3's HDOP gate is {EKF3_HDOP_GATE}: a 3-D fix "
+                             f"must be one the autopilot would believe), got {self.healthy_max_hacc_m}")
+        if self.lost_max_hacc_m <= self.healthy_max_hacc_m:
+            raise ValueError("lost_max_hacc_m must be > healthy_max_hacc_m")
+        if self.lost_max_fix_age_s < self.healthy_max_fix_age_s:
+            raise ValueError("lost_max_fix_age_s must be >= healthy_max_fix_age_s")
+
+    def classify(self, hacc_m: float, fix_age_s: float, trusted: bool = True) -> FixHealth:
+        """The fix type for an estimate of DRMS ``hacc_m`` whose last measurement is ``fix_age_s`` old
+        (inf: never; NaN counts as unknown, i.e. LOST)."""
+        if not (hacc_m <= self.lost_max_hacc_m and fix_age_s <= self.lost_max_fix_age_s):
+            return FixHealth.LOST
+        if trusted and hacc_m <= self.healthy_max_hacc_m and fix_age_s <= self.healthy_max_fix_age_s:
+            return FixHealth.HEALTHY
+        return FixHealth.DEGRADED
 
 
 @dataclass(frozen=True)

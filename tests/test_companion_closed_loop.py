@@ -285,8 +285,13 @@ def test_eq17_18_propagation_between_looks_beats_holding_the_last_look(sim):
         assert float(prop.max()) < 1.5, f"propagated relative position off by {prop.max():.2f} m"
         assert float(np.mean(prop)) < 0.5 * float(np.mean(hold)), (np.mean(prop), np.mean(hold))
         assert run.app.solver.counts.get("propagated_fixes", 0) > 10
+        # ... but the propagated positions do not make the last look (9.9 s) younger
+        # (shared.health.FixHealthPolicy; issue #20: they kept the fix 3-D for 3 s): 3-D for
+        # output.healthy_max_fix_age_s (1 s), 2-D up to output.max_fix_age_s (2 s), then none
         late = [m for m in run.ap.received["GPS_INPUT"] if 11.0 <= m["t_s"] < 12.4]
-        assert late and all(m["fix_type"] >= 2 for m in late)
+        assert late and all(m["fix_type"] <= 2 for m in late)
+        assert all(m["fix_type"] == 2 for m in late if m["t_s"] < 11.8)
+        assert all(m["fix_type"] == 1 for m in late if m["t_s"] > 12.0)
         err = run.gps_input_errors_m(10.0)[:24]
         assert float(np.max(err)) < 2.0
     finally:

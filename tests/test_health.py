@@ -106,3 +106,35 @@ def test_uav_never_claims_better_than_the_ground_it_is_positioned_from():
     assert len(msgs) > 20
     assert all(m["horiz_accuracy"] >= 8.0 * math.sqrt(2) - 1e-3 for m in msgs)
     assert not any(m["fix_type"] >= 3 for m in msgs)
+
+
+def test_one_fix_health_policy_for_both_processes():
+    """Issue #20: the companion's rule was literals (1 s, 5 m: HDOP 5 against EKF3's 2.5 gate);
+    both processes now take :class:`shared.health.FixHealthPolicy` from their config."""
+    import math
+
+    import pytest
+
+    from companion.config import OutputConfig
+    from ground.config import EkfConfig
+    from shared.autopilot_feed import FixHealth
+    from shared.health import FixHealthPolicy
+
+    p = FixHealthPolicy(2.5, 10.0, 1.0, 2.0)
+    assert p.classify(2.5, 1.0) is FixHealth.HEALTHY
+    assert p.classify(2.6, 0.1) is FixHealth.DEGRADED  # beyond EKF3's HDOP gate: not a 3-D fix
+    assert p.classify(0.5, 1.5) is FixHealth.DEGRADED
+    assert p.classify(0.5, 0.1, trusted=False) is FixHealth.DEGRADED
+    assert p.classify(0.5, 2.1) is FixHealth.LOST
+    assert p.classify(10.1, 0.1) is FixHealth.LOST
+    assert p.classify(math.nan, 0.1) is FixHealth.LOST
+    assert p.classify(0.5, math.inf) is FixHealth.LOST
+    # the companion's 3-D fix now within the same 2.5 m as the ground's (it was 5 m)
+    assert OutputConfig().health_policy.healthy_max_hacc_m == EkfConfig().health_policy.healthy_max_hacc_m == 2.5
+    assert OutputConfig().health_policy.classify(4.0, 0.1) is FixHealth.DEGRADED
+    for bad in ({"healthy_max_hacc_m": 6.0}, {"lost_max_hacc_m": 2.0}, {"healthy_max_fix_age_s": 0.0},
+                {"healthy_max_fix_age_s": 3.0, "lost_max_fix_age_s": 2.0}, {"lost_max_hacc_m": math.nan}):
+        with pytest.raises(ValueError):
+            FixHealthPolicy(**bad)
+    with pytest.raises(ValueError, match="healthy_max_hacc_m"):
+        OutputConfig(healthy_max_hacc_m=5.5)
