@@ -215,7 +215,75 @@ class ArduPilotSitl:
         self.close()
 
 
-class TruthPhysics:
+class JsonPhysics:
+    """SITL's JSON physics backend (``--model JSON:127.0.0.1``, lock-step: SITL sends its servo
+    outputs on UDP ``port`` and waits for the state): :meth:`step` answers one servo packet with
+    :meth:`state` at the new physics time. ``t0_ground_s``: the physics time at which ``state``'s
+    time 0 starts (the firmware's boot before it)."""
+
+    def __init__(self, port: int) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", port))
+        self.port = port
+        self.frame_count: int | None = None
+        self.frame_rate_hz: float = 0.0
+        self.t_s = 0.0
+        self.steps = 0
+        self.t0_ground_s = 0.0
+        self.pwm: tuple[int, ...] = ()
+        """The last servo outputs SITL sent (PWM µs, 16 or 32 channels)."""
+
+    def state(self, t_s: float) -> dict:
+        raise NotImplementedError
+
+    def step(self, timeout_s: float = 10.0) -> float:
+        """Wait for SITL's servo packet, advance one physics step when it is a new frame, reply
+        with the state at the new time; returns the physics time (s). A SITL restart (frame count
+        going back) restarts the clock. SITL's parser wants the reply compact (no spaces)."""
+        self.sock.settimeout(timeout_s)
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(256)
+            except TimeoutError:
+                raise TimeoutError(f"SITL sent no servo packet for {timeout_s:.0f} s") from None
+            if len(data) < 8:
+                continue
+            magic, rate, count = struct.unpack("<HHI", data[:8])
+            if magic not in (18458, 29569) or rate <= 0:
+                continue
+            n = 16 if magic == 18458 else 32
+            if len(data) >= 8 + 2 * n:
+                self.pwm = struct.unpack(f"<{n}H", data[8:8 + 2 * n])
+            break
+        if self.frame_count is None or count < self.frame_count:
+            self.t_s = 0.0
+        elif count > self.frame_count:
+            self.t_s += (count - self.frame_count) / rate
+            self.steps += 1
+        self.frame_count, self.frame_rate_hz = count, float(rate)
+        st = self.state(self.t_s - self.t0_ground_s)
+        st["timestamp"] = round(self.t_s, 9)
+        pkt = json.dumps(st, separators=(",", ":"))
+        self.sock.sendto(("\n" + pkt + "\n").encode(), addr)
+        return self.t_s
+
+    def close(self) -> None:
+        self.sock.close()
+
+
+class StillPhysics(JsonPhysics):
+    """A vehicle standing level at home, facing ``heading_deg``: the firmware's IMU reads gravity only."""
+
+    def __init__(self, port: int, heading_deg: float = 0.0) -> None:
+        super().__init__(port)
+        self.yaw_rad = math.remainder(math.radians(heading_deg), 2 * math.pi)
+
+    def state(self, t_s: float) -> dict:
+        return {"imu": {"gyro": [0.0, 0.0, 0.0], "accel_body": [0.0, 0.0, -GRAVITY_MPS2]},
+                "position": [0.0, 0.0, 0.0], "attitude": [0.0, 0.0, self.yaw_rad], "velocity": [0.0, 0.0, 0.0]}
+
+
+class TruthPhysics(JsonPhysics):
     """SITL's JSON physics backend replaying the ground vehicle's truth (``truth.csv`` at 100 Hz):
     NED position relative to home = the scenario origin, NED velocity, attitude (level, the vehicle's
     heading), body rates and specific force (finite differences of the truth). Before ``t = 0`` and
@@ -235,13 +303,7 @@ class TruthPhysics:
         self.an = np.gradient(self.vn, self.t)
         self.ae = np.gradient(self.ve, self.t)
         self.yaw_rate = np.gradient(self.yaw, self.t)
-        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.sock.bind(("127.0.0.1", port))
-        self.port = port
-        self.frame_count: int | None = None
-        self.frame_rate_hz: float = 0.0
-        self.t_s = 0.0
-        self.steps = 0
+        super().__init__(port)
         self.t0_ground_s = math.inf
         """Physics time at which scenario time 0 starts (SITL's boot before it: the vehicle stands)."""
 
@@ -260,37 +322,6 @@ class TruthPhysics:
                 "position": [at(self.n), at(self.e), 0.0],
                 "attitude": [0.0, 0.0, math.remainder(yaw, 2 * math.pi)],
                 "velocity": [at(self.vn) if moving else 0.0, at(self.ve) if moving else 0.0, 0.0]}
-
-    def step(self, timeout_s: float = 10.0) -> float:
-        """Wait for SITL's servo packet, advance one physics step when it is a new frame, reply
-        with the state at the new time; returns the physics time (s). A SITL restart (frame count
-        going back) restarts the clock."""
-        self.sock.settimeout(timeout_s)
-        while True:
-            try:
-                data, addr = self.sock.recvfrom(256)
-            except TimeoutError:
-                raise TimeoutError(f"SITL sent no servo packet for {timeout_s:.0f} s") from None
-            if len(data) < 8:
-                continue
-            magic, rate, count = struct.unpack("<HHI", data[:8])
-            if magic not in (18458, 29569) or rate <= 0:
-                continue
-            break
-        if self.frame_count is None or count < self.frame_count:
-            self.t_s = 0.0
-        elif count > self.frame_count:
-            self.t_s += (count - self.frame_count) / rate
-            self.steps += 1
-        self.frame_count, self.frame_rate_hz = count, float(rate)
-        st = self.state(self.t_s - self.t0_ground_s)
-        st["timestamp"] = round(self.t_s, 9)
-        pkt = json.dumps(st, separators=(",", ":"))
-        self.sock.sendto(("\n" + pkt + "\n").encode(), addr)
-        return self.t_s
-
-    def close(self) -> None:
-        self.sock.close()
 
 
 class TlogWriter:
@@ -379,6 +410,149 @@ def rover_defaults(bin_dir: Path) -> list[Path]:
     EK3_SRC1_POSXY/VELXY = GPS, compass yaw)."""
     params = bin_dir.parent / "params"
     return [params / "rover.parm", params / "gps-input.parm"]
+
+
+@dataclass(frozen=True)
+class FeedPhase:
+    """One stretch of a hand-made GPS_INPUT stream for :func:`run_gps_input_probe`, in the
+    firmware's physics time since boot (s). ``rate_hz`` 0: nothing is sent."""
+
+    t0_s: float
+    t1_s: float
+    name: str
+    rate_hz: float = 10.0
+    fix_type: int = 3
+    gps_id: int = 0
+    horiz_accuracy_m: float = 0.7
+    hdop: float = 0.7
+    satellites: int = 10
+
+
+RULES_PROBE = (
+    FeedPhase(0.0, 30.0, "nothing: boot, standing", rate_hz=0.0),
+    FeedPhase(30.0, 42.0, "gps_id 1 (GPS2 is not type 14)", gps_id=1),
+    FeedPhase(42.0, 56.0, "2-D fix", fix_type=2),
+    FeedPhase(56.0, 70.0, "horiz_accuracy 20 m", horiz_accuracy_m=20.0),
+    FeedPhase(70.0, 84.0, "hdop 3.0", hdop=3.0),
+    FeedPhase(84.0, 98.0, "4 satellites", satellites=4),
+    FeedPhase(98.0, 115.0, "good, at 4 Hz", rate_hz=4.0),
+    FeedPhase(115.0, 120.0, "good"),
+    FeedPhase(120.0, 125.0, "2-D fix for 5 s", fix_type=2),
+    FeedPhase(125.0, 135.0, "good"),
+    FeedPhase(135.0, 145.0, "2-D fix for 10 s", fix_type=2),
+    FeedPhase(145.0, 155.0, "good"),
+    FeedPhase(155.0, 165.0, "horiz_accuracy 20 m, once used", horiz_accuracy_m=20.0),
+    FeedPhase(165.0, 175.0, "good"),
+    FeedPhase(175.0, 185.0, "nothing for 10 s", rate_hz=0.0),
+    FeedPhase(185.0, 195.0, "good"),
+)
+"""The rules probe: each refused kind of stream for 12-14 s (longer than the 10 s the EKF's
+alignment checks must pass) before the first good one, then what stops and restarts the use."""
+COLD_BOOT_PROBE = (FeedPhase(0.0, 60.0, "good from boot"),)
+"""A good 10 Hz stream from the firmware's boot: when is it first used (the gyro biases)?"""
+PROBE_HOME = (-35.363261, 149.165230, 584.0, 0.0)
+COPTER_SYSID = 1
+
+
+def probe_gps_input_fields(phase: FeedPhase, t_s: float, home=PROBE_HOME) -> dict:
+    """The GPS_INPUT of ``phase`` at physics time ``t_s``: the vehicle standing at ``home``, still
+    (velocity 0 m/s with 0.3 m/s accuracy), UTC = the scenario epoch + ``t_s`` (so week > 0)."""
+    from shared.autopilot_feed import gps_time_fields
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    return {**gps_time_fields(EPOCH_UNIX_US * 1e-6 + t_s, int(round(t_s * 1e6))), "gps_id": phase.gps_id,
+            "ignore_flags": 0, "fix_type": phase.fix_type, "lat": int(round(home[0] * 1e7)),
+            "lon": int(round(home[1] * 1e7)), "alt": float(home[2]), "hdop": phase.hdop, "vdop": 1.0,
+            "vn": 0.0, "ve": 0.0, "vd": 0.0, "speed_accuracy": 0.3, "horiz_accuracy": phase.horiz_accuracy_m,
+            "vert_accuracy": 1.0, "satellites_visible": phase.satellites, "yaw": 0}
+
+
+PROBE_PARAMS = {"SR0_EXTRA3": 10, "SR0_EXTENDED_STATUS": 5, "SR0_POSITION": 2, "SR0_RAW_SENS": 0,
+                "SR0_EXTRA1": 0, "SR0_EXTRA2": 0, "SR0_RC_CHAN": 0}
+"""The monitor's streams: EKF_STATUS_REPORT at 10 Hz (the acceptance to 0.1 s), GPS_RAW_INT 5 Hz."""
+
+
+def run_gps_input_probe(out_tlog: str | os.PathLike, phases=RULES_PROBE, bin_dir: str | os.PathLike | None = None,
+                        vehicle: str = "rover", speedup: float = 20.0, t_end_s: float | None = None) -> dict:
+    """The real firmware standing still (:class:`StillPhysics`, lock-step) fed a hand-made GPS_INPUT
+    stream (``phases``) on serial 1, as a companion would; records into ``out_tlog`` (on
+    :data:`sitl.telemetry.EPOCH_UNIX_US` + physics time) every GPS_INPUT sent and what the firmware
+    reports on serial 0 (EKF_STATUS_REPORT, GPS_RAW_INT, GLOBAL_POSITION_INT, STATUSTEXT,
+    HEARTBEAT). ``vehicle``: ``rover`` (ArduRover, rover.parm + gps-input.parm) or ``copter``
+    (ArduCopter, copter.parm + gps-input.parm). Returns a summary: the phases, the wall time,
+    ``serial1_rates_hz`` (what the firmware streams unasked on the link we feed) and the STATUSTEXTs.
+    Deterministic up to the firmware's own noise; about 10 s of wall time for the rules probe."""
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    bins = find_ardupilot_bin(bin_dir)
+    if bins is None:
+        raise FileNotFoundError(f"no ArduPilot SITL binaries in {bin_dir or os.environ.get(ENV_BIN) or DEFAULT_BIN}")
+    if vehicle == "rover":
+        binary, sysid, defaults, rate = bins / "ardurover", ROVER_SYSID, rover_defaults(bins), 200
+    elif vehicle == "copter":
+        binary, sysid, rate = bins / "arducopter", COPTER_SYSID, 400
+        defaults = [bins.parent / "params" / "copter.parm", bins.parent / "params" / "gps-input.parm"]
+    else:
+        raise ValueError(f"vehicle must be rover or copter, got {vehicle!r}")
+    t_end = float(t_end_s if t_end_s is not None else max(p.t1_s for p in phases))
+    params = {"SYSID_THISMAV": sysid, "SIM_RATE_HZ": rate, **PROBE_PARAMS}
+    sitl = ArduPilotSitl(binary, PROBE_HOME, defaults, params, model="JSON:127.0.0.1", speedup=speedup)
+    tlog = TlogWriter(out_tlog, EPOCH_UNIX_US)
+    physics = monitor = feed = None
+    serial1: dict[str, int] = {}
+    texts: list = []
+    wall0 = time.monotonic()
+    try:
+        physics = StillPhysics(sitl.json_port, PROBE_HOME[3])
+        sitl.start()
+        monitor = connect_tcp(sitl.port(0), MONITOR_SYSID, proc_alive=sitl.alive)
+        next_send, next_hb, t_feed0 = 0.0, 0.0, None
+        while True:
+            t = physics.step()
+            if feed is None and f"SERIAL1 on TCP port {sitl.port(1)}" in sitl.console():
+                feed = connect_tcp(sitl.port(1), sysid, proc_alive=sitl.alive)
+                feed.mav.srcComponent = 191  # MAV_COMP_ID_ONBOARD_COMPUTER, as the companion / ground process
+                t_feed0 = t
+            while (m := monitor.recv_match(blocking=False)) is not None:
+                if m.get_srcSystem() == sysid and m.get_type() in MONITOR_TYPES:
+                    tlog.write(t, m)
+                    if m.get_type() == "STATUSTEXT":
+                        texts.append([round(t, 2), m.text])
+            while feed is not None and (m := feed.recv_match(blocking=False)) is not None:
+                if m.get_srcSystem() == sysid:
+                    serial1[m.get_type()] = serial1.get(m.get_type(), 0) + 1
+            if t >= next_hb:
+                next_hb += 1.0
+                monitor.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS, mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+                if next_hb in (4.0, 10.0):  # ArduCopter streams no GPS_RAW_INT on its SR0 rates: ask for both
+                    for msg_id, hz in ((24, 5.0), (193, 10.0)):
+                        monitor.mav.command_long_send(sysid, 1, mavutil.mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                                      msg_id, 1e6 / hz, 0, 0, 0, 0, 0)
+            phase = next((p for p in phases if p.t0_s <= t < p.t1_s), None)
+            if feed is not None and t + 1e-9 >= next_send:
+                if phase is not None and phase.rate_hz > 0:
+                    msg = feed.mav.gps_input_encode(**probe_gps_input_fields(phase, t))
+                    feed.mav.send(msg)
+                    tlog.write(t, msg)
+                    next_send = max(round(next_send + 1.0 / phase.rate_hz, 6), t)
+                else:
+                    next_send = t + 0.01
+            if t >= t_end:
+                break
+            if not sitl.alive():
+                raise RuntimeError(f"SITL exited: {sitl.console()[-2000:]}")
+    finally:
+        for part in (feed, monitor, physics):
+            if part is not None:
+                part.close()
+        sitl.close()
+        tlog.close()
+    span = t_end - (t_feed0 or 0.0)
+    return {"vehicle": vehicle, "binary": str(binary), "speedup": speedup, "sim_rate_hz": rate, "t_end_s": t_end,
+            "wall_s": round(time.monotonic() - wall0, 2),
+            "phases": [dict(p.__dict__) for p in phases],
+            "serial1_rates_hz": {k: round(v / span, 2) for k, v in sorted(serial1.items())} if span > 0 else {},
+            "statustext": texts}
 
 
 def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
