@@ -30,17 +30,19 @@ What it speaks (MAVLink2, sysid 1 / compid 1 like an ArduCopter; facts from
   (the time it says: a wrong week stays), and then kept (armed, ArduPilot never sets it again);
 - answers PARAM_REQUEST_READ(MNT1_TYPE): 1 for a ``servo_joints`` gimbal (the servo mount), else a
   stabilised mount type (what ``gimbal.model = "auto"`` reads);
-- decides, by the rules measured on SITL (:class:`EkfSources`), whether its EKF would use our feed:
-  GPS_INPUT only after a steady 3-D fix of ``gps_accept_delay_s`` (2-D fixes ignored, accuracy
-  checks), VISION_POSITION_ESTIMATE after 0.2 s whatever its covariance; EKF_STATUS_REPORT flags
-  831 / 167 follow it. The flown trajectory is the scenario's truth either way.
+- decides, by the rules measured on ArduRover and ArduCopter 4.7 SITL (:mod:`sitl.firmware_rules`),
+  whether its EKF would use our feed: GPS_INPUT once the alignment checks passed for
+  ``gps_accept_delay_s`` (2-D fixes, accuracy > 5 m, hdop > 2.5, < 6 satellites refused), then kept
+  through any 3-D fix and lost 7 s after the last; VISION_POSITION_ESTIMATE after 0.2 s whatever its
+  covariance; EKF_STATUS_REPORT flags 167 / 831 / 37 follow it. The flown trajectory is the
+  scenario's truth either way.
 
 GPS wiring (``gps1`` / ``gps2``, as ArduPilot's GPS1_TYPE / GPS2_TYPE): by default GPS1 is the
 MAVLink GPS that takes GPS_INPUT (GPS1_TYPE = 14, what scenefix's ``output.mode = "gps_input"``
 needs) and the UAV's simulated receiver is GPS2. As measured on ArduPilot 4.7 SITL, GPS_RAW_INT
 then reports exactly what the last GPS_INPUT with ``gps_id`` 0 said (fix type, position,
-satellites, hdop/vdop, velocity, accuracies): our own feed echoed, fix_type 0 (NO_GPS) before the
-first one and 4 s after the last; a GPS_INPUT with another ``gps_id`` is dropped. The receiver
+satellites, hdop/vdop, velocity, accuracies): our own feed echoed, NO_FIX (fix_type 1, lat = lon =
+0) before the first one and 4 s after the last; a GPS_INPUT with another ``gps_id`` is dropped. The receiver
 reports in GPS2_RAW (fix_type 0 in the GPS-denied windows). ``gps1 = "receiver"`` (and ``gps2 =
 "none"``) is the plain vehicle without a MAVLink GPS: the receiver in GPS_RAW_INT, no GPS2_RAW.
 
@@ -64,6 +66,7 @@ from shared.gimbal_models import servo_joint_quaternion
 from shared.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
 from shared.units import GRAVITY_MPS2
 from sitl import telemetry
+from sitl.firmware_rules import GPS_TYPE_MAV, EkfSources, MavlinkGps
 from sitl.gimbal import GimbalLimits, GimbalModel
 from sitl.telemetry import MSG_IDS, MSG_NAMES, VehicleState, mavlink
 from sitl.trajectory import DT_S, Truth
@@ -301,86 +304,6 @@ def gimbal_from_truth(truth: Truth, k: int) -> _GimbalSnapshot:
 
 
 
-class EkfSources:
-    """Which external position the fake's EKF3 would use, as measured on ArduPilot 4.7 SITL
-    (``../shared/tools/ardupilot-sitl/README.md``, ``../shared/docs/MAVLINK.md``, ``sitl/README.md``):
-
-    - GPS_INPUT (GPS1_TYPE 14): used only after a steady 3-D fix of ``gps_accept_delay_s`` (the EKF's
-      alignment checks must pass for 10 s; ~10 s from our first fix_type 3 once the biases are
-      learned, after a 30 s pre-roll, ``sitl/README.md``; 31 s for an ideal stream from a cold boot,
-      SITL README): every message fix_type >= 3, horiz_accuracy <= 5 m, hdop <= 2.5, >= 6
-      satellites, no gap > ``GPS_GAP_S``. A 2-D fix (fix_type 2) is never used and restarts the
-      count; a gap of GPS_TIMEOUT_S (4 s, the driver's NO_GPS timeout) stops the use.
-    - VISION_POSITION_ESTIMATE (VISO_TYPE 1): used ~0.2 s after the first estimate, its covariance
-      ignored (fused at full weight even when the sender calls it lost), "stopped aiding" ~8 s
-      after the last one.
-
-    EKF_STATUS_REPORT flags: 831 (POS_HORIZ_ABS set, CONST_POS_MODE clear) while a source is used,
-    167 before (measured 167 -> 831)."""
-
-    FLAGS_USING = 831
-    FLAGS_NOT_USING = 167
-    GPS_GAP_S = 1.0
-    GPS_TIMEOUT_S = 4.0
-    VISION_ACCEPT_S = 0.2
-    VISION_STOP_S = 8.0
-
-    def __init__(self, gps_accept_delay_s: float = 10.0) -> None:
-        self.gps_accept_delay_s = gps_accept_delay_s
-        self.gps_steady_since_s: float | None = None
-        self.gps_last_s: float | None = None
-        self.gps_accepted_at_s: float | None = None  # first time the EKF took GPS_INPUT
-        self.gps_using = False
-        self.gps_ignored_2d = 0
-        self.vision_first_s: float | None = None
-        self.vision_last_s: float | None = None
-        self.vision_fused_weights: list[float] = []  # 1.0 each: the covariance is ignored
-
-    def on_gps_input(self, t_s: float, fields: dict) -> None:
-        ok = int(fields["fix_type"]) >= 3
-        if not ok:
-            self.gps_ignored_2d += 1
-        ign = int(fields.get("ignore_flags", 0))
-        if ok and not ign & 64 and float(fields.get("horiz_accuracy", 0.0)) > 5.0:
-            ok = False
-        if ok and not ign & 2 and float(fields.get("hdop", 0.0)) > 2.5:
-            ok = False
-        if ok and int(fields.get("satellites_visible", 0)) < 6:
-            ok = False
-        gap = self.gps_last_s is not None and t_s - self.gps_last_s > self.GPS_GAP_S
-        self.gps_last_s = t_s
-        if not ok:
-            self.gps_steady_since_s = None
-            self.gps_using = False  # a 2-D (or failing) fix is not used
-            return
-        if self.gps_steady_since_s is None or (gap and not self.gps_using):
-            self.gps_steady_since_s = t_s
-        if not self.gps_using and t_s - self.gps_steady_since_s >= self.gps_accept_delay_s:
-            self.gps_using = True
-            if self.gps_accepted_at_s is None:
-                self.gps_accepted_at_s = t_s
-                log.info("fake EKF3: is using GPS (GPS_INPUT) at t=%.2f s", t_s)
-
-    def on_vision(self, t_s: float, fields: dict) -> None:
-        if self.vision_first_s is None:
-            self.vision_first_s = t_s
-        self.vision_last_s = t_s
-        if t_s - self.vision_first_s >= self.VISION_ACCEPT_S:
-            self.vision_fused_weights.append(1.0)  # whatever the covariance says
-
-    def step(self, t_s: float) -> None:
-        if self.gps_using and (self.gps_last_s is None or t_s - self.gps_last_s > self.GPS_TIMEOUT_S):
-            self.gps_using = False
-            self.gps_steady_since_s = None
-
-    def vision_using(self, t_s: float) -> bool:
-        return self.vision_first_s is not None and t_s - self.vision_first_s >= self.VISION_ACCEPT_S \
-            and t_s - self.vision_last_s <= self.VISION_STOP_S
-
-    def using_external(self, t_s: float) -> bool:
-        return self.gps_using or self.vision_using(t_s)
-
-
 class FakeAutopilot:
     """Fake ArduCopter + gimbal manager on UDP ``bind`` (host, port; port 0 = any free port).
 
@@ -418,6 +341,7 @@ class FakeAutopilot:
         """AP_RTC: UTC (µs) minus the simulated time (µs); None = unset (SYSTEM_TIME.time_unix_usec 0)."""
         self.rtc_source: str | None = None  # "receiver" or "gps_input"
         self.ekf = EkfSources(gps_accept_delay_s)  # what the EKF would use of our feed (measured rules)
+        self.gps = MavlinkGps((GPS_TYPE_MAV, 1) if gps1 == "gps_input" else (1, 0))  # GPS1_TYPE, GPS2_TYPE
         self.gimbal = GimbalModel(rate_timeout_s=gimbal_rate_timeout_s)
         self.manager = GimbalManager(self.gimbal, gimbal_report, gimbal_device_compid)
         self.gimbal_report = gimbal_report
@@ -643,7 +567,7 @@ class FakeAutopilot:
             fields = m.to_dict()
             self.received[mtype].append({"t_s": self.t_s, "src": (m.get_srcSystem(), m.get_srcComponent()), **fields})
             if mtype == "GPS_INPUT":
-                if self.gps1 == "gps_input" and int(m.gps_id) == 0:
+                if self.gps.take(self.t_s, fields):
                     self.gps_input_last = (self.t_s, fields)
                     self.ekf.on_gps_input(self.t_s, fields)
                     if int(m.fix_type) >= 3 and int(m.time_week) > 0:
@@ -738,27 +662,12 @@ class FakeAutopilot:
         else:
             self._ack(m, UNSUP, addr)
 
-    GPS_TIMEOUT_S = 4.0
-    """ArduPilot's GPS driver timeout: no GPS_INPUT this long -> the instance reports NO_GPS."""
+    GPS_TIMEOUT_S = MavlinkGps.TIMEOUT_S
+    """ArduPilot's GPS driver timeout: no GPS_INPUT this long -> the instance reports NO_FIX."""
 
     def gps_echo(self):
         """GPS_RAW_INT of a MAVLink GPS (GPS1_TYPE 14): the last GPS_INPUT, as ArduPilot reports it."""
-        t_us = telemetry.time_usec(self.t_s)
-        last = self.gps_input_last
-        if last is None or self.t_s - last[0] > self.GPS_TIMEOUT_S:
-            return mavlink.MAVLink_gps_raw_int_message(t_us, 0, 0, 0, 0, 65535, 65535, 0, 0, 0, 0, 0, 0, 0, 0, 0)
-        g = last[1]
-        ign = int(g["ignore_flags"])
-        gs = math.hypot(g["vn"], g["ve"]) if not ign & 8 else 0.0
-        cog = int(round(math.degrees(math.atan2(g["ve"], g["vn"])) * 100)) % 36000 if gs > 0.2 else 0
-        eph = 65535 if ign & 2 else min(int(round(g["hdop"] * 100)), 65535)
-        epv = 65535 if ign & 4 else min(int(round(g["vdop"] * 100)), 65535)
-        return mavlink.MAVLink_gps_raw_int_message(
-            t_us, int(g["fix_type"]), int(g["lat"]), int(g["lon"]), 0 if ign & 1 else int(round(g["alt"] * 1000)),
-            eph, epv, min(int(round(gs * 100)), 65535), cog, int(g["satellites_visible"]), 0,
-            0 if ign & 64 else int(round(g["horiz_accuracy"] * 1000)),
-            0 if ign & 128 else int(round(g["vert_accuracy"] * 1000)),
-            0 if ign & 32 else int(round(g["speed_accuracy"] * 1000)), 0, int(g["yaw"]))
+        return self.gps.gps_raw_int(self.t_s, telemetry.time_usec(self.t_s))
 
     def _gps_receiver(self, s: VehicleState, instance: int):
         """The simulated receiver's report as GPS_RAW_INT (instance 1) or GPS2_RAW (instance 2)."""
@@ -807,9 +716,10 @@ class FakeAutopilot:
 
     def ekf_flags(self, t_s: float) -> int:
         """EKF_STATUS_REPORT flags: 831 while the EKF has an absolute position (the simulated
-        receiver with a fix, or our feed once :class:`EkfSources` says it is used), else 167."""
+        receiver with a fix, or our feed once :class:`EkfSources` says it is used), else 167 (37
+        once it lost our feed)."""
         receiver_ok = self._gps_receiver(self.state(t_s), 1).fix_type >= 3
-        return EkfSources.FLAGS_USING if receiver_ok or self.ekf.using_external(t_s) else EkfSources.FLAGS_NOT_USING
+        return self.ekf.flags(t_s, other_position=receiver_ok)
 
     @property
     def mnt1_type(self) -> int:

@@ -109,7 +109,7 @@ def test_discovery_streams_and_telemetry_match_truth(link, sim):
     assert ds.current_distance == pytest.approx(truth.uav_pos_enu[k, 2] * 100, abs=2)
     # the receiver is GPS2 (GPS1 takes GPS_INPUT): 3-D fix, then fix_type 0 in the GPS-denied window
     assert {m.fix_type for m in of(msgs, "GPS2_RAW")} == {3}
-    assert {m.fix_type for m in of(msgs, "GPS_RAW_INT")} == {0}  # no GPS_INPUT yet: NO_GPS
+    assert {m.fix_type for m in of(msgs, "GPS_RAW_INT")} == {1}  # no GPS_INPUT yet: NO_FIX, as ArduPilot 4.7
     msgs = run(ap, client, 5.5)
     fixes = {m.fix_type for m in of(msgs, "GPS2_RAW") if 5.0 <= m.time_usec * 1e-6 - 60.0 < 8.0}
     assert fixes == {0}
@@ -245,7 +245,7 @@ def _gps_input(client, lat_degE7: int, lon_degE7: int, gps_id: int = 0) -> None:
 def test_gps_input_is_echoed_in_gps_raw_int_as_ardupilot_does(link):
     """ArduPilot 4.7 SITL with GPS1_TYPE = 14 reports exactly what GPS_INPUT said in GPS_RAW_INT
     (../shared/docs/MAVLINK.md); a GPS_INPUT for another instance is dropped; 4 s without one:
-    NO_GPS. The receiver stays in GPS2_RAW."""
+    NO_FIX (fix_type 1, lat 0: the rules probe, sitl/firmware_rules.py). The receiver stays in GPS2_RAW."""
     ap, client = link
     run(ap, client, 0.3)
     _gps_input(client, -353632620, 1491652370)
@@ -260,7 +260,7 @@ def test_gps_input_is_echoed_in_gps_raw_int_as_ardupilot_does(link):
     msgs = run(ap, client, 0.5)
     assert of(msgs, "GPS_RAW_INT")[-1].lat == -353632620 and ap.gps_input_dropped == 1
     msgs = run(ap, client, 4.0)
-    assert of(msgs, "GPS_RAW_INT")[-1].fix_type == 0
+    assert (of(msgs, "GPS_RAW_INT")[-1].fix_type, of(msgs, "GPS_RAW_INT")[-1].lat) == (1, 0)
 
 
 def test_gps_wiring_without_a_mavlink_gps(sim):

@@ -1,7 +1,11 @@
-"""Issue #21 item 5: what the real firmware does, in our fake autopilot (sitl/fake_autopilot.py).
-Each test names the ArduPilot 4.7 SITL measurement it reproduces and where it is written down:
-``../shared/tools/ardupilot-sitl/README.md`` ("SITL README"), ``../shared/docs/MAVLINK.md``
-("MAVLINK.md") or ``sitl/README.md`` (the ArduRover runs of ``scenefix-sitl ardupilot``)."""
+"""Issue #21 item 5: what the real firmware does, in our fake autopilots (sitl/fake_autopilot.py,
+sitl/fake_rover.py, their shared rules in sitl/firmware_rules.py). Each test names the ArduPilot 4.7
+SITL measurement it reproduces and where it is written down: ``sitl/firmware_rules.py`` (the
+GPS_INPUT probes of ``sitl.ardupilot.run_gps_input_probe``, recorded in
+``tests/data/ardupilot47_gps_input_*.tlog.gz``; tests/test_fake_firmware_vs_sitl.py compares the
+fakes with those recordings message by message), ``../shared/tools/ardupilot-sitl/README.md``
+("SITL README"), ``../shared/docs/MAVLINK.md`` ("MAVLINK.md") or ``sitl/README.md`` (the ArduRover
+runs of ``scenefix-sitl ardupilot``)."""
 
 from __future__ import annotations
 
@@ -28,8 +32,9 @@ def _stream(ekf, t0, t1, rate_hz=10.0, **kw):
 
 def test_gps_input_is_used_only_after_a_steady_3d_fix_of_the_acceptance_delay():
     """sitl/README.md: "From our first fix_type 3 the EKF takes 10 s (its GPS-alignment delay)
-    once its biases are learned" (30 s pre-roll); SITL README / MAVLINK.md: an ideal stream from a
-    cold boot was used after ~31 s (flags 167 -> 831)."""
+    once its biases are learned" (30 s pre-roll); the rules probe: used 10.04-10.06 s after the first
+    good message (flags 167 -> 831); the cold-boot probe: a good stream from boot, origin set at
+    15.0 s, used only at 43.0 s (the gyro biases)."""
     ekf = EkfSources()  # 10 s: the pre-rolled firmware
     _stream(ekf, 0.0, 9.8)
     assert not ekf.gps_using and not ekf.using_external(9.8)
@@ -41,12 +46,20 @@ def test_gps_input_is_used_only_after_a_steady_3d_fix_of_the_acceptance_delay():
     _stream(cold, 30.0, 32.0)
     assert cold.gps_using and abs(cold.gps_accepted_at_s - 31.0) < 0.11
     assert EkfSources.FLAGS_NOT_USING == 167 and EkfSources.FLAGS_USING == 831
+    boot = EkfSources(booted_at_s=0.0)  # the firmware just booted: origin at 15 s, used at 43 s
+    _stream(boot, 2.9, 42.9)
+    assert abs(boot.origin_set_at_s - 14.9) < 0.11 and not boot.gps_using and boot.flags(42.9) == 167
+    _stream(boot, 42.9, 43.5)
+    assert abs(boot.gps_accepted_at_s - 43.0) < 0.11 and boot.flags(43.5) == 831
+    assert boot.flags(3.0) == 1024 and boot.flags(6.0) == 0
 
 
 def test_2d_fixes_are_ignored_and_restart_the_count():
     """SITL README / MAVLINK.md: "A stream of fix_type 2 is never used, whatever its rate and
     accuracy; short 3-D windows (~10 s) are not enough" (issue #21: 0 of 972 at fix_type 3, never
-    accepted; two 3-D windows of 10.5 s and 10.8 s, not taken)."""
+    accepted; two 3-D windows of 10.5 s and 10.8 s, not taken). Once used (the rules probe): a 2-D
+    fix for 5 s keeps the use, for 10 s ends it 7.0-7.1 s after the last 3-D fix (flags 831 -> 37),
+    and the next 3-D fix is used again at once."""
     ekf = EkfSources()
     _stream(ekf, 0.0, 60.0, fix=2)
     assert not ekf.gps_using and ekf.gps_ignored_2d == 600
@@ -56,33 +69,46 @@ def test_2d_fixes_are_ignored_and_restart_the_count():
         _stream(ekf, 20.0 * w, 20.0 * w + 10.8)
         _stream(ekf, 20.0 * w + 10.8, 20.0 * w + 20.0, fix=2)
     assert ekf.gps_accepted_at_s is None
-    # once used, a 2-D fix stops the use
+    # once used, 5 s of 2-D fixes keep it; 10 s end it 7 s after the last 3-D fix; a 3-D fix brings it back
     ekf = EkfSources()
     _stream(ekf, 0.0, 12.0)
     assert ekf.gps_using
-    _stream(ekf, 12.0, 13.0, fix=2)
-    assert not ekf.gps_using
+    _stream(ekf, 12.0, 17.0, fix=2)
+    assert ekf.gps_using and ekf.flags(17.0) == 831
+    _stream(ekf, 17.0, 20.0)
+    _stream(ekf, 20.0, 30.0, fix=2)
+    assert not ekf.gps_using and abs(ekf.gps_lost_at_s - (19.9 + 7.0)) < 0.11 and ekf.flags(30.0) == 37
+    _stream(ekf, 30.0, 30.1)
+    assert ekf.gps_using and ekf.flags(30.0) == 831
 
 
 def test_alignment_checks_refuse_a_dishonest_or_weak_stream():
     """MAVLINK.md: "a stream with horiz_accuracy = 20 m showed up in GPS_RAW_INT and even in
     GLOBAL_POSITION_INT, but the EKF never used it" (EKF3 checks: accuracy <= 5 m, HDOP <= 2.5,
-    >= 6 satellites)."""
-    for kw in ({"hacc": 20.0}, {"hdop": 8.7}, {"sats": 4}):
+    >= 6 satellites); the rules probe: 14 s each of horiz_accuracy 20 m, hdop 3.0, 4 satellites,
+    never used; but once used, 10 s at horiz_accuracy 20 m keep it (the checks are for the start)."""
+    for kw in ({"hacc": 20.0}, {"hdop": 3.0}, {"sats": 4}):
         ekf = EkfSources()
         _stream(ekf, 0.0, 40.0, **kw)
         assert not ekf.gps_using, kw
+    ekf = EkfSources()
+    _stream(ekf, 0.0, 12.0)
+    _stream(ekf, 12.0, 22.0, hacc=20.0)
+    assert ekf.gps_using
 
 
-def test_a_gap_of_the_driver_timeout_stops_the_use():
-    """MAVLINK.md / the fake's GPS_RAW_INT echo: no GPS_INPUT for 4 s -> the instance reports
-    NO_GPS; the EKF then has no GPS."""
+def test_a_gap_stops_the_use_7_s_after_the_last_fix():
+    """The rules probe, 10 s of nothing once used: GPS_RAW_INT NO_FIX 4.0-4.2 s after the last
+    GPS_INPUT (the driver's timeout), EKF_STATUS_REPORT 831 -> 37 7.1 s after it; back at the first
+    message."""
     ekf = EkfSources()
     _stream(ekf, 0.0, 12.0)
     assert ekf.gps_using
     ekf.step(15.0)
     assert ekf.gps_using
-    ekf.step(16.2)
+    ekf.step(11.9 + 6.9)
+    assert ekf.gps_using
+    ekf.step(11.9 + 7.1)
     assert not ekf.gps_using
 
 
