@@ -316,9 +316,9 @@ class CompanionLoop:
         est = self.solver.target_estimate(now_s)
         if est is None:
             return
-        lat, lon, alt, cov, vel, dist = est
+        lat, lon, alt, cov, vel, dist, cov_vel = est
         coasting = self.solver.relative.t_look_s is not None and now_s - self.solver.relative.t_look_s > 0.5
-        fields = camera_tracking_geo_status_fields(lat, lon, alt, cov, vel, dist, coasting)
+        fields = camera_tracking_geo_status_fields(lat, lon, alt, cov, vel, dist, coasting, cov_vel)
         if not all(math.isfinite(v) for v in fields.values() if isinstance(v, float)):
             log.error("CAMERA_TRACKING_GEO_STATUS with a non-finite field not sent")
             return

@@ -5,9 +5,9 @@ between looks, and the UAV's INS EKF.
   ``ground_positions_uav`` (the ground unit's scene fix, received as FOLLOW_TARGET, positions the
   UAV). Switches only after the condition held for the configured time; every switch is logged
   with its reason.
-- :class:`RelativeFilter`: r = p_target - p_UAV (NED, m) and its rate; predicted between looks
-  with the relative acceleration (Eq. 17-18: the ground unit's FOLLOW_TARGET acceleration minus
-  the UAV IMU's, both in NED) and corrected by each Eq. 16 look.
+- :class:`shared.relative_filter.RelativeFilter` (Eq. 17-18, gated looks): r = p_target - p_UAV
+  (NED, m) and its rate, predicted between looks with the relative acceleration (the ground unit's
+  FOLLOW_TARGET acceleration minus the UAV IMU's, both in NED) and corrected by each Eq. 16 look.
 - :class:`PositionSolver`: Eq. 16 fixes through :mod:`shared.cross_fix` (height from one stated
   datum, freshness checked, horizon refused), the UAV's :class:`~shared.ins_ekf.PlanarInsEkf`
   (IMU prediction, fixes as updates) and the estimates the output stage sends; and the aerial-sign
@@ -40,6 +40,7 @@ from shared.cross_fix import (
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_from_geodetic
 from shared.health import FixHealthPolicy
 from shared.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
+from shared.relative_filter import RelativeFilter
 from shared.rotations import R_ned_from_body_euler
 
 log = logging.getLogger(__name__)
@@ -87,101 +88,6 @@ class RoleSelector:
             self.switches += 1
             self._since = None
         return self.role
-
-
-class RelativeFilter:
-    """Constant-acceleration-input Kalman filter of r = p_target - p_UAV and dr/dt (NED)."""
-
-    def __init__(self, accel_noise_mps2_rthz: float = 0.5, target_accel_noise_mps2_rthz: float = 1.0) -> None:
-        self.q = accel_noise_mps2_rthz ** 2
-        self.q_target = target_accel_noise_mps2_rthz ** 2
-        """Added while the ground unit's acceleration is not known (FOLLOW_TARGET without it): the
-        target then manoeuvres unseen between looks, and a filter that assumes it does not lags
-        it by metres with a covariance of decimetres."""
-        self.x: np.ndarray | None = None
-        self.P = np.eye(6)
-        self.t_s: float | None = None
-        self.t_look_s: float | None = None
-        self.n_looks = 0
-        """Looks fused since the filter started; it is :attr:`confirmed` from the second, which must
-        agree with the first (else the filter restarts from the second): never one look alone."""
-        self.restarts = 0
-
-    CONFIRM_CHI2_3DOF = 11.34  # 99 %
-
-    @property
-    def confirmed(self) -> bool:
-        return self.n_looks >= 2
-
-    def predict(self, t_s: float, accel_rel_ned_mps2=None, target_accel_known: bool = True) -> None:
-        """Eq. 17-18: integrate the relative acceleration from the last time to ``t_s``;
-        ``target_accel_known`` False: it holds the UAV's part only (more process noise)."""
-        if self.x is None or self.t_s is None or t_s <= self.t_s:
-            return
-        dt = t_s - self.t_s
-        a = np.zeros(3) if accel_rel_ned_mps2 is None else np.asarray(accel_rel_ned_mps2, float)
-        q = self.q if target_accel_known and accel_rel_ned_mps2 is not None else self.q + self.q_target
-        if not np.all(np.isfinite(a)):
-            a = np.zeros(3)
-            q = self.q + self.q_target
-        F = np.eye(6)
-        F[:3, 3:] = np.eye(3) * dt
-        self.x = F @ self.x + np.concatenate([0.5 * a * dt * dt, a * dt])
-        # white acceleration noise of PSD q ((m/s^2)^2/Hz): the same covariance growth whatever the
-        # IMU rate that drives the steps
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = np.eye(3) * q * dt ** 3 / 3.0
-        Q[:3, 3:] = Q[3:, :3] = np.eye(3) * q * dt ** 2 / 2.0
-        Q[3:, 3:] = np.eye(3) * q * dt
-        self.P = F @ self.P @ F.T + Q
-        self.t_s = t_s
-
-    def look(self, t_s: float, r_ned_m, cov_ne_m2, sigma_down_m: float = 0.5) -> None:
-        """An Eq. 16 look: r measured with its NE covariance."""
-        r = np.asarray(r_ned_m, float)
-        R = np.zeros((3, 3))
-        R[:2, :2] = cov_ne_m2
-        R[2, 2] = sigma_down_m ** 2
-        if self.x is None:
-            self._start(t_s, r, R)
-            return
-        self.predict(t_s)
-        H = np.hstack([np.eye(3), np.zeros((3, 3))])
-        back_s = self.t_s - t_s
-        if back_s > 0.0:
-            # The look is older than the state (the IMU moved the filter on while the frame was
-            # processed): compare it with the state retrodicted to the frame's time,
-            # r(t_look) = r - dr/dt * back_s, and add the process noise of that interval to R.
-            # Fusing it as if current would leave the estimate behind by the vision latency times
-            # the relative speed, with a covariance that does not know it.
-            H = np.hstack([np.eye(3), -np.eye(3) * back_s])
-            R = R + np.eye(3) * self.q * back_s ** 3 / 3.0
-        S = H @ self.P @ H.T + R
-        innovation = r - H @ self.x
-        if self.n_looks == 1 and float(innovation @ np.linalg.solve(S, innovation)) > self.CONFIRM_CHI2_3DOF:
-            # the first look is not confirmed by the second: start again from the second
-            self.restarts += 1
-            log.info("relative filter: the second look disagrees with the first (%.1f m): restarted from it",
-                     float(np.linalg.norm(innovation)))
-            self._start(t_s, r, R)
-            return
-        K = self.P @ H.T @ np.linalg.inv(S)
-        self.x = self.x + K @ innovation
-        self.P = (np.eye(6) - K @ H) @ self.P
-        self.t_look_s = t_s
-        self.n_looks += 1
-
-    def _start(self, t_s: float, r: np.ndarray, R: np.ndarray) -> None:
-        self.x = np.concatenate([r, np.zeros(3)])
-        self.P = np.diag([*np.diag(R), 4.0, 4.0, 1.0])
-        self.t_s = self.t_look_s = t_s
-        self.n_looks = 1
-
-    def relative_ned_m(self) -> np.ndarray | None:
-        return None if self.x is None else self.x[:3].copy()
-
-    def relative_velocity_ned_mps(self) -> np.ndarray | None:
-        return None if self.x is None else self.x[3:].copy()
 
 
 @dataclass(frozen=True)
@@ -706,7 +612,7 @@ class PositionSolver:
 
     # --- outputs ---------------------------------------------------------------------------
     def target_estimate(self, now_s: float):
-        """(lat, lon, alt, cov_ne, vel_ned, range) of the ground vehicle now: the UAV's own position
+        """(lat, lon, alt, cov_ne, vel_ned, range, cov_vel_ne) of the ground vehicle now: the UAV's own position
         plus the relative vector propagated since the last look (Eq. 17-18); None when too old."""
         self.flush_imu()
         r = self.relative.relative_ned_m()
@@ -722,7 +628,8 @@ class PositionSolver:
         p_t = p_uav + r
         lat, lon, alt = geodetic_from_ned(p_t, self.origin)
         v = np.asarray(gp.vel_ned_mps) + self.relative.relative_velocity_ned_mps()
-        return float(lat), float(lon), float(alt), self.relative.P[:2, :2].copy(), v, float(np.linalg.norm(r))
+        return (float(lat), float(lon), float(alt), self.relative.P[:2, :2].copy(), v, float(np.linalg.norm(r)),
+                self.relative.P[3:5, 3:5].copy())
 
     def uav_estimate(self, now_s: float, t_unix_s: float, health_policy) -> PositionEstimate | None:
         """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix;

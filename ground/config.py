@@ -336,6 +336,9 @@ class PartnerConfig:
     and UAV position error in consecutive looks, smoothed by the UAV's relative filter): each fix is
     fused with its covariance times (this / the time since the previous one). Measured on the street
     scenario (seed 0): the fixes' error autocorrelation 0.94 at 5 s, 0.75 at 10 s. 0 = white."""
+    uav_velocity_correlation_s: float = 0.5
+    """The same for the cross fixes' velocity (their vel_acc: the UAV's relative filter's): its errors
+    decorrelate faster (measured on the street scenario: autocorrelation 0.73 at 0.2 s, 0.23 at 0.6 s)."""
     signing_key_file: str = ""
     """MAVLink 2 signing on the vehicle-to-vehicle link (the same key file on both vehicles, 0600):
     unsigned, wrongly signed and replayed messages are then dropped and counted."""
@@ -346,8 +349,10 @@ class PartnerConfig:
             raise ValueError("uav_sysid must be 1..255")
         if not 10.0 <= self.follow_target_rate_hz <= 50.0:
             raise ValueError("follow_target_rate_hz must be 10..50 (the UAV needs our acceleration at >= 10 Hz)")
-        if not (math.isfinite(self.uav_fix_correlation_s) and 0.0 <= self.uav_fix_correlation_s <= 120.0):
-            raise ValueError("uav_fix_correlation_s must be 0..120 s (0 = white errors)")
+        for name in ("uav_fix_correlation_s", "uav_velocity_correlation_s"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and 0.0 <= v <= 120.0):
+                raise ValueError(f"{name} must be 0..120 s (0 = white errors), got {v}")
         require_positive(uav_fix_min_interval_s=self.uav_fix_min_interval_s,
                   uav_fix_min_sigma_m=self.uav_fix_min_sigma_m, uav_fix_max_sigma_m=self.uav_fix_max_sigma_m)
 

@@ -187,6 +187,7 @@ class GroundEstimator:
         self._since_nhc = 0.0
         self._speed_stream = CorrelatedStream(e.odometry_correlation_s)
         self._uav_stream = CorrelatedStream(cfg.partner.uav_fix_correlation_s)
+        self._uav_vel_stream = CorrelatedStream(cfg.partner.uav_velocity_correlation_s)
         self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
         self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
         self._after_blind = False  # blind (no IMU) for seconds: heading and position in doubt
@@ -762,7 +763,9 @@ class GroundEstimator:
                 self._event(f"heading lost (sigma > {math.degrees(COURSE_RESET_SIGMA_YAW_RAD):.0f} deg): taken from "
                             f"the UAV-measured course, {math.degrees(yaw) % 360:.1f} deg (sigma "
                             f"{math.degrees(s_yaw):.1f})")
-            r = self.ekf.update_velocity(fix.vel_ne_mps, np.eye(2) * sv ** 2)
+            # consecutive velocities share their error too (PartnerConfig.uav_velocity_correlation_s)
+            k = self._uav_vel_stream.variance_factor(now_s)
+            r = self.ekf.update_velocity(fix.vel_ne_mps, np.eye(2) * sv ** 2 * k)
             self.counts["uav_velocity_accepted" if r.accepted else "uav_velocity_rejected"] += 1
             if r.accepted and not self.confirmed and speed >= MIN_CONFIRM_SPEED_MPS:
                 if not imu_live or self.ekf.sigma_yaw_rad > MAX_SIGMA_YAW_RAD:

@@ -193,49 +193,6 @@ def accel_ned_from_imu(specific_force_body_mps2, R_ned_from_body) -> np.ndarray:
     return np.einsum("...ij,...j->...i", R, f) + G_NED_MPS2
 
 
-def _cumtrapz(t_s: np.ndarray, y: np.ndarray) -> np.ndarray:
-    dt = np.diff(t_s)
-    inc = 0.5 * (y[1:] + y[:-1]) * (dt[:, None] if y.ndim > 1 else dt)
-    return np.concatenate([np.zeros_like(y[:1]), np.cumsum(inc, axis=0)], axis=0)
-
-
-def _check_times(t_s) -> np.ndarray:
-    t = np.asarray(t_s, dtype=float)
-    if t.ndim != 1 or t.size < 2:
-        raise ValueError(f"t_s must be a 1-D array of at least 2 samples, got shape {t.shape}")
-    require_finite(t_s=t)
-    if np.any(np.diff(t) <= 0):
-        raise ValueError("t_s must be strictly increasing")
-    return t
-
-
-def propagate_relative_position(r0_ned_m, v_rel0_ned_mps, t_s, accel_rel_ned_mps2) -> tuple[np.ndarray,
-                                                                                            np.ndarray]:
-    """Eq. 18, implemented as intended: propagate r = p_target - p_UAV from the last look.
-
-    Args:
-        r0_ned_m: relative position at the look time t_s[0] (Eq. 16), NED, m.
-        v_rel0_ned_mps: relative velocity v_target - v_UAV at t_s[0], NED, m/s.
-        t_s: (N,) sample times, s, strictly increasing, t_s[0] = look time.
-        accel_rel_ned_mps2: (N, 3) relative acceleration a_target - a_UAV in NED (m/s^2), i.e.
-            both IMUs' specific forces rotated to the world frame (gravity cancels).
-
-    Returns ``(r_ned_m, v_rel_ned_mps)``, each (N, 3): ``v = v0 + dv`` (Eq. 17's dv) and
-    ``r = r0 + integral(v) dt`` (trapezoidal). The printed Eq. 18 multiplies a speed by
-    [sin dtheta_y, cos dtheta_y] of a *relative* angle change; the physical content is this
-    double integral of the world-frame relative acceleration.
-    """
-    t = _check_times(t_s)
-    r0 = as_vector("r0_ned_m", r0_ned_m, 3)
-    v0 = as_vector("v_rel0_ned_mps", v_rel0_ned_mps, 3)
-    a = as_vector("accel_rel_ned_mps2", accel_rel_ned_mps2, 3)
-    if a.shape != (t.size, 3):
-        raise ValueError(f"accel_rel_ned_mps2 must have shape ({t.size}, 3), got {a.shape}")
-    v = v0 + _cumtrapz(t, a)
-    r = r0 + _cumtrapz(t, v)
-    return r, v
-
-
 # --- Sensitivity of Eq. 16 -------------------------------------------------------------------
 
 @dataclass(frozen=True)

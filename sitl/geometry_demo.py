@@ -24,12 +24,12 @@ from shared.conversion import (
     eq16_sensitivity_table,
     ground_point_from_pixel,
     height_above_ground_m,
-    propagate_relative_position,
     relative_position_ned_from_look,
     target_geodetic_from_uav,
     uav_geodetic_from_target,
 )
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.relative_filter import propagate_relative_position
 from shared.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
 from shared.scene_geometry import camera_position_from_landmark, camera_position_quadrant_table
 

@@ -14,12 +14,13 @@ from companion.control_loop import Periodic
 from companion.inputs import VehicleInputs
 from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed, all_finite, camera_tracking_geo_status_fields
-from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND, PositionSolver, RelativeFilter, RoleSelector
+from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND, PositionSolver, RoleSelector
 from companion.tracking_task import Look, TargetTracker
 from shared.autopilot_feed import PositionEstimate
 from shared.camera import CameraIntrinsics
 from shared.cross_fix import CrossFixNoise
 from shared.link import SimClock
+from shared.relative_filter import RelativeFilter
 from shared.rotations import R_ned_from_body_euler
 from shared.tracking import PiGains
 
@@ -233,6 +234,11 @@ def test_output_never_sends_nan():
         PositionEstimate(1.8e9, 1, 32.06, NAN, 60.0, (1.0, 2.0, -50.0), np.eye(3))
     f = camera_tracking_geo_status_fields(32.06, 118.79, 60.0, np.eye(2), (1.0, 0.0, 0.0), 10.0, False)
     assert all_finite(f) and f["lat"] == 320600000 and f["tracking_status"] == 1
+    assert f["vel_acc"] == 1.0  # no velocity covariance given: the old constant
+    # with the relative filter's velocity covariance: its DRMS with the UAV's own 0.2 m/s per axis
+    f = camera_tracking_geo_status_fields(32.06, 118.79, 60.0, np.eye(2), (1.0, 0.0, 0.0), 10.0, False,
+                                          np.diag([0.09, 0.16]))
+    assert f["vel_acc"] == pytest.approx(math.sqrt(0.09 + 0.16 + 2 * 0.2 ** 2))
 
 
 def test_periodic_has_no_drift():
@@ -282,3 +288,22 @@ def test_odometry_mode_sends_frame_20_12_and_falls_back_without_velocity():
     assert [n for n, _ in sent] == ["SET_GPS_GLOBAL_ORIGIN", "ODOMETRY", "VISION_POSITION_ESTIMATE"]
     odo = sent[1][1]
     assert (odo["frame_id"], odo["child_frame_id"]) == (20, 12) and odo["vx"] == pytest.approx(1.0)
+
+
+def test_relative_filter_gates_a_wild_look_and_restarts_on_a_consistent_run():
+    """Issue #20: the relative filter fused every Eq. 16 look, a wrong detection 20 m away too.
+    Confirmed, a look beyond the 99.9 % gate is refused; three in a row that agree with each other
+    mean the filter is the one that is wrong: it restarts on them."""
+    f = RelativeFilter()
+    for k in range(10):
+        assert f.look(k * 0.2, [10.0, 0.0, 50.0], np.eye(2) * 0.25) is True
+    assert f.confirmed
+    assert f.look(2.0, [30.0, 0.0, 50.0], np.eye(2) * 0.25) is False  # a false detection
+    assert f.refused == 1 and f.relative_ned_m()[0] == pytest.approx(10.0, abs=0.1)
+    assert f.look(2.2, [10.0, 0.0, 50.0], np.eye(2) * 0.25) is True  # back on the target
+    # the target really is elsewhere (the filter was wrong): three agreeing refusals, then a restart
+    restarts = f.restarts
+    for k in range(3):
+        f.look(2.4 + 0.2 * k, [25.0, 5.0, 50.0], np.eye(2) * 0.25)
+    assert f.restarts == restarts + 1 and f.relative_ned_m()[:2] == pytest.approx([25.0, 5.0], abs=1e-9)
+    assert f.look(3.2, [25.0, 5.0, 50.0], np.eye(2) * 0.25) is True

@@ -19,7 +19,6 @@ from shared.conversion import (
     ground_point_from_pixel,
     height_above_ground_m,
     horizontal_range_m,
-    propagate_relative_position,
     ray_ground_intersection_ned,
     relative_position_ned_from_look,
     target_geodetic_from_uav,
@@ -28,6 +27,7 @@ from shared.conversion import (
     uav_ne_from_target,
 )
 from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.relative_filter import propagate_relative_position
 from shared.rotations import R_ned_from_body_euler
 
 UAV_CAM = CameraIntrinsics.from_hfov(1280, 720, math.radians(70))

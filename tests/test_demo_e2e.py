@@ -61,6 +61,13 @@ def test_demo_accuracy_and_conformance(demo_dir):
     # a 3D fix only once a start is confirmed by an independent photo or the UAV (a clean clone measured 0.65)
     assert res["ground"]["fix_share"] >= 0.5
     assert res["thresholds_broken"] == []
+    # honest (issue #20): what each autopilot is told about the accuracy holds against the truth
+    # (before: ground median error / horiz_accuracy 1.52 with 34.7 % beyond 2x, UAV 1.60 / 11 % on
+    # the 120 s run; a consistent 2-D estimator: 0.83 and 2 %)
+    for v in VEHICLES:
+        assert res[v]["n_accuracy"] >= 20, res[v]
+        assert res[v]["error_over_accuracy_median"] <= 1.0, (v, res[v])
+        assert res[v]["beyond_2x_accuracy_share"] <= 0.05, (v, res[v])
     timeline = (demo_dir / "timeline.csv").read_text().splitlines()
     sources = {line.split(",")[2] for line in timeline[1:]}
     assert "other_vehicle" in sources  # the GPS-denied window: the ground positions the UAV
