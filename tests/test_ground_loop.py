@@ -186,6 +186,11 @@ def test_gps_input_fix_type_drops_while_the_camera_is_unplugged(scenario):
         ts, errs = run.errors_m()
         acc = np.array([m["horiz_accuracy"] for m in g])
         assert np.all(errs <= 1.5 * acc + 1.0)
+        # and as a whole: the 3-D fixes' error / claimed accuracy (issue #20)
+        ratio = accuracy_ratios(run)
+        print(f"error / horiz_accuracy with the camera unplugged: median {np.median(ratio):.2f}, "
+              f"beyond 2x {np.mean(ratio > 2.0):.1%}")
+        assert np.median(ratio) <= 1.0 and np.mean(ratio > 2.0) <= 0.05
     finally:
         run.close()
 
