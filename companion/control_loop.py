@@ -68,6 +68,7 @@ class CompanionLoop:
     def __init__(self, cfg, clock, autopilot_link, partner_link, inputs, link_task, gimbal, tracker, detector,
                  solver, roles, feed, gimbal_model=None) -> None:
         self.cfg = cfg
+        self._health_policy = cfg.output.health_policy  # shared.health.FixHealthPolicy, built once
         self.clock = clock
         self.ap = autopilot_link
         self.partner = partner_link
@@ -232,7 +233,7 @@ class CompanionLoop:
         if self.output.due(now) and role == GROUND_POSITIONS_UAV and self.cfg.output.mode != "none" \
                 and self.link_task.link_up:
             self.solver.propagated_uav_fix(now)  # Eq. 18 between looks (no-op right after a look)
-            est = self.solver.uav_estimate(now, self.utc.now_unix_s(now), self.cfg.output.health_policy)
+            est = self.solver.uav_estimate(now, self.utc.now_unix_s(now), self._health_policy)
             if est is not None:
                 self.feed.publish(est, self.solver.origin)
         if self.publish.due(now) and role == UAV_POSITIONS_GROUND:

@@ -185,6 +185,7 @@ class GroundEstimator:
         self.tilt_ready = False
         self._accel_level: np.ndarray = np.zeros(2)
         self._since_nhc = 0.0
+        self._health_policy = e.health_policy
         self._speed_stream = CorrelatedStream(e.odometry_correlation_s)
         self._uav_stream = CorrelatedStream(cfg.partner.uav_fix_correlation_s)
         self._uav_vel_stream = CorrelatedStream(cfg.partner.uav_velocity_correlation_s)
@@ -832,7 +833,7 @@ class GroundEstimator:
         hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
         fix_age = math.inf if self.last_fix_s is None else now_s - self.last_fix_s
         trusted = gap <= e.max_imu_gap_s and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and self.confirmed
-        health = e.health_policy.classify(hacc, fix_age, trusted)
+        health = self._health_policy.classify(hacc, fix_age, trusted)
         alt = self.cfg.vehicle.ground_alt_amsl_m
         down = 0.0 if alt is None else self.origin.alt_m - alt
         lat, lon, _ = geodetic_from_ned(np.array([pos[0], pos[1], down]), self.origin)
