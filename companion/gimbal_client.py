@@ -4,7 +4,8 @@ A state machine driven by the messages the autopilot sends and by ``tick`` (time
 clock), which emits MAVLink through an injected ``send(msg_name, fields)``:
 
     DISCOVERING --GIMBAL_MANAGER_INFORMATION--> CONFIGURING --ACK ACCEPTED--> MANAGER
-         | no answer after the retries                 | ACK DENIED/FAILED/UNSUPPORTED, or no ACK
+         | no answer after the retries, or            | ACK DENIED/FAILED/UNSUPPORTED, or no ACK
+         | refused and no answer within the time      |
          v                                             v
     MOUNT_FALLBACK  <----------------------------------+
 
@@ -64,6 +65,7 @@ class GimbalClient:
         self.events: list[str] = []
         self._tries = 0
         self._asked_at: float | None = None
+        self._refused: str | None = None  # a REQUEST_MESSAGE refused while discovering (maybe not ours)
         self._mount_target = [math.radians(-45.0), 0.0]  # pitch, yaw (vehicle frame), rad
         self._last_t: float | None = None
         self.in_control_confirmed = False
@@ -77,6 +79,7 @@ class GimbalClient:
     def _ask(self) -> None:
         self._tries += 1
         self._asked_at = self._now()
+        self._refused = None
         if self.mode is GimbalMode.DISCOVERING:
             fields = gc.request_message_command(*self.target, gc.MSG_GIMBAL_MANAGER_INFORMATION)
         else:
@@ -114,9 +117,14 @@ class GimbalClient:
         result = MAV_RESULT_NAMES.get(msg.result, str(msg.result))
         if msg.command == gc.MAV_CMD_REQUEST_MESSAGE and self.mode is GimbalMode.DISCOVERING and msg.result not in (
                 MAV_RESULT_ACCEPTED, 5):
-            # the ACK to *our* request for information (not to another request made on the link)
+            # A COMMAND_ACK does not say which message was requested: this one may answer another
+            # request on the link (gimbal.model = "auto" asks GIMBAL_DEVICE_INFORMATION at the same
+            # moment, and a servo mount refuses that one). ArduCopter 4.7 SITL, both asked back to
+            # back: ACK(280) ACCEPTED at 2.5 ms, ACK(283) FAILED at 3.3 ms, GIMBAL_MANAGER_INFORMATION
+            # at 5.0 ms (its answer is deferred to the next stream slot). So a refusal ends the
+            # discovery only if no GIMBAL_MANAGER_INFORMATION comes within the answer time (tick).
             if self._asked_at is not None:
-                self._switch(GimbalMode.MOUNT_FALLBACK, f"REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION) {result}")
+                self._refused = result
         elif msg.command == gc.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE and self.mode is GimbalMode.CONFIGURING:
             if msg.result == MAV_RESULT_ACCEPTED:
                 self._switch(GimbalMode.MANAGER, "DO_GIMBAL_MANAGER_CONFIGURE accepted")
@@ -142,6 +150,10 @@ class GimbalClient:
         if self.mode not in (GimbalMode.DISCOVERING, GimbalMode.CONFIGURING) or self._asked_at is None:
             return
         if self._now() - self._asked_at < self.answer_timeout_s:
+            return
+        if self.mode is GimbalMode.DISCOVERING and self._refused is not None:
+            self._switch(GimbalMode.MOUNT_FALLBACK, f"REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION) {self._refused}, "
+                                                    f"no GIMBAL_MANAGER_INFORMATION within {self.answer_timeout_s:g} s")
             return
         if self._tries < self.retries:
             self._ask()

@@ -105,3 +105,36 @@ def test_stop_sends_a_zero_rate_then_releases_primary_control():
     assert client.mode is GimbalMode.DISCOVERING
     client.stop()  # twice: nothing more
     assert len(sent) == n + 2
+
+
+def test_a_refusal_of_another_request_on_the_link_does_not_end_the_discovery():
+    """ArduCopter 4.7 SITL with its servo mount, REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION) and
+    REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION) sent back to back on serial 1 (as the companion does
+    with gimbal.model = "auto"): ACK(280) ACCEPTED at 2.5 ms, ACK(283) FAILED at 3.3 ms,
+    GIMBAL_MANAGER_INFORMATION at 5.0 ms. The FAILED ACK names no message: taken as the answer to
+    ours it sent the companion to DO_MOUNT_CONTROL on the real firmware (664 of them in the first
+    SITL copter run). A refusal with no information in the answer time still falls back."""
+    clock = SimClock()
+    client, sent = make_client(clock)
+    client.start()
+    client.handle(parse(AP.command_ack_encode(512, 0, 0, 0, 245, 191)))  # ours: ACCEPTED
+    clock.advance(0.0008)
+    client.handle(parse(AP.command_ack_encode(512, 4, 0, 0, 245, 191)))  # the GIMBAL_DEVICE_INFORMATION one
+    client.tick()
+    assert client.mode is GimbalMode.DISCOVERING
+    clock.advance(0.0017)
+    client.handle(parse(AP.gimbal_manager_information_encode(1000, 0, 1, -1.57, 0.35, -3.14, 3.14, -3.14, 3.14)))
+    assert client.mode is GimbalMode.CONFIGURING
+    client.handle(parse(AP.command_ack_encode(1001, 0, 0, 0, 245, 191)))
+    assert client.mode is GimbalMode.MANAGER, client.events
+    # an autopilot with no gimbal manager: refused, nothing else: mount control after the answer time
+    client, sent = make_client(clock)
+    client.start()
+    client.handle(parse(AP.command_ack_encode(512, 4, 0, 0, 245, 191)))
+    clock.advance(1.0)
+    client.tick()
+    assert client.mode is GimbalMode.DISCOVERING
+    clock.advance(0.6)
+    client.tick()
+    assert client.mode is GimbalMode.MOUNT_FALLBACK and "FAILED" in client.events[-1]
+    assert sum(1 for _, f in sent if f.get("command") == 512) == 1  # no retry after a refusal
