@@ -69,10 +69,15 @@ class GimbalClient:
         self._mount_target = [math.radians(-45.0), 0.0]  # pitch, yaw (vehicle frame), rad
         self._last_t: float | None = None
         self.in_control_confirmed = False
+        # a DO_GIMBAL_MANAGER_CONFIGURE went out and no ACK refused it: the autopilot may have given
+        # us primary control although its ACK has not been read yet (or was lost), so stop() releases
+        self._may_hold_control = False
+        self._stopped = False
 
     # --- protocol -------------------------------------------------------------------------------
     def start(self) -> None:
         """Begin discovery: MAV_CMD_REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION)."""
+        self._stopped = False
         self._switch(GimbalMode.DISCOVERING, "start")
         self._ask()
 
@@ -85,6 +90,7 @@ class GimbalClient:
         else:
             fields = gc.gimbal_manager_configure_command(*self.target, self.our_sysid, self.our_compid,
                                                          self.gimbal_device_id)
+            self._may_hold_control = True
         self._send("COMMAND_LONG", fields)
 
     def _switch(self, mode: GimbalMode, reason: str) -> None:
@@ -129,6 +135,7 @@ class GimbalClient:
             if msg.result == MAV_RESULT_ACCEPTED:
                 self._switch(GimbalMode.MANAGER, "DO_GIMBAL_MANAGER_CONFIGURE accepted")
             else:
+                self._may_hold_control = False
                 self._switch(GimbalMode.MOUNT_FALLBACK, f"DO_GIMBAL_MANAGER_CONFIGURE {result}: gimbal control "
                                                         "refused, using DO_MOUNT_CONTROL")
         elif msg.command == gc.MAV_CMD_DO_MOUNT_CONTROL and msg.result != MAV_RESULT_ACCEPTED:
@@ -195,8 +202,22 @@ class GimbalClient:
 
     def stop(self) -> None:
         """An explicit zero rate (do not rely on the autopilot's rate timeout), then release
-        primary control of the gimbal manager."""
+        primary control of the gimbal manager. Also when the request to take control is still
+        unanswered (a stop right after CONFIGURE went out: the autopilot may already have given it)
+        or never came; only a refused or never-sent request leaves nothing to release."""
         if self.mode is GimbalMode.MANAGER:
             self.command_rates(0.0, 0.0)
-            self._send("COMMAND_LONG", gc.release_gimbal_control_command(*self.target, self.gimbal_device_id))
-            self._switch(GimbalMode.DISCOVERING, "stopped: gimbal control released")
+            self._release("stopped: gimbal control released")
+        elif self._may_hold_control:
+            why = "its ACK not read yet" if self.mode is GimbalMode.CONFIGURING else "never refused"
+            self._release(f"stopped: gimbal control released (asked for with DO_GIMBAL_MANAGER_CONFIGURE, {why})")
+        elif not self._stopped:
+            text = f"gimbal: stopped in {self.mode.value}: gimbal control never taken, nothing to release"
+            log.info(text)
+            self.events.append(text)
+        self._stopped = True
+
+    def _release(self, reason: str) -> None:
+        self._send("COMMAND_LONG", gc.release_gimbal_control_command(*self.target, self.gimbal_device_id))
+        self._may_hold_control = False
+        self._switch(GimbalMode.DISCOVERING, reason)

@@ -15,6 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from companion.app import CompanionApp
 from companion.config import CompanionConfig
@@ -122,11 +123,9 @@ def test_cli_runs_the_process_from_a_config_file(truth_world, tmp_path):
     assert ap.primary_control == (0, 0)
 
 
-def test_sigterm_stops_the_process_cleanly_and_releases_the_gimbal(truth_world, tmp_path):
-    """``systemctl stop`` sends SIGTERM: the real process shuts down as on Ctrl-C (exit 0, the
-    gimbal's primary control handed back) instead of dying mid-loop."""
-    world, truth = truth_world
-    ap = FakeAutopilot(truth, world.origin)
+def _sigterm_once_the_gimbal_is_given(ap: FakeAutopilot, tmp_path: Path) -> tuple[int, str]:
+    """Start the real process against ``ap``, SIGTERM it once ``ap`` counts it as the gimbal's
+    primary control, wait for the release to reach ``ap``: (exit status, stderr)."""
     f = tmp_path / "uav.toml"
     f.write_text(f'[autopilot]\nconnection = "udpout:127.0.0.1:{ap.port}"\n[camera]\nsource = "none"\n')
     ap.start()
@@ -148,8 +147,40 @@ def test_sigterm_stops_the_process_cleanly_and_releases_the_gimbal(truth_world, 
             proc.kill()
             proc.communicate()
         ap.close()
-    assert proc.returncode == 0, err[-3000:]
+    return proc.returncode, err
+
+
+def test_sigterm_stops_the_process_cleanly_and_releases_the_gimbal(truth_world, tmp_path):
+    """``systemctl stop`` sends SIGTERM: the real process shuts down as on Ctrl-C (exit 0, the
+    gimbal's primary control handed back) instead of dying mid-loop. The SIGTERM may come before the
+    companion has read the autopilot's ACK (the next test makes that case certain)."""
+    world, truth = truth_world
+    ap = FakeAutopilot(truth, world.origin)
+    returncode, err = _sigterm_once_the_gimbal_is_given(ap, tmp_path)
+    assert returncode == 0, err[-3000:]
     assert "Traceback" not in err and "gimbal control released" in err
+    assert ap.primary_control == (0, 0)
+
+
+class AckWithholdingAutopilot(FakeAutopilot):
+    """Gives the gimbal on DO_GIMBAL_MANAGER_CONFIGURE but never ACKs the take: the companion is
+    still CONFIGURING when the autopilot already counts it as primary control (what a SIGTERM
+    between the ACK's sending and its reading meets; flaky before, deterministic here)."""
+
+    def _ack(self, m, result, addr):
+        if m.command == mavlink2.MAV_CMD_DO_GIMBAL_MANAGER_CONFIGURE and m.param1 == 1:
+            return
+        super()._ack(m, result, addr)
+
+
+def test_sigterm_before_the_gimbal_ack_was_read_still_releases_the_gimbal(truth_world, tmp_path):
+    world, truth = truth_world
+    ap = AckWithholdingAutopilot(truth, world.origin)
+    returncode, err = _sigterm_once_the_gimbal_is_given(ap, tmp_path)
+    assert returncode == 0, err[-3000:]
+    # still CONFIGURING (its ACK not read yet), or fallen back to DO_MOUNT_CONTROL after the retries:
+    # either way the request was never refused, so the companion releases what the autopilot gave it
+    assert "Traceback" not in err and "gimbal control released (asked for with DO_GIMBAL_MANAGER_CONFIGURE" in err
     assert ap.primary_control == (0, 0)
 
 

@@ -107,6 +107,57 @@ def test_stop_sends_a_zero_rate_then_releases_primary_control():
     assert len(sent) == n + 2
 
 
+def test_stop_before_the_configure_ack_still_releases_primary_control():
+    """SIGTERM right after DO_GIMBAL_MANAGER_CONFIGURE went out: the autopilot may already have
+    given the companion primary control (its ACK unread), so stop releases it and says so."""
+    clock = SimClock()
+    client, sent = make_client(clock)
+    client.start()
+    client.handle(parse(AP.gimbal_manager_information_encode(1000, 0, 1, -0.5, 0.5, -1.5, 0.3, -3.1, 3.1)))
+    assert client.mode is GimbalMode.CONFIGURING and sent[-1][1]["param1"] == 245.0
+    n = len(sent)
+    client.stop()
+    ((cmd_name, release),) = sent[n:]  # no rate setpoint: none was ever sent
+    assert cmd_name == "COMMAND_LONG" and release["command"] == 1001
+    assert (release["param1"], release["param2"], release["param7"]) == (-3.0, -3.0, 1.0)
+    assert client.mode is GimbalMode.DISCOVERING
+    assert "gimbal control released" in client.events[-1] and "ACK not read yet" in client.events[-1]
+    client.stop()
+    assert len(sent) == n + 1
+
+
+def test_stop_after_the_configure_ack_never_came_releases_primary_control():
+    clock = SimClock()
+    client, sent = make_client(clock)
+    client.start()
+    client.handle(parse(AP.gimbal_manager_information_encode(1000, 0, 1, -0.5, 0.5, -1.5, 0.3, -3.1, 3.1)))
+    for _ in range(10):
+        clock.advance(1.0)
+        client.tick()
+    assert client.mode is GimbalMode.MOUNT_FALLBACK and "no ACK to CONFIGURE" in client.events[-1]
+    n = len(sent)
+    client.stop()
+    ((cmd_name, release),) = sent[n:]
+    assert cmd_name == "COMMAND_LONG" and (release["command"], release["param1"]) == (1001, -3.0)
+    assert "gimbal control released" in client.events[-1]
+
+
+@pytest.mark.parametrize("refused", [False, True])
+def test_stop_with_nothing_taken_sends_nothing_and_says_so(refused):
+    clock = SimClock()
+    client, sent = make_client(clock)
+    client.start()
+    if refused:
+        client.handle(parse(AP.gimbal_manager_information_encode(1000, 0, 1, -0.5, 0.5, -1.5, 0.3, -3.1, 3.1)))
+        client.handle(parse(AP.command_ack_encode(1001, 2, 0, 0, 245, 191)))
+    n = len(sent)
+    client.stop()
+    assert len(sent) == n
+    assert "gimbal control never taken, nothing to release" in client.events[-1]
+    client.stop()
+    assert len(sent) == n and sum("nothing to release" in e for e in client.events) == 1
+
+
 def test_a_refusal_of_another_request_on_the_link_does_not_end_the_discovery():
     """ArduCopter 4.7 SITL with its servo mount, REQUEST_MESSAGE(GIMBAL_MANAGER_INFORMATION) and
     REQUEST_MESSAGE(GIMBAL_DEVICE_INFORMATION) sent back to back on serial 1 (as the companion does
