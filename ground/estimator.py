@@ -70,7 +70,6 @@ from shared.ins_ekf import CorrelatedStream, InsNoise, level_specific_force
 
 log = logging.getLogger(__name__)
 
-GRAVITY_MPS2 = 9.80665
 INIT_CONFIRM_S = 5.0
 """A first scene fix must be confirmed by a second, agreeing one within this time."""
 BLIND_RESTART_S = 2.0

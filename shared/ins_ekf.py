@@ -25,6 +25,7 @@ from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
 from shared.rotations import R_ned_from_body_euler
+from shared.units import GRAVITY_MPS2
 from shared.validation import as_vector, require_finite, require_positive
 
 IX_P = slice(0, 2)
@@ -51,7 +52,7 @@ def level_specific_force(specific_force_body_mps2, roll_rad: float, pitch_rad: f
     level (yaw-only) body frame (forward, right), removing gravity with the given tilt."""
     f = as_vector("specific_force_body_mps2", specific_force_body_mps2, 3)
     R_tilt = R_ned_from_body_euler(roll_rad, pitch_rad, 0.0)
-    a_level = R_tilt @ f + np.array([0.0, 0.0, 9.80665])
+    a_level = R_tilt @ f + np.array([0.0, 0.0, GRAVITY_MPS2])
     return a_level[:2]
 
 
