@@ -25,6 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.accuracy import horizontal_accuracy_m
 from shared.aerial_ranging import AerialNoise, NoAerialSolution, aerial_range_m_from_outline, uav_camera_from_sign
 from shared.autopilot_feed import ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW, PositionEstimate
 from shared.camera import yaw_pitch_from_ned
@@ -658,7 +659,7 @@ class PositionSolver:
         cov_v = np.diag([*np.diag(self.ekf.P)[2:4], 0.25])
         # the age of a measured fix: an Eq. 18 propagation between looks does not make it younger
         age = now_s - (self.last_measured_uav_fix_t_s if self.last_measured_uav_fix_t_s is not None else -math.inf)
-        hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
+        hacc = horizontal_accuracy_m(cov2)
         if not isinstance(health_policy, FixHealthPolicy):  # a bare number: the LOST age, the rest defaults
             health_policy = FixHealthPolicy(2.5, 10.0, min(1.0, float(health_policy)), float(health_policy))
         health = health_policy.classify(hacc, age)

@@ -35,6 +35,7 @@ from ground.output import SafeSender
 from ground.partner import decode_camera_tracking_geo_status, follow_target_fields, should_send_follow_target
 from ground.scene_fix import SceneFixer, load_reference_poses
 from ground.sources import ReconnectingCamera, open_camera_factory
+from shared.accuracy import horizontal_accuracy_m
 from shared.autopilot_feed import AutopilotFeed, FixHealth
 from shared.config import describe_config
 from shared.health import HealthReporter, HealthSnapshot
@@ -287,7 +288,7 @@ class GroundApp:
             heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and self.estimator.confirmed \
                 and e.sigma_yaw_rad < math.radians(20) else None
         prior = None if est is None else (est.lat_deg, est.lon_deg)
-        prior_sigma = None if est is None else math.sqrt(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1])
+        prior_sigma = None if est is None else horizontal_accuracy_m(est.cov_pos_ned_m2)
         try:
             outcome = self.fixer.process(frame, self._origin_for, prior, prior_sigma, heading)
         except Exception:  # noqa: BLE001 - one bad frame must not stop the process
@@ -388,7 +389,7 @@ class GroundApp:
             source = "other_vehicle"
         else:
             source = "coasting"
-        sigma = None if est is None else math.sqrt(max(est.cov_pos_ned_m2[0, 0] + est.cov_pos_ned_m2[1, 1], 0.0))
+        sigma = None if est is None else horizontal_accuracy_m(est.cov_pos_ned_m2)
         health = None if est is None else est.health
         counters["fix"] = "-" if health is None else health.name.lower()
         reason = ""

@@ -63,6 +63,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from shared.accuracy import horizontal_accuracy_m
 from shared.autopilot_feed import PositionEstimate
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.ground_ins import GroundInsEkf
@@ -829,7 +830,7 @@ class GroundEstimator:
             cov2 = cov2 + np.eye(2) * blind ** 2
         if not self.confirmed:
             cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
-        hacc = math.sqrt(max(cov2[0, 0] + cov2[1, 1], 0.0))
+        hacc = horizontal_accuracy_m(cov2)
         fix_age = math.inf if self.last_fix_s is None else now_s - self.last_fix_s
         trusted = gap <= e.max_imu_gap_s and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and self.confirmed
         health = self._health_policy.classify(hacc, fix_age, trusted)
