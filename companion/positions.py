@@ -41,6 +41,7 @@ from shared.cross_fix import (
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_from_geodetic
 from shared.health import FixHealthPolicy
 from shared.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
+from shared.log_once import log_once
 from shared.relative_filter import RelativeFilter
 from shared.rotations import R_ned_from_body_euler
 
@@ -169,9 +170,8 @@ class PositionSolver:
     # --- helpers ---------------------------------------------------------------------------
     def _once(self, key: str, text: str) -> None:
         self.counts[key] = self.counts.get(key, 0) + 1
-        if key not in self._logged:
-            self._logged.add(key)
-            log.warning("no Eq. 16 fix: %s (logged once per reason; counted as %s)", text, key)
+        log_once(log, self._logged, key, logging.WARNING, "no Eq. 16 fix: %s (logged once per reason; counted as %s)",
+                 text, key)
 
     def _ensure_origin(self, lat_deg: float, lon_deg: float, alt_m: float) -> None:
         if self.origin is None:

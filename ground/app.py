@@ -40,6 +40,7 @@ from shared.autopilot_feed import AutopilotFeed, FixHealth
 from shared.config import describe_config
 from shared.health import HealthReporter, HealthSnapshot
 from shared.link import MavLink, SystemClock
+from shared.log_once import log_once
 from shared.mavlink_decode import Rejected, decode_system_time
 from shared.signing import load_key
 from shared.utc_clock import UtcClock
@@ -213,9 +214,8 @@ class GroundApp:
     def _refuse(self, kind: str, text: str) -> None:
         self.counts[kind] += 1
         self._dropped += 1
-        if kind not in self._rejected_logged:
-            self._rejected_logged.add(kind)
-            log.warning("input ignored (%s): %s (logged once per kind; counted)", kind, text)
+        log_once(log, self._rejected_logged, kind, logging.WARNING,
+                 "input ignored (%s): %s (logged once per kind; counted)", kind, text)
 
     def _origin_for(self, lat_deg: float, lon_deg: float):
         with self.lock:

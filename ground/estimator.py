@@ -68,6 +68,7 @@ from shared.autopilot_feed import PositionEstimate
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.ground_ins import GroundInsEkf
 from shared.ins_ekf import CorrelatedStream, InsNoise, level_specific_force
+from shared.log_once import log_once
 
 log = logging.getLogger(__name__)
 
@@ -211,9 +212,7 @@ class GroundEstimator:
     # --- helpers -------------------------------------------------------------------------------
     def _once(self, key: str, text: str, level=logging.WARNING) -> None:
         self.counts[key] += 1
-        if key not in self._logged:
-            self._logged.add(key)
-            log.log(level, "%s (logged once; counted)", text)
+        log_once(log, self._logged, key, level, "%s (logged once; counted)", text)
 
     def _event(self, text: str, level: int = logging.WARNING) -> None:
         """Kept in ``events``; logged at ``level`` (INFO for normal events, WARNING for faults)."""
