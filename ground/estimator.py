@@ -190,6 +190,8 @@ class GroundEstimator:
         self._speed_stream = CorrelatedStream(e.odometry_correlation_s)
         self._uav_stream = CorrelatedStream(cfg.partner.uav_fix_correlation_s)
         self._uav_vel_stream = CorrelatedStream(cfg.partner.uav_velocity_correlation_s)
+        self._uav_floor: tuple | None = None
+        """(process time, covariance) of the last fused UAV cross fix: see :meth:`_uav_floor_cov`."""
         self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
         self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
         self._after_blind = False  # blind (no IMU) for seconds: heading and position in doubt
@@ -736,6 +738,7 @@ class GroundEstimator:
             s_yaw = min(math.atan2(s_v, speed) + math.radians(3.0), math.radians(45.0))
             self._initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v)
             self.last_uav_fix_s = now_s
+            self._uav_floor = (now_s, cov)
             return True
         self.coast_to(now_s)
         lag = 0.0
@@ -746,9 +749,12 @@ class GroundEstimator:
         v_est = self.ekf.velocity_ne_mps
         pos_at_state = pos - v_est * lag
         cov = cov + np.eye(2) * (0.5 * lag) ** 2
+        fix_cov = cov
         # consecutive cross fixes share their error (see PartnerConfig.uav_fix_correlation_s)
         cov = cov * self._uav_stream.variance_factor(now_s)
         ok = self._position_update(pos_at_state, cov, now_s, "uav")
+        if ok:
+            self._uav_floor = (now_s, fix_cov)
         if ok and p.fuse_uav_velocity and fix.vel_ne_mps is not None and fix.vel_acc_mps is not None:
             sv = max(fix.vel_acc_mps, 0.2)
             speed = math.hypot(*fix.vel_ne_mps)
@@ -809,6 +815,20 @@ class GroundEstimator:
         c, s = math.cos(x[4]), math.sin(x[4])
         return np.array([c * f[0] - s * f[1], s * f[0] + c * f[1], 0.0])
 
+    def _uav_floor_cov(self, cov2: np.ndarray) -> np.ndarray:
+        """While the UAV's cross fixes are what positions us (no scene fix fused within their
+        correlation time before the last one), what we claim is never better than one cross fix:
+        they all carry the UAV's own position error, its gimbal's and its height's, which no number
+        of them averages away within that time. Per axis: the larger of the two variances."""
+        if self._uav_floor is None:
+            return cov2
+        t_uav, c = self._uav_floor
+        tau = self.cfg.partner.uav_fix_correlation_s
+        if self.last_scene_fix_s is not None and self.last_scene_fix_s >= t_uav - tau:
+            return cov2
+        d = np.maximum(np.diag(c) - np.diag(cov2), 0.0)
+        return cov2 + np.diag(d)
+
     def estimate(self, now_s: float, t_unix_s: float) -> PositionEstimate | None:
         """The position to publish at process time ``now_s`` (extrapolated from the EKF state with
         its velocity), with honest accuracies and health; None before the first fix."""
@@ -827,6 +847,7 @@ class GroundEstimator:
         elif gap > e.max_imu_gap_s:
             blind = e.blind_speed_mps * min(gap, 3600.0)
             cov2 = cov2 + np.eye(2) * blind ** 2
+        cov2 = self._uav_floor_cov(cov2)
         if not self.confirmed:
             cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
         hacc = horizontal_accuracy_m(cov2)

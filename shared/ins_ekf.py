@@ -24,12 +24,14 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
+from shared.motion_models import white_acceleration_q
 from shared.rotations import R_ned_from_body_euler
 from shared.units import GRAVITY_MPS2
 from shared.validation import as_vector, require_finite, require_positive
 
 IX_P = slice(0, 2)
 IX_V = slice(2, 4)
+IX_PV = slice(IX_P.start, IX_V.stop)  # position then velocity: the layout of white_acceleration_q
 IX_YAW = 4
 IX_BA = slice(5, 7)
 IX_BG = 7
@@ -202,9 +204,7 @@ class PlanarInsEkf:
         n = self.noise
         qa = n.accel_noise_mps2_rthz ** 2
         Q = np.zeros((DIM_X, DIM_X))
-        Q[IX_P, IX_P] = np.eye(2) * qa * dt_s ** 3 / 3.0
-        Q[IX_P, IX_V] = Q[IX_V, IX_P] = np.eye(2) * qa * dt_s ** 2 / 2.0
-        Q[IX_V, IX_V] = np.eye(2) * qa * dt_s
+        Q[IX_PV, IX_PV] = white_acceleration_q(dt_s, qa, 2)
         Q[IX_YAW, IX_YAW] = n.gyro_noise_rad_s_rthz ** 2 * dt_s
         Q[IX_BA, IX_BA] = np.eye(2) * n.accel_bias_rw_mps3_rthz ** 2 * dt_s
         Q[IX_BG, IX_BG] = n.gyro_bias_rw_rad_s2_rthz ** 2 * dt_s

@@ -20,6 +20,7 @@ import math
 
 import numpy as np
 
+from shared.motion_models import white_acceleration_q
 from shared.validation import as_vector, require_finite
 
 log = logging.getLogger(__name__)
@@ -70,11 +71,7 @@ class RelativeFilter:
         self.x = F @ self.x + np.concatenate([0.5 * a * dt * dt, a * dt])
         # white acceleration noise of PSD q ((m/s^2)^2/Hz): the same covariance growth whatever the
         # IMU rate that drives the steps
-        Q = np.zeros((6, 6))
-        Q[:3, :3] = np.eye(3) * q * dt ** 3 / 3.0
-        Q[:3, 3:] = Q[3:, :3] = np.eye(3) * q * dt ** 2 / 2.0
-        Q[3:, 3:] = np.eye(3) * q * dt
-        self.P = F @ self.P @ F.T + Q
+        self.P = F @ self.P @ F.T + white_acceleration_q(dt, q, 3)
         self.t_s = t_s
 
     def look(self, t_s: float, r_ned_m, cov_ne_m2, sigma_down_m: float = 0.5) -> bool:
@@ -97,7 +94,7 @@ class RelativeFilter:
             # Fusing it as if current would leave the estimate behind by the vision latency times
             # the relative speed, with a covariance that does not know it.
             H = np.hstack([np.eye(3), -np.eye(3) * back_s])
-            R = R + np.eye(3) * self.q * back_s ** 3 / 3.0
+            R = R + white_acceleration_q(back_s, self.q, 3)[:3, :3]  # its position block
         S = H @ self.P @ H.T + R
         innovation = r - H @ self.x
         d2 = float(innovation @ np.linalg.solve(S, innovation))

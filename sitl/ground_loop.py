@@ -63,7 +63,7 @@ class UavEmulator:
     (the marker lost). Records the FOLLOW_TARGET it receives."""
 
     def __init__(self, truth: ScenarioTruth, origin: GeodeticOrigin, port: int, rate_hz: float = 5.0,
-                 sigma_m: float = 1.0, white_m: float = 0.7, tau_s: float = 5.0, seed: int = 0, sysid: int = 1,
+                 sigma_m: float = 1.0, white_m: float = 0.7, tau_s: float = 30.0, seed: int = 0, sysid: int = 1,
                  outages_s=()) -> None:
         self.truth, self.origin = truth, origin
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1)

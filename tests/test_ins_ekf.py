@@ -190,3 +190,47 @@ def test_eq8_landmark_update_jacobian_matches_a_numeric_derivative():
     S = H @ P0 @ H.T + np.eye(2) * 0.04
     P_expected = P0 - P0 @ H.T @ np.linalg.solve(S, H @ P0)
     np.testing.assert_allclose(ekf.P, P_expected, atol=1e-9)
+
+
+def _old_inline_q(dt, q, n):
+    """The white-acceleration block as both filters wrote it inline before shared.motion_models."""
+    Q = np.zeros((2 * n, 2 * n))
+    Q[:n, :n] = np.eye(n) * q * dt ** 3 / 3.0
+    Q[:n, n:] = Q[n:, :n] = np.eye(n) * q * dt ** 2 / 2.0
+    Q[n:, n:] = np.eye(n) * q * dt
+    return Q
+
+
+def test_white_acceleration_q_is_the_closed_form_and_both_filters_old_blocks():
+    from filterpy.common import Q_continuous_white_noise
+
+    from shared.motion_models import white_acceleration_q
+    from shared.relative_filter import RelativeFilter
+
+    rng = np.random.default_rng(3)
+    cases = [(0.005, 0.0025), (0.02, 0.25), (1.0, 1.0), (0.1, 1.25)] + \
+        [(float(dt), float(q)) for dt, q in zip(rng.uniform(1e-4, 3.0, 200), rng.uniform(1e-6, 5.0, 200))]
+    for dt, q in cases:
+        for n in (2, 3):
+            Q = white_acceleration_q(dt, q, n)
+            eye = np.eye(n)
+            closed = np.block([[eye * (q * dt ** 3 / 3.0), eye * (q * dt ** 2 / 2.0)],
+                               [eye * (q * dt ** 2 / 2.0), eye * (q * dt)]])
+            assert np.array_equal(Q, closed)  # bit for bit
+            assert np.array_equal(Q, _old_inline_q(dt, q, n))  # what PlanarInsEkf (n 2) and RelativeFilter (n 3) had
+            fp = Q_continuous_white_noise(dim=2, dt=dt, spectral_density=q, block_size=n, order_by_dim=False)
+            np.testing.assert_allclose(Q, fp, rtol=5e-16, atol=0.0)  # filterpy's: the same to rounding
+    # in the filters: the EKF's process noise and the relative filter's covariance growth
+    ekf = PlanarInsEkf()
+    ekf.initialise((0.0, 0.0), 0.3, 1.0, 0.1)
+    assert ekf.predict(np.array([0.4, -0.2]), 0.05, 0.005)
+    qa = ekf.noise.accel_noise_mps2_rthz ** 2
+    assert np.array_equal(ekf._ekf.Q[:4, :4], _old_inline_q(0.005, qa, 2))
+    assert not ekf._ekf.Q[:4, 4:].any() and not ekf._ekf.Q[4:, :4].any()
+    rel = RelativeFilter(accel_noise_mps2_rthz=0.5)
+    rel.look(10.0, [20.0, -5.0, 30.0], np.eye(2) * 4.0)
+    P0 = rel.P.copy()
+    rel.predict(10.25, [0.1, 0.2, 0.0])
+    F = np.eye(6)
+    F[:3, 3:] = np.eye(3) * 0.25
+    assert np.array_equal(rel.P, F @ P0 @ F.T + _old_inline_q(0.25, rel.q, 3))

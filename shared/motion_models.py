@@ -1,0 +1,24 @@
+"""Constant-velocity motion in a filter: the process noise of white acceleration, and a position
+carried over a lag at a velocity. Pure numpy: no I/O.
+
+One definition each, used by the INS EKF (:mod:`shared.ins_ekf`), the relative filter of Eq. 17-18
+(:mod:`shared.relative_filter`) and the two processes' fix-lag extrapolation.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def white_acceleration_q(dt_s: float, psd: float, n_axes: int) -> np.ndarray:
+    """The process noise over ``dt_s`` of positions and velocities driven by white acceleration of
+    PSD ``psd`` ((m/s^2)^2/Hz) on each of ``n_axes`` axes, the state ordered [positions, velocities]
+    (2 n_axes square): psd dt^3/3 on the positions, psd dt^2/2 between each position and its
+    velocity, psd dt on the velocities; the same covariance growth whatever the rate of the steps.
+    filterpy's ``Q_continuous_white_noise(dim=2, dt=dt_s, spectral_density=psd, block_size=n_axes,
+    order_by_dim=False)`` is this matrix to rounding only: it multiplies in another order, and about
+    a third of its entries are one unit in the last place apart; this keeps the filters' own order."""
+    eye = np.eye(n_axes)
+    pos = eye * psd * dt_s ** 3 / 3.0
+    cross = eye * psd * dt_s ** 2 / 2.0
+    return np.block([[pos, cross], [cross, eye * psd * dt_s]])
