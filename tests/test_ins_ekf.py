@@ -209,7 +209,7 @@ def test_white_acceleration_q_is_the_closed_form_and_both_filters_old_blocks():
 
     rng = np.random.default_rng(3)
     cases = [(0.005, 0.0025), (0.02, 0.25), (1.0, 1.0), (0.1, 1.25)] + \
-        [(float(dt), float(q)) for dt, q in zip(rng.uniform(1e-4, 3.0, 200), rng.uniform(1e-6, 5.0, 200))]
+        [(float(dt), float(q)) for dt, q in zip(rng.uniform(1e-4, 3.0, 200), rng.uniform(1e-6, 5.0, 200), strict=True)]
     for dt, q in cases:
         for n in (2, 3):
             Q = white_acceleration_q(dt, q, n)
