@@ -222,6 +222,14 @@ class GroundEstimator:
         self.events.append(text)
         del self.events[:-200]
 
+    def _heading_from_course(self, vel_ne_mps, sigma_vel_mps: float) -> tuple[float, float]:
+        """(heading, sigma), rad, of the camera from the vehicle's course over ground: the velocity's
+        direction plus the camera's mount yaw; its sigma from the velocity's sigma against the speed,
+        plus 3 deg, at most 45 deg."""
+        speed = math.hypot(*vel_ne_mps)
+        yaw = math.atan2(vel_ne_mps[1], vel_ne_mps[0]) + math.radians(self.cfg.camera.mount_yaw_deg)
+        return yaw, min(math.atan2(sigma_vel_mps, speed) + math.radians(3.0), math.radians(45.0))
+
     def ensure_origin(self, lat_deg: float, lon_deg: float) -> GeodeticOrigin:
         if self.origin is None:
             self.origin = GeodeticOrigin(lat_deg, lon_deg, self.cfg.vehicle.ground_alt_amsl_m or 0.0)
@@ -734,8 +742,7 @@ class GroundEstimator:
                 return False
             speed = math.hypot(*v)
             s_v = fix.vel_acc_mps or 1.0
-            yaw = math.atan2(v[1], v[0]) + math.radians(self.cfg.camera.mount_yaw_deg)
-            s_yaw = min(math.atan2(s_v, speed) + math.radians(3.0), math.radians(45.0))
+            yaw, s_yaw = self._heading_from_course(v, s_v)
             self._initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v)
             self.last_uav_fix_s = now_s
             self._uav_floor = (now_s, cov)
@@ -762,8 +769,7 @@ class GroundEstimator:
             # nothing about where the camera will point when it comes back
             imu_live = self.imu_gap_s(now_s) <= self.cfg.ekf.max_imu_gap_s
             if imu_live and speed >= MIN_CONFIRM_SPEED_MPS and self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:
-                yaw = math.atan2(fix.vel_ne_mps[1], fix.vel_ne_mps[0]) + math.radians(self.cfg.camera.mount_yaw_deg)
-                s_yaw = min(math.atan2(sv, speed) + math.radians(3.0), math.radians(45.0))
+                yaw, s_yaw = self._heading_from_course(fix.vel_ne_mps, sv)
                 self.ekf.reset_heading(yaw, s_yaw)
                 self.counts["heading_from_course"] += 1
                 self._event(f"heading lost (sigma > {math.degrees(COURSE_RESET_SIGMA_YAW_RAD):.0f} deg): taken from "
