@@ -42,6 +42,7 @@ from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_
 from shared.health import FixHealthPolicy
 from shared.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
 from shared.log_once import log_once
+from shared.motion_models import carry_position
 from shared.relative_filter import RelativeFilter
 from shared.rotations import R_ned_from_body_euler
 
@@ -600,8 +601,7 @@ class PositionSolver:
             pos = fix.camera_ned_m[:2]
             lag_s = now_s - t_s
             if 0.0 < lag_s <= 3.0:
-                pos = pos + self.ekf.velocity_ne_mps * lag_s
-                cov = cov + self.ekf.P[2:4, 2:4] * lag_s ** 2
+                pos, cov = carry_position(pos, cov, self.ekf.velocity_ne_mps, self.ekf.P[2:4, 2:4], lag_s)
             res = self.ekf.update_position(pos, cov)
             if not res.accepted:
                 log.debug("EKF refused an aerial-sign fix: %s", res.reason)

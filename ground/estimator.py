@@ -69,6 +69,7 @@ from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.ground_ins import GroundInsEkf
 from shared.ins_ekf import CorrelatedStream, InsNoise, level_specific_force
 from shared.log_once import log_once
+from shared.motion_models import carry_position
 
 log = logging.getLogger(__name__)
 
@@ -845,8 +846,7 @@ class GroundEstimator:
         dt = min(max(now_s - t_state, 0.0), 3.0)
         x = self.ekf.x
         P = self.ekf.P
-        pos = x[0:2] + x[2:4] * dt
-        cov2 = P[0:2, 0:2] + P[2:4, 2:4] * dt * dt
+        pos, cov2 = carry_position(x[0:2], P[0:2, 0:2], x[2:4], P[2:4, 2:4], dt)
         gap = self.imu_gap_s(now_s)
         if not self.has_imu:
             cov2 = cov2 + np.eye(2) * self._walk_sigma_m(now_s) ** 2

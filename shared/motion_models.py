@@ -22,3 +22,11 @@ def white_acceleration_q(dt_s: float, psd: float, n_axes: int) -> np.ndarray:
     pos = eye * psd * dt_s ** 3 / 3.0
     cross = eye * psd * dt_s ** 2 / 2.0
     return np.block([[pos, cross], [cross, eye * psd * dt_s]])
+
+
+def carry_position(pos_ne_m, cov_ne_m2, vel_ne_mps, cov_vel_ne_m2ps2, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """A horizontal position and its covariance carried ``dt_s`` on at a velocity with its
+    covariance: p + v dt and P + P_v dt^2 (the position-velocity correlation left out). What the
+    ground unit's publication does from the EKF state's time to now, and what the companion does to
+    a late aerial fix; how far to carry (a clamp, a window) is the caller's."""
+    return pos_ne_m + vel_ne_mps * dt_s, cov_ne_m2 + cov_vel_ne_m2ps2 * dt_s ** 2

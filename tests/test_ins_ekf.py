@@ -234,3 +234,19 @@ def test_white_acceleration_q_is_the_closed_form_and_both_filters_old_blocks():
     F = np.eye(6)
     F[:3, 3:] = np.eye(3) * 0.25
     assert np.array_equal(rel.P, F @ P0 @ F.T + _old_inline_q(0.25, rel.q, 3))
+
+
+def test_carry_position_is_what_both_processes_wrote_inline():
+    from shared.motion_models import carry_position
+
+    rng = np.random.default_rng(4)
+    for _ in range(200):
+        p, v = rng.normal(0.0, 50.0, 2), rng.normal(0.0, 5.0, 2)
+        A, B = rng.normal(0.0, 1.0, (2, 2)), rng.normal(0.0, 0.3, (2, 2))
+        P, Pv = A @ A.T, B @ B.T
+        dt = float(rng.uniform(0.0, 3.0))
+        pos, cov = carry_position(p, P, v, Pv, dt)
+        # the companion's late aerial fix, bit for bit
+        assert np.array_equal(pos, p + v * dt) and np.array_equal(cov, P + Pv * dt ** 2)
+        # the ground unit's publication multiplied by dt twice (its position the same): equal to rounding
+        np.testing.assert_allclose(cov, P + Pv * dt * dt, rtol=1e-15, atol=1e-15)
