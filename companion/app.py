@@ -246,7 +246,8 @@ class CompanionApp:
         if solver.ekf.initialised:
             sigma = horizontal_accuracy_m(solver.ekf.cov_position_ne_m2)
         if roles.role == GROUND_POSITIONS_UAV:
-            fresh = solver.last_measured_uav_fix_t_s is not None and now_s - solver.last_measured_uav_fix_t_s < 2.0
+            fresh = solver.last_measured_uav_fix_t_s is not None and \
+                now_s - solver.last_measured_uav_fix_t_s <= self.cfg.output.max_fix_age_s
             source = (solver.last_uav_fix_source or "other_vehicle") if fresh else \
                 ("coasting" if solver.ekf.initialised else "none")
             reason = "own GPS lost: positioned from aerial signs (Eq. 10)" if source == "aerial_signs" else \

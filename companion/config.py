@@ -269,6 +269,9 @@ class OutputConfig:
                                self.max_fix_age_s)
 
     def __post_init__(self) -> None:
+        if not self.max_fix_age_s >= self.healthy_max_fix_age_s:
+            raise ValueError(f"max_fix_age_s ({self.max_fix_age_s}) must be >= healthy_max_fix_age_s "
+                             f"({self.healthy_max_fix_age_s})")
         self.health_policy  # noqa: B018 - validates (shared.health.FixHealthPolicy says what is wrong)
         one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
         if not 5.0 <= self.rate_hz <= 50.0:

@@ -339,6 +339,8 @@ class PositionSolver:
     def _autopilot_heading(self, yaw_rad: float, now_s: float) -> None:
         k = self._heading_stream.variance_factor(now_s)
         self.ekf.update_heading(yaw_rad, self.AUTOPILOT_YAW_SIGMA_RAD * math.sqrt(k))
+        # over minutes the updates would still shrink it below the autopilot's own error: a floor
+        self.ekf.floor_heading_sigma(self.AUTOPILOT_YAW_SIGMA_RAD)
 
     def _predict_relative(self, a_uav, now_s: float) -> None:
         """Eq. 17-18 prediction with the UAV's acceleration and the partner's (when fresh)."""
@@ -411,7 +413,12 @@ class PositionSolver:
         cf = uav_from_target(float(lat_g), float(lon_g), h, ground_alt, look.los_ned, noise)
         p_uav = self.ned(cf.lat_deg, cf.lon_deg, ground_alt + h)
         fix = Fix("uav", look.t_s, p_uav, cf.cov_ne_m2, cf.lat_deg, cf.lon_deg, cf.range_m)
-        self._record(fix, p_ground + np.array([0.0, 0.0, -self.target_height_m]) - p_uav)
+        if not self._record(fix, p_ground + np.array([0.0, 0.0, -self.target_height_m]) - p_uav) \
+                and self.relative.refused_last:
+            # the relative filter's gate refused this look (a wrong detection, or the filter about
+            # to restart): not a measurement of the UAV either
+            self.counts["relative_refused"] = self.counts.get("relative_refused", 0) + 1
+            return fix
         att = self.inputs.get("ATTITUDE")
         if not self.ekf.initialised:
             reason = self._confirm_first_look(fix)
@@ -503,12 +510,14 @@ class PositionSolver:
                                  max(sigma, 1e-3))
         return self.noise
 
-    def _record(self, fix: Fix, r_ned: np.ndarray) -> None:
-        self.relative.look(fix.t_s, r_ned, fix.cov_ne_m2)
+    def _record(self, fix: Fix, r_ned: np.ndarray) -> bool:
+        """The look into the relative filter; False when its gate refused it."""
+        fused = self.relative.look(fix.t_s, r_ned, fix.cov_ne_m2)
         self.last_fix = fix
         self.fixes.append(fix)
         if len(self.fixes) > 5000:
             del self.fixes[:1000]
+        return fused
 
     # --- aerial signs (Eq. 9-10) ----------------------------------------------------------------
     def on_aerial(self, measurement, R_ned_from_cam: np.ndarray | None, intrinsics, noise: AerialNoise, role: str,

@@ -246,7 +246,7 @@ class GroundApp:
                 speed = None
             if speed is not None:
                 with self.lock:
-                    self.estimator.add_forward_speed(*speed)
+                    self.estimator.add_forward_speed(*speed, now_s)
             t, stages["odometry_s"] = time.perf_counter(), time.perf_counter() - t
         if self.fixer is not None and (self.frame_index - 1) % self.cfg.scene.every_n_frames == 0:
             if self._scene_async:  # real time: the scene thread takes it when free (newest wins)

@@ -332,13 +332,16 @@ class PartnerConfig:
     uav_fix_min_sigma_m: float = 0.5
     uav_fix_max_sigma_m: float = 10.0
     uav_fix_correlation_s: float = 5.0
-    """How long the UAV's cross-fix errors stay correlated (s; the same gimbal attitude error, height
-    and UAV position error in consecutive looks, smoothed by the UAV's relative filter): each fix is
-    fused with its covariance times (this / the time since the previous one). Measured on the street
-    scenario (seed 0): the fixes' error autocorrelation 0.94 at 5 s, 0.75 at 10 s. 0 = white."""
-    uav_velocity_correlation_s: float = 0.5
-    """The same for the cross fixes' velocity (their vel_acc: the UAV's relative filter's): its errors
-    decorrelate faster (measured on the street scenario: autocorrelation 0.73 at 0.2 s, 0.23 at 0.6 s)."""
+    """Averaging time of the UAV's cross-fix errors (s; :class:`shared.ins_ekf.CorrelatedStream`): each
+    fix is fused with its covariance times (this / the time since the previous one): the look and
+    gimbal errors of consecutive looks, smoothed by the UAV's relative filter. What lives longer (the
+    UAV's own position error: on the street scenario the fixes' errors correlate 0.94 at 5 s, 0.75 at
+    10 s) no number of fixes averages away: while the cross fixes position us the claimed accuracy is
+    never better than one fix's (``GroundEstimator._uav_floor_cov``). 0 = white."""
+    uav_velocity_correlation_s: float = 0.8
+    """The same for the cross fixes' velocity (their vel_acc: the UAV's relative filter's): measured on
+    the street scenario, autocorrelation 0.73 at 0.2 s, 0.23 at 0.6 s (a 1/e time of about 0.4 s, an
+    averaging time of twice that)."""
     signing_key_file: str = ""
     """MAVLink 2 signing on the vehicle-to-vehicle link (the same key file on both vehicles, 0600):
     unsigned, wrongly signed and replayed messages are then dropped and counted."""

@@ -154,6 +154,9 @@ class UavFix:
     h_acc_m: float
     vel_ne_mps: tuple | None
     vel_acc_mps: float | None
+    coasting: bool = False
+    """The UAV has not seen us for a while (CAMERA_TRACKING_STATUS_FLAGS_COASTING): its position of
+    us is propagated with our own FOLLOW_TARGET acceleration, not measured."""
 
 
 class GroundEstimator:
@@ -683,9 +686,11 @@ class GroundEstimator:
         self.last_scene_fix_s = now_s
         return True
 
-    def add_forward_speed(self, speed_mps: float, sigma_mps: float) -> bool:
-        """The depth odometer's speed along the boresight, at the frame's time (= the state's)."""
-        now_s = self.last_imu_rx_s
+    def add_forward_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None = None) -> bool:
+        """The depth odometer's speed along the boresight, at the frame's time (= the state's);
+        ``now_s``: the frame's arrival (process time; default the last IMU batch's)."""
+        if now_s is None:
+            now_s = self.last_imu_rx_s
         if abs(speed_mps) <= max(3.0 * sigma_mps, 2 * STILL_SPEED_MPS) and sigma_mps <= 2 * STILL_SPEED_MPS:
             if self._still_since_s is None:
                 self._still_since_s, self._still_speeds = now_s, []
@@ -731,6 +736,11 @@ class GroundEstimator:
     def add_uav_fix(self, fix: UavFix, now_s: float) -> bool:
         """A cross fix from the UAV, brought to the EKF state's time with the estimated velocity."""
         p = self.cfg.partner
+        if fix.coasting:
+            # our own acceleration integrated by the UAV since its last look: our information coming
+            # back, not a measurement (it would refresh the fix age: shared.health.FixHealthPolicy)
+            self.counts["uav_coasting_skipped"] += 1
+            return False
         origin = self.ensure_origin(fix.lat_deg, fix.lon_deg)
         pos = ned_from_geodetic(fix.lat_deg, fix.lon_deg, origin.alt_m, origin)[:2]
         sigma = min(max(fix.h_acc_m / math.sqrt(2.0), p.uav_fix_min_sigma_m), p.uav_fix_max_sigma_m)
@@ -742,7 +752,7 @@ class GroundEstimator:
                            logging.INFO)
                 return False
             speed = math.hypot(*v)
-            s_v = fix.vel_acc_mps or 1.0
+            s_v = fix.vel_acc_mps / math.sqrt(2.0) if fix.vel_acc_mps else 1.0
             yaw, s_yaw = self._heading_from_course(v, s_v)
             self._initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v)
             self.last_uav_fix_s = now_s
@@ -764,7 +774,7 @@ class GroundEstimator:
         if ok:
             self._uav_floor = (now_s, fix_cov)
         if ok and p.fuse_uav_velocity and fix.vel_ne_mps is not None and fix.vel_acc_mps is not None:
-            sv = max(fix.vel_acc_mps, 0.2)
+            sv = max(fix.vel_acc_mps / math.sqrt(2.0), 0.2)  # vel_acc is a horizontal DRMS: per axis
             speed = math.hypot(*fix.vel_ne_mps)
             # the gyro is what carries the heading between fixes: while it is silent the course says
             # nothing about where the camera will point when it comes back

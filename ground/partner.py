@@ -18,6 +18,7 @@ from shared import units
 from shared.autopilot_feed import FixHealth, PositionEstimate
 from shared.mavlink_decode import (
     CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
+    CAMERA_TRACKING_STATUS_FLAGS_COASTING,
     CAMERA_TRACKING_STATUS_FLAGS_ERROR,
     FOLLOW_ACCEL,
     FOLLOW_ATT_RATES,
@@ -67,7 +68,8 @@ def decode_camera_tracking_geo_status(msg, t_rx_s: float) -> UavFix:
 
     Refused: tracking not active or in error, NaN in the fields used, lat/lon out of range or
     0/0, a non-positive or NaN horizontal accuracy (an estimate without an accuracy cannot be
-    weighed). Velocity is used only when it and its accuracy are finite."""
+    weighed). Velocity is used only when it and its accuracy are finite. The COASTING flag is
+    carried (:attr:`UavFix.coasting`): the estimator does not fuse such a fix."""
     status = int(msg.tracking_status)
     if not status & CAMERA_TRACKING_STATUS_FLAGS_ACTIVE or status & CAMERA_TRACKING_STATUS_FLAGS_ERROR:
         raise Rejected("CAMERA_TRACKING_GEO_STATUS.inactive", f"tracking_status {status}: not tracking")
@@ -81,4 +83,4 @@ def decode_camera_tracking_geo_status(msg, t_rx_s: float) -> UavFix:
     vel_acc = float(msg.vel_acc)
     if not (all(math.isfinite(c) for c in vel) and math.isfinite(vel_acc) and vel_acc > 0):
         vel, vel_acc = None, None
-    return UavFix(t_rx_s, lat, lon, h_acc, vel, vel_acc)
+    return UavFix(t_rx_s, lat, lon, h_acc, vel, vel_acc, bool(status & CAMERA_TRACKING_STATUS_FLAGS_COASTING))

@@ -29,8 +29,10 @@ STATUSTEXT_MAX = 50
 
 
 EKF3_HDOP_GATE = 2.5
-"""ArduPilot EKF3's GPS check refuses an HDOP above 2.5 (EK3_CHECK_SCALE 100 %); with GPS_INPUT's
-HDOP = DRMS / 1 m (``GpsInputConfig.uere_m``) a 3-D fix must claim at most this DRMS to be used."""
+"""ArduPilot EKF3's GPS check refuses an HDOP above 2.5 (EK3_CHECK_SCALE 100 %) before it starts
+using a GPS; with GPS_INPUT's HDOP = DRMS / 1 m (``GpsInputConfig.uere_m``) a 3-D fix must claim at
+most this DRMS to be taken up. Once in use, EKF3 keeps a 3-D fix of any stated accuracy (measured on
+4.7 SITL, :mod:`sitl.firmware_rules`): so we do not send one we would not stand behind."""
 
 
 @dataclass(frozen=True)
@@ -63,7 +65,7 @@ class FixHealthPolicy:
 
     def classify(self, hacc_m: float, fix_age_s: float, trusted: bool = True) -> FixHealth:
         """The fix type for an estimate of DRMS ``hacc_m`` whose last measurement is ``fix_age_s`` old
-        (inf: never; NaN counts as unknown, i.e. LOST)."""
+        (inf: never, which is LOST unless ``lost_max_fix_age_s`` is inf too; a NaN accuracy is LOST)."""
         if not (hacc_m <= self.lost_max_hacc_m and fix_age_s <= self.lost_max_fix_age_s):
             return FixHealth.LOST
         if trusted and hacc_m <= self.healthy_max_hacc_m and fix_age_s <= self.healthy_max_fix_age_s:

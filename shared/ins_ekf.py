@@ -80,13 +80,17 @@ class InsNoise:
 class CorrelatedStream:
     """How much one measurement of a stream with time-correlated errors is worth.
 
-    A stream sampled every ``dt`` whose errors stay correlated over ``tau_s`` carries about one
-    independent measurement per ``tau_s``: fused as white, N = tau / dt samples would shrink the
-    covariance N times around an error they share. :meth:`variance_factor` is the multiplier for
-    the measurement's variance (N, at least 1) that gives the information of one independent
-    sample per correlation time without throwing samples away ("decimation to the correlation
-    time", spread over the samples). Keyed: independent sub-streams (e.g. two scenes) each have
-    their own clock. ``tau_s`` = 0: white (factor 1)."""
+    ``tau_s`` is the stream's averaging time: the mean of its errors over a long time T has the
+    variance sigma^2 tau / T (for a first-order Gauss-Markov error with a 1/e time T_c, tau = 2 T_c;
+    measured directly as the variance of block means against white). A stream sampled every ``dt``
+    then carries about one independent measurement per tau: fused as white, N = tau / dt samples
+    would shrink the covariance N times around an error they share. :meth:`variance_factor` is the
+    multiplier for the measurement's variance (N, at least 1) that gives the information of one
+    independent sample per averaging time without throwing samples away ("decimation to the
+    correlation time", spread over the samples). Keyed: independent sub-streams each have their own
+    clock. ``tau_s`` = 0: white (factor 1)."""
+
+    MIN_DT_S = 0.01
 
     def __init__(self, tau_s: float) -> None:
         if not (math.isfinite(tau_s) and tau_s >= 0):
@@ -96,17 +100,20 @@ class CorrelatedStream:
 
     def variance_factor(self, t_s: float, key=None) -> float:
         """N = tau / (time since this key's previous sample), in [1, tau / 0.01 s]; 1 for the first
-        sample, after a pause of at least tau, or with a clock that went backwards."""
+        sample, after a pause of at least tau or a clock that jumped back by more than tau; a second
+        sample at the same time (or slightly back) is the same error again: the largest factor."""
         last = self._last_s.get(key)
-        self._last_s[key] = t_s
+        if last is not None and t_s < last - self.tau_s:  # the clock jumped back (a restart): start again
+            last = None
+        self._last_s[key] = t_s if last is None else max(t_s, last)
         if len(self._last_s) > 256:
             self._last_s = {k: t for k, t in self._last_s.items() if t_s - t < self.tau_s}
         if self.tau_s <= 0 or last is None:
             return 1.0
         dt = t_s - last
-        if not 0.0 < dt < self.tau_s:
+        if dt >= self.tau_s:
             return 1.0
-        return self.tau_s / max(dt, 0.01)
+        return max(self.tau_s / max(dt, self.MIN_DT_S), 1.0)
 
 
 @dataclass(frozen=True)
@@ -295,6 +302,18 @@ class PlanarInsEkf:
         H = np.zeros((2, DIM_X))
         H[0, 2] = H[1, 3] = 1.0
         return self._update(z, H, R, lambda a, b: a - b)
+
+    def floor_heading_sigma(self, sigma_rad: float) -> None:
+        """Raise the heading sigma to at least ``sigma_rad`` (its correlations scaled with it): for a
+        heading known only from a source whose own error it cannot average away."""
+        require_positive(sigma_rad=sigma_rad)
+        P = self._ekf.P
+        var = P[IX_YAW, IX_YAW]
+        if var >= sigma_rad ** 2 or var <= 0:
+            return
+        k = sigma_rad / math.sqrt(var)
+        P[IX_YAW, :] *= k
+        P[:, IX_YAW] *= k
 
     # --- outputs -------------------------------------------------------------------------------
     @property

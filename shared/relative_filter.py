@@ -44,6 +44,8 @@ class RelativeFilter:
         agree with the first (else the filter restarts from the second): never one look alone."""
         self.restarts = 0
         self.refused = 0
+        self.refused_last = False
+        """The last look was refused by the gate (not a restart, not a first-look disagreement)."""
         """Looks refused by the innovation gate since start."""
         self._refused: list = []
 
@@ -105,6 +107,7 @@ class RelativeFilter:
                      float(np.linalg.norm(innovation)))
             self._start(t_s, r, R)
             return False
+        self.refused_last = False
         if self.n_looks >= 2 and d2 > self.GATE_CHI2_3DOF:
             # a look far from a confirmed estimate: a wrong detection, or the filter is wrong; refused,
             # and after REFUSED_RESTART looks in a row that agree with each other, restarted on the last
@@ -118,6 +121,7 @@ class RelativeFilter:
                 self._start(t_s, r, R)
                 self._refused.clear()
             else:
+                self.refused_last = True
                 log.info("relative filter: look refused (Mahalanobis^2 %.1f > %.1f, %.1f m off)", d2,
                          self.GATE_CHI2_3DOF, float(np.linalg.norm(innovation)))
             return False

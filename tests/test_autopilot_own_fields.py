@@ -111,7 +111,7 @@ def test_the_autopilots_own_altitude_vertical_speed_and_yaw_are_not_sent_as_meas
         # 0 m AMSL), without a vertical accuracy we never measured
         assert not f["ignore_flags"] & IGNORE_ALT and f["alt"] == pytest.approx(UAV_ALT_AMSL_M)
         assert f["ignore_flags"] & (IGNORE_VDOP | IGNORE_VERTICAL_ACCURACY) == IGNORE_VDOP | IGNORE_VERTICAL_ACCURACY
-        assert f["fix_type"] == 3 or f["horiz_accuracy"] > 2.5, f  # 3-D within EKF3's gate (shared.health)
+        assert f["fix_type"] == (3 if f["horiz_accuracy"] <= 2.5 else 2), f  # 3-D within EKF3's gate (shared.health)
 
 
 def test_a_velocity_that_is_only_the_starts_prior_is_sent_as_unknown(stream):

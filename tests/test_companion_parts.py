@@ -307,3 +307,13 @@ def test_relative_filter_gates_a_wild_look_and_restarts_on_a_consistent_run():
         f.look(2.4 + 0.2 * k, [25.0, 5.0, 50.0], np.eye(2) * 0.25)
     assert f.restarts == restarts + 1 and f.relative_ned_m()[:2] == pytest.approx([25.0, 5.0], abs=1e-9)
     assert f.look(3.2, [25.0, 5.0, 50.0], np.eye(2) * 0.25) is True
+
+
+def test_the_autopilots_yaw_never_makes_the_uav_heading_better_than_its_own():
+    """Issue #20 review: the autopilot's yaw fused every 0.2 s (even worth one look per 60 s) kept
+    shrinking the UAV EKF's heading sigma (2 deg after 10 min for a 3 deg compass): floored at 3 deg."""
+    solver = PositionSolver(VehicleInputs(1, 2), CrossFixNoise(), FreshnessConfig(), target_height_m=1.5)
+    solver.ekf.initialise((0.0, 0.0), 0.5, 1.0, math.radians(5.0))
+    for k in range(3000):  # 10 min at 5 Hz
+        solver._autopilot_heading(0.5, k * 0.2)
+    assert math.degrees(solver.ekf.sigma_yaw_rad) == pytest.approx(3.0, abs=1e-6)

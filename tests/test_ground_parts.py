@@ -172,7 +172,8 @@ def test_camera_tracking_geo_status_as_the_companion_sends_it():
         msg = mavlink.MAVLink(None).parse_buffer(
             mav.camera_tracking_geo_status_encode(**{**fields, "tracking_status": status}).pack(mav))[0]
         if ok:
-            assert decode_camera_tracking_geo_status(msg, 3.0).lat_deg == pytest.approx(32.06, abs=1e-7)
+            fix = decode_camera_tracking_geo_status(msg, 3.0)
+            assert fix.lat_deg == pytest.approx(32.06, abs=1e-7) and fix.coasting == bool(status & 8)
         else:
             with pytest.raises(Rejected, match="not tracking"):
                 decode_camera_tracking_geo_status(msg, 3.0)
@@ -265,6 +266,11 @@ def test_uav_fix_starts_the_filter_only_when_moving_and_is_gated():
     far = UavFix(1.4, 32.07, 118.79, 1.5, None, None)  # 1.1 km away: refused by the gate
     assert not est.add_uav_fix(far, 1.4)
     assert est.counts["uav_rejected"] == 1
+    # a coasting cross fix (the UAV propagating our own FOLLOW_TARGET acceleration since its last
+    # look) is our information coming back: not fused, and the fix age not refreshed (issue #20)
+    last = est.last_fix_s
+    assert not est.add_uav_fix(UavFix(1.5, 32.06, 118.79, 1.5, (0.0, 3.0), 0.5, coasting=True), 1.5)
+    assert est.counts["uav_coasting_skipped"] == 1 and est.last_fix_s == last
 
 
 # --- camera reconnect, sender -------------------------------------------------------------------------

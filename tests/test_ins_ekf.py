@@ -250,3 +250,24 @@ def test_carry_position_is_what_both_processes_wrote_inline():
         assert np.array_equal(pos, p + v * dt) and np.array_equal(cov, P + Pv * dt ** 2)
         # the ground unit's publication multiplied by dt twice (its position the same): equal to rounding
         np.testing.assert_allclose(cov, P + Pv * dt * dt, rtol=1e-15, atol=1e-15)
+
+
+def test_correlated_stream_worth_one_sample_per_averaging_time():
+    from shared.ins_ekf import CorrelatedStream
+
+    c = CorrelatedStream(1.5)
+    # first sample white; 0.2 s later 7.5x the variance; the same instant again: the same error
+    # (the largest factor, it was white before the review of issue #20); a pause of tau: white
+    assert [c.variance_factor(t) for t in (1.0, 1.2, 1.2, 1.4, 3.0)] == pytest.approx([1.0, 7.5, 150.0, 7.5, 1.0])
+    assert c.variance_factor(-100.0) == 1.0  # the clock restarted far back: a new stream
+    assert CorrelatedStream(0.0).variance_factor(1.0) == CorrelatedStream(0.0).variance_factor(1.0) == 1.0
+    # keys are independent sub-streams
+    k = CorrelatedStream(2.0)
+    assert k.variance_factor(1.0, "a") == k.variance_factor(1.1, "b") == 1.0
+    # N samples at dt within one averaging time carry the information of one: the variance of their
+    # information-weighted mean is tau / T of one sample's, as for an error of that averaging time
+    s = CorrelatedStream(1.0)
+    info = sum(1.0 / s.variance_factor(0.1 * i) for i in range(30))  # 3 s at 10 Hz
+    assert info == pytest.approx(1.0 + 29 * 0.1, rel=1e-9)  # the first white, then 0.1 each: ~T / tau
+    with pytest.raises(ValueError):
+        CorrelatedStream(-1.0)
