@@ -355,13 +355,32 @@ class RecordingMavLink(MavLink):
         self.tlog.write(self.time_fn(), msg)
 
 
+def close_run(sitl: ArduPilotSitl, *parts) -> None:
+    """End a run: every part (a process, a link, a tlog; None skipped) closed, whatever one of them
+    raises, and the SITL process group always ended."""
+    try:
+        for part in parts:
+            if part is not None:
+                try:
+                    part.close()
+                except Exception:  # noqa: BLE001 - the SITL process must still go
+                    log.exception("closing %r", part)
+    finally:
+        sitl.close()
+
+
 def connect_tcp(port: int, source_system: int, timeout_s: float = 20.0, proc_alive=lambda: True):
-    """A pymavlink TCP connection to SITL, retried until it listens (it binds at start-up)."""
+    """A pymavlink TCP connection to SITL, retried until it listens (it binds at start-up). pymavlink
+    prints its "Connection refused sleeping" to stdout: sent to stderr (``--json`` prints one object)."""
+    import contextlib
+    import sys
+
     t_end = time.monotonic() + timeout_s
     while True:
         try:
-            return mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=source_system,
-                                              source_component=190, autoreconnect=False)
+            with contextlib.redirect_stdout(sys.stderr):
+                return mavutil.mavlink_connection(f"tcp:127.0.0.1:{port}", source_system=source_system,
+                                                  source_component=190, autoreconnect=False)
         except OSError:
             if time.monotonic() > t_end or not proc_alive():
                 raise
@@ -689,15 +708,7 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
                    "estimator": {k: int(v) for k, v in app.estimator.counts.items()},
                    "statustext": [[round(t, 2), s] for t, s in monitor.texts]}
     finally:
-        for part in (app, uav, monitor and monitor.conn, physics):
-            if part is not None:
-                try:
-                    part.close()
-                except Exception:  # noqa: BLE001 - the SITL process must still go
-                    log.exception("closing %r", part)
-        sitl.close()
-        tlog_sent.close()
-        tlog_fw.close()
+        close_run(sitl, app, uav, monitor and monitor.conn, physics, tlog_sent, tlog_fw)
     try:
         rel = os.path.relpath(scenario_dir, out)
     except ValueError:
@@ -718,9 +729,10 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
     return result
 
 
-def plot_run(run_dir: str | os.PathLike) -> Path:
+def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground") -> Path:
     """``RUN_DIR/ardupilot.png``: the truth, what we sent (GPS_INPUT, by fix type) and the autopilot's
-    own track (GLOBAL_POSITION_INT) on the map, and both errors over time with the EKF's acceptance."""
+    own track (GLOBAL_POSITION_INT) on the map, and both errors over time with the EKF's acceptance;
+    ``vehicle``: ``ground`` (ArduRover) or ``uav`` (ArduCopter)."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -733,9 +745,9 @@ def plot_run(run_dir: str | os.PathLike) -> Path:
     run = load_run(run_dir)
     origin, epoch_us, truth = read_truth(run_dir / run["scenario_dir"])
     t0, t1 = float(run["t_start_s"]), float(run["t_end_s"])
-    sent = [(t, f) for t, k, f in read_tlog(run_dir / run["vehicles"]["ground"]["autopilot_tlog"], epoch_us,
+    sent = [(t, f) for t, k, f in read_tlog(run_dir / run["vehicles"][vehicle]["autopilot_tlog"], epoch_us,
                                             ("GPS_INPUT",)) if t0 <= t <= t1]
-    fw = read_tlog(run_dir / run["ardupilot"]["ground"]["tlog"], epoch_us, FIRMWARE_TYPES)
+    fw = read_tlog(run_dir / run["ardupilot"][vehicle]["tlog"], epoch_us, FIRMWARE_TYPES)
 
     def ne(f):
         return ned_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)[:2]
@@ -746,25 +758,30 @@ def plot_run(run_dir: str | os.PathLike) -> Path:
                    and (f["lat"] or f["lon"])]).reshape(-1, 3)
     acc = [(t, ekf_accepts(int(f["flags"]))) for t, k, f in fw if k == "EKF_STATUS_REPORT" and t0 <= t <= t1]
     sel = (truth.t_s >= t0) & (truth.t_s <= t1)
+    track = truth.ground_ne_m if vehicle == "ground" else truth.uav_ne_m
+    firmware = "ArduRover" if vehicle == "ground" else "ArduCopter"
     fig, (ax1, ax2) = plt.subplots(1, 2, figsize=(13, 5.5))
-    ax1.plot(truth.ground_ne_m[sel, 1], truth.ground_ne_m[sel, 0], "k-", lw=2, label="truth")
+    ax1.plot(track[sel, 1], track[sel, 0], "k-", lw=2, label="truth")
     for ft, colour in ((3, "tab:green"), (2, "tab:orange"), (1, "tab:red")):
         m = ours[:, 3] == ft
         if m.any():
             ax1.plot(ours[m, 2], ours[m, 1], ".", ms=2, color=colour, label=f"scenefix GPS_INPUT fix_type {ft}")
     if len(ap):
-        ax1.plot(ap[:, 2], ap[:, 1], "-", color="tab:blue", lw=1, label="ArduRover GLOBAL_POSITION_INT")
+        ax1.plot(ap[:, 2], ap[:, 1], "-", color="tab:blue", lw=1, label=f"{firmware} GLOBAL_POSITION_INT")
     ax1.set_xlabel("East (m)")
     ax1.set_ylabel("North (m)")
     ax1.axis("equal")
     ax1.legend(loc="best", fontsize=8)
     ax1.set_title("truth, our feed and the autopilot's own track")
-    for arr, label, colour in ((ours[:, :3], "scenefix GPS_INPUT", "tab:green"), (ap, "ArduRover", "tab:blue")):
+    for arr, label, colour in ((ours[:, :3], "scenefix GPS_INPUT", "tab:green"), (ap, firmware, "tab:blue")):
         if len(arr):
-            err = [float(np.hypot(*(arr[i, 1:3] - truth.at("ground", arr[i, 0])))) for i in range(len(arr))]
+            err = [float(np.hypot(*(arr[i, 1:3] - truth.at(vehicle, arr[i, 0])))) for i in range(len(arr))]
             ax2.plot(arr[:, 0], err, "-", lw=1, color=colour, label=label)
     first = next((t for t, ok in acc if ok), None)
-    if first is not None:
+    if vehicle == "uav":  # its EKF had a position from its own GPS before: the cut is the moment that counts
+        ax2.axvline(t0, color="k", ls="--", lw=1, label=f"the UAV's own GPS cut ({t0:.1f} s)")
+        ax2.axvline(t0 + 7.1, color="k", ls=":", lw=1, label="from here EKF3's position can only be ours")
+    elif first is not None:
         ax2.axvline(first, color="k", ls="--", lw=1, label=f"EKF3 uses our position ({first:.1f} s)")
     ax2.set_ylim(0, 10)
     ax2.set_xlabel("scenario time (s)")
@@ -778,20 +795,35 @@ def plot_run(run_dir: str | os.PathLike) -> Path:
 
 
 def cmd_ardupilot(args, out) -> int:
-    """``scenefix-sitl ardupilot``: exit 2 without binaries, 1 when the EKF never accepted us."""
+    """``scenefix-sitl ardupilot``: exit 2 without binaries, 1 when the EKF never accepted us (the
+    copter: when it lost our position after its own GPS was cut, or did not land in RTL)."""
     from sitl.evaluate import format_table, json_record
 
+    vehicle = getattr(args, "vehicle", "rover")
     try:
-        result = run_ardupilot(args.out, args.ardupilot_bin, args.scenario, args.duration_s, args.seed,
-                               args.ground_fps, args.speedup, args.set, uav_fixes=not args.no_uav,
-                               preroll_s=args.preroll_s, progress=not args.json)
+        if vehicle == "copter":
+            from sitl.ardupilot_copter import CopterFlight, copter_lines, copter_ok, run_copter
+
+            flight = CopterFlight(vision_speedup=1.0 if args.speedup is None else args.speedup)
+            result = run_copter(args.out, args.ardupilot_bin, args.seed, flight, args.set, progress=not args.json)
+        else:
+            result = run_ardupilot(args.out, args.ardupilot_bin, args.scenario, args.duration_s, args.seed,
+                                   args.ground_fps, 10.0 if args.speedup is None else args.speedup, args.set,
+                                   uav_fixes=not args.no_uav, preroll_s=args.preroll_s, progress=not args.json)
     except FileNotFoundError as exc:
         import sys
 
         print(f"scenefix-sitl ardupilot: {exc}", file=sys.stderr)
         return 2
     if args.json:
-        print(json.dumps(json_record(result)), file=out)
+        rec = json_record(result)
+        if vehicle == "copter":
+            rec["ardupilot"] = {k: v for k, v in result["ardupilot"].items() if k not in ("params", "extra_params")}
+        print(json.dumps(rec), file=out)
     else:
         print(format_table(result), file=out)
+        if vehicle == "copter":
+            print("\n".join(copter_lines(result["ardupilot"])), file=out)
+    if vehicle == "copter":
+        return 0 if copter_ok(result["ardupilot"]) else 1
     return 0 if result.get("ground", {}).get("autopilot_accepted") else 1

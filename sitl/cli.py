@@ -144,7 +144,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 def _cmd_ardupilot(args: argparse.Namespace) -> int:
     from sitl.ardupilot import cmd_ardupilot
 
-    if not args.speedup > 0:
+    if args.speedup is not None and not args.speedup > 0:
         args.parser.error(f"--speedup must be > 0, got {args.speedup}")
     if not args.preroll_s >= 0:
         args.parser.error(f"--preroll-s must be >= 0, got {args.preroll_s}")
@@ -158,20 +158,27 @@ def add_ardupilot_arguments(p) -> None:
     p.add_argument("--ardupilot-bin", metavar="DIR", default=None,
                    help="folder with the SITL binaries (default $SCENEFIX_ARDUPILOT_BIN, else "
                         "../shared/tools/ardupilot-sitl/bin beside the repository)")
+    p.add_argument("--vehicle", choices=("rover", "copter"), default="rover",
+                   help="rover (default): scenefix-ground on ArduRover, truth-driven; copter: scenefix-companion on "
+                        "ArduCopter, firmware-flown (take-off, its own GPS cut, a GUIDED waypoint and RTL on our "
+                        "position); --scenario, --duration-s, --ground-fps, --no-uav and --preroll-s are the "
+                        "rover's")
     p.add_argument("--scenario", metavar="DIR", default=None,
                    help="an existing scenefix-sitl scenario (default: generate one into RUN_DIR/scenario)")
     p.add_argument("--duration-s", type=_positive_float, default=60.0, help="scenario / run length, s (default 60)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
     p.add_argument("--ground-fps", type=_positive_float, default=5.0,
                    help="ground frame rate of a generated scenario (default 5)")
-    p.add_argument("--speedup", type=float, default=10.0,
-                   help="SITL's pacing limit (lock-step: it never runs ahead of the ground process; default 10)")
+    p.add_argument("--speedup", type=float, default=None,
+                   help="rover: SITL's pacing limit (lock-step: it never runs ahead of the ground process; default "
+                        "10); copter: SITL's speed from the take-off on, while the companion's camera runs (default "
+                        "1: real time; the boot runs at 10)")
     p.add_argument("--no-uav", action="store_true", help="no UAV cross fixes on the partner link (scene fixes only)")
     p.add_argument("--preroll-s", type=float, default=30.0,
                    help="the firmware runs this long (simulated s, standing) before the ground process starts, "
                         "as a rover powered up before it drives: its EKF learns its gyro biases (default 30)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="ground config override, repeatable")
+                   help="ground (rover) or companion (copter) config override, repeatable")
     p.add_argument("--json", action="store_true",
                    help="print the evaluate record (with the autopilot_* keys per vehicle) as one JSON object")
 
@@ -327,7 +334,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     ap = sub.add_parser(
         "ardupilot",
-        help="the ground unit on the real ArduRover SITL firmware (truth-driven), with its EKF's verdict",
+        help="the ground unit on the real ArduRover SITL firmware (truth-driven), or the companion on ArduCopter "
+             "(firmware-flown), with the EKF's verdict",
         description=(
             "Launches the real ArduPilot 4.7 ArduRover SITL binary (--ardupilot-bin) in its own temporary "
             "folder, its home at the scenario's origin and its physics (JSON backend, lock-step) replaying "
@@ -335,7 +343,10 @@ def build_parser() -> argparse.ArgumentParser:
             "as on a vehicle, the UAV's cross fixes on the partner link. RUN_DIR is a 'scenefix-sitl "
             "evaluate' folder; per vehicle also autopilot_accepted, autopilot_accept_s and "
             "autopilot_median_error_m (the autopilot's own GLOBAL_POSITION_INT against the truth while "
-            "its EKF uses our position). Exit 1 when the EKF never accepted it, 2 without binaries."
+            "its EKF uses our position). --vehicle copter: the real ArduCopter flies (its own physics), "
+            "scenefix-companion on serial 1 with the rendered view of its servo gimbal, the UAV's own GPS "
+            "(GPS2) cut at altitude, then a GUIDED waypoint and RTL on the companion's GPS_INPUT (GPS1). "
+            "Exit 1 when the EKF never accepted it (copter: lost it, or no landing in RTL), 2 without binaries."
         ),
     )
     add_ardupilot_arguments(ap)

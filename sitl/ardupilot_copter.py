@@ -1,0 +1,730 @@
+"""The real ArduCopter 4.7 firmware flying on the companion's position (``scenefix-sitl ardupilot
+--vehicle copter``, :func:`run_copter`).
+
+*Firmware-flown*: SITL's own quad physics (``--model +``) and the firmware's own controllers fly; the
+harness is the ground station (serial 0) that arms, takes off, cuts the UAV's own GPS, sends a GUIDED
+waypoint and RTL. The real :class:`companion.app.CompanionApp` is wired to serial 1 over TCP as to a
+flight controller's telemetry port; its camera renders the world (:class:`sitl.assets.WorldAssets`) at
+the pose the firmware's physics reports (SIM_STATE: position, attitude) with the real servo mount's
+joint angles (SERVO_OUTPUT_RAW 9/10/11 = pan, tilt, roll, from the PWM the way ``SRV_Channels::move_servo``
+maps ``MNT1_*_MIN/MAX`` onto ``SERVOn_MIN/MAX``), so what it sees follows where the firmware flew and
+where the companion's commands turned the gimbal. The ground vehicle stands parked at the scenario's
+start; its ground unit is :class:`sitl.closed_loop.GroundUnit` (FOLLOW_TARGET, truth + 0.5 m noise, on
+the partner link).
+
+Wiring as the README tells a user (``params/copter.parm`` + ``copter-servo-gimbal.parm`` +
+``gps-input.parm``): GPS1 = scenefix (GPS1_TYPE 14), the UAV's own receiver = GPS2 (``GPS2_TYPE 1``:
+SITL's simulated u-blox 1, on the first serial GPS port, which AP_GPS hands to GPS2 since GPS1 needs
+none; ``SIM_GPS1_ENABLE 0`` is the jamming), EK3_SRC1 = GPS. Plus ``ARMING_CHECK`` without its GPS-lock bit:
+ArduCopter refuses to arm while any configured GPS lacks a 3-D fix ("Arm: GPS 1: Bad fix", measured),
+and GPS1 has none until the companion positions the UAV; arming still needs the EKF's position (GPS2).
+
+The clock: SITL runs on its own (``SIM_SPEEDUP``: fast while nothing needs the camera, at most
+``vision_speedup`` from the take-off, lowered by :class:`Pacer` while the harness lags), the companion
+and the ground unit on a :class:`~shared.link.SimClock` set to the firmware's boot time as the monitor
+reads it (ATTITUDE at 50 Hz), so the companion's ages and rates are on the firmware's clock whatever
+the machine's load; what load can still change is how many frames and control ticks the companion
+gets per simulated second (``summary.frames_per_s``, ``worst_loop_step_s``). The companion's vision
+runs in its own thread, as in the real process (:meth:`companion.app.CompanionApp.run`).
+
+The run folder is a ``scenefix-sitl evaluate`` folder: ``scenario/`` (``world.json``, and a
+``truth.csv`` whose UAV is SIM_STATE and whose ground vehicle is the parked one), ``uav_autopilot.tlog``
+(everything the companion sent the firmware), ``uav_ardupilot.tlog`` (what the firmware reported on
+serial 0), ``uav_sitl.log``, ``run.json`` with an ``ardupilot.uav`` section (the flight's events and
+:func:`flight_metrics`); the evaluation window starts when the UAV's own GPS is cut.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import os
+import sys
+import threading
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+os.environ.setdefault("MAVLINK20", "1")
+from pymavlink import mavutil  # noqa: E402
+
+from sitl.ardupilot import (  # noqa: E402
+    COPTER_SYSID,
+    DEFAULT_BIN,
+    ENV_BIN,
+    MONITOR_SYSID,
+    ArduPilotSitl,
+    RecordingMavLink,
+    TlogWriter,
+    close_run,
+    connect_tcp,
+    ekf_accepts,
+    find_ardupilot_bin,
+)
+
+log = logging.getLogger(__name__)
+M = mavutil.mavlink
+
+ARMING_CHECK_NO_GPS_LOCK = (1 << 20) - 1 - 1 - 8
+"""Every ARMING_CHECK bit but 1 (all) and 8 (GPS lock): the other checks (EKF position, compass, INS,
+RC, GPS configuration, ...) stay on."""
+COPTER_PARAMS = {
+    "SYSID_THISMAV": COPTER_SYSID,
+    "GPS2_TYPE": 1,  # the UAV's own receiver is GPS2: SITL's simulated receiver 1 feeds it (see run_copter)
+    "ARMING_CHECK": ARMING_CHECK_NO_GPS_LOCK,
+}
+MONITOR_STREAMS_HZ = {30: 50.0, 108: 50.0, 36: 50.0, 33: 10.0, 193: 10.0, 24: 5.0, 124: 5.0}
+"""The monitor's streams (message id: Hz): ATTITUDE (the clock), SIM_STATE (the truth), SERVO_OUTPUT_RAW
+(the mount's joints), GLOBAL_POSITION_INT, EKF_STATUS_REPORT, GPS_RAW_INT (GPS1 = our echo), GPS2_RAW."""
+MONITOR_TYPES = ("ATTITUDE", "SIM_STATE", "SERVO_OUTPUT_RAW", "GLOBAL_POSITION_INT", "EKF_STATUS_REPORT",
+                 "GPS_RAW_INT", "GPS2_RAW", "STATUSTEXT", "HEARTBEAT", "COMMAND_ACK")
+MODE_GUIDED, MODE_RTL, MODE_LAND = 4, 6, 9
+MOUNT_SERVOS = {"yaw": (9, "MNT1_YAW"), "pitch": (10, "MNT1_PITCH"), "roll": (11, "MNT1_ROLL")}
+"""params/copter-servo-gimbal.parm: SERVO9/10/11_FUNCTION 6/7/8 (mount yaw, pitch, roll)."""
+
+
+def servo_angle_deg(pwm_us: int, angle_min_deg: float, angle_max_deg: float, pwm_min_us: int = 1100,
+                    pwm_max_us: int = 1900) -> float:
+    """A mount joint's angle from its servo PWM, the inverse of ``SRV_Channels::move_servo`` (linear
+    from ``angle_min`` at SERVOn_MIN to ``angle_max`` at SERVOn_MAX; SITL's defaults 1100 / 1900 µs)."""
+    v = (float(pwm_us) - pwm_min_us) / (pwm_max_us - pwm_min_us)
+    return angle_min_deg + min(max(v, 0.0), 1.0) * (angle_max_deg - angle_min_deg)
+
+
+def read_parm(path: Path) -> dict[str, float]:
+    out = {}
+    for line in Path(path).read_text().splitlines():
+        parts = line.split("#", 1)[0].split()
+        if len(parts) >= 2:
+            try:
+                out[parts[0]] = float(parts[1])
+            except ValueError:
+                continue
+    return out
+
+
+@dataclass
+class CopterFlight:
+    """The flight the ground station asks for (metres relative to home, SI units)."""
+
+    altitude_m: float = 40.0
+    home_from_ground_ne_m: tuple = (-8.0, 0.0)
+    """Home (the take-off point) relative to the parked ground vehicle."""
+    waypoint_ne_m: tuple = (0.0, 20.0)
+    """The GUIDED target relative to home, flown at ``altitude_m`` after the cut."""
+    track_s: float = 15.0
+    """Hover at altitude with the own GPS, the companion tracking the ground vehicle, before the cut."""
+    settle_s: float = 12.0
+    """After the cut, hover on our position before the waypoint (the EKF switches GPS meanwhile)."""
+    hold_s: float = 8.0
+    """At the waypoint (reached: the firmware's own position within 2 m of it) before RTL."""
+    boot_speedup: float = 10.0
+    vision_speedup: float = 1.0
+    """SIM_SPEEDUP from the take-off on, at most: :class:`Pacer` lowers it while the harness lags."""
+    min_boot_s: float = 45.0
+    """Arm no earlier (the gyro biases: EKF3 uses a GPS only once they are learned, ~43 s)."""
+    stop_after: str = "landed"
+    """``landed`` (the whole flight), ``accepted`` (end once the EKF has kept our position for
+    ``settle_s`` after the cut: the short run of the test suite)."""
+    wall_timeout_s: float = 900.0
+
+
+@dataclass
+class FirmwareState:
+    """What the copter's firmware reported on the monitor link, latest values, on its boot clock."""
+
+    t_s: float = 0.0
+    sim: dict | None = None  # SIM_STATE: lat_deg, lon_deg, alt_m, roll/pitch/yaw rad, vn/ve/vd
+    pwm: dict = field(default_factory=dict)  # servo number -> µs
+    gp: dict | None = None  # GLOBAL_POSITION_INT: lat_deg, lon_deg, alt_m, relative_alt_m
+    ekf_flags: int | None = None
+    gps1_fix: int | None = None
+    gps2_fix: int | None = None
+    armed: bool = False
+    mode: int | None = None
+    texts: list = field(default_factory=list)
+    truth: list = field(default_factory=list)  # (t_s, lat_deg, lon_deg, alt_m) per SIM_STATE
+    ekf: list = field(default_factory=list)  # (t_s, flags) per report
+    gps1: list = field(default_factory=list)  # (t_s, fix_type) per GPS_RAW_INT
+    gps2: list = field(default_factory=list)  # (t_s, fix_type) per GPS2_RAW
+    positions: list = field(default_factory=list)  # (t_s, lat_deg, lon_deg) per GLOBAL_POSITION_INT with one
+
+
+class Pacer:
+    """Keeps the free-running firmware at a speed the harness keeps up with: SITL does not wait for
+    us, so a stalled harness loop (a slow frame, a busy machine) is firmware time in which the
+    companion ticks not at all (a GPS_INPUT gap of stall x SIM_SPEEDUP). A loop iteration that let
+    the firmware run more than ``max_step_s`` lowers SIM_SPEEDUP by 0.7 (down to ``floor``); 5 s of
+    wall time without one raises it by 1.25 (up to ``target``)."""
+
+    def __init__(self, set_speedup, target: float, floor: float = 0.5, max_step_s: float = 0.08) -> None:
+        self.set_speedup, self.target, self.floor, self.max_step_s = set_speedup, target, min(floor, target), max_step_s
+        self.speedup: float | None = None
+        self.lowest = math.inf
+        self.changes = 0
+        self.worst_step_s = 0.0
+        self._t_fw: float | None = None
+        self._calm_since = 0.0
+
+    def start(self, wall_s: float) -> None:
+        self._apply(self.target, wall_s)
+
+    def _apply(self, speedup: float, wall_s: float) -> None:
+        self.speedup = speedup
+        self.lowest = min(self.lowest, speedup)
+        self.changes += 1
+        self._calm_since = wall_s
+        self.set_speedup(speedup)
+
+    def step(self, t_fw_s: float, wall_s: float) -> None:
+        """After each harness loop iteration: ``t_fw_s`` the firmware's time now."""
+        if self.speedup is None:
+            return
+        if self._t_fw is not None:
+            dt = t_fw_s - self._t_fw
+            self.worst_step_s = max(self.worst_step_s, dt)
+            if dt > self.max_step_s and self.speedup > self.floor and wall_s - self._calm_since > 0.5:
+                self._apply(max(self.floor, self.speedup * 0.7), wall_s)
+            elif wall_s - self._calm_since > 5.0 and self.speedup < self.target:
+                self._apply(min(self.target, self.speedup * 1.25), wall_s)
+            elif dt > self.max_step_s:
+                self._calm_since = wall_s
+        self._t_fw = t_fw_s
+
+
+class CopterMonitor:
+    """The ground station on serial 0: asks for :data:`MONITOR_STREAMS_HZ`, records every
+    :data:`MONITOR_TYPES` message into ``tlog`` (on the firmware's clock) and keeps
+    :class:`FirmwareState`."""
+
+    def __init__(self, conn, tlog: TlogWriter) -> None:
+        self.conn, self.tlog = conn, tlog
+        self.state = FirmwareState()
+        self._asked_at = -math.inf
+
+    def poll(self) -> int:
+        n = 0
+        while (m := self.conn.recv_match(blocking=False)) is not None:
+            if self.take(m):
+                self.tlog.write(self.state.t_s, m)
+                n += 1
+        return n
+
+    def take(self, m, t_s: float | None = None) -> bool:
+        """One message into :attr:`state` (``t_s``: its time when replayed from a tlog; else the
+        latest ATTITUDE's); False when it is not one of ours."""
+        s = self.state
+        if m.get_srcSystem() != COPTER_SYSID:
+            return False
+        kind = m.get_type()
+        if kind not in MONITOR_TYPES:
+            return False
+        if t_s is not None:
+            s.t_s = t_s
+        elif kind == "ATTITUDE":
+            s.t_s = max(s.t_s, m.time_boot_ms * 1e-3)
+        if kind == "SIM_STATE":
+            lat = m.lat_int * 1e-7 if m.lat_int else float(m.lat)
+            lon = m.lon_int * 1e-7 if m.lon_int else float(m.lon)
+            s.sim = {"lat_deg": lat, "lon_deg": lon, "alt_m": float(m.alt), "roll_rad": float(m.roll),
+                     "pitch_rad": float(m.pitch), "yaw_rad": float(m.yaw), "vel_ned_mps": (m.vn, m.ve, m.vd)}
+            s.truth.append((s.t_s, lat, lon, float(m.alt)))
+        elif kind == "SERVO_OUTPUT_RAW" and m.port == 0:
+            s.pwm = {k: getattr(m, f"servo{k}_raw") for k in range(1, 17)}
+        elif kind == "GLOBAL_POSITION_INT":
+            s.gp = {"lat_deg": m.lat * 1e-7, "lon_deg": m.lon * 1e-7, "alt_m": m.alt * 1e-3,
+                    "relative_alt_m": m.relative_alt * 1e-3}
+            if m.lat or m.lon:
+                s.positions.append((s.t_s, m.lat * 1e-7, m.lon * 1e-7))
+        elif kind == "EKF_STATUS_REPORT":
+            s.ekf_flags = int(m.flags)
+            s.ekf.append((s.t_s, s.ekf_flags))
+        elif kind == "GPS_RAW_INT":
+            s.gps1_fix = int(m.fix_type)
+            s.gps1.append((s.t_s, s.gps1_fix))
+        elif kind == "GPS2_RAW":
+            s.gps2_fix = int(m.fix_type)
+            s.gps2.append((s.t_s, s.gps2_fix))
+        elif kind == "HEARTBEAT" and m.get_srcComponent() == 1:
+            s.armed = bool(m.base_mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+            s.mode = int(m.custom_mode)
+        elif kind == "STATUSTEXT":
+            s.texts.append((round(s.t_s, 2), m.text))
+            if t_s is None:
+                log.info("ArduCopter @%.1f s: %s", s.t_s, m.text)
+        return True
+
+    def tick(self, wall_s: float) -> None:
+        """HEARTBEAT at 1 Hz of wall time; the streams asked for again until SIM_STATE flows."""
+        if wall_s - self._asked_at < 1.0:
+            return
+        self._asked_at = wall_s
+        self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        if self.state.sim is None or self.state.ekf_flags is None:
+            for msg_id, hz in MONITOR_STREAMS_HZ.items():
+                self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+
+    def command(self, cmd: int, *p: float) -> None:
+        p = [*p, *([0.0] * (7 - len(p)))]
+        self.conn.mav.command_long_send(COPTER_SYSID, 1, cmd, 0, *p)
+
+    def set_mode(self, mode: int) -> None:
+        self.conn.mav.set_mode_send(COPTER_SYSID, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+
+    def set_param(self, name: str, value: float) -> None:
+        self.conn.mav.param_set_send(COPTER_SYSID, 1, name.encode(), float(value), M.MAV_PARAM_TYPE_REAL32)
+
+    def goto(self, lat_deg: float, lon_deg: float, rel_alt_m: float) -> None:
+        self.conn.mav.set_position_target_global_int_send(
+            0, COPTER_SYSID, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
+            int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)), rel_alt_m, 0, 0, 0, 0, 0, 0, 0, 0)
+
+
+class FirmwareCamera:
+    """The companion's camera port: a frame every 1/``fps`` s of firmware time, rendered at the
+    SIM_STATE pose with the mount's joint angles from the servo outputs (``mount``: MNT1_* limits),
+    the ground vehicle at ``vehicle_enu_m`` / ``vehicle_heading_rad``. ``enabled`` False: no frames
+    (the boot and the take-off, where nothing needs them). ``captured``: (t_s, true pixel of the roof
+    marker or NaN) per frame."""
+
+    def __init__(self, monitor: CopterMonitor, assets, intrinsics, origin, vehicle_enu_m, vehicle_heading_rad: float,
+                 mount: dict, fps: float = 5.0) -> None:
+        self.monitor, self.assets, self.intr, self.origin = monitor, assets, intrinsics, origin
+        self.vehicle_enu_m = np.asarray(vehicle_enu_m, float)
+        self.vehicle_heading_rad = float(vehicle_heading_rad)
+        self.planes = assets.vehicle_planes(self.vehicle_enu_m, self.vehicle_heading_rad)
+        self.mount = mount
+        self.period_s = 1.0 / fps
+        self.next_s = 0.0
+        self.enabled = False
+        self.captured: list[tuple[float, np.ndarray]] = []
+        self.rendered = 0
+
+    def joints_rad(self) -> tuple[float, float, float] | None:
+        pwm = self.monitor.state.pwm
+        if not pwm:
+            return None
+        out = []
+        for name in ("yaw", "pitch", "roll"):
+            servo, prefix = MOUNT_SERVOS[name]
+            lo, hi = self.mount[f"{prefix}_MIN"], self.mount[f"{prefix}_MAX"]
+            out.append(math.radians(servo_angle_deg(pwm[servo], lo, hi)))
+        return out[0], out[1], out[2]
+
+    def pose(self):
+        """The camera's CameraPose now, or None before SIM_STATE and the servo outputs arrive."""
+        from shared.geodesy import enu_from_geodetic
+        from shared.rotations import R_ned_from_body_euler, euler_from_R, rot_x, rot_y, rot_z
+        from sitl.render import CameraPose
+
+        s = self.monitor.state
+        joints = self.joints_rad()
+        if s.sim is None or joints is None:
+            return None
+        yaw_j, pitch_j, roll_j = joints
+        R = R_ned_from_body_euler(s.sim["roll_rad"], s.sim["pitch_rad"], s.sim["yaw_rad"]) @ rot_z(yaw_j) \
+            @ rot_x(roll_j) @ rot_y(pitch_j)
+        roll, pitch, yaw = euler_from_R(R)
+        pos = np.asarray(enu_from_geodetic(s.sim["lat_deg"], s.sim["lon_deg"], s.sim["alt_m"], self.origin), float)
+        return CameraPose(pos, yaw, pitch, roll)
+
+    def read(self, timeout_s: float):
+        """The next frame, blocking up to ``timeout_s`` of wall time until it is due on the
+        firmware's clock (the companion's vision thread calls it, as it would a real camera)."""
+        from companion.ports import Frame
+        from shared.camera import pixel_from_ned_point
+        from shared.geodesy import ned_from_enu
+        from sitl.assets import VEHICLE_HEIGHT_M
+
+        t_wall_end = time.monotonic() + timeout_s
+        while True:
+            now = self.monitor.state.t_s
+            pose = self.pose() if self.enabled and now + 1e-9 >= self.next_s else None
+            if pose is not None:
+                break
+            if time.monotonic() >= t_wall_end:
+                return None
+            time.sleep(0.001)
+        self.next_s = max(self.next_s + self.period_s, now)  # a slow harness drops frames, never bunches them
+        res = self.assets.uav_renderer.render(pose, self.intr, self.planes)
+        self.rendered += 1
+        tgt = self.vehicle_enu_m.copy()
+        tgt[2] = VEHICLE_HEIGHT_M
+        uv, ok = pixel_from_ned_point(ned_from_enu(tgt), ned_from_enu(pose.position_enu_m), self.intr, pose.yaw_rad,
+                                      pose.pitch_rad, pose.roll_rad)
+        self.captured.append((now, np.asarray(uv, float) if bool(np.all(ok)) else np.array([np.nan, np.nan])))
+        return Frame(now, res.colour_bgr)
+
+    def close(self) -> None:
+        pass
+
+
+class ParkedVehicle:
+    """The ground vehicle standing where the scenario starts, in the shape
+    :class:`sitl.closed_loop.GroundUnit` reads a truth (``index``, ``ground_*_enu``)."""
+
+    def __init__(self, pos_enu_m) -> None:
+        self.ground_pos_enu = np.asarray(pos_enu_m, float).reshape(1, 3)
+        self.ground_vel_enu = np.zeros((1, 3))
+        self.ground_acc_enu = np.zeros((1, 3))
+
+    def index(self, t_s: float) -> int:
+        return 0
+
+
+GPS_LOST_S = 7.1
+"""EKF3 ends the use of a GPS this long after its last 3-D fix (measured, ArduRover and ArduCopter
+4.7 SITL, :mod:`sitl.firmware_rules`): from the cut + this, the copter's EKF position is ours or none."""
+
+
+TOUCHDOWN_M = 2.0
+"""Below this height the autopilot's error is reported apart (``autopilot_touchdown_*``): the ground
+vehicle's roof marker, 8 m away, is seen at under 3 deg below the horizon, the companion's looks end
+and it coasts the last seconds; above it, ``autopilot_*`` (the whole flight on our feed)."""
+
+
+def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, origin, home_enu_m,
+                   waypoint_enu_m=None, t_goto_s: float | None = None, t_rtl_s: float | None = None) -> dict:
+    """What the firmware did after the UAV's own GPS was cut at ``t_cut_s``: when its own receiver
+    lost its fix (``gps2_lost_s``) and our feed first showed a 3-D fix in GPS_RAW_INT
+    (``gps1_first_3d_fix_s``, both from the cut); the EKF's flags from the cut + :data:`GPS_LOST_S`
+    on, when only our feed can give it a position (``ekf_kept_share``: share of those reports that
+    accept a horizontal position; ``ekf_first_loss_s``: the first that does not); the error of the
+    autopilot's own GLOBAL_POSITION_INT against SIM_STATE over the same span above :data:`TOUCHDOWN_M`
+    (``autopilot_*_error_m``, and per leg: ``hover``, ``guided``, ``rtl``; below it ``touchdown``);
+    failsafe texts and LAND; where SIM_STATE was at the
+    end of the GUIDED leg (``waypoint_miss_m``) and where it came down (``landing_miss_m`` from home)."""
+    from shared.geodesy import enu_from_geodetic
+
+    out: dict = {"gps2_cut_s": t_cut_s}
+    if t_cut_s is None:
+        return out
+    t_ours = t_cut_s + GPS_LOST_S
+    gps2_after = [(t, f) for t, f in state.gps2 if t >= t_cut_s]
+    gps2_lost = next((t for t, f in gps2_after if f < 3), None)
+    ours = next((t for t, f in state.gps1 if t >= t_cut_s and f >= 3), None)
+    after = [(t, f) for t, f in state.ekf if t_ours <= t <= t_end_s]
+    loss = next((t for t, f in after if not ekf_accepts(f)), None)
+    out.update({
+        "gps2_lost_s": None if gps2_lost is None else round(gps2_lost - t_cut_s, 2),
+        "gps1_first_3d_fix_s": None if ours is None else round(ours - t_cut_s, 2),
+        "ekf_reports_on_ours": len(after),
+        "ekf_kept_share": round(float(np.mean([ekf_accepts(f) for _, f in after])), 4) if after else 0.0,
+        "ekf_first_loss_s": None if loss is None else round(loss - t_cut_s, 2),
+        "ekf_flags_after_cut": sorted({f for t, f in state.ekf if t >= t_cut_s}),
+        "gps2_3d_after_cut": any(f >= 3 for t, f in gps2_after if t > t_cut_s + 1.0),
+        "failsafe_texts": [[t, s] for t, s in state.texts if t >= t_cut_s and ("ailsafe" in s or "variance" in s)],
+    })
+    truth = np.array([r[0] for r in state.truth])
+    truth_enu = np.array([enu_from_geodetic(lat, lon, alt, origin) for _, lat, lon, alt in state.truth]).reshape(-1, 3)
+
+    def enu_at(t_s: float):
+        if not len(truth):
+            return None
+        return np.array([np.interp(t_s, truth, truth_enu[:, i]) for i in range(3)])
+
+    legs = {"hover": (t_ours, t_goto_s if t_goto_s is not None else t_end_s),
+            "guided": (t_goto_s, t_rtl_s), "rtl": (t_rtl_s, t_end_s), "all": (t_ours, t_end_s)}
+    errs: dict[str, list[float]] = {leg: [] for leg in (*legs, "touchdown")}
+    for t, lat, lon in state.positions:
+        p = enu_at(t)
+        if p is None or not t_ours <= t <= t_end_s or (loss is not None and t >= loss):
+            continue
+        q = np.asarray(enu_from_geodetic(lat, lon, origin.alt_m, origin), float)
+        e = float(np.hypot(*(q[:2] - p[:2])))
+        if p[2] < TOUCHDOWN_M:  # the last metres: the roof marker at a grazing angle, then the companion coasts
+            errs["touchdown"].append(e)
+            continue
+        for leg, (a, b) in legs.items():
+            if a is not None and b is not None and a <= t <= b:
+                errs[leg].append(e)
+    for leg, v in errs.items():
+        if v:
+            key = "autopilot" if leg == "all" else f"autopilot_{leg}"
+            out[f"{key}_median_error_m"] = round(float(np.median(v)), 3)
+            out[f"{key}_p95_error_m"] = round(float(np.percentile(v, 95)), 3)
+            out[f"{key}_max_error_m"] = round(float(np.max(v)), 3)
+    if waypoint_enu_m is not None and t_rtl_s is not None:
+        p = enu_at(t_rtl_s)
+        out["waypoint_miss_m"] = None if p is None else round(float(np.hypot(*(p[:2] - waypoint_enu_m[:2]))), 2)
+    if t_goto_s is not None and t_rtl_s is not None:
+        out["guided_leg_s"] = round(t_rtl_s - t_goto_s, 2)
+    out["disarmed_in_rtl"] = not state.armed and state.mode == MODE_RTL
+    out["land_mode"] = any("LAND" in s for _, s in out["failsafe_texts"])
+    end = enu_at(t_end_s)
+    if end is not None:
+        out["end_enu_m"] = [round(float(v), 2) for v in end]
+        out["landing_miss_m"] = round(float(np.hypot(*(end[:2] - np.asarray(home_enu_m)[:2]))), 2)
+    return out
+
+
+def write_truth_csv(path: Path, state: FirmwareState, origin, ground_enu_m) -> None:
+    """``truth.csv`` for :mod:`sitl.evaluate`: the UAV = SIM_STATE (ENU around the world origin), the
+    ground vehicle parked."""
+    from shared.geodesy import enu_from_geodetic
+
+    lines = ["t_s,ground_e_m,ground_n_m,ground_vn_mps,ground_ve_mps,ground_yaw_rad,ground_stopped,"
+             "uav_e_m,uav_n_m,uav_u_m"]
+    last_t = -1.0
+    for t, lat, lon, alt in state.truth:
+        if t <= last_t:
+            continue
+        last_t = t
+        e, n, u = enu_from_geodetic(lat, lon, alt, origin)
+        lines.append(f"{t:.3f},{ground_enu_m[0]:.3f},{ground_enu_m[1]:.3f},0,0,0,1,{float(e):.3f},{float(n):.3f},"
+                     f"{float(u):.3f}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def replay_flight_metrics(run_dir: str | os.PathLike) -> dict:
+    """:func:`flight_metrics` again from a run folder's ``uav_ardupilot.tlog`` and ``run.json``."""
+    from shared.geodesy import GeodeticOrigin
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    run_dir = Path(run_dir)
+    run = json.loads((run_dir / "run.json").read_text())
+    world = json.loads((run_dir / "scenario" / "world.json").read_text())
+    o, sc = world["origin"], world["scenario"]
+    origin = GeodeticOrigin(float(o["lat_deg"]), float(o["lon_deg"]), float(o["alt_m"]))
+    monitor = CopterMonitor(None, None)
+    log_ = mavutil.mavlink_connection(str(run_dir / run["ardupilot"]["uav"]["tlog"]), robust_parsing=True)
+    try:
+        while (m := log_.recv_msg()) is not None:
+            monitor.take(m, float(m._timestamp) - EPOCH_UNIX_US * 1e-6)
+    finally:
+        log_.close()
+    ev = run["summary"]["events_s"]
+    flight = run["ardupilot"]["uav"]["flight"]
+    home = np.asarray(sc["home_enu_m"], float)
+    waypoint = home + np.array([flight["waypoint_ne_m"][1], flight["waypoint_ne_m"][0], flight["altitude_m"]])
+    return flight_metrics(monitor.state, ev.get("gps2_cut_s"), float(run["t_end_s"]), origin, home, waypoint,
+                          ev.get("goto_s"), ev.get("rtl_s"))
+
+
+def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, seed: int = 0,
+               flight: CopterFlight | None = None, overrides=(), uav_fps: float = 5.0, width_px: int = 640,
+               height_px: int = 360, progress: bool = False) -> dict:
+    """The firmware-flown ArduCopter run into folder ``out`` (see the module notes); returns the
+    evaluate record (:func:`sitl.evaluate.evaluate_run`) with ``ardupilot`` = the flight's metrics.
+    ``overrides``: companion config ``section.key=value``. ``seed``: the world (street preset)."""
+    from companion.app import CompanionApp
+    from companion.config import CompanionConfig
+    from shared.config import load_config
+    from shared.geodesy import geodetic_from_enu
+    from shared.link import SimClock
+    from sitl.assets import WorldAssets
+    from sitl.closed_loop import GroundUnit, free_udp_port
+    from sitl.evaluate import RUN_VERSION, evaluate_run
+    from sitl.render import uav_intrinsics
+    from sitl.telemetry import EPOCH_UNIX_US
+    from sitl.trajectory import simulate_truth
+    from sitl.world import generate_world
+
+    flight = flight or CopterFlight()
+    out = Path(out)
+    (out / "scenario").mkdir(parents=True, exist_ok=True)
+    bins = find_ardupilot_bin(bin_dir)
+    if bins is None or not (bins / "arducopter").is_file():
+        where = bin_dir or os.environ.get(ENV_BIN) or DEFAULT_BIN
+        raise FileNotFoundError(f"no ArduPilot SITL binaries (arducopter) in {where}")
+    params_dir = bins.parent / "params"
+    defaults = [params_dir / "copter.parm", params_dir / "copter-servo-gimbal.parm", params_dir / "gps-input.parm"]
+    mount = {k: v for p in defaults for k, v in read_parm(p).items() if k.startswith("MNT1_")}
+    world = generate_world(seed, "street")
+    origin = world.origin
+    truth0 = simulate_truth(world, 1.0, flight.altitude_m, seed)
+    ground_enu = np.array([float(truth0.ground_pos_enu[0, 0]), float(truth0.ground_pos_enu[0, 1]), 0.0])
+    ground_heading = float(truth0.ground_yaw_rad[0])
+    home_enu = ground_enu + np.array([flight.home_from_ground_ne_m[1], flight.home_from_ground_ne_m[0], 0.0])
+    home_lat, home_lon, _ = geodetic_from_enu(home_enu, origin)
+    waypoint_enu = home_enu + np.array([flight.waypoint_ne_m[1], flight.waypoint_ne_m[0], flight.altitude_m])
+    wp_lat, wp_lon, _ = geodetic_from_enu(waypoint_enu, origin)
+    (out / "scenario" / "world.json").write_text(world.dumps({"scenario": {
+        "seed": seed, "preset": "street", "epoch_unix_us": EPOCH_UNIX_US, "mode": "ardupilot copter, firmware-flown",
+        "ground_parked_enu_m": [round(float(v), 3) for v in ground_enu],
+        "home_enu_m": [round(float(v), 3) for v in home_enu]}}))
+    assets = WorldAssets(world)
+    intr = uav_intrinsics(width_px, height_px)
+    sitl = ArduPilotSitl(bins / "arducopter", (float(home_lat), float(home_lon), float(origin.alt_m), 0.0), defaults,
+                         COPTER_PARAMS, model="+", speedup=flight.boot_speedup, keep_log=out / "uav_sitl.log")
+    tlog_sent = TlogWriter(out / "uav_autopilot.tlog", EPOCH_UNIX_US)
+    tlog_fw = TlogWriter(out / "uav_ardupilot.tlog", EPOCH_UNIX_US)
+    clock = SimClock(t0_unix_s=EPOCH_UNIX_US * 1e-6, t0_monotonic_s=0.0)
+    monitor = app = ground = camera = stop = pacer = None
+    events: dict[str, float] = {}
+    wall0 = time.monotonic()
+    try:
+        sitl.start()
+        monitor = CopterMonitor(connect_tcp(sitl.port(0), MONITOR_SYSID, proc_alive=sitl.alive), tlog_fw)
+        s = monitor.state
+        camera = FirmwareCamera(monitor, assets, intr, origin, ground_enu, ground_heading, mount, uav_fps)
+        partner_port = free_udp_port()
+        cfg = load_config(CompanionConfig, None, [
+            f'autopilot.connection="tcp:127.0.0.1:{sitl.port(1)}"', f"autopilot.target_system={COPTER_SYSID}",
+            f"autopilot.source_system={COPTER_SYSID}", f'partner.connection="udpin:127.0.0.1:{partner_port}"',
+            'camera.source="external"', f"camera.width_px={width_px}", f"camera.height_px={height_px}",
+            f"camera.hfov_deg={math.degrees(2 * math.atan(intr.cx_px / intr.fx_px))!r}", *overrides])
+        ground = GroundUnit(ParkedVehicle(ground_enu), origin, partner_port, seed=seed)
+        stop = threading.Event()
+
+        def vision() -> None:  # as the companion's own vision thread: a slow frame delays no setpoint
+            while not stop.is_set():
+                frame = camera.read(0.2)
+                if frame is not None and app is not None:
+                    app.loop.process_frame(frame)
+
+        switch_interval = sys.getswitchinterval()
+        sys.setswitchinterval(min(switch_interval, 0.001))  # as CompanionApp.run: the control loop wakes on time
+        vision_thread = threading.Thread(target=vision, name="copter-vision", daemon=True)
+        vision_thread.start()
+        pacer = Pacer(lambda v: monitor.set_param("SIM_SPEEDUP", v), flight.vision_speedup)
+        phase, t_phase, next_report = "boot", 0.0, 0.0
+        while True:
+            wall = time.monotonic() - wall0
+            if wall > flight.wall_timeout_s:
+                raise TimeoutError(f"copter run: {wall:.0f} s of wall time in phase {phase!r} "
+                                   f"(firmware at {s.t_s:.1f} s)")
+            if not sitl.alive():
+                raise RuntimeError(f"SITL exited: {sitl.console()[-2000:]}")
+            got = monitor.poll()
+            monitor.tick(wall)
+            if app is None and f"SERIAL1 on TCP port {sitl.port(1)}" in sitl.console() and s.t_s > 1.0:
+                ap = cfg.autopilot
+                link = RecordingMavLink(ap.connection, ap.source_system, ap.source_component, clock,
+                                        heartbeat_timeout_s=ap.heartbeat_timeout_s, tlog=tlog_sent,
+                                        time_fn=clock.monotonic_s)
+                app = CompanionApp(cfg, clock, camera, autopilot_link=link)
+            clock.set(s.t_s)
+            if app is not None:
+                ground.step(s.t_s)
+                app.step(inline_vision=False)
+            t = s.t_s
+            if phase == "boot" and t >= flight.min_boot_s and s.ekf_flags is not None and ekf_accepts(s.ekf_flags):
+                monitor.set_mode(MODE_GUIDED)
+                monitor.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                phase, t_phase = "arming", t
+            elif phase == "arming":
+                if s.armed:
+                    monitor.command(M.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, 0, 0, 0, flight.altitude_m)
+                    events["takeoff_s"] = t
+                    pacer.start(wall)
+                    camera.enabled = True
+                    phase, t_phase = "takeoff", t
+                elif t - t_phase > 5.0:
+                    monitor.set_mode(MODE_GUIDED)
+                    monitor.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+                    t_phase = t
+            elif phase == "takeoff" and s.gp is not None and s.gp["relative_alt_m"] >= flight.altitude_m - 1.5:
+                events["at_altitude_s"] = t
+                phase, t_phase = "track", t
+            elif phase == "track" and t - t_phase >= flight.track_s:
+                # the UAV's own receiver goes (jamming). SITL's simulated receiver 1 is on the first serial
+                # GPS port, which AP_GPS gives to GPS2 when GPS1 is the MAVLink GPS: SIM_GPS1_ENABLE 0
+                # ends GPS2's fix at once; SIM_GPS2_ENABLE / SIM_GPS2_JAM changed nothing (measured)
+                monitor.set_param("SIM_GPS1_ENABLE", 0)
+                events["gps2_cut_s"] = t
+                phase, t_phase = "settle", t
+            elif phase == "settle" and t - t_phase >= flight.settle_s:
+                if flight.stop_after == "accepted":
+                    break
+                monitor.goto(float(wp_lat), float(wp_lon), flight.altitude_m)
+                events["goto_s"] = t
+                phase, t_phase = "goto", t
+            elif phase == "goto":
+                reached = s.gp is not None and _ne_dist_m(s.gp, wp_lat, wp_lon) <= 2.0
+                if reached and "reached_s" not in events:
+                    events["reached_s"] = t
+                if ("reached_s" in events and t - events["reached_s"] >= flight.hold_s) or t - t_phase > 60.0:
+                    monitor.set_mode(MODE_RTL)
+                    events["rtl_s"] = t
+                    phase, t_phase = "rtl", t
+            elif phase == "rtl" and not s.armed and t - t_phase > 3.0:
+                events["landed_s"] = t
+                break
+            elif phase == "rtl" and t - t_phase > 120.0:
+                break
+            if s.mode == MODE_LAND and "land_mode_s" not in events:
+                events["land_mode_s"] = t  # an EKF failsafe lands the copter where it is
+            if progress and t >= next_report:
+                next_report = t + 10.0
+                print(f"  firmware {t:6.1f} s  wall {wall:6.1f} s  {phase:8s}  EKF {s.ekf_flags}  "
+                      f"GPS1 fix {s.gps1_fix}  GPS2 fix {s.gps2_fix}  frames {camera.rendered}", flush=True)
+            pacer.step(s.t_s, time.monotonic() - wall0)
+            if not got:
+                time.sleep(0.0005)
+        wall_s = time.monotonic() - wall0
+    finally:
+        if stop is not None:
+            stop.set()
+            vision_thread.join(timeout=5.0)
+            sys.setswitchinterval(switch_interval)
+        close_run(sitl, app, ground, monitor and monitor.conn, tlog_sent, tlog_fw)
+    t_end = s.t_s
+    t_cut = events.get("gps2_cut_s")
+    write_truth_csv(out / "scenario" / "truth.csv", s, origin, ground_enu)
+    vision_s = t_end - events.get("takeoff_s", t_end)
+    metrics = flight_metrics(s, t_cut, t_end, origin, home_enu, waypoint_enu, events.get("goto_s"), events.get("rtl_s"))
+    summary = {"wall_s": round(wall_s, 1), "firmware_s": round(t_end, 2),
+               "events_s": {k: round(v, 2) for k, v in events.items()}, "frames": camera.rendered,
+               "frames_per_s": round(camera.rendered / vision_s, 2) if vision_s > 0 else None,
+               "speedup_target": flight.vision_speedup, "speedup_lowest": pacer.lowest if pacer.changes else None,
+               "speedup_changes": pacer.changes, "worst_loop_step_s": round(pacer.worst_step_s, 3),
+               "role_events": list(app.roles.events) if app is not None else [],
+               "companion_sent": dict(app.autopilot_link.sent) if app is not None else {},
+               "statustext": [[t, x] for t, x in s.texts]}
+    run = {"version": RUN_VERSION, "scenario_dir": "scenario", "t_start_s": t_cut if t_cut is not None else 0.0,
+           "t_end_s": t_end, "vehicles": {"uav": {"autopilot_tlog": "uav_autopilot.tlog"}},
+           "ardupilot": {"uav": {"tlog": "uav_ardupilot.tlog", "binary": str(bins / "arducopter"),
+                                 "mode": "firmware-flown (SITL quad physics)", "flight": asdict(flight),
+                                 "params": [str(p) for p in defaults], "extra_params": COPTER_PARAMS, **metrics}},
+           "thresholds": {}, "summary": summary}
+    (out / "run.json").write_text(json.dumps(run, indent=1))
+    result = evaluate_run(out)
+    result["ardupilot"] = run["ardupilot"]["uav"]
+    result["summary"] = summary
+    try:
+        from sitl.ardupilot import plot_run
+
+        plot_run(out, "uav")
+    except ImportError:  # matplotlib is the report extra
+        log.info("matplotlib not installed: no ardupilot.png")
+    return result
+
+
+def copter_ok(m: dict) -> bool:
+    """The flight's verdict: our feed in GPS_RAW_INT after the cut, every EKF report from the cut +
+    :data:`GPS_LOST_S` on accepting a horizontal position, no EKF failsafe, and (a whole flight) the
+    copter disarmed in RTL."""
+    whole = m.get("flight", {}).get("stop_after", "landed") == "landed"
+    return m.get("gps1_first_3d_fix_s") is not None and m.get("ekf_kept_share") == 1.0 \
+        and not m.get("land_mode") and not m.get("failsafe_texts") and (m.get("disarmed_in_rtl") or not whole)
+
+
+def copter_lines(m: dict) -> list[str]:
+    def f(key, fmt="{:.2f}"):
+        v = m.get(key)
+        return "-" if v is None else fmt.format(v)
+
+    lines = [f"copter: own GPS (GPS2) cut at {f('gps2_cut_s', '{:.1f}')} s, its fix gone {f('gps2_lost_s')} s later; "
+             f"our GPS_INPUT a 3-D fix in GPS_RAW_INT {f('gps1_first_3d_fix_s')} s after the cut",
+             f"copter: EKF3 kept a horizontal position in {f('ekf_kept_share', '{:.0%}')} of the "
+             f"{m.get('ekf_reports_on_ours', 0)} reports from {GPS_LOST_S:g} s after the cut (only ours can give it "
+             f"then); first loss {f('ekf_first_loss_s')} s; failsafe: {m.get('failsafe_texts') or 'none'}",
+             f"copter: its own position vs the simulator's truth {f('autopilot_median_error_m')} m median, "
+             f"{f('autopilot_p95_error_m')} m p95, {f('autopilot_max_error_m')} m max (hover "
+             f"{f('autopilot_hover_median_error_m')}, GUIDED {f('autopilot_guided_median_error_m')}, RTL "
+             f"{f('autopilot_rtl_median_error_m')} m median)"]
+    if "waypoint_miss_m" in m:
+        lines.append(f"copter: GUIDED waypoint missed by {f('waypoint_miss_m')} m (truth at the RTL command), "
+                     f"RTL {'landed and disarmed' if m.get('disarmed_in_rtl') else 'did not end disarmed'} "
+                     f"{f('landing_miss_m')} m from home")
+    return lines
+
+
+def _ne_dist_m(gp: dict, lat_deg: float, lon_deg: float) -> float:
+    dn = (gp["lat_deg"] - lat_deg) * 111_320.0
+    de = (gp["lon_deg"] - lon_deg) * 111_320.0 * math.cos(math.radians(lat_deg))
+    return math.hypot(dn, de)

@@ -1,0 +1,139 @@
+"""The companion on the real ArduCopter 4.7 firmware (SITL binaries in ``../shared/tools/ardupilot-sitl``,
+or ``$SCENEFIX_ARDUPILOT_BIN``; skipped with the reason when they are absent): issue #21, "ArduCopter
+accepts the companion's feed after its own GPS is switched off and completes a GUIDED move and RTL on
+it" (ArduPilot's own GPS_INPUT autotest asks a fix within 60 s and 25 m; we ask 3 m).
+
+Firmware-flown (:mod:`sitl.ardupilot_copter`): SITL's own quad physics, the firmware's own
+controllers; the real CompanionApp on serial 1 sees the world rendered at the SIM_STATE pose through
+the real servo mount's joints. The copter takes off on its own GPS (GPS2), the GPS is cut at 40 m,
+then a GUIDED waypoint 20 m east and RTL. The control run (the same flight with the companion's
+output off, ``output.mode = "none"``): EKF3 lost its position 7.3 s after the cut (flags 831 -> 37)
+and "EKF Failsafe: changed to LAND Mode" came at 8.1 s, so a report accepting a horizontal
+position from 7.1 s after the cut on is our feed's doing. About 46 s of wall time at SIM_SPEEDUP 3
+on this 2-core machine under load (165 s of firmware time).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from shared.gimbal_models import servo_joint_quaternion
+from shared.rotations import R_ned_from_body_euler, euler_from_quat
+from sitl.ardupilot import find_ardupilot_bin
+from sitl.ardupilot_copter import CopterFlight, FirmwareCamera, FirmwareState, servo_angle_deg
+
+BIN = find_ardupilot_bin()
+REASON = ("ArduPilot SITL binaries not found (../shared/tools/ardupilot-sitl/bin or $SCENEFIX_ARDUPILOT_BIN): "
+          "the real-firmware tests need them")
+MOUNT = {"MNT1_YAW_MIN": -180.0, "MNT1_YAW_MAX": 180.0, "MNT1_PITCH_MIN": -90.0, "MNT1_PITCH_MAX": 20.0,
+         "MNT1_ROLL_MIN": -30.0, "MNT1_ROLL_MAX": 30.0}
+
+
+def test_servo_pwm_is_the_mount_angle_as_srv_channels_maps_it():
+    """``SRV_Channels::move_servo``: linear from the angle minimum at SERVOn_MIN (1100 µs) to the
+    maximum at SERVOn_MAX (1900 µs), clamped."""
+    assert servo_angle_deg(1100, -90, 20) == -90.0 and servo_angle_deg(1900, -90, 20) == 20.0
+    assert servo_angle_deg(1500, -180, 180) == 0.0 and servo_angle_deg(1600, -180, 180) == pytest.approx(45.0)
+    assert servo_angle_deg(2100, -30, 30) == 30.0 and servo_angle_deg(900, -30, 30) == -30.0
+
+
+class _Monitor:
+    def __init__(self, state):
+        self.state = state
+
+
+def test_the_rendered_camera_is_the_vehicle_turned_by_the_servo_joints():
+    """The camera the companion sees: vehicle attitude (SIM_STATE) then yaw -> roll -> pitch joints
+    (shared.gimbal_models, the servo_joints model the companion reads GIMBAL_DEVICE_ATTITUDE_STATUS
+    with). A camera 30 deg right of the nose, 50 deg down, on a copter pitched 15 deg nose-down and
+    rolled 20 deg (a hard turn), comes back from its PWMs within their 1 µs steps; the joints in
+    yaw -> pitch -> roll order instead would put it 4.6 deg off, without the vehicle's attitude 42+."""
+    from shared.camera import R_GIMBAL_FROM_CAMERA, R_ned_from_camera
+    from shared.geodesy import GeodeticOrigin
+
+    roll_v, pitch_v, yaw_v = math.radians(20.0), math.radians(-15.0), math.radians(60.0)
+    want = R_ned_from_body_euler(0.0, math.radians(-50.0), math.radians(90.0))  # earth frame, level horizon
+    q = servo_joint_quaternion(want, R_ned_from_body_euler(roll_v, pitch_v, yaw_v))
+    roll_j, pitch_j, yaw_j = euler_from_quat(q)
+
+    def pwm(angle_rad, lo, hi):
+        return int(round(1100 + (math.degrees(angle_rad) - lo) / (hi - lo) * 800))
+
+    state = FirmwareState(sim={"lat_deg": 32.06, "lon_deg": 118.79, "alt_m": 50.0, "roll_rad": roll_v,
+                               "pitch_rad": pitch_v, "yaw_rad": yaw_v, "vel_ned_mps": (0, 0, 0)},
+                          pwm={9: pwm(yaw_j, -180, 180), 10: pwm(pitch_j, -90, 20), 11: pwm(roll_j, -30, 30)})
+    cam = FirmwareCamera.__new__(FirmwareCamera)
+    cam.monitor, cam.mount, cam.origin = _Monitor(state), MOUNT, GeodeticOrigin(32.06, 118.79, 10.0)
+    pose = cam.pose()
+    got = R_ned_from_camera(pose.yaw_rad, pose.pitch_rad, pose.roll_rad) @ R_GIMBAL_FROM_CAMERA.T
+    boresight_err = math.degrees(math.acos(min(1.0, float(got[:, 0] @ want[:, 0]))))
+    assert boresight_err < 0.5, boresight_err  # 0.45 deg of yaw per µs is the coarsest joint
+    assert pose.position_enu_m[2] == pytest.approx(40.0, abs=1e-6)
+
+
+@pytest.fixture(scope="module")
+def copter_run(tmp_path_factory):
+    if BIN is None or not (BIN / "arducopter").is_file():
+        pytest.skip(REASON)
+    from sitl.ardupilot_copter import run_copter
+
+    out = tmp_path_factory.mktemp("ardupilot_copter")
+    result = run_copter(out, BIN, flight=CopterFlight(vision_speedup=3.0, wall_timeout_s=400.0))
+    return out, result
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+def test_arducopter_takes_the_companions_feed_when_its_own_gps_goes(copter_run):
+    out, result = copter_run
+    m, summary = result["ardupilot"], result["summary"]
+    why = json.dumps({"flight": {k: v for k, v in m.items() if k not in ("params", "extra_params")},
+                      "summary": {k: v for k, v in summary.items() if k != "statustext"}}, default=str)[:3000]
+    assert m["gps2_lost_s"] is not None and m["gps2_lost_s"] < 1.0 and not m["gps2_3d_after_cut"], why
+    # GPS_RAW_INT is GPS1, our GPS_INPUT echoed: a 3-D fix within 5 s of the cut (the role switch takes 1 s)
+    assert m["gps1_first_3d_fix_s"] is not None and m["gps1_first_3d_fix_s"] < 5.0, why
+    # from 7.1 s after the cut only our feed can give EKF3 a position: every report until it disarmed
+    assert m["ekf_reports_on_ours"] > 300 and m["ekf_kept_share"] == 1.0 and m["ekf_first_loss_s"] is None, why
+    assert not m["failsafe_texts"] and not m["land_mode"], why
+    assert summary["frames_per_s"] > 4.0, why  # the companion saw what it should (5 frames/s asked)
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+def test_arducopter_flies_guided_and_rtl_on_the_companions_position(copter_run):
+    out, result = copter_run
+    m = result["ardupilot"]
+    why = json.dumps({k: v for k, v in m.items() if k not in ("params", "extra_params")}, default=str)[:3000]
+    assert m["guided_leg_s"] < 30.0 and m["waypoint_miss_m"] < 3.0, why  # the truth, where the firmware went
+    # back home on our position and landed (measured 1.3-2.6 m from home in five kept runs, 3.1 m once)
+    assert m["disarmed_in_rtl"] and m["landing_miss_m"] < 5.0, why
+    # its own position (GLOBAL_POSITION_INT) against the simulator's truth while only ours fed it: within
+    # 3 m in flight (five kept runs: 0.6-1.1 m median, 1.1-2.3 m p95, 1.3-2.5 m max), and in the last 2 m
+    # of the descent, where the companion's looks end and it coasts, within 5 m (1.4-3.2 m max)
+    assert m["autopilot_median_error_m"] < 2.0 and m["autopilot_p95_error_m"] < 3.0, why
+    assert m["autopilot_touchdown_max_error_m"] < 5.0, why
+    # what the companion sent: the GPS_INPUT stream conforms, its 3-D fixes close to the truth. SITL runs on
+    # its own clock: a stall of this harness (a busy machine) is firmware time without a companion tick,
+    # so gaps over 215 ms can come from here (Pacer lowers SIM_SPEEDUP then); they must stay short of the
+    # 4 s the GPS driver waits, and nothing else may be wrong with the stream
+    uav = result["uav"]
+    pacing = {k: result["summary"][k] for k in ("speedup_lowest", "speedup_changes", "worst_loop_step_s",
+                                                 "frames_per_s")}
+    others = [v for v in result["violations"]["uav"] if "gaps longer than" not in v]
+    assert not others and uav["median_error_m"] < 1.5 and uav["fix_share"] > 0.8, \
+        json.dumps({"uav": uav, "violations": result["violations"]["uav"][:5], "pacing": pacing}, default=str)
+    assert result["summary"]["worst_loop_step_s"] < 2.0, pacing
+    assert np.isfinite(uav["p95_error_m"]) and (out / "ardupilot.png").is_file()
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+def test_evaluate_reads_the_copter_run(copter_run, capsys):
+    from sitl.cli import main
+
+    out, result = copter_run
+    assert main(["evaluate", str(out), "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    for key in ("median_error_m", "fix_share", "autopilot_accepted", "autopilot_median_error_m"):
+        assert rec["uav"][key] == result["uav"][key]
