@@ -371,6 +371,7 @@ class FakeAutopilot:
         self.unsimulated_intervals_s: dict[int, float | None] = {}  # accepted, but no builder here
         self.received: dict[str, list] = {"GPS_INPUT": [], "VISION_POSITION_ESTIMATE": [], "ODOMETRY": []}
         self.command_log: list[tuple[float, str, tuple]] = []
+        self._deferred: list = []  # REQUEST_MESSAGE answers for the end of this poll
         self.sent_count = 0
         self.assets = assets
         self.uav_intrinsics = uav_intrinsics
@@ -431,6 +432,12 @@ class FakeAutopilot:
         self.sent_count += 1
 
     def _poll(self) -> None:
+        self._poll_packets()
+        deferred, self._deferred = self._deferred, []
+        for send in deferred:  # REQUEST_MESSAGE answers, after the ACKs of everything that came with them
+            send()
+
+    def _poll_packets(self) -> None:
         while True:
             try:
                 data, addr = self.sock.recvfrom(65535)
@@ -610,24 +617,29 @@ class FakeAutopilot:
                 self._statustext(text, to=addr)
             return
         if cmd == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            # ArduPilot ACKs at once and sends the message in a later slot: asked back to back on
+            # ArduCopter 4.7 SITL, ACK(280) at 2.5 ms, ACK(283) at 3.3 ms, GIMBAL_MANAGER_INFORMATION at
+            # 5.0 ms. So the answers here go out after the ACKs of all that arrived in the same step.
             msg_id = int(p[0])
+            later = self._deferred.append
             if msg_id == 148:
                 self._ack(m, ACC, addr)
-                self._send(_autopilot_version(), to=addr)
+                later(lambda: self._send(_autopilot_version(), to=addr))
             elif msg_id == 283:  # GIMBAL_DEVICE_INFORMATION: a servo mount has none (FAILED, measured)
                 if self.gimbal_device_compid == 1:
                     self._ack(m, FAIL, addr)
                 else:
                     self._ack(m, ACC, addr)
-                    self._send(self._gimbal_device_information(), gimbal_component=True, to=addr)
+                    later(lambda: self._send(self._gimbal_device_information(), gimbal_component=True, to=addr))
             elif msg_id == 242:
                 self._ack(m, ACC, addr)
-                self._send(self._home_position(), to=addr)
+                later(lambda: self._send(self._home_position(), to=addr))
             elif msg_id in MSG_NAMES and (MSG_NAMES[msg_id] in self.default_intervals_s
                                           or msg_id == MSG_IDS["GIMBAL_MANAGER_INFORMATION"]) \
                     or msg_id in EXTRA_STREAM_IDS:
                 self._ack(m, ACC, addr)
-                self._send_stream(MSG_NAMES.get(msg_id) or EXTRA_STREAM_IDS[msg_id], self.state(), to=addr)
+                name = MSG_NAMES.get(msg_id) or EXTRA_STREAM_IDS[msg_id]
+                later(lambda: self._send_stream(name, self.state(), to=addr))
             else:
                 self._ack(m, UNSUP, addr)
         elif cmd == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
