@@ -9,8 +9,8 @@ the real servo mount's joints. The copter takes off on its own GPS (GPS2), the G
 then a GUIDED waypoint 20 m east and RTL. The control run (the same flight with the companion's
 output off, ``output.mode = "none"``): EKF3 lost its position 7.3 s after the cut (flags 831 -> 37)
 and "EKF Failsafe: changed to LAND Mode" came at 8.1 s, so a report accepting a horizontal
-position from 7.1 s after the cut on is our feed's doing. About 46 s of wall time at SIM_SPEEDUP 3
-on this 2-core machine under load (165 s of firmware time).
+position from 7.1 s after the cut on is our feed's doing. The measured ranges below are of the 40 m flight
+of ``scenefix-sitl ardupilot --vehicle copter`` (five runs).
 """
 
 from __future__ import annotations
@@ -82,7 +82,13 @@ def copter_run(tmp_path_factory):
     from sitl.ardupilot_copter import run_copter
 
     out = tmp_path_factory.mktemp("ardupilot_copter")
-    result = run_copter(out, BIN, flight=CopterFlight(vision_speedup=3.0, wall_timeout_s=400.0))
+    # the command's 40 m flight, with 10 s (not 15) of tracking before the cut, 10 s (not 12) on our position
+    # before the waypoint and 4 s (not 8) there. Not lower: the final descent is where our fixes are worst
+    # (below 6 m the look at the roof marker 8 m away flattens and the height error grows into a bias
+    # towards the ground vehicle; from 30 m it reached 2.2 m at 3 m of height once, and the copter landed
+    # 7.7 m from home, the EKF timing out on the ground)
+    result = run_copter(out, BIN, flight=CopterFlight(track_s=10.0, settle_s=10.0, hold_s=4.0, vision_speedup=3.0,
+                                                      wall_timeout_s=400.0))
     return out, result
 
 
