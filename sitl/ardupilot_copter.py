@@ -149,6 +149,7 @@ class FirmwareState:
     truth: list = field(default_factory=list)  # (t_s, lat_deg, lon_deg, alt_m) per SIM_STATE
     ekf: list = field(default_factory=list)  # (t_s, flags) per report
     gps1: list = field(default_factory=list)  # (t_s, fix_type) per GPS_RAW_INT
+    gps1_latlon: list = field(default_factory=list)  # (t_s, lat degE7, lon degE7) per GPS_RAW_INT with a 3-D fix
     gps2: list = field(default_factory=list)  # (t_s, fix_type) per GPS2_RAW
     positions: list = field(default_factory=list)  # (t_s, lat_deg, lon_deg) per GLOBAL_POSITION_INT with one
 
@@ -245,6 +246,8 @@ class CopterMonitor:
         elif kind == "GPS_RAW_INT":
             s.gps1_fix = int(m.fix_type)
             s.gps1.append((s.t_s, s.gps1_fix))
+            if s.gps1_fix >= 3:
+                s.gps1_latlon.append((s.t_s, int(m.lat), int(m.lon)))
         elif kind == "GPS2_RAW":
             s.gps2_fix = int(m.fix_type)
             s.gps2.append((s.t_s, s.gps2_fix))
@@ -461,6 +464,20 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
     return out
 
 
+def echo_share(state: FirmwareState, sent_tlog: Path, t_from_s: float, window_s: float = 1.0) -> dict:
+    """GPS_RAW_INT is our feed: the share of its 3-D reports from ``t_from_s`` on whose lat/lon are
+    exactly those of a GPS_INPUT the companion sent in the ``window_s`` before (``sent_tlog``, the
+    companion's side of the link)."""
+    from sitl.evaluate import read_tlog
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    sent = [(t, int(f["lat"]), int(f["lon"])) for t, _, f in read_tlog(sent_tlog, EPOCH_UNIX_US, ("GPS_INPUT",))]
+    reports = [r for r in state.gps1_latlon if r[0] >= t_from_s]
+    ours = sum(1 for t, lat, lon in reports if any(t - window_s <= ts <= t + 0.05 and (la, lo) == (lat, lon)
+                                                    for ts, la, lo in sent))
+    return {"gps1_reports_3d": len(reports), "gps1_echo_share": round(ours / len(reports), 4) if reports else None}
+
+
 def write_truth_csv(path: Path, state: FirmwareState, origin, ground_enu_m) -> None:
     """``truth.csv`` for :mod:`sitl.evaluate`: the UAV = SIM_STATE (ENU around the world origin), the
     ground vehicle parked."""
@@ -500,8 +517,11 @@ def replay_flight_metrics(run_dir: str | os.PathLike) -> dict:
     flight = run["ardupilot"]["uav"]["flight"]
     home = np.asarray(sc["home_enu_m"], float)
     waypoint = home + np.array([flight["waypoint_ne_m"][1], flight["waypoint_ne_m"][0], flight["altitude_m"]])
-    return flight_metrics(monitor.state, ev.get("gps2_cut_s"), float(run["t_end_s"]), origin, home, waypoint,
-                          ev.get("goto_s"), ev.get("rtl_s"))
+    out = flight_metrics(monitor.state, ev.get("gps2_cut_s"), float(run["t_end_s"]), origin, home, waypoint,
+                         ev.get("goto_s"), ev.get("rtl_s"))
+    if ev.get("gps2_cut_s") is not None:
+        out.update(echo_share(monitor.state, run_dir / run["vehicles"]["uav"]["autopilot_tlog"], ev["gps2_cut_s"]))
+    return out
 
 
 def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, seed: int = 0,
@@ -667,6 +687,8 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
     write_truth_csv(out / "scenario" / "truth.csv", s, origin, ground_enu)
     vision_s = t_end - events.get("takeoff_s", t_end)
     metrics = flight_metrics(s, t_cut, t_end, origin, home_enu, waypoint_enu, events.get("goto_s"), events.get("rtl_s"))
+    if t_cut is not None:
+        metrics.update(echo_share(s, out / "uav_autopilot.tlog", t_cut))
     summary = {"wall_s": round(wall_s, 1), "firmware_s": round(t_end, 2),
                "events_s": {k: round(v, 2) for k, v in events.items()}, "frames": camera.rendered,
                "frames_per_s": round(camera.rendered / vision_s, 2) if vision_s > 0 else None,
@@ -709,7 +731,9 @@ def copter_lines(m: dict) -> list[str]:
         return "-" if v is None else fmt.format(v)
 
     lines = [f"copter: own GPS (GPS2) cut at {f('gps2_cut_s', '{:.1f}')} s, its fix gone {f('gps2_lost_s')} s later; "
-             f"our GPS_INPUT a 3-D fix in GPS_RAW_INT {f('gps1_first_3d_fix_s')} s after the cut",
+             f"our GPS_INPUT a 3-D fix in GPS_RAW_INT {f('gps1_first_3d_fix_s')} s after the cut "
+             f"({f('gps1_echo_share', '{:.0%}')} of its {m.get('gps1_reports_3d', 0)} 3-D reports then are our "
+             "positions exactly)",
              f"copter: EKF3 kept a horizontal position in {f('ekf_kept_share', '{:.0%}')} of the "
              f"{m.get('ekf_reports_on_ours', 0)} reports from {GPS_LOST_S:g} s after the cut (only ours can give it "
              f"then); first loss {f('ekf_first_loss_s')} s; failsafe: {m.get('failsafe_texts') or 'none'}",
