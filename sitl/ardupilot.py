@@ -492,7 +492,8 @@ PROBE_PARAMS = {"SR0_EXTRA3": 10, "SR0_EXTENDED_STATUS": 5, "SR0_POSITION": 2, "
 
 
 def run_gps_input_probe(out_tlog: str | os.PathLike, phases=RULES_PROBE, bin_dir: str | os.PathLike | None = None,
-                        vehicle: str = "rover", speedup: float = 20.0, t_end_s: float | None = None) -> dict:
+                        vehicle: str = "rover", speedup: float = 20.0, t_end_s: float | None = None,
+                        params: dict | None = None) -> dict:
     """The real firmware standing still (:class:`StillPhysics`, lock-step) fed a hand-made GPS_INPUT
     stream (``phases``) on serial 1, as a companion would; records into ``out_tlog`` (on
     :data:`sitl.telemetry.EPOCH_UNIX_US` + physics time) every GPS_INPUT sent and what the firmware
@@ -500,6 +501,7 @@ def run_gps_input_probe(out_tlog: str | os.PathLike, phases=RULES_PROBE, bin_dir
     HEARTBEAT). ``vehicle``: ``rover`` (ArduRover, rover.parm + gps-input.parm) or ``copter``
     (ArduCopter, copter.parm + gps-input.parm). Returns a summary: the phases, the wall time,
     ``serial1_rates_hz`` (what the firmware streams unasked on the link we feed) and the STATUSTEXTs.
+    ``params``: more parameters (over the defaults, e.g. ``{"EK3_SRC1_POSXY": 6}``).
     Deterministic up to the firmware's own noise; about 10 s of wall time for the rules probe."""
     from sitl.telemetry import EPOCH_UNIX_US
 
@@ -514,7 +516,7 @@ def run_gps_input_probe(out_tlog: str | os.PathLike, phases=RULES_PROBE, bin_dir
     else:
         raise ValueError(f"vehicle must be rover or copter, got {vehicle!r}")
     t_end = float(t_end_s if t_end_s is not None else max(p.t1_s for p in phases))
-    params = {"SYSID_THISMAV": sysid, "SIM_RATE_HZ": rate, **PROBE_PARAMS}
+    params = {"SYSID_THISMAV": sysid, "SIM_RATE_HZ": rate, **PROBE_PARAMS, **(params or {})}
     sitl = ArduPilotSitl(binary, PROBE_HOME, defaults, params, model="JSON:127.0.0.1", speedup=speedup)
     tlog = TlogWriter(out_tlog, EPOCH_UNIX_US)
     physics = monitor = feed = None

@@ -14,6 +14,8 @@ What the real firmware does with the feed, as measured on ArduRover 4.7 SITL (:m
   is using GPS") once the alignment checks passed for ``gps_accept_delay_s`` (10 s) and the gyro
   biases are learned (43 s after boot standing), keeps it through any 3-D fix and drops it 7 s after
   the last one (flags 37); VISION_POSITION_ESTIMATE is used after 0.2 s whatever its covariance;
+  which of the two: ``ek3_src1_posxy`` (3 = GPS, as params/gps-input.parm; 6 = external navigation,
+  as params/vision.parm: a GPS_INPUT then sets the origin and is never used, measured);
 - STATUSTEXT as the firmware words it: "GPS 1: detected MAV", "EKF3 IMU0 origin set", "EKF3 IMU0 is
   using GPS" with "AHRS: EKF3 active", "AHRS: DCM active" (use lost), "AHRS: EKF3 active" (used again).
 
@@ -33,7 +35,7 @@ import socket
 
 from shared.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
 from sitl import telemetry
-from sitl.firmware_rules import GPS_TYPE_MAV, EkfSources, MavlinkGps
+from sitl.firmware_rules import EK3_SRC_GPS, GPS_TYPE_MAV, EkfSources, MavlinkGps
 from sitl.telemetry import BOOT_OFFSET_S, mavlink
 
 log = logging.getLogger(__name__)
@@ -48,7 +50,7 @@ class FakeRover:
 
     def __init__(self, bind=("127.0.0.1", 0), sysid: int = 2, down_windows_s=(), rtc_set_at_s: float | None = 0.0,
                  gps_types=(GPS_TYPE_MAV, 0), gps_accept_delay_s: float = 10.0,
-                 booted_at_s: float = -BOOT_OFFSET_S) -> None:
+                 booted_at_s: float = -BOOT_OFFSET_S, ek3_src1_posxy: int = EK3_SRC_GPS) -> None:
         self.sysid = sysid
         self.rtc_set_at_s = rtc_set_at_s
         self.rtc_offset_us: int | None = None
@@ -65,7 +67,7 @@ class FakeRover:
         self.t_s = 0.0
         self.boot_t0_s = booted_at_s
         self.gps = MavlinkGps(gps_types, booted_at_s)
-        self.ekf = EkfSources(gps_accept_delay_s, booted_at_s=booted_at_s)
+        self.ekf = EkfSources(gps_accept_delay_s, booted_at_s=booted_at_s, ek3_src1_posxy=ek3_src1_posxy)
         self._events_sent = 0
         self._next_hb_s = 0.0
         self.dropped = 0
@@ -83,7 +85,7 @@ class FakeRover:
     def reboot(self) -> None:
         self.boot_t0_s = self.t_s
         self.gps = MavlinkGps(self.gps.types, self.t_s)
-        self.ekf = EkfSources(self.ekf.gps_accept_delay_s, booted_at_s=self.t_s)
+        self.ekf = EkfSources(self.ekf.gps_accept_delay_s, booted_at_s=self.t_s, ek3_src1_posxy=self.ekf.ek3_src1_posxy)
         self._events_sent = 0
         log.info("fake rover rebooted at t=%.2f s", self.t_s)
 

@@ -28,6 +28,9 @@ gave the same times to 0.1 s). Times are since the firmware's boot:
   at 4.8-4.9 s, "EKF3 IMU0 initialised", and its alignment checks count from then), 0, 167
   (constant-position mode) from the tilt alignment (6.4-7.1 s), 831 while it uses the GPS, 37 once
   it lost it.
+- Which source: ``EK3_SRC1_POSXY``. With 6 (external navigation, ``EK3_SRC1_VELXY 0``) a good GPS_INPUT
+  stream from boot still set the origin at 15.0 s but was never used (flags 167 for 60 s); with 3 (GPS,
+  ``params/gps-input.parm``) as above.
 - VISION_POSITION_ESTIMATE (``VISO_TYPE 1``, origin sent first; SITL README and
   ``../shared/docs/MAVLINK.md``, not probed here): used ~0.2 s after the first estimate, its
   covariance ignored, "stopped aiding" ~8 s after the last one.
@@ -44,6 +47,8 @@ log = logging.getLogger(__name__)
 
 GPS_TYPE_MAV = 14
 """GPSn_TYPE of the MAVLink GPS, the one GPS_INPUT feeds."""
+EK3_SRC_GPS = 3
+EK3_SRC_EXTNAV = 6
 FLAGS_UNINITIALISED = 1024
 FLAGS_ALIGNED = 167
 FLAGS_USING = 831
@@ -123,7 +128,9 @@ class EkfSources:
     ``booted_at_s``: the firmware's boot on the caller's clock (-inf: long booted, the EKF aligned
     and its gyro biases learned, as a vehicle powered up before it moves);
     ``gps_accept_delay_s``: how long the alignment checks must pass (10 s); ``gyro_bias_learned_s``:
-    after boot, before which the feed is not used whatever it is (43 s standing)."""
+    after boot, before which the feed is not used whatever it is (43 s standing); ``ek3_src1_posxy``:
+    3 = GPS (GPS_INPUT can be used, vision not), 6 = external navigation (vision can, GPS_INPUT not),
+    None = either (a fake that leaves the wiring open)."""
 
     GPS_MAX_HACC_M = 5.0
     GPS_MAX_HDOP = 2.5
@@ -137,7 +144,11 @@ class EkfSources:
     FLAGS_NOT_USING = FLAGS_ALIGNED
 
     def __init__(self, gps_accept_delay_s: float = 10.0, booted_at_s: float = -math.inf,
-                 gyro_bias_learned_s: float = GYRO_BIAS_LEARNED_AFTER_BOOT_S) -> None:
+                 gyro_bias_learned_s: float = GYRO_BIAS_LEARNED_AFTER_BOOT_S,
+                 ek3_src1_posxy: int | None = None) -> None:
+        if ek3_src1_posxy not in (None, EK3_SRC_GPS, EK3_SRC_EXTNAV):
+            raise ValueError(f"ek3_src1_posxy must be 3 (GPS), 6 (ExtNav) or None, got {ek3_src1_posxy!r}")
+        self.ek3_src1_posxy = ek3_src1_posxy
         self.gps_accept_delay_s = gps_accept_delay_s
         self.booted_at_s = booted_at_s
         self.gyro_bias_learned_s = gyro_bias_learned_s
@@ -202,7 +213,8 @@ class EkfSources:
             self.events.append((t_s, "AHRS: DCM active"))
             log.info("fake EKF3: lost GPS (no 3-D fix for %.1f s) at t=%.2f s", self.GPS_LOST_S, t_s)
         elif not self.gps_using and recent and self.origin_set_at_s is not None \
-                and self._since_boot(t_s) >= self.gyro_bias_learned_s and t_s - self.gps_last_3d_s <= 0.5:
+                and self.ek3_src1_posxy != EK3_SRC_EXTNAV and self._since_boot(t_s) >= self.gyro_bias_learned_s \
+                and t_s - self.gps_last_3d_s <= 0.5:
             self.gps_using = True
             if self.gps_accepted_at_s is None:
                 self.gps_accepted_at_s = t_s
@@ -211,8 +223,8 @@ class EkfSources:
             self.events.append((t_s, "AHRS: EKF3 active"))
 
     def vision_using(self, t_s: float) -> bool:
-        return self.vision_first_s is not None and t_s - self.vision_first_s >= self.VISION_ACCEPT_S \
-            and t_s - self.vision_last_s <= self.VISION_STOP_S
+        return self.ek3_src1_posxy != EK3_SRC_GPS and self.vision_first_s is not None \
+            and t_s - self.vision_first_s >= self.VISION_ACCEPT_S and t_s - self.vision_last_s <= self.VISION_STOP_S
 
     def using_external(self, t_s: float) -> bool:
         return self.gps_using or self.vision_using(t_s)

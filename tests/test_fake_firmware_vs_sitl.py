@@ -71,10 +71,11 @@ def _gps_input(fields: dict):
     return mavlink.MAVLink_gps_input_message(**{k: v for k, v in fields.items() if k != "mavpackettype"})
 
 
-def fake_rover_on(rec: Behaviour) -> Behaviour:
-    """The fake ArduRover fed ``rec.sent`` over real UDP at the recorded times (a 0.01 s clock),
-    its flags and GPS_RAW_INT sampled at the recording's report times, its STATUSTEXT off the wire."""
-    rover = FakeRover(booted_at_s=0.0, rtc_set_at_s=None)
+def fake_rover_on(rec: Behaviour, **kwargs) -> Behaviour:
+    """The fake ArduRover (``kwargs`` to it) fed ``rec.sent`` over real UDP at the recorded times (a
+    0.01 s clock), its flags and GPS_RAW_INT sampled at the recording's report times, its STATUSTEXT
+    off the wire."""
+    rover = FakeRover(booted_at_s=0.0, rtc_set_at_s=None, **kwargs)
     feed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     feed.bind(("127.0.0.1", 0))
     feed.setblocking(False)
@@ -145,7 +146,7 @@ def assert_same_behaviour(real: Behaviour, fake: Behaviour, texts: bool = True) 
     for (tr, v), (tf, _) in zip(real_flags, fake_flags, strict=True):
         assert abs(tf - tr) <= (ACCEPT_TOL_S if v in (831, 37) else BOOT_TOL_S), (v, tr, tf)
     real_use, fake_use = changes(real.ekf, ekf_accepts), changes(fake.ekf, ekf_accepts)
-    assert len(real_use) == len(fake_use) >= 2
+    assert len(real_use) == len(fake_use)
     for (tr, _), (tf, _) in zip(real_use, fake_use, strict=True):
         assert abs(tf - tr) <= ACCEPT_TOL_S, (real_use, fake_use)
     # GPS_RAW_INT: the echo of what GPS1 took, NO_FIX before and after
@@ -189,6 +190,17 @@ def test_fake_rover_reports_what_the_recorded_ardurover_reported(name, tmp_path)
     assert [v for _, v in seen["flags"]] == expected
     first_use = next(t for t, v in seen["flags"] if v == 831)
     assert first_use == pytest.approx(108.2 if name == "rules_rover" else 43.0, abs=0.15)
+
+
+def test_fake_rover_with_external_navigation_as_its_source_never_uses_gps_input(tmp_path):
+    """ArduRover with EK3_SRC1_POSXY 6 (external navigation) and EK3_SRC1_VELXY 0, a good GPS_INPUT
+    stream from boot: "GPS 1: detected MAV" at 2.9 s, "EKF3 IMU0 origin set" at 15.0 s, and never
+    "is using GPS" (flags 167 to the end at 60 s). The fake rover set up the same way says the same;
+    set up as gps-input.parm (the default) it would take the stream at 43 s."""
+    real = load_recording(DATA / "ardupilot47_gps_input_extnav_rover.tlog.gz", tmp_path)
+    seen = assert_same_behaviour(real, fake_rover_on(real, ek3_src1_posxy=6))
+    assert [v for _, v in seen["flags"]] == [1024, 0, 167]
+    assert [v for _, v in changes(fake_rover_on(real).ekf)] == [1024, 0, 167, 831]
 
 
 def test_the_old_fake_rules_do_not_match_the_recording(tmp_path):

@@ -124,6 +124,12 @@ def test_vision_is_used_after_0_2_s_and_its_covariance_is_ignored():
     assert not ekf.vision_using(0.1) and ekf.vision_using(0.3)
     assert len(ekf.vision_fused_weights) == 29 and set(ekf.vision_fused_weights) == {1.0}
     assert ekf.vision_using(3.0 + 7.9) and not ekf.vision_using(3.0 + 8.1)
+    # EK3_SRC1_POSXY picks the source: 3 (GPS, gps-input.parm) leaves vision unused, 6 (vision.parm) uses it
+    for posxy, used in ((3, False), (6, True)):
+        ekf = EkfSources(ek3_src1_posxy=posxy)
+        for k in range(5):
+            ekf.on_vision(k * 0.1, {"covariance": [0.25] + [0.0] * 20})
+        assert ekf.vision_using(0.4) is used and ekf.flags(0.4) == (831 if used else 167)
 
 
 def _wire(msg, sysid=245, compid=191):

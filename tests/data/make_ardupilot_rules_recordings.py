@@ -9,12 +9,14 @@ what the firmware streams unasked on serial 1).
 - ``ardupilot47_gps_input_rules_rover.tlog.gz``: ArduRover, :data:`sitl.ardupilot.RULES_PROBE`
 - ``ardupilot47_gps_input_cold_rover.tlog.gz``: ArduRover, ``COLD_BOOT_PROBE``
 - ``ardupilot47_gps_input_rules_copter.tlog.gz``: ArduCopter, ``RULES_PROBE``
+- ``ardupilot47_gps_input_extnav_rover.tlog.gz``: ArduRover, ``COLD_BOOT_PROBE`` with ``EK3_SRC1_POSXY 6``,
+  ``EK3_SRC1_VELXY 0`` (external navigation as the position source: GPS_INPUT sets the origin, is never used)
 
 About 45 s of wall time in all; needs the binaries (``../shared/tools/ardupilot-sitl/bin`` or
 ``$SCENEFIX_ARDUPILOT_BIN``). The firmware's own noise makes a new recording differ by a report or
 two (0.1 s), not in what the tests check.
 
-    .venv/bin/python tests/data/make_ardupilot_rules_recordings.py
+    .venv/bin/python tests/data/make_ardupilot_rules_recordings.py [NAME ...]
 """
 
 from __future__ import annotations
@@ -28,16 +30,22 @@ from pathlib import Path
 from sitl.ardupilot import COLD_BOOT_PROBE, RULES_PROBE, run_gps_input_probe
 
 HERE = Path(__file__).resolve().parent
-RECORDINGS = {"ardupilot47_gps_input_rules_rover": ("rover", RULES_PROBE),
-              "ardupilot47_gps_input_cold_rover": ("rover", COLD_BOOT_PROBE),
-              "ardupilot47_gps_input_rules_copter": ("copter", RULES_PROBE)}
+RECORDINGS = {"ardupilot47_gps_input_rules_rover": ("rover", RULES_PROBE, None),
+              "ardupilot47_gps_input_cold_rover": ("rover", COLD_BOOT_PROBE, None),
+              "ardupilot47_gps_input_rules_copter": ("copter", RULES_PROBE, None),
+              "ardupilot47_gps_input_extnav_rover": ("rover", COLD_BOOT_PROBE, {"EK3_SRC1_POSXY": 6,
+                                                                                 "EK3_SRC1_VELXY": 0})}
 
 
-def main() -> None:
+def main(only=()) -> None:
+    """All recordings, or those named in ``only`` (command line: their names)."""
     with tempfile.TemporaryDirectory() as tmp:
-        for name, (vehicle, phases) in RECORDINGS.items():
+        for name, (vehicle, phases, params) in RECORDINGS.items():
+            if only and name not in only:
+                continue
             raw = Path(tmp) / f"{name}.tlog"
-            summary = run_gps_input_probe(raw, phases, vehicle=vehicle)
+            summary = run_gps_input_probe(raw, phases, vehicle=vehicle, params=params)
+            summary["params"] = params
             with raw.open("rb") as src, gzip.GzipFile(HERE / f"{name}.tlog.gz", "wb", mtime=0) as dst:
                 shutil.copyfileobj(src, dst)
             summary.pop("binary")
@@ -47,4 +55,6 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    import sys
+
+    main(sys.argv[1:])
