@@ -21,6 +21,11 @@ The run folder is a ``scenefix-sitl evaluate`` folder (:mod:`sitl.evaluate`) plu
 section in ``run.json``: ``ground_autopilot.tlog`` (what the ground process sent to the firmware),
 ``ground_ardupilot.tlog`` (what the firmware reported), ``ground_sitl.log`` (its console).
 
+Also here: :func:`run_gps_input_probe` (the firmware standing still, fed a hand-made GPS_INPUT stream by
+phases: the rules in :mod:`sitl.firmware_rules` were measured with it) and what both harnesses share
+(:class:`ArduPilotSitl`, :class:`JsonPhysics`, :func:`connect_tcp`, :func:`close_run`, :func:`plot_run`);
+the companion on ArduCopter, firmware-flown, is :mod:`sitl.ardupilot_copter` (``--vehicle copter``).
+
 Each SITL instance gets its own temporary working directory and a free instance number (ports
 5760 + 10 I ...); :class:`ArduPilotSitl` always ends its process group (context manager, atexit, and
 PR_SET_PDEATHSIG so that a killed test run leaves no orphan).
