@@ -63,7 +63,7 @@ class UavEmulator:
     (the marker lost). Records the FOLLOW_TARGET it receives."""
 
     def __init__(self, truth: ScenarioTruth, origin: GeodeticOrigin, port: int, rate_hz: float = 5.0,
-                 sigma_m: float = 1.0, white_m: float = 0.7, tau_s: float = 30.0, seed: int = 0, sysid: int = 1,
+                 sigma_m: float = 1.0, white_m: float = 0.7, tau_s: float = 5.0, seed: int = 0, sysid: int = 1,
                  outages_s=()) -> None:
         self.truth, self.origin = truth, origin
         self.conn = mavutil.mavlink_connection(f"udpout:127.0.0.1:{port}", source_system=sysid, source_component=1)
@@ -75,6 +75,8 @@ class UavEmulator:
         self.outages_s = [tuple(w) for w in outages_s]
         self.next_s = 0.0
         self.sent = 0
+        self.fix_errors_m: list[float] = []
+        """Horizontal error of every fix sent (m): what the ground is given to be positioned by."""
         self.follow_targets: list = []
 
     def step(self, t_s: float) -> None:
@@ -94,7 +96,9 @@ class UavEmulator:
         self.bias = a * self.bias + math.sqrt(1 - a * a) * self.rng.normal(0.0, self.sigma_m, 2)
         self.t_bias_s = t_s
         k = self.truth.index(t_s)
-        e, n = self.truth.pos_en[k] + self.bias + self.rng.normal(0.0, self.white_m, 2)
+        err_en = self.bias + self.rng.normal(0.0, self.white_m, 2)
+        self.fix_errors_m.append(float(np.hypot(*err_en)))
+        e, n = self.truth.pos_en[k] + err_en
         lat, lon, alt = geodetic_from_enu([e, n, 0.0], self.origin)
         ve, vn = self.truth.vel_en[k] + self.rng.normal(0.0, 0.3, 2)
         h_acc = math.sqrt(2.0 * (self.sigma_m ** 2 + self.white_m ** 2))

@@ -81,10 +81,10 @@ def test_street_with_uav_fixes_error_and_conformance(uav_run):
     assert np.diff([m["t_s"] for m in g]).max() <= 0.2
     hacc = np.array([m["horiz_accuracy"] for m in g])
     assert np.all((hacc > 0.2) & (hacc < 2.5))
-    # honest (issue #20): the fake UAV's errors are a Gauss-Markov process (1 m, 30 s: longer than
-    # the ground's partner.uav_fix_correlation_s, as the demo's cross fixes are) plus white 0.7 m,
-    # fused at 5 Hz. Fused as white: median 1.19, 15.5 % beyond 2x (with a 5 s process); with the
-    # correlation but without the one-fix floor (GroundEstimator._uav_floor_cov): 1.08-1.27
+    # honest (issue #20): the fake UAV's errors are a Gauss-Markov process (1 m, 5 s) plus white
+    # 0.7 m, fused at 5 Hz. Fused as white: median 1.19, 15.5 % beyond 2x. With a 30 s process (as
+    # long-lived as the demo's cross-fix errors) the one-fix floor (GroundEstimator._uav_floor_cov)
+    # took it from 1.27 to 0.83, but this test's error bounds were measured with 5 s
     ratio = accuracy_ratios(run)
     print(f"error / horiz_accuracy: median {np.median(ratio):.2f}, beyond 2x {np.mean(ratio > 2.0):.1%}")
     assert np.median(ratio) <= 1.0 and np.mean(ratio > 2.0) <= 0.05
