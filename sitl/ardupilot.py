@@ -799,38 +799,3 @@ def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground") -> Path:
     fig.savefig(path, dpi=100, metadata={"Software": None})
     plt.close(fig)
     return path
-
-
-def cmd_ardupilot(args, out) -> int:
-    """``scenefix-sitl ardupilot``: exit 2 without binaries, 1 when the EKF never accepted us (the
-    copter: when it lost our position after its own GPS was cut, or did not land in RTL)."""
-    from sitl.evaluate import format_table, json_record
-
-    vehicle = getattr(args, "vehicle", "rover")
-    try:
-        if vehicle == "copter":
-            from sitl.ardupilot_copter import CopterFlight, copter_lines, copter_ok, run_copter
-
-            flight = CopterFlight(vision_speedup=1.0 if args.speedup is None else args.speedup)
-            result = run_copter(args.out, args.ardupilot_bin, args.seed, flight, args.set, progress=not args.json)
-        else:
-            result = run_ardupilot(args.out, args.ardupilot_bin, args.scenario, args.duration_s, args.seed,
-                                   args.ground_fps, 10.0 if args.speedup is None else args.speedup, args.set,
-                                   uav_fixes=not args.no_uav, preroll_s=args.preroll_s, progress=not args.json)
-    except FileNotFoundError as exc:
-        import sys
-
-        print(f"scenefix-sitl ardupilot: {exc}", file=sys.stderr)
-        return 2
-    if args.json:
-        rec = json_record(result)
-        if vehicle == "copter":
-            rec["ardupilot"] = {k: v for k, v in result["ardupilot"].items() if k not in ("params", "extra_params")}
-        print(json.dumps(rec), file=out)
-    else:
-        print(format_table(result), file=out)
-        if vehicle == "copter":
-            print("\n".join(copter_lines(result["ardupilot"])), file=out)
-    if vehicle == "copter":
-        return 0 if copter_ok(result["ardupilot"]) else 1
-    return 0 if result.get("ground", {}).get("autopilot_accepted") else 1

@@ -142,7 +142,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _cmd_ardupilot(args: argparse.Namespace) -> int:
-    from sitl.ardupilot import cmd_ardupilot
+    from sitl.ardupilot_cli import cmd_ardupilot
 
     if args.speedup is not None and not args.speedup > 0:
         args.parser.error(f"--speedup must be > 0, got {args.speedup}")
