@@ -767,12 +767,12 @@ class GroundEstimator:
         v_est = self.ekf.velocity_ne_mps
         pos_at_state = pos - v_est * lag
         cov = cov + np.eye(2) * (0.5 * lag) ** 2
-        fix_cov = cov
+        fix_cov_ne_m2 = cov  # one fix as the UAV claims it, before the correlation factor
         # consecutive cross fixes share their error (see PartnerConfig.uav_fix_correlation_s)
         cov = cov * self._uav_stream.variance_factor(now_s)
         ok = self._position_update(pos_at_state, cov, now_s, "uav")
         if ok:
-            self._uav_floor = (now_s, fix_cov)
+            self._uav_floor = (now_s, fix_cov_ne_m2)
         if ok and p.fuse_uav_velocity and fix.vel_ne_mps is not None and fix.vel_acc_mps is not None:
             sv = max(fix.vel_acc_mps / math.sqrt(2.0), 0.2)  # vel_acc is a horizontal DRMS: per axis
             speed = math.hypot(*fix.vel_ne_mps)

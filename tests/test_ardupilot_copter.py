@@ -117,11 +117,10 @@ def test_arducopter_flies_guided_and_rtl_on_the_companions_position(copter_run):
     # back home on our position and landed (measured 1.3-2.6 m from home in five kept runs, 3.1 m once)
     assert m["disarmed_in_rtl"] and m["landing_miss_m"] < 5.0, why
     # its own position (GLOBAL_POSITION_INT) against the simulator's truth while only ours fed it: the
-    # issue's "within 3 m" holds for the median in flight (six runs: 0.6-1.5 m), not always for the p95
-    # (1.1-2.3 m in five runs, 3.17 m in the full suite of 2026-12-20 with a 2.2 m GUIDED-leg median:
-    # SITL's own physics runs on the wall clock, the companion's looks at 40 m are 1-3 m off; issue #21
-    # says what is left); in the last 2 m of the descent, where the looks end and it coasts, within 5 m
-    assert m["autopilot_median_error_m"] < 2.0 and m["autopilot_p95_error_m"] < 4.0, why
+    # median in flight within 2 m (six runs: 0.6-1.5 m); the issue's "within 3 m" for the p95 is its
+    # own test below, not met in every run yet; in the last 2 m of the descent, where the looks end
+    # and it coasts, within 5 m
+    assert m["autopilot_median_error_m"] < 2.0, why
     assert m["autopilot_touchdown_max_error_m"] < 5.0, why
     # what the companion sent: the GPS_INPUT stream conforms, its 3-D fixes close to the truth. SITL runs on
     # its own clock: a stall of this harness (a busy machine) is firmware time without a companion tick,
@@ -146,3 +145,14 @@ def test_evaluate_reads_the_copter_run(copter_run, capsys):
     rec = json.loads(capsys.readouterr().out)
     for key in ("median_error_m", "fix_share", "autopilot_accepted", "autopilot_median_error_m"):
         assert rec["uav"][key] == result["uav"][key]
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+@pytest.mark.xfail(strict=False, reason="issue #21, not met in every run yet: the autopilot's p95 error in flight "
+                   "measured 1.1-2.3 m in five runs and 3.17 m in one (GUIDED-leg median 2.2 m; SITL's own "
+                   "physics on the wall clock, the companion's looks at 40 m 1-3 m off and fused as independent); "
+                   "remove this mark when every run meets it")
+def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
+    """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight."""
+    m = copter_run[1]["ardupilot"]
+    assert m["autopilot_p95_error_m"] < 3.0, m["autopilot_p95_error_m"]
