@@ -60,8 +60,11 @@ def test_projection_matches_opencv(yaw, pitch, roll, pn, pe, pd):
     point = np.array([pn, pe, 0.0]) + [10.0, 5.0, 0.0]
     uv, valid = pixel_from_ned_point(point, cam_pos, CAM, yaw, pitch, roll)
     p_cam = R.T @ (point - cam_pos)
-    if p_cam[2] <= 0.01:
+    if p_cam[2] <= 0.0:  # at or behind the camera: no image (pixel_from_camera_point's rule, z <= 1e-9)
         assert not valid
+        return
+    if p_cam[2] <= 0.01:  # in front, a hair from the image plane: valid, too ill-conditioned to compare
+        assert valid      # (the old test called z <= 0.01 invalid: hypothesis found z = 0.006, valid)
         return
     rvec, _ = cv2.Rodrigues(R.T)
     tvec = -R.T @ cam_pos
