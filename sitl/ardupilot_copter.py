@@ -394,22 +394,33 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
     """What the firmware did after the UAV's own GPS was cut at ``t_cut_s``: when its own receiver
     lost its fix (``gps2_lost_s``) and our feed first showed a 3-D fix in GPS_RAW_INT
     (``gps1_first_3d_fix_s``, both from the cut); the EKF's flags from the cut + :data:`GPS_LOST_S`
-    on, when only our feed can give it a position (``ekf_kept_share``: share of those reports that
-    accept a horizontal position; ``ekf_first_loss_s``: the first that does not); the error of the
+    on, when only our feed can give it a position, until the final descent is below :data:`TOUCHDOWN_M`
+    (``ekf_kept_share``: share of those reports that accept a horizontal position; ``ekf_first_loss_s``:
+    the first that does not; ``ekf_touchdown_s``: where the window ends, from the cut;
+    ``ekf_touchdown_kept_share``: the same share for the reports below it, to the end); the error of the
     autopilot's own GLOBAL_POSITION_INT against SIM_STATE over the same span above :data:`TOUCHDOWN_M`
     (``autopilot_*_error_m``, and per leg: ``hover``, ``guided``, ``rtl``; below it ``touchdown``);
     failsafe texts and LAND; where SIM_STATE was at the
     end of the GUIDED leg (``waypoint_miss_m``) and where it came down (``landing_miss_m`` from home)."""
-    from shared.geodesy import enu_from_geodetic
-
     out: dict = {"gps2_cut_s": t_cut_s}
     if t_cut_s is None:
         return out
+    from shared.geodesy import enu_from_geodetic
+
     t_ours = t_cut_s + GPS_LOST_S
+    truth = np.array([r[0] for r in state.truth])
+    truth_enu = np.array([enu_from_geodetic(lat, lon, alt, origin) for _, lat, lon, alt in state.truth]).reshape(-1, 3)
+    # the final descent's last TOUCHDOWN_M: the companion's fix turns 2-D, then coasting, and once the copter
+    # has disarmed the EKF rightly loses the position we no longer give it (measured: fix_type 2 at 1.9 m,
+    # 1 below 1 m, EKF flags 831 -> 37 0.9 s after "Disarming motors"); those reports are counted apart
+    t_from = t_rtl_s if t_rtl_s is not None else t_ours
+    low = np.flatnonzero((truth >= t_from) & (truth_enu[:, 2] < TOUCHDOWN_M)) if len(truth) else []
+    t_flown_s = min(t_end_s, float(truth[low[0]])) if len(low) else t_end_s
     gps2_after = [(t, f) for t, f in state.gps2 if t >= t_cut_s]
     gps2_lost = next((t for t, f in gps2_after if f < 3), None)
     ours = next((t for t, f in state.gps1 if t >= t_cut_s and f >= 3), None)
-    after = [(t, f) for t, f in state.ekf if t_ours <= t <= t_end_s]
+    after = [(t, f) for t, f in state.ekf if t_ours <= t <= t_flown_s]
+    landing = [f for t, f in state.ekf if t_flown_s < t <= t_end_s]
     loss = next((t for t, f in after if not ekf_accepts(f)), None)
     out.update({
         "gps2_lost_s": None if gps2_lost is None else round(gps2_lost - t_cut_s, 2),
@@ -417,12 +428,12 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
         "ekf_reports_on_ours": len(after),
         "ekf_kept_share": round(float(np.mean([ekf_accepts(f) for _, f in after])), 4) if after else 0.0,
         "ekf_first_loss_s": None if loss is None else round(loss - t_cut_s, 2),
+        "ekf_touchdown_s": round(t_flown_s - t_cut_s, 2),
+        "ekf_touchdown_kept_share": round(float(np.mean([ekf_accepts(f) for f in landing])), 4) if landing else None,
         "ekf_flags_after_cut": sorted({f for t, f in state.ekf if t >= t_cut_s}),
         "gps2_3d_after_cut": any(f >= 3 for t, f in gps2_after if t > t_cut_s + 1.0),
         "failsafe_texts": [[t, s] for t, s in state.texts if t >= t_cut_s and ("ailsafe" in s or "variance" in s)],
     })
-    truth = np.array([r[0] for r in state.truth])
-    truth_enu = np.array([enu_from_geodetic(lat, lon, alt, origin) for _, lat, lon, alt in state.truth]).reshape(-1, 3)
 
     def enu_at(t_s: float):
         if not len(truth):
@@ -736,7 +747,9 @@ def copter_lines(m: dict) -> list[str]:
              "positions exactly)",
              f"copter: EKF3 kept a horizontal position in {f('ekf_kept_share', '{:.0%}')} of the "
              f"{m.get('ekf_reports_on_ours', 0)} reports from {GPS_LOST_S:g} s after the cut (only ours can give it "
-             f"then); first loss {f('ekf_first_loss_s')} s; failsafe: {m.get('failsafe_texts') or 'none'}",
+             f"then) to {TOUCHDOWN_M:g} m up in the final descent; first loss {f('ekf_first_loss_s')} s; below "
+             f"{TOUCHDOWN_M:g} m {f('ekf_touchdown_kept_share', '{:.0%}')}; "
+             f"failsafe: {m.get('failsafe_texts') or 'none'}",
              f"copter: its own position vs the simulator's truth {f('autopilot_median_error_m')} m median, "
              f"{f('autopilot_p95_error_m')} m p95, {f('autopilot_max_error_m')} m max (hover "
              f"{f('autopilot_hover_median_error_m')}, GUIDED {f('autopilot_guided_median_error_m')}, RTL "

@@ -102,7 +102,9 @@ def test_arducopter_takes_the_companions_feed_when_its_own_gps_goes(copter_run):
     # GPS_RAW_INT is GPS1, our GPS_INPUT echoed: a 3-D fix within 5 s of the cut (the role switch takes 1 s)
     assert m["gps1_first_3d_fix_s"] is not None and m["gps1_first_3d_fix_s"] < 5.0, why
     assert m["gps1_reports_3d"] > 100 and m["gps1_echo_share"] == 1.0, why  # each one a position we sent
-    # from 7.1 s after the cut only our feed can give EKF3 a position: every report until it disarmed
+    # from 7.1 s after the cut only our feed can give EKF3 a position: every report until the final descent
+    # is 2 m up (below it the companion's fix turns 2-D, then coasting; after the disarm EKF3 lost the
+    # position once, 0.9 s after "Disarming motors" in CI: counted apart, ekf_touchdown_kept_share 0.985)
     assert m["ekf_reports_on_ours"] > 300 and m["ekf_kept_share"] == 1.0 and m["ekf_first_loss_s"] is None, why
     assert not m["failsafe_texts"] and not m["land_mode"], why
     assert summary["frames_per_s"] > 4.0, why  # the companion saw what it should (5 frames/s asked)
