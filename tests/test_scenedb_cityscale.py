@@ -191,7 +191,8 @@ def test_cli_builds_a_tiled_database_on_two_workers(survey, tmp_path, capsys, ca
     assert sum(t.n_photos for t in cat.tiles.values()) == 8
     assert db_main(["info", str(out), "--json"]) == 0
     info = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
-    assert info["photos"] == 8 and info["tiles"] == len(cat.tiles)
+    assert info["photos"] == 8 and info["tiles"] == len(cat.tiles) and info["catalogue_schema"] == 2
+    assert info["retrieval_model_bytes"] == (out / "retrieval.npz").stat().st_size
     assert db_main(["locate", "--db", str(out), "--json", "--prior-lat-deg", str(_lat(2)), "--prior-lon-deg",
                     "11.88", "--radius-m", "80", specs[2].image]) == 0
     line = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
@@ -221,3 +222,107 @@ def test_faiss_index_matches_the_exact_scan():
     a, _ = approx.search(q[0], 6, allowed)
     e, _ = exact.search(q[0], 6, allowed)
     assert a.tolist() == e.tolist()
+
+
+# --- the shared retrieval model: stored once, tiles refer to it (catalogue schema 2, tiles schema 3) ---------
+
+def _tile_groups(specs):
+    groups = {}
+    for i, s in enumerate(specs):
+        groups.setdefault(tile_index(s.lat_deg, s.lon_deg, TILE_DEG), []).append(i)
+    return groups
+
+
+def test_tiles_refer_to_the_one_stored_retrieval_model(survey, tmp_path, capsys):
+    import sqlite3
+
+    from shared.scenedb.errors import SceneDatabaseError
+    from shared.scenedb.store import TILE_SCHEMA_VERSION
+    from shared.scenedb.tiles import CATALOGUE_SCHEMA, build_tiled
+
+    _, scenes, specs, serial, report = survey
+    cat = build_tiled(specs, report.extracts, tmp_path / "tiled", tile_deg=TILE_DEG)
+    d = json.loads((tmp_path / "tiled" / "catalogue.json").read_text())
+    model, sha = cat.retrieval_model()
+    assert d["schema"] == CATALOGUE_SCHEMA == 2 and d["retrieval"] == {"file": "retrieval.npz", "sha256": sha}
+    with SceneDatabase(serial) as one:
+        assert np.array_equal(model.vocabulary, one.vocabulary)
+    for t in cat.tiles.values():
+        con = sqlite3.connect(tmp_path / "tiled" / t.file)
+        keys = {k for (k,) in con.execute("SELECT key FROM meta")}
+        assert con.execute("PRAGMA user_version").fetchone()[0] == TILE_SCHEMA_VERSION
+        con.close()
+        assert not keys & {"vocabulary", "pca_mean", "pca_components"} and "retrieval_model_ref" in keys
+    with open_tiles(tmp_path / "tiled") as merged:  # one model in memory for every tile
+        assert all(db.vocabulary is merged.dbs[0].vocabulary for db in merged.dbs)
+    # a tile on its own is refused and told where its model is
+    tile = tmp_path / "tiled" / next(iter(cat.tiles.values())).file
+    with pytest.raises(SceneDatabaseError, match="tile of a tiled database.*retrieval.npz.*open that folder"):
+        SceneDatabase(tile)
+    assert db_main(["info", str(tile)]) == 1
+    assert "open that folder" in capsys.readouterr().err
+    # a retrieval.npz that is not the tiles' model (another build's) is refused, not used
+    other = build_tiled(specs[:12], report.extracts[:12], tmp_path / "other", tile_deg=TILE_DEG)
+    (tmp_path / "tiled" / "retrieval.npz").write_bytes((tmp_path / "other" / "retrieval.npz").read_bytes())
+    assert other.retrieval_sha256 != sha
+    with pytest.raises(SceneDatabaseError, match="not the one the catalogue and its tiles were built with"):
+        open_tiles(tmp_path / "tiled")
+    # and a tile opened with another build's model names the mismatch
+    with pytest.raises(SceneDatabaseError, match="belongs to another build"):
+        SceneDatabase(tile, retrieval_model=model, retrieval_sha256=other.retrieval_sha256)
+
+
+def test_schema_1_tiled_database_still_reads_and_upgrades_tile_by_tile(survey, tmp_path):
+    """The first tiled builds (catalogue schema 1) stored the model in every tile: such a folder
+    gives the same fixes, and a tile rebuilt there is written the new way beside the old ones."""
+    from shared.scenedb.tiles import build_tiled
+
+    _, scenes, specs, _, report = survey
+    new = build_tiled(specs, report.extracts, tmp_path / "new", tile_deg=TILE_DEG)
+    old = tmp_path / "old"
+    build_tiled(specs, report.extracts, old, tile_deg=TILE_DEG)
+    model, _ = new.retrieval_model()
+    for key, idx in _tile_groups(specs).items():  # each tile self-contained, as schema 1 wrote them
+        build_database([specs[i] for i in idx], old / new.tiles[key].file, progress=False,
+                       extracts=[report.extracts[i] for i in idx], retrieval_model=model)
+    d = json.loads((old / "catalogue.json").read_text())
+    del d["retrieval"]
+    d["schema"] = 1
+    (old / "catalogue.json").write_text(json.dumps(d))
+    assert Catalogue.load(old).retrieval_sha256 is None
+    frames = [render_view(s, 900 + i)[0] for i, s in enumerate(scenes)]
+    with Recogniser(tmp_path / "new") as a, Recogniser(old) as b:
+        for f in frames:
+            ra, rb = a.recognise(f), b.recognise(f)
+            assert (ra.fix, ra.scene_id, ra.reason) == (rb.fix, rb.scene_id, rb.reason)
+    key = tile_index(_lat(3), 11.88, TILE_DEG)
+    idx = _tile_groups(specs)[key]
+    cat = build_tiled([specs[i] for i in idx], [report.extracts[i] for i in idx], old)
+    assert cat.schema == 2 and cat.retrieval_sha256 == new.retrieval_sha256
+    assert json.loads((old / "catalogue.json").read_text())["schema"] == 2
+    with open_tiles(old) as merged:
+        versions = {n: db.schema_version for n, db in zip(merged.names, merged.dbs, strict=True)}
+    assert versions.pop(cat.tiles[key].tile) == 3 and set(versions.values()) == {2}
+    with Recogniser(old) as b, Recogniser(tmp_path / "new") as a:
+        for f in frames:
+            ra, rb = a.recognise(f), b.recognise(f)
+            assert (ra.fix, ra.scene_id, ra.reason) == (rb.fix, rb.scene_id, rb.reason)
+
+
+def test_newer_or_damaged_catalogue_refused_clearly(survey, tmp_path):
+    from shared.scenedb.errors import SceneDatabaseError
+    from shared.scenedb.tiles import build_tiled
+
+    _, _, specs, _, report = survey
+    build_tiled(specs[:6], report.extracts[:6], tmp_path / "t", tile_deg=TILE_DEG)
+    path = tmp_path / "t" / "catalogue.json"
+    d = json.loads(path.read_text())
+    path.write_text(json.dumps({**d, "schema": 3}))
+    with pytest.raises(SceneDatabaseError, match="catalogue schema 3 is newer than this scenefix reads"):
+        Catalogue.load(tmp_path / "t")
+    path.write_text(json.dumps({k: v for k, v in d.items() if k != "retrieval"}))
+    with pytest.raises(SceneDatabaseError, match="damaged tile catalogue"):
+        Catalogue.load(tmp_path / "t")
+    path.write_text("[1, 2]")
+    with pytest.raises(SceneDatabaseError, match="not a tile catalogue"):
+        Catalogue.load(tmp_path / "t")

@@ -14,7 +14,7 @@ import cv2
 import pytest
 
 from shared.scenedb.cli import main
-from shared.scenedb.store import SCHEMA_VERSION
+from shared.scenedb.store import NEWEST_SCHEMA_VERSION, SCHEMA_VERSION
 from sitl.synthetic_scenes import render_scene, render_view
 
 REPO = Path(__file__).resolve().parents[1]
@@ -124,7 +124,7 @@ def test_locate_bad_databases(built, tmp_path, capsys):
     con.close()
     assert main(["info", str(newer)]) == 1
     err = capsys.readouterr().err
-    assert f"schema version {SCHEMA_VERSION + 5}" in err and f"schema version {SCHEMA_VERSION})" in err
+    assert f"schema version {SCHEMA_VERSION + 5}" in err and f"schema version {NEWEST_SCHEMA_VERSION})" in err
 
 
 def test_build_errors(built, tmp_path, capsys):

@@ -11,7 +11,7 @@ import pytest
 from shared.scenedb.build import BuildConfig, FeatureSpec, PhotoSpec, build_database
 from shared.scenedb.errors import ImageError, SceneDatabaseError
 from shared.scenedb.recognise import NO_CANDIDATE, Recogniser
-from shared.scenedb.store import APPLICATION_ID, SCHEMA_VERSION, SceneDatabase
+from shared.scenedb.store import APPLICATION_ID, NEWEST_SCHEMA_VERSION, SCHEMA_VERSION, SceneDatabase
 from sitl.synthetic_scenes import render_scene
 
 
@@ -87,13 +87,14 @@ def _copy(src, tmp_path, name="copy.sqlite"):
 def test_newer_schema_refused_with_both_versions(small_db, tmp_path):
     dst = _copy(small_db[0], tmp_path)
     con = sqlite3.connect(dst)
-    con.execute(f"PRAGMA user_version={SCHEMA_VERSION + 1}")
+    con.execute(f"PRAGMA user_version={NEWEST_SCHEMA_VERSION + 1}")
     con.commit()
     con.close()
     with pytest.raises(SceneDatabaseError) as err:
         SceneDatabase(dst)
     msg = str(err.value)
-    assert f"version {SCHEMA_VERSION + 1}" in msg and f"version {SCHEMA_VERSION}" in msg and "newer" in msg
+    assert f"version {NEWEST_SCHEMA_VERSION + 1}" in msg and f"version {NEWEST_SCHEMA_VERSION}" in msg
+    assert "newer" in msg
 
 
 def test_truncated_file(small_db, tmp_path):

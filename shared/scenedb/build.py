@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+import hashlib
 import json
 import logging
 import math
@@ -548,6 +549,20 @@ class RetrievalModel:
     pca_components: np.ndarray | None = None
 
 
+def model_digest(model: RetrievalModel) -> str:
+    """SHA-256 (hex) of a retrieval model's arrays (dtype, shape and bytes of the vocabulary and the
+    PCA): what a tile records of the shared model it was built with."""
+    h = hashlib.sha256()
+    for name in ("vocabulary", "pca_mean", "pca_components"):
+        a = getattr(model, name)
+        h.update(name.encode())
+        if a is not None:
+            a = np.ascontiguousarray(a)
+            h.update(f"{a.dtype.str}{a.shape}".encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
 def fit_retrieval_model(wholes: list[LocalFeatures], config: BuildConfig) -> RetrievalModel:
     """The model a single-file build of these photos (in this order) would fit: the vocabulary of
     their :class:`VocabularySampler` sample and the PCA of their VLADs (:func:`fit_pca_if_large`)."""
@@ -562,14 +577,15 @@ def fit_retrieval_model(wholes: list[LocalFeatures], config: BuildConfig) -> Ret
 def build_database(
     photos: list[PhotoSpec], out: str | Path, config: BuildConfig | None = None, progress: bool = True,
     sizes_from: str | Path | None = None, view: str = "ground", extracts: list[PhotoExtract] | None = None,
-    retrieval_model: RetrievalModel | None = None,
+    retrieval_model: RetrievalModel | None = None, shared_model: tuple[str, str] | None = None,
 ) -> DatabaseSummary:
     """Extract, index and write ``photos`` into a new database at ``out`` (replaced atomically).
 
     Scene coordinate: the mean of its photos' coordinates (a warning when they spread > 50 m).
     Feature sizes, normals (and with ``sizes_from``, a ground database, coordinates):
     :func:`resolve_feature_data`. ``view``: ``ground`` or ``aerial`` (UAV survey photos; recorded in
-    the database for the companion's aerial ranging).
+    the database for the companion's aerial ranging). ``shared_model`` = (file, sha256) with a
+    ``retrieval_model``: a tile (schema 3) that refers to that shared model instead of storing it.
     """
     if view not in ("ground", "aerial"):
         raise ValueError(f"view must be 'ground' or 'aerial', got {view!r}")
@@ -579,6 +595,8 @@ def build_database(
     if size_report.unsized:
         log.warning("%d feature ids have no size (aerial ranging will skip them): %s", len(size_report.unsized),
                     ", ".join(size_report.unsized[:10]) + (" ..." if len(size_report.unsized) > 10 else ""))
+    if shared_model is not None and retrieval_model is None:
+        raise ValueError("shared_model needs the retrieval_model it refers to")
     if extracts is not None and len(extracts) != len(photos):
         raise ValueError("extracts must have one entry per photo")
     by_photo = {id(p): (extracts[k] if extracts is not None else None) for k, p in enumerate(photos)}
@@ -627,12 +645,15 @@ def build_database(
             mean, comps = fit_pca_if_large(vlads, config)
         else:
             mean, comps = retrieval_model.pca_mean, retrieval_model.pca_components
-        if mean is not None and comps is not None:
+        if shared_model is not None:
+            writer.refer_to_shared_model(*shared_model)
+        elif mean is not None and comps is not None:
             writer.set_meta("pca_mean", mean)
             writer.set_meta("pca_components", comps)
         for pk, v in zip(pks, vlads, strict=True):
             writer.set_global(pk, project(v, mean, comps))
-        writer.set_meta("vocabulary", vocab)
+        if shared_model is None:
+            writer.set_meta("vocabulary", vocab)
         writer.set_meta("feature_config", dataclasses.asdict(config.features))
         writer.set_meta("box_features", bool(config.box_features and any(p.features for p in photos)))
         writer.set_meta("retrieval_config", dataclasses.asdict(config.retrieval))
@@ -641,7 +662,8 @@ def build_database(
         writer.set_meta("view", view)
         writer.set_meta("size_report", dataclasses.asdict(size_report))
         writer.publish()
-    with SceneDatabase(out, cache_photos=0) as db:
+    with SceneDatabase(out, cache_photos=0, retrieval_model=retrieval_model,
+                       retrieval_sha256=None if shared_model is None else shared_model[1]) as db:
         return db.summary()
 
 

@@ -17,6 +17,7 @@ import json
 import logging
 import sys
 from dataclasses import replace
+from pathlib import Path
 
 from shared import cli_common
 from shared.cli_common import add_verbose, log_level, parse_command_line, sigterm_as_interrupt
@@ -153,7 +154,6 @@ def _cmd_build(args) -> int:
         print("scenefix-db build: --tile-deg must be within [0.00001, 1] degrees", file=sys.stderr)
         return 2
     cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
-    from pathlib import Path
 
     Path(args.out).absolute().parent.mkdir(parents=True, exist_ok=True)  # --out's convention: folders are created
     photos = parse_manifest(args.manifest, args.images_root)
@@ -177,7 +177,7 @@ def _cmd_build(args) -> int:
 
 
 def _cmd_info(args) -> int:
-    from shared.scenedb.tiles import Catalogue, is_tiled, open_tiles
+    from shared.scenedb.tiles import RETRIEVAL, Catalogue, is_tiled, open_tiles
 
     if (args.db is None) == (args.db_option is None):
         print("scenefix-db info: give the database once: info DB or info --db DB", file=sys.stderr)
@@ -188,11 +188,15 @@ def _cmd_info(args) -> int:
         cat = Catalogue.load(args.db)
         with open_tiles(args.db, cache_photos=0) as db:
             s = db.summary()
-        d = {**s.to_dict(), "path": str(args.db), "tiles": len(cat.tiles), "tile_deg": cat.tile_deg}
+        model_bytes = (Path(args.db) / RETRIEVAL).stat().st_size
+        d = {**s.to_dict(), "path": str(args.db), "tiles": len(cat.tiles), "tile_deg": cat.tile_deg,
+             "catalogue_schema": cat.schema, "retrieval_model_bytes": model_bytes}
         if args.json:
             print(json.dumps(d))
         else:
-            print(f"tiled database {args.db}: {len(cat.tiles)} tile(s) of {cat.tile_deg} deg")
+            print(f"tiled database {args.db}: {len(cat.tiles)} tile(s) of {cat.tile_deg} deg "
+                  f"(catalogue schema {cat.schema}; the shared {RETRIEVAL} {model_bytes / 1e6:.2f} MB, "
+                  "file size below: the tiles)")
             print("\n".join(s.lines()[1:]))
         return 0
     from shared.scenedb.store import SceneDatabase

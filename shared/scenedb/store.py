@@ -17,6 +17,11 @@ Layout (``SCHEMA_VERSION`` in ``PRAGMA user_version``, ``APPLICATION_ID`` in
   the survey manifest), its front normal (unit, ENU) and its outline in the photo (4 corners TL,
   TR, BR, BL, JSON). Sizes are what aerial ranging (Eq. 10) needs; a schema-1 database opens with
   none (aerial ranging unavailable for it).
+* Schema 3 (``TILE_SCHEMA_VERSION``) is schema 2 without the retrieval model: a tile of a tiled
+  database (:mod:`shared.scenedb.tiles`) stores no vocabulary or PCA but ``meta``
+  ``retrieval_model_ref`` (JSON: the shared model's file in the catalogue's folder and its SHA-256),
+  and opens only with that model given (:class:`SceneDatabase` ``retrieval_model``); a scenefix that
+  reads schema 2 refuses it as newer. A database with its own model is still written as schema 2.
 
 Writes go through :class:`DatabaseWriter`: a temporary file in the destination folder, one
 transaction, then an atomic rename, so a failed build leaves nothing behind. Reads go through
@@ -44,7 +49,13 @@ from shared.scenedb.features import DESCRIPTOR_DIM, LocalFeatures, root_sift
 log = logging.getLogger(__name__)
 
 SCHEMA_VERSION = 2
-"""2: feature ids, altitudes, sizes (Eq. 9), normals and outlines. 1 is still read (no sizes)."""
+"""A self-contained database (what ``scenefix-db build`` writes). 2: feature ids, altitudes, sizes
+(Eq. 9), normals and outlines. 1 is still read (no sizes)."""
+TILE_SCHEMA_VERSION = 3
+"""A tile that refers to its tiled database's shared retrieval model instead of storing it."""
+NEWEST_SCHEMA_VERSION = TILE_SCHEMA_VERSION
+"""The newest schema this scenefix reads."""
+RETRIEVAL_REF_KEY = "retrieval_model_ref"
 APPLICATION_ID = 0x53434E46  # "SCNF"
 
 _DDL = """
@@ -249,6 +260,7 @@ class DatabaseWriter:
         self._con.execute(f"PRAGMA application_id={APPLICATION_ID}")
         self._scene_pk: dict[str, int] = {}
         self._has_retrieval = False
+        self._model_ref = False
         self._done = False
 
     def __enter__(self) -> DatabaseWriter:
@@ -340,7 +352,15 @@ class DatabaseWriter:
             "UPDATE photos SET global_desc = ? WHERE photo_pk = ?", (_blob(desc, np.float16), int(photo_pk))
         )
 
+    def refer_to_shared_model(self, file: str, sha256: str) -> None:
+        """Store no retrieval model but a reference to the shared one (a tile, schema 3)."""
+        self.set_meta(RETRIEVAL_REF_KEY, {"file": str(file), "sha256": str(sha256)})
+        self._con.execute(f"PRAGMA user_version={TILE_SCHEMA_VERSION}")
+        self._model_ref = True
+
     def set_meta(self, key: str, value) -> None:
+        if self._model_ref and key in ("vocabulary", "pca_mean", "pca_components"):
+            raise ValueError(f"a tile that refers to the shared retrieval model stores no {key}")
         if isinstance(value, np.ndarray):
             value = (
                 json.dumps({"dtype": str(value.dtype), "shape": list(value.shape)}).encode()
@@ -385,8 +405,13 @@ class SceneDatabase:
     loaded at open; the keypoints of a photo are decoded on demand and kept in an LRU cache of
     ``cache_photos`` photos (``preload=True`` decodes all at open)."""
 
-    def __init__(self, path: str | Path, cache_photos: int = 4096, preload: bool = False) -> None:
+    def __init__(self, path: str | Path, cache_photos: int = 4096, preload: bool = False,
+                 retrieval_model=None, retrieval_sha256: str | None = None) -> None:
+        """``retrieval_model`` (a :class:`~shared.scenedb.build.RetrievalModel`) with its
+        ``retrieval_sha256``: the shared model of a tiled database, which a tile (schema 3) refers
+        to instead of storing it; a database with its own model ignores them."""
         self.path = Path(path)
+        self._shared_model = (retrieval_model, retrieval_sha256)
         self._cache: OrderedDict[int, PhotoFeatures] = OrderedDict()
         self._cache_photos = max(0, int(cache_photos))
         self._con = self._connect()
@@ -437,11 +462,11 @@ class SceneDatabase:
         if app_id != APPLICATION_ID:
             con.close()
             raise SceneDatabaseError(f"{p}: not a scenefix scene database (application_id {app_id:#x})")
-        if version > SCHEMA_VERSION:
+        if version > NEWEST_SCHEMA_VERSION:
             con.close()
             raise SceneDatabaseError(
                 f"{p}: database schema version {version} is newer than this scenefix supports "
-                f"(schema version {SCHEMA_VERSION}); upgrade scenefix or rebuild the database"
+                f"(schema version {NEWEST_SCHEMA_VERSION}); upgrade scenefix or rebuild the database"
             )
         if version < 1:
             con.close()
@@ -470,6 +495,10 @@ class SceneDatabase:
         self.vocabulary = _decode_array(meta["vocabulary"]) if "vocabulary" in meta else None
         self.pca_mean = _decode_array(meta["pca_mean"]) if "pca_mean" in meta else None
         self.pca_components = _decode_array(meta["pca_components"]) if "pca_components" in meta else None
+        self.retrieval_ref: dict | None = None
+        """A tile's reference to its shared retrieval model (schema 3), else None."""
+        if self.schema_version >= TILE_SCHEMA_VERSION:
+            self._use_shared_model(meta)
         self.feature_config = json.loads(meta["feature_config"]) if "feature_config" in meta else {}
         self.box_features = bool(json.loads(meta["box_features"])) if "box_features" in meta else False
         """True when the photos' stored keypoints were extracted inside their feature boxes."""
@@ -549,6 +578,27 @@ class SceneDatabase:
             else np.zeros((0, 2))
         )
         self.photo_scene_index = np.array([p.scene_index for p in photos], dtype=np.int64)
+
+    def _use_shared_model(self, meta: dict) -> None:
+        raw = meta.get(RETRIEVAL_REF_KEY)
+        if raw is None or self.vocabulary is not None:
+            raise SceneDatabaseError(f"{self.path}: schema {self.schema_version} database without a reference to "
+                                     "its shared retrieval model (incomplete build?)")
+        ref = json.loads(raw)
+        if not (isinstance(ref, dict) and isinstance(ref.get("file"), str) and isinstance(ref.get("sha256"), str)):
+            raise ValueError(f"{RETRIEVAL_REF_KEY} must name a file and its sha256, got {raw!r}")
+        self.retrieval_ref = ref
+        model, sha = self._shared_model
+        if model is None:
+            raise SceneDatabaseError(
+                f"{self.path}: a tile of a tiled database: its retrieval model (vocabulary, PCA) is the shared "
+                f"{ref['file']} of the tiled database's folder, not in this file; open that folder "
+                f"({self.path.resolve().parent.parent}) instead of the tile")
+        if sha != ref["sha256"]:
+            raise SceneDatabaseError(
+                f"{self.path}: built with the retrieval model {ref['sha256'][:12]}, the tiled database's "
+                f"{ref['file']} is {str(sha)[:12]}: the tile belongs to another build (rebuild it)")
+        self.vocabulary, self.pca_mean, self.pca_components = model.vocabulary, model.pca_mean, model.pca_components
 
     # -- access -----------------------------------------------------------------------------------
     def __len__(self) -> int:

@@ -2,9 +2,17 @@
 
 Layout of a tiled database (a folder)::
 
-    catalogue.json        schema, tile size, one entry per tile (grid row and column, file, counts, build time)
-    retrieval.npz         the shared retrieval model: vocabulary and optional PCA
-    tiles/<TILE>.sqlite   one ordinary scene database (store.SCHEMA_VERSION) per tile
+    catalogue.json        schema, tile size, the shared model's file and SHA-256, one entry per tile
+                          (grid row and column, file, counts, build time)
+    retrieval.npz         the shared retrieval model: vocabulary and optional PCA, stored once
+    tiles/<TILE>.sqlite   one scene database per tile, without the model (store.TILE_SCHEMA_VERSION:
+                          it records the model's SHA-256 and opens only with it)
+
+Versions: catalogue schema 2 (this one) and its tiles of store schema 3. Catalogue schema 1 (the
+first tiled builds, 2026-12-20) had tiles that each stored the whole model (8 MB with the PCA):
+they are still read, and a tile rebuilt in such a folder is written the new way (the folder's
+catalogue becomes schema 2; its old tiles keep working). A newer catalogue, or a tile opened on its
+own, is refused with a message that says so.
 
 Tiles are cells of a fixed latitude / longitude grid, ``tile_deg`` on a side (default 0.01 deg:
 1.1 km north-south, 0.6-1.1 km east-west in inhabited latitudes). A fixed grid rather than H3 or a
@@ -42,6 +50,7 @@ from shared.scenedb.build import (
     RetrievalModel,
     build_database,
     fit_retrieval_model,
+    model_digest,
 )
 from shared.scenedb.errors import SceneDatabaseError
 from shared.scenedb.store import DatabaseSummary, SceneDatabase
@@ -50,7 +59,9 @@ log = logging.getLogger(__name__)
 
 CATALOGUE = "catalogue.json"
 RETRIEVAL = "retrieval.npz"
-CATALOGUE_SCHEMA = 1
+CATALOGUE_SCHEMA = 2
+"""2: the retrieval model is stored once (``retrieval``: file and SHA-256) and tiles refer to it.
+1: every tile also stored the model (still read)."""
 DEFAULT_TILE_DEG = 0.01
 _M_PER_DEG = 111_320.0
 
@@ -97,6 +108,10 @@ class Catalogue:
     root: Path
     tile_deg: float
     tiles: dict[tuple[int, int], TileEntry]
+    retrieval_sha256: str | None = None
+    """The shared model's SHA-256 (:func:`~shared.scenedb.build.model_digest`); None in a schema-1
+    catalogue, whose tiles store their own copy."""
+    schema: int = CATALOGUE_SCHEMA
 
     @classmethod
     def load(cls, root: str | Path) -> Catalogue:
@@ -106,17 +121,32 @@ class Catalogue:
             d = json.loads(path.read_text())
         except (OSError, ValueError) as exc:
             raise SceneDatabaseError(f"{path}: not a readable tile catalogue ({exc})") from exc
-        if d.get("schema") != CATALOGUE_SCHEMA:
-            raise SceneDatabaseError(f"{path}: catalogue schema {d.get('schema')!r} (this scenefix reads "
-                                     f"{CATALOGUE_SCHEMA})")
-        tiles = {}
-        for t in d.get("tiles", []):
-            e = TileEntry(**t)
-            tiles[(e.row, e.col)] = e
-        return cls(root, float(d["tile_deg"]), tiles)
+        schema = d.get("schema") if isinstance(d, dict) else None
+        if not isinstance(schema, int) or schema < 1:
+            raise SceneDatabaseError(f"{path}: not a tile catalogue (schema {schema!r})")
+        if schema > CATALOGUE_SCHEMA:
+            raise SceneDatabaseError(f"{path}: catalogue schema {schema} is newer than this scenefix reads "
+                                     f"(1 to {CATALOGUE_SCHEMA}); upgrade scenefix")
+        try:
+            tiles = {}
+            for t in d.get("tiles", []):
+                e = TileEntry(**t)
+                tiles[(e.row, e.col)] = e
+            sha = None
+            if schema >= 2:
+                ret = d["retrieval"]
+                if ret.get("file") != RETRIEVAL or not isinstance(ret.get("sha256"), str):
+                    raise ValueError(f"retrieval must be {{'file': {RETRIEVAL!r}, 'sha256': ...}}, got {ret!r}")
+                sha = ret["sha256"]
+            return cls(root, float(d["tile_deg"]), tiles, sha, schema)
+        except (KeyError, TypeError, ValueError) as exc:
+            raise SceneDatabaseError(f"{path}: damaged tile catalogue ({exc!r})") from exc
 
     def save(self) -> None:
+        if self.retrieval_sha256 is None:
+            raise SceneDatabaseError(f"{self.root}: a catalogue is saved with its retrieval model's SHA-256")
         d = {"schema": CATALOGUE_SCHEMA, "tile_deg": self.tile_deg,
+             "retrieval": {"file": RETRIEVAL, "sha256": self.retrieval_sha256},
              "tiles": [dataclasses.asdict(self.tiles[k]) for k in sorted(self.tiles)]}
         tmp = self.root / f".{CATALOGUE}.{os.getpid()}.tmp"
         tmp.write_text(json.dumps(d, indent=1))
@@ -125,14 +155,26 @@ class Catalogue:
     def path_of(self, key: tuple[int, int]) -> Path:
         return self.root / self.tiles[key].file
 
-    def retrieval_model(self) -> RetrievalModel:
+    def retrieval_model(self) -> tuple[RetrievalModel, str]:
+        """The shared retrieval model and its SHA-256, checked against the catalogue's."""
         path = self.root / RETRIEVAL
         try:
             with np.load(path, allow_pickle=False) as z:
-                return RetrievalModel(z["vocabulary"], z["pca_mean"] if "pca_mean" in z else None,
-                                      z["pca_components"] if "pca_components" in z else None)
+                model = RetrievalModel(z["vocabulary"], z["pca_mean"] if "pca_mean" in z else None,
+                                       z["pca_components"] if "pca_components" in z else None)
         except (OSError, ValueError, KeyError) as exc:
             raise SceneDatabaseError(f"{path}: unreadable retrieval model ({exc})") from exc
+        sha = model_digest(model)
+        if self.retrieval_sha256 is not None and sha != self.retrieval_sha256:
+            raise SceneDatabaseError(f"{path}: its model ({sha[:12]}) is not the one the catalogue and its tiles "
+                                     f"were built with ({self.retrieval_sha256[:12]}): replaced or damaged")
+        return model, sha
+
+    def open_tile(self, key: tuple[int, int], model: tuple[RetrievalModel, str], cache_photos: int = 4096,
+                  preload: bool = False) -> SceneDatabase:
+        """One tile, given the shared ``model`` (:meth:`retrieval_model`)."""
+        return SceneDatabase(self.path_of(key), cache_photos=cache_photos, preload=preload,
+                             retrieval_model=model[0], retrieval_sha256=model[1])
 
 
 def _save_model(root: Path, model: RetrievalModel) -> None:
@@ -167,10 +209,11 @@ def build_tiled(
         cat = Catalogue.load(root)
         if tile_deg is not None and abs(tile_deg - cat.tile_deg) > 1e-12:
             raise SceneDatabaseError(f"{root}: its tiles are {cat.tile_deg} deg, not {tile_deg}")
-        model = cat.retrieval_model()
+        model, sha = cat.retrieval_model()
     else:
-        cat = Catalogue(root, float(tile_deg or DEFAULT_TILE_DEG), {})
         model = fit_retrieval_model([e.whole for e in extracts], config)
+        sha = model_digest(model)
+        cat = Catalogue(root, float(tile_deg or DEFAULT_TILE_DEG), {}, sha)
         _save_model(root, model)
     by_scene: dict[str, list[int]] = {}
     for i, p in enumerate(photos):
@@ -189,11 +232,12 @@ def build_tiled(
         idx = sorted(groups[key])
         rel = f"tiles/{tid}.sqlite"
         s = build_database([photos[i] for i in idx], root / rel, config, progress=False, view=view,
-                           extracts=[extracts[i] for i in idx], retrieval_model=model)
+                           extracts=[extracts[i] for i in idx], retrieval_model=model,
+                           shared_model=(RETRIEVAL, sha))
         tiles[key] = TileEntry(tid, key[0], key[1], rel, s.n_scenes, s.n_photos,
                                datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"))
         log.info("tile %s: %d scenes, %d photos", tid, s.n_scenes, s.n_photos)
-    cat = Catalogue(root, cat.tile_deg, tiles)
+    cat = Catalogue(root, cat.tile_deg, tiles, sha)
     cat.save()
     return cat
 
@@ -260,17 +304,19 @@ class MergedDatabase:
 
 
 def open_tiles(root: str | Path, keys: Iterable[tuple[int, int]] | None = None, cache_photos: int = 4096,
-               preload: bool = False) -> MergedDatabase:
-    """The tiles ``keys`` of a tiled database (all when None; keys without a tile are skipped)."""
+               preload: bool = False, model: tuple[RetrievalModel, str] | None = None) -> MergedDatabase:
+    """The tiles ``keys`` of a tiled database (all when None; keys without a tile are skipped).
+    ``model``: the shared retrieval model and its SHA-256 when already loaded (else read here)."""
     cat = Catalogue.load(root)
     keys = sorted(cat.tiles if keys is None else (k for k in keys if k in cat.tiles))
     if not keys:
         raise SceneDatabaseError(f"{root}: no tile there")
+    model = model or cat.retrieval_model()
     dbs: list[SceneDatabase] = []
     try:
         for k in keys:
-            d = SceneDatabase(cat.path_of(k), cache_photos=cache_photos, preload=preload)
-            if dbs:  # every tile stores the shared retrieval model: keep one copy in memory (8 MB with PCA)
+            d = cat.open_tile(k, model, cache_photos=cache_photos, preload=preload)
+            if dbs:  # a schema-1 tile stores its own copy of the model: keep one in memory (8 MB with PCA)
                 for name in ("vocabulary", "pca_mean", "pca_components"):
                     a, b = getattr(dbs[0], name), getattr(d, name)
                     if a is not None and b is not None and a.shape == b.shape and np.array_equal(a, b):
@@ -296,6 +342,7 @@ class TileWindow:
         if not radius_m > 0:
             raise ValueError(f"radius_m must be > 0, got {radius_m}")
         self.catalogue = Catalogue.load(root)
+        self._model = self.catalogue.retrieval_model()  # once: the tiles of every swap share it
         self.radius_m = float(radius_m)
         self._make = make_recogniser
         self._cache_photos = cache_photos
@@ -352,7 +399,8 @@ class TileWindow:
 
     def _load(self, keys: frozenset) -> None:
         try:
-            rec = self._make(open_tiles(self.catalogue.root, keys, cache_photos=self._cache_photos))
+            rec = self._make(open_tiles(self.catalogue.root, keys, cache_photos=self._cache_photos,
+                                        model=self._model))
         except Exception as exc:  # noqa: BLE001 - a failed load keeps the old window, and says why
             self.last_error = f"tiles {sorted(keys)}: {exc}"
             log.error("tile window: %s", self.last_error)
