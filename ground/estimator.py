@@ -5,10 +5,12 @@ and the honest estimate the outputs send.
 Time: the EKF runs on the camera's clock (IMU and frame timestamps); the process clock (``now_s``,
 monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and notices jumps.
 
-- IMU: accel and gyro samples may arrive separately (a D435i streams them at different rates);
-  each gyro sample predicts with the latest accelerometer sample, levelled with the camera head's
-  roll/pitch (calibrated while standing at start). NaN / infinite samples are dropped and counted;
-  a gap or a backwards step restarts the chain (counted).
+- IMU (:mod:`ground.imu_chain`): accel and gyro samples may arrive separately (a D435i streams them
+  at different rates); each gyro sample predicts with the latest accelerometer sample, levelled with
+  the camera head's roll/pitch (calibrated while standing at start). NaN / infinite samples are
+  dropped and counted; a gap is coasted, a backwards step dropped (counted).
+- What counts as new evidence (:mod:`ground.evidence`): which fixes are independent, when a photo's
+  heading is a repeat, when the odometer says the vehicle stands.
 - Initialisation needs a position *and* a heading (no magnetometer): a scene fix that observed
   the heading (resection, reference photo), or a UAV fix while the vehicle moves (the course over
   ground of the UAV-measured velocity). Until then nothing is published.
@@ -63,13 +65,17 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from ground.evidence import REF_HEADING_REPEAT_S, STILL_SPEED_MPS, PhotoHeadingMemory, StillWindow, fix_key
+from ground.imu_chain import CameraClock, ImuChain
 from shared.accuracy import horizontal_accuracy_m
 from shared.autopilot_feed import PositionEstimate
 from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.ground_ins import GroundInsEkf
-from shared.ins_ekf import CorrelatedStream, InsNoise, level_specific_force
+from shared.ins_ekf import CorrelatedStream, InsNoise
 from shared.log_once import log_once
 from shared.motion_models import carry_position
+
+__all__ = ["REF_HEADING_REPEAT_S", "STILL_SPEED_MPS", "CameraClock", "GroundEstimator", "UavFix"]
 
 log = logging.getLogger(__name__)
 
@@ -85,8 +91,6 @@ of a heading ~35 deg off at the ~10 m range of a sign (what one photo's homograp
 MIN_CONFIRM_SPEED_MPS = 1.5
 """A UAV fix confirms the heading only through its velocity while the vehicle moves this fast."""
 MAX_SIGMA_YAW_RAD = math.radians(10.0)
-STILL_SPEED_MPS = 0.15
-"""Standing: every depth-odometer speed within 3 sigma (at least 0.3 m/s) of zero, their mean below this."""
 STILL_CONFIRM_FIXES = 3
 """Agreeing fixes of the start's own photo, standing, that confirm a provisional start ..."""
 STILL_CONFIRM_S = 0.3
@@ -99,10 +103,6 @@ STILL_CONFIRM_TRACK_RAD = math.radians(2.0)
 """How closely each view's heading change (from the first view) must equal the gyro's: a wrong
 homography decomposition does not follow the gyro (measured on the street scenario: within 0.1 deg
 over 11 deg of pan)."""
-REF_HEADING_REPEAT_S = 30.0
-"""A survey photo's heading (reference heading + homography) is fused at most once in this time:
-consecutive frames matched to one photo share its error (its tag, the parallax of the view), and
-fusing each as independent would shrink the heading sigma around a wrong heading."""
 COURSE_RESET_SIGMA_YAW_RAD = math.radians(30.0)
 """Heading sigma above which a moving vehicle's course (the UAV's velocity) replaces the heading
 outright instead of being linearised around a heading that may be off by anything."""
@@ -111,36 +111,6 @@ MAX_SIGMA_VEL_MPS = 0.7
 """Above this velocity sigma the velocity is reported as unknown."""
 BLIND_TURN_RATE_RAD_S = 0.3
 """How fast the heading may change while no gyro sample arrives (a ground vehicle turning)."""
-
-
-class CameraClock:
-    """camera time -> process time: offset = min over recent frames of (arrival - capture),
-    re-anchored (and counted) when it moves by more than ``jump_s`` (a camera clock jump)."""
-
-    def __init__(self, jump_s: float = 1.0) -> None:
-        self.offset_s: float | None = None
-        self.jump_s = jump_s
-        self.jumps = 0
-
-    def observe(self, t_cam_s: float, t_now_s: float) -> bool:
-        """Feed a frame; True when the camera clock jumped (the IMU chain must restart)."""
-        off = t_now_s - t_cam_s
-        if self.offset_s is None:
-            self.offset_s = off
-            return False
-        if abs(off - self.offset_s) > self.jump_s:
-            self.jumps += 1
-            log.warning("camera clock jumped by %.3f s: re-anchored", self.offset_s - off)
-            self.offset_s = off
-            return True
-        self.offset_s = min(self.offset_s, off) if off > self.offset_s - 0.05 else off
-        return False
-
-    def to_process(self, t_cam_s: float) -> float:
-        return t_cam_s + (self.offset_s or 0.0)
-
-    def to_camera(self, t_now_s: float) -> float:
-        return t_now_s - (self.offset_s or 0.0)
 
 
 @dataclass(frozen=True)
@@ -175,20 +145,12 @@ class GroundEstimator:
         self.origin: GeodeticOrigin | None = None
         if v.has_origin:
             self.origin = GeodeticOrigin(v.origin_lat_deg, v.origin_lon_deg, v.ground_alt_amsl_m or 0.0)
-        self.clock = CameraClock()
         self.counts: Counter = Counter()
+        self.imu = ImuChain(e.tilt_calibration_s, self.counts, self._once)
+        """The IMU samples' timing and levelling (:mod:`ground.imu_chain`)."""
+        self.clock = self.imu.clock
         self.reset_counter = 0
         self.t_state_cam_s: float | None = None  # camera time of the EKF state
-        self.last_imu_rx_s: float | None = None  # process time of the last IMU batch
-        self._batch_interval_s = 0.0  # IMU batches come with frames: their usual spacing
-        self._last_gyro_t: float | None = None
-        self._accel: np.ndarray | None = None
-        self._gyro: np.ndarray = np.zeros(3)
-        self._tilt_samples: list = []
-        self.roll_rad = 0.0
-        self.pitch_rad = 0.0
-        self.tilt_ready = False
-        self._accel_level: np.ndarray = np.zeros(2)
         self._since_nhc = 0.0
         self._health_policy = e.health_policy
         self._speed_stream = CorrelatedStream(e.odometry_correlation_s)
@@ -199,7 +161,7 @@ class GroundEstimator:
         self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
         self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
         self._after_blind = False  # blind (no IMU) for seconds: heading and position in doubt
-        self._heading_photo_s: dict = {}  # reference photo key -> process time its heading was fused
+        self._photo_headings = PhotoHeadingMemory(REF_HEADING_REPEAT_S)
         self.last_fix_s: float | None = None  # process time of the last fused fix
         self.last_scene_fix_s: float | None = None
         self.last_uav_fix_s: float | None = None  # process time of the last fused UAV fix
@@ -209,8 +171,7 @@ class GroundEstimator:
         """False while the EKF runs on fixes of one survey photo only (published as DEGRADED)."""
         self._init_keys: set = set()
         self._starts = 0  # initialisations so far (a fix made before one is not brought past it)
-        self._still_since_s: float | None = None  # process time since which the odometer says "standing"
-        self._still_speeds: list = []  # the odometer's speeds since then
+        self._still = StillWindow(STILL_SPEED_MPS)  # the odometer's speeds since it last said "standing"
         self._still_fixes: list = []  # standing fixes of the start's photo: (now_s, pos, cov, heading, ranges)
         self.events: list[str] = []
         self._logged: set[str] = set()
@@ -244,16 +205,28 @@ class GroundEstimator:
     def initialised(self) -> bool:
         return self.ekf.initialised
 
+    @property
+    def roll_rad(self) -> float:
+        """The camera head's roll from the tilt calibration (:class:`ground.imu_chain.ImuChain`)."""
+        return self.imu.roll_rad
+
+    @property
+    def pitch_rad(self) -> float:
+        return self.imu.pitch_rad
+
+    @property
+    def last_imu_rx_s(self) -> float | None:
+        """Process time of the last IMU batch."""
+        return self.imu.last_rx_s
+
     # --- IMU -----------------------------------------------------------------------------------
     def add_frame_time(self, t_cam_s: float, now_s: float) -> None:
         if self.clock.observe(t_cam_s, now_s):
             self._restart_chain("camera clock jump")
 
     def _restart_chain(self, why: str) -> None:
-        self._last_gyro_t = None
+        self.imu.restart(why)
         self.t_state_cam_s = None
-        self.counts["imu_chain_restarts"] += 1
-        log.warning("IMU chain restarted: %s", why)
 
     def add_imu(self, samples, now_s: float, new_batch: bool = True) -> None:
         """Feed the IMU samples that came with a frame (camera time, FRD); a frame's samples may
@@ -264,58 +237,25 @@ class GroundEstimator:
         (and its sigma grown) exactly once."""
         if samples and new_batch:
             self._gap_coasted = False
-            if self.last_imu_rx_s is not None:
-                gap_s = now_s - self.last_imu_rx_s
-                if 0.0 < gap_s < 2.0:
-                    self._batch_interval_s += 0.1 * (gap_s - self._batch_interval_s)
-                if gap_s > self.cfg.camera.stall_timeout_s and self.ekf.initialised:
-                    start = self.last_imu_rx_s if self._coasted_to_s is None else max(self.last_imu_rx_s,
-                                                                                       self._coasted_to_s)
-                    self.counts["imu_gaps"] += 1
-                    self._coast(max(now_s - start, 0.0), blind_s=gap_s)
-                    self._gap_coasted = True  # the batch's own timestamps will show the gap again
-
-            self.last_imu_rx_s = now_s
+            last_rx_s = self.imu.last_rx_s
+            gap_s = self.imu.begin_batch(now_s)
+            if gap_s is not None and gap_s > self.cfg.camera.stall_timeout_s and self.ekf.initialised:
+                start = last_rx_s if self._coasted_to_s is None else max(last_rx_s, self._coasted_to_s)
+                self.counts["imu_gaps"] += 1
+                self._coast(max(now_s - start, 0.0), blind_s=gap_s)
+                self._gap_coasted = True  # the batch's own timestamps will show the gap again
             self._coasted_to_s = None
-        for s in samples:
-            v = np.asarray(s.value_frd, dtype=float)
-            if v.shape != (3,) or not np.all(np.isfinite(v)) or not math.isfinite(s.t_s):
-                self._once("imu_nonfinite", f"IMU {s.kind} sample with NaN/inf dropped: {s.value_frd}")
-                continue
-            if s.kind == "accel":
-                self._accel = v
-                if not self.tilt_ready:
-                    self._tilt_samples.append((s.t_s, v))
-                    self._calibrate_tilt()
-                continue
-            if s.kind != "gyro":
-                continue
-            self._gyro = v
-            self._predict(s.t_s, v)
+        for step in self.imu.steps(samples, self.cfg.ekf.max_imu_gap_s):
+            self._predict(step)
 
-    def _calibrate_tilt(self) -> None:
-        t0 = self._tilt_samples[0][0]
-        if self._tilt_samples[-1][0] - t0 < self.cfg.ekf.tilt_calibration_s:
-            return
-        f = np.mean([v for _, v in self._tilt_samples], axis=0)
-        self.roll_rad = math.atan2(-f[1], -f[2])
-        self.pitch_rad = math.atan2(f[0], math.hypot(f[1], f[2]))
-        self.tilt_ready = True
-        self._tilt_samples.clear()
-        log.info("camera head tilt: roll %.2f deg, pitch %.2f deg", math.degrees(self.roll_rad),
-                 math.degrees(self.pitch_rad))
-
-    def _predict(self, t_s: float, gyro: np.ndarray) -> None:
-        if self._last_gyro_t is None:
-            self._last_gyro_t = t_s
+    def _predict(self, step) -> None:
+        """One :class:`ground.imu_chain.GyroStep`: the EKF predicted over it (or coasted over a gap)."""
+        t_s = step.t_s
+        if step.dt_s is None:
             if self.ekf.initialised and self.t_state_cam_s is None:
                 self.t_state_cam_s = t_s
             return
-        dt = t_s - self._last_gyro_t
-        if dt <= 0:
-            self._once("imu_backwards", f"IMU time went backwards or repeated ({dt * 1e3:.2f} ms): sample dropped")
-            return
-        self._last_gyro_t = t_s
+        dt = step.dt_s
         if dt > self.cfg.ekf.max_imu_gap_s:
             if self._gap_coasted:  # already coasted on the process clock
                 self._gap_coasted = False
@@ -327,12 +267,9 @@ class GroundEstimator:
                 self._coast(dt)
                 self.t_state_cam_s = t_s
             return
-        if self._accel is None:
+        if self.imu.accel_frd_mps2 is None or not self.ekf.initialised:
             return
-        self._accel_level = level_specific_force(self._accel, self.roll_rad, self.pitch_rad)
-        if not self.ekf.initialised:
-            return
-        if not self.ekf.predict(self._accel_level, float(gyro[2]), dt):
+        if not self.ekf.predict(self.imu.accel_level_mps2, float(step.gyro_frd_rad_s[2]), dt):
             self.counts["imu_dropped"] += 1
             return
         self.t_state_cam_s = t_s
@@ -386,7 +323,7 @@ class GroundEstimator:
             blind = now_s - self.last_imu_rx_s if self.last_imu_rx_s is not None else gap
             self._coast(gap, blind_s=blind)
             self.t_state_cam_s = target
-            self._last_gyro_t = target
+            self.imu.last_gyro_t_s = target
             self._coasted_to_s = now_s
 
     # --- fixes ---------------------------------------------------------------------------------
@@ -397,7 +334,7 @@ class GroundEstimator:
         self.ekf.initialise(pos_ne, yaw_rad, max(sigma_pos_m, 0.1), max(sigma_yaw_rad, math.radians(0.5)), vel_ne,
                             sigma_vel_mps or e.init_sigma_vel_mps, e.init_sigma_accel_bias_mps2,
                             e.init_sigma_gyro_bias_rad_s)
-        self.t_state_cam_s = self._last_gyro_t
+        self.t_state_cam_s = self.imu.last_gyro_t_s
         self.last_fix_s = now_s
         self._walk_t_s = now_s
         self._rejected.clear()
@@ -406,7 +343,7 @@ class GroundEstimator:
         self._after_blind = False  # a fresh start: what it stands on is after the blind interval
         self._init_keys = set(keys)
         for k in self._init_keys:  # the start used these photos' headings
-            self._heading_photo_s[k] = now_s
+            self._photo_headings.remember(k, now_s)
         self._event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
                     f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
                     + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent fix "
@@ -502,11 +439,6 @@ class GroundEstimator:
                          f"(reset_counter {self.reset_counter})", self.ekf.velocity_ne_mps, 1.0, confirmed,
                          keys - {None})
 
-    @staticmethod
-    def _fix_key(fix) -> tuple:
-        """What makes two scene fixes independent: a different scene or a different survey photo."""
-        return (fix.scene_id, getattr(fix, "reference_image", None))
-
     def _agree(self, pos_a, cov_a, hdg_a, pos_b, cov_b, hdg_b, dt_s: float) -> tuple[bool, float, float]:
         """Two position (+ heading) observations within 3 sigma (+ the motion possible in ``dt_s``)."""
         sep = float(np.linalg.norm(np.asarray(pos_a) - np.asarray(pos_b)))
@@ -521,7 +453,7 @@ class GroundEstimator:
     def add_scene_fix(self, fix, now_s: float) -> bool:
         """A :class:`ground.scene_fix.SceneFix` (at the EKF state's time: its frame's IMU came first)."""
         heading = None if fix.heading_rad is None else (fix.heading_rad, fix.sigma_heading_rad)
-        key = self._fix_key(fix)
+        key = fix_key(fix)
         if not self.ekf.initialised:
             return self._try_start(fix, heading, key, now_s)
         if not self.confirmed:
@@ -544,8 +476,7 @@ class GroundEstimator:
 
     def standing(self, now_s: float) -> bool:
         """The depth odometer has said "standing" for its last readings and the IMU is live."""
-        return (self._still_since_s is not None and self.imu_live(now_s) and not self._after_blind
-                and abs(float(np.mean(self._still_speeds))) <= STILL_SPEED_MPS)
+        return self._still.still() and self.imu_live(now_s) and not self._after_blind
 
     def _standing_confirm(self, fix, heading, now_s: float) -> bool:
         """See the module notes: True when this fix completed the standing confirmation."""
@@ -561,7 +492,7 @@ class GroundEstimator:
             self.counts["still_confirm_heading_disagrees"] += 1
             self._still_fixes.clear()
             return False
-        self._still_fixes = [f for f in self._still_fixes if f[0] >= self._still_since_s] + [entry]
+        self._still_fixes = [f for f in self._still_fixes if f[0] >= self._still.since_s] + [entry]
         fixes = list(self._still_fixes)
         if len(fixes) < STILL_CONFIRM_FIXES or fixes[-1][0] - fixes[0][0] < STILL_CONFIRM_S:
             return False
@@ -691,13 +622,7 @@ class GroundEstimator:
         ``now_s``: the frame's arrival (process time; default the last IMU batch's)."""
         if now_s is None:
             now_s = self.last_imu_rx_s
-        if abs(speed_mps) <= max(3.0 * sigma_mps, 2 * STILL_SPEED_MPS) and sigma_mps <= 2 * STILL_SPEED_MPS:
-            if self._still_since_s is None:
-                self._still_since_s, self._still_speeds = now_s, []
-            self._still_speeds.append(speed_mps)
-            del self._still_speeds[:-50]
-        else:
-            self._still_since_s = None
+        if not self._still.observe(speed_mps, sigma_mps, now_s):
             self._still_fixes.clear()
         if not self.ekf.initialised:
             return False
@@ -713,15 +638,9 @@ class GroundEstimator:
     def _photo_heading_repeat(self, key, now_s: float | None) -> bool:
         """True when ``key``'s photo already gave a heading within ``REF_HEADING_REPEAT_S`` (its
         error is shared: not a new observation); else remembers this one."""
-        if key is None or now_s is None:
-            return False
-        t0 = self._heading_photo_s.get(key)
-        if t0 is not None and 0.0 <= now_s - t0 < REF_HEADING_REPEAT_S:
+        if self._photo_headings.repeat(key, now_s):
             self.counts["ref_heading_same_photo"] += 1
             return True
-        self._heading_photo_s[key] = now_s
-        if len(self._heading_photo_s) > 256:
-            self._heading_photo_s = {k: t for k, t in self._heading_photo_s.items() if now_s - t < REF_HEADING_REPEAT_S}
         return False
 
     def add_heading(self, heading_rad: float, sigma_rad: float, key=None, now_s: float | None = None) -> None:
@@ -804,9 +723,7 @@ class GroundEstimator:
     # --- outputs -------------------------------------------------------------------------------
     def imu_gap_s(self, now_s: float) -> float:
         """How late the IMU is: time since the last batch beyond the usual batch spacing."""
-        if self.last_imu_rx_s is None:
-            return math.inf
-        return max(now_s - self.last_imu_rx_s - 1.5 * self._batch_interval_s, 0.0)
+        return self.imu.gap_s(now_s)
 
     def imu_live(self, now_s: float | None) -> bool:
         """The IMU's samples are current (not late by more than ``max_imu_gap_s``)."""
@@ -814,7 +731,7 @@ class GroundEstimator:
 
     def rates_frd_rad_s(self, now_s: float | None = None) -> tuple | None:
         """The last gyro sample (FRD, rad/s), None while the IMU is silent (a stale one is a lie)."""
-        return tuple(float(r) for r in self._gyro) if self.imu_live(now_s) else None
+        return tuple(float(r) for r in self.imu.gyro_frd_rad_s) if self.imu_live(now_s) else None
 
     def accel_ned_mps2(self, now_s: float | None = None) -> np.ndarray | None:
         """Horizontal kinematic acceleration (NED, down = 0) from the last levelled IMU sample;
@@ -828,7 +745,7 @@ class GroundEstimator:
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # rotated into NED by a heading we do not know
             return None
         x = self.ekf.x
-        f = self._accel_level - x[5:7]
+        f = self.imu.accel_level_mps2 - x[5:7]
         c, s = math.cos(x[4]), math.sin(x[4])
         return np.array([c * f[0] - s * f[1], s * f[0] + c * f[1], 0.0])
 

@@ -1,0 +1,71 @@
+"""What counts as new evidence for the ground EKF (see :mod:`ground.estimator`'s module notes):
+which scene fixes are independent of each other, when a survey photo's heading is a repeat, and
+when the depth odometer says the vehicle stands. Bookkeeping only: no filter, no I/O."""
+
+from __future__ import annotations
+
+import numpy as np
+
+REF_HEADING_REPEAT_S = 30.0
+"""A survey photo's heading (reference heading + homography) is fused at most once in this time:
+consecutive frames matched to one photo share its error (its tag, the parallax of the view), and
+fusing each as independent would shrink the heading sigma around a wrong heading."""
+STILL_SPEED_MPS = 0.15
+"""Standing: every depth-odometer speed within 3 sigma (at least 0.3 m/s) of zero, their mean below this."""
+
+
+def fix_key(fix) -> tuple:
+    """What makes two scene fixes independent: a different scene or a different survey photo."""
+    return (fix.scene_id, getattr(fix, "reference_image", None))
+
+
+class PhotoHeadingMemory:
+    """When each survey photo (a :func:`fix_key`) last gave a fused heading (process time)."""
+
+    def __init__(self, repeat_s: float = REF_HEADING_REPEAT_S, max_keys: int = 256) -> None:
+        self.repeat_s = repeat_s
+        self.max_keys = max_keys
+        self.fused_s: dict = {}
+
+    def remember(self, key, now_s: float) -> None:
+        self.fused_s[key] = now_s
+
+    def repeat(self, key, now_s: float | None) -> bool:
+        """True when ``key``'s photo already gave a heading within ``repeat_s`` (its error is
+        shared: not a new observation); else remembers this one."""
+        if key is None or now_s is None:
+            return False
+        t0 = self.fused_s.get(key)
+        if t0 is not None and 0.0 <= now_s - t0 < self.repeat_s:
+            return True
+        self.fused_s[key] = now_s
+        if len(self.fused_s) > self.max_keys:
+            self.fused_s = {k: t for k, t in self.fused_s.items() if now_s - t < self.repeat_s}
+        return False
+
+
+class StillWindow:
+    """The depth odometer's speeds since it last said "standing" (each within 3 sigma, at least
+    ``2 * STILL_SPEED_MPS``, of zero, with a sigma of at most that)."""
+
+    def __init__(self, still_speed_mps: float = STILL_SPEED_MPS, keep: int = 50) -> None:
+        self.still_speed_mps = still_speed_mps
+        self.keep = keep
+        self.since_s: float | None = None
+        self.speeds: list = []
+
+    def observe(self, speed_mps: float, sigma_mps: float, now_s: float | None) -> bool:
+        """One odometer speed; False (and the window emptied) when it says the vehicle moves."""
+        lim = 2 * self.still_speed_mps
+        if abs(speed_mps) <= max(3.0 * sigma_mps, lim) and sigma_mps <= lim:
+            if self.since_s is None:
+                self.since_s, self.speeds = now_s, []
+            self.speeds.append(speed_mps)
+            del self.speeds[:-self.keep]
+            return True
+        self.since_s = None
+        return False
+
+    def still(self) -> bool:
+        """Standing since :attr:`since_s`: the mean of the speeds since then below ``still_speed_mps``."""
+        return self.since_s is not None and abs(float(np.mean(self.speeds))) <= self.still_speed_mps
