@@ -116,7 +116,8 @@ class CompanionApp:
         noise = CrossFixNoise(math.radians(n.sigma_pitch_deg), math.radians(n.sigma_yaw_deg), n.sigma_height_m,
                               n.sigma_partner_position_m)
         self.solver = PositionSolver(self.inputs, noise, cfg.freshness, t.target_height_m, n.accel_noise_mps2_rthz,
-                                     cfg.height.max_disagreement_m, cfg.height.max_disagreement_frac)
+                                     cfg.height.max_disagreement_m, cfg.height.max_disagreement_frac,
+                                     n.look_correlation_s)
         self.roles = RoleSelector(cfg.fallback.role, cfg.fallback.own_fix_lost_s, cfg.fallback.own_fix_back_s)
         self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
                                   self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,

@@ -290,11 +290,21 @@ class NoiseConfig:
     sigma_height_m: float = 0.5
     sigma_partner_position_m: float = 0.5
     accel_noise_mps2_rthz: float = 0.1
+    look_correlation_s: float = 5.0
+    """Averaging time of the Eq. 16 looks' own errors (s; gimbal angles, height, detection): within it
+    the looks share one error, so while they position the UAV the accuracy it claims (GPS_INPUT
+    horiz_accuracy) is never better than the mean own covariance of the looks of this time (then the
+    partner's reported accuracy is added): it grows as the look flattens (Eq. 16's height sensitivity,
+    the cotangent of the depression) in the final descent. Each look is still fused into the UAV EKF
+    at its own weight. Measured on the real ArduCopter 4.7 SITL flight with its servo gimbal
+    (:data:`companion.positions.LOOK_CORRELATION_S`): 2-7 s. 0 = white (no floor)."""
 
     def __post_init__(self) -> None:
         require_positive(sigma_pitch_deg=self.sigma_pitch_deg, sigma_yaw_deg=self.sigma_yaw_deg,
                   sigma_height_m=self.sigma_height_m, sigma_partner_position_m=self.sigma_partner_position_m,
                   accel_noise_mps2_rthz=self.accel_noise_mps2_rthz)
+        if not (math.isfinite(self.look_correlation_s) and 0.0 <= self.look_correlation_s <= 120.0):
+            raise ValueError(f"look_correlation_s must be 0..120 s (0 = white errors), got {self.look_correlation_s}")
 
 
 @dataclass(frozen=True)

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 from dataclasses import dataclass
 
 import numpy as np
@@ -57,6 +58,34 @@ would claim "nearly stationary" and keep pulling the estimate there (issue #20 i
 MAX_SIGMA_VEL_MPS = 0.7
 """Above this velocity sigma (per axis) the velocity is reported unknown (GPS_INPUT ignore flags):
 only fixes spread over time shrink it from the prior (as the ground's ``MAX_SIGMA_VEL_MPS``)."""
+LOOK_CORRELATION_S = 5.0
+"""Averaging time (s) of the Eq. 16 looks' own error (the relative vector's: gimbal angles, height,
+detection; the partner's reported position apart), the default of ``noise.look_correlation_s``.
+Measured on the real ArduCopter 4.7 SITL flight (:func:`sitl.ardupilot_copter.look_errors`, 5 looks/s,
+servo gimbal, from 40 m, three runs): autocorrelation 0.93-0.95 at 0.5 s, 0.75-0.80 at 2 s, 0.09-0.27
+at 5 s; averaging time (:class:`shared.ins_ekf.CorrelatedStream`'s tau) 1.7-4.1 s over 5 s blocks,
+2.7-7.5 s over 10 s. The 25 looks of those 5 s share one error: what the UAV EKF makes of them is never
+better than one of them (:func:`shared_look_floor_cov_ne_m2`)."""
+
+
+def eq16_look_own_cov_ne_m2(look_cov_ne_m2, sigma_partner_m: float) -> np.ndarray:
+    """The look's own part of an Eq. 16 UAV fix's NE covariance (m^2): the pitch, yaw and height
+    sensitivities of :func:`shared.conversion.eq16_position_error_m`, i.e. the fix's covariance
+    (:func:`shared.cross_fix.uav_from_target`) minus the partner's reported position,
+    ``sigma_partner_m``^2 I, which it adds."""
+    return np.asarray(look_cov_ne_m2, float) - np.eye(2) * sigma_partner_m ** 2
+
+
+def shared_look_floor_cov_ne_m2(own_covs_ne_m2) -> np.ndarray:
+    """What the looks of one averaging time are worth together (m^2): their errors are one error, so
+    one look's own covariance, their mean (Eq. 16's sensitivities grow as the look flattens: so does
+    this). The UAV EKF fuses each look at its own weight (the shared error cancels between looks, which
+    is what its velocity is learned from), and fused so 5 looks/s of one error would shrink its
+    covariance 25-fold in 5 s; measured on ArduCopter SITL, multiplying each look's covariance by the
+    number of looks per averaging time instead (:class:`shared.ins_ekf.CorrelatedStream`) left the EKF
+    coasting on the autopilot's IMU: our error 0.41 -> 0.89 m median, the autopilot's p95 1.40 -> 4.22 m."""
+    covs = np.asarray(own_covs_ne_m2, float).reshape(-1, 2, 2)
+    return covs.mean(axis=0)
 
 
 class RoleSelector:
@@ -116,6 +145,11 @@ class Fix:
     lat_deg: float
     lon_deg: float
     range_m: float
+    height_m: float = math.nan
+    """The height above the target the look used (Eq. 16's h, m)."""
+    from_ned_m: np.ndarray | None = None
+    """Where the look started from (local NED, m): the partner's reported position for a UAV fix, the
+    UAV's own for a ground fix; the fix minus it is the Eq. 16 relative vector."""
 
 
 class HeightDisagreement(ValueError):
@@ -133,7 +167,7 @@ class PositionSolver:
 
     def __init__(self, inputs, noise: CrossFixNoise, freshness, target_height_m: float,
                  accel_noise_mps2_rthz: float = 0.1, height_max_disagreement_m: float = 5.0,
-                 height_max_disagreement_frac: float = 0.15) -> None:
+                 height_max_disagreement_frac: float = 0.15, look_correlation_s: float = LOOK_CORRELATION_S) -> None:
         self.inputs = inputs
         self.height_max_disagreement_m = height_max_disagreement_m
         self.height_max_disagreement_frac = height_max_disagreement_frac
@@ -157,6 +191,13 @@ class PositionSolver:
         self._last_imu_t_boot_s: float | None = None
         self._last_heading_t_s: float | None = None
         self._heading_stream = CorrelatedStream(self.AUTOPILOT_YAW_CORRELATION_S)
+        if not (math.isfinite(look_correlation_s) and look_correlation_s >= 0):
+            raise ValueError(f"look_correlation_s must be finite and >= 0, got {look_correlation_s}")
+        self.look_correlation_s = look_correlation_s
+        """``noise.look_correlation_s``: the looks' own errors are one error within this time
+        (:func:`shared_look_floor_cov_ne_m2`); 0 = white (no floor)."""
+        self._own_covs: deque = deque(maxlen=512)
+        """(look time, own NE covariance) of the looks fused into the UAV EKF, newest last."""
         self._imu_reset()
         self._last_own_pos_update_s: float | None = None
         self.fixes: list[Fix] = []
@@ -412,7 +453,7 @@ class PositionSolver:
         noise = self._noise_with(ft)
         cf = uav_from_target(float(lat_g), float(lon_g), h, ground_alt, look.los_ned, noise)
         p_uav = self.ned(cf.lat_deg, cf.lon_deg, ground_alt + h)
-        fix = Fix("uav", look.t_s, p_uav, cf.cov_ne_m2, cf.lat_deg, cf.lon_deg, cf.range_m)
+        fix = Fix("uav", look.t_s, p_uav, cf.cov_ne_m2, cf.lat_deg, cf.lon_deg, cf.range_m, h, p_ground)
         if not self._record(fix, p_ground + np.array([0.0, 0.0, -self.target_height_m]) - p_uav) \
                 and self.relative.refused_last:
             # the relative filter's gate refused this look (a wrong detection, or the filter about
@@ -439,6 +480,7 @@ class PositionSolver:
         self.last_measured_uav_fix_t_s = now_s
         self.last_uav_fix_source = "other_vehicle"
         self.counts["uav_fixes"] += 1
+        self._own_covs.append((fix.t_s, eq16_look_own_cov_ne_m2(cf.cov_ne_m2, noise.sigma_origin_m)))
         return fix
 
     def _confirm_first_look(self, fix: Fix) -> str | None:
@@ -497,7 +539,7 @@ class PositionSolver:
         cf = target_from_uav(float(lat_u), float(lon_u), h, ground_alt, look.los_ned, self.noise)
         p_t = self.ned(cf.lat_deg, cf.lon_deg, ground_alt)
         fix = Fix("ground", look.t_s, p_t + np.array([0.0, 0.0, self.target_height_m]), cf.cov_ne_m2, cf.lat_deg,
-                  cf.lon_deg, cf.range_m)
+                  cf.lon_deg, cf.range_m, h, p_uav)
         self._record(fix, p_t - p_uav)
         self.last_ground_fix = fix
         self.counts["ground_fixes"] += 1
@@ -641,6 +683,20 @@ class PositionSolver:
         return (float(lat), float(lon), float(alt), self.relative.P[:2, :2].copy(), v, float(np.linalg.norm(r)),
                 self.relative.P[3:5, 3:5].copy())
 
+    def shared_look_floor(self, cov2: np.ndarray) -> np.ndarray:
+        """While the looks position the UAV, its covariance is never better than what the looks of the
+        last ``look_correlation_s`` before the newest are worth together
+        (:func:`shared_look_floor_cov_ne_m2`): per axis, the larger of the two variances (as the ground
+        unit's floor of the UAV's cross fixes). The partner's own error is added after, in
+        :meth:`uav_estimate`."""
+        if self.look_correlation_s <= 0 or not self._own_covs or self.last_uav_fix_source != "other_vehicle":
+            return cov2
+        t_last = self._own_covs[-1][0]
+        recent = [c for t, c in self._own_covs if t >= t_last - self.look_correlation_s]
+        floor = shared_look_floor_cov_ne_m2(recent)
+        d = np.maximum(np.diag(floor) - np.diag(cov2), 0.0)
+        return cov2 + np.diag(d)
+
     def uav_estimate(self, now_s: float, t_unix_s: float, health_policy) -> PositionEstimate | None:
         """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix;
         ``health_policy``: :class:`shared.health.FixHealthPolicy` (or the LOST age in s)."""
@@ -648,7 +704,7 @@ class PositionSolver:
         if not self.ekf.initialised or self.last_uav_fix_t_s is None or self.origin is None:
             return None
         pne = self.ekf.position_ne_m
-        cov2 = self.ekf.cov_position_ne_m2
+        cov2 = self.shared_look_floor(self.ekf.cov_position_ne_m2)
         ft = self.inputs.get("FOLLOW_TARGET")
         if ft is not None and ft.position_cov_m2 is not None:
             # The ground unit's own error is common to every look: repeated Eq. 16 fixes do not average
