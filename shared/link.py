@@ -10,14 +10,31 @@
 - Optional MAVLink 2 signing (``signing_key``): every outgoing message signed; incoming unsigned,
   wrongly signed or replayed (old timestamp) messages dropped and counted in ``rejected``; and an
   optional ``allowed_sysids`` whitelist (messages from any other system dropped and counted).
+- Decode only what is read (:meth:`MavLink.read_only`, issue #25): the owner names the messages it
+  reads; every other message id is seen in its frame header and skipped before pymavlink's CRC
+  check, signature check, unpacking and bookkeeping (counted in ``skipped`` by id, never
+  delivered). pymavlink still frames the byte stream (a skipped frame is consumed exactly as a
+  decoded one would be); the ids that are read go through its full decode, CRC and signing
+  unchanged. :meth:`MavLink.skip_when` skips one read id while a condition holds (checked at
+  arrival). A skipped message that carries ``time_boot_ms`` still feeds the sender's reboot
+  detection (``peers``) when its CRC is good, unless the owner says it does not use it (on an
+  unsigned link: on a signed one an unverified skipped message feeds nothing). On an unsigned
+  link with ``read_only`` pymavlink's own per-message bookkeeping (``mavfile.post_message``: its
+  ``messages`` dict with a copy of each instance message, packet-loss counters) is not done for
+  the messages read either: nothing reads it, ``poll`` is the only way in. On a signed link it is
+  (it adopts the partner's signing link id).
 """
 
 from __future__ import annotations
 
 import logging
 import os
+import re
+import struct
+import sys
 import time
 from collections import Counter
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire protocol: gimbal v2 ids > 255
@@ -34,6 +51,44 @@ MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
 MAV_COMP_ID_ONBOARD_COMPUTER = 191
+MAGIC_V2 = 0xFD
+IFLAG_SIGNED = 0x01
+ALWAYS_READ = frozenset({"HEARTBEAT"})
+"""Read whatever the owner names: the link's own peer liveness (``heartbeat_age_s``) needs it."""
+SKIPPED_READS_PER_POLL = 8
+"""A poll reads at most this many skipped frames per message it may return (a flood of unread
+kinds cannot hold the loop; the rest waits for the next poll)."""
+
+
+class _Skipped:
+    """What the decode hook hands pymavlink for a skipped frame. ``_posted`` in its instance dict
+    makes ``mavfile.post_message`` return at once (no bookkeeping for a message nobody reads)."""
+
+    def __init__(self) -> None:
+        self._posted = True
+
+    def get_type(self) -> str:
+        return "SKIPPED"
+
+
+SKIPPED = _Skipped()
+
+
+def boot_ms_offsets(dialect_module) -> dict[int, tuple[int, int]]:
+    """``{msgid: (byte offset of time_boot_ms in the payload, crc_extra)}`` for the dialect's
+    messages that carry one (wire order: pymavlink's ``ordered_fieldnames`` / ``unpacker``)."""
+    out = {}
+    for msgid, cls in dialect_module.mavlink_map.items():
+        if "time_boot_ms" not in cls.fieldnames:
+            continue
+        tokens = re.findall(r"(\d*)([a-zA-Z?])", cls.unpacker.format.lstrip("<"))
+        offset = 0
+        for name, (count, code) in zip(cls.ordered_fieldnames, tokens, strict=True):
+            if name == "time_boot_ms":
+                out[msgid] = (offset, cls.crc_extra)
+                break
+            offset += struct.calcsize("<" + code) * int(count or 1)
+    return out
 
 
 class SystemClock:
@@ -117,6 +172,132 @@ class MavLink:
         self.signing = signing_key is not None
         if signing_key is not None:
             self._setup_signing(bytes(signing_key), signing_link_id)
+        self.skipped: Counter = Counter()
+        """Frames not decoded (:meth:`read_only`, :meth:`skip_when`), by message id."""
+        self._read_ids: frozenset[int] | None = None
+        self._skip_when: dict[int, Callable[[int, float], bool]] = {}
+        self._dialect = sys.modules[type(self.mav).__module__]
+        self._boot_offsets: dict[int, tuple[int, int]] = {}
+        self._recv = self.conn.recv_msg
+
+    # --- decode only what is read -----------------------------------------------------------------
+    def read_only(self, names: Iterable[str] | None, skipped_boot_times: bool = True) -> None:
+        """Deliver only these messages (by MAVLink name; HEARTBEAT always): every other id is
+        skipped in its frame header, before any decoding (see the module docstring).
+        ``skipped_boot_times`` False: the owner does not use ``peers``' reboot detection, skipped
+        frames do not feed it. ``None``: decode and deliver everything again (no :meth:`skip_when`
+        either), as a link that was never told."""
+        if names is None:
+            self._read_ids = None
+            self._skip_when.clear()
+            self.mav.__dict__.pop("decode", None)
+            self._recv = self.conn.recv_msg
+            return
+        ids = set()
+        for name in set(names) | ALWAYS_READ:
+            cls = getattr(self._dialect, f"MAVLink_{name.lower()}_message", None)
+            if cls is None:
+                raise ValueError(f"read_only: {name!r} is not a message of this link's dialect")
+            ids.add(cls.id)
+        self._read_ids = frozenset(ids)
+        self._boot_offsets = boot_ms_offsets(self._dialect) if skipped_boot_times else {}
+        if self.mav.__dict__.get("decode") is None:
+            self._install_decode_hook()
+        self._recv = self._recv_udp if isinstance(self.conn, mavutil.mavudp) else self.conn.recv_msg
+
+    def skip_when(self, name: str, condition: Callable[[int, float], bool] | None) -> None:
+        """Skip ``name`` (a message :meth:`read_only` reads) whenever ``condition(src_system,
+        now_s)`` is true at its arrival (``now_s`` on this link's clock); None removes it."""
+        msgid = getattr(self._dialect, f"MAVLink_{name.lower()}_message").id
+        if condition is None:
+            self._skip_when.pop(msgid, None)
+        else:
+            self._skip_when[msgid] = condition
+
+    def skipped_by_name(self) -> dict[str, int]:
+        names = self._dialect.mavlink_map
+        return {(names[i].msgname if i in names else f"UNKNOWN_{i}"): n for i, n in self.skipped.items()}
+
+    def _install_decode_hook(self) -> None:
+        self._decode_all = self.mav.decode
+        self.mav.decode = self._decode_frame  # pymavlink's framing calls self.decode(frame): an instance attribute wins
+
+    def _decode_frame(self, msgbuf):
+        """One whole frame (pymavlink's framing, or :meth:`_recv_udp`): SKIPPED, or pymavlink's decode."""
+        if msgbuf[0] == MAGIC_V2:
+            msgid, src = msgbuf[7] | (msgbuf[8] << 8) | (msgbuf[9] << 16), msgbuf[5]
+        else:
+            msgid, src = msgbuf[5], msgbuf[3]
+        if msgid in self._read_ids:
+            condition = self._skip_when.get(msgid) if self._skip_when else None
+            if condition is None or not condition(src, self.clock.monotonic_s()):
+                if type(msgbuf) is not bytearray:
+                    msgbuf = bytearray(msgbuf)
+                msg = self._decode_all(msgbuf)  # CRC, signature, payload: pymavlink's own
+                if not self.signing:
+                    msg._posted = True  # mavfile.post_message's bookkeeping: nobody reads it
+                return msg
+        self.skipped[msgid] += 1
+        if msgid in self._boot_offsets and not self.signing:
+            self._skipped_boot_time(msgbuf, msgid, src)
+        return SKIPPED
+
+    def _recv_udp(self):
+        """``mavudp.recv_msg`` for a datagram that is exactly one frame, the usual case (the same
+        decode, counters and BAD_DATA as pymavlink's parser, without its byte buffer); anything
+        else (a datagram of several frames, a partial one, garbage, bytes already buffered) goes
+        through pymavlink's own ``recv_msg`` unchanged."""
+        conn, mav = self.conn, self.mav
+        if mav.buf_index < len(mav.buf):
+            return conn.recv_msg()
+        s = conn.recv()
+        n = len(s)
+        if n == 0:
+            return None
+        if conn.first_byte:
+            conn.auto_mavlink_version(s)
+        magic = s[0]
+        if magic == MAGIC_V2 and n >= 12 and not s[2] & ~IFLAG_SIGNED:
+            expected = s[1] + 12 + (13 if s[2] & IFLAG_SIGNED else 0)
+        elif magic == 0xFE and n >= 8:
+            expected = s[1] + 8
+        else:
+            expected = -1
+        if expected != n:
+            m = mav.parse_char(s)
+            if m is not None:
+                conn.post_message(m)
+            return m
+        mav.total_bytes_received += n
+        try:
+            m = self._decode_frame(s)
+        except self._dialect.MAVError as reason:  # as pymavlink's robust parser: a BAD_DATA message
+            m = self._dialect.MAVLink_bad_data(bytearray(s), reason.message)
+            mav.total_receive_errors += 1
+        mav.total_packets_received += 1
+        if m is not SKIPPED:
+            conn.post_message(m)
+        return m
+
+    def _skipped_boot_time(self, msgbuf, msgid: int, src: int) -> None:
+        """A skipped frame's ``time_boot_ms`` into its sender's reboot detection, if its CRC is good."""
+        if self.allowed_sysids is not None and src not in self.allowed_sysids:
+            return
+        v2 = msgbuf[0] == MAGIC_V2
+        header_len, mlen = (10 if v2 else 6), msgbuf[1]
+        if v2 and msgbuf[2] & IFLAG_SIGNED:
+            return  # only possible unverified: signed frames on an unsigned link feed nothing
+        end = header_len + mlen
+        if len(msgbuf) != end + 2:
+            return
+        offset, crc_extra = self._boot_offsets[msgid]
+        crc = self._dialect.x25crc(bytes(msgbuf[1:end]) + bytes((crc_extra,))).crc
+        if crc != msgbuf[end] | (msgbuf[end + 1] << 8):
+            return
+        start = header_len + offset
+        t_boot_ms = int.from_bytes(bytes(msgbuf[start:min(start + 4, end)]).ljust(4, b"\0"), "little")
+        compid = msgbuf[6] if v2 else msgbuf[4]
+        self._observe_boot(self._peer((src, compid)), t_boot_ms)
 
     def _setup_signing(self, key: bytes, link_id: int) -> None:
         self.conn.setup_signing(key, sign_outgoing=True, allow_unsigned_callback=lambda _mav, _msg_id: False,
@@ -157,18 +338,30 @@ class MavLink:
     def poll(self, max_messages: int = 200) -> list:
         """Up to ``max_messages`` already-arrived messages; corrupt bytes are counted as
         BAD_DATA and dropped, never raised; so are messages refused by the signing policy or the
-        sysid whitelist (counted in ``rejected``)."""
+        sysid whitelist (counted in ``rejected``). Messages skipped by :meth:`read_only` are
+        counted in ``skipped`` and do not count towards ``max_messages`` (at most
+        ``SKIPPED_READS_PER_POLL`` times as many of them are read in one poll)."""
         out = []
-        for _ in range(max_messages):
-            before = self._signing_counts()
+        left = max_messages
+        skipped_left = SKIPPED_READS_PER_POLL * max_messages
+        signing = self.signing
+        while left > 0:
+            before = self._signing_counts() if signing else (0, 0)
             try:
-                msg = self.conn.recv_msg()
+                msg = self._recv()
             except (OSError, ValueError, IndexError, TypeError) as exc:
+                left -= 1
                 self.received["BAD_DATA"] += 1
                 log.debug("link %s: unreadable bytes: %s", self.connection, exc)
                 continue
             if msg is None:
                 break
+            if msg is SKIPPED:  # not read by the owner (read_only): counted in skipped
+                skipped_left -= 1
+                if skipped_left <= 0:
+                    break
+                continue
+            left -= 1
             kind = msg.get_type()
             if kind == "BAD_DATA" and self.signing:
                 after = self._signing_counts()
@@ -189,11 +382,20 @@ class MavLink:
             out.append(msg)
         return out
 
-    def _track_peer(self, msg) -> None:
-        key = (msg.get_srcSystem(), msg.get_srcComponent())
+    def _peer(self, key: tuple[int, int]) -> Peer:
         peer = self.peers.get(key)
         if peer is None:
             peer = self.peers[key] = Peer(*key)
+        return peer
+
+    def _observe_boot(self, peer: Peer, t_boot_ms: int) -> None:
+        if peer.boot.observe(t_boot_ms * 1e-3):
+            peer.reboots += 1
+            self._event(f"peer {peer.sysid}/{peer.compid}: boot time went back to {t_boot_ms / 1000:.1f} s: rebooted")
+
+    def _track_peer(self, msg) -> None:
+        key = (msg.get_srcSystem(), msg.get_srcComponent())
+        peer = self._peer(key)
         now = self.clock.monotonic_s()
         if msg.get_type() == "HEARTBEAT":
             if peer.last_heartbeat_s is not None and now - peer.last_heartbeat_s > self.heartbeat_timeout_s:
@@ -201,10 +403,9 @@ class MavLink:
                             logging.INFO)
             peer.last_heartbeat_s = now
             peer.mav_type, peer.autopilot = msg.type, msg.autopilot
-        t_boot_ms = getattr(msg, "time_boot_ms", None)
-        if t_boot_ms is not None and peer.boot.observe(t_boot_ms * 1e-3):
-            peer.reboots += 1
-            self._event(f"peer {key[0]}/{key[1]}: boot time went back to {t_boot_ms / 1000:.1f} s: rebooted")
+        t_boot_ms = msg.__dict__.get("time_boot_ms")  # a pymavlink field: an instance attribute
+        if t_boot_ms is not None:
+            self._observe_boot(peer, t_boot_ms)
 
     def _signing_counts(self) -> tuple[int, int]:
         """pymavlink's (rejected, bad signature) counters; unsigned rejects = the difference."""
