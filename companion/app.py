@@ -140,6 +140,7 @@ class CompanionApp:
         if cfg.camera.fov_status_hz > 0:
             self.fov = FovStatusTask(self.inputs, self.gimbal_model, cfg.camera.intrinsics, cfg.freshness,
                                      cfg.camera.fov_status_hz, send)
+        self.loop.decode_only_what_is_read()
         self._stop = threading.Event()
 
     @staticmethod

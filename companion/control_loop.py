@@ -111,6 +111,28 @@ class CompanionLoop:
         """Optional :class:`companion.aerial_task.AerialWorker` (``[aerial] enabled``)."""
         self.aerial_noise = None
 
+    def autopilot_reads(self) -> frozenset[str] | None:
+        """The messages :meth:`_on_message` reads from the autopilot link: what its parts declare
+        (inputs, link task, gimbal client, gimbal model source); None when a part says nothing."""
+        parts = [getattr(self.inputs, "reads", None), getattr(self.link_task, "reads", None),
+                 getattr(self.gimbal, "READS", None), getattr(self.gimbal_model, "READS", None)]
+        reads = [p() if callable(p) else p for p in parts]
+        if any(r is None for r in reads):
+            return None
+        return frozenset().union(*reads)
+
+    def decode_only_what_is_read(self) -> None:
+        """Tell the autopilot link to skip, before decoding, every message no part reads, and
+        SCALED_IMU while HIGHRES_IMU (the same IMU) flows, unless SCALED_IMU is a stream the
+        link task watches or the telemetry comes from MAVSDK (issue #25)."""
+        reads = self.autopilot_reads()
+        if reads is None or not hasattr(self.ap, "read_only"):
+            return
+        self.ap.read_only(reads, skipped_boot_times=False)  # the link task sees reboots in what it reads
+        skip = getattr(self.inputs, "skip_duplicate_scaled_imu", None)
+        if skip is not None and self.telemetry is None and "SCALED_IMU" not in self.link_task.rates_hz:
+            self.ap.skip_when("SCALED_IMU", skip)
+
     # --- vision side (any thread) -------------------------------------------------------------
     def process_frame(self, frame) -> VisionResult:
         if self.aerial is not None:
@@ -154,12 +176,12 @@ class CompanionLoop:
 
     def _on_message(self, msg, from_autopilot: bool, from_telemetry: bool = False) -> None:
         now = self.clock.monotonic_s()
-        if from_autopilot and self.telemetry is not None and not from_telemetry \
-                and msg.get_type() in TELEMETRY_KINDS:
+        kind = msg.get_type()
+        if from_autopilot and self.telemetry is not None and not from_telemetry and kind in TELEMETRY_KINDS:
             self.link_task.dispatch(msg)
             return
         self.inputs.handle(msg, now)
-        if from_autopilot and msg.get_type() == "SYSTEM_TIME":
+        if from_autopilot and kind == "SYSTEM_TIME":
             st = self.inputs.latest.get("SYSTEM_TIME")
             if st is not None and st.t_rx_s == now:  # decoded (from our autopilot) just now
                 self.utc.on_system_time(st.sample.unix_s, now)
@@ -169,20 +191,25 @@ class CompanionLoop:
         if not from_autopilot:
             return
         self.link_task.dispatch(msg)
-        self.gimbal.handle(msg)
-        self.gimbal_model.handle(msg)
+        gimbal_reads = getattr(self.gimbal, "READS", None)  # a part that says what it reads gets only that
+        if gimbal_reads is None or kind in gimbal_reads:
+            self.gimbal.handle(msg)
+        model_reads = getattr(self.gimbal_model, "READS", None)
+        if model_reads is None or kind in model_reads:
+            self.gimbal_model.handle(msg)
         self._gimbal_history_update(msg, now)
 
     def _gimbal_history_update(self, msg, now: float) -> None:
-        if self._model_in_history is not self.model:  # rotations read with another model: not reused
+        model = self.gimbal_model.model
+        if self._model_in_history is not model:  # rotations read with another model: not reused
             self.gimbal_history.clear()
-            self._model_in_history = self.model
+            self._model_in_history = model
         kind = msg.get_type()
         if kind == "GIMBAL_DEVICE_ATTITUDE_STATUS" and msg.get_srcSystem() == self.cfg.autopilot.target_system:
             g, att = self.inputs.get(kind), self.inputs.get("ATTITUDE")
             if g is not None and att is not None and self.inputs.t_rx(kind) == now \
                     and self.inputs.age_s("ATTITUDE", now) <= self.cfg.freshness.attitude_max_age_s:
-                self.gimbal_history.append((now, gimbal_rotation(self.model, g, att)))
+                self.gimbal_history.append((now, gimbal_rotation(model, g, att)))
 
     def own_fix_ok(self, now_s: float) -> tuple[bool, str]:
         fix, t = self.inputs.gps_fix_type, self.inputs.gps_fix_t_rx_s
@@ -220,7 +247,7 @@ class CompanionLoop:
             self.solver.on_own_position(now)
         if self.setpoints.due(now):  # first: the setpoint is the deadline that matters
             self._send_setpoint(now)
-        while True:
+        while not self.results.empty():  # the common case, no frame, without raising queue.Empty
             try:
                 res = self.results.get_nowait()
             except queue.Empty:

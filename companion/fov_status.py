@@ -64,15 +64,18 @@ class HistoryInputs(VehicleInputs):
                                           "GLOBAL_POSITION_INT": deque(maxlen=history_len)}
         self.home_alt_amsl_m: float | None = None
 
+    def reads(self) -> frozenset[str]:
+        return super().reads() | {"HOME_POSITION"}
+
+    def _stored(self, kind: str, stamped: Stamped) -> None:
+        history = self.history.get(kind)
+        if history is not None:
+            history.append(stamped)
+
     def handle(self, msg, now_s: float) -> None:
-        kind = msg.get_type()
-        before = self.latest.get(kind)
-        super().handle(msg, now_s)
-        if kind in self.history:
-            s = self.latest.get(kind)
-            if s is not None and s is not before:
-                self.history[kind].append(s)
-        elif kind == "HOME_POSITION" and msg.get_srcSystem() == self.autopilot_sysid:
+        if msg.get_type() != "HOME_POSITION":
+            super().handle(msg, now_s)
+        elif msg.get_srcSystem() == self.autopilot_sysid:
             try:
                 self.home_alt_amsl_m = decode_home_position_alt_m(msg)
             except Rejected as exc:
@@ -80,10 +83,11 @@ class HistoryInputs(VehicleInputs):
 
     def closest(self, kind: str, t_boot_s: float) -> Stamped | None:
         """The kept sample of ``kind`` whose own boot time is closest to ``t_boot_s``."""
-        best = None
+        best, best_d = None, 0.0
         for s in self.history.get(kind, ()):
-            if best is None or abs(s.sample.t_boot_s - t_boot_s) < abs(best.sample.t_boot_s - t_boot_s):
-                best = s
+            d = abs(s.sample.t_boot_s - t_boot_s)
+            if best is None or d < best_d:
+                best, best_d = s, d
         return best
 
 

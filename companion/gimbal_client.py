@@ -45,6 +45,9 @@ class GimbalClient:
     """Takes and keeps control of one gimbal. ``send(msg_name, fields)`` sends a MAVLink message;
     ``now_s()`` is the clock."""
 
+    READS = frozenset({"GIMBAL_MANAGER_INFORMATION", "COMMAND_ACK", "GIMBAL_MANAGER_STATUS"})
+    """The messages :meth:`handle` reads (the link decodes only what its owner reads)."""
+
     def __init__(self, send: Callable[[str, dict], None], now_s: Callable[[], float], our_sysid: int,
                  our_compid: int, target_system: int = 1, target_component: int = 1,
                  limits: GimbalLimits | None = None, answer_timeout_s: float = 1.5, retries: int = 3,

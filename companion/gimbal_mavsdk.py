@@ -91,6 +91,9 @@ class MavsdkGimbal:
     def tick(self) -> None:
         pass
 
+    READS = frozenset({"GIMBAL_MANAGER_STATUS"})
+    """The messages :meth:`handle` reads from the pymavlink link."""
+
     def handle(self, msg) -> None:
         if msg.get_type() == "GIMBAL_MANAGER_STATUS" and self.mode is GimbalMode.MANAGER:
             self.in_control_confirmed = (msg.primary_control_sysid, msg.primary_control_compid) == self.ids

@@ -47,6 +47,9 @@ class GimbalModelSource:
     ``configured``: ``"auto"`` or a :class:`GimbalAttitudeModel` value. ``send(msg_name, fields)``
     and ``now_s()`` as :class:`companion.gimbal_client.GimbalClient`."""
 
+    READS = frozenset({"PARAM_VALUE", "GIMBAL_DEVICE_INFORMATION"})
+    """The messages :meth:`handle` reads."""
+
     def __init__(self, configured: str, send: Callable[[str, dict], None], now_s: Callable[[], float],
                  target_system: int = 1, target_component: int = 1, answer_timeout_s: float = 1.5,
                  retries: int = 3) -> None:

@@ -51,6 +51,24 @@ class VehicleInputs:
         self._logged: set[str] = set()
         self.imu_listeners: list = []
         self.duplicate_imu = 0
+        self._autopilot_kinds = frozenset(self.AUTOPILOT_KINDS)
+
+    def reads(self) -> frozenset[str]:
+        """The messages :meth:`handle` reads (the link decodes only what its owner reads)."""
+        return frozenset({*self.AUTOPILOT_KINDS, self.own_fix_message, "FOLLOW_TARGET"})
+
+    def _scaled_imu_is_duplicate(self, now_s: float) -> bool:
+        hi = self.latest.get("HIGHRES_IMU")
+        return hi is not None and now_s - hi.t_rx_s < 1.0
+
+    def skip_duplicate_scaled_imu(self, src_system: int, now_s: float) -> bool:
+        """For the link (:meth:`shared.link.MavLink.skip_when`), at a SCALED_IMU's arrival: True
+        when :meth:`handle` would drop it as the same IMU as a flowing HIGHRES_IMU (counted in
+        ``duplicate_imu`` here, as it would have been there), so it is not even decoded."""
+        if src_system != self.autopilot_sysid or not self._scaled_imu_is_duplicate(now_s):
+            return False
+        self.duplicate_imu += 1
+        return True
 
     def age_s(self, kind: str, now_s: float) -> float | None:
         s = self.latest.get(kind)
@@ -92,8 +110,11 @@ class VehicleInputs:
             self.gps_fix_type = int(msg.fix_type)
             self.gps_fix_t_rx_s = now_s
             return
-        if kind in self.AUTOPILOT_KINDS:
+        if kind in self._autopilot_kinds:
             self._decode(msg, kind, now_s)
+
+    def _stored(self, kind: str, stamped: Stamped) -> None:
+        """A new sample of ``kind`` is the latest (for subclasses that keep more)."""
 
     def _is_our_echo(self, msg, now_s: float) -> bool:
         if self.echo is None or int(getattr(msg, "fix_type", 0)) < 2:
@@ -105,18 +126,18 @@ class VehicleInputs:
         return self.echo.is_echo(int(lat), int(lon), now_s)
 
     def _decode(self, msg, kind: str, now_s: float) -> None:
-        if kind == "SCALED_IMU":  # the same IMU as HIGHRES_IMU: not even decoded while that one flows
-            hi = self.latest.get("HIGHRES_IMU")
-            if hi is not None and now_s - hi.t_rx_s < 1.0:
-                self.duplicate_imu += 1  # not a refusal: the same IMU twice
-                return
+        if kind == "SCALED_IMU" and self._scaled_imu_is_duplicate(now_s):
+            # the same IMU as HIGHRES_IMU: not even decoded while that one flows
+            self.duplicate_imu += 1  # not a refusal: the same IMU twice
+            return
         try:
             sample = DECODERS[kind](msg)
         except Rejected as exc:
             self._refuse(self.rejected, exc.kind, exc.reason)
             return
-        self.latest[kind] = Stamped(sample, now_s)
-        if kind in ("HIGHRES_IMU", "SCALED_IMU"):
+        stamped = self.latest[kind] = Stamped(sample, now_s)
+        self._stored(kind, stamped)
+        if kind == "HIGHRES_IMU" or kind == "SCALED_IMU":
             # ArduPilot streams both from the same IMU: integrate one of them (HIGHRES_IMU, m/s^2,
             # when it is flowing; SCALED_IMU, mG, only when HIGHRES_IMU has been silent for 1 s).
             hi = self.latest.get("HIGHRES_IMU")

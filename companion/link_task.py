@@ -58,6 +58,12 @@ class AutopilotLinkTask:
             self.requested_at_s[name] = now
             self.requests_sent += 1
 
+    @property
+    def reads(self) -> frozenset[str]:
+        """The messages :meth:`dispatch` reads: HEARTBEAT and the streams it watches. (It also
+        reads ``time_boot_ms`` from whatever else it is given, for reboots: the streams carry it.)"""
+        return frozenset({"HEARTBEAT", *self.rates_hz})
+
     def handshake(self, reason: str) -> None:
         log.info("autopilot link: handshake (%s): asking %d streams", reason, len(self.rates_hz))
         self.last_seen_s.clear()

@@ -53,6 +53,9 @@ IMU_CHUNK = 8
 """IMU samples per lock hold in the vision thread (the output loop interleaves between chunks)."""
 MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MSG_ID_SYSTEM_TIME = 2
+AUTOPILOT_READS = frozenset({"HEARTBEAT", "SYSTEM_TIME"})
+"""What :meth:`GroundApp._poll_links` reads from the autopilot link; the link skips the rest
+before decoding (:meth:`shared.link.MavLink.read_only`)."""
 
 
 def _build_recogniser(scene_cfg):
@@ -85,6 +88,10 @@ class GroundApp:
             ap.connection, ap.source_system, ap.source_component, self.clock,
             heartbeat_timeout_s=ap.heartbeat_timeout_s,
             signing_key=load_key(ap.signing_key_file) if ap.signing_key_file else None)
+        if hasattr(self.autopilot_link, "read_only"):
+            # decode only what _poll_links reads (issue #25); the link's reboot detection (peers)
+            # still sees the boot time of every skipped message
+            self.autopilot_link.read_only(AUTOPILOT_READS)
         self.partner_link = partner_link
         p = cfg.partner
         if self.partner_link is None and p.connection:
