@@ -36,22 +36,35 @@ class Rejected(ValueError):
         self.reason = reason
 
 
+_NUMBER = (int, float, np.floating, np.integer)
+
+
 def _finite(msg_type: str, **fields) -> None:
     for name, value in fields.items():
-        if type(value) is float or type(value) is int:  # the common case, without the generic checks
+        t = type(value)
+        if t is float or t is int:  # the common cases first, without the generic checks
             if not math.isfinite(value):
                 raise Rejected(f"{msg_type}.nonfinite", f"{name} = {value!r}")
             continue
+        if t is tuple or t is list:
+            for v in value:
+                tv = type(v)
+                if (tv is float or tv is int) and math.isfinite(v):
+                    continue
+                if not isinstance(v, _NUMBER) or not math.isfinite(float(v)):
+                    raise Rejected(f"{msg_type}.nonfinite", f"{name} = {value!r}")
+            continue
         vals = value if isinstance(value, (list, tuple, np.ndarray)) else [value]
         for v in vals:
-            if not isinstance(v, (int, float, np.floating, np.integer)) or not math.isfinite(float(v)):
+            if not isinstance(v, _NUMBER) or not math.isfinite(float(v)):
                 raise Rejected(f"{msg_type}.nonfinite", f"{name} = {value!r}")
 
 
 def _bounded(msg_type: str, limit: float, **fields) -> None:
     for name, value in fields.items():
-        if any(abs(float(v)) > limit for v in value):
-            raise Rejected(f"{msg_type}.range", f"{name} = {tuple(value)} beyond +-{limit:g}")
+        for v in value:
+            if abs(float(v)) > limit:
+                raise Rejected(f"{msg_type}.range", f"{name} = {tuple(value)} beyond +-{limit:g}")
 
 
 def _alt_amsl(msg_type: str, alt_m: float) -> float:
@@ -87,7 +100,7 @@ def decode_attitude(msg) -> Attitude:
     if abs(msg.roll) > math.pi + 1e-3 or abs(msg.pitch) > math.pi / 2 + 1e-3 or abs(msg.yaw) > 2 * math.pi + 1e-3:
         raise Rejected("ATTITUDE.range", f"angles {msg.roll}, {msg.pitch}, {msg.yaw} rad out of range")
     return Attitude(msg.time_boot_ms * 1e-3, float(msg.roll), float(msg.pitch), float(msg.yaw),
-                    tuple(float(r) for r in rates))
+                    (float(rates[0]), float(rates[1]), float(rates[2])))
 
 
 @dataclass(frozen=True)
@@ -134,14 +147,16 @@ class GimbalDeviceAttitude:
 
 def decode_gimbal_device_attitude_status(msg) -> GimbalDeviceAttitude:
     q = np.asarray(msg.q, dtype=float)
-    _finite("GIMBAL_DEVICE_ATTITUDE_STATUS", q=q)
-    norm = float(np.linalg.norm(q))
+    q_list = q.tolist() if q.ndim == 1 else None
+    if q_list is None or not all(math.isfinite(c) for c in q_list):
+        _finite("GIMBAL_DEVICE_ATTITUDE_STATUS", q=q)  # the generic check (and its message, with the array)
+    norm = math.sqrt(float(q.dot(q)))  # what np.linalg.norm computes for a vector, bit for bit
     if not 0.9 < norm < 1.1:
         raise Rejected("GIMBAL_DEVICE_ATTITUDE_STATUS.quaternion", f"quaternion norm {norm:.3g} is not ~1")
-    q = q / norm
+    q_unit = tuple(c / norm for c in q_list)
     w = (msg.angular_velocity_x, msg.angular_velocity_y, msg.angular_velocity_z)
-    w_ok = all(math.isfinite(v) for v in w)
-    return GimbalDeviceAttitude(msg.time_boot_ms * 1e-3, tuple(q.tolist()), int(msg.flags),
+    w_ok = math.isfinite(w[0]) and math.isfinite(w[1]) and math.isfinite(w[2])
+    return GimbalDeviceAttitude(msg.time_boot_ms * 1e-3, q_unit, int(msg.flags),
                                 int(getattr(msg, "gimbal_device_id", 0)), tuple(w) if w_ok else None,
                                 int(msg.failure_flags))
 
@@ -183,7 +198,8 @@ def decode_scaled_imu(msg) -> Imu:
     acc = (msg.xacc, msg.yacc, msg.zacc)
     gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
     _finite("SCALED_IMU", acc=acc, gyro=gyro)
-    return Imu(msg.time_boot_ms * 1e-3, tuple(a * 1e-3 * GRAVITY_MPS2 for a in acc), tuple(g * 1e-3 for g in gyro))
+    f = (acc[0] * 1e-3 * GRAVITY_MPS2, acc[1] * 1e-3 * GRAVITY_MPS2, acc[2] * 1e-3 * GRAVITY_MPS2)
+    return Imu(msg.time_boot_ms * 1e-3, f, (gyro[0] * 1e-3, gyro[1] * 1e-3, gyro[2] * 1e-3))
 
 
 def decode_highres_imu(msg) -> Imu:
@@ -191,9 +207,11 @@ def decode_highres_imu(msg) -> Imu:
     acc = (msg.xacc, msg.yacc, msg.zacc)
     gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
     _finite("HIGHRES_IMU", acc=acc, gyro=gyro)
-    if max(abs(a) for a in acc) > 16 * GRAVITY_MPS2 or max(abs(g) for g in gyro) > 35.0:
+    if max(abs(acc[0]), abs(acc[1]), abs(acc[2])) > 16 * GRAVITY_MPS2 or \
+            max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > 35.0:
         raise Rejected("HIGHRES_IMU.range", f"acc {acc} m/s^2 or gyro {gyro} rad/s beyond any IMU's range")
-    return Imu(msg.time_usec * 1e-6, tuple(float(a) for a in acc), tuple(float(g) for g in gyro))
+    return Imu(msg.time_usec * 1e-6, (float(acc[0]), float(acc[1]), float(acc[2])),
+               (float(gyro[0]), float(gyro[1]), float(gyro[2])))
 
 
 @dataclass(frozen=True)
