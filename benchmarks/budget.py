@@ -24,9 +24,13 @@ setpoint, for both processes, with resident memory, and what a Raspberry Pi 4 ha
   the Pi (``PI_SLOWDOWN``). One core of the 4 goes to the OS, the autopilot link's other users and
   the other process's share; the Python control loop of a process can use one core (the GIL).
 
-``python -m benchmarks budget [--quick] [--legacy-imu]``: ``--legacy-imu`` runs the companion with an
-EKF predict at every IMU sample (the code path before issue #25), for a before / after in one run
-(both are printed by default: the legacy path first, as the baseline).
+``python -m benchmarks budget [--quick] [--no-frames]`` replays the companion three times in the same
+run: the baseline (an EKF predict at every IMU sample and a link that decodes every message: the
+telemetry path before issue #25), the IMU batched with the link still decoding everything (the
+first step), and now (the link decodes only what the process reads:
+:meth:`shared.link.MavLink.read_only`); the ground twice (decoding everything, now). Skipped frames
+are one row, ``SKIPPED`` (never read, or SCALED_IMU while HIGHRES_IMU flows): their cost is the
+receive and the header look.
 """
 
 from __future__ import annotations
@@ -67,8 +71,7 @@ class _Costs:
 
 
 def _instrument_link(link, costs: _Costs) -> None:
-    conn = link.conn
-    recv = conn.recv_msg
+    recv = link._recv  # what MavLink.poll reads one message with (pymavlink's recv_msg, or its UDP path)
     tt = time.thread_time
 
     def recv_msg():
@@ -80,7 +83,7 @@ def _instrument_link(link, costs: _Costs) -> None:
             costs.decode[k] += tt() - t0
         return m
 
-    conn.recv_msg = recv_msg
+    link._recv = recv_msg
 
 
 def _instrument_companion(target, costs: _Costs) -> None:
@@ -138,7 +141,7 @@ def _instrument_ground(target, costs: _Costs) -> None:
     app._poll_links, app._send_outputs, app.step = _poll_links, _send_outputs, _step
 
 
-def _target(kind: str, costs: _Costs, legacy_imu: bool = False):
+def _target(kind: str, costs: _Costs, legacy_imu: bool = False, decode_all: bool = False):
     from sitl.replay import CompanionTarget, GroundTarget
 
     if kind == "companion":
@@ -147,25 +150,29 @@ def _target(kind: str, costs: _Costs, legacy_imu: bool = False):
                 super().__init__(*a, **kw)
                 if legacy_imu:
                     self.app.solver.imu_predict_period_s = 0.0
+                if decode_all:
+                    self.app.autopilot_link.read_only(None)
                 _instrument_companion(self, costs)
                 costs.rss_built_mb = _rss_mb()
     else:
         class Instrumented(GroundTarget):
             def __init__(self, *a, **kw):
                 super().__init__(*a, **kw)
+                if decode_all:
+                    self.app.autopilot_link.read_only(None)
                 _instrument_ground(self, costs)
                 costs.rss_built_mb = _rss_mb()
     Instrumented.name = kind
     return Instrumented
 
 
-def replay_budget(kind: str, path: Path, legacy_imu: bool = False, label: str = "") -> dict:
+def replay_budget(kind: str, path: Path, legacy_imu: bool = False, label: str = "", decode_all: bool = False) -> dict:
     from sitl.replay import load_log, run_replay
 
     rlog = load_log(path)
     costs = _Costs()
     with tempfile.TemporaryDirectory() as tmp:
-        s = run_replay(None, _target(kind, costs, legacy_imu), Path(tmp) / "out.tlog", replay_log=rlog)
+        s = run_replay(None, _target(kind, costs, legacy_imu, decode_all), Path(tmp) / "out.tlog", replay_log=rlog)
     span, cpu = s.replay_span_s, s.cpu_s
     print(f"\n--- {kind}{label} <- {path.name}: {s.played} msgs over {span:.1f} s; replay thread CPU {cpu:.2f} s "
           f"= {span / cpu:.1f}x real time per idle core ({s.x_real_time:.1f}x wall on this busy machine); "
@@ -272,21 +279,29 @@ def main(argv: list[str] | None = None) -> int:
     ground_log = rover if not args.quick and rover.exists() else uav_log
     print(f"CPU time (thread_time / process_time), not wall time. Pi 4 estimate: x{PI_SLOWDOWN:.0f} per CPU ms "
           f"(see the module docstring), {PI_CORES} cores, {PI_CORES_FOR_US} for our processes.")
-    before = replay_budget("companion", uav_log, legacy_imu=True, label=" (baseline: EKF predict at every IMU sample)")
-    after = replay_budget("companion", uav_log, label=" (IMU integrated, predict at the filter rate)")
-    ground = replay_budget("ground", ground_log)
-    ground_uav = replay_budget("ground", uav_log) if ground_log != uav_log else ground
+    before = replay_budget("companion", uav_log, legacy_imu=True, decode_all=True,
+                           label=" (baseline: EKF predict at every IMU sample, every message decoded)")
+    batched = replay_budget("companion", uav_log, decode_all=True,
+                            label=" (IMU integrated, predict at the filter rate; every message decoded)")
+    after = replay_budget("companion", uav_log, label=" (now: IMU integrated, only what is read decoded)")
+    ground_all = replay_budget("ground", ground_log, decode_all=True, label=" (every message decoded)")
+    ground = replay_budget("ground", ground_log, label=" (now: only what is read decoded)")
+    ground_uav = replay_budget("ground", uav_log, label=" (now)") if ground_log != uav_log else ground
     frame_s = None if args.no_frames else frame_budget(args.quick)
 
     print("\n--- summary (this machine, CPU per second of flight; Pi = x3)")
     print(f"{'':44s} {'CPU ms/s':>8s} {'Pi ms/s':>7s} {'Pi core %':>9s} {'x real/core':>11s}")
-    for name, r in (("companion telemetry, baseline", before), ("companion telemetry, now", after),
+    for name, r in (("companion telemetry, baseline", before), ("companion, IMU batched, all decoded", batched),
+                    ("companion telemetry, now", after),
+                    ("ground (" + ground_log.name[:20] + "), all decoded", ground_all),
                     ("ground telemetry (" + ground_log.name[:20] + ")", ground),
                     ("ground telemetry (" + uav_log.name[:20] + ")", ground_uav)):
         ms = r["cpu_s"] * 1e3 / r["span_s"]
         print(f"{name:44s} {ms:8.1f} {ms * PI_SLOWDOWN:7.1f} {ms * PI_SLOWDOWN / 10:8.1f}% {r['x_cpu']:11.1f}")
     print(f"companion telemetry now / baseline CPU: {after['cpu_s'] / before['cpu_s']:.2f} "
-          f"({before['cpu_s'] / after['cpu_s']:.1f}x cheaper), same run")
+          f"({before['cpu_s'] / after['cpu_s']:.1f}x cheaper), now / IMU batched: "
+          f"{after['cpu_s'] / batched['cpu_s']:.2f}; ground now / all decoded: "
+          f"{ground['cpu_s'] / ground_all['cpu_s']:.2f}; same run (load {os.getloadavg()[0]:.1f} at the end)")
     both_ms = (after["cpu_s"] / after["span_s"] + ground["cpu_s"] / ground["span_s"]) * 1e3 * PI_SLOWDOWN
     left_ms = PI_CORES_FOR_US * 1000.0 - both_ms
     print(f"Pi 4 budget: {PI_CORES_FOR_US} cores = {PI_CORES_FOR_US * 1000} ms/s; telemetry + control of both "
