@@ -62,6 +62,8 @@ class HistoryInputs(VehicleInputs):
         super().__init__(*args, **kwargs)
         self.history: dict[str, deque] = {"ATTITUDE": deque(maxlen=history_len),
                                           "GLOBAL_POSITION_INT": deque(maxlen=history_len)}
+        self._history_t_boot_s: dict[str, deque] = {k: deque(maxlen=history_len) for k in self.history}
+        """The kept samples' own boot times, in the same order (for :meth:`closest`)."""
         self.home_alt_amsl_m: float | None = None
 
     def reads(self) -> frozenset[str]:
@@ -71,6 +73,7 @@ class HistoryInputs(VehicleInputs):
         history = self.history.get(kind)
         if history is not None:
             history.append(stamped)
+            self._history_t_boot_s[kind].append(stamped.sample.t_boot_s)
 
     def handle(self, msg, now_s: float) -> None:
         if msg.get_type() != "HOME_POSITION":
@@ -82,13 +85,12 @@ class HistoryInputs(VehicleInputs):
                 self._refuse(self.rejected, exc.kind, exc.reason)
 
     def closest(self, kind: str, t_boot_s: float) -> Stamped | None:
-        """The kept sample of ``kind`` whose own boot time is closest to ``t_boot_s``."""
-        best, best_d = None, 0.0
-        for s in self.history.get(kind, ()):
-            d = abs(s.sample.t_boot_s - t_boot_s)
-            if best is None or d < best_d:
-                best, best_d = s, d
-        return best
+        """The kept sample of ``kind`` whose own boot time is closest to ``t_boot_s`` (the first of
+        equally close ones)."""
+        ts = self._history_t_boot_s.get(kind)
+        if not ts:
+            return None
+        return self.history[kind][int(np.argmin(np.abs(np.fromiter(ts, float, len(ts)) - t_boot_s)))]
 
 
 class FovStatusTask:

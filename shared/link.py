@@ -14,14 +14,17 @@
   reads; every other message id is seen in its frame header and skipped before pymavlink's CRC
   check, signature check, unpacking and bookkeeping (counted in ``skipped`` by id, never
   delivered). pymavlink still frames the byte stream (a skipped frame is consumed exactly as a
-  decoded one would be); the ids that are read go through its full decode, CRC and signing
-  unchanged. :meth:`MavLink.skip_when` skips one read id while a condition holds (checked at
-  arrival). A skipped message that carries ``time_boot_ms`` still feeds the sender's reboot
-  detection (``peers``) when its CRC is good, unless the owner says it does not use it (on an
-  unsigned link: on a signed one an unverified skipped message feeds nothing). On an unsigned
-  link with ``read_only`` pymavlink's own per-message bookkeeping (``mavfile.post_message``: its
-  ``messages`` dict with a copy of each instance message, packet-loss counters) is not done for
-  the messages read either: nothing reads it, ``poll`` is the only way in. On a signed link it is
+  decoded one would be); the ids that are read are decoded as pymavlink decodes them: on a
+  signed link by pymavlink itself (CRC, signature), on an unsigned one by :func:`fast_decoder`
+  (the same CRC check and the same message object, without pymavlink's generic per-field code;
+  any frame it is not sure of goes to pymavlink). :meth:`MavLink.skip_when` skips one read id
+  while a condition holds (checked at arrival). A skipped message that carries ``time_boot_ms``
+  still feeds the sender's reboot detection (``peers``) when its CRC is good, unless the owner
+  says it does not use it (on an unsigned link: on a signed one an unverified skipped message
+  feeds nothing). On an unsigned link with ``read_only`` pymavlink's own per-message bookkeeping
+  (``mavfile.post_message``: its ``messages`` dict with a copy of each instance message,
+  packet-loss counters) is not done for the messages read either: nothing reads it, ``poll`` is
+  the only way in. On a signed link it is
   (it adopts the partner's signing link id).
 """
 
@@ -139,6 +142,64 @@ class Peer:
     reboots: int = 0
 
 
+def fast_decoder(cls, dialect_module) -> Callable | None:
+    """pymavlink's ``MAVLink.decode`` for the unsigned frames of one message class, without its
+    generic per-field Python: the same CRC (with the class's CRC_EXTRA), zero padding of a trimmed
+    payload, field order, array and string handling, message object and its ``_header``,
+    ``_msgbuf``, ``_payload``, ``_crc``. Returns None for any frame it does not decode the same way
+    for certain (signed, a length or CRC mismatch, an unpacking error): pymavlink's own decode then
+    answers it (and raises what it raises). None when the dialect has no C CRC (fastcrc) or
+    ignores CRCs."""
+    mcrf = getattr(dialect_module, "mcrf4xx", None)
+    if mcrf is None or getattr(dialect_module, "MAVLINK_IGNORE_CRC", 0):
+        return None
+    unpacker, crc_extra = cls.unpacker, bytes((cls.crc_extra,))
+    csize, orders, lengths = unpacker.size, list(cls.orders), list(cls.lengths)
+    spans = None if sum(lengths) == len(lengths) else [(sum(lengths[:o]), lengths[o]) for o in orders]
+    has_bytes = "s" in unpacker.format
+    header = dialect_module.MAVLink_header
+
+    def decode(msgbuf):
+        n = len(msgbuf)
+        if msgbuf[0] == MAGIC_V2:
+            hl, incompat, compat, seq, src, comp = 10, msgbuf[2], msgbuf[3], msgbuf[4], msgbuf[5], msgbuf[6]
+            msgid = msgbuf[7] | (msgbuf[8] << 8) | (msgbuf[9] << 16)
+        else:
+            hl, incompat, compat, seq, src, comp, msgid = 6, 0, 0, msgbuf[2], msgbuf[3], msgbuf[4], msgbuf[5]
+        mlen = msgbuf[1]
+        if incompat or mlen != n - hl - 2:
+            return None
+        crc = msgbuf[n - 2] | (msgbuf[n - 1] << 8)
+        if mcrf(bytes(msgbuf[1:n - 2]) + crc_extra, 0xFFFF) != crc:
+            return None
+        payload = bytes(msgbuf[hl:n - 2])
+        if len(payload) < csize:
+            payload += bytes(csize - len(payload))
+        try:
+            t = unpacker.unpack(payload[:csize])
+        except struct.error:
+            return None
+        if spans is None:
+            fields = [t[o] for o in orders]
+        else:
+            fields = [t[tip] if length == 1 or isinstance(t[tip], bytes) else list(t[tip:tip + length])
+                      for tip, length in spans]
+        if has_bytes:
+            fields = [f.rstrip(b"\0") if isinstance(f, bytes) else f for f in fields]
+        try:
+            m = cls(*fields)
+        except Exception:  # noqa: BLE001 - as pymavlink: its decode raises MAVError for this frame
+            return None
+        m._signed = False
+        m._msgbuf = msgbuf if type(msgbuf) is bytearray else bytearray(msgbuf)
+        m._payload = m._msgbuf[6:n - 2]  # pymavlink's own slice (from 6, in MAVLink 2 too)
+        m._crc = crc
+        m._header = header(msgid, incompat, compat, mlen, seq, src, comp)
+        return m
+
+    return decode
+
+
 class MavLink:
     """A MAVLink 2 connection with our identity. ``poll`` never blocks longer than asked."""
 
@@ -178,6 +239,7 @@ class MavLink:
         self._skip_when: dict[int, Callable[[int, float], bool]] = {}
         self._dialect = sys.modules[type(self.mav).__module__]
         self._boot_offsets: dict[int, tuple[int, int]] = {}
+        self._fast: dict[int, Callable] = {}
         self._recv = self.conn.recv_msg
 
     # --- decode only what is read -----------------------------------------------------------------
@@ -201,6 +263,7 @@ class MavLink:
             ids.add(cls.id)
         self._read_ids = frozenset(ids)
         self._boot_offsets = boot_ms_offsets(self._dialect) if skipped_boot_times else {}
+        self._fast = {i: f for i in ids if (f := fast_decoder(self._dialect.mavlink_map[i], self._dialect))}
         if self.mav.__dict__.get("decode") is None:
             self._install_decode_hook()
         self._recv = self._recv_udp if isinstance(self.conn, mavutil.mavudp) else self.conn.recv_msg
@@ -231,6 +294,12 @@ class MavLink:
         if msgid in self._read_ids:
             condition = self._skip_when.get(msgid) if self._skip_when else None
             if condition is None or not condition(src, self.clock.monotonic_s()):
+                if not self.signing:
+                    fast = self._fast.get(msgid)
+                    msg = fast(msgbuf) if fast is not None else None
+                    if msg is not None:
+                        msg._posted = True  # mavfile.post_message's bookkeeping: nobody reads it
+                        return msg
                 if type(msgbuf) is not bytearray:
                     msgbuf = bytearray(msgbuf)
                 msg = self._decode_all(msgbuf)  # CRC, signature, payload: pymavlink's own

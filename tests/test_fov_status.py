@@ -122,3 +122,26 @@ def test_stale_inputs_send_nothing_and_rate_is_kept():
         with pytest.raises(ValueError, match="fov_status_hz"):
             CameraConfig(fov_status_hz=bad)
     assert CameraConfig(fov_status_hz=0.0).fov_status_hz == 0.0
+
+
+def test_closest_is_the_first_of_the_nearest_boot_times():
+    """HistoryInputs.closest (issue #25: one numpy argmin over the kept boot times) picks what a
+    plain scan for the smallest |t - t_query| picks, the first of equals, on random histories."""
+    import random
+    from types import SimpleNamespace
+
+    from companion.inputs import Stamped
+
+    rng = random.Random(1)
+    for _ in range(500):
+        h = HistoryInputs(1, 2, history_len=rng.choice([1, 3, 64]))
+        for _ in range(rng.randint(0, 80)):
+            t = rng.choice([round(rng.uniform(0, 5), 2), 1.0, 2.0])
+            h._stored("ATTITUDE", Stamped(SimpleNamespace(t_boot_s=t), 0.0))
+        q = rng.choice([rng.uniform(-1, 6), 1.5, 1.0, 2.0])
+        best = None
+        for s in h.history["ATTITUDE"]:
+            if best is None or abs(s.sample.t_boot_s - q) < abs(best.sample.t_boot_s - q):
+                best = s
+        assert h.closest("ATTITUDE", q) is best
+        assert h.closest("GLOBAL_POSITION_INT", q) is None

@@ -224,3 +224,50 @@ def test_a_whole_log_reads_the_same_messages_with_and_without_skipping(path):
         if k not in reads | {"HEARTBEAT"}:
             expected_skipped[k] = expected_skipped.get(k, 0) + 1
     assert skipped == expected_skipped
+
+
+def _frames_of(paths):
+    from sitl.replay import load_log
+
+    for path in paths:
+        if path.exists():
+            yield from (it.buf for it in load_log(path).items)
+
+
+def _same_message(a, b) -> None:
+    assert type(a) is type(b) and repr(a.to_dict()) == repr(b.to_dict())  # repr: NaN fields compare equal
+    assert vars(a._header) == vars(b._header)
+    assert (a._msgbuf, a._payload, a._crc, a._signed) == (b._msgbuf, b._payload, b._crc, b._signed)
+    assert a.get_msgbuf() == b.get_msgbuf() and a.get_seq() == b.get_seq()
+
+
+def test_the_fast_decoder_gives_pymavlinks_message_for_every_frame_of_the_logs():
+    """fast_decoder against pymavlink's decode on every frame of the recordings here (each message
+    kind the logs hold), and on the same frames corrupted: it gives way (None) where it is unsure."""
+    from shared.link import fast_decoder
+
+    mav = mavlink.MAVLink(None)
+    decoders, n = {}, 0
+    rover = GIMBAL_LOG.parent / "ardupilot_sitl_rover_drive.tlog"
+    for buf in _frames_of([SIM_LOG, GIMBAL_LOG, rover]):
+        frame = bytearray(buf)
+        msgid = frame[7] | (frame[8] << 8) | (frame[9] << 16) if frame[0] == 0xFD else frame[5]
+        if msgid not in mavlink.mavlink_map:
+            continue
+        if msgid not in decoders:
+            decoders[msgid] = fast_decoder(mavlink.mavlink_map[msgid], mavlink)
+        fast = decoders[msgid](bytes(frame))
+        _same_message(fast, mav.decode(bytearray(frame)))
+        n += 1
+        if n % 97 == 0:  # a flipped payload or CRC byte: pymavlink's CRC fails, the fast decoder gives way
+            bad = bytearray(frame)
+            bad[-1 if n % 2 else len(bad) // 2] ^= 0x5A
+            assert decoders[msgid](bytes(bad)) is None
+            with pytest.raises(mavlink.MAVError):
+                mav.decode(bad)
+    assert n >= 1000 and len(decoders) >= 10
+    signed = _encoder(2, 191, KEY)
+    st = mavlink.MAVLink_statustext_message(6, b"signed", 0, 0).pack(signed)
+    assert fast_decoder(mavlink.MAVLink_statustext_message, mavlink)(st) is None  # signed: pymavlink's
+    plain = mavlink.MAVLink_statustext_message(6, b"text", 0, 0).pack(_encoder())
+    _same_message(fast_decoder(mavlink.MAVLink_statustext_message, mavlink)(plain), mav.decode(bytearray(plain)))
