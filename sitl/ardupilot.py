@@ -139,8 +139,11 @@ class ArduPilotSitl:
 
     def __init__(self, binary: str | os.PathLike, home: tuple, defaults=(), params: dict | None = None,
                  model: str = "rover", speedup: float = 1.0, instance: int | None = None,
-                 keep_log: str | os.PathLike | None = None) -> None:
+                 keep_log: str | os.PathLike | None = None, start_time_unix_s: float | None = None) -> None:
         self.binary = Path(binary)
+        self.start_time_unix_s = start_time_unix_s
+        """SITL's ``--start-time``: the UTC of its boot (its RTC, SYSTEM_TIME and the simulated GPS time
+        then run on the simulation's clock from there); None: the host's wall clock at launch."""
         if not self.binary.is_file():
             raise FileNotFoundError(f"{self.binary}: no SITL binary")
         self.home = tuple(float(v) for v in home)
@@ -170,6 +173,8 @@ class ArduPilotSitl:
         cmd = [str(self.binary), "--model", self.model, "--speedup", f"{self.speedup:g}", "-w",
                f"-I{self.instance}", "--home", f"{lat:.9f},{lon:.9f},{alt:.3f},{hdg:.1f}",
                "--defaults", ",".join([*(str(d) for d in self.defaults), str(extra)])]
+        if self.start_time_unix_s is not None:
+            cmd += ["--start-time", f"{self.start_time_unix_s:.0f}"]
         self._log_fh = open(self.workdir / "sitl.log", "wb")  # noqa: SIM115 - closed in close()
         log.info("SITL: %s (in %s)", " ".join(cmd), self.workdir)
         self.proc = subprocess.Popen(cmd, cwd=self.workdir, stdout=self._log_fh, stderr=subprocess.STDOUT,

@@ -25,12 +25,19 @@ and the ground unit on a :class:`~shared.link.SimClock` set to the firmware's bo
 reads it (ATTITUDE at 50 Hz), so the companion's ages and rates are on the firmware's clock whatever
 the machine's load; what load can still change is how many frames and control ticks the companion
 gets per simulated second (``summary.frames_per_s``, ``worst_loop_step_s``). The companion's vision
-runs in its own thread, as in the real process (:meth:`companion.app.CompanionApp.run`).
+runs in its own thread, as in the real process (:meth:`companion.app.CompanionApp.run`). SITL starts
+with ``--start-time`` at the run's epoch, so its RTC (SYSTEM_TIME, its simulated GPS time) is the
+companion's clock too: the companion keeps its own time (:mod:`shared.utc_clock`) and the GPS_INPUT
+``time_usec`` it sends is on the run's timeline, where ``evaluate`` takes the truth for the
+error / claimed accuracy. Without it SITL's RTC was the host's wall clock, 23 months after the epoch;
+the companion rightly took the autopilot's time over its own, and ``evaluate`` compared every fix with
+the truth at the end of the flight (the "error / horiz_accuracy median 1.2-3.2" measured so was that).
 
 The run folder is a ``scenefix-sitl evaluate`` folder: ``scenario/`` (``world.json``, and a
 ``truth.csv`` whose UAV is SIM_STATE and whose ground vehicle is the parked one), ``uav_autopilot.tlog``
 (everything the companion sent the firmware), ``uav_ardupilot.tlog`` (what the firmware reported on
-serial 0), ``uav_sitl.log``, ``run.json`` with an ``ardupilot.uav`` section (the flight's events and
+serial 0), ``uav_sitl.log``, ``uav_looks.csv`` (every Eq. 16 look, :func:`look_errors` compares them
+with the truth), ``run.json`` with an ``ardupilot.uav`` section (the flight's events and
 :func:`flight_metrics`); the evaluation window starts when the UAV's own GPS is cut.
 """
 
@@ -507,6 +514,155 @@ def write_truth_csv(path: Path, state: FirmwareState, origin, ground_enu_m) -> N
     path.write_text("\n".join(lines) + "\n")
 
 
+LOOKS_CSV = "uav_looks.csv"
+"""Every Eq. 16 look of the companion (:attr:`companion.positions.PositionSolver.fixes`): what it
+computed, on the firmware's clock, for :func:`look_errors` against the truth."""
+
+
+def write_looks_csv(path: Path, solver, origin) -> None:
+    """``uav_looks.csv``: per look its time, who it positions (``uav`` / ``ground``), the position
+    (ENU around the world origin, the height of a UAV fix included), the NE covariance, the
+    horizontal range and the height above the target it used."""
+    from shared.geodesy import enu_from_geodetic, geodetic_from_ned
+
+    def enu(p_ned):
+        lat, lon, alt = geodetic_from_ned(np.asarray(p_ned, float), solver.origin)
+        return enu_from_geodetic(float(lat), float(lon), float(alt), origin)
+
+    lines = ["t_s,who,e_m,n_m,u_m,cov_nn_m2,cov_ne_m2,cov_ee_m2,range_m,height_m,from_e_m,from_n_m"]
+    for f in solver.fixes:
+        if solver.origin is None:
+            break
+        e, n, u = enu(f.pos_ned_m)
+        fe, fn, _ = enu(f.from_ned_m) if f.from_ned_m is not None else (math.nan, math.nan, 0.0)
+        c = np.asarray(f.cov_ne_m2, float)
+        lines.append(f"{f.t_s:.3f},{f.who},{float(e):.3f},{float(n):.3f},{float(u):.3f},{c[0, 0]:.5f},{c[0, 1]:.5f},"
+                     f"{c[1, 1]:.5f},{f.range_m:.3f},{f.height_m:.3f},{float(fe):.3f},{float(fn):.3f}")
+    path.write_text("\n".join(lines) + "\n")
+
+
+def averaging_time_s(t_s, err, block_s: float, grid_s: float = 0.2) -> float:
+    """The averaging time of a sampled error (s; :class:`shared.ins_ekf.CorrelatedStream`'s tau):
+    the variance of its means over blocks of ``block_s`` times ``block_s`` over its variance (about
+    ``grid_s`` for a white error on that grid, 2 T_c for a first-order Gauss-Markov error of 1/e time
+    T_c when ``block_s`` >> T_c). The error is put on a ``grid_s`` grid (the newest sample at each
+    point; gaps longer than 1 s cut the series into pieces, each block inside one piece) and its mean
+    removed (a bias over the whole series is no correlation the stream can spread)."""
+    t = np.asarray(t_s, float)
+    e = np.asarray(err, float)
+    if len(t) < 3:
+        return float("nan")
+    e = e - e.mean()
+    var = float(e.var())
+    if not var > 0:
+        return float("nan")
+    means = []
+    n_block = max(int(round(block_s / grid_s)), 1)
+    cuts = np.flatnonzero(np.diff(t) > 1.0) + 1
+    for piece_t, piece_e in zip(np.split(t, cuts), np.split(e, cuts), strict=True):
+        grid = np.arange(piece_t[0], piece_t[-1], grid_s)
+        if len(grid) < n_block:
+            continue
+        g = piece_e[np.clip(np.searchsorted(piece_t, grid, side="right") - 1, 0, None)]
+        for k in range(len(grid) // n_block):
+            means.append(float(g[k * n_block:(k + 1) * n_block].mean()))
+    if len(means) < 2:
+        return float("nan")
+    return float(np.mean(np.square(means)) * block_s / var)
+
+
+def look_errors(run_dir: str | os.PathLike, min_height_m: float = 0.0, max_height_m: float = math.inf) -> dict:
+    """The companion's Eq. 16 UAV fixes of a copter run (``uav_looks.csv``) against the truth
+    (``scenario/truth.csv``) from the cut of the UAV's own GPS to the end, with the truth's height above
+    the ground in [``min_height_m``, ``max_height_m``): their horizontal error (median, p95, over the
+    claimed DRMS), per axis (N, E) its bias, spread, autocorrelation at 0.5-10 s and averaging time
+    (:func:`averaging_time_s`, blocks of 2-20 s); the same for the error of the relative vector alone
+    (``relative_*``: the fix minus the partner's reported position it started from, against the truth's,
+    i.e. without the ground unit's own error)."""
+    import csv
+
+    run_dir = Path(run_dir)
+    run = json.loads((run_dir / "run.json").read_text())
+    t0 = run["summary"]["events_s"].get("gps2_cut_s", 0.0)
+    tr = np.genfromtxt(run_dir / "scenario" / "truth.csv", delimiter=",", names=True)
+    rows = [r for r in csv.DictReader((run_dir / LOOKS_CSV).open()) if r["who"] == "uav" and float(r["t_s"]) >= t0]
+    t = np.array([float(r["t_s"]) for r in rows])
+    if not len(t):
+        return {"n_looks": 0}
+    u = np.interp(t, tr["t_s"], tr["uav_u_m"])
+    sel = (u >= min_height_m) & (u <= max_height_m)
+    rows, t = [r for r, k in zip(rows, sel, strict=True) if k], t[sel]
+    if not len(t):
+        return {"n_looks": 0}
+
+    def col(name):
+        return np.array([float(r[name]) for r in rows])
+
+    truth_e, truth_n = np.interp(t, tr["t_s"], tr["uav_e_m"]), np.interp(t, tr["t_s"], tr["uav_n_m"])
+    ground_e, ground_n = np.interp(t, tr["t_s"], tr["ground_e_m"]), np.interp(t, tr["t_s"], tr["ground_n_m"])
+    dn, de = col("n_m") - truth_n, col("e_m") - truth_e
+    rel_n = (col("n_m") - col("from_n_m")) - (truth_n - ground_n)
+    rel_e = (col("e_m") - col("from_e_m")) - (truth_e - ground_e)
+    err = np.hypot(de, dn)
+    drms = np.sqrt(col("cov_nn_m2") + col("cov_ee_m2"))
+
+    def acf(e, lag_s):
+        e = e - e.mean()
+        j = np.searchsorted(t, t + lag_s)
+        ok = j < len(t)
+        if ok.sum() < 3 or not e.var() > 0:
+            return float("nan")
+        return round(float(np.mean(e[ok] * e[j[ok]]) / e.var()), 3)
+
+    out = {"n_looks": int(len(t)), "span_s": round(float(t[-1] - t[0]), 1),
+           "median_error_m": round(float(np.median(err)), 3), "p95_error_m": round(float(np.percentile(err, 95)), 3),
+           "error_over_drms_median": round(float(np.median(err / drms)), 3),
+           "relative_median_error_m": round(float(np.median(np.hypot(rel_n, rel_e))), 3)}
+    for prefix, en, ee in (("", dn, de), ("relative_", rel_n, rel_e)):
+        for axis, e in (("n", en), ("e", ee)):
+            ok = np.isfinite(e)
+            out[f"{prefix}bias_{axis}_m"] = round(float(e[ok].mean()), 3)
+            out[f"{prefix}sigma_{axis}_m"] = round(float(e[ok].std()), 3)
+            out[f"{prefix}acf_{axis}"] = {f"{lag:g}s": acf(e, lag) for lag in (0.5, 1.0, 2.0, 5.0, 10.0)}
+            out[f"{prefix}averaging_time_{axis}_s"] = {f"{b:g}s": round(averaging_time_s(t[ok], e[ok], b), 2)
+                                                       for b in (2.0, 5.0, 10.0, 20.0)}
+    return out
+
+
+def descent_accuracy(run_dir: str | os.PathLike, max_height_m: float = 6.0) -> dict:
+    """The companion's 3-D GPS_INPUT fixes (``uav_autopilot.tlog``) sent while the truth was below
+    ``max_height_m`` above the ground, after the cut of the UAV's own GPS (the final descent, where the
+    look at the ground vehicle's roof flattens): how many, their error against the truth at the send
+    time (max), the claimed horiz_accuracy (median, max), the error over the claim (median, max) and
+    the lowest height with a 3-D fix."""
+    from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+    from sitl.evaluate import read_tlog
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    run_dir = Path(run_dir)
+    o = json.loads((run_dir / "scenario" / "world.json").read_text())["origin"]
+    origin = GeodeticOrigin(float(o["lat_deg"]), float(o["lon_deg"]), float(o["alt_m"]))
+    t0 = json.loads((run_dir / "run.json").read_text())["t_start_s"]
+    tr = np.genfromtxt(run_dir / "scenario" / "truth.csv", delimiter=",", names=True)
+    rows = []
+    for t, _, f in read_tlog(run_dir / "uav_autopilot.tlog", EPOCH_UNIX_US, ("GPS_INPUT",)):
+        up = float(np.interp(t, tr["t_s"], tr["uav_u_m"]))
+        if t < t0 or f["fix_type"] < 3 or up >= max_height_m or not f["horiz_accuracy"] > 0:
+            continue
+        e, n, _ = enu_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)
+        err = math.hypot(float(e) - np.interp(t, tr["t_s"], tr["uav_e_m"]),
+                         float(n) - np.interp(t, tr["t_s"], tr["uav_n_m"]))
+        rows.append((err, float(f["horiz_accuracy"]), up))
+    if not rows:
+        return {"n": 0}
+    a = np.array(rows)
+    q = a[:, 0] / a[:, 1]
+    return {"n": len(a), "max_error_m": round(float(a[:, 0].max()), 3),
+            "claim_median_m": round(float(np.median(a[:, 1])), 3), "claim_max_m": round(float(a[:, 1].max()), 3),
+            "error_over_claim_median": round(float(np.median(q)), 3), "error_over_claim_max": round(float(q.max()), 3),
+            "lowest_3d_m": round(float(a[:, 2].min()), 2)}
+
+
 def replay_flight_metrics(run_dir: str | os.PathLike) -> dict:
     """:func:`flight_metrics` again from a run folder's ``uav_ardupilot.tlog`` and ``run.json``."""
     from shared.geodesy import GeodeticOrigin
@@ -580,7 +736,8 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
     assets = WorldAssets(world)
     intr = uav_intrinsics(width_px, height_px)
     sitl = ArduPilotSitl(bins / "arducopter", (float(home_lat), float(home_lon), float(origin.alt_m), 0.0), defaults,
-                         COPTER_PARAMS, model="+", speedup=flight.boot_speedup, keep_log=out / "uav_sitl.log")
+                         COPTER_PARAMS, model="+", speedup=flight.boot_speedup, keep_log=out / "uav_sitl.log",
+                         start_time_unix_s=EPOCH_UNIX_US * 1e-6)
     tlog_sent = TlogWriter(out / "uav_autopilot.tlog", EPOCH_UNIX_US)
     tlog_fw = TlogWriter(out / "uav_ardupilot.tlog", EPOCH_UNIX_US)
     clock = SimClock(t0_unix_s=EPOCH_UNIX_US * 1e-6, t0_monotonic_s=0.0)
@@ -696,6 +853,8 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
     t_end = s.t_s
     t_cut = events.get("gps2_cut_s")
     write_truth_csv(out / "scenario" / "truth.csv", s, origin, ground_enu)
+    if app is not None:
+        write_looks_csv(out / LOOKS_CSV, app.solver, origin)
     vision_s = t_end - events.get("takeoff_s", t_end)
     metrics = flight_metrics(s, t_cut, t_end, origin, home_enu, waypoint_enu, events.get("goto_s"), events.get("rtl_s"))
     if t_cut is not None:

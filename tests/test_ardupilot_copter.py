@@ -150,6 +150,33 @@ def test_evaluate_reads_the_copter_run(copter_run, capsys):
 
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
+def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(copter_run):
+    """SITL boots at the run's epoch (``--start-time``), so the companion keeps its own clock and its
+    GPS_INPUT time_usec is the firmware time it was sent at (without it: the host's wall clock, 23 months
+    later, and ``evaluate`` took the truth of the end of the flight for each fix). Then the error over the
+    claimed horiz_accuracy (a DRMS: a consistent claim gives a median of 0.83 and 1.8 % beyond 2x), this
+    flight measured eight times, four with the looks' floor (``noise.look_correlation_s`` 5 s) and four
+    without (0 s): median 0.48-0.83 / 0.76-1.05, beyond 2x 0-2.3 % / 2.7-8.6 %; in the final descent
+    below 6 m, where the look at the roof flattens, the error over the claim at most 0.44-0.73 / 1.08-2.0
+    (the claim 1.35-1.49 m median / 0.83-0.90 m, the error at most 1.05-1.50 / 1.08-1.85 m)."""
+    from sitl.ardupilot_copter import descent_accuracy, look_errors
+    from sitl.evaluate import read_tlog
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    out, result = copter_run
+    stamps = [f["time_usec"] * 1e-6 - EPOCH_UNIX_US * 1e-6 - t
+              for t, _, f in read_tlog(out / "uav_autopilot.tlog", EPOCH_UNIX_US, ("GPS_INPUT",)) if f["fix_type"] >= 3]
+    assert stamps and abs(float(np.median(stamps))) < 0.5, np.median(stamps)
+    uav = result["uav"]
+    assert uav["n_accuracy"] > 100 and uav["error_over_accuracy_median"] < 1.2, uav
+    assert uav["beyond_2x_accuracy_share"] < 0.05, uav
+    descent = descent_accuracy(out)
+    assert descent["n"] > 20 and descent["error_over_claim_max"] < 1.2, descent
+    looks = look_errors(out)
+    assert looks["n_looks"] > 100 and looks["relative_median_error_m"] < looks["median_error_m"], looks
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
 @pytest.mark.xfail(strict=False, reason="issue #21, not met in every run yet: the autopilot's p95 error in flight "
                    "measured 1.1-2.3 m in five runs and 3.17 m in one (GUIDED-leg median 2.2 m; SITL's own "
                    "physics on the wall clock, the companion's looks at 40 m 1-3 m off and fused as independent); "
@@ -158,3 +185,23 @@ def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight."""
     m = copter_run[1]["ardupilot"]
     assert m["autopilot_p95_error_m"] < 3.0, m["autopilot_p95_error_m"]
+
+
+def test_averaging_time_of_white_and_of_gauss_markov_errors():
+    """:func:`sitl.ardupilot_copter.averaging_time_s`, what ``noise.look_correlation_s`` was measured with:
+    about the sampling interval for a white error, 2 T_c for a first-order Gauss-Markov one of 1/e time
+    T_c (blocks long against T_c), and a gap over 1 s cuts the series (no block across it)."""
+    from sitl.ardupilot_copter import averaging_time_s
+
+    rng = np.random.default_rng(5)
+    t = np.arange(0.0, 2000.0, 0.2)
+    assert averaging_time_s(t, rng.normal(0.0, 1.0, t.size), 10.0) == pytest.approx(0.2, rel=0.25)
+    tc = 2.0
+    a = math.exp(-0.2 / tc)
+    e = np.zeros(t.size)
+    for k in range(1, t.size):
+        e[k] = a * e[k - 1] + math.sqrt(1 - a * a) * rng.normal()
+    assert averaging_time_s(t, e, 40.0) == pytest.approx(2 * tc, rel=0.3)
+    gappy = np.concatenate([t[:50], t[50:] + 100.0])  # one 10 s block, then the rest after a gap
+    assert math.isfinite(averaging_time_s(gappy, e, 10.0))
+    assert math.isnan(averaging_time_s(t[:10], e[:10], 10.0))  # shorter than one block
