@@ -213,6 +213,11 @@ class EkfConfig:
     autocorrelation 0.55 at 0.2 s, 0.36 at 1 s, 0.18 at 2 s; their 5 s means spread 0.082 m/s
     where white errors would give 0.030 (a variance 7.6x larger: about 1.5 s at 5 Hz). Fused as white
     the velocity's NEES was 4.2 (2 expected) and the published accuracy about 2x too small. 0 = white."""
+    zupt_sigma_mps: float = 0.05
+    """Standing (the depth odometer's speeds since it last said "standing" average under
+    ``ground.evidence.STILL_SPEED_MPS``, the IMU live): a zero-velocity update with this 1-sigma
+    per axis replaces the odometer's speed (which reads 0.1-0.17 m/s of false motion while the
+    head pans at a stop). 0 = off (the speed is fused as while moving)."""
     tilt_calibration_s: float = 1.0
     """Roll/pitch of the camera head from the mean specific force over the first seconds of IMU
     (the vehicle standing); afterwards the accelerometer bias state absorbs slow tilt changes."""
@@ -230,6 +235,8 @@ class EkfConfig:
                   max_fix_age_s=self.max_fix_age_s, max_imu_gap_s=self.max_imu_gap_s,
                   blind_speed_mps=self.blind_speed_mps, max_speed_mps=self.max_speed_mps,
                   tilt_calibration_s=self.tilt_calibration_s)
+        if not (math.isfinite(self.zupt_sigma_mps) and 0.0 <= self.zupt_sigma_mps <= 1.0):
+            raise ValueError("zupt_sigma_mps must be 0..1 m/s (0 = no zero-velocity update)")
         if not (math.isfinite(self.odometry_correlation_s) and 0.0 <= self.odometry_correlation_s <= 60.0):
             raise ValueError("odometry_correlation_s must be 0..60 s (0 = white errors)")
         if not 0.5 < self.gate_probability < 1.0:

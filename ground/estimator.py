@@ -626,6 +626,13 @@ class GroundEstimator:
             self._still_fixes.clear()
         if not self.ekf.initialised:
             return False
+        zupt_sigma = self.cfg.ekf.zupt_sigma_mps
+        if zupt_sigma > 0.0 and now_s is not None and self.standing(now_s):
+            # standing: v = 0 (on either axis, whatever the heading) instead of the odometer's speed,
+            # which reads false motion while the head pans
+            r = self.ekf.update_zero_velocity(zupt_sigma)
+            self.counts["zupt_accepted" if r.accepted else "zupt_rejected"] += 1
+            return r.accepted
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)
             self.counts["speed_skipped_no_heading"] += 1
             return False

@@ -548,3 +548,28 @@ def test_follow_target_drops_the_acceleration_and_rates_bits_it_does_not_know():
     ft = decode_follow_target(mavlink.MAVLink(None).parse_buffer(mav.follow_target_encode(**fields).pack(mav))[0])
     assert ft.acc_ned_mps2 is None and ft.rates_rad_s is None and ft.attitude_q_wxyz is None
     assert ft.vel_ned_mps is not None and ft.position_cov_m2 is not None
+
+
+@pytest.mark.parametrize("zupt_sigma_mps", [0.05, 0.0])
+def test_standing_the_zero_velocity_update_holds_the_position_against_the_odometers_false_motion(zupt_sigma_mps):
+    """The street scenario's stops: the head pans and the depth odometer reads 0.10-0.17 m/s of
+    motion that is not there (measured on the demo, seed 0: 0.125 m/s mean while truly stopped).
+    Standing (its speeds average under 0.15 m/s, the IMU at rest), the zero-velocity update replaces
+    that speed: over 10 s at a stop the position stays within 0.1 m of where it was (truth: the
+    vehicle does not move). Without it (0 = off) the false speed is fused and the state walks off by
+    about that speed times the time, which the same bound catches."""
+    est = _estimator(**{"ekf.zupt_sigma_mps": zupt_sigma_mps})
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 0.04)
+    t = 1.25
+    while t < 11.25 - 1e-9:
+        est.add_imu(_imu(t + 0.005, 40), now_s=t + 0.2)
+        t += 0.2
+        est.add_forward_speed(0.12, 0.08, t)
+    drift_m = float(np.linalg.norm(est.ekf.position_ne_m))
+    if zupt_sigma_mps > 0:
+        assert est.counts["zupt_accepted"] >= 45 and est.counts["speed_accepted"] == 0
+        assert drift_m < 0.1, drift_m
+    else:
+        assert est.counts["zupt_accepted"] == 0 and est.counts["speed_accepted"] >= 45
+        assert drift_m > 0.3, drift_m  # the false motion, fused
