@@ -297,7 +297,8 @@ class NoiseConfig:
     partner's reported accuracy is added): it grows as the look flattens (Eq. 16's height sensitivity,
     the cotangent of the depression) in the final descent. Each look is still fused into the UAV EKF
     at its own weight. Measured on the real ArduCopter 4.7 SITL flight with its servo gimbal
-    (:data:`companion.positions.LOOK_CORRELATION_S`): 2-7 s. 0 = white (no floor)."""
+    (:data:`companion.positions.LOOK_CORRELATION_S`): 3.6-5.7 s median, 2.4-6.9 s quartiles. 0 = white
+    (no floor)."""
 
     def __post_init__(self) -> None:
         require_positive(sigma_pitch_deg=self.sigma_pitch_deg, sigma_yaw_deg=self.sigma_yaw_deg,

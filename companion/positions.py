@@ -61,11 +61,12 @@ only fixes spread over time shrink it from the prior (as the ground's ``MAX_SIGM
 LOOK_CORRELATION_S = 5.0
 """Averaging time (s) of the Eq. 16 looks' own error (the relative vector's: gimbal angles, height,
 detection; the partner's reported position apart), the default of ``noise.look_correlation_s``.
-Measured on the real ArduCopter 4.7 SITL flight (:func:`sitl.ardupilot_copter.look_errors`, 5 looks/s,
-servo gimbal, from 40 m, three runs): autocorrelation 0.93-0.95 at 0.5 s, 0.75-0.80 at 2 s, 0.09-0.27
-at 5 s; averaging time (:class:`shared.ins_ekf.CorrelatedStream`'s tau) 1.7-4.1 s over 5 s blocks,
-2.7-7.5 s over 10 s. The 25 looks of those 5 s share one error: what the UAV EKF makes of them is never
-better than one of them (:func:`shared_look_floor_cov_ne_m2`)."""
+Measured on the real ArduCopter 4.7 SITL flight (:func:`sitl.ardupilot_copter.look_errors` above 6 m,
+5 looks/s, servo gimbal, from 40 m and 30 m, 18 runs; median [quartiles] per axis): autocorrelation 0.9
+[0.84-0.94] at 0.5 s, 0.64-0.73 [0.48-0.77] at 2 s, 0.1 [-0.15-0.33] at 5 s; averaging time
+(:class:`shared.ins_ekf.CorrelatedStream`'s tau) 3.6-4.0 s [2.4-4.1] over 5 s blocks, 5.5-5.7 s
+[3.0-6.9] over 10 s (one run 0.5-0.9 s). The 25 looks of those 5 s share one error: what the UAV EKF
+makes of them is never better than one of them (:func:`shared_look_floor_cov_ne_m2`)."""
 
 
 def eq16_look_own_cov_ne_m2(look_cov_ne_m2, sigma_partner_m: float) -> np.ndarray:
@@ -422,6 +423,7 @@ class PositionSolver:
             self.ekf.initialise(p[:2], att.yaw_rad, 2.0, math.radians(5.0), gp.vel_ned_mps[:2], 0.5)
         else:
             self.ekf.update_position(p[:2], np.eye(2) * 1.0)
+        self._own_covs.clear()  # the EKF is on the UAV's own fix now: the looks' floor starts again with the next look
 
     # --- Eq. 16 at a look -------------------------------------------------------------------------
     def on_look(self, look, role: str, now_s: float) -> Fix | None:

@@ -90,3 +90,13 @@ def test_the_claim_grows_as_the_look_flattens():
         claims.append(hacc)
     assert claims[0] < claims[1] < claims[2]
     assert claims[2] > 2.5  # at 15 deg from 48.5 m: a 2-D fix, not a 3-D one EKF3 would take
+
+
+def test_the_floor_starts_again_after_the_uavs_own_fix():
+    solver, _, hacc = _fly_looks(LOOK_CORRELATION_S, seconds=3.0)
+    t = 1.0 + 3.0 + 0.6
+    feed_uav(solver.inputs, t)
+    solver.on_own_position(t)  # the UAV's own receiver is back: the EKF follows it, the looks' floor goes
+    cov = solver.ekf.cov_position_ne_m2
+    assert np.allclose(solver.shared_look_floor(cov), cov)
+    assert float(np.trace(cov)) < hacc ** 2
