@@ -188,3 +188,60 @@ def test_test_data_generators_stay_out_of_the_product():
     bad = sorted(f"{m} imports {d}" for m, deps in g.items() if m.split(".")[0] in PRODUCT
                  for d in deps if d in GENERATORS)
     assert not bad, "product modules import test-data generators:\n" + "\n".join(bad)
+
+
+PURE_MATH = ("shared.units", "shared.geodesy", "shared.rotations", "shared.camera", "shared.scene_geometry",
+             "shared.conversion", "shared.ranging", "shared.aerial_ranging", "shared.scene_fix_geometry",
+             "shared.accuracy", "shared.motion_models", "shared.validation", "shared.metrics")
+"""``shared``'s pure math (docs/ARCHITECTURE.md, "What is inside shared/"): numbers in, numbers out."""
+ESTIMATION = ("shared.ins_ekf", "shared.ground_ins", "shared.relative_filter", "shared.cross_fix",
+              "shared.depth_odometry", "shared.tracking")
+"""The filters and their measurement models: the pure math plus filterpy, nothing that talks to the world."""
+FIELD_SETS = ("shared.mavlink_decode", "shared.autopilot_feed", "shared.feed_conformance", "shared.gimbal_commands",
+              "shared.gimbal_models", "shared.health")
+"""The MAVLink boundary's field sets and decoders: plain values in and out; pymavlink (the socket) only in
+``shared.link``."""
+PURE_STDLIB = {"__future__", "math", "cmath", "dataclasses", "functools", "enum", "collections", "typing",
+               "numbers", "itertools", "bisect", "operator", "abc"}
+THIRD_PARTY_OK = {"numpy", "scipy", "pymap3d"}
+PURE_RULES = {
+    PURE_MATH: (PURE_STDLIB, THIRD_PARTY_OK, set(PURE_MATH)),
+    ESTIMATION: (PURE_STDLIB | {"logging"}, THIRD_PARTY_OK | {"filterpy"}, set(PURE_MATH) | set(ESTIMATION)),
+    FIELD_SETS: (PURE_STDLIB | {"logging"}, THIRD_PARTY_OK, set(PURE_MATH) | set(ESTIMATION) | set(FIELD_SETS)),
+}
+"""group -> (standard-library modules, third-party packages, project modules) it may import. No I/O library
+(OpenCV, sockets, pymavlink, SQLite, files, subprocesses, threads, onnxruntime, torch, plotting) in any of them;
+``logging`` only where a refusal must say why. The one exception below is named with its reason."""
+PURE_EXCEPTIONS = {("shared.scene_fix_geometry", "cv2"): "cv2.decomposeHomographyMat, the homography's "
+                                                           "decomposition (math, no I/O)"}
+
+
+def _top_level_imports(path: Path) -> set[str]:
+    """The top-level names of every module ``path`` imports (module level and lazy alike)."""
+    names: set[str] = set()
+    for node in _import_nodes(ast.parse(path.read_text(encoding="utf-8"), str(path))):
+        if isinstance(node, ast.Import):
+            names |= {a.name.split(".")[0] for a in node.names}
+        elif not node.level and node.module:
+            names.add(node.module.split(".")[0])
+    return names
+
+
+def test_the_pure_part_imports_no_io_library():
+    """The pure math, the filters and the MAVLink field sets import no I/O library and nothing of the
+    project outside their own and the lower groups (a test that can fail: see the check below it)."""
+    mods, g = _modules(), import_graph()
+    listed = {m for group in PURE_RULES for m in group}
+    missing = sorted(m for m in listed if m not in mods)
+    assert not missing, f"gone or moved, update the lists: {missing}"
+    bad = []
+    for group, (stdlib, third, ours) in PURE_RULES.items():
+        for m in group:
+            for name in sorted(_top_level_imports(mods[m]) - stdlib - third - set(OURS)):
+                if (m, name) not in PURE_EXCEPTIONS:
+                    bad.append(f"{m} imports {name}")
+            bad += [f"{m} imports {d}" for d in sorted(g[m]) if d not in ours]
+    assert not bad, "the pure part talks to the world (or reaches up):\n" + "\n".join(bad)
+    # the check itself: a module that imported cv2 or the link would be caught
+    assert "cv2" in _top_level_imports(mods["shared.scene_fix_geometry"])
+    assert "pymavlink" in _top_level_imports(mods["shared.link"])
