@@ -201,27 +201,32 @@ def test_cli_builds_a_tiled_database_on_two_workers(survey, tmp_path, capsys, ca
         assert len(merged.photos) == 8
 
 
-def test_faiss_index_matches_the_exact_scan():
+def test_faiss_indexes_against_the_exact_scan():
     pytest.importorskip("faiss")
     rng = np.random.default_rng(0)
     base = rng.normal(size=(3000, 64)).astype(np.float32)
     base /= np.linalg.norm(base, axis=1, keepdims=True)
     q = base[:50] + 0.05 * rng.normal(size=(50, 64)).astype(np.float32)
     exact = GlobalIndex(base, faiss_min_photos=10**9)
-    approx = GlobalIndex(base, faiss_min_photos=1000)
-    assert approx.backend.startswith("faiss")
+    flat = GlobalIndex(base, faiss_min_photos=1000)
+    hnsw = GlobalIndex(base, faiss_min_photos=1000, faiss_index="hnsw")
+    assert (exact.backend, flat.backend, hnsw.backend) == ("exact", "faiss-flat", "faiss-hnsw")
     hits = 0
     for v in q:
-        e, _ = exact.search(v, 6)
-        a, _ = approx.search(v, 6)
+        e, se = exact.search(v, 6)
+        f, sf = flat.search(v, 6)
+        assert f.tolist() == e.tolist() and sf == pytest.approx(se, abs=1e-5)  # flat: the same exact scan
+        a, _ = hnsw.search(v, 6)
         hits += len(set(e.tolist()) & set(a.tolist()))
-    assert hits / (6 * len(q)) >= 0.95
+    assert hits / (6 * len(q)) >= 0.95  # easy data (the benchmark's whitened VLADs are not: README)
     # a geofence (allowed mask) is searched exactly, whatever the index
     allowed = np.zeros(len(base), bool)
     allowed[100:200] = True
-    a, _ = approx.search(q[0], 6, allowed)
     e, _ = exact.search(q[0], 6, allowed)
-    assert a.tolist() == e.tolist()
+    for index in (flat, hnsw):
+        assert index.search(q[0], 6, allowed)[0].tolist() == e.tolist()
+    with pytest.raises(ValueError, match="faiss_index"):
+        GlobalIndex(base, faiss_index="ivf")
 
 
 # --- the shared retrieval model: stored once, tiles refer to it (catalogue schema 2, tiles schema 3) ---------
@@ -326,3 +331,25 @@ def test_newer_or_damaged_catalogue_refused_clearly(survey, tmp_path):
     path.write_text("[1, 2]")
     with pytest.raises(SceneDatabaseError, match="not a tile catalogue"):
         Catalogue.load(tmp_path / "t")
+
+
+def test_recogniser_on_the_faiss_indexes_gives_the_exact_scan_fixes(survey):
+    """``RecogniserConfig.faiss_min_photos`` puts the retrieval on faiss (the product does from
+    50 000 photos, the flat scan; the city-scale benchmark compares the three at 1 000 to 100 000
+    scenes): on a small database both give the numpy scan's shortlist, so the fixes are the same."""
+    pytest.importorskip("faiss")
+    from shared.scenedb.recognise import RecogniserConfig
+
+    _, scenes, _, serial, _ = survey
+    with SceneDatabase(serial) as db:
+        exact = Recogniser(db)
+        flat = Recogniser(db, RecogniserConfig(faiss_min_photos=0))
+        hnsw = Recogniser(db, RecogniserConfig(faiss_min_photos=0, faiss_index="hnsw"))
+        assert [r.index.backend for r in (exact, flat, hnsw)] == ["exact", "faiss-flat", "faiss-hnsw"]
+        for i, s in enumerate(scenes):
+            frame = render_view(s, 500 + i)[0]
+            a = exact.recognise(frame)
+            for b in (flat.recognise(frame), hnsw.recognise(frame)):
+                assert (a.fix, a.scene_id, a.reason) == (b.fix, b.scene_id, b.reason), i
+    with pytest.raises(ValueError, match="faiss_index"):
+        RecogniserConfig(faiss_index="ivf")

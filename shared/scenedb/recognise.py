@@ -114,6 +114,11 @@ class RecogniserConfig:
     scoring: ScoringConfig = field(default_factory=ScoringConfig)
     shortlist_k: int | None = 6
     """Photos verified geometrically after retrieval; None = every photo (exhaustive baseline)."""
+    faiss_min_photos: int = 50000
+    """From this many photos the retrieval searches with faiss (when installed) instead of numpy:
+    ``faiss_index`` ``flat`` (exact, the default) or ``hnsw`` (approximate; loses recall on whitened
+    VLADs, :class:`~shared.scenedb.retrieval.GlobalIndex`)."""
+    faiss_index: str = "flat"
     frame_max_side_px: int | None = 4096
     """Frames larger than this are downscaled on load (huge images)."""
     min_query_keypoints: int = 12
@@ -142,6 +147,8 @@ class RecogniserConfig:
     def __post_init__(self) -> None:
         if self.shortlist_k is not None and self.shortlist_k < 1:
             raise ValueError(f"shortlist_k must be >= 1 or None, got {self.shortlist_k}")
+        if self.faiss_index not in ("flat", "hnsw"):
+            raise ValueError(f"faiss_index must be 'flat' or 'hnsw', got {self.faiss_index!r}")
         if self.same_place_radius_m < 0 or self.sigma_floor_m < 0 or self.sigma_scale_m < 0:
             raise ValueError("same_place_radius_m, sigma_floor_m and sigma_scale_m must be >= 0")
 
@@ -329,7 +336,8 @@ class Recogniser:
         else:  # an open SceneDatabase, or a MergedDatabase of tiles (closed with the recogniser)
             self.db = database
             self._owns_db = not isinstance(database, SceneDatabase)
-        self.index = GlobalIndex(self.db.global_matrix)
+        self.index = GlobalIndex(self.db.global_matrix, faiss_min_photos=self.config.faiss_min_photos,
+                                 faiss_index=self.config.faiss_index)
         self.whole_photo_db = bool(self.db.photos) and all(is_whole_photo(p) for p in self.db.photos)
         """Every reference photo is a whole photo (no feature boxes): detector boxes of a frame are
         not used, the whole frame is matched (:class:`FrameGateConfig`)."""

@@ -5,7 +5,7 @@ RootSIFT descriptors. A photo's VLAD (Jegou et al. 2010) sums the residuals of i
 to their nearest word, with intra-normalisation (Arandjelovic & Zisserman 2013), signed square
 root and L2 normalisation. For larger databases a PCA (fitted on the database's VLADs) reduces it
 to ``pca_dim`` dimensions. Search is a dense matrix-vector product in numpy (cosine similarity);
-``faiss`` is used instead when installed and the database is large.
+``faiss``'s exact flat scan is used instead when installed and the database is large.
 """
 
 from __future__ import annotations
@@ -112,17 +112,35 @@ def project(v: np.ndarray, mean: np.ndarray | None, components: np.ndarray | Non
     return x if np.ndim(v) == 2 else x[0]
 
 
+FAISS_INDEXES = ("flat", "hnsw")
+
+
 class GlobalIndex:
     """Cosine-similarity search over the database's global descriptors.
 
-    Below ``faiss_min_photos`` photos: the exact scan (one matrix-vector product; 1.5 ms at 10 000
-    photos of 256 dims). From there on, when ``faiss`` (``faiss-cpu``, the ``city`` extra) is
-    installed: an HNSW graph (``IndexHNSWFlat``, inner product, M = 32, efSearch
-    ``faiss_ef_search``), whose search time grows with log N; recall@k against the exact scan is
-    measured by ``benchmarks.scenedb_cityscale``. A geofenced search (``allowed``) and ``k=None``
-    always scan the allowed rows exactly (a geofence keeps few)."""
+    Below ``faiss_min_photos`` photos: the exact scan in numpy (one matrix-vector product; 2.9 ms
+    at 10 000 photos of 256 dims on a busy 2-core machine). From there on, when ``faiss``
+    (``faiss-cpu``, the ``city`` extra) is installed, ``faiss_index``:
 
-    def __init__(self, matrix: np.ndarray, faiss_min_photos: int = 50000, faiss_ef_search: int = 128) -> None:
+    * ``flat`` (default): ``IndexFlatIP``, the same exact scan in faiss's SIMD kernels: the same
+      top k, 3x faster than numpy at 100 000 photos on one thread (9.6 against 28 ms a query,
+      ``benchmarks.scenedb_cityscale`` on a busy 2-core machine; faiss's default two OpenMP threads
+      made it 46 ms there: :func:`~shared.scenedb.threads.limit_blas_threads` limits them too).
+    * ``hnsw``: an HNSW graph (``IndexHNSWFlat``, inner product, M = 32, efSearch
+      ``faiss_ef_search``), whose search time grows with log N. Measured at 100 000 scenes of
+      whitened VLADs (the benchmark's), it misses the query's own scene far too often: the own
+      scene in the top 6 for 45.5 % of the queries against 86.5 % with the exact scan at efSearch
+      128 (2 ms), 91.5 against 93 % at 2048 (14.5 ms, slower than the flat scan), so it is not the
+      default: a re-photograph lies far from every stored descriptor (cosine 0.39 to its own scene,
+      0.25 to the sixth) and the graph search loses it.
+
+    A geofenced search (``allowed``) and ``k=None`` always scan the allowed rows exactly in numpy
+    (a geofence keeps few)."""
+
+    def __init__(self, matrix: np.ndarray, faiss_min_photos: int = 50000, faiss_ef_search: int = 128,
+                 faiss_index: str = "flat") -> None:
+        if faiss_index not in FAISS_INDEXES:
+            raise ValueError(f"faiss_index must be one of {FAISS_INDEXES}, got {faiss_index!r}")
         self.matrix = np.ascontiguousarray(matrix, dtype=np.float32)
         self._faiss = None
         self.backend = "exact"
@@ -130,13 +148,20 @@ class GlobalIndex:
             try:  # optional accelerator
                 import faiss  # type: ignore[import-not-found]
 
-                index = faiss.IndexHNSWFlat(self.matrix.shape[1], 32, faiss.METRIC_INNER_PRODUCT)
-                index.hnsw.efConstruction = 80
-                index.add(self.matrix)
-                index.hnsw.efSearch = int(faiss_ef_search)
+                from shared.scenedb.threads import apply_limit_to_faiss
+
+                apply_limit_to_faiss(faiss)  # the composition root's thread limit, if it set one
+                if faiss_index == "hnsw":
+                    index = faiss.IndexHNSWFlat(self.matrix.shape[1], 32, faiss.METRIC_INNER_PRODUCT)
+                    index.hnsw.efConstruction = 80
+                    index.add(self.matrix)
+                    index.hnsw.efSearch = int(faiss_ef_search)
+                else:
+                    index = faiss.IndexFlatIP(self.matrix.shape[1])
+                    index.add(self.matrix)
                 self._faiss = index
-                self.backend = "faiss-hnsw"
-                log.info("global index: faiss HNSW over %d photos", self.matrix.shape[0])
+                self.backend = f"faiss-{faiss_index}"
+                log.info("global index: faiss %s over %d photos", faiss_index, self.matrix.shape[0])
             except ImportError:
                 log.info("faiss not installed: exact numpy search over %d photos", self.matrix.shape[0])
 

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import ctypes
 import logging
+import sys
 from pathlib import Path
 
 log = logging.getLogger(__name__)
@@ -26,10 +27,28 @@ _SETTERS = (
 )
 
 
+_LIMIT: int | None = None
+"""The thread count a composition root asked for (None: never asked)."""
+
+
+def apply_limit_to_faiss(faiss_module) -> None:
+    """Give faiss (its OpenMP pool, imported later than the limit was set, by
+    :class:`~shared.scenedb.retrieval.GlobalIndex`) the limit :func:`limit_blas_threads` set, if any.
+    Measured at 100 000 photos on a busy 2-core machine: faiss's flat scan took 46 ms a query on
+    its default 2 threads, 7-13 ms on one (numpy's scan 23-30 ms)."""
+    if _LIMIT is not None:
+        faiss_module.omp_set_num_threads(int(_LIMIT))
+
+
 def limit_blas_threads(n: int = 1) -> bool:
-    """Set the BLAS thread count of this process to ``n``; True when it took effect."""
+    """Set the BLAS thread count of this process to ``n`` (and faiss's OpenMP threads, now or when
+    the retrieval imports it); True when the BLAS limit took effect."""
+    global _LIMIT
     if n < 1:
         raise ValueError(f"n must be >= 1, got {n}")
+    _LIMIT = int(n)
+    if "faiss" in sys.modules:
+        apply_limit_to_faiss(sys.modules["faiss"])
     try:
         from threadpoolctl import threadpool_limits  # type: ignore[import-not-found]
 
