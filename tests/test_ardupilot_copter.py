@@ -156,7 +156,7 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     later, and ``evaluate`` took the truth of the end of the flight for each fix). Then the error over the
     claimed horiz_accuracy (a DRMS: a consistent claim gives a median of 0.83 and 1.8 % beyond 2x), this
     flight measured eight times, four with the looks' floor (``noise.look_correlation_s`` 5 s) and four
-    without (0 s): median 0.48-0.83 / 0.76-1.05, beyond 2x 0-2.3 % / 2.7-8.6 %; in the final descent
+    without (0 s): median 0.48-0.83 / 0.64-1.05, beyond 2x 0-2.3 % / 2.5-8.6 %; in the final descent
     below 6 m, where the look at the roof flattens, the error over the claim at most 0.44-0.73 / 1.08-2.0
     (the claim 1.35-1.49 m median / 0.83-0.90 m, the error at most 1.05-1.50 / 1.08-1.85 m)."""
     from sitl.ardupilot_copter import descent_accuracy, look_errors
@@ -178,9 +178,11 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
 @pytest.mark.xfail(strict=False, reason="issue #21, not met in every run yet: the autopilot's p95 error in flight "
-                   "measured 1.1-2.3 m in five runs and 3.17 m in one (GUIDED-leg median 2.2 m; SITL's own "
-                   "physics on the wall clock, the companion's looks at 40 m 1-3 m off and fused as independent); "
-                   "remove this mark when every run meets it")
+                   "measured 1.1-2.3 m in five runs and 3.17 m in one (GUIDED-leg median 2.2 m); again 1.24-2.91 m "
+                   "in 20 runs at load 3-11 (8 of this flight, 12 of the command's; 1.59-2.68 m in the 10 with the "
+                   "looks' floor, which changes what the companion claims, not where it puts the UAV): below 3 m "
+                   "in each, by 0.1 m in the worst. SITL's own physics on the wall clock; the companion's looks "
+                   "0.16-0.6 m off in their relative part alone. Remove this mark when every run meets it")
 def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight."""
     m = copter_run[1]["ardupilot"]
