@@ -131,8 +131,8 @@ class GlobalIndex:
       whitened VLADs (the benchmark's), it misses the query's own scene far too often: the own
       scene in the top 6 for 45.5 % of the queries against 86.5 % with the exact scan at efSearch
       128 (2 ms), 91.5 against 93 % at 2048 (14.5 ms, slower than the flat scan), so it is not the
-      default: a re-photograph lies far from every stored descriptor (cosine 0.39 to its own scene,
-      0.25 to the sixth) and the graph search loses it.
+      default: a re-photograph lies far from every stored descriptor (median cosine 0.39 to its best
+      match, 0.25 to the sixth) and the graph search loses it.
 
     A geofenced search (``allowed``) and ``k=None`` always scan the allowed rows exactly in numpy
     (a geofence keeps few)."""
