@@ -139,8 +139,8 @@ def build_with_distractors(base: Path, n_total: int, pool: list, out: Path, seed
     random 85 % of them, so verification against it is real matching against real features of
     another scene; its global descriptor is the VLAD (the database's vocabulary, projected by its
     PCA) of render ``a``'s whole-photo descriptors together with a random half of another pool
-    render ``b``'s (a facade with ``a``'s signs beside part of another building): every entry has
-    its own descriptor, computed as the build computes one, from real descriptors."""
+    render ``b``'s (a facade with ``a``'s signs beside part of another building), computed as the
+    build computes one, from real descriptors (pairs drawn at random: a few repeat)."""
     import shutil
     import sqlite3
 

@@ -353,3 +353,27 @@ def test_recogniser_on_the_faiss_indexes_gives_the_exact_scan_fixes(survey):
                 assert (a.fix, a.scene_id, a.reason) == (b.fix, b.scene_id, b.reason), i
     with pytest.raises(ValueError, match="faiss_index"):
         RecogniserConfig(faiss_index="ivf")
+
+
+def test_benchmark_distractor_entries_make_a_valid_database(survey, tmp_path):
+    """benchmarks.scenedb_cityscale grows a real database with distractor entries (real features of
+    other renders): the result opens with every check of the store, and the real scenes still fix."""
+    from benchmarks.scenedb_cityscale import build_with_distractors
+    from shared.scenedb.build import BuildConfig, extract_photo
+
+    _, scenes, _, serial, _ = survey
+    pool = []
+    for j in range(3):
+        s = render_scene(777_000 + j, n_signs=1 + j)
+        pool.append(extract_photo(PhotoSpec(s.image_bgr, f"p{j}", 0.0, 0.0, None,
+                                            tuple(FeatureSpec(b) for b in s.boxes_px), name=f"p{j}"), BuildConfig()))
+    out = tmp_path / "grown.sqlite"
+    build_with_distractors(serial, N_SCENES + 40, pool, out)
+    with SceneDatabase(out) as db, SceneDatabase(serial) as base:
+        assert len(db.scenes) == N_SCENES + 40 and len(db.photos) == N_SCENES + 40
+        assert np.array_equal(db.global_matrix[:N_SCENES], base.global_matrix)
+        d = db.photo_features(N_SCENES + 5)
+        assert 0 < len(d.xy_px) < max(len(e.stored) for e in pool)
+        with Recogniser(db) as rec:
+            res = rec.recognise(render_view(scenes[4], 41)[0])
+        assert res.fix and res.scene_id == "s4"
