@@ -159,7 +159,7 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     without (0 s): median 0.48-0.83 / 0.64-1.05, beyond 2x 0-2.3 % / 2.5-8.6 %; in the final descent
     below 6 m, where the look at the roof flattens, the error over the claim at most 0.44-0.73 / 1.08-2.0
     (the claim 1.35-1.49 m median / 0.83-0.90 m, the error at most 1.05-1.50 / 1.08-1.85 m). Beyond 2x
-    with the floor in ten runs of this flight in all: 0-5.2 % (5.2 % twice, 2.5 % once, on a quiet
+    with the floor in 13 runs of this flight in all: 0-5.9 % (5.9 % once, 5.2 % twice, on a quiet
     machine at the full speedup 3: a few seconds of the RTL leg, as the copter brakes, where the looks
     lag 1-1.3 m and the fix is 1.8-2.1 m off against a claim of 0.8-0.9 m: still over-confident there)."""
     from sitl.ardupilot_copter import descent_accuracy, look_errors
@@ -184,8 +184,10 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
                    "measured 1.1-2.3 m in five runs and 3.17 m in one (GUIDED-leg median 2.2 m); again 1.24-2.91 m "
                    "in 20 runs at load 3-11 (8 of this flight, 12 of the command's; 1.59-2.68 m in the 10 with the "
                    "looks' floor, which changes what the companion claims, not where it puts the UAV): below 3 m "
-                   "in each, by 0.1 m in the worst. SITL's own physics on the wall clock; the companion's looks "
-                   "0.16-0.6 m off in their relative part alone. Remove this mark when every run meets it")
+                   "in each, by 0.1 m in the worst; then 1.30-3.21 m in seven more of this flight (2.90-3.21 m "
+                   "in four) on a quiet machine at the full speedup 3. SITL's own physics on the wall clock; the "
+                   "companion's looks 0.16-0.6 m off in their relative part alone. Remove this mark when every run "
+                   "meets it")
 def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight."""
     m = copter_run[1]["ardupilot"]
