@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.geodesy import geodetic_from_ned, ned_from_enu, ned_from_geodetic
+from shared.geometry.geodesy import geodetic_from_ned, ned_from_enu, ned_from_geodetic
 from sitl.aerial_survey import build_survey_databases, scenes_near
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
 from sitl.closed_loop import start_closed_loop

@@ -28,7 +28,7 @@ setpoint, for both processes, with resident memory, and what a Raspberry Pi 4 ha
 run: the baseline (an EKF predict at every IMU sample and a link that decodes every message: the
 telemetry path before issue #25), the IMU batched with the link still decoding everything (the
 first step), and now (the link decodes only what the process reads:
-:meth:`shared.link.MavLink.read_only`); the ground twice (decoding everything, now). Skipped frames
+:meth:`shared.mavlink.link.MavLink.read_only`); the ground twice (decoding everything, now). Skipped frames
 are one row, ``SKIPPED`` (never read, or SCALED_IMU while HIGHRES_IMU flows): their cost is the
 receive and the header look.
 """

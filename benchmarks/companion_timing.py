@@ -22,7 +22,7 @@ import time
 import numpy as np
 
 from companion.config import CompanionConfig
-from shared.conversion import eq16_sensitivity_table
+from shared.geometry.conversion import eq16_sensitivity_table
 from sitl.assets import WorldAssets
 from sitl.closed_loop import run_realtime, start_closed_loop
 from sitl.trajectory import simulate_truth

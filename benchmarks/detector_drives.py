@@ -121,7 +121,7 @@ def road_sign_passes(has_road: list[bool], gap: int = PASS_GAP_LABELLED) -> list
 
 def _road_hits(im, road_id: int, thr: float) -> int:
     """Road-sign labels of one image matched by a road_sign detection at ``thr`` (IoU >= 0.5)."""
-    from shared.metrics import iou_matrix
+    from shared.geometry.metrics import iou_matrix
 
     t = np.asarray(im.true_boxes).reshape(-1, 4)[np.asarray(im.true_classes) == road_id]
     keep = (np.asarray(im.pred_classes) == road_id) & (np.asarray(im.pred_scores) >= thr)

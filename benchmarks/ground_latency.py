@@ -41,8 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     from ground.app import GroundApp
     from ground.config import load_ground_config
     from ground.sources import ScenarioCamera
-    from shared.geodesy import GeodeticOrigin
-    from shared.link import SystemClock
+    from shared.geometry.geodesy import GeodeticOrigin
+    from shared.mavlink.link import SystemClock
     from sitl.closed_loop import free_udp_port
     from sitl.fake_rover import FakeRover
     from sitl.ground_loop import ScenarioTruth, UavEmulator, ensure_database

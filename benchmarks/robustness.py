@@ -3,7 +3,7 @@
 1. **Fuzzed streams** through the real processes (:mod:`sitl.fuzz`): the simulator recording and,
    when ../shared/data is there, the real ArduPilot logs, mutated (bit flips, truncation, garbage,
    shuffles, duplicates, absurd values) and replayed over UDP; crashes and non-finite outputs counted.
-2. **Spoofing** a signed link (real UDP, :class:`shared.link.MavLink`): unsigned, wrongly signed,
+2. **Spoofing** a signed link (real UDP, :class:`shared.mavlink.link.MavLink`): unsigned, wrongly signed,
    replayed and foreign-sysid messages, share rejected; genuine ones, share accepted.
 3. **Closed loop under faults** (``--closed-loop``, minutes): the demo clean vs 10 % loss + 50 ms
    jitter on both links, and scripted faults (a 5 s link cut, the ground camera unplugged for
@@ -77,8 +77,8 @@ def spoof_table(n: int) -> None:
     os.environ.setdefault("MAVLINK20", "1")
     from pymavlink.dialects.v20 import ardupilotmega as mavlink
 
-    from shared.link import MavLink
-    from shared.signing import signing_timestamp
+    from shared.mavlink.link import MavLink
+    from shared.mavlink.signing import signing_timestamp
 
     key = bytes(range(7, 39))
     port = _port()

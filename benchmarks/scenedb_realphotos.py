@@ -40,8 +40,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.accuracy import horizontal_accuracy_m
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
 from shared.scenedb.build import PhotoSpec, build_database
 from shared.scenedb.exif import read_exif_gps
 from shared.scenedb.recognise import Recogniser, RecogniserConfig

@@ -39,7 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.geodesy import GeodeticOrigin, geodetic_from_enu
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_enu
 from shared.scenedb.build import FeatureSpec, PhotoSpec, build_database
 from shared.scenedb.recognise import Recogniser, RecogniserConfig
 

@@ -18,7 +18,7 @@ Modules: :mod:`~companion.config`, :mod:`~companion.ports`, :mod:`~companion.inp
 :mod:`~companion.cli`. ``companion`` never imports ``sitl``: closed-loop runs are started from
 :mod:`sitl.closed_loop`, which hands in a simulated camera through the camera port.
 
-May import: :mod:`shared` and third-party libraries (OpenCV, pymavlink through :mod:`shared.link`,
+May import: :mod:`shared` and third-party libraries (OpenCV, pymavlink through :mod:`shared.mavlink.link`,
 mavsdk only in its optional backends); never ``ground``, ``sitl``, ``benchmarks`` or ``tests``.
 A gimbal setpoint's way through it: ``docs/ARCHITECTURE.md``.
 """

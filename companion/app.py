@@ -29,12 +29,12 @@ from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
 from companion.positions import GROUND_POSITIONS_UAV, PositionSolver, RoleSelector
 from companion.tracking_task import MarkerTargetDetector, TargetTracker, VehicleClassTargetDetector
-from shared.accuracy import horizontal_accuracy_m
-from shared.config import describe_config
-from shared.cross_fix import CrossFixNoise
-from shared.health import HealthReporter, HealthSnapshot
-from shared.link import MavLink, SystemClock
-from shared.signing import load_key
+from shared.estimation.cross_fix import CrossFixNoise
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.mavlink.link import MavLink, SystemClock
+from shared.mavlink.signing import load_key
+from shared.process.config import describe_config
+from shared.process.health import HealthReporter, HealthSnapshot
 
 log = logging.getLogger(__name__)
 
@@ -44,7 +44,7 @@ def _sender(link):
 
 
 class CompanionApp:
-    """Builds every part from ``cfg``. ``camera``: a :class:`~shared.ports.CameraPort` of
+    """Builds every part from ``cfg``. ``camera``: a :class:`~shared.process.ports.CameraPort` of
     :class:`~companion.ports.Frame` (None = open ``cfg.camera.source`` with OpenCV); links and
     detector may be injected for tests."""
 
@@ -145,7 +145,7 @@ class CompanionApp:
 
     @staticmethod
     def _aerial_noise(cfg):
-        from shared.aerial_ranging import AerialNoise
+        from shared.geometry.aerial_ranging import AerialNoise
 
         a, n = cfg.aerial, cfg.noise
         return AerialNoise(a.sigma_outline_px, a.sigma_size_rel, math.radians(a.sigma_normal_deg),

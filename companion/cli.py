@@ -18,7 +18,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.cli_common import (
+from shared.process.cli_common import (
     add_keygen_command,
     add_verbose,
     emit,
@@ -46,8 +46,8 @@ def _add_gimbal_args(p: argparse.ArgumentParser) -> None:
 
 
 def _cmd_geolocate(args: argparse.Namespace) -> int:
-    from shared.conversion import target_geodetic_from_uav
-    from shared.units import heading_rad_from_deg, rad_from_deg
+    from shared.geometry.conversion import target_geodetic_from_uav
+    from shared.geometry.units import heading_rad_from_deg, rad_from_deg
 
     lat, lon, alt = target_geodetic_from_uav(args.uav_lat_deg, args.uav_lon_deg, args.uav_alt_m,
                                              args.ground_alt_m, heading_rad_from_deg(args.gimbal_yaw_deg),
@@ -57,8 +57,8 @@ def _cmd_geolocate(args: argparse.Namespace) -> int:
 
 
 def _cmd_locate_uav(args: argparse.Namespace) -> int:
-    from shared.conversion import uav_geodetic_from_target
-    from shared.units import heading_rad_from_deg, rad_from_deg
+    from shared.geometry.conversion import uav_geodetic_from_target
+    from shared.geometry.units import heading_rad_from_deg, rad_from_deg
 
     lat, lon, alt = uav_geodetic_from_target(args.target_lat_deg, args.target_lon_deg, args.ground_alt_m,
                                              args.uav_alt_m, heading_rad_from_deg(args.gimbal_yaw_deg),
@@ -82,8 +82,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
 
 def startup_problems(cfg) -> list[str | None]:
     """What would stop the companion at start: files it names that do not exist, connection
-    strings that do not parse (:mod:`shared.preflight`)."""
-    from shared.preflight import check_connection, check_file
+    strings that do not parse (:mod:`shared.process.preflight`)."""
+    from shared.process.preflight import check_connection, check_file
 
     out = [check_connection("autopilot.connection", cfg.autopilot.connection)]
     if cfg.partner.connection:
@@ -104,8 +104,8 @@ def startup_problems(cfg) -> list[str | None]:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from companion.config import load_companion_config
-    from shared.config import describe_config
-    from shared.preflight import require
+    from shared.process.config import describe_config
+    from shared.process.preflight import require
 
     if args.config is None:
         raise ValueError("run needs --config uav.toml (see companion/uav.example.toml)")
@@ -164,16 +164,16 @@ def build_parser() -> argparse.ArgumentParser:
     _add_gimbal_args(loc)
     loc.set_defaults(func=_cmd_locate_uav)
     add_keygen_command(sub)
-    from shared.service_install import add_install_service_command
+    from shared.process.service_install import add_install_service_command
 
     add_install_service_command(sub, "scenefix-companion", "companion", "uav.toml")
     return parser
 
 
 def _exit_codes():
-    from shared.config import ConfigError
-    from shared.conversion import NoGroundIntersection
-    from shared.signing import SigningKeyError
+    from shared.geometry.conversion import NoGroundIntersection
+    from shared.mavlink.signing import SigningKeyError
+    from shared.process.config import ConfigError
 
     return ((NoGroundIntersection, 3, "no position"), (ConfigError, 2, "bad configuration"),
             (SigningKeyError, 2, "signing key"), (ConnectionError, 4, "cannot connect"))

@@ -1,6 +1,6 @@
 """The companion's typed configuration (``scenefix-companion --config uav.toml``).
 
-Loaded with :func:`shared.config.load_config`: unknown keys, wrong types and values refused by a
+Loaded with :func:`shared.process.config.load_config`: unknown keys, wrong types and values refused by a
 ``__post_init__`` stop the process at start-up with the key named. Human-facing angles are in
 degrees (``*_deg``) and converted once by the ``*_rad`` properties; everything inside is SI.
 See ``uav.example.toml`` beside this file for a commented example.
@@ -12,12 +12,12 @@ import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from shared.config import load_config, mavlink_ids, one_of, signing_key_file
-from shared.gimbal_commands import GimbalLimits
-from shared.gimbal_models import GimbalAttitudeModel
-from shared.health import FixHealthPolicy
-from shared.tracking import PiGains
-from shared.validation import require_positive
+from shared.estimation.tracking import PiGains
+from shared.geometry.validation import require_positive
+from shared.mavlink.gimbal_commands import GimbalLimits
+from shared.mavlink.gimbal_models import GimbalAttitudeModel
+from shared.process.config import load_config, mavlink_ids, one_of, signing_key_file
+from shared.process.health import FixHealthPolicy
 
 
 @dataclass(frozen=True)
@@ -215,7 +215,7 @@ class CameraConfig:
 
     @property
     def intrinsics(self):
-        from shared.camera import CameraIntrinsics
+        from shared.geometry.camera import CameraIntrinsics
 
         if self.fx_px > 0:
             fy = self.fy_px if self.fy_px > 0 else self.fx_px
@@ -264,7 +264,7 @@ class OutputConfig:
 
     @property
     def health_policy(self) -> FixHealthPolicy:
-        """The fix-type rule both processes share (:class:`shared.health.FixHealthPolicy`)."""
+        """The fix-type rule both processes share (:class:`shared.process.health.FixHealthPolicy`)."""
         return FixHealthPolicy(self.healthy_max_hacc_m, self.lost_max_hacc_m, self.healthy_max_fix_age_s,
                                self.max_fix_age_s)
 
@@ -272,7 +272,7 @@ class OutputConfig:
         if not self.max_fix_age_s >= self.healthy_max_fix_age_s:
             raise ValueError(f"max_fix_age_s ({self.max_fix_age_s}) must be >= healthy_max_fix_age_s "
                              f"({self.healthy_max_fix_age_s})")
-        self.health_policy  # noqa: B018 - validates (shared.health.FixHealthPolicy says what is wrong)
+        self.health_policy  # noqa: B018 - validates (shared.process.health.FixHealthPolicy says what is wrong)
         one_of("mode", self.mode, ("gps_input", "vision", "odometry", "none"))
         if not 5.0 <= self.rate_hz <= 50.0:
             raise ValueError(f"rate_hz must be 5..50 (ArduPilot marks slower feeds unhealthy), got {self.rate_hz}")
@@ -477,7 +477,7 @@ class CompanionConfig:
         "autopilot.signing_key_file", "partner.signing_key_file", "tracker.detector_model",
         "aerial.database", "aerial.detector_model", ("camera.source", video_file_name))
     """The keys that are paths: relative ones in the TOML file are taken from the file's folder
-    (:func:`shared.config.resolve_config_paths`), those on the command line from the current one;
+    (:func:`shared.process.config.resolve_config_paths`), those on the command line from the current one;
     ``camera.source`` only when it names a video file (not a device index, URL or pipeline)."""
 
     def __post_init__(self) -> None:

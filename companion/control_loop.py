@@ -23,10 +23,10 @@ from companion.gimbal_client import GimbalMode
 from companion.output import camera_tracking_geo_status_fields
 from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
 from companion.tracking_task import gimbal_rotation
-from shared.camera import R_GIMBAL_FROM_CAMERA
-from shared.geodesy import geodetic_from_ned
-from shared.tracking import gimbal_yaw_rad
-from shared.utc_clock import UtcClock
+from shared.estimation.tracking import gimbal_yaw_rad
+from shared.geometry.camera import R_GIMBAL_FROM_CAMERA
+from shared.geometry.geodesy import geodetic_from_ned
+from shared.process.utc_clock import UtcClock
 
 log = logging.getLogger(__name__)
 
@@ -68,7 +68,7 @@ class CompanionLoop:
     def __init__(self, cfg, clock, autopilot_link, partner_link, inputs, link_task, gimbal, tracker, detector,
                  solver, roles, feed, gimbal_model=None) -> None:
         self.cfg = cfg
-        self._health_policy = cfg.output.health_policy  # shared.health.FixHealthPolicy, built once
+        self._health_policy = cfg.output.health_policy  # shared.process.health.FixHealthPolicy, built once
         self.clock = clock
         self.ap = autopilot_link
         self.partner = partner_link
@@ -82,7 +82,7 @@ class CompanionLoop:
         self.feed = feed
         self.utc = UtcClock(clock)
         """UTC for GPS_INPUT: the host clock, or the autopilot's SYSTEM_TIME when the host's is not set
-        or is off it; unknown -> GPS_INPUT says so (:mod:`shared.utc_clock`)."""
+        or is off it; unknown -> GPS_INPUT says so (:mod:`shared.process.utc_clock`)."""
         if gimbal_model is None:
             from companion.gimbal_model_detect import GimbalModelSource
 

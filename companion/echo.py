@@ -15,7 +15,7 @@ from __future__ import annotations
 import math
 from collections import deque
 
-from shared.geodesy import GeodeticOrigin, ned_from_geodetic
+from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic
 
 __all__ = ["EchoDetector"]
 

@@ -1,8 +1,8 @@
 """CAMERA_FOV_STATUS (271): where the gimbal camera is and where the centre of its image lands on
 the ground, from telemetry alone (no camera frame is needed for the boresight).
 
-Inputs, all decoded at the boundary (:mod:`shared.mavlink_decode`): GIMBAL_DEVICE_ATTITUDE_STATUS
-(read with the configured per-gimbal attitude model, :mod:`shared.gimbal_models`), the ATTITUDE
+Inputs, all decoded at the boundary (:mod:`shared.mavlink.mavlink_decode`): GIMBAL_DEVICE_ATTITUDE_STATUS
+(read with the configured per-gimbal attitude model, :mod:`shared.mavlink.gimbal_models`), the ATTITUDE
 sample closest in autopilot boot time to the gimbal sample (a servo mount's report is a body-frame
 demand: it must be composed with the attitude of the same instant), and GLOBAL_POSITION_INT
 extrapolated with its velocity to the gimbal sample's boot time.
@@ -28,12 +28,12 @@ from collections.abc import Callable
 import numpy as np
 
 from companion.inputs import Stamped, VehicleInputs
-from shared import units
-from shared.cross_fix import height_above_target_m
-from shared.gimbal_models import GimbalAttitudeModel, R_ned_from_gimbal, boresight_ground_point
-from shared.log_once import log_once
-from shared.mavlink_decode import Rejected
-from shared.rotations import R_ned_from_body_euler, quat_from_R
+from shared.estimation.cross_fix import height_above_target_m
+from shared.geometry import units
+from shared.geometry.rotations import R_ned_from_body_euler, quat_from_R
+from shared.mavlink.gimbal_models import GimbalAttitudeModel, R_ned_from_gimbal, boresight_ground_point
+from shared.mavlink.mavlink_decode import Rejected
+from shared.process.log_once import log_once
 
 log = logging.getLogger(__name__)
 

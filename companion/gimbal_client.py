@@ -24,8 +24,8 @@ from collections.abc import Callable
 from dataclasses import replace
 from enum import Enum
 
-from shared import gimbal_commands as gc
-from shared.gimbal_commands import GimbalLimits
+from shared.mavlink import gimbal_commands as gc
+from shared.mavlink.gimbal_commands import GimbalLimits
 
 log = logging.getLogger(__name__)
 

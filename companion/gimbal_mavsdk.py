@@ -19,7 +19,7 @@ import math
 import threading
 
 from companion.gimbal_client import GimbalMode
-from shared.gimbal_commands import GimbalLimits
+from shared.mavlink.gimbal_commands import GimbalLimits
 
 log = logging.getLogger(__name__)
 

@@ -1,4 +1,4 @@
-"""``gimbal.model = "auto"``: which attitude model (:mod:`shared.gimbal_models`) the gimbal's
+"""``gimbal.model = "auto"``: which attitude model (:mod:`shared.mavlink.gimbal_models`) the gimbal's
 reports need, asked of the autopilot.
 
 - ArduPilot's mount type, parameter ``MNT1_TYPE`` (``MNT_TYPE`` before 4.3), read with
@@ -22,8 +22,8 @@ import logging
 import math
 from collections.abc import Callable
 
-from shared import gimbal_commands as gc
-from shared.gimbal_models import GimbalAttitudeModel
+from shared.mavlink import gimbal_commands as gc
+from shared.mavlink.gimbal_models import GimbalAttitudeModel
 
 log = logging.getLogger(__name__)
 

@@ -2,8 +2,8 @@
 with its arrival time on the companion's clock (freshness is data), plus counters of what was
 refused and why.
 
-Messages are decoded once, at this boundary, by :mod:`shared.mavlink_decode` (SI units, every
-field checked); a :class:`~shared.mavlink_decode.Rejected` message is counted by kind and logged
+Messages are decoded once, at this boundary, by :mod:`shared.mavlink.mavlink_decode` (SI units, every
+field checked); a :class:`~shared.mavlink.mavlink_decode.Rejected` message is counted by kind and logged
 once per kind, never reaches the math. FOLLOW_TARGET is accepted only from the configured partner
 sysid.
 """
@@ -14,8 +14,8 @@ import logging
 from collections import Counter
 from dataclasses import dataclass
 
-from shared.log_once import log_once
-from shared.mavlink_decode import DECODERS, Rejected
+from shared.mavlink.mavlink_decode import DECODERS, Rejected
+from shared.process.log_once import log_once
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ class VehicleInputs:
         return hi is not None and now_s - hi.t_rx_s < 1.0
 
     def skip_duplicate_scaled_imu(self, src_system: int, now_s: float) -> bool:
-        """For the link (:meth:`shared.link.MavLink.skip_when`), at a SCALED_IMU's arrival: True
+        """For the link (:meth:`shared.mavlink.link.MavLink.skip_when`), at a SCALED_IMU's arrival: True
         when :meth:`handle` would drop it as the same IMU as a flowing HIGHRES_IMU (counted in
         ``duplicate_imu`` here, as it would have been there), so it is not even decoded."""
         if src_system != self.autopilot_sysid or not self._scaled_imu_is_duplicate(now_s):

@@ -10,7 +10,7 @@ from __future__ import annotations
 import logging
 from collections.abc import Callable
 
-from shared import gimbal_commands as gc
+from shared.mavlink import gimbal_commands as gc
 
 log = logging.getLogger(__name__)
 

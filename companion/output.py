@@ -1,4 +1,4 @@
-"""The output stage: what goes to the UAV autopilot is :class:`shared.autopilot_feed.AutopilotFeed`
+"""The output stage: what goes to the UAV autopilot is :class:`shared.mavlink.autopilot_feed.AutopilotFeed`
 (the same feed and conformance rules as the ground process, re-exported here), and
 CAMERA_TRACKING_GEO_STATUS for the ground unit. Every field set is checked finite before it is
 handed to the link: no NaN is ever sent."""
@@ -9,10 +9,10 @@ import math
 
 import numpy as np
 
-from shared import units
-from shared.accuracy import horizontal_accuracy_m
-from shared.autopilot_feed import AutopilotFeed, all_finite
-from shared.mavlink_decode import CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, CAMERA_TRACKING_STATUS_FLAGS_COASTING
+from shared.geometry import units
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.mavlink.autopilot_feed import AutopilotFeed, all_finite
+from shared.mavlink.mavlink_decode import CAMERA_TRACKING_STATUS_FLAGS_ACTIVE, CAMERA_TRACKING_STATUS_FLAGS_COASTING
 
 __all__ = ["AutopilotFeed", "all_finite", "camera_tracking_geo_status_fields"]
 

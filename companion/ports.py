@@ -1,11 +1,11 @@
 """The companion's ports: the small interfaces its tasks talk through, so that a real camera, a
 simulated one (``sitl``) or a test fake plug in without the tasks knowing which.
 
-- the camera: :class:`shared.ports.CameraPort` of :class:`Frame` (``read(timeout_s) -> Frame | None``,
+- the camera: :class:`shared.process.ports.CameraPort` of :class:`Frame` (``read(timeout_s) -> Frame | None``,
   the one definition both processes share); frames carry their capture time on the companion's
   clock (freshness is data).
 - :class:`TargetDetector`: ``detect(image) -> list[(u_px, v_px)]``.
-- :class:`MessageLink`: what :class:`shared.link.MavLink` offers (send, poll, heartbeat).
+- :class:`MessageLink`: what :class:`shared.mavlink.link.MavLink` offers (send, poll, heartbeat).
 """
 
 from __future__ import annotations

@@ -5,13 +5,13 @@ between looks, and the UAV's INS EKF.
   ``ground_positions_uav`` (the ground unit's scene fix, received as FOLLOW_TARGET, positions the
   UAV). Switches only after the condition held for the configured time; every switch is logged
   with its reason.
-- :class:`shared.relative_filter.RelativeFilter` (Eq. 17-18, gated looks): r = p_target - p_UAV
+- :class:`shared.estimation.relative_filter.RelativeFilter` (Eq. 17-18, gated looks): r = p_target - p_UAV
   (NED, m) and its rate, predicted between looks with the relative acceleration (the ground unit's
   FOLLOW_TARGET acceleration minus the UAV IMU's, both in NED) and corrected by each Eq. 16 look.
-- :class:`PositionSolver`: Eq. 16 fixes through :mod:`shared.cross_fix` (height from one stated
-  datum, freshness checked, horizon refused), the UAV's :class:`~shared.ins_ekf.PlanarInsEkf`
+- :class:`PositionSolver`: Eq. 16 fixes through :mod:`shared.estimation.cross_fix` (height from one stated
+  datum, freshness checked, horizon refused), the UAV's :class:`~shared.estimation.ins_ekf.PlanarInsEkf`
   (IMU prediction, fixes as updates) and the estimates the output stage sends; and the aerial-sign
-  fixes (Eq. 10 range of recognised signs, :mod:`shared.aerial_ranging`, source ``aerial_signs``):
+  fixes (Eq. 10 range of recognised signs, :mod:`shared.geometry.aerial_ranging`, source ``aerial_signs``):
   :meth:`PositionSolver.on_aerial`.
 
 Pure computation on decoded samples; time is the companion clock (s).
@@ -26,12 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.accuracy import horizontal_accuracy_m
-from shared.aerial_ranging import AerialNoise, NoAerialSolution, aerial_range_m_from_outline, uav_camera_from_sign
-from shared.autopilot_feed import ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW, PositionEstimate
-from shared.camera import yaw_pitch_from_ned
-from shared.conversion import NoGroundIntersection, accel_ned_from_imu
-from shared.cross_fix import (
+from shared.estimation.cross_fix import (
     CrossFixNoise,
     StaleInput,
     height_above_target_m,
@@ -39,13 +34,23 @@ from shared.cross_fix import (
     target_from_uav,
     uav_from_target,
 )
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_from_geodetic
-from shared.health import FixHealthPolicy
-from shared.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
-from shared.log_once import log_once
-from shared.motion_models import carry_position
-from shared.relative_filter import RelativeFilter
-from shared.rotations import R_ned_from_body_euler
+from shared.estimation.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
+from shared.estimation.relative_filter import RelativeFilter
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.aerial_ranging import (
+    AerialNoise,
+    NoAerialSolution,
+    aerial_range_m_from_outline,
+    uav_camera_from_sign,
+)
+from shared.geometry.camera import yaw_pitch_from_ned
+from shared.geometry.conversion import NoGroundIntersection, accel_ned_from_imu
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_enu, ned_from_geodetic
+from shared.geometry.motion_models import carry_position
+from shared.geometry.rotations import R_ned_from_body_euler
+from shared.mavlink.autopilot_feed import ECHO_ALT, ECHO_VEL_DOWN, ECHO_YAW, PositionEstimate
+from shared.process.health import FixHealthPolicy
+from shared.process.log_once import log_once
 
 log = logging.getLogger(__name__)
 
@@ -64,15 +69,15 @@ detection; the partner's reported position apart), the default of ``noise.look_c
 Measured on the real ArduCopter 4.7 SITL flight (:func:`sitl.ardupilot_copter.look_errors` above 6 m,
 5 looks/s, servo gimbal, from 40 m and 30 m, 18 runs; median [quartiles] per axis): autocorrelation 0.9
 [0.84-0.94] at 0.5 s, 0.64-0.73 [0.48-0.77] at 2 s, 0.1 [-0.15-0.33] at 5 s; averaging time
-(:class:`shared.ins_ekf.CorrelatedStream`'s tau) 3.6-4.0 s [2.4-4.1] over 5 s blocks, 5.5-5.7 s
+(:class:`shared.estimation.ins_ekf.CorrelatedStream`'s tau) 3.6-4.0 s [2.4-4.1] over 5 s blocks, 5.5-5.7 s
 [3.0-6.9] over 10 s (one run 0.5-0.9 s). The 25 looks of those 5 s share one error: what the UAV EKF
 makes of them is never better than one of them (:func:`shared_look_floor_cov_ne_m2`)."""
 
 
 def eq16_look_own_cov_ne_m2(look_cov_ne_m2, sigma_partner_m: float) -> np.ndarray:
     """The look's own part of an Eq. 16 UAV fix's NE covariance (m^2): the pitch, yaw and height
-    sensitivities of :func:`shared.conversion.eq16_position_error_m`, i.e. the fix's covariance
-    (:func:`shared.cross_fix.uav_from_target`) minus the partner's reported position,
+    sensitivities of :func:`shared.geometry.conversion.eq16_position_error_m`, i.e. the fix's covariance
+    (:func:`shared.estimation.cross_fix.uav_from_target`) minus the partner's reported position,
     ``sigma_partner_m``^2 I, which it adds."""
     return np.asarray(look_cov_ne_m2, float) - np.eye(2) * sigma_partner_m ** 2
 
@@ -83,7 +88,7 @@ def shared_look_floor_cov_ne_m2(own_covs_ne_m2) -> np.ndarray:
     this). The UAV EKF fuses each look at its own weight (the shared error cancels between looks, which
     is what its velocity is learned from), and fused so 5 looks/s of one error would shrink its
     covariance 25-fold in 5 s; measured on ArduCopter SITL, multiplying each look's covariance by the
-    number of looks per averaging time instead (:class:`shared.ins_ekf.CorrelatedStream`) left the EKF
+    number of looks per averaging time instead (:class:`shared.estimation.ins_ekf.CorrelatedStream`) left the EKF
     coasting on the autopilot's IMU: our error 0.41 -> 0.89 m median, the autopilot's p95 1.40 -> 4.22 m."""
     covs = np.asarray(own_covs_ne_m2, float).reshape(-1, 2, 2)
     return covs.mean(axis=0)
@@ -125,7 +130,7 @@ class RoleSelector:
 
 @dataclass(frozen=True)
 class AerialFixRecord:
-    """One aerial-sign fix (:class:`shared.aerial_ranging.AerialFix`) at frame time ``t_s``, the
+    """One aerial-sign fix (:class:`shared.geometry.aerial_ranging.AerialFix`) at frame time ``t_s``, the
     sign's id, whether it was fused, and why not (a gate's name) when not."""
 
     t_s: float
@@ -375,7 +380,7 @@ class PositionSolver:
     """The autopilot's yaw (compass / GSF) is wrong by the same few degrees for minutes: fused every
     0.2 s as white it shrank the EKF's heading sigma to a tenth of a degree around that error. Each
     one is fused as worth one independent look per correlation time
-    (:class:`shared.ins_ekf.CorrelatedStream`): the heading is as good as the autopilot's, not
+    (:class:`shared.estimation.ins_ekf.CorrelatedStream`): the heading is as good as the autopilot's, not
     better (issue #20)."""
 
     def _autopilot_heading(self, yaw_rad: float, now_s: float) -> None:
@@ -701,7 +706,7 @@ class PositionSolver:
 
     def uav_estimate(self, now_s: float, t_unix_s: float, health_policy) -> PositionEstimate | None:
         """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix;
-        ``health_policy``: :class:`shared.health.FixHealthPolicy` (or the LOST age in s)."""
+        ``health_policy``: :class:`shared.process.health.FixHealthPolicy` (or the LOST age in s)."""
         self.flush_imu()
         if not self.ekf.initialised or self.last_uav_fix_t_s is None or self.origin is None:
             return None
@@ -731,7 +736,7 @@ class PositionSolver:
             health_policy = FixHealthPolicy(2.5, 10.0, min(1.0, float(health_policy)), float(health_policy))
         health = health_policy.classify(hacc, age)
         att = self.inputs.get("ATTITUDE")
-        # What is the autopilot's own and goes back marked so (shared.autopilot_feed.gps_input_fields):
+        # What is the autopilot's own and goes back marked so (shared.mavlink.autopilot_feed.gps_input_fields):
         # the altitude and vertical speed (GLOBAL_POSITION_INT) and the yaw (the EKF's heading follows
         # ATTITUDE.yaw). A velocity whose sigma is still the start's prior is no evidence: unknown.
         echoed = {ECHO_YAW} | ({ECHO_ALT, ECHO_VEL_DOWN} if alt is not None else set())

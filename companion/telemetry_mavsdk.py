@@ -3,7 +3,7 @@ package's Telemetry plugin (attitude, body rates, position, velocity, IMU, range
 and the Gimbal plugin's attitude, behind the same port as the pymavlink link: :meth:`poll` returns
 message-like objects named and scaled like the MAVLink messages they stand for (ATTITUDE,
 GLOBAL_POSITION_INT, HIGHRES_IMU, DISTANCE_SENSOR, GPS_RAW_INT, GIMBAL_DEVICE_ATTITUDE_STATUS), so
-they cross the same boundary checks (:mod:`shared.mavlink_decode`) and the control loop is unchanged.
+they cross the same boundary checks (:mod:`shared.mavlink.mavlink_decode`) and the control loop is unchanged.
 
 MAVSDK calls its callbacks from its own thread; they only enqueue (bounded, the oldest dropped
 and counted when the loop falls behind), the control loop drains on its own thread. The Gimbal

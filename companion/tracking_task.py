@@ -7,7 +7,7 @@
 - :func:`gimbal_rotation`: GIMBAL_DEVICE_ATTITUDE_STATUS + ATTITUDE -> ``R_ned_from_gimbal`` with
   the configured attitude model (flags honoured: vehicle-frame yaw + vehicle yaw).
 - :func:`gimbal_axis_errors`: yaw/pitch joint errors towards a direction, regular near nadir,
-  on either Euler branch and through the keyhole behind nadir (in :mod:`shared.tracking`).
+  on either Euler branch and through the keyhole behind nadir (in :mod:`shared.estimation.tracking`).
 - :class:`TargetTracker`: constant-velocity pixel track between detections (lost after
   ``lost_after_s``), the earth-frame line of sight of each detection (Eq. 13-15), its angular
   velocity for feed-forward, a PI rate controller whose gain is bounded by the measured loop
@@ -23,9 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from companion.marker import MarkerDetector
-from shared.camera import CameraIntrinsics, yaw_pitch_from_ned
-from shared.gimbal_models import R_ned_from_gimbal
-from shared.tracking import (
+from shared.estimation.tracking import (
     LosVectorRate,
     PiGains,
     PiRateController,
@@ -37,6 +35,8 @@ from shared.tracking import (
     max_stable_kp,
     search_pattern,
 )
+from shared.geometry.camera import CameraIntrinsics, yaw_pitch_from_ned
+from shared.mavlink.gimbal_models import R_ned_from_gimbal
 
 log = logging.getLogger(__name__)
 

@@ -13,7 +13,7 @@ Two ways to run the same wiring:
 
 Links: the UAV link accepts only ``partner.uav_sysid`` and, with ``partner.signing_key_file``, only
 messages signed with that key (unsigned, wrongly signed and replayed ones are dropped and counted);
-``autopilot.signing_key_file`` signs towards the autopilot. Health (:mod:`shared.health`): a status
+``autopilot.signing_key_file`` signs towards the autopilot. Health (:mod:`shared.process.health`): a status
 line at 1 Hz in the log and SF_* NAMED_VALUE_FLOATs to the autopilot, a STATUSTEXT when the fix
 source changes (own_fix / other_vehicle / coasting / none), with the reason when degraded.
 """
@@ -35,15 +35,15 @@ from ground.output import SafeSender
 from ground.partner import decode_camera_tracking_geo_status, follow_target_fields, should_send_follow_target
 from ground.scene_fix import SceneFixer, load_reference_poses
 from ground.sources import ReconnectingCamera, open_camera_factory
-from shared.accuracy import horizontal_accuracy_m
-from shared.autopilot_feed import AutopilotFeed, FixHealth
-from shared.config import describe_config
-from shared.health import HealthReporter, HealthSnapshot
-from shared.link import MavLink, SystemClock
-from shared.log_once import log_once
-from shared.mavlink_decode import Rejected, decode_system_time
-from shared.signing import load_key
-from shared.utc_clock import UtcClock
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.mavlink.autopilot_feed import AutopilotFeed, FixHealth
+from shared.mavlink.link import MavLink, SystemClock
+from shared.mavlink.mavlink_decode import Rejected, decode_system_time
+from shared.mavlink.signing import load_key
+from shared.process.config import describe_config
+from shared.process.health import HealthReporter, HealthSnapshot
+from shared.process.log_once import log_once
+from shared.process.utc_clock import UtcClock
 
 log = logging.getLogger(__name__)
 
@@ -55,7 +55,7 @@ MAV_CMD_SET_MESSAGE_INTERVAL = 511
 MSG_ID_SYSTEM_TIME = 2
 AUTOPILOT_READS = frozenset({"HEARTBEAT", "SYSTEM_TIME"})
 """What :meth:`GroundApp._poll_links` reads from the autopilot link; the link skips the rest
-before decoding (:meth:`shared.link.MavLink.read_only`)."""
+before decoding (:meth:`shared.mavlink.link.MavLink.read_only`)."""
 
 
 def _build_recogniser(scene_cfg):
@@ -123,7 +123,7 @@ class GroundApp:
         self.odometer = DepthOdometer(cfg.ekf.max_speed_mps) if cfg.ekf.depth_odometry and c.source != "frames" \
             else None
         # UTC for GPS_INPUT: the host clock, or the rover autopilot's SYSTEM_TIME when the host's is
-        # not set or is off it (shared.utc_clock); unknown -> GPS_INPUT says so (time_week 0)
+        # not set or is off it (shared.process.utc_clock); unknown -> GPS_INPUT says so (time_week 0)
         self.unix = UtcClock(self.clock)
         self.ap_send = SafeSender(self.autopilot_link, "autopilot")
         self.partner_send = SafeSender(self.partner_link, "partner") if self.partner_link is not None else None

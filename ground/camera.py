@@ -1,5 +1,5 @@
 """The ground unit's camera frames and the adapters of its camera port
-(:class:`shared.ports.CameraPort` of :class:`Frame`): a live Intel RealSense D435i, a RealSense
+(:class:`shared.process.ports.CameraPort` of :class:`Frame`): a live Intel RealSense D435i, a RealSense
 ``.bag`` recording, and frames handed over by a simulator scenario.
 
 pyrealsense2 is optional (``pip install scenefix[realsense]``, plus Debian's ``libusb-1.0-0``) and
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.camera import CameraIntrinsics
+from shared.geometry.camera import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 

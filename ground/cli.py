@@ -23,8 +23,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared import cli_common
-from shared.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
+from shared.process import cli_common
+from shared.process.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
 
 # numpy, the geometry and the pipeline are imported by the commands, not here: --help stays fast
 
@@ -41,9 +41,9 @@ def _latlon(text: str) -> tuple[float, float]:
 
 
 def _cmd_fix(args: argparse.Namespace) -> int:
-    from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
-    from shared.scene_geometry import camera_position_from_landmark
-    from shared.units import heading_rad_from_deg
+    from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+    from shared.geometry.scene_geometry import camera_position_from_landmark
+    from shared.geometry.units import heading_rad_from_deg
 
     origin = GeodeticOrigin(args.landmark_lat_deg, args.landmark_lon_deg, 0.0)
     landmark_en = enu_from_geodetic(args.landmark_lat_deg, args.landmark_lon_deg, 0.0, origin)[:2]
@@ -55,7 +55,7 @@ def _cmd_fix(args: argparse.Namespace) -> int:
 
 
 def _cmd_centroid(args: argparse.Namespace) -> int:
-    from shared.scene_geometry import centroid_geodetic
+    from shared.geometry.scene_geometry import centroid_geodetic
 
     lats = [p[0] for p in args.feature]
     lons = [p[1] for p in args.feature]
@@ -122,9 +122,9 @@ def _frames_overrides(args: argparse.Namespace) -> list[str]:
 
 def startup_problems(cfg, dry: bool = False) -> list[str | None]:
     """What would stop the ground unit at start: files and folders it names that do not exist,
-    connection strings that do not parse (:mod:`shared.preflight`). ``dry`` (``--frames``): no
+    connection strings that do not parse (:mod:`shared.process.preflight`). ``dry`` (``--frames``): no
     links are opened."""
-    from shared.preflight import check_connection, check_file
+    from shared.process.preflight import check_connection, check_file
 
     c, s = cfg.camera, cfg.scene
     out = [check_file("scene.database", s.database, label="scene database"),
@@ -146,8 +146,8 @@ def startup_problems(cfg, dry: bool = False) -> list[str | None]:
 
 def _cmd_run(args: argparse.Namespace) -> int:
     from ground.config import load_ground_config
-    from shared.config import describe_config
-    from shared.preflight import require
+    from shared.process.config import describe_config
+    from shared.process.preflight import require
 
     if (args.db or args.timestamps) and not args.frames:
         raise ValueError("--db and --timestamps go with --frames DIR")
@@ -224,7 +224,7 @@ def build_parser() -> argparse.ArgumentParser:
     cen.add_argument("--json", action="store_true", help="print one JSON object instead of text")
     cen.set_defaults(func=_cmd_centroid)
     add_keygen_command(sub)
-    from shared.service_install import add_install_service_command
+    from shared.process.service_install import add_install_service_command
 
     add_install_service_command(sub, "scenefix-ground", "ground", "ground.toml")
     return parser
@@ -232,9 +232,9 @@ def build_parser() -> argparse.ArgumentParser:
 
 def _exit_codes():
     from ground.camera import CameraUnavailable
-    from shared.config import ConfigError
+    from shared.mavlink.signing import SigningKeyError
+    from shared.process.config import ConfigError
     from shared.scenedb.errors import SceneDatabaseError
-    from shared.signing import SigningKeyError
 
     return ((ConfigError, 2, "bad configuration"), (SigningKeyError, 2, "signing key"),
             (SceneDatabaseError, 2, "scene database"), (ConnectionError, 4, "cannot connect"),

@@ -1,6 +1,6 @@
 """The ground unit's typed configuration (``scenefix-ground --config ground.toml``).
 
-Loaded with :func:`shared.config.load_config`: unknown keys, wrong types and values refused by a
+Loaded with :func:`shared.process.config.load_config`: unknown keys, wrong types and values refused by a
 ``__post_init__`` stop the process at start-up with the key named. Human-facing angles are in
 degrees (``*_deg``) and converted once by ``*_rad`` properties; everything inside is SI.
 ``ground.example.toml`` beside this file is a commented example.
@@ -12,9 +12,9 @@ import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
-from shared.config import load_config, mavlink_ids, one_of, signing_key_file
-from shared.health import FixHealthPolicy
-from shared.validation import require_positive
+from shared.geometry.validation import require_positive
+from shared.process.config import load_config, mavlink_ids, one_of, signing_key_file
+from shared.process.health import FixHealthPolicy
 
 
 @dataclass(frozen=True)
@@ -179,7 +179,7 @@ frames: up to 30 deg its speeds are as good as at 0; at 45-150 deg most are wron
 
 @dataclass(frozen=True)
 class EkfConfig:
-    """The INS EKF (:mod:`shared.ground_ins`): IMU noise densities, the Mahalanobis gate, the
+    """The INS EKF (:mod:`shared.estimation.ground_ins`): IMU noise densities, the Mahalanobis gate, the
     no-side-slip constraint, and when the output is trusted. ``healthy_max_hacc_m``: above this
     horizontal accuracy (DRMS, m) fix_type drops to 2; ``lost_max_hacc_m``: above it, to 1 (no fix;
     ArduPilot ignores it). ``max_fix_age_s``: no scene or UAV fix for this long -> degraded (10 s: on
@@ -208,7 +208,7 @@ class EkfConfig:
     odometry_correlation_s: float = 1.5
     """How long the depth odometer's speed errors stay correlated (s): each speed is fused with its
     variance times (this / the time since the previous speed), one independent speed's information
-    per correlation time (:class:`shared.ins_ekf.CorrelatedStream`). Measured against the truth on
+    per correlation time (:class:`shared.estimation.ins_ekf.CorrelatedStream`). Measured against the truth on
     the street scenario's rendered frames (seed 0, 120 s): accepted speeds err 0.15 m/s rms,
     autocorrelation 0.55 at 0.2 s, 0.36 at 1 s, 0.18 at 2 s; their 5 s means spread 0.082 m/s
     where white errors would give 0.030 (a variance 7.6x larger: about 1.5 s at 5 Hz). Fused as white
@@ -241,11 +241,11 @@ class EkfConfig:
             raise ValueError("odometry_correlation_s must be 0..60 s (0 = white errors)")
         if not 0.5 < self.gate_probability < 1.0:
             raise ValueError("gate_probability must be in (0.5, 1)")
-        self.health_policy  # noqa: B018 - validates (shared.health.FixHealthPolicy says what is wrong)
+        self.health_policy  # noqa: B018 - validates (shared.process.health.FixHealthPolicy says what is wrong)
 
     @property
     def health_policy(self) -> FixHealthPolicy:
-        """The fix-type rule both processes share (:class:`shared.health.FixHealthPolicy`): a measured
+        """The fix-type rule both processes share (:class:`shared.process.health.FixHealthPolicy`): a measured
         fix within ``max_fix_age_s`` for HEALTHY; DEGRADED whatever the age up to ``lost_max_hacc_m``
         (the IMU-propagated covariance says how far it may have gone)."""
         return FixHealthPolicy(self.healthy_max_hacc_m, self.lost_max_hacc_m, self.max_fix_age_s)
@@ -339,7 +339,7 @@ class PartnerConfig:
     uav_fix_min_sigma_m: float = 0.5
     uav_fix_max_sigma_m: float = 10.0
     uav_fix_correlation_s: float = 5.0
-    """Averaging time of the UAV's cross-fix errors (s; :class:`shared.ins_ekf.CorrelatedStream`): each
+    """Averaging time of the UAV's cross-fix errors (s; :class:`shared.estimation.ins_ekf.CorrelatedStream`): each
     fix is fused with its covariance times (this / the time since the previous one): the look and
     gimbal errors of consecutive looks, smoothed by the UAV's relative filter. What lives longer (the
     UAV's own position error: on the street scenario the fixes' errors correlate 0.94 at 5 s, 0.75 at
@@ -381,7 +381,7 @@ class GroundConfig:
         "scene.database", "scene.detector_model", "scene.reference_poses",
         "autopilot.signing_key_file", "partner.signing_key_file")
     """The keys that are paths: relative ones in the TOML file are taken from the file's folder
-    (:func:`shared.config.resolve_config_paths`), those on the command line from the current one."""
+    (:func:`shared.process.config.resolve_config_paths`), those on the command line from the current one."""
 
     def __post_init__(self) -> None:
         if self.partner.connection and self.partner.connection == self.autopilot.connection:

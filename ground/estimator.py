@@ -1,4 +1,4 @@
-"""The ground unit's state estimate: the INS EKF (:class:`shared.ground_ins.GroundInsEkf`, the
+"""The ground unit's state estimate: the INS EKF (:class:`shared.estimation.ground_ins.GroundInsEkf`, the
 paper's Fig. 13) driven by the D435i's IMU, corrected by scene fixes and by the UAV's cross fixes,
 and the honest estimate the outputs send.
 
@@ -67,13 +67,13 @@ import numpy as np
 
 from ground.evidence import REF_HEADING_REPEAT_S, STILL_SPEED_MPS, PhotoHeadingMemory, StillWindow, fix_key
 from ground.imu_chain import CameraClock, ImuChain
-from shared.accuracy import horizontal_accuracy_m
-from shared.autopilot_feed import PositionEstimate
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
-from shared.ground_ins import GroundInsEkf
-from shared.ins_ekf import CorrelatedStream, InsNoise
-from shared.log_once import log_once
-from shared.motion_models import carry_position
+from shared.estimation.ground_ins import GroundInsEkf
+from shared.estimation.ins_ekf import CorrelatedStream, InsNoise
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.geometry.motion_models import carry_position
+from shared.mavlink.autopilot_feed import PositionEstimate
+from shared.process.log_once import log_once
 
 __all__ = ["REF_HEADING_REPEAT_S", "STILL_SPEED_MPS", "CameraClock", "GroundEstimator", "UavFix"]
 
@@ -392,7 +392,7 @@ class GroundEstimator:
 
     def _position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None, key=None, landmark=None) -> bool:
         """``landmark``: (L, m, cov) of an Eq. 8 fix made with the EKF's heading, fused as a landmark
-        measurement (:meth:`shared.ins_ekf.PlanarInsEkf.update_landmark`) instead of ``pos_ne``."""
+        measurement (:meth:`shared.estimation.ins_ekf.PlanarInsEkf.update_landmark`) instead of ``pos_ne``."""
         if self.ekf.initialised and not self.has_imu:
             self.ekf.inflate_position(self._walk_sigma_m(now_s))
             self._walk_t_s = now_s
@@ -664,7 +664,7 @@ class GroundEstimator:
         p = self.cfg.partner
         if fix.coasting:
             # our own acceleration integrated by the UAV since its last look: our information coming
-            # back, not a measurement (it would refresh the fix age: shared.health.FixHealthPolicy)
+            # back, not a measurement (it would refresh the fix age: shared.process.health.FixHealthPolicy)
             self.counts["uav_coasting_skipped"] += 1
             return False
         origin = self.ensure_origin(fix.lat_deg, fix.lon_deg)

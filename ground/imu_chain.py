@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.ins_ekf import level_specific_force
+from shared.estimation.ins_ekf import level_specific_force
 
 log = logging.getLogger(__name__)
 

@@ -1,5 +1,5 @@
 """The depth-camera odometer stage: forward speed between consecutive frames from their grey images,
-the previous depth and the gyro's rotation in between (:mod:`shared.depth_odometry`), for the EKF's
+the previous depth and the gyro's rotation in between (:mod:`shared.estimation.depth_odometry`), for the EKF's
 forward-speed update. Keeps only the previous frame."""
 
 from __future__ import annotations
@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 
 from ground.camera import Frame
-from shared.depth_odometry import forward_motion_photometric, rotation_from_gyro_frd
+from shared.estimation.depth_odometry import forward_motion_photometric, rotation_from_gyro_frd
 
 
 class DepthOdometer:

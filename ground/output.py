@@ -1,6 +1,6 @@
 """To the rover autopilot: GPS_INPUT (ArduPilot GPS1_TYPE = 14), or SET_GPS_GLOBAL_ORIGIN then
 VISION_POSITION_ESTIMATE / ODOMETRY (frame 20 / child 12), through the feed both processes share
-(:class:`shared.autopilot_feed.AutopilotFeed`, the conformance rules), sent with :class:`SafeSender`.
+(:class:`shared.mavlink.autopilot_feed.AutopilotFeed`, the conformance rules), sent with :class:`SafeSender`.
 
 Every field set is checked finite before it reaches the link (no NaN is ever sent); a send that
 fails (link down, serial unplugged) is counted and logged once per outage, never raised: the
@@ -13,7 +13,7 @@ from __future__ import annotations
 import logging
 from collections import Counter
 
-from shared.autopilot_feed import all_finite
+from shared.mavlink.autopilot_feed import all_finite
 
 log = logging.getLogger(__name__)
 

@@ -14,9 +14,10 @@ import math
 import numpy as np
 
 from ground.estimator import UavFix
-from shared import units
-from shared.autopilot_feed import FixHealth, PositionEstimate
-from shared.mavlink_decode import (
+from shared.geometry import units
+from shared.geometry.rotations import quat_from_euler
+from shared.mavlink.autopilot_feed import FixHealth, PositionEstimate
+from shared.mavlink.mavlink_decode import (
     CAMERA_TRACKING_STATUS_FLAGS_ACTIVE,
     CAMERA_TRACKING_STATUS_FLAGS_COASTING,
     CAMERA_TRACKING_STATUS_FLAGS_ERROR,
@@ -26,7 +27,6 @@ from shared.mavlink_decode import (
     FOLLOW_VEL,
     Rejected,
 )
-from shared.rotations import quat_from_euler
 
 
 def follow_target_fields(est: PositionEstimate, accel_ned_mps2, rates_frd_rad_s, t_boot_s: float,

@@ -31,9 +31,9 @@ import numpy as np
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from ground.sources import open_folder_camera
-from shared.accuracy import horizontal_accuracy_m
-from shared.geodesy import geodetic_from_ned
-from shared.link import MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE, MAV_TYPE_ONBOARD_CONTROLLER, SimClock
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.geodesy import geodetic_from_ned
+from shared.mavlink.link import MAV_AUTOPILOT_INVALID, MAV_STATE_ACTIVE, MAV_TYPE_ONBOARD_CONTROLLER, SimClock
 
 log = logging.getLogger(__name__)
 

@@ -6,11 +6,11 @@ estimate) -> range each matched feature in the depth image (Eq. 6-7: median of t
 pixels in a small window at the centre of the feature's box in the frame; features of other
 scenes are never in the match) -> camera position (Eq. 8, exact form, with the EKF's heading; or
 the 2-sign resection, which also gives the heading) with a covariance from the depth noise, the
-heading error and the match (:mod:`shared.scene_fix_geometry`).
+heading error and the match (:mod:`shared.geometry.scene_fix_geometry`).
 
 The heading (the D435i has no magnetometer) comes from the matched reference photo's heading
 plus the rotation between the two views recovered from the homography (decomposed, so that the
-baseline does not leak into it; :func:`shared.scene_fix_geometry.heading_from_reference`) when the
+baseline does not leak into it; :func:`shared.geometry.scene_fix_geometry.heading_from_reference`) when the
 survey's photo poses are configured, or from a 2-sign resection; it starts the EKF and corrects
 its heading at every fix.
 
@@ -35,9 +35,9 @@ from pathlib import Path
 import numpy as np
 
 from ground.camera import Frame
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic
-from shared.ranging import RangedFeature, locate_camera, range_features, size_range_feature
-from shared.scene_fix_geometry import (
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.geometry.ranging import RangedFeature, locate_camera, range_features, size_range_feature
+from shared.geometry.scene_fix_geometry import (
     eq8_fix_covariance_ne,
     heading_from_reference,
     mean_eq8_position_en,
@@ -80,7 +80,7 @@ class SceneFix:
     landmark: tuple | None = None
     """For an Eq. 8 fix computed with the EKF's own heading: (mean landmark NE m, mean camera
     offset (forward, right) m, NE covariance without the heading's share m^2), fused by
-    :meth:`shared.ins_ekf.PlanarInsEkf.update_landmark` (position and heading) instead of as an
+    :meth:`shared.estimation.ins_ekf.PlanarInsEkf.update_landmark` (position and heading) instead of as an
     independent position whose covariance counts the filter's heading error again."""
 
 
@@ -212,7 +212,7 @@ class SceneFixer:
 
     def _size_ranged(self, res, frame: Frame, origin) -> list:
         """(RangedFeature, sigma_z) of the matched photo's signs ranged by their size (Eq. 10,
-        :func:`shared.ranging.size_range_feature`): those with a size and a coordinate in the
+        :func:`shared.geometry.ranging.size_range_feature`): those with a size and a coordinate in the
         database and their own homography in this frame."""
         db = getattr(self.recogniser, "db", None)
         if db is None or not res.candidates:

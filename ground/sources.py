@@ -28,7 +28,7 @@ import cv2
 import numpy as np
 
 from ground.camera import CameraUnavailable, FinalCameraError, Frame, ImuSample
-from shared.camera import CameraIntrinsics
+from shared.geometry.camera import CameraIntrinsics
 
 log = logging.getLogger(__name__)
 

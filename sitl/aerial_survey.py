@@ -26,8 +26,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
-from shared.geodesy import geodetic_from_enu, ned_from_enu
+from shared.geometry.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
+from shared.geometry.geodesy import geodetic_from_enu, ned_from_enu
 from shared.scenedb.build import build_from_manifest
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
 from sitl.progress import track

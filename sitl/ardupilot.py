@@ -55,8 +55,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from shared.link import MavLink  # noqa: E402
-from shared.units import GRAVITY_MPS2  # noqa: E402
+from shared.geometry.units import GRAVITY_MPS2  # noqa: E402
+from shared.mavlink.link import MavLink  # noqa: E402
 
 log = logging.getLogger(__name__)
 
@@ -486,7 +486,7 @@ COPTER_SYSID = 1
 def probe_gps_input_fields(phase: FeedPhase, t_s: float, home=PROBE_HOME) -> dict:
     """The GPS_INPUT of ``phase`` at physics time ``t_s``: the vehicle standing at ``home``, still
     (velocity 0 m/s with 0.3 m/s accuracy), UTC = the scenario epoch + ``t_s`` (so week > 0)."""
-    from shared.autopilot_feed import gps_time_fields
+    from shared.mavlink.autopilot_feed import gps_time_fields
     from sitl.telemetry import EPOCH_UNIX_US
 
     return {**gps_time_fields(EPOCH_UNIX_US * 1e-6 + t_s, int(round(t_s * 1e6))), "gps_id": phase.gps_id,
@@ -603,8 +603,8 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
     from ground.app import GroundApp
     from ground.config import load_ground_config
     from ground.sources import ScenarioCamera
-    from shared.geodesy import GeodeticOrigin
-    from shared.link import SimClock
+    from shared.geometry.geodesy import GeodeticOrigin
+    from shared.mavlink.link import SimClock
     from sitl.closed_loop import free_udp_port
     from sitl.evaluate import RUN_VERSION, evaluate_run
     from sitl.ground_loop import ScenarioTruth, UavEmulator, ensure_database
@@ -750,7 +750,7 @@ def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground") -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from shared.geodesy import ned_from_geodetic
+    from shared.geometry.geodesy import ned_from_geodetic
     from sitl.evaluate import FIRMWARE_TYPES, load_run, read_tlog, read_truth
 
     run_dir = Path(run_dir)

@@ -21,13 +21,13 @@ and GPS1 has none until the companion positions the UAV; arming still needs the 
 
 The clock: SITL runs on its own (``SIM_SPEEDUP``: fast while nothing needs the camera, at most
 ``vision_speedup`` from the take-off, lowered by :class:`Pacer` while the harness lags), the companion
-and the ground unit on a :class:`~shared.link.SimClock` set to the firmware's boot time as the monitor
+and the ground unit on a :class:`~shared.mavlink.link.SimClock` set to the firmware's boot time as the monitor
 reads it (ATTITUDE at 50 Hz), so the companion's ages and rates are on the firmware's clock whatever
 the machine's load; what load can still change is how many frames and control ticks the companion
 gets per simulated second (``summary.frames_per_s``, ``worst_loop_step_s``). The companion's vision
 runs in its own thread, as in the real process (:meth:`companion.app.CompanionApp.run`). SITL starts
 with ``--start-time`` at the run's epoch, so its RTC (SYSTEM_TIME, its simulated GPS time) is the
-companion's clock too: the companion keeps its own time (:mod:`shared.utc_clock`) and the GPS_INPUT
+companion's clock too: the companion keeps its own time (:mod:`shared.process.utc_clock`) and the GPS_INPUT
 ``time_usec`` it sends is on the run's timeline, where ``evaluate`` takes the truth for the
 error / claimed accuracy. Without it SITL's RTC was the host's wall clock, 23 months after the epoch;
 the companion rightly took the autopilot's time over its own, and ``evaluate`` compared every fix with
@@ -326,8 +326,8 @@ class FirmwareCamera:
 
     def pose(self):
         """The camera's CameraPose now, or None before SIM_STATE and the servo outputs arrive."""
-        from shared.geodesy import enu_from_geodetic
-        from shared.rotations import R_ned_from_body_euler, euler_from_R, rot_x, rot_y, rot_z
+        from shared.geometry.geodesy import enu_from_geodetic
+        from shared.geometry.rotations import R_ned_from_body_euler, euler_from_R, rot_x, rot_y, rot_z
         from sitl.render import CameraPose
 
         s = self.monitor.state
@@ -345,8 +345,8 @@ class FirmwareCamera:
         """The next frame, blocking up to ``timeout_s`` of wall time until it is due on the
         firmware's clock (the companion's vision thread calls it, as it would a real camera)."""
         from companion.ports import Frame
-        from shared.camera import pixel_from_ned_point
-        from shared.geodesy import ned_from_enu
+        from shared.geometry.camera import pixel_from_ned_point
+        from shared.geometry.geodesy import ned_from_enu
         from sitl.assets import VEHICLE_HEIGHT_M
 
         t_wall_end = time.monotonic() + timeout_s
@@ -412,7 +412,7 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
     out: dict = {"gps2_cut_s": t_cut_s}
     if t_cut_s is None:
         return out
-    from shared.geodesy import enu_from_geodetic
+    from shared.geometry.geodesy import enu_from_geodetic
 
     t_ours = t_cut_s + GPS_LOST_S
     truth = np.array([r[0] for r in state.truth])
@@ -499,7 +499,7 @@ def echo_share(state: FirmwareState, sent_tlog: Path, t_from_s: float, window_s:
 def write_truth_csv(path: Path, state: FirmwareState, origin, ground_enu_m) -> None:
     """``truth.csv`` for :mod:`sitl.evaluate`: the UAV = SIM_STATE (ENU around the world origin), the
     ground vehicle parked."""
-    from shared.geodesy import enu_from_geodetic
+    from shared.geometry.geodesy import enu_from_geodetic
 
     lines = ["t_s,ground_e_m,ground_n_m,ground_vn_mps,ground_ve_mps,ground_yaw_rad,ground_stopped,"
              "uav_e_m,uav_n_m,uav_u_m"]
@@ -523,7 +523,7 @@ def write_looks_csv(path: Path, solver, origin) -> None:
     """``uav_looks.csv``: per look its time, who it positions (``uav`` / ``ground``), the position
     (ENU around the world origin, the height of a UAV fix included), the NE covariance, the
     horizontal range and the height above the target it used."""
-    from shared.geodesy import enu_from_geodetic, geodetic_from_ned
+    from shared.geometry.geodesy import enu_from_geodetic, geodetic_from_ned
 
     def enu(p_ned):
         lat, lon, alt = geodetic_from_ned(np.asarray(p_ned, float), solver.origin)
@@ -542,7 +542,7 @@ def write_looks_csv(path: Path, solver, origin) -> None:
 
 
 def averaging_time_s(t_s, err, block_s: float, grid_s: float = 0.2) -> float:
-    """The averaging time of a sampled error (s; :class:`shared.ins_ekf.CorrelatedStream`'s tau):
+    """The averaging time of a sampled error (s; :class:`shared.estimation.ins_ekf.CorrelatedStream`'s tau):
     the variance of its means over blocks of ``block_s`` times ``block_s`` over its variance (about
     ``grid_s`` for a white error on that grid, 2 T_c for a first-order Gauss-Markov error of 1/e time
     T_c when ``block_s`` >> T_c). The error is put on a ``grid_s`` grid (the newest sample at each
@@ -635,7 +635,7 @@ def descent_accuracy(run_dir: str | os.PathLike, max_height_m: float = 6.0) -> d
     look at the ground vehicle's roof flattens): how many, their error against the truth at the send
     time (max), the claimed horiz_accuracy (median, max), the error over the claim (median, max) and
     the lowest height with a 3-D fix."""
-    from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+    from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
     from sitl.evaluate import read_tlog
     from sitl.telemetry import EPOCH_UNIX_US
 
@@ -665,7 +665,7 @@ def descent_accuracy(run_dir: str | os.PathLike, max_height_m: float = 6.0) -> d
 
 def replay_flight_metrics(run_dir: str | os.PathLike) -> dict:
     """:func:`flight_metrics` again from a run folder's ``uav_ardupilot.tlog`` and ``run.json``."""
-    from shared.geodesy import GeodeticOrigin
+    from shared.geometry.geodesy import GeodeticOrigin
     from sitl.telemetry import EPOCH_UNIX_US
 
     run_dir = Path(run_dir)
@@ -699,9 +699,9 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
     ``overrides``: companion config ``section.key=value``. ``seed``: the world (street preset)."""
     from companion.app import CompanionApp
     from companion.config import CompanionConfig
-    from shared.config import load_config
-    from shared.geodesy import geodetic_from_enu
-    from shared.link import SimClock
+    from shared.geometry.geodesy import geodetic_from_enu
+    from shared.mavlink.link import SimClock
+    from shared.process.config import load_config
     from sitl.assets import WorldAssets
     from sitl.closed_loop import GroundUnit, free_udp_port
     from sitl.evaluate import RUN_VERSION, evaluate_run

@@ -10,7 +10,7 @@ import logging
 import sys
 from pathlib import Path
 
-from shared.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
+from shared.process.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
 
 log = logging.getLogger("sitl")
 
@@ -63,7 +63,7 @@ def _positive_float(text: str) -> float:
 
 
 def _cmd_scenario(args: argparse.Namespace) -> int:
-    from shared.geodesy import GeodeticOrigin
+    from shared.geometry.geodesy import GeodeticOrigin
     from sitl.scenario import ScenarioConfig, generate_scenario, validate_config
     from sitl.world import DEFAULT_ORIGIN
 

@@ -24,12 +24,12 @@ from pymavlink import mavutil  # noqa: E402
 from companion.app import CompanionApp  # noqa: E402
 from companion.config import CompanionConfig  # noqa: E402
 from companion.ports import Frame  # noqa: E402
-from shared.camera import pixel_from_ned_point  # noqa: E402
-from shared.config import load_config  # noqa: E402
-from shared.geodesy import geodetic_from_enu, ned_from_enu, ned_from_geodetic  # noqa: E402
-from shared.link import SimClock, SystemClock  # noqa: E402
-from shared.mavlink_decode import FOLLOW_ACCEL, FOLLOW_POS, FOLLOW_VEL  # noqa: E402
-from shared.rotations import euler_from_quat, quat_from_euler  # noqa: E402
+from shared.geometry.camera import pixel_from_ned_point  # noqa: E402
+from shared.geometry.geodesy import geodetic_from_enu, ned_from_enu, ned_from_geodetic  # noqa: E402
+from shared.geometry.rotations import euler_from_quat, quat_from_euler  # noqa: E402
+from shared.mavlink.link import SimClock, SystemClock  # noqa: E402
+from shared.mavlink.mavlink_decode import FOLLOW_ACCEL, FOLLOW_POS, FOLLOW_VEL  # noqa: E402
+from shared.process.config import load_config  # noqa: E402
 from sitl.assets import VEHICLE_HEIGHT_M  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
 from sitl.render import uav_intrinsics  # noqa: E402

@@ -22,7 +22,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import DFReader  # noqa: E402
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
-from shared import units  # noqa: E402
+from shared.geometry import units  # noqa: E402
 
 log = logging.getLogger(__name__)
 

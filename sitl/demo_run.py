@@ -43,8 +43,8 @@ from companion.positions import GROUND_POSITIONS_UAV  # noqa: E402
 from ground.app import GroundApp  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
 from ground.sources import ScenarioCamera  # noqa: E402
-from shared.config import load_config  # noqa: E402
-from shared.link import SimClock  # noqa: E402
+from shared.mavlink.link import SimClock  # noqa: E402
+from shared.process.config import load_config  # noqa: E402
 from sitl.closed_loop import SimCamera, free_udp_port, gps_wiring  # noqa: E402
 from sitl.evaluate import RUN_VERSION, evaluate_run, format_table  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402

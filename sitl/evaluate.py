@@ -23,7 +23,7 @@ The errors are measured the way the autopilot sees them: each estimate it accept
 (GPS_INPUT with ``fix_type >= 3``; VISION_POSITION_ESTIMATE / ODOMETRY around the announced
 SET_GPS_GLOBAL_ORIGIN) is compared with the vehicle's true position at the time it arrived, so
 latency counts. ``fix_share`` is the share of the window in which the autopilot had a fix less
-than :data:`FIX_MAX_AGE_S` old. Conformance is :func:`shared.feed_conformance.check_stream` on the
+than :data:`FIX_MAX_AGE_S` old. Conformance is :func:`shared.mavlink.feed_conformance.check_stream` on the
 recorded stream.
 """
 
@@ -37,8 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.feed_conformance import check_stream, pauses
-from shared.geodesy import GeodeticOrigin, ned_from_geodetic
+from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic
+from shared.mavlink.feed_conformance import check_stream, pauses
 
 RUN_VERSION = 1
 FIX_MAX_AGE_S = 0.5

@@ -60,11 +60,11 @@ import time
 
 import numpy as np
 
-from shared.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
-from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic
-from shared.gimbal_models import servo_joint_quaternion
-from shared.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
-from shared.units import GRAVITY_MPS2
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic
+from shared.geometry.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
+from shared.geometry.units import GRAVITY_MPS2
+from shared.mavlink.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
+from shared.mavlink.gimbal_models import servo_joint_quaternion
 from sitl import telemetry
 from sitl.firmware_rules import GPS_TYPE_MAV, EkfSources, MavlinkGps
 from sitl.gimbal import GimbalLimits, GimbalModel
@@ -110,7 +110,7 @@ class _GimbalSnapshot:
         self.limits = GimbalLimits()
 
     def quaternion(self):
-        from shared.rotations import quat_from_euler
+        from shared.geometry.rotations import quat_from_euler
 
         return quat_from_euler(self.roll_rad, self.pitch_rad, self.yaw_body_rad)
 

@@ -33,7 +33,7 @@ from __future__ import annotations
 import logging
 import socket
 
-from shared.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
+from shared.mavlink.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
 from sitl import telemetry
 from sitl.firmware_rules import EK3_SRC_GPS, GPS_TYPE_MAV, EkfSources, MavlinkGps
 from sitl.telemetry import BOOT_OFFSET_S, mavlink

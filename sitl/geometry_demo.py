@@ -16,9 +16,10 @@ from typing import TextIO
 
 import numpy as np
 
-from shared import units
-from shared.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
-from shared.conversion import (
+from shared.estimation.relative_filter import propagate_relative_position
+from shared.geometry import units
+from shared.geometry.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
+from shared.geometry.conversion import (
     G_NED_MPS2,
     accel_ned_from_imu,
     eq16_sensitivity_table,
@@ -28,10 +29,9 @@ from shared.conversion import (
     target_geodetic_from_uav,
     uav_geodetic_from_target,
 )
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
-from shared.relative_filter import propagate_relative_position
-from shared.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
-from shared.scene_geometry import camera_position_from_landmark, camera_position_quadrant_table
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.geometry.rotations import R_ned_from_body_euler, euler_from_quat, quat_from_euler
+from shared.geometry.scene_geometry import camera_position_from_landmark, camera_position_quadrant_table
 
 ORIGIN = GeodeticOrigin(-35.3632621, 149.1652374, 584.0)  # ArduPilot SITL's CMAC home
 UAV_CAMERA = CameraIntrinsics.from_hfov(1280, 720, math.radians(70.0))

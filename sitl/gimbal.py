@@ -18,8 +18,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from shared.rotations import quat_from_euler
-from shared.units import wrap_pi
+from shared.geometry.rotations import quat_from_euler
+from shared.geometry.units import wrap_pi
 
 # GIMBAL_DEVICE_FLAGS
 FLAG_RETRACT = 1

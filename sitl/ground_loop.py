@@ -32,10 +32,10 @@ from pymavlink import mavutil  # noqa: E402
 from ground.app import GroundApp  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
 from ground.sources import ScenarioCamera, ScenarioFaults  # noqa: E402
-from shared.feed_conformance import check_stream  # noqa: E402
-from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic  # noqa: E402
-from shared.link import SimClock  # noqa: E402
-from shared.mavlink_decode import CAMERA_TRACKING_STATUS_FLAGS_ACTIVE  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_geodetic  # noqa: E402
+from shared.mavlink.feed_conformance import check_stream  # noqa: E402
+from shared.mavlink.link import SimClock  # noqa: E402
+from shared.mavlink.mavlink_decode import CAMERA_TRACKING_STATUS_FLAGS_ACTIVE  # noqa: E402
 from sitl.closed_loop import free_udp_port  # noqa: E402
 from sitl.fake_rover import FakeRover  # noqa: E402
 from sitl.telemetry import BOOT_OFFSET_S, EPOCH_UNIX_US  # noqa: E402

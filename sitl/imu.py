@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.units import GRAVITY_MPS2
+from shared.geometry.units import GRAVITY_MPS2
 
 
 @dataclass(frozen=True)

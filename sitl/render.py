@@ -9,11 +9,11 @@ pixel's ray ``((u - cx) / fx, (v - cy) / fy, 1)`` (so the depth image is the exa
 what is drawn, like a RealSense's aligned depth). Textures are mip-mapped to avoid aliasing.
 
 Pixel convention: OpenCV's, integer (u, v) at pixel centres, the projection of a camera-frame
-point is ``u = fx x / z + cx`` (:func:`shared.camera.pixel_from_camera_point`). Texture pixel
+point is ``u = fx x / z + cx`` (:func:`shared.geometry.camera.pixel_from_camera_point`). Texture pixel
 centres sit at ``(col + 0.5) / width`` of the quad's TL -> TR edge, so the texture's outer edges map
 exactly onto the quad's corners.
 
-Camera poses are earth-frame gimbal angles (``shared.camera.R_ned_from_camera``: yaw clockwise from
+Camera poses are earth-frame gimbal angles (``shared.geometry.camera.R_ned_from_camera``: yaw clockwise from
 North, pitch negative looking down, roll about the boresight) at an ENU position.
 """
 
@@ -25,8 +25,8 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from shared.camera import CameraIntrinsics, R_ned_from_camera
-from shared.geodesy import ENU_FROM_NED
+from shared.geometry.camera import CameraIntrinsics, R_ned_from_camera
+from shared.geometry.geodesy import ENU_FROM_NED
 
 GROUND_INTRINSICS = CameraIntrinsics(fx_px=615.0, fy_px=615.0, cx_px=320.0, cy_px=240.0, width_px=640,
                                      height_px=480)

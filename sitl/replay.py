@@ -21,7 +21,7 @@
   reported at 20 Hz (GIMBAL_DEVICE_ATTITUDE_STATUS flags 44 / 60, NaN rates) and 5 Hz
   (GIMBAL_MANAGER_STATUS), so the process's gimbal loop closes.
 - **The process** (:class:`ReplayTarget`, one small adapter per process): built on a
-  :class:`shared.link.SimClock`, stepped once per tick (``tick_s``, default 10 ms of boot time)
+  :class:`shared.mavlink.link.SimClock`, stepped once per tick (``tick_s``, default 10 ms of boot time)
   after the tick's log messages were sent, so a replay is deterministic whatever the pacing:
   ``speed`` X paces ticks on the wall clock at X times real time, ``speed=None`` (``--fast``) as
   fast as possible. Two delivery barriers keep it so on a loaded machine: a marker through the
@@ -52,7 +52,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from shared.log_once import log_once  # noqa: E402
+from shared.process.log_once import log_once  # noqa: E402
 from sitl import telemetry  # noqa: E402
 from sitl.fake_autopilot import GimbalManager, ReportedGimbal, _autopilot_version, command_params  # noqa: E402
 from sitl.gimbal import GimbalModel  # noqa: E402
@@ -720,7 +720,7 @@ class CompanionTarget(ReplayTarget):
                  autopilot_sysid: int = 1) -> None:
         from companion.app import CompanionApp
         from companion.config import CompanionConfig
-        from shared.config import load_config
+        from shared.process.config import load_config
 
         forced = [f'autopilot.connection="udpout:127.0.0.1:{port}"', 'partner.connection=""',
                   f"autopilot.target_system={autopilot_sysid}"]
@@ -803,7 +803,7 @@ class GroundTarget(ReplayTarget):
             from ground.config import GroundConfig
         except ImportError as exc:
             raise ReplayError(f"--to ground: the ground process cannot be imported: {exc}") from exc
-        from shared.config import load_config
+        from shared.process.config import load_config
 
         uav = 2 if autopilot_sysid != 2 else 3  # a UAV sysid that is not ours (there is no UAV link anyway)
         forced = [f'autopilot.connection="udpout:127.0.0.1:{port}"', f"autopilot.target_system={autopilot_sysid}",
@@ -892,7 +892,7 @@ def run_replay(log_path, target: str | type[ReplayTarget] = "companion", record_
     """Replay ``log_path`` into ``target`` (see the module docstring). ``speed`` None = as fast as
     possible; ``start_s`` / ``duration_s``: only that part of the replay timeline (s from the log's
     start). Raises :class:`ReplayError` for what cannot be replayed at all."""
-    from shared.link import SimClock
+    from shared.mavlink.link import SimClock
 
     if isinstance(target, str):
         if target not in TARGETS:

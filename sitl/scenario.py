@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.camera import yaw_pitch_from_ned
-from shared.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_enu
+from shared.geometry.camera import yaw_pitch_from_ned
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_enu, ned_from_enu
 from sitl import telemetry
 from sitl.assets import SIGN_ID0, TREE_ID0, VEHICLE_HEIGHT_M, VEHICLE_ID0, WorldAssets
 from sitl.gimbal import GimbalModel

@@ -19,7 +19,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from shared.geodesy import geodetic_from_enu
+from shared.geometry.geodesy import geodetic_from_enu
 from sitl.assets import SIGN_ID0, TREE_ID0, WorldAssets
 from sitl.progress import track
 from sitl.render import GROUND_INTRINSICS, CameraPose, RenderResult, apply_lighting, depth_to_z16

@@ -27,8 +27,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from shared.geodesy import GeodeticOrigin, geodetic_from_enu  # noqa: E402
-from shared.units import GRAVITY_MPS2, cdeg_from_rad, cmps_from_mps, degE7_from_deg, mm_from_m, wrap_2pi  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_enu  # noqa: E402
+from shared.geometry.units import GRAVITY_MPS2, cdeg_from_rad, cmps_from_mps, degE7_from_deg, mm_from_m, wrap_2pi  # noqa: E402
 
 EPOCH_UNIX_US = 1_736_942_400_000_000
 """Scenario start: 2025-01-15T12:00:00Z, in microseconds since the Unix epoch."""

@@ -26,8 +26,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.rotations import euler_from_R
-from shared.units import GRAVITY_MPS2, wrap_pi
+from shared.geometry.rotations import euler_from_R
+from shared.geometry.units import GRAVITY_MPS2, wrap_pi
 from sitl.world import LANE_OFFSET_M, STOP_BEFORE_NODE_M, World
 
 DT_S = 0.005

@@ -25,7 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from shared.geodesy import GeodeticOrigin, geodetic_from_enu
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_enu
 
 PRESETS = ("street", "occluded", "dark")
 """Scenario presets: ``street`` (daylight, decorative trees away from the signs), ``occluded``

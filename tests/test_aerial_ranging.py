@@ -16,7 +16,7 @@ import pytest
 
 from companion.aerial_task import AerialMeasurement, AerialSignRecogniser, AerialWorker, SignObservation
 from companion.config import CompanionConfig
-from shared.aerial_ranging import (
+from shared.geometry.aerial_ranging import (
     AerialNoise,
     NoAerialSolution,
     aerial_range_m_from_outline,
@@ -25,9 +25,9 @@ from shared.aerial_ranging import (
     sign_size_from_depth,
     uav_camera_from_sign,
 )
-from shared.camera import R_ned_from_camera, pixel_from_ned_point
-from shared.config import load_config
-from shared.geodesy import ned_from_enu
+from shared.geometry.camera import R_ned_from_camera, pixel_from_ned_point
+from shared.geometry.geodesy import ned_from_enu
+from shared.process.config import load_config
 from shared.scenedb.build import parse_manifest, resolve_feature_data
 from shared.scenedb.cli import main as db_main
 from shared.scenedb.store import SCHEMA_VERSION, SceneDatabase
@@ -275,7 +275,7 @@ def test_solver_publishes_nothing_from_a_nan_measurement():
     """A NaN outline reaching the solver: no fix recorded, counted as no_solution."""
     from companion.inputs import VehicleInputs
     from companion.positions import GROUND_POSITIONS_UAV, PositionSolver
-    from shared.cross_fix import CrossFixNoise
+    from shared.estimation.cross_fix import CrossFixNoise
 
     cfg = CompanionConfig()
     solver = PositionSolver(VehicleInputs(1, 2), CrossFixNoise(0.01, 0.01, 0.5, 0.5), cfg.freshness, 1.5)
@@ -398,7 +398,7 @@ def test_closed_loop_companion_publishes_an_aerial_sign_position(world, truth, d
         run.run_until(12.0)
         solver = run.app.solver
         assert solver.aerial_counts["fused"] >= 3, solver.aerial_counts
-        from shared.geodesy import geodetic_from_ned, ned_from_geodetic
+        from shared.geometry.geodesy import geodetic_from_ned, ned_from_geodetic
 
         for r in solver.aerial_fixes:
             lat, lon, alt = geodetic_from_ned(r.fix.camera_ned_m, solver.origin)

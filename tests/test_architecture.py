@@ -190,17 +190,14 @@ def test_test_data_generators_stay_out_of_the_product():
     assert not bad, "product modules import test-data generators:\n" + "\n".join(bad)
 
 
-PURE_MATH = ("shared.units", "shared.geodesy", "shared.rotations", "shared.camera", "shared.scene_geometry",
-             "shared.conversion", "shared.ranging", "shared.aerial_ranging", "shared.scene_fix_geometry",
-             "shared.accuracy", "shared.motion_models", "shared.validation", "shared.metrics")
+PURE_MATH = tuple(m for m in _modules() if m.startswith("shared.geometry."))
 """``shared``'s pure math (docs/ARCHITECTURE.md, "What is inside shared/"): numbers in, numbers out."""
-ESTIMATION = ("shared.ins_ekf", "shared.ground_ins", "shared.relative_filter", "shared.cross_fix",
-              "shared.depth_odometry", "shared.tracking")
+ESTIMATION = tuple(m for m in _modules() if m.startswith("shared.estimation."))
 """The filters and their measurement models: the pure math plus filterpy, nothing that talks to the world."""
-FIELD_SETS = ("shared.mavlink_decode", "shared.autopilot_feed", "shared.feed_conformance", "shared.gimbal_commands",
-              "shared.gimbal_models", "shared.health")
+FIELD_SETS = tuple(m for m in _modules() if m.startswith("shared.mavlink.")
+                   and m not in ("shared.mavlink.link", "shared.mavlink.signing")) + ("shared.process.health",)
 """The MAVLink boundary's field sets and decoders: plain values in and out; pymavlink (the socket) only in
-``shared.link``."""
+``shared.mavlink.link``."""
 PURE_STDLIB = {"__future__", "math", "cmath", "dataclasses", "functools", "enum", "collections", "typing",
                "numbers", "itertools", "bisect", "operator", "abc"}
 THIRD_PARTY_OK = {"numpy", "scipy", "pymap3d"}
@@ -212,7 +209,7 @@ PURE_RULES = {
 """group -> (standard-library modules, third-party packages, project modules) it may import. No I/O library
 (OpenCV, sockets, pymavlink, SQLite, files, subprocesses, threads, onnxruntime, torch, plotting) in any of them;
 ``logging`` only where a refusal must say why. The one exception below is named with its reason."""
-PURE_EXCEPTIONS = {("shared.scene_fix_geometry", "cv2"): "cv2.decomposeHomographyMat, the homography's "
+PURE_EXCEPTIONS = {("shared.geometry.scene_fix_geometry", "cv2"): "cv2.decomposeHomographyMat, the homography's "
                                                            "decomposition (math, no I/O)"}
 
 
@@ -234,6 +231,7 @@ def test_the_pure_part_imports_no_io_library():
     listed = {m for group in PURE_RULES for m in group}
     missing = sorted(m for m in listed if m not in mods)
     assert not missing, f"gone or moved, update the lists: {missing}"
+    assert len(PURE_MATH) >= 13 and len(ESTIMATION) >= 6 and len(FIELD_SETS) >= 6, "the groups emptied"
     bad = []
     for group, (stdlib, third, ours) in PURE_RULES.items():
         for m in group:
@@ -243,5 +241,34 @@ def test_the_pure_part_imports_no_io_library():
             bad += [f"{m} imports {d}" for d in sorted(g[m]) if d not in ours]
     assert not bad, "the pure part talks to the world (or reaches up):\n" + "\n".join(bad)
     # the check itself: a module that imported cv2 or the link would be caught
-    assert "cv2" in _top_level_imports(mods["shared.scene_fix_geometry"])
-    assert "pymavlink" in _top_level_imports(mods["shared.link"])
+    assert "cv2" in _top_level_imports(mods["shared.geometry.scene_fix_geometry"])
+    assert "pymavlink" in _top_level_imports(mods["shared.mavlink.link"])
+
+
+SHARED_MAY_IMPORT = {
+    "geometry": set(),
+    "estimation": {"geometry"},
+    "mavlink": {"geometry", "process.log_once"},
+    "process": {"geometry", "mavlink.signing", "mavlink.autopilot_feed"},
+    "scenedb": {"geometry", "process"},
+    "detector": {"geometry", "process"},
+}
+"""``shared``'s sub-packages -> what of the others each may import (a sub-package, or one module of it),
+as each one's ``__init__`` says."""
+
+
+def test_shared_sub_packages_import_only_what_they_say():
+    subs = sorted({m.split(".")[1] for m in _modules() if m.startswith("shared.") and m.count(".") >= 2})
+    assert sorted(SHARED_MAY_IMPORT) == subs, f"a sub-package without a rule, or a rule without one: {subs}"
+    bad = []
+    for m, deps in import_graph().items():
+        if not m.startswith("shared.") or m.count(".") < 2:
+            continue
+        sub = m.split(".")[1]
+        for d in sorted(deps):
+            rest = d.split(".", 1)[1] if d.startswith("shared.") and d != "shared" else None
+            if rest is None or rest.split(".")[0] == sub:
+                continue
+            if rest.split(".")[0] not in SHARED_MAY_IMPORT[sub] and rest not in SHARED_MAY_IMPORT[sub]:
+                bad.append(f"{m} imports {d}")
+    assert not bad, "shared's sub-packages, against SHARED_MAY_IMPORT:\n" + "\n".join(bad)

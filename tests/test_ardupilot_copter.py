@@ -21,8 +21,8 @@ import math
 import numpy as np
 import pytest
 
-from shared.gimbal_models import servo_joint_quaternion
-from shared.rotations import R_ned_from_body_euler, euler_from_quat
+from shared.geometry.rotations import R_ned_from_body_euler, euler_from_quat
+from shared.mavlink.gimbal_models import servo_joint_quaternion
 from sitl.ardupilot import find_ardupilot_bin
 from sitl.ardupilot_copter import CopterFlight, FirmwareCamera, FirmwareState, servo_angle_deg
 
@@ -48,12 +48,12 @@ class _Monitor:
 
 def test_the_rendered_camera_is_the_vehicle_turned_by_the_servo_joints():
     """The camera the companion sees: vehicle attitude (SIM_STATE) then yaw -> roll -> pitch joints
-    (shared.gimbal_models, the servo_joints model the companion reads GIMBAL_DEVICE_ATTITUDE_STATUS
+    (shared.mavlink.gimbal_models, the servo_joints model the companion reads GIMBAL_DEVICE_ATTITUDE_STATUS
     with). A camera 30 deg right of the nose, 50 deg down, on a copter pitched 15 deg nose-down and
     rolled 20 deg (a hard turn), comes back from its PWMs within their 1 µs steps; the joints in
     yaw -> pitch -> roll order instead would put it 4.6 deg off, without the vehicle's attitude 42+."""
-    from shared.camera import R_GIMBAL_FROM_CAMERA, R_ned_from_camera
-    from shared.geodesy import GeodeticOrigin
+    from shared.geometry.camera import R_GIMBAL_FROM_CAMERA, R_ned_from_camera
+    from shared.geometry.geodesy import GeodeticOrigin
 
     roll_v, pitch_v, yaw_v = math.radians(20.0), math.radians(-15.0), math.radians(60.0)
     want = R_ned_from_body_euler(0.0, math.radians(-50.0), math.radians(90.0))  # earth frame, level horizon

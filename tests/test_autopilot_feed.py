@@ -9,7 +9,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from shared.autopilot_feed import (
+from shared.mavlink.autopilot_feed import (
     FixHealth,
     GpsInputConfig,
     PositionEstimate,
@@ -19,7 +19,7 @@ from shared.autopilot_feed import (
     set_gps_global_origin_fields,
     vision_position_estimate_fields,
 )
-from shared.feed_conformance import check_stream
+from shared.mavlink.feed_conformance import check_stream
 
 T0_UNIX = 1_797_000_000.0  # 2026-12
 

@@ -30,7 +30,9 @@ from companion.config import FreshnessConfig  # noqa: E402
 from companion.inputs import VehicleInputs  # noqa: E402
 from companion.positions import GROUND_POSITIONS_UAV, PositionSolver  # noqa: E402
 from companion.tracking_task import Look  # noqa: E402
-from shared.autopilot_feed import (  # noqa: E402
+from shared.estimation.cross_fix import CrossFixNoise  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned  # noqa: E402
+from shared.mavlink.autopilot_feed import (  # noqa: E402
     IGNORE_ALT,
     IGNORE_SPEED_ACCURACY,
     IGNORE_VDOP,
@@ -39,8 +41,6 @@ from shared.autopilot_feed import (  # noqa: E402
     IGNORE_VERTICAL_ACCURACY,
     AutopilotFeed,
 )
-from shared.cross_fix import CrossFixNoise  # noqa: E402
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned  # noqa: E402
 from tests.test_companion_parts import wire  # noqa: E402
 
 GROUND = GeodeticOrigin(-35.3632620, 149.1652370, 584.0)  # the ground vehicle, standing; street 584 m AMSL
@@ -111,7 +111,7 @@ def test_the_autopilots_own_altitude_vertical_speed_and_yaw_are_not_sent_as_meas
         # 0 m AMSL), without a vertical accuracy we never measured
         assert not f["ignore_flags"] & IGNORE_ALT and f["alt"] == pytest.approx(UAV_ALT_AMSL_M)
         assert f["ignore_flags"] & (IGNORE_VDOP | IGNORE_VERTICAL_ACCURACY) == IGNORE_VDOP | IGNORE_VERTICAL_ACCURACY
-        assert f["fix_type"] == (3 if f["horiz_accuracy"] <= 2.5 else 2), f  # 3-D within EKF3's gate (shared.health)
+        assert f["fix_type"] == (3 if f["horiz_accuracy"] <= 2.5 else 2), f  # 3-D within EKF3's gate (process.health)
 
 
 def test_a_velocity_that_is_only_the_starts_prior_is_sent_as_unknown(stream):

@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.camera import (
+from shared.geometry.camera import (
     R_GIMBAL_FROM_CAMERA,
     CameraIntrinsics,
     R_ned_from_camera,

@@ -13,7 +13,7 @@ import pytest
 
 from companion.gimbal_client import GimbalMode
 from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
-from shared.feed_conformance import check_stream
+from shared.mavlink.feed_conformance import check_stream
 from sitl.assets import WorldAssets
 from sitl.closed_loop import start_closed_loop
 from sitl.trajectory import simulate_truth
@@ -286,7 +286,7 @@ def test_eq17_18_propagation_between_looks_beats_holding_the_last_look(sim):
         assert float(np.mean(prop)) < 0.5 * float(np.mean(hold)), (np.mean(prop), np.mean(hold))
         assert run.app.solver.counts.get("propagated_fixes", 0) > 10
         # ... but the propagated positions do not make the last look (9.9 s) younger
-        # (shared.health.FixHealthPolicy; issue #20: they kept the fix 3-D for 3 s): 3-D for
+        # (shared.process.health.FixHealthPolicy; issue #20: they kept the fix 3-D for 3 s): 3-D for
         # output.healthy_max_fix_age_s (1 s), 2-D up to output.max_fix_age_s (2 s), then none
         late = [m for m in run.ap.received["GPS_INPUT"] if 11.0 <= m["t_s"] < 12.4]
         assert late and all(m["fix_type"] <= 2 for m in late)

@@ -9,7 +9,7 @@ import pytest
 
 from companion import cli
 from companion.config import CompanionConfig, load_companion_config
-from shared.config import ConfigError
+from shared.process.config import ConfigError
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "companion" / "uav.example.toml"
 

@@ -15,7 +15,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from companion.config import CompanionConfig, GimbalConfig  # noqa: E402
 from companion.gimbal_model_detect import GimbalModelSource  # noqa: E402
-from shared.gimbal_models import GimbalAttitudeModel  # noqa: E402
+from shared.mavlink.gimbal_models import GimbalAttitudeModel  # noqa: E402
 
 
 class _Clock:

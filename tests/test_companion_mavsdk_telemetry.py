@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from companion.inputs import VehicleInputs
-from shared.geodesy import enu_from_geodetic
-from shared.link import SystemClock
-from shared.mavlink_decode import DECODERS
-from shared.rotations import euler_from_quat
+from shared.geometry.geodesy import enu_from_geodetic
+from shared.geometry.rotations import euler_from_quat
+from shared.mavlink.link import SystemClock
+from shared.mavlink.mavlink_decode import DECODERS
 from sitl.fake_autopilot import FakeAutopilot
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world

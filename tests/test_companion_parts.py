@@ -16,13 +16,13 @@ from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed, all_finite, camera_tracking_geo_status_fields
 from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND, PositionSolver, RoleSelector
 from companion.tracking_task import Look, TargetTracker
-from shared.autopilot_feed import PositionEstimate
-from shared.camera import CameraIntrinsics
-from shared.cross_fix import CrossFixNoise
-from shared.link import SimClock
-from shared.relative_filter import RelativeFilter
-from shared.rotations import R_ned_from_body_euler
-from shared.tracking import PiGains
+from shared.estimation.cross_fix import CrossFixNoise
+from shared.estimation.relative_filter import RelativeFilter
+from shared.estimation.tracking import PiGains
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.rotations import R_ned_from_body_euler
+from shared.mavlink.autopilot_feed import PositionEstimate
+from shared.mavlink.link import SimClock
 
 NAN = float("nan")
 
@@ -249,7 +249,7 @@ def test_periodic_has_no_drift():
 
 
 def test_gimbal_axis_errors_are_regular_at_nadir_and_on_either_euler_branch():
-    from shared.tracking import direction_ned, gimbal_axis_errors, gimbal_yaw_rad
+    from shared.estimation.tracking import direction_ned, gimbal_axis_errors, gimbal_yaw_rad
 
     # a target 5 deg right of the boresight at pitch -45: ~5 / cos(45) deg of yaw, ~no pitch
     R = R_ned_from_body_euler(0.0, math.radians(-45), 0.3)

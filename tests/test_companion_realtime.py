@@ -20,8 +20,8 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 from companion.app import CompanionApp
 from companion.config import CompanionConfig
 from companion.ports import Frame
-from shared.config import load_config
-from shared.link import SystemClock
+from shared.mavlink.link import SystemClock
+from shared.process.config import load_config
 from sitl.fake_autopilot import FakeAutopilot
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world

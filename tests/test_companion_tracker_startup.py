@@ -10,9 +10,9 @@ import math
 import numpy as np
 
 from companion.tracking_task import TargetTracker
-from shared.camera import CameraIntrinsics
-from shared.rotations import R_ned_from_body_euler
-from shared.tracking import PiGains, direction_ned
+from shared.estimation.tracking import PiGains, direction_ned
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.rotations import R_ned_from_body_euler
 
 
 def _tracker():

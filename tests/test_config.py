@@ -7,7 +7,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.config import ConfigError, describe_config, load_config, parse_override
+from shared.process.config import ConfigError, describe_config, load_config, parse_override
 
 
 class Output(str, Enum):

@@ -8,8 +8,9 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared.camera import CameraIntrinsics, R_ned_from_camera, pixel_from_ned_point, yaw_pitch_from_ned
-from shared.conversion import (
+from shared.estimation.relative_filter import propagate_relative_position
+from shared.geometry.camera import CameraIntrinsics, R_ned_from_camera, pixel_from_ned_point, yaw_pitch_from_ned
+from shared.geometry.conversion import (
     G_NED_MPS2,
     NoGroundIntersection,
     accel_ned_from_imu,
@@ -26,9 +27,8 @@ from shared.conversion import (
     uav_geodetic_from_target,
     uav_ne_from_target,
 )
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic
-from shared.relative_filter import propagate_relative_position
-from shared.rotations import R_ned_from_body_euler
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.geometry.rotations import R_ned_from_body_euler
 
 UAV_CAM = CameraIntrinsics.from_hfov(1280, 720, math.radians(70))
 

@@ -5,9 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from shared.camera import R_ned_from_camera
-from shared.conversion import NoGroundIntersection
-from shared.cross_fix import (
+from shared.estimation.cross_fix import (
     CrossFixNoise,
     StaleInput,
     height_above_target_m,
@@ -15,8 +13,10 @@ from shared.cross_fix import (
     target_from_uav,
     uav_from_target,
 )
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
-from shared.rotations import R_ned_from_body_euler
+from shared.geometry.camera import R_ned_from_camera
+from shared.geometry.conversion import NoGroundIntersection
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
+from shared.geometry.rotations import R_ned_from_body_euler
 
 ORIGIN = GeodeticOrigin(-35.3632621, 149.1652374, 584.0)
 

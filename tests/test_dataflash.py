@@ -8,7 +8,7 @@ import pytest
 from pymavlink import DFReader
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from shared.mavlink_decode import decode_attitude, decode_global_position_int, decode_highres_imu
+from shared.mavlink.mavlink_decode import decode_attitude, decode_global_position_int, decode_highres_imu
 from sitl.dataflash import DataflashToMavlink
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mavlink"

@@ -19,7 +19,7 @@ from shared.detector.decode import (
 )
 from shared.detector.labels import read_yolo_labels
 from shared.detector.meta import Normalisation
-from shared.metrics import iou_matrix
+from shared.geometry.metrics import iou_matrix
 
 
 def _brute_nms(boxes, scores, thr):

@@ -30,10 +30,10 @@ from companion.inputs import VehicleInputs  # noqa: E402
 from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND, PositionSolver  # noqa: E402
 from companion.tracking_task import Look  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
-from shared.autopilot_feed import AutopilotFeed, PositionEstimate  # noqa: E402
-from shared.config import ConfigError, load_config  # noqa: E402
-from shared.cross_fix import CrossFixNoise  # noqa: E402
-from shared.link import SimClock  # noqa: E402
+from shared.estimation.cross_fix import CrossFixNoise  # noqa: E402
+from shared.mavlink.autopilot_feed import AutopilotFeed, PositionEstimate  # noqa: E402
+from shared.mavlink.link import SimClock  # noqa: E402
+from shared.process.config import ConfigError, load_config  # noqa: E402
 from sitl.assets import WorldAssets  # noqa: E402
 from sitl.closed_loop import ClosedLoopRun, GroundUnit, SimCamera, free_udp_port  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
@@ -74,7 +74,7 @@ def _estimate(t_s: float, north_m: float) -> PositionEstimate:
 
 
 def test_our_gps_input_echoed_by_the_fake_autopilot_is_recognised_over_udp():
-    """The real feed (shared.autopilot_feed) sends GPS_INPUT over UDP to the fake ArduPilot; its
+    """The real feed (shared.mavlink.autopilot_feed) sends GPS_INPUT over UDP to the fake ArduPilot; its
     GPS_RAW_INT echo is refused as the own fix, its GPS2_RAW (the receiver) is taken."""
     world = generate_world(1, "street")
     truth = simulate_truth(world, 10.0, 50.0, 1)

@@ -11,13 +11,13 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from shared.autopilot_feed import (  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned  # noqa: E402
+from shared.mavlink.autopilot_feed import (  # noqa: E402
     PositionEstimate,
     gps_input_fields,
     set_gps_global_origin_fields,
     vision_position_estimate_fields,
 )
-from shared.geodesy import GeodeticOrigin, geodetic_from_ned  # noqa: E402
 from sitl.evaluate import RunError, broken_thresholds, evaluate_run, fix_share, json_record  # noqa: E402
 from sitl.report import write_report  # noqa: E402
 from sitl.telemetry import EPOCH_UNIX_US, TlogWriter  # noqa: E402

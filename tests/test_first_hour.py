@@ -15,8 +15,8 @@ from pathlib import Path
 
 import pytest
 
-from shared.cli_common import add_verbose_to_subcommands, negative_values, sigterm_as_interrupt
-from shared.preflight import check_connection, check_file
+from shared.process.cli_common import add_verbose_to_subcommands, negative_values, sigterm_as_interrupt
+from shared.process.preflight import check_connection, check_file
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -359,7 +359,7 @@ def test_relative_paths_in_a_ground_config_are_taken_from_its_folder(tmp_path, m
     WorkingDirectory, a shell elsewhere); absolute paths are kept; command-line paths stay as given."""
     from ground.cli import main
     from ground.config import load_ground_config
-    from shared.signing import generate_key
+    from shared.mavlink.signing import generate_key
 
     site = tmp_path / "site"
     (site / "survey").mkdir(parents=True)
@@ -435,7 +435,7 @@ def test_every_path_key_of_both_configs_is_resolved_and_names_a_real_field():
     config_path_keys, or a relative value would silently be taken from the current folder."""
     from companion.config import CompanionConfig
     from ground.config import GroundConfig
-    from shared.config import resolve_config_paths
+    from shared.process.config import resolve_config_paths
 
     def str_keys(root):
         for f in dataclasses.fields(root):
@@ -479,7 +479,7 @@ def test_every_command_follows_one_convention(module, factory, prog, capsys):
     import argparse
     import importlib
 
-    from shared.cli_common import CONVENTIONS
+    from shared.process.cli_common import CONVENTIONS
 
     mod = importlib.import_module(module)
     with pytest.raises(SystemExit) as exc:

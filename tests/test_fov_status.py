@@ -16,9 +16,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from companion.config import CameraConfig, FreshnessConfig  # noqa: E402
 from companion.fov_status import INT32_MIN, FovStatusTask, HistoryInputs  # noqa: E402
-from shared.geodesy import GeodeticOrigin, ned_from_geodetic  # noqa: E402
-from shared.gimbal_models import GimbalAttitudeModel, boresight_ground_point  # noqa: E402
-from shared.rotations import R_ned_from_body_euler, quat_from_euler  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic  # noqa: E402
+from shared.geometry.rotations import R_ned_from_body_euler, quat_from_euler  # noqa: E402
+from shared.mavlink.gimbal_models import GimbalAttitudeModel, boresight_ground_point  # noqa: E402
 
 HOME = GeodeticOrigin(-35.3632610, 149.1652299, 584.0)
 NAN = float("nan")

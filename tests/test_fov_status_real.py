@@ -21,8 +21,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from shared.geodesy import GeodeticOrigin, ned_from_geodetic  # noqa: E402
-from shared.rotations import R_from_quat  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic  # noqa: E402
+from shared.geometry.rotations import R_from_quat  # noqa: E402
 from sitl.cli import main as sitl_main  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mavlink"

@@ -12,7 +12,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from companion.config import CompanionConfig
-from shared.config import ConfigError, load_config
+from shared.process.config import ConfigError, load_config
 from shared.scenedb.build import FeatureSpec, PhotoSpec, build_database
 from shared.scenedb.errors import SceneDatabaseError
 from shared.scenedb.recognise import Recogniser

@@ -8,7 +8,7 @@ import pytest
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
 from companion.gimbal_client import GimbalClient, GimbalMode
-from shared.link import SimClock
+from shared.mavlink.link import SimClock
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mavlink"
 GIMBAL_TLOG = DATA / "ardupilot_sitl_copter_gimbal_flight.tlog"

@@ -6,15 +6,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from shared.camera import yaw_pitch_from_ned
-from shared.conversion import ray_ground_intersection_ned
-from shared.geodesy import GeodeticOrigin, ned_from_geodetic
-from shared.gimbal_models import (
+from shared.geometry.camera import yaw_pitch_from_ned
+from shared.geometry.conversion import ray_ground_intersection_ned
+from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic
+from shared.geometry.rotations import quat_from_euler
+from shared.mavlink.gimbal_models import (
     GimbalAttitudeModel,
     R_ned_from_gimbal,
     yaw_is_earth_frame,
 )
-from shared.rotations import quat_from_euler
 
 
 def boresight_ned(model, q_gimbal_wxyz, flags, roll_rad, pitch_rad, yaw_rad):
@@ -103,8 +103,8 @@ def test_roi_segment_of_the_real_flight_servo_joints_model():
 
 
 def test_servo_joint_quaternion_inverts_the_servo_model():
-    from shared.gimbal_models import R_ned_from_gimbal_servo_joints, servo_joint_quaternion
-    from shared.rotations import R_ned_from_body_euler
+    from shared.geometry.rotations import R_ned_from_body_euler
+    from shared.mavlink.gimbal_models import R_ned_from_gimbal_servo_joints, servo_joint_quaternion
 
     rng = np.random.default_rng(2)
     for _ in range(200):  # a mount's joints stay within +-90 deg of pitch: tilt + gimbal pitch kept inside

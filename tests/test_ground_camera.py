@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from ground.camera import CameraUnavailable, EndOfRecording, Frame, NumpyCamera, RealSenseCamera, optical_to_frd
-from shared.camera import CameraIntrinsics
-from shared.scene_geometry import depth_at_box_m
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.scene_geometry import depth_at_box_m
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 BAG = DATA / "realsense" / "d435_single_depth_color_640x480.bag"

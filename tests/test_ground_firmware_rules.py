@@ -18,9 +18,9 @@ from ground.camera import ImuSample  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
 from ground.estimator import GroundEstimator  # noqa: E402
 from ground.scene_fix import SceneFix  # noqa: E402
-from shared.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
-from shared.config import ConfigError  # noqa: E402
-from shared.geodesy import GeodeticOrigin  # noqa: E402
+from shared.geometry.geodesy import GeodeticOrigin  # noqa: E402
+from shared.mavlink.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
+from shared.process.config import ConfigError  # noqa: E402
 
 
 def _imu(t0, n, gyro_z=0.0, dt=0.005):

@@ -19,7 +19,7 @@ import pytest
 
 from ground.cli import main
 from ground.sources import FolderCamera, FramesError, photo_times_s
-from shared.link import SimClock
+from shared.mavlink.link import SimClock
 
 DATA = Path(__file__).resolve().parents[1].parent / "shared" / "data"
 LUND = DATA / "geotagged" / "opensfm_lund"
@@ -139,7 +139,7 @@ def _read_jsonl(path: Path) -> list[dict]:
 
 
 def _distance_m(lat1, lon1, lat2, lon2) -> float:
-    from shared.geodesy import GeodeticOrigin, enu_from_geodetic
+    from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
 
     e, n, _ = enu_from_geodetic(lat2, lon2, 0.0, GeodeticOrigin(lat1, lon1, 0.0))
     return math.hypot(e, n)

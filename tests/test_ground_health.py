@@ -18,9 +18,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from ground.app import GroundApp  # noqa: E402
 from ground.cli import main as ground_main  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
-from shared.config import ConfigError  # noqa: E402
-from shared.link import MavLink, SimClock  # noqa: E402
-from shared.signing import generate_key, load_key  # noqa: E402
+from shared.mavlink.link import MavLink, SimClock  # noqa: E402
+from shared.mavlink.signing import generate_key, load_key  # noqa: E402
+from shared.process.config import ConfigError  # noqa: E402
 from sitl.closed_loop import free_udp_port  # noqa: E402
 from sitl.fake_rover import FakeRover  # noqa: E402
 

@@ -24,10 +24,10 @@ from ground.camera import Frame
 from ground.config import SceneConfig
 from ground.scene_fix import SceneFixer, load_reference_poses
 from ground.sources import ScenarioFaults
-from shared.camera import CameraIntrinsics
-from shared.feed_conformance import check_stream
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic
-from shared.mavlink_decode import decode_follow_target
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
+from shared.mavlink.feed_conformance import check_stream
+from shared.mavlink.mavlink_decode import decode_follow_target
 from sitl.ground_loop import ensure_database, start_ground_loop
 from sitl.scenario import ScenarioConfig, generate_scenario
 
@@ -268,7 +268,7 @@ def test_scene_boxes_are_the_shipped_detectors_sign_regions(scenario, rendered_w
     is measured in benchmarks/README_scenedb.md."""
     from shared.detector.backends import load_detector
     from shared.detector.decode import nms
-    from shared.metrics import iou_matrix
+    from shared.geometry.metrics import iou_matrix
     from sitl.assets import SIGN_ID0, TREE_ID0
     from sitl.render import CameraPose
     from sitl.survey import visible_boxes

@@ -24,13 +24,13 @@ from ground.output import SafeSender  # noqa: E402
 from ground.partner import decode_camera_tracking_geo_status, follow_target_fields  # noqa: E402
 from ground.scene_fix import SceneFix  # noqa: E402
 from ground.sources import ReconnectingCamera  # noqa: E402
-from shared.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
-from shared.config import ConfigError  # noqa: E402
-from shared.geodesy import geodetic_from_ned  # noqa: E402
-from shared.ground_ins import GroundInsEkf  # noqa: E402
-from shared.mavlink_decode import Rejected, decode_follow_target  # noqa: E402
-from shared.scene_fix_geometry import eq8_fix_covariance_ne, mean_eq8_position_en  # noqa: E402
-from shared.scene_geometry import camera_position_from_landmark  # noqa: E402
+from shared.estimation.ground_ins import GroundInsEkf  # noqa: E402
+from shared.geometry.geodesy import geodetic_from_ned  # noqa: E402
+from shared.geometry.scene_fix_geometry import eq8_fix_covariance_ne, mean_eq8_position_en  # noqa: E402
+from shared.geometry.scene_geometry import camera_position_from_landmark  # noqa: E402
+from shared.mavlink.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
+from shared.mavlink.mavlink_decode import Rejected, decode_follow_target  # noqa: E402
+from shared.process.config import ConfigError  # noqa: E402
 
 EXAMPLE = Path(__file__).resolve().parents[1] / "ground" / "ground.example.toml"
 
@@ -332,7 +332,7 @@ def test_sender_counts_a_dead_link_and_refuses_nan():
 def test_vision_mode_announces_the_origin_first_and_again_after_a_reboot():
     link = _ListLink()
     out = AutopilotFeed(SafeSender(link, "ap"), "vision", 2)
-    from shared.geodesy import GeodeticOrigin
+    from shared.geometry.geodesy import GeodeticOrigin
 
     o = GeodeticOrigin(32.06, 118.79, 10.0)
     out.publish(_estimate(), o, 0)
@@ -368,7 +368,7 @@ class _SteppingClock:
 
 
 def test_wall_clock_step_is_logged_counted_and_adopted_once():
-    from shared.utc_clock import UtcClock
+    from shared.process.utc_clock import UtcClock
 
     clock = _SteppingClock()
     clock.unix_offset = 1.8e9  # 2027 (1.7e9 is 2023-11: before the build floor, a clock not set)

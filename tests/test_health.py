@@ -10,7 +10,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from shared.health import HealthReporter, HealthSnapshot, named_value_floats, status_line, statustext  # noqa: E402
+from shared.process.health import HealthReporter, HealthSnapshot, named_value_floats, status_line, statustext  # noqa: E402
 
 
 def snap(t, source="own_fix", sigma=0.8, reason=""):
@@ -110,15 +110,15 @@ def test_uav_never_claims_better_than_the_ground_it_is_positioned_from():
 
 def test_one_fix_health_policy_for_both_processes():
     """Issue #20: the companion's rule was literals (1 s, 5 m: HDOP 5 against EKF3's 2.5 gate);
-    both processes now take :class:`shared.health.FixHealthPolicy` from their config."""
+    both processes now take :class:`shared.process.health.FixHealthPolicy` from their config."""
     import math
 
     import pytest
 
     from companion.config import OutputConfig
     from ground.config import EkfConfig
-    from shared.autopilot_feed import FixHealth
-    from shared.health import FixHealthPolicy
+    from shared.mavlink.autopilot_feed import FixHealth
+    from shared.process.health import FixHealthPolicy
 
     p = FixHealthPolicy(2.5, 10.0, 1.0, 2.0)
     assert p.classify(2.5, 1.0) is FixHealth.HEALTHY

@@ -6,8 +6,8 @@ import math
 import numpy as np
 import pytest
 
-from shared.ins_ekf import InsNoise, PlanarInsEkf, level_specific_force
-from shared.rotations import R_ned_from_body_euler
+from shared.estimation.ins_ekf import InsNoise, PlanarInsEkf, level_specific_force
+from shared.geometry.rotations import R_ned_from_body_euler
 
 IMU_HZ = 200.0
 
@@ -193,7 +193,7 @@ def test_eq8_landmark_update_jacobian_matches_a_numeric_derivative():
 
 
 def _old_inline_q(dt, q, n):
-    """The white-acceleration block as both filters wrote it inline before shared.motion_models."""
+    """The white-acceleration block as both filters wrote it inline before shared.geometry.motion_models."""
     Q = np.zeros((2 * n, 2 * n))
     Q[:n, :n] = np.eye(n) * q * dt ** 3 / 3.0
     Q[:n, n:] = Q[n:, :n] = np.eye(n) * q * dt ** 2 / 2.0
@@ -204,8 +204,8 @@ def _old_inline_q(dt, q, n):
 def test_white_acceleration_q_is_the_closed_form_and_both_filters_old_blocks():
     from filterpy.common import Q_continuous_white_noise
 
-    from shared.motion_models import white_acceleration_q
-    from shared.relative_filter import RelativeFilter
+    from shared.estimation.relative_filter import RelativeFilter
+    from shared.geometry.motion_models import white_acceleration_q
 
     rng = np.random.default_rng(3)
     cases = [(0.005, 0.0025), (0.02, 0.25), (1.0, 1.0), (0.1, 1.25)] + \
@@ -237,7 +237,7 @@ def test_white_acceleration_q_is_the_closed_form_and_both_filters_old_blocks():
 
 
 def test_carry_position_is_what_both_processes_wrote_inline():
-    from shared.motion_models import carry_position
+    from shared.geometry.motion_models import carry_position
 
     rng = np.random.default_rng(4)
     for _ in range(200):
@@ -253,7 +253,7 @@ def test_carry_position_is_what_both_processes_wrote_inline():
 
 
 def test_correlated_stream_worth_one_sample_per_averaging_time():
-    from shared.ins_ekf import CorrelatedStream
+    from shared.estimation.ins_ekf import CorrelatedStream
 
     c = CorrelatedStream(1.5)
     # first sample white; 0.2 s later 7.5x the variance; the same instant again: the same error

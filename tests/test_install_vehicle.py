@@ -53,8 +53,8 @@ def test_both_vehicle_processes_start_without_the_training_and_plotting_librarie
         import numpy as np
         from companion.cli import main as companion_main
         from ground.cli import main as ground_main
-        from shared.ins_ekf import InsNoise
-        from shared.ground_ins import GroundInsEkf
+        from shared.estimation.ins_ekf import InsNoise
+        from shared.estimation.ground_ins import GroundInsEkf
         from shared.detector.backends import load_detector
         ekf = GroundInsEkf(InsNoise(0.05, 0.003, 0.002, 0.0001), 0.999)
         ekf.initialise((0.0, 0.0), 0.0, 1.0, 0.1, (0.0, 0.0), 1.0, 0.1, 0.01)

@@ -6,7 +6,7 @@ import time
 
 import pytest
 
-from shared.link import MavLink, SimClock
+from shared.mavlink.link import MavLink, SimClock
 
 
 def free_udp_port() -> int:

@@ -14,8 +14,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from shared.link import MavLink, SimClock, boot_ms_offsets  # noqa: E402
-from shared.signing import signing_timestamp  # noqa: E402
+from shared.mavlink.link import MavLink, SimClock, boot_ms_offsets  # noqa: E402
+from shared.mavlink.signing import signing_timestamp  # noqa: E402
 
 KEY = bytes(range(1, 33))
 SIM_LOG = Path(__file__).resolve().parent / "data" / "sim_uav_12s.tlog"
@@ -244,7 +244,7 @@ def _same_message(a, b) -> None:
 def test_the_fast_decoder_gives_pymavlinks_message_for_every_frame_of_the_logs():
     """fast_decoder against pymavlink's decode on every frame of the recordings here (each message
     kind the logs hold), and on the same frames corrupted: it gives way (None) where it is unsure."""
-    from shared.link import fast_decoder
+    from shared.mavlink.link import fast_decoder
 
     mav = mavlink.MAVLink(None)
     decoders, n = {}, 0

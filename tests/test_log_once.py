@@ -1,9 +1,9 @@
-"""shared.log_once: a key is logged the first time only, on the caller's logger, at its level,
+"""shared.process.log_once: a key is logged the first time only, on the caller's logger, at its level,
 the record naming the caller's line."""
 
 import logging
 
-from shared.log_once import log_once
+from shared.process.log_once import log_once
 
 
 def test_logs_a_key_once_and_names_the_caller(caplog):

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from companion.marker import MarkerDetector
-from shared.camera import CameraIntrinsics, pixel_from_ned_point
+from shared.geometry.camera import CameraIntrinsics, pixel_from_ned_point
 
 CAM = CameraIntrinsics.from_hfov(1280, 720, math.radians(70))
 

@@ -9,7 +9,7 @@ import pytest
 from pymavlink import mavutil
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2
 
-from shared.mavlink_decode import (
+from shared.mavlink.mavlink_decode import (
     DECODERS,
     BootClock,
     Rejected,
@@ -29,7 +29,7 @@ MAV = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
 def test_flag_constants_are_common_xml_values():
     """The one definition of the FOLLOW_TARGET capability bits and tracking-status flags against
     pymavlink's generated enums (CAMERA_TRACKING_STATUS_FLAGS_ERROR is 2; 4 is MTI)."""
-    from shared import mavlink_decode as d
+    from shared.mavlink import mavlink_decode as d
 
     for name in ("CAMERA_TRACKING_STATUS_FLAGS_ACTIVE", "CAMERA_TRACKING_STATUS_FLAGS_ERROR",
                  "CAMERA_TRACKING_STATUS_FLAGS_COASTING"):

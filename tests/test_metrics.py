@@ -8,7 +8,7 @@ import pytest
 
 from shared.detector.cli import main as detector_main
 from shared.detector.labels import LabelFormatError, read_yolo_labels
-from shared.metrics import (
+from shared.geometry.metrics import (
     ImageDetections,
     average_precision,
     evaluate,

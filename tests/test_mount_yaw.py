@@ -1,6 +1,6 @@
 """Issue #20 item 4: the no-side-slip constraint holds across the *vehicle's* axis, while the
 ground EKF's yaw is the camera's (the D435i's IMU): a camera mounted turned (``camera.mount_yaw_deg``)
-is in the model (:meth:`shared.ground_ins.GroundInsEkf.update_no_sideslip`), and the depth
+is in the model (:meth:`shared.estimation.ground_ins.GroundInsEkf.update_no_sideslip`), and the depth
 odometer, whose 1-D model assumes motion along its optical axis, is refused beyond 30 degrees.
 
 Measured for the refusal (the odometer on rendered street frames, 0.4 m along the vehicle's axis
@@ -20,9 +20,9 @@ from ground.camera import ImuSample
 from ground.config import load_ground_config
 from ground.estimator import GroundEstimator
 from ground.scene_fix import SceneFix
-from shared.config import ConfigError
-from shared.ground_ins import GroundInsEkf
-from shared.rotations import R_ned_from_body_euler
+from shared.estimation.ground_ins import GroundInsEkf
+from shared.geometry.rotations import R_ned_from_body_euler
+from shared.process.config import ConfigError
 
 SPEED_MPS = 3.0
 BASE = ["vehicle.ground_alt_amsl_m=10.0", "vehicle.origin_lat_deg=32.06", "vehicle.origin_lon_deg=118.79"]

@@ -21,9 +21,9 @@ from companion.positions import (
     shared_look_floor_cov_ne_m2,
 )
 from companion.tracking_task import Look
-from shared.accuracy import horizontal_accuracy_m
-from shared.cross_fix import CrossFixNoise
-from shared.health import FixHealthPolicy
+from shared.estimation.cross_fix import CrossFixNoise
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.process.health import FixHealthPolicy
 from tests.test_companion_parts import feed_uav, follow_target, wire
 
 DOWN_60 = np.array([math.cos(math.radians(60)), 0.0, math.sin(math.radians(60))])  # 60 deg below, North

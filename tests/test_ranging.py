@@ -5,9 +5,9 @@ import math
 import numpy as np
 import pytest
 
-from shared.camera import CameraIntrinsics, R_ned_from_camera, pixel_from_camera_point
-from shared.geodesy import ned_from_enu
-from shared.ranging import locate_camera, range_features
+from shared.geometry.camera import CameraIntrinsics, R_ned_from_camera, pixel_from_camera_point
+from shared.geometry.geodesy import ned_from_enu
+from shared.geometry.ranging import locate_camera, range_features
 
 D435 = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
 

@@ -19,7 +19,7 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from shared.geodesy import ned_from_enu, ned_from_geodetic  # noqa: E402
+from shared.geometry.geodesy import ned_from_enu, ned_from_geodetic  # noqa: E402
 from sitl.cli import main as sitl_main  # noqa: E402
 from sitl.replay import ReplayError, load_log, run_replay  # noqa: E402
 

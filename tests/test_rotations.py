@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from shared.rotations import (
+from shared.geometry.rotations import (
     R_from_quat,
     R_ned_from_body_euler,
     euler_from_quat,

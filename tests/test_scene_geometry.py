@@ -8,9 +8,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial import ConvexHull, QhullError
 
-from shared.camera import CameraIntrinsics, R_ned_from_camera, pixel_from_camera_point
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic, ned_from_enu
-from shared.scene_geometry import (
+from shared.geometry.camera import CameraIntrinsics, R_ned_from_camera, pixel_from_camera_point
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic, ned_from_enu
+from shared.geometry.scene_geometry import (
     aerial_range_m,
     box_centre_px,
     camera_pose_from_landmarks,
@@ -82,7 +82,7 @@ def test_centroid_against_rasterised_area(n, seed):
 
 def test_centroid_geodetic_square():
     origin = GeodeticOrigin(-35.3632621, 149.1652374, 0.0)
-    from shared.geodesy import geodetic_from_enu
+    from shared.geometry.geodesy import geodetic_from_enu
 
     corners = [[-20, -10, 0], [20, -10, 0], [20, 10, 0], [-20, 10, 0]]
     lat, lon, _ = geodetic_from_enu(np.array(corners, dtype=float) + [100, 50, 0], origin)

@@ -7,7 +7,7 @@ import numpy as np
 import pymap3d
 import pytest
 
-from shared.scene_geometry import centroid_geodetic
+from shared.geometry.scene_geometry import centroid_geodetic
 from shared.scenedb.build import FeatureSpec, PhotoSpec, build_database
 from shared.scenedb.matching import MatchConfig, project_px
 from shared.scenedb.recognise import (

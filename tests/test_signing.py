@@ -12,8 +12,8 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
-from shared.link import MavLink, SimClock  # noqa: E402
-from shared.signing import SigningKeyError, generate_key, key_id, load_key, signing_timestamp  # noqa: E402
+from shared.mavlink.link import MavLink, SimClock  # noqa: E402
+from shared.mavlink.signing import SigningKeyError, generate_key, key_id, load_key, signing_timestamp  # noqa: E402
 
 KEY = bytes(range(1, 33))
 
@@ -70,7 +70,7 @@ def test_key_files(tmp_path):
 
 def test_signed_link_accepts_its_partner_and_rejects_spoofs(caplog):
     caplog.set_level(logging.DEBUG)
-    caplog.set_level(logging.DEBUG, logger="shared.link")
+    caplog.set_level(logging.DEBUG, logger="shared.mavlink.link")
     port = _port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 191, signing_key=KEY, allowed_sysids={2})
     good = MavLink(f"udpout:127.0.0.1:{port}", 2, 191, signing_key=KEY)
@@ -121,7 +121,7 @@ def test_unsigned_link_is_unchanged_and_signing_timestamp_follows_the_clock():
 
 def test_companion_config_checks_the_key_file_and_its_partner_link_drops_unsigned(tmp_path):
     from companion.config import CompanionConfig
-    from shared.config import ConfigError, load_config
+    from shared.process.config import ConfigError, load_config
     from sitl.assets import WorldAssets
     from sitl.closed_loop import start_closed_loop
     from sitl.trajectory import simulate_truth

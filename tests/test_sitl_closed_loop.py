@@ -11,9 +11,9 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from shared.geodesy import ned_from_enu, ned_from_geodetic  # noqa: E402
-from shared.link import SimClock  # noqa: E402
-from shared.mavlink_decode import decode_follow_target  # noqa: E402
+from shared.geometry.geodesy import ned_from_enu, ned_from_geodetic  # noqa: E402
+from shared.mavlink.link import SimClock  # noqa: E402
+from shared.mavlink.mavlink_decode import decode_follow_target  # noqa: E402
 from sitl.assets import WorldAssets  # noqa: E402
 from sitl.closed_loop import GroundUnit, SimCamera, free_udp_port  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402

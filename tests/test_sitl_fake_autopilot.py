@@ -12,9 +12,9 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
-from shared.camera import yaw_pitch_from_ned  # noqa: E402
-from shared.geodesy import geodetic_from_enu, ned_from_enu  # noqa: E402
-from shared.rotations import euler_from_quat, quat_from_euler  # noqa: E402
+from shared.geometry.camera import yaw_pitch_from_ned  # noqa: E402
+from shared.geometry.geodesy import geodetic_from_enu, ned_from_enu  # noqa: E402
+from shared.geometry.rotations import euler_from_quat, quat_from_euler  # noqa: E402
 from sitl.assets import VEHICLE_ID0, WorldAssets  # noqa: E402
 from sitl.fake_autopilot import INVALID_ANGLE_TEXT, FakeAutopilot  # noqa: E402
 from sitl.render import uav_intrinsics  # noqa: E402

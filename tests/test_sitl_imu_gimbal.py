@@ -7,9 +7,9 @@ import math
 import numpy as np
 import pytest
 
-from shared.conversion import accel_ned_from_imu
-from shared.geodesy import ned_from_enu
-from shared.rotations import R_from_quat, integrate_quat_body_rates, quat_from_euler
+from shared.geometry.conversion import accel_ned_from_imu
+from shared.geometry.geodesy import ned_from_enu
+from shared.geometry.rotations import R_from_quat, integrate_quat_body_rates, quat_from_euler
 from sitl.gimbal import GimbalModel
 from sitl.imu import ImuNoise, expected_position_drift_m, simulate_imu
 from sitl.trajectory import DT_S, simulate_truth

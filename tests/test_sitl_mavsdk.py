@@ -11,7 +11,7 @@ import time
 import numpy as np
 import pytest
 
-from shared.geodesy import enu_from_geodetic
+from shared.geometry.geodesy import enu_from_geodetic
 from sitl.fake_autopilot import FakeAutopilot
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world

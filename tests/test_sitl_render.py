@@ -1,5 +1,5 @@
 """Renderer truth consistency: projected geometry within 1 px (checked with the geometry core's own
-projection, shared.camera), analytic depth, D435-like depth noise, the UAV roof marker."""
+projection, shared.geometry.camera), analytic depth, D435-like depth noise, the UAV roof marker."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.camera import pixel_from_ned_point
-from shared.geodesy import ned_from_enu
-from shared.scene_geometry import depth_at_box_m
+from shared.geometry.camera import pixel_from_ned_point
+from shared.geometry.geodesy import ned_from_enu
+from shared.geometry.scene_geometry import depth_at_box_m
 from sitl.assets import SIGN_ID0, WorldAssets, marker_corners_enu
 from sitl.render import (
     GROUND_INTRINSICS,
@@ -30,7 +30,7 @@ QUAD_COLOURS = ((0, 0, 255), (0, 255, 0), (255, 0, 0), (0, 255, 255))  # TL, TR,
 
 
 def _project(points_enu, pose: CameraPose, intr, require: bool = True):
-    """Pixels of ENU points via shared.camera (independent of the renderer's own projection)."""
+    """Pixels of ENU points via shared.geometry.camera (independent of the renderer's own projection)."""
     uv, valid = pixel_from_ned_point(ned_from_enu(points_enu), ned_from_enu(pose.position_enu_m), intr,
                                      pose.yaw_rad, pose.pitch_rad, pose.roll_rad)
     if require:
@@ -69,7 +69,7 @@ def _boundary_distance_ok(rendered: np.ndarray, poly_uv: np.ndarray, tol_px: flo
 @pytest.mark.parametrize("yaw_deg,pitch_deg,roll_deg", [(10.0, 3.0, 0.0), (-35.0, -8.0, 4.0), (60.0, 12.0, -6.0)])
 def test_sign_quadrants_project_within_one_pixel(yaw_deg, pitch_deg, roll_deg):
     """A 2 x 2 coloured sign viewed obliquely: each colour's region is the projection (by
-    shared.camera) of its quadrant to within 1 px, so the corners and the texture warp agree with the
+    shared.geometry.camera) of its quadrant to within 1 px, so the corners and the texture warp agree with the
     camera geometry."""
     tex = np.zeros((200, 400, 3), np.uint8)
     tex[:100, :200], tex[:100, 200:] = QUAD_COLOURS[0], QUAD_COLOURS[1]
@@ -164,7 +164,7 @@ def test_uav_frame_shows_the_roof_marker_where_the_geometry_says(assets):
     cam = np.array([30.0, -15.0, 50.0])
     target = veh + np.array([0, 0, 1.5])
     d = ned_from_enu(target - cam)
-    from shared.camera import yaw_pitch_from_ned
+    from shared.geometry.camera import yaw_pitch_from_ned
 
     yaw, pitch = yaw_pitch_from_ned(d)
     pose = CameraPose(cam, yaw, pitch)

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.rotations import euler_from_quat
+from shared.geometry.rotations import euler_from_quat
 from sitl import cli
 from sitl.scenario import ScenarioConfig, generate_scenario, validate_config
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from shared.geodesy import enu_from_geodetic
+from shared.geometry.geodesy import enu_from_geodetic
 from sitl import textures
 from sitl.world import PRESETS, generate_world, quad_normal
 

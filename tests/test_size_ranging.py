@@ -10,8 +10,8 @@ import cv2
 import numpy as np
 import pytest
 
-from shared.camera import CameraIntrinsics
-from shared.ranging import size_range_feature
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.ranging import size_range_feature
 
 INTR = CameraIntrinsics(fx_px=615.0, fy_px=615.0, cx_px=320.0, cy_px=240.0, width_px=640, height_px=480)
 

@@ -7,19 +7,7 @@ from collections import deque
 import numpy as np
 import pytest
 
-from shared.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
-from shared.gimbal_commands import (
-    FLAGS_YAW_FOLLOW,
-    FLAGS_YAW_LOCK,
-    GimbalLimits,
-    do_mount_control_command,
-    gimbal_manager_configure_command,
-    gimbal_manager_set_attitude_rates,
-    gimbal_manager_set_pitchyaw_rates,
-    set_message_interval_command,
-)
-from shared.rotations import R_ned_from_body_euler
-from shared.tracking import (
+from shared.estimation.tracking import (
     LosVectorRate,
     PiGains,
     PiRateController,
@@ -29,6 +17,18 @@ from shared.tracking import (
     los_yaw_pitch_rates,
     max_stable_kp,
     search_pattern,
+)
+from shared.geometry.camera import CameraIntrinsics, pixel_from_ned_point, yaw_pitch_from_ned
+from shared.geometry.rotations import R_ned_from_body_euler
+from shared.mavlink.gimbal_commands import (
+    FLAGS_YAW_FOLLOW,
+    FLAGS_YAW_LOCK,
+    GimbalLimits,
+    do_mount_control_command,
+    gimbal_manager_configure_command,
+    gimbal_manager_set_attitude_rates,
+    gimbal_manager_set_pitchyaw_rates,
+    set_message_interval_command,
 )
 
 CAM = CameraIntrinsics.from_hfov(1280, 720, math.radians(70))

@@ -8,8 +8,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from shared import units
-from shared.geodesy import (
+from shared.geometry import units
+from shared.geometry.geodesy import (
     GeodeticOrigin,
     enu_from_geodetic,
     enu_from_ned,

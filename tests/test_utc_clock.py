@@ -23,16 +23,16 @@ from companion.config import CompanionConfig  # noqa: E402
 from ground.app import GroundApp  # noqa: E402
 from ground.config import load_ground_config  # noqa: E402
 from ground.scene_fix import SceneFix  # noqa: E402
-from shared.autopilot_feed import (  # noqa: E402
+from shared.mavlink.autopilot_feed import (  # noqa: E402
     GPS_EPOCH_UNIX_S,
     GPS_LEAP_SECONDS,
     gps_input_fields,
     gps_time_fields,
     gps_week_from_unix,
 )
-from shared.config import load_config  # noqa: E402
-from shared.link import SimClock  # noqa: E402
-from shared.utc_clock import BUILD_FLOOR_UNIX_S, UtcClock  # noqa: E402
+from shared.mavlink.link import SimClock  # noqa: E402
+from shared.process.config import load_config  # noqa: E402
+from shared.process.utc_clock import BUILD_FLOOR_UNIX_S, UtcClock  # noqa: E402
 from sitl.assets import WorldAssets  # noqa: E402
 from sitl.closed_loop import ClosedLoopRun, GroundUnit, SimCamera, free_udp_port  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
@@ -68,7 +68,7 @@ def test_a_time_before_the_gps_epoch_or_none_is_sent_as_unknown_not_raised():
 def test_the_host_clock_is_used_only_when_set_and_agreeing_with_the_autopilot(caplog):
     clock = SimClock(t0_unix_s=0.0)  # a board without RTC: 1970
     utc = UtcClock(clock)
-    with caplog.at_level(logging.WARNING, logger="shared.utc_clock"):
+    with caplog.at_level(logging.WARNING, logger="shared.process.utc_clock"):
         assert utc.now_unix_s() is None and utc.source == "none"
         assert utc.now_unix_s() is None  # said once
     assert caplog.text.count("no UTC") == 1
@@ -89,7 +89,7 @@ def test_the_host_clock_is_used_only_when_set_and_agreeing_with_the_autopilot(ca
     host = SimClock(t0_unix_s=EPOCH_S - THREE_DAYS_S)
     utc = UtcClock(host)
     assert utc.now_unix_s() == EPOCH_S - THREE_DAYS_S and utc.source == "host"
-    with caplog.at_level(logging.WARNING, logger="shared.utc_clock"):
+    with caplog.at_level(logging.WARNING, logger="shared.process.utc_clock"):
         utc.on_system_time(EPOCH_S, 0.0)
         assert utc.now_unix_s() == pytest.approx(EPOCH_S) and utc.source == "autopilot"
     assert "the host clock is -259200.0 s off it" in caplog.text
@@ -202,7 +202,7 @@ def test_companion_with_its_clock_at_1970_takes_the_autopilots_utc():
 
 
 def test_companion_with_no_utc_anywhere_sends_time_unknown(caplog):
-    with caplog.at_level(logging.WARNING, logger="shared.utc_clock"):
+    with caplog.at_level(logging.WARNING, logger="shared.process.utc_clock"):
         run = _companion_run([(0.0, 1e9)])  # no GPS since boot: the autopilot's SYSTEM_TIME says 0
     gps = run.ap.received["GPS_INPUT"]
     assert len(gps) > 20 and run.app.loop.utc.source == "none"

@@ -14,7 +14,7 @@ import json
 import sys
 from pathlib import Path
 
-from shared.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
+from shared.process.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
 
 # numpy, OpenCV and the detector are imported by the commands, not here: --help stays fast
 DEFAULT_MIN_VISIBLE = 0.35  # AugmentConfig.min_visible (a test checks that they agree)
@@ -30,7 +30,7 @@ def _cmd_score(args: argparse.Namespace) -> int:
     import numpy as np
 
     from shared.detector.labels import read_yolo_labels
-    from shared.metrics import ImageDetections, evaluate
+    from shared.geometry.metrics import ImageDetections, evaluate
 
     names = [n.strip() for n in args.names.split(",") if n.strip()]
     truth_dir, pred_dir = Path(args.truth), Path(args.pred)

@@ -1,4 +1,4 @@
-"""Run a detector over a dataset split and score it with Eq. 1-3 and mAP (``shared.metrics``);
+"""Run a detector over a dataset split and score it with Eq. 1-3 and mAP (``shared.geometry.metrics``);
 choose per-class confidence thresholds where F1 peaks (the paper's Fig. 8 curve)."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 
 from shared.detector.data import Sample, read_image
-from shared.metrics import DetectionReport, ImageDetections, evaluate
+from shared.geometry.metrics import DetectionReport, ImageDetections, evaluate
 
 EVAL_CONF = 0.001  # keep (almost) every detection for AP; P/R/F1 use their own threshold
 MIN_CALIBRATED_CONF = 0.05  # a calibrated threshold is never below this
@@ -43,7 +43,7 @@ def above_thresholds(images: list[ImageDetections], thresholds) -> list[ImageDet
 
 
 def evaluate_at(images: list[ImageDetections], class_names, thresholds) -> DetectionReport:
-    """Like :func:`shared.metrics.evaluate`, with P/R/F1 at a per-class confidence threshold
+    """Like :func:`shared.geometry.metrics.evaluate`, with P/R/F1 at a per-class confidence threshold
     (mAP over every detection); each class entry also records its ``conf``."""
     thr = np.asarray(thresholds, dtype=float).reshape(-1)
     names = list(class_names)

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.metrics import ImageDetections, f1_score, match_detections
+from shared.geometry.metrics import ImageDetections, f1_score, match_detections
 
 CONF_GRID = np.linspace(0.0, 1.0, 1001)
 

@@ -18,7 +18,7 @@ Manifest (CSV, header row, UTF-8):
   ``depth_scale_m`` per unit, default 0.001; 0 = invalid) with the camera's ``fx_px``, ``fy_px``,
   ``cx_px``, ``cy_px`` columns; the camera must be level (a ground survey). Each feature with an id
   then gets its size by Eq. 9 (S = z_ground * p_ground / f_depth, median over the photos that see
-  it whole) and its normal from the depth (:func:`shared.aerial_ranging.sign_size_from_depth`);
+  it whole) and its normal from the depth (:func:`shared.geometry.aerial_ranging.sign_size_from_depth`);
   ``size_source`` records ``depth``, or ``manifest`` where only the manifest's size was available.
 
 ``sizes_from`` (``scenefix-db build --aerial --sizes-from GROUND.sqlite``): the ids, coordinates,
@@ -380,8 +380,8 @@ def resolve_feature_data(photos: list[PhotoSpec], sizes_from: str | Path | None 
     skipped, and photos showing much less of it than the others), with the normal from the same
     depth; else the manifest's size and normal.
     """
-    from shared.aerial_ranging import NoAerialSolution, normal_enu_from_level_camera, sign_size_from_depth
-    from shared.camera import CameraIntrinsics
+    from shared.geometry.aerial_ranging import NoAerialSolution, normal_enu_from_level_camera, sign_size_from_depth
+    from shared.geometry.camera import CameraIntrinsics
 
     rep = SizeReport()
     ids = {f.feature_id for p in photos for f in p.features if f.feature_id is not None}

@@ -19,8 +19,8 @@ import sys
 from dataclasses import replace
 from pathlib import Path
 
-from shared import cli_common
-from shared.cli_common import add_verbose, log_level, parse_command_line, sigterm_as_interrupt
+from shared.process import cli_common
+from shared.process.cli_common import add_verbose, log_level, parse_command_line, sigterm_as_interrupt
 from shared.scenedb.errors import SceneDBError
 
 # OpenCV, SciPy and the pipeline are imported by the commands, not here: --help stays fast. The

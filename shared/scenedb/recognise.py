@@ -35,9 +35,9 @@ import cv2
 import numpy as np
 from scipy.spatial import cKDTree
 
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
-from shared.metrics import iou_matrix
-from shared.scene_geometry import centroid_geodetic
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+from shared.geometry.metrics import iou_matrix
+from shared.geometry.scene_geometry import centroid_geodetic
 from shared.scenedb.features import FeatureConfig, extract_boxes, extract_gray
 from shared.scenedb.images import load_gray
 from shared.scenedb.matching import MatchConfig, Matches, find_homography, ratio_match, ratio_match_similarity

@@ -14,8 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.camera import CameraIntrinsics
-from shared.scene_geometry import (
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.scene_geometry import (
     aerial_range_m,
     box_centre_px,
     camera_pose_from_landmarks,

@@ -16,10 +16,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.camera import CameraIntrinsics, ray_ned_from_pixel
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
-from shared.units import GRAVITY_MPS2
-from shared.validation import as_vector, require_finite, require_positive
+from shared.geometry.camera import CameraIntrinsics, ray_ned_from_pixel
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+from shared.geometry.units import GRAVITY_MPS2
+from shared.geometry.validation import as_vector, require_finite, require_positive
 
 G_NED_MPS2 = np.array([0.0, 0.0, GRAVITY_MPS2])
 """Gravity in NED (points down, +z)."""

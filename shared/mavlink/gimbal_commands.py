@@ -13,8 +13,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from shared.units import deg_from_rad
-from shared.validation import require_finite
+from shared.geometry.units import deg_from_rad
+from shared.geometry.validation import require_finite
 
 MAV_CMD_DO_MOUNT_CONTROL = 205
 MAV_CMD_REQUEST_MESSAGE = 512

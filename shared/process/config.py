@@ -225,8 +225,8 @@ def mavlink_ids(name: str, sysid: int, compid: int) -> None:
 
 def signing_key_file(path: str) -> None:
     """A configured signing key must exist, be private (0600) and well-formed at start, not at the
-    first message (:func:`shared.signing.load_key`; the key itself is never logged). Empty = none."""
+    first message (:func:`shared.mavlink.signing.load_key`; the key itself is never logged). Empty = none."""
     if path:
-        from shared.signing import load_key
+        from shared.mavlink.signing import load_key
 
         load_key(path)

@@ -20,8 +20,8 @@ import math
 
 import numpy as np
 
-from shared.motion_models import white_acceleration_q
-from shared.validation import as_vector, require_finite
+from shared.geometry.motion_models import white_acceleration_q
+from shared.geometry.validation import as_vector, require_finite
 
 log = logging.getLogger(__name__)
 

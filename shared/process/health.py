@@ -2,7 +2,7 @@
 facts to the autopilot's ground station as NAMED_VALUE_FLOAT (numbers) and STATUSTEXT (changes),
 so an operator sees why a fix is degraded.
 
-Pure: builds field dicts for :meth:`shared.link.MavLink.send`; the caller sends them.
+Pure: builds field dicts for :meth:`shared.mavlink.link.MavLink.send`; the caller sends them.
 
 NAMED_VALUE_FLOAT names (10 characters at most, MAVLink's limit):
 
@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 
-from shared.autopilot_feed import FixHealth
+from shared.mavlink.autopilot_feed import FixHealth
 
 SOURCE_CODES = {"none": 0, "own_fix": 1, "other_vehicle": 2, "coasting": 3, "aerial_signs": 4}
 MAV_SEVERITY = {"error": 3, "warning": 4, "notice": 5, "info": 6}

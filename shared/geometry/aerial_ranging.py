@@ -30,9 +30,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.accuracy import horizontal_accuracy_m
-from shared.camera import CameraIntrinsics
-from shared.validation import as_vector, require_finite, require_positive
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.camera import CameraIntrinsics
+from shared.geometry.validation import as_vector, require_finite, require_positive
 
 UP_NED = np.array([0.0, 0.0, -1.0])
 

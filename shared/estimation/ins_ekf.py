@@ -24,10 +24,10 @@ import numpy as np
 from filterpy.kalman import ExtendedKalmanFilter
 from scipy.stats import chi2
 
-from shared.motion_models import white_acceleration_q
-from shared.rotations import R_ned_from_body_euler
-from shared.units import GRAVITY_MPS2
-from shared.validation import as_vector, require_finite, require_positive
+from shared.geometry.motion_models import white_acceleration_q
+from shared.geometry.rotations import R_ned_from_body_euler
+from shared.geometry.units import GRAVITY_MPS2
+from shared.geometry.validation import as_vector, require_finite, require_positive
 
 IX_P = slice(0, 2)
 IX_V = slice(2, 4)

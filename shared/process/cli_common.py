@@ -188,7 +188,7 @@ def add_keygen_command(sub) -> None:
     overwrites); prints only its fingerprint. Copy the same file to both vehicles for their link."""
 
     def _cmd(args) -> int:
-        from shared.signing import generate_key
+        from shared.mavlink.signing import generate_key
 
         kid = generate_key(args.file)
         print(f"wrote a new signing key to {args.file} (mode 0600, fingerprint {kid}); copy it to the other "

@@ -17,7 +17,7 @@ import math
 
 import numpy as np
 
-from shared.validation import as_vector, require_finite
+from shared.geometry.validation import as_vector, require_finite
 
 GIMBAL_LOCK_COS_EPS = 1e-6
 """|cos(pitch)| below this is treated as gimbal lock by Eq. 12."""

@@ -1,6 +1,6 @@
 """What a process checks before it starts (and what ``--check-config`` reports): that the files a
 configuration names exist and that its connection strings parse. Each check returns a one-line
-problem naming the key, or None; :func:`require` raises one :class:`~shared.config.ConfigError`
+problem naming the key, or None; :func:`require` raises one :class:`~shared.process.config.ConfigError`
 listing them all, so a missing database is one line at start-up, not a traceback later."""
 
 from __future__ import annotations
@@ -10,7 +10,7 @@ import re
 from collections.abc import Iterable
 from pathlib import Path
 
-from shared.config import ConfigError
+from shared.process.config import ConfigError
 
 PYMAVLINK_FORMS = ("udpin:HOST:PORT (listen)", "udp:HOST:PORT (listen)", "udpout:HOST:PORT", "udpbcast:HOST:PORT",
                    "tcp:HOST:PORT", "tcpin:HOST:PORT", "/dev/SERIAL,BAUD (e.g. /dev/ttyACM0,921600)")

@@ -44,9 +44,9 @@ os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire proto
 
 from pymavlink import mavutil  # noqa: E402
 
-from shared.log_once import log_once  # noqa: E402
-from shared.mavlink_decode import BootClock  # noqa: E402
-from shared.signing import KEY_BYTES, key_id, signing_timestamp  # noqa: E402
+from shared.mavlink.mavlink_decode import BootClock  # noqa: E402
+from shared.mavlink.signing import KEY_BYTES, key_id, signing_timestamp  # noqa: E402
+from shared.process.log_once import log_once  # noqa: E402
 
 log = logging.getLogger(__name__)
 

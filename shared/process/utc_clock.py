@@ -51,8 +51,8 @@ def _fmt_unix(unix_s: float) -> str:
 
 
 class UtcClock:
-    """``clock``: ``monotonic_s()`` and ``unix_s()`` (:class:`shared.link.SystemClock`,
-    :class:`shared.link.SimClock`). Feed it :meth:`on_system_time`; read :meth:`now_unix_s`."""
+    """``clock``: ``monotonic_s()`` and ``unix_s()`` (:class:`shared.mavlink.link.SystemClock`,
+    :class:`shared.mavlink.link.SimClock`). Feed it :meth:`on_system_time`; read :meth:`now_unix_s`."""
 
     def __init__(self, clock, floor_unix_s: float = BUILD_FLOOR_UNIX_S, max_disagreement_s: float = 2.0,
                  jump_s: float = 1.0, window: int = 16, request_every_s: float = 5.0) -> None:

@@ -18,10 +18,10 @@ from enum import IntEnum
 
 import numpy as np
 
-from shared import units
-from shared.accuracy import horizontal_accuracy_m
-from shared.rotations import R_ned_from_body_euler, quat_from_euler
-from shared.validation import as_vector, require_finite
+from shared.geometry import units
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.rotations import R_ned_from_body_euler, quat_from_euler
+from shared.geometry.validation import as_vector, require_finite
 
 log = logging.getLogger(__name__)
 
@@ -66,7 +66,7 @@ class PositionEstimate:
     """One fused estimate, SI units.
 
     ``t_unix_s``: UTC time of validity (s), None when no clock knows UTC
-    (:class:`shared.utc_clock.UtcClock`: GPS_INPUT then says its time is unknown); ``t_boot_us``:
+    (:class:`shared.process.utc_clock.UtcClock`: GPS_INPUT then says its time is unknown); ``t_boot_us``:
     monotonic time of validity on our clock (µs, for VISION_POSITION_ESTIMATE / ODOMETRY);
     ``lat_deg``, ``lon_deg``: WGS84;
     ``alt_amsl_m``: altitude above mean sea level or None when unknown; ``pos_ned_m``: position

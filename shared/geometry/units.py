@@ -12,7 +12,7 @@ import math
 
 import numpy as np
 
-from shared.validation import require_finite
+from shared.geometry.validation import require_finite
 
 TWO_PI = 2.0 * math.pi
 GRAVITY_MPS2 = 9.80665

@@ -1,8 +1,8 @@
 """Constant-velocity motion in a filter: the process noise of white acceleration, and a position
 carried over a lag at a velocity. Pure numpy: no I/O.
 
-One definition each, used by the INS EKF (:mod:`shared.ins_ekf`), the relative filter of Eq. 17-18
-(:mod:`shared.relative_filter`) and the two processes' fix-lag extrapolation.
+One definition each, used by the INS EKF (:mod:`shared.estimation.ins_ekf`), the relative filter of Eq. 17-18
+(:mod:`shared.estimation.relative_filter`) and the two processes' fix-lag extrapolation.
 """
 
 from __future__ import annotations

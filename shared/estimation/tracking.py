@@ -13,9 +13,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, ray_from_pixel
-from shared.units import wrap_pi
-from shared.validation import require_finite, require_positive
+from shared.geometry.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, ray_from_pixel
+from shared.geometry.units import wrap_pi
+from shared.geometry.validation import require_finite, require_positive
 
 PHASE_MARGIN_GAIN_DELAY = 0.8
 """Keep kp * total loop delay below this for ~45 deg of phase margin (integrator plant + delay)."""

@@ -16,7 +16,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.validation import require_positive
+from shared.geometry.validation import require_positive
 
 
 @dataclass(frozen=True)

@@ -15,9 +15,9 @@ import math
 
 import numpy as np
 
-from shared.scene_geometry import heading_change_from_homography
-from shared.units import wrap_2pi
-from shared.validation import require_finite, require_positive
+from shared.geometry.scene_geometry import heading_change_from_homography
+from shared.geometry.units import wrap_2pi
+from shared.geometry.validation import require_finite, require_positive
 
 
 def _R_en_from_cam(heading_rad: float) -> np.ndarray:
@@ -88,7 +88,7 @@ def mean_eq8_position_en(landmarks_en_m, ranges_m, laterals_m, heading_rad: floa
 def resection_covariance_ne(rms_residual_m: float, spread_m: float, range_m: float, n_features: int,
                             depth_sigma_at_1m_m: float, sigma_floor_m: float) -> tuple[np.ndarray, float]:
     """(2x2 NE covariance m^2, heading sigma rad) of a 2-D resection (position and heading from
-    >= 2 ranged features, :func:`shared.scene_geometry.camera_pose_from_landmarks`): each point's
+    >= 2 ranged features, :func:`shared.geometry.scene_geometry.camera_pose_from_landmarks`): each point's
     error sigma_p = max(residual, floor, k z^2); heading sigma ~ sqrt(2) sigma_p / spread; the
     position error adds range x heading sigma."""
     require_positive(spread_m=spread_m, range_m=range_m, n_features=n_features,
@@ -119,7 +119,7 @@ def heading_from_reference(reference_heading_rad: float, H_query_from_ref, K) ->
     decomposition (up to four (R, t, n) solutions) separates the rotation from the baseline. Kept:
     solutions with the plane in front of the reference camera (n_z < 0); chosen: the one closest to
     a pure turn about the vertical (both cameras are level). Falls back to the rotation-only
-    reading (:func:`shared.scene_geometry.heading_change_from_homography`) when the decomposition
+    reading (:func:`shared.geometry.scene_geometry.heading_change_from_homography`) when the decomposition
     gives nothing usable."""
     require_finite(reference_heading_rad=reference_heading_rad)
     Hm = np.asarray(H_query_from_ref, dtype=float)

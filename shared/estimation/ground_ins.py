@@ -1,4 +1,4 @@
-"""The ground vehicle's INS EKF: :class:`~shared.ins_ekf.PlanarInsEkf` (the paper's Fig. 13) plus
+"""The ground vehicle's INS EKF: :class:`~shared.estimation.ins_ekf.PlanarInsEkf` (the paper's Fig. 13) plus
 the two constraints a wheeled vehicle gives for free, and the two non-GPS fixes it fuses.
 
 - Non-holonomic constraint: a wheeled vehicle does not slide sideways, so the velocity across
@@ -7,7 +7,7 @@ the two constraints a wheeled vehicle gives for free, and the two non-GPS fixes 
   ``camera.mount_yaw_deg``), so the vehicle's axis is yaw - mount_yaw. (While the simulator's head
   pans the vehicle is stopped, so the constraint still holds.) It ties the velocity direction to
   the heading and stops lateral drift between scene fixes.
-- Forward speed: from the depth camera itself (:mod:`shared.depth_odometry`), like a wheel
+- Forward speed: from the depth camera itself (:mod:`shared.estimation.depth_odometry`), like a wheel
   odometer; it measures the speed along the camera's optical axis (v . boresight, at any mount);
   with the constraint above it observes the whole velocity (and the accelerometer bias). The
   odometer's own model assumes that motion is along its axis (see ``ground.config``: refused
@@ -16,7 +16,7 @@ the two constraints a wheeled vehicle gives for free, and the two non-GPS fixes 
 - Scene fixes (Eq. 8 / the 2-sign resection) and cross fixes from the UAV (Eq. 16) are plain
   position updates with their covariance (:meth:`PlanarInsEkf.update_position`).
 
-State and frames as :mod:`shared.ins_ekf`: local NED, ``yaw`` clockwise from North (rad). Pure
+State and frames as :mod:`shared.estimation.ins_ekf`: local NED, ``yaw`` clockwise from North (rad). Pure
 numpy, no I/O.
 """
 
@@ -26,8 +26,8 @@ import math
 
 import numpy as np
 
-from shared.ins_ekf import DIM_X, IX_V, IX_YAW, PlanarInsEkf, UpdateResult
-from shared.validation import require_positive
+from shared.estimation.ins_ekf import DIM_X, IX_V, IX_YAW, PlanarInsEkf, UpdateResult
+from shared.geometry.validation import require_positive
 
 
 class GroundInsEkf(PlanarInsEkf):
@@ -58,7 +58,7 @@ class GroundInsEkf(PlanarInsEkf):
         return self._update([0.0], H, np.array([[sigma_mps ** 2]]), residual)
 
     def update_forward_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
-        """Speed along the boresight (e.g. from the depth camera, :mod:`shared.depth_odometry`):
+        """Speed along the boresight (e.g. from the depth camera, :mod:`shared.estimation.depth_odometry`):
         h(x) = cos(yaw) v_N + sin(yaw) v_E, Jacobian at the current state, exact innovation."""
         require_positive(sigma_mps=sigma_mps)
         if not math.isfinite(speed_mps):

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 import pymap3d
 
-from shared.validation import require_finite
+from shared.geometry.validation import require_finite
 
 ENU_FROM_NED = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 """Rotation taking an NED vector to ENU (its own inverse)."""

@@ -11,9 +11,9 @@ import math
 
 import numpy as np
 
-from shared.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
-from shared.units import wrap_2pi
-from shared.validation import require_finite, require_positive
+from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic, geodetic_from_enu
+from shared.geometry.units import wrap_2pi
+from shared.geometry.validation import require_finite, require_positive
 
 COLLINEAR_REL_AREA = 1e-9
 """Eq. 5: a polygon whose |area| is below this fraction of its bounding-box area is collinear."""

@@ -15,8 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared import units
-from shared.units import GRAVITY_MPS2
+from shared.geometry import units
+from shared.geometry.units import GRAVITY_MPS2
 
 UINT16_MAX = 65535
 INT32_MAX = 2**31 - 1

@@ -16,8 +16,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.rotations import R_ned_from_body_euler
-from shared.validation import as_vector, require_finite, require_positive
+from shared.geometry.rotations import R_ned_from_body_euler
+from shared.geometry.validation import as_vector, require_finite, require_positive
 
 R_GIMBAL_FROM_CAMERA = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 """Eq. 14's R_I: camera (x right, y down, z fwd) -> gimbal (x fwd, y right, z down)."""

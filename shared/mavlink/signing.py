@@ -6,7 +6,7 @@ spoof positions the autopilot trusts like GPS. The key itself is never logged: :
 gives a short fingerprint (the first 8 hex characters of its SHA-256) for logs and status lines.
 
 Signing itself (signed outgoing messages, incoming unsigned / wrongly signed / replayed messages
-rejected) is done by pymavlink inside :class:`shared.link.MavLink`; the timestamp rule (a stream's
+rejected) is done by pymavlink inside :class:`shared.mavlink.link.MavLink`; the timestamp rule (a stream's
 timestamps must increase; a new stream may be at most a minute behind ours) is MAVLink's.
 """
 

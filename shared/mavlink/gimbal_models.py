@@ -26,8 +26,8 @@ from enum import Enum
 
 import numpy as np
 
-from shared.rotations import R_from_quat, R_ned_from_body_euler, euler_from_quat, rot_x, rot_y, rot_z
-from shared.validation import require_finite
+from shared.geometry.rotations import R_from_quat, R_ned_from_body_euler, euler_from_quat, rot_x, rot_y, rot_z
+from shared.geometry.validation import require_finite
 
 EARTH_RADIUS_M = 6_371_000.0
 GIMBAL_DEVICE_FLAGS_RETRACT = 1
@@ -100,7 +100,7 @@ def servo_joint_quaternion(R_ned_from_gimbal_, R_ned_from_body) -> np.ndarray:
 
     Solves ``R_body_from_gimbal = R_z(yaw_j) @ R_x(roll_j) @ R_y(pitch_j)``.
     """
-    from shared.rotations import quat_from_euler
+    from shared.geometry.rotations import quat_from_euler
 
     Rg = np.asarray(R_ned_from_gimbal_, dtype=float)
     Rb = np.asarray(R_ned_from_body, dtype=float)
@@ -120,8 +120,8 @@ def boresight_ground_point(camera_lat_deg: float, camera_lon_deg: float, camera_
     farther than the geometric horizon of a spherical earth, ``sqrt(2 R h + h^2)`` (a line of sight
     a hair below the horizontal would otherwise "hit" the plane thousands of km away). Local
     tangent plane at the camera (curvature drop < 1 cm within 300 m, ~2 m at 5 km)."""
-    from shared.conversion import NoGroundIntersection, ray_ground_intersection_ned
-    from shared.geodesy import GeodeticOrigin, geodetic_from_ned
+    from shared.geometry.conversion import NoGroundIntersection, ray_ground_intersection_ned
+    from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned
 
     require_finite(camera_lat_deg=camera_lat_deg, camera_lon_deg=camera_lon_deg, camera_alt_m=camera_alt_m,
                    ground_alt_m=ground_alt_m)

@@ -2,8 +2,8 @@
 line of sight, its position and its height above the ground vehicle, a horizontal position with
 a covariance derived from the Eq. 16 sensitivity, in either direction.
 
-Inputs are SI samples (see :mod:`shared.mavlink_decode`); the line of sight comes from a gimbal
-attitude model (:mod:`shared.gimbal_models`). Freshness is data: every input carries its time and
+Inputs are SI samples (see :mod:`shared.mavlink.mavlink_decode`); the line of sight comes from a gimbal
+attitude model (:mod:`shared.mavlink.gimbal_models`). Freshness is data: every input carries its time and
 a fix is refused when any input is older than allowed. Pure math, no I/O.
 """
 
@@ -14,15 +14,15 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from shared.accuracy import horizontal_accuracy_m
-from shared.camera import yaw_pitch_from_ned
-from shared.conversion import (
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.camera import yaw_pitch_from_ned
+from shared.geometry.conversion import (
     NoGroundIntersection,
     eq16_position_error_m,
     target_geodetic_from_uav,
     uav_geodetic_from_target,
 )
-from shared.validation import as_vector, require_finite, require_positive
+from shared.geometry.validation import as_vector, require_finite, require_positive
 
 
 class StaleInput(ValueError):
