@@ -26,10 +26,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.height import HeightDisagreement, TargetHeight
 from shared.estimation.cross_fix import (
     CrossFixNoise,
     StaleInput,
-    height_above_target_m,
     require_fresh,
     target_from_uav,
     uav_from_target,
@@ -158,15 +158,10 @@ class Fix:
     UAV's own for a ground fix; the fix minus it is the Eq. 16 relative vector."""
 
 
-class HeightDisagreement(ValueError):
-    """No source confirms the Eq. 16 height above the target: no fix (a wrong datum, e.g. the ground
-    unit's altitude left at 0 m AMSL, would scale the range by the error)."""
-
-
 class PositionSolver:
     """Eq. 16-18 and the UAV EKF on top of :class:`companion.inputs.VehicleInputs`.
     ``height_max_disagreement_m`` / ``_frac``: how far two height sources may differ and still
-    confirm each other (``[height]``, :meth:`height_m`)."""
+    confirm each other (``[height]``, :class:`companion.height.TargetHeight`)."""
 
     FIRST_LOOK_MAX_GAP_S = 2.0
     CONFIRM_CHI2_2DOF = 9.21  # 99 %
@@ -175,8 +170,9 @@ class PositionSolver:
                  accel_noise_mps2_rthz: float = 0.1, height_max_disagreement_m: float = 5.0,
                  height_max_disagreement_frac: float = 0.15, look_correlation_s: float = LOOK_CORRELATION_S) -> None:
         self.inputs = inputs
-        self.height_max_disagreement_m = height_max_disagreement_m
-        self.height_max_disagreement_frac = height_max_disagreement_frac
+        self.height = TargetHeight(inputs, freshness, target_height_m, height_max_disagreement_m,
+                                   height_max_disagreement_frac, self._once)
+        """The Eq. 16 height and its cross-checks (:mod:`companion.height`)."""
         self._first_look: Fix | None = None
         self.noise = noise
         self.fresh = freshness
@@ -231,54 +227,14 @@ class PositionSolver:
         return ned_from_geodetic(lat_deg, lon_deg, alt_m, self.origin)
 
     def height_sources_m(self, now_s: float) -> dict[str, float]:
-        """The UAV's height above the ground (m) from each fresh source: ``rangefinder`` (downward
-        DISTANCE_SENSOR, tilt-corrected), ``datum`` (GLOBAL_POSITION_INT.alt minus FOLLOW_TARGET.alt:
-        the ground unit's ``ground_alt_amsl_m``), ``relative_alt`` (GLOBAL_POSITION_INT, above home)."""
-        out: dict[str, float] = {}
-        att = self.inputs.get("ATTITUDE")
-        rng = self.inputs.get("DISTANCE_SENSOR")
-        if rng is not None and att is not None and rng.orientation == 25 \
-                and self.inputs.age_s("DISTANCE_SENSOR", now_s) <= self.fresh.height_max_age_s:
-            R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
-            out["rangefinder"] = float(height_above_target_m(0.0, 0.0, rng.distance_m, R))
-        gp = self.inputs.get("GLOBAL_POSITION_INT")
-        if gp is not None and self.inputs.age_s("GLOBAL_POSITION_INT", now_s) <= self.fresh.position_max_age_s:
-            out["relative_alt"] = float(gp.relative_alt_m)
-            ft = self.inputs.get("FOLLOW_TARGET")
-            if ft is not None and self.inputs.age_s("FOLLOW_TARGET", now_s) <= self.fresh.position_max_age_s:
-                out["datum"] = float(gp.alt_amsl_m - ft.alt_amsl_m)
-        return out
+        """The UAV's height above the ground from each fresh source
+        (:meth:`companion.height.TargetHeight.sources_m`)."""
+        return self.height.sources_m(now_s)
 
     def height_m(self, now_s: float) -> float:
-        """UAV height above the target (the marker on the roof): DISTANCE_SENSOR when fresh, else
-        our altitude minus the partner's (its datum), each used only when another source confirms
-        it (:meth:`height_sources_m`, within ``height_max_disagreement_m`` + ``_frac`` of the
-        height). A disagreeing source is logged (once per source) and not used; with none
-        confirmed, :class:`HeightDisagreement`."""
-        src = self.height_sources_m(now_s)
-        if "rangefinder" not in src and "datum" not in src:
-            require_fresh(now_s, self.fresh.position_max_age_s, GLOBAL_POSITION_INT=self.inputs.t_rx(
-                "GLOBAL_POSITION_INT"), FOLLOW_TARGET=self.inputs.t_rx("FOLLOW_TARGET"))
-        h_ground = None
-        for name in ("rangefinder", "datum"):
-            if name not in src:
-                continue
-            h = src[name]
-            tol = self.height_max_disagreement_m + self.height_max_disagreement_frac * abs(h)
-            if any(abs(v - h) <= tol for k, v in src.items() if k != name):
-                h_ground = h
-                break
-            others = ", ".join(f"{k} {v:.1f} m" for k, v in src.items() if k != name) or "nothing else"
-            hint = " (is the ground unit's vehicle.ground_alt_amsl_m right?)" if name == "datum" else ""
-            self._once(f"height_{name}_unconfirmed", f"height from the {name} {h:.1f} m is not confirmed by "
-                       f"{others} (tolerance {tol:.1f} m){hint}: not used")
-        if h_ground is None:
-            raise HeightDisagreement("no height source confirms another: " +
-                                     ", ".join(f"{k} {v:.1f} m" for k, v in src.items()))
-        h = h_ground - self.target_height_m
-        if h <= 0:
-            raise NoGroundIntersection(f"UAV {h_ground:.1f} m above the ground is not above the target")
-        return h
+        """The UAV's height above the target, confirmed by a second source
+        (:meth:`companion.height.TargetHeight.above_target_m`)."""
+        return self.height.above_target_m(now_s)
 
     def partner_ned_at(self, t_s: float) -> tuple[np.ndarray, object]:
         """The ground unit's reference point (NED) extrapolated to ``t_s`` with its velocity."""
