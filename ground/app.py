@@ -58,6 +58,13 @@ AUTOPILOT_READS = frozenset({"HEARTBEAT", "SYSTEM_TIME"})
 before decoding (:meth:`shared.mavlink.link.MavLink.read_only`)."""
 
 
+def autopilot_reads(signed: bool) -> frozenset:
+    """What the ground's autopilot link decodes: :data:`AUTOPILOT_READS`, and on a signed link ATTITUDE
+    too (a skipped signed frame is unverified and feeds no reboot detection; ATTITUDE carries the boot
+    time and is streamed by default)."""
+    return AUTOPILOT_READS | ({"ATTITUDE"} if signed else frozenset())
+
+
 def _build_recogniser(scene_cfg):
     if not scene_cfg.database:
         log.warning("scene.database is empty: no scene fixes, only the UAV's cross fixes")
@@ -89,9 +96,12 @@ class GroundApp:
             heartbeat_timeout_s=ap.heartbeat_timeout_s,
             signing_key=load_key(ap.signing_key_file) if ap.signing_key_file else None)
         if hasattr(self.autopilot_link, "read_only"):
-            # decode only what _poll_links reads (issue #25); the link's reboot detection (peers)
-            # still sees the boot time of every skipped message
-            self.autopilot_link.read_only(AUTOPILOT_READS)
+            # decode only what _poll_links reads (issue #25); on an unsigned link the reboot detection
+            # (peers) still sees the boot time of every skipped message (CRC checked). On a signed one a
+            # skipped frame is unverified and feeds nothing, so ATTITUDE (streamed by default, with
+            # time_boot_ms) is read as well: a reboot is seen within its interval, not only when
+            # SYSTEM_TIME is asked for again
+            self.autopilot_link.read_only(autopilot_reads(bool(getattr(self.autopilot_link, "signing", False))))
         self.partner_link = partner_link
         p = cfg.partner
         if self.partner_link is None and p.connection:

@@ -224,25 +224,36 @@ def _top_level_imports(path: Path) -> set[str]:
     return names
 
 
+def _pure_violations(tops: dict[str, set[str]], graph: dict[str, set[str]]) -> list[str]:
+    """What breaks :data:`PURE_RULES`: ``tops`` = module -> the top-level names it imports,
+    ``graph`` = module -> the project modules it imports."""
+    bad = []
+    for group, (stdlib, third, ours) in PURE_RULES.items():
+        for m in group:
+            for name in sorted(tops[m] - stdlib - third - set(OURS)):
+                if (m, name) not in PURE_EXCEPTIONS:
+                    bad.append(f"{m} imports {name}")
+            bad += [f"{m} imports {d}" for d in sorted(graph[m]) if d not in ours]
+    return bad
+
+
 def test_the_pure_part_imports_no_io_library():
     """The pure math, the filters and the MAVLink field sets import no I/O library and nothing of the
-    project outside their own and the lower groups (a test that can fail: see the check below it)."""
+    project outside their own and the lower groups; the rule itself catches an injected socket import
+    and an injected import of the link."""
     mods, g = _modules(), import_graph()
     listed = {m for group in PURE_RULES for m in group}
     missing = sorted(m for m in listed if m not in mods)
     assert not missing, f"gone or moved, update the lists: {missing}"
     assert len(PURE_MATH) >= 13 and len(ESTIMATION) >= 6 and len(FIELD_SETS) >= 6, "the groups emptied"
-    bad = []
-    for group, (stdlib, third, ours) in PURE_RULES.items():
-        for m in group:
-            for name in sorted(_top_level_imports(mods[m]) - stdlib - third - set(OURS)):
-                if (m, name) not in PURE_EXCEPTIONS:
-                    bad.append(f"{m} imports {name}")
-            bad += [f"{m} imports {d}" for d in sorted(g[m]) if d not in ours]
+    tops = {m: _top_level_imports(mods[m]) for m in listed}
+    bad = _pure_violations(tops, g)
     assert not bad, "the pure part talks to the world (or reaches up):\n" + "\n".join(bad)
-    # the check itself: a module that imported cv2 or the link would be caught
-    assert "cv2" in _top_level_imports(mods["shared.geometry.scene_fix_geometry"])
-    assert "pymavlink" in _top_level_imports(mods["shared.mavlink.link"])
+    # the rule can fail: a socket in the pure math, the link imported by a filter
+    tops["shared.geometry.units"] = tops["shared.geometry.units"] | {"socket"}
+    g2 = dict(g, **{"shared.estimation.ins_ekf": g["shared.estimation.ins_ekf"] | {"shared.mavlink.link"}})
+    assert _pure_violations(tops, g2) == ["shared.geometry.units imports socket",
+                                          "shared.estimation.ins_ekf imports shared.mavlink.link"]
 
 
 SHARED_MAY_IMPORT = {

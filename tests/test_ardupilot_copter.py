@@ -156,8 +156,9 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     claimed horiz_accuracy (a DRMS: a consistent claim gives a median of 0.83 and 1.8 % beyond 2x), this
     flight measured eight times, four with the looks' floor (``noise.look_correlation_s`` 5 s) and four
     without (0 s): median 0.48-0.83 / 0.64-1.05, beyond 2x 0-2.3 % / 2.5-8.6 %; in the final descent
-    below 6 m, where the look at the roof flattens, the error over the claim at most 0.44-0.73 / 1.08-2.0
-    (the claim 1.35-1.49 m median / 0.83-0.90 m, the error at most 1.05-1.50 / 1.08-1.85 m). Beyond 2x
+    below 6 m, where the look at the roof flattens, the error over the claim at most 0.35-0.85 / 0.55-2.0
+    over all 20 flights of sitl/README.md (40 m and 30 m, the floor on / off; the claim 1.32-1.52 m median /
+    0.83-0.91 m, the error at most 0.74-1.50 / 0.54-1.85 m). Beyond 2x
     with the floor in 13 runs of this flight in all: 0-5.9 % (5.9 % once, 5.2 % twice, on a quiet
     machine at the full speedup 3: a few seconds of the RTL leg, as the copter brakes, where the looks
     lag 1-1.3 m and the fix is 1.8-2.1 m off against a claim of 0.8-0.9 m: still over-confident there)."""
@@ -221,6 +222,14 @@ def test_averaging_time_of_white_and_of_gauss_markov_errors():
     for k in range(1, t.size):
         e[k] = a * e[k - 1] + math.sqrt(1 - a * a) * rng.normal()
     assert averaging_time_s(t, e, 40.0) == pytest.approx(2 * tc, rel=0.3)
-    gappy = np.concatenate([t[:50], t[50:] + 100.0])  # one 10 s block, then the rest after a gap
-    assert math.isfinite(averaging_time_s(gappy, e, 10.0))
+    # 30 s of +1, -1, +1 (three 10 s blocks), a 100 s gap, then 5 s of 0 (no block): worked by hand, the
+    # blocks' means are 1 - m, -1 - m, 1 - m around the whole series' mean m; a series not cut at the gap
+    # would carry the last +1 across it into ten more blocks
+    t1 = np.arange(151) * 0.2
+    e1 = np.where((np.arange(151) >= 50) & (np.arange(151) < 100), -1.0, 1.0)
+    t2, e2 = 130.0 + np.arange(25) * 0.2, np.zeros(25)
+    ev = np.concatenate([e1, e2])
+    m, var = ev.mean(), ev.var()
+    want = np.mean([(1 - m) ** 2, (1 + m) ** 2, (1 - m) ** 2]) * 10.0 / var
+    assert averaging_time_s(np.concatenate([t1, t2]), ev, 10.0) == pytest.approx(want, rel=1e-9)
     assert math.isnan(averaging_time_s(t[:10], e[:10], 10.0))  # shorter than one block

@@ -51,9 +51,11 @@ def test_the_companion_declares_every_message_its_handlers_compare_with():
     reads = app.loop.autopilot_reads()
     assert reads is not None and {"HIGHRES_IMU", "ATTITUDE", "GIMBAL_DEVICE_ATTITUDE_STATUS"} <= reads
     compared = set()
-    for name in ("inputs", "fov_status", "control_loop", "link_task", "gimbal_client", "gimbal_model_detect"):
-        compared |= _compared_names(ROOT / "companion" / f"{name}.py")
-    missing = compared - reads
+    for path in sorted((ROOT / "companion").glob("*.py")):  # every module: a new handler anywhere is seen
+        compared |= _compared_names(path)
+    # companion/echo.py compares the name of what the companion itself *sends* (its GPS_INPUT, to
+    # recognise the autopilot's echo of it): never read from the autopilot
+    missing = compared - reads - {"GPS_INPUT"}
     assert not missing, f"compared with but not declared as read (the link would skip them): {sorted(missing)}"
     link = app.autopilot_link
     assert link._read_ids is not None and mavlink.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW not in link._read_ids

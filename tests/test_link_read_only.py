@@ -161,6 +161,35 @@ def test_skipped_frames_keep_the_reboot_detection(rx):
     assert any("rebooted" in e for e in link.events)
 
 
+@pytest.mark.parametrize("signed", [False, True])
+def test_the_grounds_link_sees_an_autopilot_reboot_signed_or_not(signed):
+    """The ground's read set (``ground.app.autopilot_reads``): on a signed link a skipped frame is
+    unverified and feeds nothing, so ATTITUDE is read there; either way a reboot (the boot time going
+    back from 50 s to 0.2 s) is seen from ATTITUDE alone, no SYSTEM_TIME needed. The read set of an
+    unsigned link on a signed one would miss it (checked below)."""
+    from ground.app import AUTOPILOT_READS, autopilot_reads
+
+    def run(reads):
+        port = _port()
+        link = MavLink(f"udpin:127.0.0.1:{port}", 245, 191, SimClock(), signing_key=KEY if signed else None)
+        link.read_only(reads)
+        mav = _encoder(7, 1, KEY if signed else None)
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
+            for t_ms in (50_000, 50_100):
+                raw.sendto(_attitude(mav, t_ms), ("127.0.0.1", port))
+            _drain(link)
+            raw.sendto(_attitude(mav, 200), ("127.0.0.1", port))
+            _drain(link)
+        peer = link.peers.get((7, 1))
+        link.close()
+        return 0 if peer is None else peer.reboots
+
+    assert ("ATTITUDE" in autopilot_reads(signed)) == signed
+    assert run(autopilot_reads(signed)) == 1
+    if signed:
+        assert run(AUTOPILOT_READS) == 0  # what the fix is for
+
+
 def test_boot_time_offsets_match_pymavlink_encoding():
     offsets = boot_ms_offsets(mavlink)
     assert offsets[mavlink.MAVLINK_MSG_ID_ATTITUDE] == (0, 39)

@@ -1,5 +1,6 @@
 """The Eq. 16 looks' own errors are correlated over seconds (measured on the real ArduCopter 4.7 SITL
-flight: autocorrelation 0.75-0.80 at 2 s, an averaging time of 4-7 s; ``sitl.ardupilot_copter.look_errors``):
+flight above 6 m, 18 runs: autocorrelation 0.64-0.73 at 2 s, an averaging time of 3.6-4.0 s over 5 s
+blocks, 5.5-5.7 s over 10 s; ``sitl.ardupilot_copter.look_errors``):
 while they position the UAV, what it claims is never better than the looks of one averaging time together
 (``noise.look_correlation_s``), which grows as the look flattens; the EKF still fuses each at its own weight
 (issue #21)."""

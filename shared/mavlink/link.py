@@ -406,10 +406,12 @@ class MavLink:
 
     def poll(self, max_messages: int = 200) -> list:
         """Up to ``max_messages`` already-arrived messages; corrupt bytes are counted as
-        BAD_DATA and dropped, never raised; so are messages refused by the signing policy or the
-        sysid whitelist (counted in ``rejected``). Messages skipped by :meth:`read_only` are
-        counted in ``skipped`` and do not count towards ``max_messages`` (at most
-        ``SKIPPED_READS_PER_POLL`` times as many of them are read in one poll)."""
+        BAD_DATA and dropped, never raised (on a :meth:`read_only` link a corrupt frame whose id
+        reads as one not read is skipped unchecked and counted in ``skipped`` instead); so are
+        messages refused by the signing policy or the sysid whitelist (counted in ``rejected``).
+        Messages skipped by :meth:`read_only` are counted in ``skipped`` and do not count towards
+        ``max_messages`` (at most ``SKIPPED_READS_PER_POLL`` times as many of them are read in one
+        poll)."""
         out = []
         left = max_messages
         skipped_left = SKIPPED_READS_PER_POLL * max_messages

@@ -581,9 +581,12 @@ class SceneDatabase:
 
     def _use_shared_model(self, meta: dict) -> None:
         raw = meta.get(RETRIEVAL_REF_KEY)
-        if raw is None or self.vocabulary is not None:
+        if raw is None:
             raise SceneDatabaseError(f"{self.path}: schema {self.schema_version} database without a reference to "
                                      "its shared retrieval model (incomplete build?)")
+        if self.vocabulary is not None:
+            raise SceneDatabaseError(f"{self.path}: schema {self.schema_version} tile refers to a shared retrieval "
+                                     "model but also stores its own vocabulary (a damaged or hand-edited tile)")
         ref = json.loads(raw)
         if not (isinstance(ref, dict) and isinstance(ref.get("file"), str) and isinstance(ref.get("sha256"), str)):
             raise ValueError(f"{RETRIEVAL_REF_KEY} must name a file and its sha256, got {raw!r}")
