@@ -36,7 +36,7 @@ from shared.estimation.cross_fix import (
 )
 from shared.estimation.ins_ekf import CorrelatedStream, InsNoise, PlanarInsEkf, level_specific_force
 from shared.estimation.relative_filter import RelativeFilter
-from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.accuracy import floor_cov_per_axis, horizontal_accuracy_m
 from shared.geometry.aerial_ranging import (
     AerialNoise,
     NoAerialSolution,
@@ -656,9 +656,7 @@ class PositionSolver:
             return cov2
         t_last = self._own_covs[-1][0]
         recent = [c for t, c in self._own_covs if t >= t_last - self.look_correlation_s]
-        floor = shared_look_floor_cov_ne_m2(recent)
-        d = np.maximum(np.diag(floor) - np.diag(cov2), 0.0)
-        return cov2 + np.diag(d)
+        return floor_cov_per_axis(cov2, shared_look_floor_cov_ne_m2(recent))
 
     def uav_estimate(self, now_s: float, t_unix_s: float, health_policy) -> PositionEstimate | None:
         """The EKF's UAV position for GPS_INPUT / VISION_POSITION_ESTIMATE, or None before any fix;

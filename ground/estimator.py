@@ -69,7 +69,7 @@ from ground.evidence import REF_HEADING_REPEAT_S, STILL_SPEED_MPS, PhotoHeadingM
 from ground.imu_chain import CameraClock, ImuChain
 from shared.estimation.ground_ins import GroundInsEkf
 from shared.estimation.ins_ekf import CorrelatedStream, InsNoise
-from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.accuracy import floor_cov_per_axis, horizontal_accuracy_m
 from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned, ned_from_geodetic
 from shared.geometry.motion_models import carry_position
 from shared.mavlink.autopilot_feed import PositionEstimate
@@ -767,8 +767,7 @@ class GroundEstimator:
         tau = self.cfg.partner.uav_fix_correlation_s
         if self.last_scene_fix_s is not None and self.last_scene_fix_s >= t_uav - tau:
             return cov2
-        d = np.maximum(np.diag(c) - np.diag(cov2), 0.0)
-        return cov2 + np.diag(d)
+        return floor_cov_per_axis(cov2, c)
 
     def estimate(self, now_s: float, t_unix_s: float) -> PositionEstimate | None:
         """The position to publish at process time ``now_s`` (extrapolated from the EKF state with
