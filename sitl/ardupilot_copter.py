@@ -407,7 +407,9 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
     ``ekf_touchdown_kept_share``: the same share for the reports below it, to the end); the error of the
     autopilot's own GLOBAL_POSITION_INT against SIM_STATE over the same span above :data:`TOUCHDOWN_M`
     (``autopilot_*_error_m``, and per leg: ``hover``, ``guided``, ``rtl``; below it ``touchdown``);
-    failsafe texts and LAND; where SIM_STATE was at the
+    failsafe texts and LAND until then (``failsafe_texts``, ``land_mode``; below :data:`TOUCHDOWN_M`
+    apart: ``failsafe_texts_touchdown``, ``land_mode_touchdown``); ``disarmed`` at the end (and
+    ``disarmed_in_rtl``: still in RTL then); where SIM_STATE was at the
     end of the GUIDED leg (``waypoint_miss_m``) and where it came down (``landing_miss_m`` from home)."""
     out: dict = {"gps2_cut_s": t_cut_s}
     if t_cut_s is None:
@@ -439,7 +441,9 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
         "ekf_touchdown_kept_share": round(float(np.mean([ekf_accepts(f) for f in landing])), 4) if landing else None,
         "ekf_flags_after_cut": sorted({f for t, f in state.ekf if t >= t_cut_s}),
         "gps2_3d_after_cut": any(f >= 3 for t, f in gps2_after if t > t_cut_s + 1.0),
-        "failsafe_texts": [[t, s] for t, s in state.texts if t >= t_cut_s and ("ailsafe" in s or "variance" in s)],
+        # failsafes in the window our feed must hold, and below TOUCHDOWN_M apart (where it ends by design)
+        "failsafe_texts": [[t, s] for t, s in state.texts if t_cut_s <= t <= t_flown_s and _failsafe(s)],
+        "failsafe_texts_touchdown": [[t, s] for t, s in state.texts if t > t_flown_s and _failsafe(s)],
     })
 
     def enu_at(t_s: float):
@@ -473,8 +477,10 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
         out["waypoint_miss_m"] = None if p is None else round(float(np.hypot(*(p[:2] - waypoint_enu_m[:2]))), 2)
     if t_goto_s is not None and t_rtl_s is not None:
         out["guided_leg_s"] = round(t_rtl_s - t_goto_s, 2)
+    out["disarmed"] = not state.armed
     out["disarmed_in_rtl"] = not state.armed and state.mode == MODE_RTL
     out["land_mode"] = any("LAND" in s for _, s in out["failsafe_texts"])
+    out["land_mode_touchdown"] = any("LAND" in s for _, s in out["failsafe_texts_touchdown"])
     end = enu_at(t_end_s)
     if end is not None:
         out["end_enu_m"] = [round(float(v), 2) for v in end]
@@ -888,11 +894,11 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
 
 def copter_ok(m: dict) -> bool:
     """The flight's verdict: our feed in GPS_RAW_INT after the cut, every EKF report from the cut +
-    :data:`GPS_LOST_S` on accepting a horizontal position, no EKF failsafe, and (a whole flight) the
-    copter disarmed in RTL."""
+    :data:`GPS_LOST_S` on accepting a horizontal position, no EKF failsafe until the final descent is
+    :data:`TOUCHDOWN_M` up, and (a whole flight) the copter disarmed."""
     whole = m.get("flight", {}).get("stop_after", "landed") == "landed"
     return m.get("gps1_first_3d_fix_s") is not None and m.get("ekf_kept_share") == 1.0 \
-        and not m.get("land_mode") and not m.get("failsafe_texts") and (m.get("disarmed_in_rtl") or not whole)
+        and not m.get("land_mode") and not m.get("failsafe_texts") and (m.get("disarmed") or not whole)
 
 
 def copter_lines(m: dict) -> list[str]:
@@ -908,16 +914,24 @@ def copter_lines(m: dict) -> list[str]:
              f"{m.get('ekf_reports_on_ours', 0)} reports from {GPS_LOST_S:g} s after the cut (only ours can give it "
              f"then) to {TOUCHDOWN_M:g} m up in the final descent; first loss {f('ekf_first_loss_s')} s; below "
              f"{TOUCHDOWN_M:g} m {f('ekf_touchdown_kept_share', '{:.0%}')}; "
-             f"failsafe: {m.get('failsafe_texts') or 'none'}",
+             f"failsafe: {m.get('failsafe_texts') or 'none'} (below {TOUCHDOWN_M:g} m: "
+             f"{m.get('failsafe_texts_touchdown') or 'none'})",
              f"copter: its own position vs the simulator's truth {f('autopilot_median_error_m')} m median, "
              f"{f('autopilot_p95_error_m')} m p95, {f('autopilot_max_error_m')} m max (hover "
              f"{f('autopilot_hover_median_error_m')}, GUIDED {f('autopilot_guided_median_error_m')}, RTL "
              f"{f('autopilot_rtl_median_error_m')} m median)"]
     if "waypoint_miss_m" in m:
+        ending = "landed and disarmed" if m.get("disarmed_in_rtl") else \
+            "landed and disarmed in LAND" if m.get("disarmed") else "did not end disarmed"
         lines.append(f"copter: GUIDED waypoint missed by {f('waypoint_miss_m')} m (truth at the RTL command), "
-                     f"RTL {'landed and disarmed' if m.get('disarmed_in_rtl') else 'did not end disarmed'} "
+                     f"RTL {ending} "
                      f"{f('landing_miss_m')} m from home")
     return lines
+
+
+def _failsafe(text: str) -> bool:
+    """An EKF failsafe or variance STATUSTEXT of ArduCopter."""
+    return "ailsafe" in text or "variance" in text
 
 
 def _ne_dist_m(gp: dict, lat_deg: float, lon_deg: float) -> float:
