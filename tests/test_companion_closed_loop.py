@@ -100,6 +100,29 @@ def test_uav_positioned_from_the_ground_unit_when_gps_goes(main_run):
     assert run.app.solver.counts["uav_fixes"] > 100
 
 
+def test_uav_claim_is_honest_under_sensor_errors_latency_and_a_knock(main_run):
+    """Issue #20's acceptance under faults, for the UAV: every 3-D GPS_INPUT's horizontal error
+    against the truth when it arrived, over the accuracy it claims (the issue's bounds), through
+    slowly varying gimbal / range errors, 50 ms late frames, and the gimbal knocked away at 22 s
+    (its looks lost, the EKF coasting). Measured 2026-12-20 on this run: median 0.44 (0.43 before
+    the knock, 0.53 after), 0 % beyond 2x, claim 0.84 m median. The filter before the honesty
+    work gave 0.48 and 0 % here too, and a claim twice too good (median 0.88) would still pass
+    the issue's bounds: this run guards the claim against worse; the street demo
+    (test_demo_e2e) is the one the old filter fails."""
+    run = main_run
+    msgs = run.ap.received["GPS_INPUT"]
+    err = run.gps_input_errors_m(0.0)
+    three_d = np.array([m["fix_type"] >= 3 for m in msgs])
+    acc = np.array([m["horiz_accuracy"] for m in msgs])[three_d]
+    t_s = np.array([m["t_s"] for m in msgs])[three_d]
+    ratio = err[three_d] / acc
+    assert len(ratio) >= 150 and t_s.max() > 25.0  # the knock's coast is in it
+    median, beyond = float(np.median(ratio)), float(np.mean(ratio > 2.0))
+    assert median <= 1.0 and beyond <= 0.05, (median, beyond)
+    after = ratio[t_s >= 22.0]
+    assert len(after) >= 20 and float(np.mean(after > 2.0)) <= 0.05  # the coast's claim grows with it
+
+
 def test_gps_input_stream_conforms_and_has_no_nan(main_run):
     run = main_run
     stream = run.gps_input_stream()
