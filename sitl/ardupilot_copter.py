@@ -488,10 +488,18 @@ def flight_metrics(state: FirmwareState, t_cut_s: float | None, t_end_s: float, 
     return out
 
 
-def echo_share(state: FirmwareState, sent_tlog: Path, t_from_s: float, window_s: float = 1.0) -> dict:
+ECHO_HOLD_S = 4.0
+"""How long ArduPilot's MAVLink GPS holds the last GPS_INPUT it took: GPS_RAW_INT repeats it until a
+new one comes, NO_GPS 4 s after the last (measured on ArduPilot 4.7 SITL, sitl/README.md)."""
+
+
+def echo_share(state: FirmwareState, sent_tlog: Path, t_from_s: float, window_s: float = ECHO_HOLD_S) -> dict:
     """GPS_RAW_INT is our feed: the share of its 3-D reports from ``t_from_s`` on whose lat/lon are
     exactly those of a GPS_INPUT the companion sent in the ``window_s`` before (``sent_tlog``, the
-    companion's side of the link)."""
+    companion's side of the link). The window is the firmware's hold, not a second: in a test flight
+    under load one report of 350 repeated a 3-D GPS_INPUT sent 1.06 s before (the next ones were
+    2-D, in the final descent), and the 1 s window then called it not ours. A position from the
+    copter's own receiver equals none of ours exactly, whatever the window."""
     from sitl.evaluate import read_tlog
     from sitl.telemetry import EPOCH_UNIX_US
 
