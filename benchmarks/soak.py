@@ -38,7 +38,7 @@ def buffers(run) -> dict[str, int]:
     g, c = run.ground, run.companion
     est = g.estimator
     out = {"ground.published": len(g.published), "ground.latencies": len(g.latencies),
-           "ground.events": len(est.events), "ground.photo_headings": len(est._photo_headings.fused_s),
+           "ground.events": len(est.events), "ground.photo_headings": len(est.fusion.photo_headings.fused_s),
            "ground.pending_latency": len(g._pending_latency)}
     if not run.companion_down:
         loop, sol = c.loop, c.solver

@@ -9,7 +9,7 @@
   batches' arrival times on the process clock: how late the IMU is (:meth:`ImuChain.gap_s`).
 
 What the steps do to the state (predict, coast over a gap, the no-sideslip constraint) is
-:class:`ground.estimator.GroundEstimator`'s job.
+:class:`ground.ins_driver.InsDriver`'s job.
 """
 
 from __future__ import annotations

@@ -13,7 +13,7 @@ import math
 
 import numpy as np
 
-from ground.estimator import UavFix
+from ground.uav_fusion import UavFix
 from shared.geometry import units
 from shared.geometry.rotations import quat_from_euler
 from shared.mavlink.autopilot_feed import FixHealth, PositionEstimate

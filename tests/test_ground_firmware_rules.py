@@ -171,7 +171,7 @@ def test_a_fix_of_an_older_frame_is_brought_forward_by_the_ins():
     moved = est.bring_forward(fix, snap)
     assert moved.pos_ne_m == pytest.approx(fix.pos_ne_m + (0.8, -0.3)) and moved.heading_rad == pytest.approx(0.65)
     assert np.all(np.diag(moved.cov_ne_m2) >= np.diag(fix.cov_ne_m2))
-    est._initialise(np.zeros(2), 1.0, 0.0, 0.1, 2.0, "a restart")
+    est.fusion.initialise(np.zeros(2), 1.0, 0.0, 0.1, 2.0, "a restart")
     assert est.bring_forward(fix, snap) is fix  # a restart in between: the two times are not linked
 
 

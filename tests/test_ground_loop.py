@@ -83,7 +83,7 @@ def test_street_with_uav_fixes_error_and_conformance(uav_run):
     assert np.all((hacc > 0.2) & (hacc < 2.5))
     # honest (issue #20): the fake UAV's errors are a Gauss-Markov process (1 m, 5 s) plus white
     # 0.7 m, fused at 5 Hz. Fused as white: median 1.19, 15.5 % beyond 2x. With a 30 s process (as
-    # long-lived as the demo's cross-fix errors) the one-fix floor (GroundEstimator._uav_floor_cov)
+    # long-lived as the demo's cross-fix errors) the one-fix floor (ground.uav_fusion.UavFusion.floor_cov)
     # took it from 1.27 to 0.83, but this test's error bounds were measured with 5 s
     ratio = accuracy_ratios(run)
     print(f"error / horiz_accuracy: median {np.median(ratio):.2f}, beyond 2x {np.mean(ratio > 2.0):.1%}")

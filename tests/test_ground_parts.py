@@ -486,7 +486,7 @@ def test_a_blind_interval_is_coasted_once_whatever_the_camera_clock_does(clock_r
     # once: the inflation plus the coasted velocity's share (measured 156 m^2); twice would be > 4x
     assert once <= grown < 2.0 * once
     assert est.counts["imu_gaps"] == 1
-    assert not est.confirmed and est._after_blind  # blind for seconds: provisional until confirmed
+    assert not est.confirmed and est.trust.after_blind  # blind for seconds: provisional until confirmed
     assert np.all(np.isfinite(est.ekf.x))
 
 
@@ -518,7 +518,7 @@ def test_after_a_blind_interval_the_uav_confirms_only_with_the_imu_back_and_the_
         est.add_uav_fix(_uav_fix_at(est, t, (0.0, 3.0 * (t - 5.0)), vel), t)
     assert est.counts["heading_from_course"] == 1
     assert est.ekf.yaw_rad == pytest.approx(math.radians(90.0), abs=math.radians(5.0))
-    assert est.confirmed and not est._after_blind and est.counts["relocalisations"] == 0
+    assert est.confirmed and not est.trust.after_blind and est.counts["relocalisations"] == 0
     e = est.estimate(10.0, 1.7e9)
     assert e.health is FixHealth.HEALTHY
     assert float(np.linalg.norm(np.array(e.pos_ned_m[:2]) - np.array([0.0, 15.0]))) < 1.0

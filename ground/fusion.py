@@ -1,0 +1,159 @@
+"""The ground EKF's *fuse* stage: starting the filter and fusing a position fix into it (through the
+innovation gate, relocalising on a run of refused ones), with the bookkeeping of what was fused and
+what the running filter stands on (:class:`Trust`). The policies that decide *when* to start, confirm
+or restart (:mod:`ground.start_policy`, :mod:`ground.uav_fusion`) call it; see
+:mod:`ground.estimator`'s module notes for the rules. No I/O."""
+
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from ground.evidence import REF_HEADING_REPEAT_S, PhotoHeadingMemory
+from ground.relocaliser import Relocaliser
+
+log = logging.getLogger(__name__)
+
+MAX_SIGMA_YAW_RAD = math.radians(10.0)
+"""Above this heading sigma the heading is reported as unknown (GPS_INPUT yaw 0) and does not count
+as known (the UAV's velocity confirms a start only below it)."""
+COURSE_RESET_SIGMA_YAW_RAD = math.radians(30.0)
+"""Heading sigma above which a moving vehicle's course (the UAV's velocity) replaces the heading
+outright instead of being linearised around a heading that may be off by anything; above it the
+no-sideslip and forward-speed updates, and the acceleration sent to the UAV, wait for a heading."""
+
+
+@dataclass
+class Trust:
+    """What the running filter's start stands on: ``confirmed`` (False while it runs on fixes of one
+    survey photo only, published as DEGRADED), ``after_blind`` (blind for seconds: heading and
+    position in doubt) and ``init_keys`` (the survey photos the start used)."""
+
+    confirmed: bool = False
+    after_blind: bool = False
+    init_keys: set = field(default_factory=set)
+
+    def blind(self, blind_s: float, journal) -> None:
+        """Blind for seconds (camera and its IMU unplugged): the vehicle may have turned or stopped;
+        the state is a guess, so the next scene fix restarts it provisionally and only an
+        independent second fix (or the UAV) makes it healthy again."""
+        self.confirmed = False
+        self.after_blind = True
+        self.init_keys = set()
+        journal.event(f"blind for {blind_s:.1f} s: the filter is provisional until an independent fix confirms it")
+
+    def confirm(self, journal, text: str) -> None:
+        """A provisional start confirmed (``text``: by what)."""
+        self.confirmed = True
+        journal.counts["confirmed_starts"] += 1
+        journal.event(text, logging.INFO)
+
+
+class FixFusion:
+    """Starts (:meth:`initialise`) and position updates (:meth:`position_update`) of ``ekf``
+    (:class:`shared.estimation.ground_ins.GroundInsEkf`); ``ins``: the
+    :class:`ground.ins_driver.InsDriver` whose state time a start anchors; ``cfg``:
+    :class:`ground.config.GroundConfig`; ``has_imu``: False for a photo folder (between fixes the
+    position sigma grows by ``blind_speed_mps``)."""
+
+    def __init__(self, cfg, ekf, has_imu: bool, ins, trust: Trust, journal) -> None:
+        self.cfg, self.ekf, self.has_imu, self.ins = cfg, ekf, has_imu, ins
+        self.trust, self.journal, self.counts = trust, journal, journal.counts
+        self.relocaliser = Relocaliser()
+        self.photo_headings = PhotoHeadingMemory(REF_HEADING_REPEAT_S)
+        self.reset_counter = 0
+        """Restarts of a running filter, for VISION_POSITION_ESTIMATE / ODOMETRY."""
+        self.starts = 0  # initialisations so far (a fix made before one is not brought past it)
+        self.last_fix_s: float | None = None  # process time of the last fused fix
+        self.last_scene_fix_s: float | None = None
+        self.last_uav_fix_s: float | None = None  # process time of the last fused UAV fix
+        self._walk_t_s: float | None = None  # without IMU: process time up to which the sigma has grown
+
+    def initialise(self, pos_ne, sigma_pos_m: float, yaw_rad: float, sigma_yaw_rad: float, now_s: float,
+                   why: str, vel_ne=(0.0, 0.0), sigma_vel_mps: float | None = None, confirmed: bool = True,
+                   keys=()) -> None:
+        """(Re)start the filter at ``pos_ne`` with heading ``yaw_rad`` (``why``: for the event);
+        ``confirmed`` False: a provisional start; ``keys``: the survey photos it used."""
+        e = self.cfg.ekf
+        self.ekf.initialise(pos_ne, yaw_rad, max(sigma_pos_m, 0.1), max(sigma_yaw_rad, math.radians(0.5)), vel_ne,
+                            sigma_vel_mps or e.init_sigma_vel_mps, e.init_sigma_accel_bias_mps2,
+                            e.init_sigma_gyro_bias_rad_s)
+        self.ins.anchor_state()
+        self.last_fix_s = now_s
+        self._walk_t_s = now_s
+        self.relocaliser.clear()
+        self.starts += 1
+        t = self.trust
+        t.confirmed = confirmed
+        t.after_blind = False  # a fresh start: what it stands on is after the blind interval
+        t.init_keys = set(keys)
+        for k in t.init_keys:  # the start used these photos' headings
+            self.photo_headings.remember(k, now_s)
+        self.journal.event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
+                           f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
+                           + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent "
+                                                   "fix agrees"), logging.INFO)
+
+    def restart(self, fix, heading, now_s: float, why: str, keys) -> None:
+        """A running filter restarted, provisionally, on scene fix ``fix`` with ``heading`` (rad,
+        sigma rad); ``why``: what happened, for the event; counted as a provisional restart."""
+        self.counts["provisional_restarts"] += 1
+        self.reset_counter += 1
+        self.initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
+                        now_s, f"scene {fix.scene_id} ({fix.method}){why} (reset_counter {self.reset_counter})",
+                        confirmed=False, keys=keys)
+        self.last_scene_fix_s = now_s
+
+    def walk_sigma_m(self, now_s: float) -> float:
+        """Without IMU: how far the vehicle may have gone since the sigma last grew."""
+        if self.has_imu or self._walk_t_s is None:
+            return 0.0
+        return self.cfg.ekf.blind_speed_mps * max(now_s - self._walk_t_s, 0.0)
+
+    def photo_heading_repeat(self, key, now_s: float | None) -> bool:
+        """True when ``key``'s photo already gave a heading within ``REF_HEADING_REPEAT_S`` (its
+        error is shared: not a new observation); else remembers this one."""
+        if self.photo_headings.repeat(key, now_s):
+            self.counts["ref_heading_same_photo"] += 1
+            return True
+        return False
+
+    def position_update(self, pos_ne, cov, now_s: float, kind: str, heading=None, key=None, landmark=None) -> bool:
+        """One position fix of ``kind`` ("scene", "uav") through the gate, with its ``heading``
+        (rad, sigma rad) fused after it when accepted. ``landmark``: (L, m, cov) of an Eq. 8 fix made
+        with the EKF's heading, fused as a landmark measurement
+        (:meth:`shared.estimation.ins_ekf.PlanarInsEkf.update_landmark`) instead of ``pos_ne``. A
+        refused one goes to the :class:`ground.relocaliser.Relocaliser`."""
+        if self.ekf.initialised and not self.has_imu:
+            self.ekf.inflate_position(self.walk_sigma_m(now_s))
+            self._walk_t_s = now_s
+        if landmark is not None:
+            res = self.ekf.update_landmark(*landmark)
+        else:
+            res = self.ekf.update_position(pos_ne, cov)
+        if res.accepted:
+            self.relocaliser.clear()
+            self.last_fix_s = now_s
+            self.counts[f"{kind}_accepted"] += 1
+            if kind == "uav":
+                self.last_uav_fix_s = now_s
+            if heading is not None:
+                h = self.ekf.update_heading(*heading)
+                self.counts["heading_accepted" if h.accepted else "heading_rejected"] += 1
+            return True
+        self.counts[f"{kind}_rejected"] += 1
+        log.info("%s fix refused by the gate: %s", kind, res.reason)
+        r = self.relocaliser.refused(now_s, pos_ne, cov, heading, kind, key)
+        if r is not None:
+            yaw, s_yaw = (r.heading if r.heading is not None
+                          else (self.ekf.yaw_rad, max(self.ekf.sigma_yaw_rad, math.radians(10))))
+            self.reset_counter += 1
+            self.counts["relocalisations"] += 1
+            self.initialise(r.pos_ne_m, r.sigma_m, yaw, s_yaw, now_s,
+                            f"relocalisation on {r.n_fixes} consistent refused {r.kind} fixes "
+                            f"(reset_counter {self.reset_counter})", self.ekf.velocity_ne_mps, 1.0, r.confirmed,
+                            r.keys)
+        return False

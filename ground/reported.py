@@ -1,0 +1,107 @@
+"""What the ground unit's outputs send: the EKF's state brought to the present, with honest
+accuracies (grown while blind or without IMU, floored by the UAV's cross fix, widened while the
+start is unconfirmed) and the health (GPS_INPUT fix_type) from
+:class:`shared.process.health.FixHealthPolicy`; the acceleration and rates for FOLLOW_TARGET,
+withheld when stale or misrotated. Reads the filter, changes nothing in it. No I/O."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+
+from ground.fusion import COURSE_RESET_SIGMA_YAW_RAD, MAX_SIGMA_YAW_RAD
+from shared.geometry.accuracy import horizontal_accuracy_m
+from shared.geometry.geodesy import geodetic_from_ned
+from shared.geometry.motion_models import carry_position
+from shared.mavlink.autopilot_feed import PositionEstimate
+
+UNCONFIRMED_SIGMA_M = 6.0
+"""Per-axis sigma added to the published position while the start is unconfirmed: the Eq. 8 error
+of a heading ~35 deg off at the ~10 m range of a sign (what one photo's homography can do)."""
+MAX_SIGMA_VEL_MPS = 0.7
+"""Above this velocity sigma the velocity is reported as unknown."""
+
+
+class ReportedEstimate:
+    """Reads ``fusion`` (:class:`ground.fusion.FixFusion`: the EKF, what was fused, the trust),
+    ``ins`` (:class:`ground.ins_driver.InsDriver`: the state's time, the IMU) and ``uav``
+    (:class:`ground.uav_fusion.UavFusion`: the cross fixes' floor)."""
+
+    def __init__(self, fusion, ins, uav) -> None:
+        self.fusion, self.ins, self.uav = fusion, ins, uav
+        self.cfg, self.ekf, self.trust, self.journal = fusion.cfg, fusion.ekf, fusion.trust, fusion.journal
+        self.health_policy = self.cfg.ekf.health_policy
+
+    def rates_frd_rad_s(self, now_s: float | None = None) -> tuple | None:
+        """The last gyro sample (FRD, rad/s), None while the IMU is silent (a stale one is a lie)."""
+        return tuple(float(r) for r in self.ins.imu.gyro_frd_rad_s) if self.ins.imu_live(now_s) else None
+
+    def accel_ned_mps2(self, now_s: float | None = None) -> np.ndarray | None:
+        """Horizontal kinematic acceleration (NED, down = 0) from the last levelled IMU sample;
+        None while the IMU is silent (``now_s`` given) or the heading that rotates it into NED is
+        unknown: the UAV integrates this between looks (Eq. 17-18), and a stale or misrotated one
+        drags its estimate of us off."""
+        if not self.ins.imu_live(now_s):
+            return None
+        if not self.ekf.initialised:
+            return np.zeros(3)
+        if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # rotated into NED by a heading we do not know
+            return None
+        x = self.ekf.x
+        f = self.ins.imu.accel_level_mps2 - x[5:7]
+        c, s = math.cos(x[4]), math.sin(x[4])
+        return np.array([c * f[0] - s * f[1], s * f[0] + c * f[1], 0.0])
+
+    def estimate(self, now_s: float, t_unix_s: float, origin) -> PositionEstimate | None:
+        """The position to publish at process time ``now_s`` (extrapolated from the EKF state with
+        its velocity; ``origin``: the EKF's :class:`shared.geometry.geodesy.GeodeticOrigin`), with
+        honest accuracies and health; None before the first fix."""
+        if not self.ekf.initialised or origin is None:
+            return None
+        e = self.cfg.ekf
+        t_state = self.ins.state_time_s(now_s)
+        dt = min(max(now_s - t_state, 0.0), 3.0)
+        x = self.ekf.x
+        P = self.ekf.P
+        pos, cov2 = carry_position(x[0:2], P[0:2, 0:2], x[2:4], P[2:4, 2:4], dt)
+        gap = self.ins.imu_gap_s(now_s)
+        if not self.fusion.has_imu:
+            cov2 = cov2 + np.eye(2) * self.fusion.walk_sigma_m(now_s) ** 2
+        elif gap > e.max_imu_gap_s:
+            blind = e.blind_speed_mps * min(gap, 3600.0)
+            cov2 = cov2 + np.eye(2) * blind ** 2
+        cov2 = self.uav.floor_cov(cov2)
+        confirmed = self.trust.confirmed
+        if not confirmed:
+            cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
+        hacc = horizontal_accuracy_m(cov2)
+        last_fix_s = self.fusion.last_fix_s
+        fix_age = math.inf if last_fix_s is None else now_s - last_fix_s
+        trusted = gap <= e.max_imu_gap_s and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and confirmed
+        health = self.health_policy.classify(hacc, fix_age, trusted)
+        alt = self.cfg.vehicle.ground_alt_amsl_m
+        down = 0.0 if alt is None else origin.alt_m - alt
+        lat, lon, _ = geodetic_from_ned(np.array([pos[0], pos[1], down]), origin)
+        cov = np.zeros((3, 3))
+        cov[:2, :2] = cov2
+        cov[2, 2] = 0.5 ** 2
+        v = x[2:4]
+        cov_v = np.diag([P[2, 2], P[3, 3], 0.1 ** 2])
+        # a velocity we do not know (just started, long blind stretch) is not sent: GPS_INPUT sets its
+        # ignore flags instead of asserting one (zeros would say "stationary")
+        vel_known = math.sqrt(max(P[2, 2], P[3, 3])) <= MAX_SIGMA_VEL_MPS
+        if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov)) and np.all(np.isfinite(v))):
+            self.journal.once("nonfinite_state", "EKF state not finite: nothing published", logging.ERROR)
+            return None
+        imu = self.ins.imu
+        return PositionEstimate(t_unix_s=t_unix_s, t_boot_us=int(round(now_s * 1e6)), lat_deg=float(lat),
+                                lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(float(pos[0]), float(pos[1]), down),
+                                cov_pos_ned_m2=cov,
+                                vel_ned_mps=(float(v[0]), float(v[1]), 0.0) if vel_known else None,
+                                cov_vel_ned_m2ps2=cov_v if vel_known else None, roll_rad=imu.roll_rad,
+                                pitch_rad=imu.pitch_rad,
+                                yaw_rad=self.ekf.yaw_rad if self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD else None,
+                                sigma_yaw_rad=min(self.ekf.sigma_yaw_rad, math.pi),
+                                health=health)
