@@ -1,0 +1,80 @@
+"""The ground estimator's parts on their own, with hand-worked values (the estimator's behaviour as a
+whole is tested in test_ground_parts.py and test_ground_firmware_rules.py)."""
+
+from __future__ import annotations
+
+import logging
+import math
+
+import numpy as np
+import pytest
+
+from ground.journal import MAX_EVENTS, Journal
+from ground.relocaliser import Relocaliser
+from ground.start_policy import agree
+from ground.uav_fusion import heading_from_course
+
+
+def test_three_agreeing_refused_fixes_relocalise_at_the_latest():
+    r = Relocaliser()
+    assert r.refused(0.0, (0.0, 0.0), np.eye(2), None, "scene", ("S", "a.jpg")) is None
+    assert r.refused(1.0, (0.5, 0.0), np.eye(2), None, "scene", ("S", "b.jpg")) is None
+    # spread 1.0 m <= 3 * sqrt(trace 2) + 3 m/s * 2 s = 10.2 m
+    out = r.refused(2.0, (1.0, 0.0), np.eye(2) * 4.0, (0.3, 0.1), "scene", ("S", "b.jpg"))
+    assert out is not None
+    assert out.pos_ne_m == pytest.approx([1.0, 0.0]) and out.sigma_m == pytest.approx(2.0)
+    assert out.heading == (0.3, 0.1) and out.n_fixes == 3 and out.kind == "scene"
+    assert out.keys == {("S", "a.jpg"), ("S", "b.jpg")} and out.confirmed  # two photos: independent
+
+
+def test_refused_fixes_of_one_photo_relocalise_provisionally_and_a_uav_run_confirmed():
+    r = Relocaliser()
+    for t in (0.0, 1.0, 2.0):
+        out = r.refused(t, (t, 0.0), np.eye(2), None, "scene", ("S", "a.jpg"))
+    assert out is not None and not out.confirmed and out.keys == {("S", "a.jpg")}
+    r.clear()
+    for t in (0.0, 1.0, 2.0):
+        out = r.refused(t, (t, 0.0), np.eye(2), None, "uav", None)
+    assert out is not None and out.confirmed and out.keys == set()
+
+
+def test_refused_fixes_that_disagree_or_are_spread_in_time_do_not_relocalise():
+    r = Relocaliser()
+    for t, n in ((0.0, 0.0), (1.0, 30.0), (2.0, 0.0)):  # 30 m apart > 3 * sqrt(2) + 6 m
+        out = r.refused(t, (n, 0.0), np.eye(2), None, "scene", None)
+    assert out is None
+    r.clear()
+    for t in (0.0, 10.0, 21.0):  # over more than 20 s
+        out = r.refused(t, (0.0, 0.0), np.eye(2), None, "scene", None)
+    assert out is None
+
+
+def test_agree_within_three_sigma_plus_the_possible_motion():
+    c = np.eye(2)  # 3 * sqrt(1 + 1 + 1 + 1) = 6 m
+    assert agree((0, 0), c, None, (5, 0), c, None, 0.0, 2.0) == (True, 5.0, 0.0)
+    assert not agree((0, 0), c, None, (7, 0), c, None, 0.0, 2.0)[0]
+    assert agree((0, 0), c, None, (7, 0), c, None, -1.0, 2.0)[0]  # 2 m/s for 1 s: 8 m
+    ok, sep, dh = agree((0, 0), c, (0.0, 0.1), (0, 0), c, (0.5, 0.1), 0.0, 2.0)  # 3 * hypot = 0.42 rad
+    assert not ok and sep == 0.0 and dh == pytest.approx(0.5)
+    assert agree((0, 0), c, (0.0, 0.1), (0, 0), c, (2 * math.pi - 0.2, 0.1), 0.0, 2.0)[0]  # wrapped
+
+
+def test_heading_from_course_with_the_camera_mount():
+    yaw, sigma = heading_from_course((0.0, 2.0), 0.0, 0.0)  # moving east, camera forward
+    assert yaw == pytest.approx(math.pi / 2) and sigma == pytest.approx(math.radians(3.0))
+    yaw, _ = heading_from_course((2.0, 0.0), 0.0, 90.0)  # moving north, camera to the right: east
+    assert yaw == pytest.approx(math.pi / 2)
+    _, sigma = heading_from_course((2.0, 0.0), 2.0, 0.0)  # atan(1) + 3 deg, capped at 45 deg
+    assert sigma == pytest.approx(math.radians(45.0))
+
+
+def test_the_journal_logs_once_counts_always_and_keeps_the_newest_events(caplog):
+    j = Journal(logging.getLogger("test.journal"))
+    with caplog.at_level(logging.INFO, logger="test.journal"):
+        for _ in range(3):
+            j.once("k", "a problem")
+    assert j.counts["k"] == 3 and caplog.text.count("a problem") == 1
+    events = j.events
+    for i in range(MAX_EVENTS + 5):
+        j.event(f"e{i}", logging.DEBUG)
+    assert j.events is events and len(events) == MAX_EVENTS and events[0] == "e5"
