@@ -152,6 +152,12 @@ class GimbalManager:
     def device_flags(self) -> int:
         return self.gimbal.device_flags
 
+    def command_from(self, m, p, t_s: float):
+        """:meth:`command` for a received COMMAND_LONG / COMMAND_INT ``m`` (``p``: its
+        :func:`command_params`), from its sender and, for COMMAND_INT, its frame."""
+        frame = m.frame if m.get_type() == "COMMAND_INT" else None
+        return self.command(m.command, p, (m.get_srcSystem(), m.get_srcComponent()), t_s, frame)
+
     def command(self, cmd: int, p, src: tuple[int, int], t_s: float, frame: int | None = None):
         """(MAV_RESULT, [STATUSTEXT]) for a gimbal command, None for any other command.
         ``frame``: the COMMAND_INT frame (its x / y are then degE7), None for COMMAND_LONG."""
@@ -594,8 +600,7 @@ class FakeAutopilot:
         elif self.manager.message(m, self.t_s):
             return
         elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.sysid):
-            pid = m.param_id.decode("ascii", "replace") if isinstance(m.param_id, bytes) else str(m.param_id)
-            if pid.rstrip("\x00") == "MNT1_TYPE":  # the only parameter this fake has
+            if param_name(m) == "MNT1_TYPE":  # the only parameter this fake has
                 self._send(mavlink.MAVLink_param_value_message(b"MNT1_TYPE", float(self.mnt1_type), 2, 1, 0), to=addr)
         elif mtype == "TIMESYNC":
             if m.tc1 == 0:
@@ -608,8 +613,7 @@ class FakeAutopilot:
         name = mavlink.enums["MAV_CMD"][cmd].name if cmd in mavlink.enums["MAV_CMD"] else str(cmd)
         self.command_log.append((self.t_s, name, tuple(p)))
         ACC, FAIL, UNSUP = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED, mavlink.MAV_RESULT_UNSUPPORTED
-        frame = m.frame if m.get_type() == "COMMAND_INT" else None
-        answer = self.manager.command(cmd, p, (m.get_srcSystem(), m.get_srcComponent()), self.t_s, frame)
+        answer = self.manager.command_from(m, p, self.t_s)
         if answer is not None:
             result, texts = answer
             self._ack(m, result, addr)
@@ -770,6 +774,12 @@ def command_params(m) -> list:
     if m.get_type() == "COMMAND_INT":
         return [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
     return [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
+
+
+def param_name(msg) -> str:
+    """A PARAM_REQUEST_READ's or PARAM_VALUE's ``param_id`` as text (bytes decoded, NUL padding cut)."""
+    pid = msg.param_id
+    return (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)).rstrip("\x00")
 
 
 def _autopilot_version():

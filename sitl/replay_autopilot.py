@@ -22,7 +22,6 @@ import math
 import os
 import select
 import socket
-import struct
 import time
 from collections import Counter
 from pathlib import Path
@@ -32,7 +31,13 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.process.log_once import log_once  # noqa: E402
 from sitl import telemetry  # noqa: E402
-from sitl.fake_autopilot import GimbalManager, ReportedGimbal, _autopilot_version, command_params  # noqa: E402
+from sitl.fake_autopilot import (  # noqa: E402
+    GimbalManager,
+    ReportedGimbal,
+    _autopilot_version,
+    command_params,
+    param_name,
+)
 from sitl.gimbal import GimbalModel  # noqa: E402
 from sitl.replay_log import ReplayItem, ReplayLog  # noqa: E402
 
@@ -42,28 +47,13 @@ GIMBAL_STATUS_HZ = 20.0
 GIMBAL_MANAGER_STATUS_HZ = 5.0
 
 
-class TlogRecord:
-    """``.tlog`` writer on the log's timeline: ``host_t0_us`` + replay time."""
+class TlogRecord(telemetry.TlogWriter):
+    """``.tlog`` writer on the log's timeline: ``host_t0_us`` + replay time (its folder made)."""
 
     def __init__(self, path: str | Path, host_t0_us: int) -> None:
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._f = open(self.path, "wb")  # noqa: SIM115 - closed in close()
-        self.host_t0_us = host_t0_us
-        self.count = 0
-
-    def write(self, t_s: float, packet: bytes) -> None:
-        self._f.write(struct.pack(">Q", self.host_t0_us + int(round(t_s * 1e6))))
-        self._f.write(packet)
-        self.count += 1
-
-    def close(self) -> None:
-        self._f.close()
-
-
-def _param_name(msg) -> str:
-    pid = msg.param_id
-    return (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)).rstrip("\x00")
+        super().__init__(self.path, host_t0_us)
 
 
 class _Attitude:
@@ -117,7 +107,7 @@ class LogAutopilot:
         for it in replay_log.items:  # one-shot replies the log holds (sent once on request)
             self._first_of.setdefault(it.msg.get_type(), it.msg)
             if it.msg.get_type() == "PARAM_VALUE":
-                self._params.setdefault(_param_name(it.msg), it.msg)
+                self._params.setdefault(param_name(it.msg), it.msg)
 
     @property
     def port(self) -> int:
@@ -170,7 +160,7 @@ class LogAutopilot:
         self._boot_ref = (item.t_s, item.t_boot_s)
         self.latest[item.msg.get_type()] = item.msg
         if item.msg.get_type() == "PARAM_VALUE":
-            self._params_played[_param_name(item.msg)] = item.msg
+            self._params_played[param_name(item.msg)] = item.msg
         self._sendto_peers(item.buf)
         self.sent_log += 1
 
@@ -276,8 +266,7 @@ class LogAutopilot:
         """PARAM_REQUEST_READ by name: the log's recorded PARAM_VALUE of that parameter (the
         latest played, else the first in the log); ArduPilot sends nothing for a parameter it does
         not have, and neither does the replay."""
-        pid = m.param_id.decode("ascii", "replace") if isinstance(m.param_id, bytes) else str(m.param_id)
-        pid = pid.rstrip("\x00")
+        pid = param_name(m)
         msg = self._params_played.get(pid) or self._params.get(pid)
         if msg is None and self.sim_gimbal and pid in ("MNT1_TYPE", "MNT_TYPE"):
             # the simulated gimbal's mount type, as ArduPilot would report it: 1 = servo mount (its
@@ -310,8 +299,7 @@ class LogAutopilot:
     def _command(self, m, p, addr) -> None:
         ACC, FAIL, UNSUP = mavlink.MAV_RESULT_ACCEPTED, mavlink.MAV_RESULT_FAILED, mavlink.MAV_RESULT_UNSUPPORTED
         cmd = m.command
-        frame = m.frame if m.get_type() == "COMMAND_INT" else None
-        answer = self.manager.command(cmd, p, (m.get_srcSystem(), m.get_srcComponent()), self.t_s, frame)
+        answer = self.manager.command_from(m, p, self.t_s)
         if answer is not None:
             result, texts = answer
             self._ack(m, result, addr)

@@ -228,14 +228,16 @@ def build_stream_message(tel: VehicleTelemetry, name: str, s: VehicleState, gimb
 
 
 class TlogWriter:
-    """Writes ``.tlog``: per packet an 8-byte big-endian µs Unix timestamp, then the packet."""
+    """Writes ``.tlog``: per packet an 8-byte big-endian µs Unix timestamp, then the packet. The
+    timestamp is ``epoch_us`` plus ``t_s`` in whole µs (the scenario's epoch unless told)."""
 
-    def __init__(self, path):
+    def __init__(self, path, epoch_us: int = EPOCH_UNIX_US) -> None:
         self._f = open(path, "wb")  # noqa: SIM115 - closed in close()
+        self.epoch_us = epoch_us
         self.count = 0
 
     def write(self, t_s: float, packet: bytes) -> None:
-        self._f.write(struct.pack(">Q", unix_us(t_s)))
+        self._f.write(struct.pack(">Q", self.epoch_us + int(round(t_s * 1e6))))
         self._f.write(packet)
         self.count += 1
 
