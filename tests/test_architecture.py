@@ -164,6 +164,18 @@ def test_the_circle_finder_finds_a_circle():
     assert _circles({"a": {"b"}, "b": set()}) == []
 
 
+def test_the_circle_finder_finds_a_circle_injected_into_our_graph():
+    """On the real graph: the two circles issue #23 named, put back as one edge each (a lazy import
+    back up), are found and named, and so is one closed through the replay's modules."""
+    g = import_graph()
+    assert not _circles(g)
+    g["sitl.aerial_survey"].add("sitl.scenario")
+    g["shared.detector.torch_backend"].add("shared.detector.backends")
+    g["sitl.replay_frames"].add("sitl.replay")  # replay -> replay_frames already: a circle of two
+    assert _circles(g) == [["shared.detector.backends", "shared.detector.torch_backend"],
+                           ["sitl.aerial_survey", "sitl.scenario"], ["sitl.replay", "sitl.replay_frames"]]
+
+
 def test_no_import_circle_among_our_modules():
     circles = _circles(import_graph())
     assert not circles, ("import circles (lazy in-function imports count, see the module docstring): "
