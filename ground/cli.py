@@ -75,7 +75,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                         "columns, else EXIF DateTimeOriginal, else camera.frames_rate_hz) through the whole pipeline "
                         "with no autopilot connected: what it would have sent goes to --out, a summary is printed")
     p.add_argument("--db", metavar="DB.sqlite", default=default,
-                   help="with --frames: the scene database (default: the config's scene.database)")
+                   help="the scene database (a file, or a tiled database's folder), instead of the config's "
+                        "scene.database (with --config, --scenario or --frames)")
     p.add_argument("--timestamps", metavar="CSV", default=default,
                    help="with --frames: the timestamps file (image,t_s) if not DIR/timestamps.csv")
     p.add_argument("--out", metavar="DIR", default="frames_out" if top else argparse.SUPPRESS,
@@ -113,8 +114,6 @@ def _frames_overrides(args: argparse.Namespace) -> list[str]:
     if args.scenario:
         raise ValueError("--frames and --scenario are two different cameras: give one")
     out = ['camera.source="frames"', f"camera.frames_dir={json.dumps(args.frames)}", 'partner.connection=""']
-    if args.db:
-        out.append(f"scene.database={json.dumps(args.db)}")
     if args.timestamps:
         out.append(f"camera.frames_timestamps={json.dumps(args.timestamps)}")
     return out
@@ -145,17 +144,20 @@ def startup_problems(cfg, dry: bool = False) -> list[str | None]:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    import json
+
     from ground.config import load_ground_config
     from shared.process.config import describe_config
     from shared.process.preflight import require
 
-    if (args.db or args.timestamps) and not args.frames:
-        raise ValueError("--db and --timestamps go with --frames DIR")
+    if args.timestamps and not args.frames:
+        raise ValueError("--timestamps goes with --frames DIR")
     if args.config is None and args.scenario is None and args.frames is None:
         raise ValueError("run needs --config ground.toml (see ground/ground.example.toml), --scenario DIR or "
                          "--frames DIR")
     overrides = (_scenario_overrides(args.scenario) if args.scenario else []) \
-        + (_frames_overrides(args) if args.frames else []) + list(args.overrides)
+        + (_frames_overrides(args) if args.frames else []) \
+        + ([f"scene.database={json.dumps(args.db)}"] if args.db else []) + list(args.overrides)
     cfg = load_ground_config(args.config, overrides)
     if args.check_config:
         print("\n".join(describe_config(cfg)))

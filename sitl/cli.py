@@ -10,6 +10,7 @@ import logging
 import sys
 from pathlib import Path
 
+from shared.process import cli_common
 from shared.process.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
 
 log = logging.getLogger("sitl")
@@ -129,8 +130,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
     if args.speed is not None and not (args.speed > 0):
         args.parser.error(f"--speed must be > 0, got {args.speed}")
+    record = cli_common.out_file(args.record, f"{Path(args.log).stem}.{args.to}.tlog")
+    record.absolute().parent.mkdir(parents=True, exist_ok=True)
     try:
-        summary = run_replay(args.log, args.to, args.record, speed=None if args.fast else (args.speed or 1.0),
+        summary = run_replay(args.log, args.to, str(record), speed=None if args.fast else (args.speed or 1.0),
                              frames=args.frames, config_path=args.config, overrides=args.set,
                              autopilot_sysid=args.autopilot_sysid, gimbal_report=args.sim_gimbal_report,
                              start_s=args.start_s, duration_s=args.duration_s)
@@ -300,7 +303,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     rp.add_argument("log", metavar="LOG", help="a .tlog or ArduPilot DataFlash .bin")
     rp.add_argument("--to", choices=("companion", "ground"), required=True, help="the process to replay into")
-    rp.add_argument("--record", required=True, metavar="OUT.tlog", help="what the process sends, as a .tlog")
+    rp.add_argument("--record", required=True, metavar="OUT.tlog",
+                    help="what the process sends, as a .tlog: "
+                    + cli_common.OUT_FILE_HELP.format(default="LOG's stem.TO.tlog"))
     rp.add_argument("--frames", metavar="DIR", help="camera frames (index.csv with time_usec = boot time, images)")
     rp.add_argument("--config", metavar="FILE", help="the process's TOML config (its links are set by the replay)")
     rp.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",

@@ -474,8 +474,9 @@ _CLIS = [("ground.cli", "build_parser", "scenefix-ground"), ("companion.cli", "b
 
 @pytest.mark.parametrize("module,factory,prog", _CLIS)
 def test_every_command_follows_one_convention(module, factory, prog, capsys):
-    """-v / -q after every subcommand, --version, and every --out says in its metavar and help whether
-    it is a folder (DIR) or the file written (NAME.ext); the top-level --help states the convention."""
+    """-v / -q after every subcommand, --version, and every --out may be a folder: a command writing
+    several files says it is one (DIR), one writing a single file (NAME.ext) says "a folder (the file
+    is then ... in it), or the file itself"; the top-level --help states the convention."""
     import argparse
     import importlib
 
@@ -498,10 +499,12 @@ def test_every_command_follows_one_convention(module, factory, prog, capsys):
         assert opts["-v"].dest == "verbose"
         if "--out" in opts:
             outs += 1
-            meta, words = opts["--out"].metavar or "", opts["--out"].help or ""
+            meta, words = opts["--out"].metavar or "", " ".join((opts["--out"].help or "").split())
             folder = "DIR" in meta
             assert folder or meta.rsplit(".", 1)[-1] in ("sqlite", "pt", "onnx"), f"{prog} {name} --out {meta!r}"
-            assert ("folder" if folder else "file") in words, f"{prog} {name} --out: {words!r}"
+            assert "folder" in words, f"{prog} {name} --out: {words!r}"
+            if not folder:
+                assert "a folder (the file is then " in words and ", or the file itself" in words, words
     assert outs or prog == "scenefix-companion"
 
 
@@ -517,3 +520,88 @@ def test_minus_q_after_a_subcommand_quiets_its_progress(tmp_path):
             assert r.stderr.strip() == "", (argv, r.stderr)
         else:
             assert "ground frames" in r.stderr and "scenario written" in r.stderr
+
+
+def test_out_file_a_folder_gets_the_default_name(tmp_path, monkeypatch):
+    """Where a command writes one file, --out may be the file or a folder: an existing one, or a
+    name ending in '/' (created later, with the file), gets the file's default name inside it."""
+    from shared.process.cli_common import out_file
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "models").mkdir()
+    assert out_file("models", "signs.pt") == Path("models") / "signs.pt"  # an existing folder
+    assert out_file(str(tmp_path / "models"), "signs.pt") == tmp_path / "models" / "signs.pt"
+    assert out_file("new/", "signs.pt") == Path("new") / "signs.pt"  # not there yet, but a folder by its '/'
+    assert out_file("new/mine.pt", "signs.pt") == Path("new") / "mine.pt"  # the file itself
+    assert out_file("mine", "signs.pt") == Path("mine")  # no such folder, no '/': a file without a suffix
+    assert not (tmp_path / "new").exists()  # nothing is created by the resolution
+
+
+def test_detector_commands_take_a_folder_for_out(tmp_path, monkeypatch, capsys):
+    """train, calibrate and export write one file each: --out DIR/ puts it there under its default
+    name (train: signs.pt, calibrate: the --model file's name, export: the model's stem + .onnx)."""
+    import types
+
+    import shared.detector.data as data
+    import shared.detector.export as export
+    import shared.detector.train as train
+    from shared.detector.cli import main
+
+    got = {}
+
+    def fake_train(cfg, resume=False):
+        got["train"] = cfg.out
+        return types.SimpleNamespace(best_metrics={"map50": 0.0, "map50_95": 0.0, "f1": 0.0}, best_epoch=0,
+                                     out=cfg.out, params=1, wall_s=0.0)
+
+    monkeypatch.setattr(train, "train", fake_train)
+    monkeypatch.setattr(train, "calibrate_checkpoint", lambda path, samples, out, *a, **k: got.setdefault("cal", out)
+                        and {})
+    monkeypatch.setattr(data, "load_data_yaml", lambda p: None)
+    monkeypatch.setattr(data, "load_split", lambda spec, split: [])
+    monkeypatch.setattr(data, "check_images", lambda samples: None)
+    meta = types.SimpleNamespace(input_size=(640, 480), class_names=("a",))
+    monkeypatch.setattr(export, "export_onnx", lambda model, out: (got.setdefault("export", Path(out)), meta, 0.0))
+    (tmp_path / "runs").mkdir()
+    assert main(["train", "--data", "d.yaml", "--out", str(tmp_path / "runs"), "--no-progress"]) == 0
+    assert got["train"] == str(tmp_path / "runs" / "signs.pt")
+    assert main(["calibrate", "--model", "old/mine.pt", "--data", "d.yaml", "--out", f"{tmp_path}/cal/"]) == 0
+    assert got["cal"] == str(tmp_path / "cal" / "mine.pt")
+    assert main(["export", "--model", "old/mine.pt", "--out", str(tmp_path / "runs")]) == 0
+    assert got["export"] == tmp_path / "runs" / "mine.onnx"
+    got.clear()
+    assert main(["train", "--data", "d.yaml", "--out", str(tmp_path / "x.pt"), "--no-progress"]) == 0
+    assert main(["export", "--model", "m.pt", "--out", str(tmp_path / "y.onnx")]) == 0
+    assert got == {"train": str(tmp_path / "x.pt"), "export": tmp_path / "y.onnx"}  # a file stays that file
+
+
+def test_replay_record_takes_a_folder(tmp_path, monkeypatch, capsys):
+    import types
+
+    import sitl.replay as replay
+    from sitl.cli import main
+
+    got = []
+    monkeypatch.setattr(replay, "run_replay", lambda log, to, record, **kw: got.append(record)
+                        or types.SimpleNamespace(format=lambda: "ok"))
+    assert main(["replay", "flight.tlog", "--to", "companion", "--record", f"{tmp_path}/out/"]) == 0
+    assert got == [str(tmp_path / "out" / "flight.companion.tlog")] and (tmp_path / "out").is_dir()
+
+
+def test_ground_takes_db_with_a_config_too(tmp_path, monkeypatch, capsys):
+    """--db names the scene database wherever one is given: with --config (and --scenario) as with
+    --frames, instead of scene.database, from the current folder."""
+    from ground.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "cfg").mkdir()
+    (tmp_path / "cfg" / "scenes.sqlite").write_bytes(b"")
+    (tmp_path / "cfg" / "ground.toml").write_text('[scene]\ndatabase = "scenes.sqlite"\n'
+                                                  '[camera]\nsource = "external"\n')
+    assert main(["--config", "cfg/ground.toml", "--check-config"]) == 0
+    assert f"scene.database = '{tmp_path / 'cfg' / 'scenes.sqlite'}'" in capsys.readouterr().out
+    assert main(["--config", "cfg/ground.toml", "--db", "other.sqlite", "--check-config"]) == 2
+    out, err = capsys.readouterr()
+    assert "scene.database = 'other.sqlite'" in out
+    assert f"scene database not found: other.sqlite (scene.database; a relative path is taken from the current " \
+           f"folder, {tmp_path})" in err

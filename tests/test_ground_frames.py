@@ -129,8 +129,10 @@ def test_bad_input_on_the_command_line_is_one_clear_line(tmp_path, capsys):
     assert main(["--frames", str(tmp_path / "walk"), "--db", str(db), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert f"scene database not found: {db}" in err and "Traceback" not in err
-    assert main(["--db", str(db)]) == 2
-    assert "--db and --timestamps go with --frames" in capsys.readouterr().err
+    assert main(["--timestamps", str(tmp_path / "t.csv"), "--config", str(tmp_path / "g.toml")]) == 2
+    assert "--timestamps goes with --frames" in capsys.readouterr().err
+    assert main(["--db", str(db)]) == 2  # a database, but no camera to run it on
+    assert "run needs --config" in capsys.readouterr().err
 
 
 # --- the whole pipeline ----------------------------------------------------------------------

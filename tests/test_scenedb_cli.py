@@ -48,6 +48,22 @@ def test_build_prints_summary(built, capsys):
         assert word in text
 
 
+def test_build_out_may_be_a_folder(built, tmp_path, capsys):
+    """--out (or --db) an existing folder, or a name ending in '/': the database is scenes.sqlite in
+    it (created); a tiled database's folder without --tiles is refused instead of written into."""
+    folder, _ = built
+    (tmp_path / "have").mkdir()
+    for out, want in ((tmp_path / "have", tmp_path / "have" / "scenes.sqlite"),
+                      (f"{tmp_path}/new/", tmp_path / "new" / "scenes.sqlite")):
+        assert main(["build", "--manifest", str(folder / "m.csv"), "--db", str(out), "--quiet"]) == 0
+        assert f"database        {want}" in capsys.readouterr().out and want.is_file()
+    (tmp_path / "tiled").mkdir()
+    (tmp_path / "tiled" / "catalogue.json").write_text("{}")
+    assert main(["build", "--manifest", str(folder / "m.csv"), "--out", str(tmp_path / "tiled"), "--quiet"]) == 2
+    assert "is a tiled database: add --tiles" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "tiled").iterdir()) == ["catalogue.json"]
+
+
 def test_info(built, capsys):
     _, db = built
     assert main(["info", str(db)]) == 0

@@ -14,12 +14,21 @@ import json
 import sys
 from pathlib import Path
 
-from shared.process.cli_common import add_verbose, configure_logging, parse_command_line, sigterm_as_interrupt
+from shared.process.cli_common import (
+    OUT_FILE_HELP,
+    add_verbose,
+    configure_logging,
+    out_file,
+    parse_command_line,
+    sigterm_as_interrupt,
+)
 
 # numpy, OpenCV and the detector are imported by the commands, not here: --help stays fast
 DEFAULT_MIN_VISIBLE = 0.35  # AugmentConfig.min_visible (a test checks that they agree)
 
 DEFAULT_NAMES = "road_sign,shop_sign,ground_vehicle"
+DEFAULT_CHECKPOINT = "signs.pt"
+"""train's file name when --out is a folder (the shipped model's name)."""
 
 
 class UsageError(ValueError):
@@ -101,6 +110,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
         raise UsageError(f"--stop-after must be in [1, --epochs {args.epochs}], got {args.stop_after}")
     if not 0.0 <= args.min_visible < 1.0:
         raise UsageError(f"--min-visible must be in [0, 1), got {args.min_visible}")
+    args.out = str(out_file(args.out, DEFAULT_CHECKPOINT))
     cfg = TrainConfig(data=args.data, out=args.out, epochs=args.epochs, imgsz=args.imgsz, crop=args.crop,
                       batch=args.batch, lr=args.lr, seed=args.seed, augment=not args.no_augment,
                       val_max_images=args.val_max, progress=not (args.no_progress or args.quiet_log),
@@ -202,6 +212,8 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     from shared.detector.data import check_images, load_data_yaml, load_split
     from shared.detector.train import calibrate_checkpoint
 
+    if args.out is not None:
+        args.out = str(out_file(args.out, Path(args.model).name))
     spec = load_data_yaml(args.data)
     samples = load_split(spec, args.split)
     check_images(samples)
@@ -216,7 +228,7 @@ def _cmd_export(args: argparse.Namespace) -> int:
     from shared.detector.export import ExportError, export_onnx
 
     try:
-        path, meta, diff = export_onnx(args.model, args.out)
+        path, meta, diff = export_onnx(args.model, out_file(args.out, Path(args.model).stem + ".onnx"))
     except ExportError as exc:
         raise UsageError(str(exc)) from exc
     print(f"{path}: input {meta.input_size[0]}x{meta.input_size[1]}, classes {list(meta.class_names)}, "
@@ -294,7 +306,8 @@ def build_parser() -> argparse.ArgumentParser:
                     "<out stem>.last.pt for --resume. Deterministic for a seed, dataset and thread count.")
     tr.add_argument("--data", required=True, help="data.yaml with train and val splits and names")
     tr.add_argument("--out", required=True, metavar="MODEL.pt",
-                    help="the best checkpoint, a file (its folder is created)")
+                    help="the best checkpoint: " + OUT_FILE_HELP.format(default=DEFAULT_CHECKPOINT)
+                    + "; the last state goes beside it as <stem>.last.pt")
     tr.add_argument("--epochs", type=int, default=30, help="epochs (default 30)")
     tr.add_argument("--imgsz", type=_size, default=(640, 480), help="network input W,H (default 640,480)")
     tr.add_argument("--crop", type=_size, default=None,
@@ -339,7 +352,8 @@ def build_parser() -> argparse.ArgumentParser:
     ca.add_argument("--data", required=True, help="data.yaml")
     ca.add_argument("--split", choices=("train", "val", "test"), default="val", help="split (default val)")
     ca.add_argument("--out", default=None, metavar="MODEL.pt",
-                    help="write the calibrated checkpoint to this file instead (its folder is created)")
+                    help="write the calibrated checkpoint here instead: "
+                    + OUT_FILE_HELP.format(default="the --model file's name"))
     ca.add_argument("--min-side", type=_min_side, default=None, metavar="CLASS=PX[,CLASS=PX]",
                     help="first replace the model's minimum box sides (px per 640 px of frame width; detections "
                          "smaller are dropped), e.g. a little under the labels' rule to absorb box-size error")
@@ -375,7 +389,8 @@ def build_parser() -> argparse.ArgumentParser:
                         description="Export the network (decoding stays outside the graph) with the model "
                                     "metadata, and check it against torch.")
     ex.add_argument("--model", required=True, help="model.pt")
-    ex.add_argument("--out", required=True, metavar="MODEL.onnx", help="the ONNX model file (its folder is created)")
+    ex.add_argument("--out", required=True, metavar="MODEL.onnx",
+                    help="the ONNX model: " + OUT_FILE_HELP.format(default="the --model's stem + .onnx"))
     ex.set_defaults(func=_cmd_export)
 
     cv = sub.add_parser(

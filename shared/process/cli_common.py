@@ -11,11 +11,13 @@ import contextlib
 import json
 import logging
 import math
+import os
 import re
 import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
+from pathlib import Path
 
 from shared import __version__
 
@@ -23,11 +25,27 @@ _NEGATIVE_VALUE = re.compile(r"^-\.?\d")
 
 CONVENTIONS = (
     "Every scenefix command: -v (debug) / -q (warnings only, no progress lines) before or after the subcommand, "
-    "--version; --db DB.sqlite names a scene database (a file, or a tiled database's folder); --out is what the "
-    "command writes, as its metavar says: a folder (DIR, RUN_DIR) where it writes several files, the file itself "
-    "(DB.sqlite, MODEL.pt, MODEL.onnx) where it writes one, and a missing folder is created either way. Paths on "
-    "the command line are taken from the current folder, relative paths in a config file from the file's folder.")
+    "--version; --db DB.sqlite names a scene database (a file, or a tiled database's folder); --out may always be "
+    "a folder (created if missing): a command that writes several files writes them there, one that writes a single "
+    "file (scenefix-db build, scenefix-detector train, calibrate, export) gives it its default name there when "
+    "--out is an existing folder or ends in '/', and otherwise takes --out as the file itself (its folder created). "
+    "Paths on the command line are taken from the current folder, relative paths in a config file from the file's "
+    "folder.")
 """The command-line conventions, at the end of every scenefix command's ``--help`` (:func:`parse_command_line`)."""
+
+
+def out_file(value: str | os.PathLike, default_name: str) -> Path:
+    """Where a command that writes one file writes it, from its ``--out`` (:data:`CONVENTIONS`): a
+    folder (one that exists, or a name ending in ``/``) gets ``default_name`` inside it; anything
+    else is the file itself. Nothing is created here."""
+    text = os.fspath(value)
+    if text.endswith(("/", os.sep)) or Path(text).is_dir():
+        return Path(text) / default_name
+    return Path(text)
+
+
+OUT_FILE_HELP = "a folder (the file is then {default} in it), or the file itself; its folder is created"
+"""The ``--out`` help of a command that writes one file: ``OUT_FILE_HELP.format(default=...)``."""
 
 
 def finite_float(text: str) -> float:

@@ -72,7 +72,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--manifest", required=True, metavar="M.csv", help="manifest CSV (see below)")
     b.add_argument(
         "--out", "--db", dest="out", required=True, metavar="DB.sqlite",
-        help="the database file to write (replaced atomically; its folder is created); with --tiles a folder",
+        help="the database: " + cli_common.OUT_FILE_HELP.format(default="scenes.sqlite, aerial.sqlite with --aerial")
+        + " (replaced atomically); with --tiles the tiled database's folder",
     )
     b.add_argument("--images-root", metavar="DIR", help="folder the manifest's image paths are relative to")
     b.add_argument(
@@ -155,17 +156,27 @@ def _cmd_build(args) -> int:
         return 2
     cfg = BuildConfig(features=replace(FeatureConfig(), max_keypoints=args.max_keypoints))
 
-    Path(args.out).absolute().parent.mkdir(parents=True, exist_ok=True)  # --out's convention: folders are created
+    if args.tiles:
+        out = Path(args.out)
+    else:  # --out's convention: a folder gets the file's default name, a missing folder is created
+        from shared.scenedb.tiles import is_tiled
+
+        if is_tiled(args.out):
+            print(f"scenefix-db build: {args.out} is a tiled database: add --tiles to rebuild its tiles, or give "
+                  "another --out", file=sys.stderr)
+            return 2
+        out = cli_common.out_file(args.out, "aerial.sqlite" if args.aerial else "scenes.sqlite")
+    out.absolute().parent.mkdir(parents=True, exist_ok=True)
     photos = parse_manifest(args.manifest, args.images_root)
     summary, report = build_parallel(
-        photos, args.out, cfg, workers=args.workers, scheduler=args.scheduler, tiles=args.tiles,
+        photos, str(out), cfg, workers=args.workers, scheduler=args.scheduler, tiles=args.tiles,
         tile_deg=args.tile_deg, resume_dir=args.resume_dir, skip_failed=args.skip_failed,
         progress=not (args.quiet or args.quiet_log),
         sizes_from=args.sizes_from, view="aerial" if args.aerial else "ground")
     for label, why in report.failures:
         print(f"left out: {label}: {why}", file=sys.stderr)
     if args.tiles:
-        print(f"tiled database {args.out}: {len(summary.tiles)} tile(s) of {summary.tile_deg} deg, "
+        print(f"tiled database {out}: {len(summary.tiles)} tile(s) of {summary.tile_deg} deg, "
               f"{sum(t.n_scenes for t in summary.tiles.values())} scenes, "
               f"{sum(t.n_photos for t in summary.tiles.values())} photos")
     else:
