@@ -177,41 +177,60 @@ def test_a_fix_of_an_older_frame_is_brought_forward_by_the_ins():
 
 def test_in_real_time_slow_scene_stages_do_not_hold_up_the_imu_and_odometer():
     """The scene stages run in their own thread on the newest frame: every frame still goes
-    through the IMU path (the issue measured 3.4 of 5 frames/s processed in real time)."""
+    through the IMU path (the issue measured 3.4 of 5 frames/s processed in real time). No wall-clock
+    ratio: the scene stage is held inside its first frame until 20 more frames went through the IMU
+    path, which happens only if the two threads are independent (a time-out otherwise). How many
+    frames the real process keeps up with on this machine, and how many it drops: ``python -m
+    benchmarks ground_latency``."""
     import threading
-    import time
 
     from ground.app import GroundApp
     from ground.camera import Frame
     from ground.scene_fix import FrameOutcome, StageTimes
 
-    class _Camera:
-        connected = True
-
-        def __init__(self):
-            self.t, self.delivered = 0.0, 0
-
-        def read(self, timeout_s):
-            time.sleep(0.02)
-            self.t += 0.02
-            self.delivered += 1
-            return Frame(self.t, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), 0.001, None,
-                         tuple(_imu(self.t - 0.02, 4)))
-
-        def close(self):
-            pass
+    HELD_FOR_FRAMES = 20
 
     class _SlowFixer:
         counts: dict = {}
 
         def __init__(self):
             self.calls, self.threads = 0, set()
+            self.inside, self.release = threading.Event(), threading.Event()
+            self.frame_times = []
 
         def process(self, frame, origin_for, prior, prior_sigma, heading):
             self.calls += 1
             self.threads.add(threading.current_thread().name)
-            time.sleep(0.2)
+            self.frame_times.append(frame.t_s)
+            if self.calls == 1:
+                self.inside.set()
+                self.release.wait(60.0)  # a time-out, not a measurement
             return FrameOutcome(None, "no_scene", StageTimes())
+
+    class _Camera:
+        connected = True
+
+        def __init__(self):
+            self.t, self.app, self.frames_at_inside, self.held_frames, self.newest_at_release = 0.0, None, None, 0, None
+
+        def read(self, timeout_s):
+            fixer, counts = self.app.fixer, self.app.counts
+            if fixer.inside.is_set() and not fixer.release.is_set():
+                if self.frames_at_inside is None:
+                    self.frames_at_inside = counts["frames"]
+                self.held_frames = counts["frames"] - self.frames_at_inside
+                if self.held_frames >= HELD_FOR_FRAMES:
+                    self.newest_at_release = self.t
+                    fixer.release.set()
+            if fixer.release.is_set() and fixer.calls >= 2:
+                self.app.stop()  # the scene thread took its next frame after the hold: enough
+            threading.Event().wait(0.002)  # a frame's worth of yielding (no pacing is asserted)
+            self.t += 0.02
+            return Frame(self.t, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), 0.001, None,
+                         tuple(_imu(self.t - 0.02, 4)))
+
+        def close(self):
+            pass
 
     class _Link:
         peers: dict = {}
@@ -233,8 +252,10 @@ def test_in_real_time_slow_scene_stages_do_not_hold_up_the_imu_and_odometer():
     cam = _Camera()
     app = GroundApp(cfg, camera=cam, autopilot_link=_Link(), recogniser=False)
     app.fixer = _SlowFixer()
-    app.run(1.0)
+    cam.app = app
+    app.run(120.0)  # a time-out on a loaded machine: the camera stops the run once the scene stage moved on
     app.close()
     assert app.fixer.threads == {"ground-scene"}
-    assert app.counts["frames"] >= 4 * app.fixer.calls  # 20 ms frames vs 200 ms scene stages
+    assert cam.held_frames >= HELD_FOR_FRAMES, f"{cam.held_frames} frames while the scene stage was held"
     assert app.counts["scene_frames_superseded"] > 0  # the scene thread always took the newest frame
+    assert app.fixer.calls >= 2 and app.fixer.frame_times[1] >= cam.newest_at_release - 0.02 - 1e-9
