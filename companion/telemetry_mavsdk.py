@@ -105,12 +105,13 @@ class MavsdkTelemetry:
             gimbal.subscribe_attitude(self._on_gimbal)
             self._telemetry, self._gimbal = tel, gimbal
             self.connected = True
-            self._event("mavsdk telemetry: subscribed (attitude, rates, position, velocity, imu, range, gps, gimbal)")
+            self._event("mavsdk telemetry: subscribed (attitude, rates, position, velocity, imu, range, gps, gimbal)",
+                        logging.INFO)  # the normal start, not a fault
         except Exception as exc:  # the plugins raise their own error types and OSError
             self._event(f"mavsdk telemetry failed: {exc}")
 
-    def _event(self, text: str) -> None:
-        log.warning(text)
+    def _event(self, text: str, level: int = logging.WARNING) -> None:
+        log.log(level, text)
         self.events.append(text)
 
     def _boot_ms(self, timestamp_us: int = 0) -> int:

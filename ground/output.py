@@ -43,6 +43,6 @@ class SafeSender:
             return False
         if self._down:
             self._down = False
-            log.warning("%s link: sending again", self.name)
+            log.info("%s link: sending again", self.name)  # the fault was the ERROR above; this is its end
         self.counts[msg_name] += 1
         return True

@@ -373,7 +373,7 @@ class ReconnectingCamera:
             return
         if self._ever_opened:
             self.reconnects += 1
-            log.warning("camera: reconnected")
+            log.info("camera: reconnected")  # the fault was the WARNING when it went; this is its end
         else:
             log.info("camera: opened")
         self._ever_opened = True
