@@ -69,10 +69,12 @@ def _cmd_locate_uav(args: argparse.Namespace) -> int:
 
 def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
     default = None if top else argparse.SUPPRESS
-    p.add_argument("--config", metavar="TOML", default=default, help="the companion's configuration file (uav.toml)")
+    p.add_argument("--config", metavar="TOML", default=default,
+                   help="the companion's configuration file (uav.toml); relative paths in it are taken from its folder")
     p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
                    default=[] if top else argparse.SUPPRESS,
-                   help="override one config key (TOML value syntax), repeatable")
+                   help="override one config key (TOML value syntax), repeatable; a relative path given here is "
+                        "taken from the current folder (in the config file: from the file's folder)")
     p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
                    help="print the effective configuration, check its files and connection strings, and exit "
                         "(0 = it would start, 2 = it would not)")

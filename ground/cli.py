@@ -67,7 +67,8 @@ def _cmd_centroid(args: argparse.Namespace) -> int:
 def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
     default = None if top else argparse.SUPPRESS
     p.add_argument("--config", metavar="TOML", default=default,
-                   help="the ground unit's configuration file (ground.toml; see ground/ground.example.toml)")
+                   help="the ground unit's configuration file (ground.toml; see ground/ground.example.toml); "
+                        "relative paths in it are taken from its folder")
     p.add_argument("--scenario", metavar="DIR", default=default,
                    help="run against a scenefix-sitl scenario folder (sets camera.source = 'scenario')")
     p.add_argument("--frames", metavar="DIR", default=default,
@@ -84,7 +85,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                         "and summary.json go (default frames_out)")
     p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
                    default=[] if top else argparse.SUPPRESS,
-                   help="override one config key (TOML value syntax), repeatable")
+                   help="override one config key (TOML value syntax), repeatable; a relative path given here is "
+                        "taken from the current folder (in the config file: from the file's folder)")
     p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
                    help="print the effective configuration, check its files and connection strings, and exit "
                         "(0 = it would start, 2 = it would not)")

@@ -13,7 +13,8 @@ its own time, the outputs at ``autopilot.rate_hz`` in between, as fast as the ma
   ODOMETRY, SET_GPS_GLOBAL_ORIGIN) with its fields, plus ``lat_deg`` / ``lon_deg`` for GPS_INPUT;
 - ``OUT/frames.jsonl``: one line per photo: its time, what the scene stage made of it (``fix_photo``
   or ``fix`` with the fix's position and sigma, or why not: ``no_scene:<recogniser reason>``,
-  ``unreadable``), and the position sent after it (or null);
+  ``unreadable``; ``"fix"`` true or false, as ``scenefix-db locate --json`` says it), and the
+  position sent after it (or null);
 - ``OUT/summary.json``: the counts that are printed at the end.
 
 Nothing is sent anywhere; the UAV link is off (a walk has no partner).
@@ -111,8 +112,8 @@ def _sent_record(app, now_s: float) -> dict | None:
 
 
 def _fix_record(app, outcome) -> dict:
-    rec = {"reason": outcome.reason}
     fix = outcome.fix
+    rec = {"fix": fix is not None, "reason": outcome.reason}
     if fix is not None and app.estimator.origin is not None:
         lat, lon, _ = geodetic_from_ned(np.array([fix.pos_ne_m[0], fix.pos_ne_m[1], 0.0]), app.estimator.origin)
         rec.update(fix_lat_deg=float(lat), fix_lon_deg=float(lon), fix_method=fix.method, scene_id=fix.scene_id,
@@ -153,7 +154,8 @@ def run_frames(cfg, out_dir: str | Path, recogniser=None, detector=None) -> dict
                 app.step()
                 now_s = clock.monotonic_s()
                 for name, t_s, why in camera.skipped[n_skipped:]:
-                    frames_fh.write(json.dumps({"image": name, "t_s": t_s, "reason": why, "sent": None}) + "\n")
+                    frames_fh.write(json.dumps({"image": name, "t_s": t_s, "fix": False, "reason": why,
+                                                "sent": None}) + "\n")
                     reasons[why] += 1
                     records += 1
                 n_skipped = len(camera.skipped)
@@ -162,6 +164,7 @@ def run_frames(cfg, out_dir: str | Path, recogniser=None, detector=None) -> dict
                     if app.last_outcome is not outcome_before:
                         rec.update(_fix_record(app, app.last_outcome))
                     else:
+                        rec["fix"] = False
                         rec["reason"] = "vision_error" if app.counts["vision_errors"] > errors_before \
                             else "not_matched (scene.every_n_frames)"
                     rec["sent"] = _sent_record(app, now_s)

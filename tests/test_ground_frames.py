@@ -170,7 +170,7 @@ def test_a_walk_through_the_whole_pipeline_sends_positions_near_the_photos(tmp_p
     assert "photos: 6" in printed and "would have sent the autopilot: GPS_INPUT" in printed
     frames = _read_jsonl(out / "frames.jsonl")
     assert [f["image"] for f in frames] == names and [f["t_s"] for f in frames] == [5.0 * k for k in range(6)]
-    assert all(f["reason"] == "fix_photo" and f["fix_method"] == "photo" for f in frames)
+    assert all(f["reason"] == "fix_photo" and f["fix_method"] == "photo" and f["fix"] is True for f in frames)
     assert all(_distance_m(*truth[f["image"]], f["fix_lat_deg"], f["fix_lon_deg"]) < 0.5 for f in frames)
     sent = [f for f in frames if f["sent"] is not None]
     assert sent and all(_distance_m(*truth[f["image"]], f["sent"]["lat_deg"], f["sent"]["lon_deg"]) < 8.0
@@ -189,6 +189,28 @@ def test_a_walk_through_the_whole_pipeline_sends_positions_near_the_photos(tmp_p
     while (m := log.recv_match()) is not None:
         types.append(m.get_type())
     assert types.count("GPS_INPUT") == len(gps) and "HEARTBEAT" in types
+
+
+def test_every_photo_of_a_walk_gets_its_line_an_unreadable_one_fix_false(tmp_path, capsys):
+    """frames.jsonl says of every photo whether it gave a fix ("fix": true / false, as scenefix-db
+    locate --json does) and why: a photo that does not decode is '"fix": false, "reason":
+    "unreadable"', and the walk goes on after it."""
+    from shared.scenedb.build import build_from_manifest
+
+    names = ["00.jpg", "01.jpg", "03.jpg"]
+    photos = _photos(tmp_path / "walk", names, seed=3)
+    (tmp_path / "walk" / "02.jpg").write_bytes(b"not a jpeg")
+    rows = "".join(f"{n},{55.698 + k * 8.0 / 111_195.0!r},13.195\n" for k, n in enumerate(names))
+    (tmp_path / "manifest.csv").write_text("image,lat_deg,lon_deg\n" + rows)
+    db = tmp_path / "db.sqlite"
+    build_from_manifest(tmp_path / "manifest.csv", db, images_root=photos[0].parent, progress=False)
+    assert main(["--frames", str(tmp_path / "walk"), "--db", str(db), "--out", str(tmp_path / "out"),
+                 "--set", 'scene.detector="off"']) == 0
+    frames = _read_jsonl(tmp_path / "out" / "frames.jsonl")
+    assert [f["image"] for f in frames] == ["00.jpg", "01.jpg", "02.jpg", "03.jpg"]
+    bad = frames[2]
+    assert bad["fix"] is False and bad["reason"] == "unreadable" and bad["sent"] is None
+    assert all(f["fix"] is True and f["reason"] == "fix_photo" for f in frames[:2] + frames[3:])
 
 
 def test_the_real_lund_walk_runs_to_the_end_and_reports_every_photo(tmp_path, capsys):
@@ -216,6 +238,7 @@ def test_the_real_lund_walk_runs_to_the_end_and_reports_every_photo(tmp_path, ca
     frames = _read_jsonl(out / "frames.jsonl")
     assert [f["image"] for f in frames] == walk
     assert all(f["reason"].startswith(("fix", "no_scene:")) for f in frames)
+    assert all(f["fix"] is f["reason"].startswith("fix") for f in frames)  # as scenefix-db locate --json says it
     summary = json.loads((out / "summary.json").read_text())
     assert summary["frames_processed"] == 7 and sum(summary["reasons"].values()) == 7
     truth = {n: read_exif_gps(LUND / n) for n in walk}

@@ -123,6 +123,22 @@ def test_locate_missing_image_is_an_error_but_others_run(built, capsys):
     assert found["fix"] is True
 
 
+def test_locate_json_gives_every_failed_image_its_line(built, tmp_path, capsys):
+    """A photo that is not an image, an empty file, a folder: each a '"fix": false' line with its
+    reason, and the images after it still run."""
+    folder, db = built
+    (tmp_path / "garbage.jpg").write_bytes(b"not a jpeg at all")
+    (tmp_path / "empty.png").write_bytes(b"")
+    images = [str(tmp_path / "garbage.jpg"), str(tmp_path / "empty.png"), str(tmp_path), str(folder / "frame1.jpg")]
+    rc = main(["locate", "--db", str(db), "--json", *images])
+    cap = capsys.readouterr()
+    lines = [json.loads(line) for line in cap.out.strip().splitlines()]
+    assert [d["image"] for d in lines] == images and rc == 1
+    for d in lines[:3]:
+        assert d["fix"] is False and d["reason"] in ("unreadable", "not_found"), d
+    assert lines[-1]["fix"] is True and "Traceback" not in cap.err
+
+
 def test_locate_bad_databases(built, tmp_path, capsys):
     folder, db = built
     frame = str(folder / "frame1.jpg")
