@@ -6,10 +6,13 @@ GPS_INPUT / VISION_POSITION_ESTIMATE to the rover autopilot and FOLLOW_TARGET to
 ``--scenario DIR`` runs it against a simulator scenario folder (camera, depth and IMU from the
 folder, its survey manifest as the reference poses) in real time; ``--frames DIR`` plays a folder
 of photos (a survey walk with a phone: no depth, no IMU) through the whole pipeline with no
-autopilot connected and writes what it would have sent to ``--out`` (:mod:`ground.replay`); ``--set section.key=value``
-overrides a config key; ``--check-config`` prints the effective configuration and exits: 0 = it
-would start, 2 = it would not (unknown keys, bad values, a configured file that does not exist, a
-connection string that does not parse; each named on one line). The same checks run at start-up.
+autopilot connected and writes what it would have sent to ``--out`` (:mod:`ground.replay`);
+``--db DB`` names the scene database (instead of ``scene.database``); ``--set section.key=value``
+overrides a config key (paths given on the command line are taken from the current folder, those
+in the config file from its folder); ``--check-config`` prints the effective configuration and
+exits: 0 = it would start, 2 = it would not (unknown keys, bad values, a configured file that does
+not exist, a connection string that does not parse; each named on one line). The same checks run
+at start-up.
 SIGTERM (``systemctl stop``) stops it as Ctrl-C does.
 
 Tools: ``fix`` turns a recognised scene's coordinate, the depth to its features and the camera
