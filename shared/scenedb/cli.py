@@ -72,8 +72,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--manifest", required=True, metavar="M.csv", help="manifest CSV (see below)")
     b.add_argument(
         "--out", "--db", dest="out", required=True, metavar="DB.sqlite",
-        help="the database: " + cli_common.OUT_FILE_HELP.format(default="scenes.sqlite, aerial.sqlite with --aerial")
-        + " (replaced atomically); with --tiles the tiled database's folder",
+        help="the database: " + cli_common.OUT_FILE_HELP.format(default="scenes.sqlite (aerial.sqlite with --aerial)")
+        + "; the file is replaced atomically; with --tiles the tiled database's folder",
     )
     b.add_argument("--images-root", metavar="DIR", help="folder the manifest's image paths are relative to")
     b.add_argument(
