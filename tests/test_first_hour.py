@@ -430,6 +430,20 @@ def test_relative_paths_in_a_companion_config_are_taken_from_its_folder(tmp_path
         assert load_companion_config(cfg).camera.source == src
 
 
+
+def test_companion_check_config_names_a_missing_file_where_it_was_looked_for(tmp_path, monkeypatch, capsys):
+    from companion.cli import main
+
+    site = tmp_path / "uav"
+    site.mkdir()
+    (site / "uav.toml").write_text('[camera]\nsource = "none"\n[aerial]\nenabled = true\ndatabase = "aerial.sqlite"\n')
+    monkeypatch.chdir(tmp_path)
+    assert main(["--config", "uav/uav.toml", "--check-config"]) == 2
+    assert f"aerial scene database not found: {site / 'aerial.sqlite'} (aerial.database)" in capsys.readouterr().err
+    (site / "aerial.sqlite").write_bytes(b"")
+    assert main(["--config", "uav/uav.toml", "--check-config"]) == 0
+
+
 def test_every_path_key_of_both_configs_is_resolved_and_names_a_real_field():
     """A new path key (..._file, ..._dir, ..._path, database, model, poses) must be in
     config_path_keys, or a relative value would silently be taken from the current folder."""
