@@ -27,7 +27,8 @@ CONVENTIONS = (
     "Every scenefix command: -v (debug) / -q (warnings only, no progress lines) before or after the subcommand, "
     "--version; --db DB.sqlite names a scene database (a file, or a tiled database's folder); --out may always be "
     "a folder (created if missing): a command that writes several files writes them there, one that writes a single "
-    "file (scenefix-db build, scenefix-detector train, calibrate, export) gives it its default name there when "
+    "file (scenefix-db build, scenefix-detector train, calibrate, export; scenefix-sitl replay's --record too) "
+    "gives it its default name there when "
     "--out is an existing folder or ends in '/', and otherwise takes --out as the file itself (its folder created). "
     "Paths on the command line are taken from the current folder, relative paths in a config file from the file's "
     "folder.")
