@@ -502,7 +502,8 @@ def test_every_command_follows_one_convention(module, factory, prog, capsys):
     assert exc.value.code == 0 and capsys.readouterr().out.startswith(f"{prog} 0.")
     with pytest.raises(SystemExit):
         mod.main(["--help"])
-    assert " ".join(CONVENTIONS.split()) in " ".join(capsys.readouterr().out.split())
+    # whitespace aside: argparse wraps lines, also after a hyphen (scenefix-|sitl)
+    assert "".join(CONVENTIONS.split()) in "".join(capsys.readouterr().out.split())
     top = add_verbose_to_subcommands(getattr(mod, factory)())
     subs = {name: p for a in top._actions if isinstance(a, argparse._SubParsersAction) for name, p in a.choices.items()}
     assert subs
