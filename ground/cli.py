@@ -6,10 +6,13 @@ GPS_INPUT / VISION_POSITION_ESTIMATE to the rover autopilot and FOLLOW_TARGET to
 ``--scenario DIR`` runs it against a simulator scenario folder (camera, depth and IMU from the
 folder, its survey manifest as the reference poses) in real time; ``--frames DIR`` plays a folder
 of photos (a survey walk with a phone: no depth, no IMU) through the whole pipeline with no
-autopilot connected and writes what it would have sent to ``--out`` (:mod:`ground.replay`); ``--set section.key=value``
-overrides a config key; ``--check-config`` prints the effective configuration and exits: 0 = it
-would start, 2 = it would not (unknown keys, bad values, a configured file that does not exist, a
-connection string that does not parse; each named on one line). The same checks run at start-up.
+autopilot connected and writes what it would have sent to ``--out`` (:mod:`ground.replay`);
+``--db DB`` names the scene database (instead of ``scene.database``); ``--set section.key=value``
+overrides a config key (paths given on the command line are taken from the current folder, those
+in the config file from its folder); ``--check-config`` prints the effective configuration and
+exits: 0 = it would start, 2 = it would not (unknown keys, bad values, a configured file that does
+not exist, a connection string that does not parse; each named on one line). The same checks run
+at start-up.
 SIGTERM (``systemctl stop``) stops it as Ctrl-C does.
 
 Tools: ``fix`` turns a recognised scene's coordinate, the depth to its features and the camera
@@ -67,7 +70,8 @@ def _cmd_centroid(args: argparse.Namespace) -> int:
 def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
     default = None if top else argparse.SUPPRESS
     p.add_argument("--config", metavar="TOML", default=default,
-                   help="the ground unit's configuration file (ground.toml; see ground/ground.example.toml)")
+                   help="the ground unit's configuration file (ground.toml; see ground/ground.example.toml); "
+                        "relative paths in it are taken from its folder")
     p.add_argument("--scenario", metavar="DIR", default=default,
                    help="run against a scenefix-sitl scenario folder (sets camera.source = 'scenario')")
     p.add_argument("--frames", metavar="DIR", default=default,
@@ -75,7 +79,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                         "columns, else EXIF DateTimeOriginal, else camera.frames_rate_hz) through the whole pipeline "
                         "with no autopilot connected: what it would have sent goes to --out, a summary is printed")
     p.add_argument("--db", metavar="DB.sqlite", default=default,
-                   help="with --frames: the scene database (default: the config's scene.database)")
+                   help="the scene database (a file, or a tiled database's folder), instead of the config's "
+                        "scene.database (with --config, --scenario or --frames)")
     p.add_argument("--timestamps", metavar="CSV", default=default,
                    help="with --frames: the timestamps file (image,t_s) if not DIR/timestamps.csv")
     p.add_argument("--out", metavar="DIR", default="frames_out" if top else argparse.SUPPRESS,
@@ -83,7 +88,8 @@ def _add_run_args(p: argparse.ArgumentParser, top: bool) -> None:
                         "and summary.json go (default frames_out)")
     p.add_argument("--set", dest="overrides", action="append", metavar="SECTION.KEY=VALUE",
                    default=[] if top else argparse.SUPPRESS,
-                   help="override one config key (TOML value syntax), repeatable")
+                   help="override one config key (TOML value syntax), repeatable; a relative path given here is "
+                        "taken from the current folder (in the config file: from the file's folder)")
     p.add_argument("--check-config", action="store_true", default=False if top else argparse.SUPPRESS,
                    help="print the effective configuration, check its files and connection strings, and exit "
                         "(0 = it would start, 2 = it would not)")
@@ -113,8 +119,6 @@ def _frames_overrides(args: argparse.Namespace) -> list[str]:
     if args.scenario:
         raise ValueError("--frames and --scenario are two different cameras: give one")
     out = ['camera.source="frames"', f"camera.frames_dir={json.dumps(args.frames)}", 'partner.connection=""']
-    if args.db:
-        out.append(f"scene.database={json.dumps(args.db)}")
     if args.timestamps:
         out.append(f"camera.frames_timestamps={json.dumps(args.timestamps)}")
     return out
@@ -145,17 +149,20 @@ def startup_problems(cfg, dry: bool = False) -> list[str | None]:
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
+    import json
+
     from ground.config import load_ground_config
     from shared.process.config import describe_config
     from shared.process.preflight import require
 
-    if (args.db or args.timestamps) and not args.frames:
-        raise ValueError("--db and --timestamps go with --frames DIR")
+    if args.timestamps and not args.frames:
+        raise ValueError("--timestamps goes with --frames DIR")
     if args.config is None and args.scenario is None and args.frames is None:
         raise ValueError("run needs --config ground.toml (see ground/ground.example.toml), --scenario DIR or "
                          "--frames DIR")
     overrides = (_scenario_overrides(args.scenario) if args.scenario else []) \
-        + (_frames_overrides(args) if args.frames else []) + list(args.overrides)
+        + (_frames_overrides(args) if args.frames else []) \
+        + ([f"scene.database={json.dumps(args.db)}"] if args.db else []) + list(args.overrides)
     cfg = load_ground_config(args.config, overrides)
     if args.check_config:
         print("\n".join(describe_config(cfg)))

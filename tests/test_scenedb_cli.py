@@ -48,6 +48,22 @@ def test_build_prints_summary(built, capsys):
         assert word in text
 
 
+def test_build_out_may_be_a_folder(built, tmp_path, capsys):
+    """--out (or --db) an existing folder, or a name ending in '/': the database is scenes.sqlite in
+    it (created); a tiled database's folder without --tiles is refused instead of written into."""
+    folder, _ = built
+    (tmp_path / "have").mkdir()
+    for out, want in ((tmp_path / "have", tmp_path / "have" / "scenes.sqlite"),
+                      (f"{tmp_path}/new/", tmp_path / "new" / "scenes.sqlite")):
+        assert main(["build", "--manifest", str(folder / "m.csv"), "--db", str(out), "--quiet"]) == 0
+        assert f"database        {want}" in capsys.readouterr().out and want.is_file()
+    (tmp_path / "tiled").mkdir()
+    (tmp_path / "tiled" / "catalogue.json").write_text("{}")
+    assert main(["build", "--manifest", str(folder / "m.csv"), "--out", str(tmp_path / "tiled"), "--quiet"]) == 2
+    assert "is a tiled database: add --tiles" in capsys.readouterr().err
+    assert sorted(p.name for p in (tmp_path / "tiled").iterdir()) == ["catalogue.json"]
+
+
 def test_info(built, capsys):
     _, db = built
     assert main(["info", str(db)]) == 0
@@ -105,6 +121,22 @@ def test_locate_missing_image_is_an_error_but_others_run(built, capsys):
     missing, found = (json.loads(line) for line in cap.out.strip().splitlines())
     assert missing["image"].endswith("nope.jpg") and missing["fix"] is False and missing["reason"] == "not_found"
     assert found["fix"] is True
+
+
+def test_locate_json_gives_every_failed_image_its_line(built, tmp_path, capsys):
+    """A photo that is not an image, an empty file, a folder: each a '"fix": false' line with its
+    reason, and the images after it still run."""
+    folder, db = built
+    (tmp_path / "garbage.jpg").write_bytes(b"not a jpeg at all")
+    (tmp_path / "empty.png").write_bytes(b"")
+    images = [str(tmp_path / "garbage.jpg"), str(tmp_path / "empty.png"), str(tmp_path), str(folder / "frame1.jpg")]
+    rc = main(["locate", "--db", str(db), "--json", *images])
+    cap = capsys.readouterr()
+    lines = [json.loads(line) for line in cap.out.strip().splitlines()]
+    assert [d["image"] for d in lines] == images and rc == 1
+    for d in lines[:3]:
+        assert d["fix"] is False and d["reason"] in ("unreadable", "not_found"), d
+    assert lines[-1]["fix"] is True and "Traceback" not in cap.err
 
 
 def test_locate_bad_databases(built, tmp_path, capsys):
