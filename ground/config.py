@@ -345,7 +345,7 @@ class PartnerConfig:
     gimbal errors of consecutive looks, smoothed by the UAV's relative filter. What lives longer (the
     UAV's own position error: on the street scenario the fixes' errors correlate 0.94 at 5 s, 0.75 at
     10 s) no number of fixes averages away: while the cross fixes position us the claimed accuracy is
-    never better than one fix's (``GroundEstimator._uav_floor_cov``). 0 = white."""
+    never better than one fix's (``ground.uav_fusion.UavFusion.floor_cov``). 0 = white."""
     uav_velocity_correlation_s: float = 0.8
     """The same for the cross fixes' velocity (their vel_acc: the UAV's relative filter's): measured on
     the street scenario, autocorrelation 0.73 at 0.2 s, 0.23 at 0.6 s (a 1/e time of about 0.4 s, an
