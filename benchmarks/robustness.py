@@ -22,6 +22,8 @@ import time
 from collections import Counter
 from pathlib import Path
 
+from sitl.closed_loop import free_udp_port
+
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "mavlink"
 
@@ -63,14 +65,6 @@ def fuzz_table(n_streams: int, workdir: Path) -> None:
     print("refused = the mutated file was no longer a log at all (a clean error, exit 2), not a crash")
 
 
-def _port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
-
-
 def spoof_table(n: int) -> None:
     import os
 
@@ -81,7 +75,7 @@ def spoof_table(n: int) -> None:
     from shared.mavlink.signing import signing_timestamp
 
     key = bytes(range(7, 39))
-    port = _port()
+    port = free_udp_port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 191, signing_key=key, allowed_sysids={2})
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
 

@@ -22,6 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.mavlink.link import MavLink  # noqa: E402
 from shared.mavlink.mavlink_decode import ALT_AMSL_RANGE_M, DECODERS, MAX_RATE_RAD_S, Rejected  # noqa: E402
+from sitl.closed_loop import free_udp_port
 
 INT_RANGES = {"int8_t": (-2**7, 2**7 - 1), "uint8_t": (0, 2**8 - 1), "int16_t": (-2**15, 2**15 - 1),
               "uint16_t": (0, 2**16 - 1), "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1),
@@ -138,7 +139,7 @@ def test_corrupted_streams_never_break_the_link(seed, mode):
         chunks = [data[i:i + 17] for i in range(0, len(data), 17)]
         rng.shuffle(chunks)
         data = bytearray(b"".join(chunks))
-    port = _free_port()
+    port = free_udp_port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 2, 191)
     s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -167,11 +168,3 @@ def test_corrupted_streams_never_break_the_link(seed, mode):
 def _marker() -> bytes:
     return mavlink.MAVLink_statustext_message(6, b"after the garbage", 0, 0).pack(
         mavlink.MAVLink(None, srcSystem=1, srcComponent=1))
-
-
-def _free_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p

@@ -7,12 +7,7 @@ import time
 import pytest
 
 from shared.mavlink.link import MavLink, SimClock
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+from sitl.closed_loop import free_udp_port
 
 
 def poll_until(link, predicate, timeout_s=3.0):

@@ -16,17 +16,12 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.mavlink.link import MavLink, SimClock, boot_ms_offsets  # noqa: E402
 from shared.mavlink.signing import signing_timestamp  # noqa: E402
+from sitl.closed_loop import free_udp_port
 
 KEY = bytes(range(1, 33))
 SIM_LOG = Path(__file__).resolve().parent / "data" / "sim_uav_12s.tlog"
 GIMBAL_LOG = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "mavlink" / \
     "ardupilot_sitl_copter_gimbal_flight.tlog"
-
-
-def _port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _drain(link: MavLink, wait_s: float = 0.3) -> list:
@@ -65,7 +60,7 @@ def _fields(msg) -> dict:
 
 @pytest.fixture
 def rx():
-    port = _port()
+    port = free_udp_port()
     link = MavLink(f"udpin:127.0.0.1:{port}", 245, 191, SimClock())
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     yield link, lambda *bufs: [raw.sendto(b, ("127.0.0.1", port)) for b in bufs]
@@ -100,7 +95,7 @@ def test_crc_still_checked_for_read_ids_and_garbage_parsed_as_before():
                 _attitude(mav, 4000))
     results = []
     for only in (None, {"ATTITUDE"}):
-        port = _port()
+        port = free_udp_port()
         link = MavLink(f"udpin:127.0.0.1:{port}", 245, 191, SimClock())
         link.read_only(only)
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as raw:
@@ -125,7 +120,7 @@ def test_split_frame_across_datagrams_still_arrives(rx):
 
 
 def test_signed_link_checks_what_it_reads_and_skips_the_rest():
-    port = _port()
+    port = free_udp_port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 191, signing_key=KEY)
     raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     try:
@@ -170,7 +165,7 @@ def test_the_grounds_link_sees_an_autopilot_reboot_signed_or_not(signed):
     from ground.app import AUTOPILOT_READS, autopilot_reads
 
     def run(reads):
-        port = _port()
+        port = free_udp_port()
         link = MavLink(f"udpin:127.0.0.1:{port}", 245, 191, SimClock(), signing_key=KEY if signed else None)
         link.read_only(reads)
         mav = _encoder(7, 1, KEY if signed else None)
@@ -231,7 +226,7 @@ def test_a_whole_log_reads_the_same_messages_with_and_without_skipping(path):
              "GPS_RAW_INT", "COMMAND_ACK"}
     runs = []
     for only in (None, reads):
-        port = _port()
+        port = free_udp_port()
         link = MavLink(f"udpin:127.0.0.1:{port}", 245, 191, SimClock())
         link.conn.port.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, 1 << 22)
         link.read_only(only)

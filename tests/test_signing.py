@@ -14,16 +14,9 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.mavlink.link import MavLink, SimClock  # noqa: E402
 from shared.mavlink.signing import SigningKeyError, generate_key, key_id, load_key, signing_timestamp  # noqa: E402
+from sitl.closed_loop import free_udp_port
 
 KEY = bytes(range(1, 33))
-
-
-def _port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    p = s.getsockname()[1]
-    s.close()
-    return p
 
 
 def _drain(link: MavLink, wait_s: float = 0.3) -> list:
@@ -71,7 +64,7 @@ def test_key_files(tmp_path):
 def test_signed_link_accepts_its_partner_and_rejects_spoofs(caplog):
     caplog.set_level(logging.DEBUG)
     caplog.set_level(logging.DEBUG, logger="shared.mavlink.link")
-    port = _port()
+    port = free_udp_port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 191, signing_key=KEY, allowed_sysids={2})
     good = MavLink(f"udpout:127.0.0.1:{port}", 2, 191, signing_key=KEY)
     try:
@@ -105,7 +98,7 @@ def test_signed_link_accepts_its_partner_and_rejects_spoofs(caplog):
 
 
 def test_unsigned_link_is_unchanged_and_signing_timestamp_follows_the_clock():
-    port = _port()
+    port = free_udp_port()
     rx = MavLink(f"udpin:127.0.0.1:{port}", 1, 191)
     tx = MavLink(f"udpout:127.0.0.1:{port}", 2, 191, clock=SimClock(t0_unix_s=1_800_000_000.0), signing_key=KEY)
     try:

@@ -5,26 +5,18 @@ plugin (Gimbal Protocol v2) discovers the gimbal, takes control and moves it. Re
 from __future__ import annotations
 
 import math
-import socket
 import time
 
 import numpy as np
 import pytest
 
 from shared.geometry.geodesy import enu_from_geodetic
+from sitl.closed_loop import free_udp_port
 from sitl.fake_autopilot import FakeAutopilot
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world
 
 mavsdk = pytest.importorskip("mavsdk", reason="the mavsdk package is not installed")
-
-
-def _free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _wait(pred, timeout_s: float, what: str, period_s: float = 0.1):
@@ -46,7 +38,7 @@ def test_mavsdk_telemetry_and_gimbal_against_the_fake_autopilot():
         pytest.skip(f"mavsdk native library unavailable: {exc}")
     world = generate_world(0, "street")
     truth = simulate_truth(world, 60.0, 50.0, 0)
-    port = _free_udp_port()
+    port = free_udp_port()
     ap = FakeAutopilot(truth, world.origin, peers=[("127.0.0.1", port)])
     ap.start()
     drone = Mavsdk(Configuration.create_with_component_type(ComponentType.GROUND_STATION))
