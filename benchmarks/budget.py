@@ -149,7 +149,7 @@ def _target(kind: str, costs: _Costs, legacy_imu: bool = False, decode_all: bool
             def __init__(self, *a, **kw):
                 super().__init__(*a, **kw)
                 if legacy_imu:
-                    self.app.solver.imu_predict_period_s = 0.0
+                    self.app.solver.imu.period_s = 0.0
                 if decode_all:
                     self.app.autopilot_link.read_only(None)
                 _instrument_companion(self, costs)

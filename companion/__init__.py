@@ -13,7 +13,9 @@ Run: ``scenefix-companion --config uav.toml`` (example: ``companion/uav.example.
 
 Modules: :mod:`~companion.config`, :mod:`~companion.ports`, :mod:`~companion.inputs`,
 :mod:`~companion.link_task`, :mod:`~companion.gimbal_client`, :mod:`~companion.gimbal_mavsdk`,
-:mod:`~companion.tracking_task`, :mod:`~companion.positions`, :mod:`~companion.output`,
+:mod:`~companion.tracking_task`, :mod:`~companion.positions` (composing :mod:`~companion.roles`,
+:mod:`~companion.uav_track`, :mod:`~companion.imu_chain`, :mod:`~companion.height`,
+:mod:`~companion.looks`, :mod:`~companion.aerial_fixes`, :mod:`~companion.estimates`), :mod:`~companion.output`,
 :mod:`~companion.control_loop`, :mod:`~companion.camera_opencv`, :mod:`~companion.marker`,
 :mod:`~companion.cli`. ``companion`` never imports ``sitl``: closed-loop runs are started from
 :mod:`sitl.closed_loop`, which hands in a simulated camera through the camera port.

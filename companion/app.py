@@ -27,7 +27,8 @@ from companion.gimbal_client import GimbalClient
 from companion.gimbal_model_detect import GimbalModelSource
 from companion.link_task import AutopilotLinkTask
 from companion.output import AutopilotFeed
-from companion.positions import GROUND_POSITIONS_UAV, PositionSolver, RoleSelector
+from companion.positions import PositionSolver
+from companion.roles import GROUND_POSITIONS_UAV, RoleSelector
 from companion.tracking_task import MarkerTargetDetector, TargetTracker, VehicleClassTargetDetector
 from shared.estimation.cross_fix import CrossFixNoise
 from shared.geometry.accuracy import horizontal_accuracy_m

@@ -21,7 +21,7 @@ import numpy as np
 
 from companion.gimbal_client import GimbalMode
 from companion.output import camera_tracking_geo_status_fields
-from companion.positions import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
+from companion.roles import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
 from companion.tracking_task import gimbal_rotation
 from shared.estimation.tracking import gimbal_yaw_rad
 from shared.geometry.camera import R_GIMBAL_FROM_CAMERA
