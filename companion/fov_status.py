@@ -28,10 +28,11 @@ from collections.abc import Callable
 import numpy as np
 
 from companion.inputs import Stamped, VehicleInputs
+from companion.tracking_task import gimbal_rotation
 from shared.estimation.cross_fix import height_above_target_m
 from shared.geometry import units
 from shared.geometry.rotations import R_ned_from_body_euler, quat_from_R
-from shared.mavlink.gimbal_models import GimbalAttitudeModel, R_ned_from_gimbal, boresight_ground_point
+from shared.mavlink.gimbal_models import GimbalAttitudeModel, boresight_ground_point
 from shared.mavlink.mavlink_decode import Rejected
 from shared.process.log_once import log_once
 
@@ -170,7 +171,7 @@ class FovStatusTask:
         lon = gp.lon_deg + math.degrees(v[1] * dt / (6_378_137.0 * max(cos_lat, 1e-6)))
         alt = gp.alt_amsl_m - v[2] * dt
         R_body = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
-        R = R_ned_from_gimbal(self.model, g.q_wxyz, g.flags, att.roll_rad, att.pitch_rad, att.yaw_rad)
+        R = gimbal_rotation(self.model, g, att)
         ground_alt = self.ground_alt_amsl_m(now_s, R_body, alt, gp)
         hit = boresight_ground_point(lat, lon, alt, ground_alt, R)
         if hit is None:

@@ -79,9 +79,27 @@ class VehicleClassTargetDetector:
 
 
 def gimbal_rotation(model, gimbal_sample, attitude_sample) -> np.ndarray:
-    """``R_ned_from_gimbal`` (gimbal FRD, x = boresight) from decoded samples."""
-    return R_ned_from_gimbal(model, gimbal_sample.q_wxyz, gimbal_sample.flags, attitude_sample.roll_rad,
-                             attitude_sample.pitch_rad, attitude_sample.yaw_rad)
+    """``R_ned_from_gimbal`` (gimbal FRD, x = boresight) from decoded samples. The control loop's
+    gimbal history and the FOV status read the same sample with the same ATTITUDE: the last few
+    rotations are kept (a copy returned; the same bits, the same product)."""
+    key = (model, gimbal_sample.q_wxyz, gimbal_sample.flags, attitude_sample.roll_rad, attitude_sample.pitch_rad,
+           attitude_sample.yaw_rad)
+    try:
+        kept = _GIMBAL_R.get(key)
+    except TypeError:  # an unhashable field: computed, never kept
+        kept = key = None
+    if kept is not None:
+        return kept.copy()
+    R = R_ned_from_gimbal(model, gimbal_sample.q_wxyz, gimbal_sample.flags, attitude_sample.roll_rad,
+                          attitude_sample.pitch_rad, attitude_sample.yaw_rad)
+    if key is not None:
+        if len(_GIMBAL_R) >= 8:
+            _GIMBAL_R.clear()
+        _GIMBAL_R[key] = R.copy()
+    return R
+
+
+_GIMBAL_R: dict = {}
 
 
 @dataclass(frozen=True)
@@ -195,7 +213,7 @@ class TargetTracker:
             omega = self.los_rate.omega_rad_s if self.feed_forward else np.zeros(3)
             ahead = min(now_s - t0, 0.5)
             d = d0 + np.cross(omega, d0) * ahead  # constant-rate LOS prediction between frames
-            d /= np.linalg.norm(d)
+            d /= math.sqrt(d.dot(d))  # np.linalg.norm's own arithmetic for a vector, without its overhead
             err = gimbal_axis_errors(R, d)
             ff = los_yaw_pitch_rates(d, omega, self.rate_max_rad_s) if self.feed_forward else (0.0, 0.0)
             out = self.controller.step(err, dt, ff)
@@ -215,4 +233,5 @@ class TargetTracker:
             ty, tp = search_pattern(now_s - self.lost_since_s, centre[0], centre[1], sweep, half, period)
         ey, ep = gimbal_axis_errors(R, direction_ned(ty, tp))
         lim = self.rate_max_rad_s
-        return RateCommand(float(np.clip(kp * ey, -lim, lim)), float(np.clip(kp * ep, -lim, lim)), self.state, None)
+        # np.clip's values without its cost on a scalar
+        return RateCommand(float(min(max(kp * ey, -lim), lim)), float(min(max(kp * ep, -lim), lim)), self.state, None)

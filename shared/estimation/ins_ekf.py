@@ -189,7 +189,7 @@ class PlanarInsEkf:
         if not self.initialised:
             raise RuntimeError("PlanarInsEkf.predict before initialise")
         a = np.asarray(accel_level_fr_mps2, dtype=float)
-        if a.shape != (2,) or not np.all(np.isfinite(a)) or not math.isfinite(yaw_rate_rad_s) \
+        if a.shape != (2,) or not (math.isfinite(a[0]) and math.isfinite(a[1])) or not math.isfinite(yaw_rate_rad_s) \
                 or not math.isfinite(dt_s) or not 0.0 < dt_s <= 1.0:
             self.n_dropped_imu += 1
             return False
@@ -202,7 +202,7 @@ class PlanarInsEkf:
         dR = np.array([[-s, -c], [c, -s]])
         da_dyaw = dR @ f
         F = np.eye(DIM_X)
-        F[IX_P, IX_V] = np.eye(2) * dt_s
+        F[0, 2] = F[1, 3] = dt_s  # F[IX_P, IX_V] = I dt
         F[IX_P, IX_YAW] = 0.5 * dt_s * dt_s * da_dyaw
         F[IX_P, IX_BA] = -0.5 * dt_s * dt_s * R
         F[IX_V, IX_YAW] = dt_s * da_dyaw
@@ -213,7 +213,7 @@ class PlanarInsEkf:
         Q = np.zeros((DIM_X, DIM_X))
         Q[IX_PV, IX_PV] = white_acceleration_q(dt_s, qa, 2)
         Q[IX_YAW, IX_YAW] = n.gyro_noise_rad_s_rthz ** 2 * dt_s
-        Q[IX_BA, IX_BA] = np.eye(2) * n.accel_bias_rw_mps3_rthz ** 2 * dt_s
+        Q[5, 5] = Q[6, 6] = n.accel_bias_rw_mps3_rthz ** 2 * dt_s  # Q[IX_BA, IX_BA] = I q_ba dt
         Q[IX_BG, IX_BG] = n.gyro_bias_rw_rad_s2_rthz ** 2 * dt_s
         ekf.F, ekf.Q = F, Q
         ekf.u_imu = np.array([a[0], a[1], yaw_rate_rad_s])

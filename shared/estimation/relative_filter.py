@@ -65,11 +65,11 @@ class RelativeFilter:
         dt = t_s - self.t_s
         a = np.zeros(3) if accel_rel_ned_mps2 is None else np.asarray(accel_rel_ned_mps2, float)
         q = self.q if target_accel_known and accel_rel_ned_mps2 is not None else self.q + self.q_target
-        if not np.all(np.isfinite(a)):
+        if not (math.isfinite(a[0]) and math.isfinite(a[1]) and math.isfinite(a[2])):
             a = np.zeros(3)
             q = self.q + self.q_target
         F = np.eye(6)
-        F[:3, 3:] = np.eye(3) * dt
+        F[0, 3] = F[1, 4] = F[2, 5] = dt  # F[:3, 3:] = I dt
         self.x = F @ self.x + np.concatenate([0.5 * a * dt * dt, a * dt])
         # white acceleration noise of PSD q ((m/s^2)^2/Hz): the same covariance growth whatever the
         # IMU rate that drives the steps

@@ -184,7 +184,7 @@ def gimbal_axis_errors(R_ned_from_gimbal_: np.ndarray, target_ned) -> tuple[floa
     the pitch goes to straight down, never by pitching past the limit."""
     R = np.asarray(R_ned_from_gimbal_, float)
     d = np.asarray(target_ned, float)
-    d = d / np.linalg.norm(d)
+    d = d / math.sqrt(d.dot(d))  # np.linalg.norm's own arithmetic for a vector, without its overhead
     az_t, el_t, h_t = azimuth_elevation_ned(d)
     _, el_b, _ = azimuth_elevation_ned(R[:, 0])
     yaw_err = 0.0 if h_t < NADIR_DEADBAND else float(wrap_pi(az_t - gimbal_yaw_rad(R)))

@@ -18,10 +18,12 @@ def white_acceleration_q(dt_s: float, psd: float, n_axes: int) -> np.ndarray:
     filterpy's ``Q_continuous_white_noise(dim=2, dt=dt_s, spectral_density=psd, block_size=n_axes,
     order_by_dim=False)`` is this matrix to rounding only: it multiplies in another order, and about
     a third of its entries are one unit in the last place apart; this keeps the filters' own order."""
-    eye = np.eye(n_axes)
-    pos = eye * psd * dt_s ** 3 / 3.0
-    cross = eye * psd * dt_s ** 2 / 2.0
-    return np.block([[pos, cross], [cross, eye * psd * dt_s]])
+    q = np.zeros((2 * n_axes, 2 * n_axes))
+    pos, cross, vel = psd * dt_s ** 3 / 3.0, psd * dt_s ** 2 / 2.0, psd * dt_s  # in that order, to the bit
+    for i in range(n_axes):  # filled in place: np.block of np.eye blocks cost most of a predict
+        j = n_axes + i
+        q[i, i], q[i, j], q[j, i], q[j, j] = pos, cross, cross, vel
+    return q
 
 
 def carry_position(pos_ne_m, cov_ne_m2, vel_ne_mps, cov_vel_ne_m2ps2, dt_s: float) -> tuple[np.ndarray, np.ndarray]:

@@ -51,9 +51,29 @@ def R_ned_from_body_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> 
 
     The same function serves a gimbal whose angles are given in the earth frame (yaw from
     North, pitch from the horizon, negative looking down): then it is ``R_ned_from_gimbal``.
+
+    One ATTITUDE's matrix is asked for several times (the IMU chain, the gimbal rotation, the FOV
+    status, the height): the last :data:`_R_EULER_KEEP` are kept and a copy returned (the same
+    bits: the same product). Angles that are 0 (signed zeros compare equal) are not kept.
     """
+    try:
+        key = (roll_rad, pitch_rad, yaw_rad) if roll_rad and pitch_rad and yaw_rad else None
+        kept = None if key is None else _R_EULER.get(key)
+    except (TypeError, ValueError):  # an array argument: computed (or refused) below, never kept
+        key = kept = None
+    if kept is not None:
+        return kept.copy()
     require_finite(roll_rad=roll_rad, pitch_rad=pitch_rad, yaw_rad=yaw_rad)
-    return rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+    R = rot_z(yaw_rad) @ rot_y(pitch_rad) @ rot_x(roll_rad)
+    if key is not None:
+        if len(_R_EULER) >= _R_EULER_KEEP:
+            _R_EULER.clear()
+        _R_EULER[key] = R.copy()
+    return R
+
+
+_R_EULER: dict = {}
+_R_EULER_KEEP = 16
 
 
 def euler_from_R(R_ned_from_body) -> tuple[float, float, float]:
@@ -66,7 +86,7 @@ def euler_from_R(R_ned_from_body) -> tuple[float, float, float]:
     if R.shape != (3, 3):
         raise ValueError(f"R_ned_from_body must be 3x3, got shape {R.shape}")
     require_finite(R_ned_from_body=R)
-    s_pitch = float(np.clip(-R[2, 0], -1.0, 1.0))
+    s_pitch = min(max(float(-R[2, 0]), -1.0), 1.0)  # np.clip's value, without its cost on a scalar
     pitch = math.asin(s_pitch)
     if math.sqrt(R[2, 1] ** 2 + R[2, 2] ** 2) < GIMBAL_LOCK_COS_EPS:
         roll = 0.0
@@ -80,7 +100,7 @@ def euler_from_R(R_ned_from_body) -> tuple[float, float, float]:
 def quat_normalize(q_wxyz) -> np.ndarray:
     """Unit quaternion (w >= 0) from ``q_wxyz``; a zero-norm quaternion raises ``ValueError``."""
     q = as_vector("q_wxyz", q_wxyz, 4)
-    norm = float(np.linalg.norm(q))
+    norm = math.sqrt(q.dot(q))  # np.linalg.norm's own arithmetic for a vector, without its overhead
     if norm < 1e-9:
         raise ValueError(f"q_wxyz has norm {norm:.3g}: not a rotation")
     q = q / norm

@@ -26,7 +26,7 @@ def require_finite(**arrays) -> None:
             arr = np.asarray(value, dtype=float)
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{name} must be numeric, got {value!r}") from exc
-        if not np.all(np.isfinite(arr)):
+        if not np.isfinite(arr).all():  # the method: np.all's dispatch wrapper cost more than the test
             raise ValueError(f"{name} must be finite, got {value!r}")
 
 
