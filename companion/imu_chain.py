@@ -102,9 +102,10 @@ class ImuChain:
         att, now_s, dt = self._att, self._now_s, self._dt
         rs, fs, gz = self._rel_sum, self._f_sum, self._gz_sum
         self._reset()
-        R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
-        a_uav = accel_ned_from_imu((rs[0] / n, rs[1] / n, rs[2] / n), R)
-        self._predict_relative(a_uav, now_s)
+        if self.relative.x is not None:  # before its first look it has nothing to predict (nor uses a_uav)
+            R = R_ned_from_body_euler(att.roll_rad, att.pitch_rad, att.yaw_rad)
+            a_uav = accel_ned_from_imu((rs[0] / n, rs[1] / n, rs[2] / n), R)
+            self._predict_relative(a_uav, now_s)
         if self.ekf.initialised and dt > 0:
             self._predict_ekf((fs[0] / dt, fs[1] / dt, fs[2] / dt), gz / dt, dt, att, now_s)
 

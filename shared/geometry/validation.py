@@ -34,7 +34,10 @@ def require_positive(**arrays) -> None:
     """Raise ``ValueError`` naming the first argument that is not finite and > 0."""
     require_finite(**arrays)
     for name, value in arrays.items():
-        if not np.all(np.asarray(value, dtype=float) > 0.0):
+        if type(value) is float or type(value) is int:  # the common case, without numpy's overhead
+            if not value > 0.0:
+                raise ValueError(f"{name} must be > 0, got {value!r}")
+        elif not (np.asarray(value, dtype=float) > 0.0).all():
             raise ValueError(f"{name} must be > 0, got {value!r}")
 
 
