@@ -30,6 +30,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion.ports import put_newest
+
 log = logging.getLogger(__name__)
 
 
@@ -207,15 +209,8 @@ class AerialWorker:
         if self._thread is None:
             self._process(t_frame_s, image)
             return
-        try:
-            self._in.put_nowait((t_frame_s, image))
-        except queue.Full:
-            try:
-                self._in.get_nowait()
-                self.replaced += 1
-            except queue.Empty:
-                pass
-            self._in.put_nowait((t_frame_s, image))
+        if put_newest(self._in, (t_frame_s, image)):
+            self.replaced += 1
 
     def _process(self, t_frame_s: float, image: np.ndarray) -> None:
         try:
@@ -224,14 +219,7 @@ class AerialWorker:
             self.errors += 1
             log.exception("aerial ranging failed on a frame")
             return
-        try:
-            self._out.put_nowait(m)
-        except queue.Full:
-            try:
-                self._out.get_nowait()
-            except queue.Empty:
-                pass
-            self._out.put_nowait(m)
+        put_newest(self._out, m)
 
     def _run(self) -> None:
         while not self._stop.is_set():

@@ -21,6 +21,7 @@ import numpy as np
 
 from companion.gimbal_client import GimbalMode
 from companion.output import camera_tracking_geo_status_fields
+from companion.ports import put_newest
 from companion.roles import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND
 from companion.tracking_task import gimbal_rotation
 from shared.estimation.tracking import gimbal_yaw_rad
@@ -139,15 +140,8 @@ class CompanionLoop:
             self.aerial.submit(frame.t_s, frame.image)  # never blocks (own thread, or rate-limited inline)
         dets = self.detector.detect(frame.image)
         res = VisionResult(frame.t_s, dets[0] if dets else None, self.clock.monotonic_s())
-        try:
-            self.results.put_nowait(res)
-        except queue.Full:
-            try:
-                self.results.get_nowait()
-            except queue.Empty:
-                pass
+        if put_newest(self.results, res) is not None:  # counted when full, as before
             self.dropped_results += 1
-            self.results.put_nowait(res)
         return res
 
     # --- control side ------------------------------------------------------------------------

@@ -6,10 +6,12 @@ simulated one (``sitl``) or a test fake plug in without the tasks knowing which.
   clock (freshness is data).
 - :class:`TargetDetector`: ``detect(image) -> list[(u_px, v_px)]``.
 - :class:`MessageLink`: what :class:`shared.mavlink.link.MavLink` offers (send, poll, heartbeat).
+- :func:`put_newest`: the bounded hand-over between threads (the newest kept, the oldest dropped).
 """
 
 from __future__ import annotations
 
+import queue
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -37,3 +39,20 @@ class MessageLink(Protocol):
     def poll(self, max_messages: int = 200) -> list: ...
 
     def close(self) -> None: ...
+
+
+def put_newest(q: queue.Queue, item) -> bool | None:
+    """Put ``item`` into the bounded ``q`` without blocking; when it is full, the oldest item goes
+    first (a slow consumer gets the newest, never stale ones). None: there was room; True: the
+    oldest was dropped; False: it was full but emptied meanwhile (nothing dropped)."""
+    try:
+        q.put_nowait(item)
+        return None
+    except queue.Full:
+        try:
+            q.get_nowait()
+            dropped = True
+        except queue.Empty:
+            dropped = False
+        q.put_nowait(item)
+        return dropped

@@ -20,6 +20,8 @@ import queue
 import threading
 from collections import Counter
 
+from companion.ports import put_newest
+
 log = logging.getLogger(__name__)
 
 GIMBAL_DEVICE_FLAGS_YAW_IN_EARTH_FRAME = 64
@@ -120,15 +122,8 @@ class MavsdkTelemetry:
 
     def _put(self, kind: str, compid: int = 1, **fields) -> None:
         msg = _Msg(kind, self.autopilot_sysid, compid, **fields)
-        try:
-            self.queue.put_nowait(msg)
-        except queue.Full:
-            try:
-                self.queue.get_nowait()
-                self.dropped += 1
-            except queue.Empty:
-                pass
-            self.queue.put_nowait(msg)
+        if put_newest(self.queue, msg):
+            self.dropped += 1
 
     def _on_rates(self, v, _ud=None) -> None:
         self._rates = (v.roll_rad_s, v.pitch_rad_s, v.yaw_rad_s)
