@@ -10,7 +10,11 @@ position) as a piecewise-constant input with white acceleration noise of a PSD; 
 a speed by [sin dtheta_y, cos dtheta_y] of a *relative* angle change; the physical content is this
 double integral of the world-frame relative acceleration.
 
-Pure numpy: no I/O.
+The Kalman arithmetic is filterpy's (``KalmanFilter``: the motion model injected as F, B and Q,
+each look's H and R given to ``update``, which keeps P symmetric with Joseph's form); what is ours
+is the model, the retrodicted look and the gate in front of the update.
+
+Pure numpy/filterpy: no I/O.
 """
 
 from __future__ import annotations
@@ -19,6 +23,7 @@ import logging
 import math
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from shared.geometry.motion_models import white_acceleration_q
 from shared.geometry.validation import as_vector, require_finite
@@ -35,8 +40,8 @@ class RelativeFilter:
         """Added while the ground unit's acceleration is not known (FOLLOW_TARGET without it): the
         target then manoeuvres unseen between looks, and a filter that assumes it does not lags
         it by metres with a covariance of decimetres."""
-        self.x: np.ndarray | None = None
-        self.P = np.eye(6)
+        self._kf = KalmanFilter(dim_x=6, dim_z=3)
+        self._started = False
         self.t_s: float | None = None
         self.t_look_s: float | None = None
         self.n_looks = 0
@@ -57,6 +62,16 @@ class RelativeFilter:
     def confirmed(self) -> bool:
         return self.n_looks >= 2
 
+    @property
+    def x(self) -> np.ndarray | None:
+        """The state [r, dr/dt] (NED, m and m/s); None before the first look."""
+        return self._kf.x if self._started else None
+
+    @property
+    def P(self) -> np.ndarray:
+        """The state's covariance."""
+        return self._kf.P
+
     def predict(self, t_s: float, accel_rel_ned_mps2=None, target_accel_known: bool = True) -> None:
         """Eq. 17-18: integrate the relative acceleration from the last time to ``t_s``;
         ``target_accel_known`` False: it holds the UAV's part only (more process noise)."""
@@ -68,12 +83,13 @@ class RelativeFilter:
         if not (math.isfinite(a[0]) and math.isfinite(a[1]) and math.isfinite(a[2])):
             a = np.zeros(3)
             q = self.q + self.q_target
-        F = np.eye(6)
-        F[0, 3] = F[1, 4] = F[2, 5] = dt  # F[:3, 3:] = I dt
-        self.x = F @ self.x + np.concatenate([0.5 * a * dt * dt, a * dt])
+        kf = self._kf
+        kf.F[0, 3] = kf.F[1, 4] = kf.F[2, 5] = dt  # F = [[I, I dt], [0, I]]
+        kf.B[0, 0] = kf.B[1, 1] = kf.B[2, 2] = 0.5 * dt * dt  # B = [[I dt^2 / 2], [I dt]]
+        kf.B[3, 0] = kf.B[4, 1] = kf.B[5, 2] = dt
         # white acceleration noise of PSD q ((m/s^2)^2/Hz): the same covariance growth whatever the
         # IMU rate that drives the steps
-        self.P = F @ self.P @ F.T + white_acceleration_q(dt, q, 3)
+        kf.predict(u=a, Q=white_acceleration_q(dt, q, 3))
         self.t_s = t_s
 
     def look(self, t_s: float, r_ned_m, cov_ne_m2, sigma_down_m: float = 0.5) -> bool:
@@ -126,9 +142,7 @@ class RelativeFilter:
                          self.GATE_CHI2_3DOF, float(np.linalg.norm(innovation)))
             return False
         self._refused.clear()
-        K = self.P @ H.T @ np.linalg.inv(S)
-        self.x = self.x + K @ innovation
-        self.P = (np.eye(6) - K @ H) @ self.P
+        self._kf.update(r, R=R, H=H)
         self.t_look_s = t_s
         self.n_looks += 1
         return True
@@ -148,10 +162,13 @@ class RelativeFilter:
     def start(self, t_s: float, r_ned_m, v_rel_ned_mps, cov_r_ned_m2, cov_v_ned_m2ps2) -> None:
         """Start (or restart) at a known relative position and velocity with their covariances;
         counted as one look (the next confirms it)."""
-        self.x = np.concatenate([np.asarray(r_ned_m, float), np.asarray(v_rel_ned_mps, float)])
-        self.P = np.zeros((6, 6))
-        self.P[:3, :3] = np.asarray(cov_r_ned_m2, float)
-        self.P[3:, 3:] = np.asarray(cov_v_ned_m2ps2, float)
+        kf = self._kf
+        kf.x = np.concatenate([np.asarray(r_ned_m, float), np.asarray(v_rel_ned_mps, float)])
+        kf.P = np.zeros((6, 6))
+        kf.P[:3, :3] = np.asarray(cov_r_ned_m2, float)
+        kf.P[3:, 3:] = np.asarray(cov_v_ned_m2ps2, float)
+        kf.B = np.zeros((6, 3))  # the input: the relative acceleration
+        self._started = True
         self.t_s = self.t_look_s = t_s
         self.n_looks = 1
 
