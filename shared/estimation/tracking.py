@@ -1,9 +1,10 @@
 """Target tracking for the UAV gimbal (Eq. 13-15 as a control loop): a constant-velocity track in
 pixel space between detections, the line of sight of a detection turned into yaw/pitch joint errors
 that stay regular at nadir, a PI rate controller with feed-forward of the line-of-sight rate whose
-gain is bounded by the loop delay, and a search pattern when the target is lost. Pure math; angles
-in rad, time in s. (Differences of reported Euler angles are singular when the gimbal looks
-straight down, which a UAV tracking a vehicle below it does: the forms here avoid them.)
+gain is bounded by the loop delay, and a search pattern when the target is lost. Pure math (the
+pixel track's Kalman arithmetic is filterpy's); angles in rad, time in s. (Differences of reported
+Euler angles are singular when the gimbal looks straight down, which a UAV tracking a vehicle below
+it does: the forms here avoid them.)
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from filterpy.kalman import KalmanFilter
 
 from shared.geometry.camera import R_GIMBAL_FROM_CAMERA, CameraIntrinsics, ray_from_pixel
 from shared.geometry.units import wrap_pi
@@ -32,20 +34,31 @@ class PixelTrack:
         self.meas_var = meas_sigma_px ** 2
         self.q = accel_sigma_px_s2 ** 2
         self.lost_after_s = lost_after_s
-        self.x = np.zeros(4)  # u, v, du, dv
-        self.P = np.eye(4)
+        self._kf = KalmanFilter(dim_x=4, dim_z=2)  # u, v, du, dv; z = (u, v)
+        self._kf.x = np.zeros(4)
+        self._kf.H[0, 0] = self._kf.H[1, 1] = 1.0
+        self._kf.R = np.eye(2) * self.meas_var
         self.t_s: float | None = None
         self.t_last_detection_s: float | None = None
+
+    @property
+    def x(self) -> np.ndarray:
+        """(u, v, du/dt, dv/dt), px and px/s."""
+        return self._kf.x
+
+    @property
+    def P(self) -> np.ndarray:
+        return self._kf.P
 
     def _predict_to(self, t_s: float) -> None:
         dt = t_s - self.t_s
         if dt <= 0:
             return
-        F = np.eye(4)
-        F[0, 2] = F[1, 3] = dt
+        kf = self._kf
+        kf.F[0, 2] = kf.F[1, 3] = dt
+        # piecewise-constant white acceleration of variance q per step, per axis
         G = np.array([[dt * dt / 2, 0], [0, dt * dt / 2], [dt, 0], [0, dt]])
-        self.x = F @ self.x
-        self.P = F @ self.P @ F.T + G @ G.T * self.q
+        kf.predict(Q=G @ G.T * self.q)
         self.t_s = t_s
 
     def update(self, t_s: float, uv_px) -> None:
@@ -53,17 +66,12 @@ class PixelTrack:
         require_finite(t_s=t_s, uv_px=uv_px)
         uv = np.asarray(uv_px, dtype=float)
         if self.t_s is None or self.lost(t_s):
-            self.x = np.array([uv[0], uv[1], 0.0, 0.0])
-            self.P = np.diag([self.meas_var, self.meas_var, 200.0 ** 2, 200.0 ** 2])
+            self._kf.x = np.array([uv[0], uv[1], 0.0, 0.0])
+            self._kf.P = np.diag([self.meas_var, self.meas_var, 200.0 ** 2, 200.0 ** 2])
             self.t_s = t_s
         else:
             self._predict_to(t_s)
-            H = np.zeros((2, 4))
-            H[0, 0] = H[1, 1] = 1.0
-            S = H @ self.P @ H.T + np.eye(2) * self.meas_var
-            K = self.P @ H.T @ np.linalg.inv(S)
-            self.x = self.x + K @ (uv - H @ self.x)
-            self.P = (np.eye(4) - K @ H) @ self.P
+            self._kf.update(uv)
         self.t_last_detection_s = t_s
 
     def lost(self, t_s: float) -> bool:
