@@ -28,7 +28,6 @@ from sitl.replay import ReplayTarget, load_log, run_replay
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "mavlink"
-GOAL_X = 50.0
 GOALS_X_CPU = {"null": 200.0, "companion": 50.0, "ground": 100.0}
 """x real time per idle core (span / CPU s of the replay thread), issue #25."""
 

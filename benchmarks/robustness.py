@@ -22,7 +22,7 @@ import time
 from collections import Counter
 from pathlib import Path
 
-from sitl.closed_loop import free_udp_port
+from sitl.net import free_udp_port
 
 ROOT = Path(__file__).resolve().parents[1]
 DATA = ROOT.parent / "shared" / "data" / "mavlink"

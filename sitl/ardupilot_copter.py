@@ -544,9 +544,7 @@ def write_looks_csv(path: Path, solver, origin) -> None:
         return enu_from_geodetic(float(lat), float(lon), float(alt), origin)
 
     lines = ["t_s,who,e_m,n_m,u_m,cov_nn_m2,cov_ne_m2,cov_ee_m2,range_m,height_m,from_e_m,from_n_m"]
-    for f in solver.fixes:
-        if solver.origin is None:
-            break
+    for f in solver.fixes if solver.origin is not None else ():  # no origin: no look was ever made
         e, n, u = enu(f.pos_ned_m)
         fe, fn, _ = enu(f.from_ned_m) if f.from_ned_m is not None else (math.nan, math.nan, 0.0)
         c = np.asarray(f.cov_ne_m2, float)
@@ -634,11 +632,10 @@ def look_errors(run_dir: str | os.PathLike, min_height_m: float = 0.0, max_heigh
            "relative_median_error_m": round(float(np.median(np.hypot(rel_n, rel_e))), 3)}
     for prefix, en, ee in (("", dn, de), ("relative_", rel_n, rel_e)):
         for axis, e in (("n", en), ("e", ee)):
-            ok = np.isfinite(e)
-            out[f"{prefix}bias_{axis}_m"] = round(float(e[ok].mean()), 3)
-            out[f"{prefix}sigma_{axis}_m"] = round(float(e[ok].std()), 3)
+            out[f"{prefix}bias_{axis}_m"] = round(float(e.mean()), 3)
+            out[f"{prefix}sigma_{axis}_m"] = round(float(e.std()), 3)
             out[f"{prefix}acf_{axis}"] = {f"{lag:g}s": acf(e, lag) for lag in (0.5, 1.0, 2.0, 5.0, 10.0)}
-            out[f"{prefix}averaging_time_{axis}_s"] = {f"{b:g}s": round(averaging_time_s(t[ok], e[ok], b), 2)
+            out[f"{prefix}averaging_time_{axis}_s"] = {f"{b:g}s": round(averaging_time_s(t, e, b), 2)
                                                        for b in (2.0, 5.0, 10.0, 20.0)}
     return out
 
@@ -646,8 +643,8 @@ def look_errors(run_dir: str | os.PathLike, min_height_m: float = 0.0, max_heigh
 def descent_accuracy(run_dir: str | os.PathLike, max_height_m: float = 6.0) -> dict:
     """The companion's 3-D GPS_INPUT fixes (``uav_autopilot.tlog``) sent while the truth was below
     ``max_height_m`` above the ground, after the cut of the UAV's own GPS (the final descent, where the
-    look at the ground vehicle's roof flattens): how many, their error against the truth at the send
-    time (max), the claimed horiz_accuracy (median, max), the error over the claim (median, max) and
+    look at the ground vehicle's roof flattens): how many, their error against the truth at their time_usec
+    (max), the claimed horiz_accuracy (median, max), the error over the claim (median, max) and
     the lowest height with a 3-D fix."""
     from shared.geometry.geodesy import GeodeticOrigin, enu_from_geodetic
     from sitl.evaluate import read_tlog
@@ -660,12 +657,13 @@ def descent_accuracy(run_dir: str | os.PathLike, max_height_m: float = 6.0) -> d
     tr = np.genfromtxt(run_dir / "scenario" / "truth.csv", delimiter=",", names=True)
     rows = []
     for t, _, f in read_tlog(run_dir / "uav_autopilot.tlog", EPOCH_UNIX_US, ("GPS_INPUT",)):
-        up = float(np.interp(t, tr["t_s"], tr["uav_u_m"]))
+        t_valid = f["time_usec"] * 1e-6 - EPOCH_UNIX_US * 1e-6  # as sitl.evaluate: its time of validity
+        up = float(np.interp(t_valid, tr["t_s"], tr["uav_u_m"]))
         if t < t0 or f["fix_type"] < 3 or up >= max_height_m or not f["horiz_accuracy"] > 0:
             continue
         e, n, _ = enu_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)
-        err = math.hypot(float(e) - np.interp(t, tr["t_s"], tr["uav_e_m"]),
-                         float(n) - np.interp(t, tr["t_s"], tr["uav_n_m"]))
+        err = math.hypot(float(e) - np.interp(t_valid, tr["t_s"], tr["uav_e_m"]),
+                         float(n) - np.interp(t_valid, tr["t_s"], tr["uav_n_m"]))
         rows.append((err, float(f["horiz_accuracy"]), up))
     if not rows:
         return {"n": 0}
@@ -930,7 +928,8 @@ def copter_lines(m: dict) -> list[str]:
              f"{f('autopilot_rtl_median_error_m')} m median)"]
     if "waypoint_miss_m" in m:
         ending = "landed and disarmed" if m.get("disarmed_in_rtl") else \
-            "landed and disarmed in LAND" if m.get("disarmed") else "did not end disarmed"
+            "landed and disarmed in LAND, not RTL (WARNING: an EKF failsafe below the feed's end)" \
+            if m.get("disarmed") else "did not end disarmed"
         lines.append(f"copter: GUIDED waypoint missed by {f('waypoint_miss_m')} m (truth at the RTL command), "
                      f"RTL {ending} "
                      f"{f('landing_miss_m')} m from home")

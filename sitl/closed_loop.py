@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import math
 import os
-import socket
 import threading
 import time
 from dataclasses import dataclass, field
@@ -32,6 +31,7 @@ from shared.mavlink.mavlink_decode import FOLLOW_ACCEL, FOLLOW_POS, FOLLOW_VEL  
 from shared.process.config import load_config  # noqa: E402
 from sitl.assets import VEHICLE_HEIGHT_M  # noqa: E402
 from sitl.fake_autopilot import FakeAutopilot  # noqa: E402
+from sitl.net import free_udp_port  # noqa: E402 (the demo, the loops and tests import it from here)
 from sitl.render import uav_intrinsics  # noqa: E402
 from sitl.telemetry import BOOT_OFFSET_S  # noqa: E402
 
@@ -181,14 +181,6 @@ class SensorErrors:
         a = math.exp(-dt / self.tau_s)
         self.e = a * self.e + math.sqrt(1 - a * a) * self.rng.normal(0.0, 1.0, 3) * self.sigmas
         self.t_s = t_s
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 @dataclass

@@ -121,6 +121,10 @@ def test_arducopter_flies_guided_and_rtl_on_the_companions_position(copter_run):
     # in a run whose EKF failsafed on the ground, below 2 m: then it disarms in LAND, not RTL)
     assert m["guided_leg_s"] < 30.0, why
     assert m["disarmed"] and m["landing_miss_m"] < 5.0, why
+    # guards above the worst measured (not the issue's bounds, which are the xfail tests below): the
+    # truth at the RTL command 3.05 m from the waypoint at worst in about 30 runs, the autopilot's worst
+    # error below 2 m of the descent 9.31 m: a flight far off these fails here
+    assert m["waypoint_miss_m"] < 5.0 and m["autopilot_touchdown_max_error_m"] < 12.0, why
     # its own position (GLOBAL_POSITION_INT) against the simulator's truth while only ours fed it: the
     # median in flight within 2 m (six runs: 0.6-1.5 m); the issue's "within 3 m" for the p95 is its
     # own test below, not met in every run yet; so is the last 2 m of the descent, where the looks end
@@ -174,7 +178,8 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
               for t, _, f in read_tlog(out / "uav_autopilot.tlog", EPOCH_UNIX_US, ("GPS_INPUT",)) if f["fix_type"] >= 3]
     assert stamps and abs(float(np.median(stamps))) < 0.5, np.median(stamps)
     uav = result["uav"]
-    assert uav["n_accuracy"] > 100 and uav["error_over_accuracy_median"] < 1.2, uav
+    # the issue's bound (median <= 1.0); measured 0.44-0.83 in 20 flights with the looks' floor
+    assert uav["n_accuracy"] > 100 and uav["error_over_accuracy_median"] <= 1.0, uav
     assert uav["beyond_2x_accuracy_share"] < 0.1, uav  # the clock's artefact gave 44 %
     descent = descent_accuracy(out)
     assert descent["n"] > 20 and descent["error_over_claim_max"] < 1.2, descent

@@ -100,7 +100,7 @@ def test_uav_positioned_from_the_ground_unit_when_gps_goes(main_run):
     assert run.app.solver.counts["uav_fixes"] > 100
 
 
-def test_uav_claim_is_honest_under_sensor_errors_latency_and_a_knock(main_run):
+def test_uav_claim_is_not_overconfident_under_sensor_errors_latency_and_a_knock(main_run):
     """Issue #20's acceptance under faults, for the UAV: every 3-D GPS_INPUT's horizontal error
     against the truth when it arrived, over the accuracy it claims (the issue's bounds), through
     slowly varying gimbal / range errors, 50 ms late frames, and the gimbal knocked away at 22 s
@@ -120,7 +120,7 @@ def test_uav_claim_is_honest_under_sensor_errors_latency_and_a_knock(main_run):
     median, beyond = float(np.median(ratio)), float(np.mean(ratio > 2.0))
     assert median <= 1.0 and beyond <= 0.05, (median, beyond)
     after = ratio[t_s >= 22.0]
-    assert len(after) >= 20 and float(np.mean(after > 2.0)) <= 0.05  # the coast's claim grows with it
+    assert len(after) >= 20 and float(np.mean(after > 2.0)) <= 0.05, after  # the coast's claim grows with it
 
 
 def test_gps_input_stream_conforms_and_has_no_nan(main_run):

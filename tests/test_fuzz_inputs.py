@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.mavlink.link import MavLink  # noqa: E402
 from shared.mavlink.mavlink_decode import ALT_AMSL_RANGE_M, DECODERS, MAX_RATE_RAD_S, Rejected  # noqa: E402
-from sitl.closed_loop import free_udp_port
+from sitl.net import free_udp_port
 
 INT_RANGES = {"int8_t": (-2**7, 2**7 - 1), "uint8_t": (0, 2**8 - 1), "int16_t": (-2**15, 2**15 - 1),
               "uint16_t": (0, 2**16 - 1), "int32_t": (-2**31, 2**31 - 1), "uint32_t": (0, 2**32 - 1),

@@ -61,13 +61,16 @@ def test_both_vehicle_processes_start_without_the_training_and_plotting_librarie
         assert ekf.predict(np.zeros(2), 0.0, 0.01)
         assert ekf.update_position(np.array([0.1, 0.0]), np.eye(2)).accepted
         det = load_detector()
-        assert det.detect(np.zeros((480, 640, 3), np.uint8)) is not None
+        found = det.detect(np.zeros((480, 640, 3), np.uint8))  # onnxruntime ran the shipped model
+        assert found.boxes.shape == (len(found), 4) and found.image_size == (640, 480), found
         import companion.app, ground.app, ground.scene_fix, shared.scenedb.recognise  # noqa: F401, E401
         # the example configs: the companion's would start; the ground's names this machine's missing
         # database and serial port (exit 2), after reading and checking all of it
         rc = [ground_main(["--config", "ground/ground.example.toml", "--check-config"]),
               companion_main(["--config", "companion/uav.example.toml", "--check-config"])]
         assert rc == [2, 0], rc
+        # the finder refuses the blocked imports above; this catches one that came in another way
+        # (already imported before the finder was put first, or loaded by a C extension)
         loaded = sorted(m for m in sys.modules if m.split(".")[0] in {BLOCKED!r})
         assert not loaded, loaded
     """)

@@ -7,7 +7,7 @@ import time
 import pytest
 
 from shared.mavlink.link import MavLink, SimClock
-from sitl.closed_loop import free_udp_port
+from sitl.net import free_udp_port
 
 
 def poll_until(link, predicate, timeout_s=3.0):

@@ -16,7 +16,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.mavlink.link import MavLink, SimClock, boot_ms_offsets  # noqa: E402
 from shared.mavlink.signing import signing_timestamp  # noqa: E402
-from sitl.closed_loop import free_udp_port
+from sitl.net import free_udp_port
 
 KEY = bytes(range(1, 33))
 SIM_LOG = Path(__file__).resolve().parent / "data" / "sim_uav_12s.tlog"

@@ -14,7 +14,7 @@ from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
 from shared.mavlink.link import MavLink, SimClock  # noqa: E402
 from shared.mavlink.signing import SigningKeyError, generate_key, key_id, load_key, signing_timestamp  # noqa: E402
-from sitl.closed_loop import free_udp_port
+from sitl.net import free_udp_port
 
 KEY = bytes(range(1, 33))
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from shared.geometry.geodesy import enu_from_geodetic
-from sitl.closed_loop import free_udp_port
 from sitl.fake_autopilot import FakeAutopilot
+from sitl.net import free_udp_port
 from sitl.trajectory import simulate_truth
 from sitl.world import generate_world
 

@@ -35,14 +35,15 @@ def test_a_kept_attitude_matrix_is_the_product_and_a_copy():
     for _ in range(200):
         r, p, y = (float(v) for v in rng.uniform(-3.0, 3.0, 3))
         direct = rot_z(y) @ rot_y(p) @ rot_x(r)
-        first = R_ned_from_body_euler(r, p, y)
-        first[:] = 0.0  # a caller writing into what it got does not change the next answer
-        again = R_ned_from_body_euler(np.float64(r), p, y)  # numpy's float is the same key
-        assert again.tobytes() == direct.tobytes()
+        first = R_ned_from_body_euler(r, p, y)  # computed and kept
+        first[:] = 0.0
+        hit = R_ned_from_body_euler(np.float64(r), p, y)  # the kept one (numpy's float is the same key)
+        assert hit.tobytes() == direct.tobytes()
+        hit[:] = 0.0  # a caller writing into what a hit gave does not change the kept matrix
+        assert R_ned_from_body_euler(r, p, y).tobytes() == direct.tobytes()
 
 
 def test_signed_zeros_and_nonfinite_angles_are_not_taken_from_the_kept_ones():
-    R_ned_from_body_euler(0.1, 0.2, 0.3)
     for zero in (0.0, -0.0):
         assert R_ned_from_body_euler(0.1, zero, 0.3).tobytes() == (rot_z(0.3) @ rot_y(zero) @ rot_x(0.1)).tobytes()
     with pytest.raises(ValueError, match="pitch_rad"):
@@ -61,5 +62,8 @@ def test_a_kept_gimbal_rotation_is_the_product_and_a_copy(model):
     g = _Sample(q_wxyz=(0.9, 0.1, -0.3, 0.1), flags=0)
     att = _Sample(roll_rad=0.05, pitch_rad=-0.1, yaw_rad=1.2)
     direct = R_ned_from_gimbal(model, g.q_wxyz, g.flags, att.roll_rad, att.pitch_rad, att.yaw_rad)
-    gimbal_rotation(model, g, att)[:] = 0.0
+    gimbal_rotation(model, g, att)[:] = 0.0  # computed and kept
+    hit = gimbal_rotation(model, g, att)
+    assert hit.tobytes() == direct.tobytes()
+    hit[:] = 0.0  # writing into what a hit gave does not change the kept rotation
     assert gimbal_rotation(model, g, att).tobytes() == direct.tobytes()

@@ -294,15 +294,12 @@ class MavLink:
         if msgid in self._read_ids:
             condition = self._skip_when.get(msgid) if self._skip_when else None
             if condition is None or not condition(src, self.clock.monotonic_s()):
-                if not self.signing:
-                    fast = self._fast.get(msgid)
-                    msg = fast(msgbuf) if fast is not None else None
-                    if msg is not None:
-                        msg._posted = True  # mavfile.post_message's bookkeeping: nobody reads it
-                        return msg
-                if type(msgbuf) is not bytearray:
-                    msgbuf = bytearray(msgbuf)
-                msg = self._decode_all(msgbuf)  # CRC, signature, payload: pymavlink's own
+                fast = None if self.signing else self._fast.get(msgid)
+                msg = fast(msgbuf) if fast is not None else None
+                if msg is None:
+                    if type(msgbuf) is not bytearray:
+                        msgbuf = bytearray(msgbuf)
+                    msg = self._decode_all(msgbuf)  # CRC, signature, payload: pymavlink's own
                 if not self.signing:
                     msg._posted = True  # mavfile.post_message's bookkeeping: nobody reads it
                 return msg

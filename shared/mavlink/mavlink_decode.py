@@ -207,8 +207,8 @@ def decode_highres_imu(msg) -> Imu:
     acc = (msg.xacc, msg.yacc, msg.zacc)
     gyro = (msg.xgyro, msg.ygyro, msg.zgyro)
     _finite("HIGHRES_IMU", acc=acc, gyro=gyro)
-    if max(abs(acc[0]), abs(acc[1]), abs(acc[2])) > 16 * GRAVITY_MPS2 or \
-            max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > 35.0:
+    if max(abs(acc[0]), abs(acc[1]), abs(acc[2])) > MAX_ACCEL_MPS2 or \
+            max(abs(gyro[0]), abs(gyro[1]), abs(gyro[2])) > MAX_RATE_RAD_S:
         raise Rejected("HIGHRES_IMU.range", f"acc {acc} m/s^2 or gyro {gyro} rad/s beyond any IMU's range")
     return Imu(msg.time_usec * 1e-6, (float(acc[0]), float(acc[1]), float(acc[2])),
                (float(gyro[0]), float(gyro[1]), float(gyro[2])))
