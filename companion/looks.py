@@ -118,8 +118,6 @@ class Looks:
         """(look time, own NE covariance) of the looks fused into the UAV EKF, newest last."""
         self._first_look: Fix | None = None
         self.fixes: list[Fix] = []
-        self.last_fix: Fix | None = None
-        self.last_ground_fix: Fix | None = None
 
     def partner_ned_at(self, t_s: float) -> tuple[np.ndarray, object]:
         """The ground unit's reference point (NED) extrapolated to ``t_s`` with its velocity."""
@@ -243,7 +241,6 @@ class Looks:
         fix = Fix("ground", look.t_s, p_t + np.array([0.0, 0.0, self.target_height_m]), cf.cov_ne_m2, cf.lat_deg,
                   cf.lon_deg, cf.range_m, h, p_uav)
         self._record(fix, p_t - p_uav)
-        self.last_ground_fix = fix
         self.counts["ground_fixes"] += 1
         return fix
 
@@ -257,7 +254,6 @@ class Looks:
     def _record(self, fix: Fix, r_ned: np.ndarray) -> bool:
         """The look into the relative filter; False when its gate refused it."""
         fused = self.relative.look(fix.t_s, r_ned, fix.cov_ne_m2)
-        self.last_fix = fix
         append_bounded(self.fixes, fix)
         return fused
 

@@ -28,7 +28,7 @@ import numpy as np
 from companion.aerial_fixes import AerialFixRecord, AerialFusion
 from companion.estimates import MAX_SIGMA_VEL_MPS, Estimates
 from companion.height import TargetHeight
-from companion.imu_chain import AUTOPILOT_YAW_CORRELATION_S, AUTOPILOT_YAW_SIGMA_RAD, IMU_PREDICT_PERIOD_S, ImuChain
+from companion.imu_chain import IMU_PREDICT_PERIOD_S, ImuChain
 from companion.looks import LOOK_CORRELATION_S, Fix, Looks, eq16_look_own_cov_ne_m2, shared_look_floor_cov_ne_m2
 from companion.roles import GROUND_POSITIONS_UAV, UAV_POSITIONS_GROUND, RoleSelector
 from companion.uav_track import UNKNOWN_SPEED_SIGMA_MPS, LocalFrame, UavTrack
@@ -55,8 +55,6 @@ class PositionSolver:
     stages of the module docstring. ``height_max_disagreement_m`` / ``_frac``: how far two height
     sources may differ and still confirm each other (``[height]``, :class:`companion.height.TargetHeight`)."""
 
-    AUTOPILOT_YAW_SIGMA_RAD = AUTOPILOT_YAW_SIGMA_RAD
-    AUTOPILOT_YAW_CORRELATION_S = AUTOPILOT_YAW_CORRELATION_S
     imu_predict_period_s = IMU_PREDICT_PERIOD_S
     """The IMU chain's ``period_s`` when built (:class:`companion.imu_chain.ImuChain`); 0 = a predict
     at every sample (the code path before issue #25, kept for the benchmark's baseline)."""
@@ -65,8 +63,6 @@ class PositionSolver:
                  accel_noise_mps2_rthz: float = 0.1, height_max_disagreement_m: float = 5.0,
                  height_max_disagreement_frac: float = 0.15, look_correlation_s: float = LOOK_CORRELATION_S) -> None:
         self.inputs = inputs
-        self.noise = noise
-        self.fresh = freshness
         self.target_height_m = target_height_m
         self.counts = dict.fromkeys(COUNTS, 0)
         """Looks and fixes made, and each reason for none (more keys are added as they occur)."""
@@ -93,31 +89,14 @@ class PositionSolver:
     ekf = property(lambda self: self.track.ekf, doc="The UAV's INS EKF (:class:`companion.uav_track.UavTrack`).")
     origin = property(lambda self: self.frame.origin, doc="The local NED frame's tangent point, or None.")
     fixes = property(lambda self: self.looks.fixes, doc="The recent Eq. 16 fixes, oldest first.")
-    last_fix = property(lambda self: self.looks.last_fix)
-    last_ground_fix = property(lambda self: self.looks.last_ground_fix)
     look_correlation_s = property(lambda self: self.looks.look_correlation_s)
     aerial_counts = property(lambda self: self.aerial.counts)
     aerial_fixes = property(lambda self: self.aerial.fixes)
-    last_uav_fix_t_s = property(lambda self: self.track.last_fix_t_s)
     last_measured_uav_fix_t_s = property(lambda self: self.track.last_measured_fix_t_s)
     last_uav_fix_source = property(lambda self: self.track.last_source)
 
     def ned(self, lat_deg: float, lon_deg: float, alt_m: float) -> np.ndarray:
         return self.frame.ned(lat_deg, lon_deg, alt_m)
-
-    def height_sources_m(self, now_s: float) -> dict[str, float]:
-        """The UAV's height above the ground from each fresh source
-        (:meth:`companion.height.TargetHeight.sources_m`)."""
-        return self.height.sources_m(now_s)
-
-    def height_m(self, now_s: float) -> float:
-        """The UAV's height above the target, confirmed by a second source
-        (:meth:`companion.height.TargetHeight.above_target_m`)."""
-        return self.height.above_target_m(now_s)
-
-    def partner_ned_at(self, t_s: float) -> tuple[np.ndarray, object]:
-        """The ground unit's reference point (NED) extrapolated to ``t_s`` with its velocity."""
-        return self.looks.partner_ned_at(t_s)
 
     def partner_cue(self, now_s: float) -> tuple[float, float] | None:
         """Earth-frame (yaw, pitch) from the UAV towards the partner's roof, from both positions
@@ -138,13 +117,6 @@ class PositionSolver:
     def on_imu(self, kind: str, imu, now_s: float) -> None:
         """One IMU sample (``inputs.imu_listeners``): :meth:`companion.imu_chain.ImuChain.on_imu`."""
         self.imu.on_imu(kind, imu, now_s)
-
-    def flush_imu(self) -> None:
-        """Predict both filters with the IMU samples integrated since the last flush."""
-        self.imu.flush()
-
-    def _autopilot_heading(self, yaw_rad: float, now_s: float) -> None:
-        self.imu.autopilot_heading(yaw_rad, now_s)
 
     def on_own_position(self, now_s: float) -> None:
         """While the UAV has its own fix, keep the EKF on it (a smooth hand-over when GPS goes)."""

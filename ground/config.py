@@ -216,7 +216,7 @@ class EkfConfig:
     zupt_sigma_mps: float = 0.05
     """Standing (the depth odometer's speeds since it last said "standing" average under
     ``ground.evidence.STILL_SPEED_MPS``, the IMU live, not just after a blind interval:
-    ``GroundEstimator.standing``): a zero-velocity update with this 1-sigma
+    ``ground.start_policy.StandingConfirmation.standing``): a zero-velocity update with this 1-sigma
     per axis replaces the odometer's speed (which reads 0.1-0.17 m/s of false motion while the
     head pans at a stop). 0 = off (the speed is fused as while moving)."""
     tilt_calibration_s: float = 1.0

@@ -38,7 +38,7 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
   An independent fix that disagrees with a provisional start restarts the filter on it (still
   provisional; ``reset_counter`` increments).
 - Standing still, the start's own photo again: a vehicle that keeps re-recognising the same
-  scene from the same photo while the depth odometer says it stands (``STILL_SPEED_MPS``) is
+  scene from the same photo while the depth odometer says it stands (``ground.evidence.STILL_SPEED_MPS``) is
   evidence that the recognition is no one-off false match and that the ranging is consistent, but
   one view's heading error is shared by all of its fixes. The start is confirmed when at least
   ``STILL_CONFIRM_FIXES`` such fixes over ``STILL_CONFIRM_S`` all agree with each other (each
@@ -50,7 +50,7 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
   with the covariance of one fix (not N: their errors are shared). Any disagreement or motion
   starts the count again. What repetition cannot reveal (the survey photo's heading tag itself
   wrong) is left to the gate: consistent refused fixes relocalise the filter.
-- The same photo's heading is fused at most once in ``REF_HEADING_REPEAT_S``: consecutive frames
+- The same photo's heading is fused at most once in ``ground.evidence.REF_HEADING_REPEAT_S``: consecutive frames
   matched to it share its error, and fusing each would shrink the heading sigma around it.
 - Blind intervals (camera and its IMU unplugged): measured on the process clock (a reconnected
   RealSense may restart its timestamps) and coasted exactly once; from ``BLIND_RESTART_S`` on the
@@ -76,7 +76,7 @@ from __future__ import annotations
 
 import logging
 
-from ground.evidence import REF_HEADING_REPEAT_S, STILL_SPEED_MPS, fix_key
+from ground.evidence import fix_key
 from ground.fusion import FixFusion, Trust
 from ground.imu_chain import CameraClock, ImuChain
 from ground.ins_driver import InsDriver
@@ -91,7 +91,7 @@ from shared.estimation.ins_ekf import InsNoise
 from shared.geometry.geodesy import GeodeticOrigin
 from shared.mavlink.autopilot_feed import PositionEstimate
 
-__all__ = ["REF_HEADING_REPEAT_S", "STILL_SPEED_MPS", "CameraClock", "GroundEstimator", "UavFix"]
+__all__ = ["CameraClock", "GroundEstimator", "UavFix"]
 
 log = logging.getLogger(__name__)
 
@@ -135,7 +135,6 @@ class GroundEstimator:
         self.events = self.journal.events
         self.imu = ImuChain(e.tilt_calibration_s, self.counts, self.journal.once)
         """The IMU samples' timing and levelling (:mod:`ground.imu_chain`)."""
-        self.clock = self.imu.clock
         self.trust = Trust()
         self.ins = InsDriver(cfg, self.ekf, self.imu, self.trust, self.journal)
         self.fusion = FixFusion(cfg, self.ekf, self.has_imu, self.ins, self.trust, self.journal)
@@ -159,21 +158,11 @@ class GroundEstimator:
     last_fix_s = _part("fusion", "last_fix_s", "Process time of the last fused fix.")
     last_scene_fix_s = _part("fusion", "last_scene_fix_s", "Process time of the last fused scene fix.")
     last_uav_fix_s = _part("fusion", "last_uav_fix_s", "Process time of the last fused UAV cross fix.")
-    roll_rad = _part("imu", "roll_rad", "The camera head's roll from the tilt calibration.")
-    pitch_rad = _part("imu", "pitch_rad", "The camera head's pitch from the tilt calibration.")
     last_imu_rx_s = _part("imu", "last_rx_s", "Process time of the last IMU batch.")
 
     def imu_gap_s(self, now_s: float) -> float:
         """How late the IMU is: time since the last batch beyond the usual batch spacing."""
         return self.ins.imu_gap_s(now_s)
-
-    def imu_live(self, now_s: float | None) -> bool:
-        """The IMU's samples are current (not late by more than ``max_imu_gap_s``)."""
-        return self.ins.imu_live(now_s)
-
-    def standing(self, now_s: float) -> bool:
-        """The depth odometer has said "standing" for its last readings and the IMU is live."""
-        return self.standing_confirmation.standing(now_s)
 
     # --- IMU -----------------------------------------------------------------------------------
     def add_frame_time(self, t_cam_s: float, now_s: float) -> None:
@@ -182,9 +171,6 @@ class GroundEstimator:
     def add_imu(self, samples, now_s: float, new_batch: bool = True) -> None:
         """Feed the IMU samples that came with a frame (:meth:`ground.ins_driver.InsDriver.add_imu`)."""
         self.ins.add_imu(samples, now_s, new_batch)
-
-    def coast_to(self, now_s: float) -> None:
-        self.ins.coast_to(now_s)
 
     # --- fixes ---------------------------------------------------------------------------------
     def motion_snapshot(self):
@@ -213,11 +199,8 @@ class GroundEstimator:
             return False
         if heading is not None and fix.method != "resection" and self.fusion.photo_heading_repeat(key, now_s):
             heading = None
-        ok = self.fusion.position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key,
-                                         getattr(fix, "landmark", None))
-        if ok:
-            self.fusion.last_scene_fix_s = now_s
-        return ok
+        return self.fusion.position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key,
+                                           getattr(fix, "landmark", None))
 
     def add_forward_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None = None) -> bool:
         """The depth odometer's speed along the boresight, at the frame's time (= the state's);

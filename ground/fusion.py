@@ -74,15 +74,19 @@ class FixFusion:
 
     def initialise(self, pos_ne, sigma_pos_m: float, yaw_rad: float, sigma_yaw_rad: float, now_s: float,
                    why: str, vel_ne=(0.0, 0.0), sigma_vel_mps: float | None = None, confirmed: bool = True,
-                   keys=()) -> None:
+                   keys=(), kind: str | None = None) -> None:
         """(Re)start the filter at ``pos_ne`` with heading ``yaw_rad`` (``why``: for the event);
-        ``confirmed`` False: a provisional start; ``keys``: the survey photos it used."""
+        ``confirmed`` False: a provisional start; ``keys``: the survey photos it used; ``kind``
+        ("scene", "uav"): the fix it starts on, counted as that kind's last fix (None: a
+        relocalisation on refused fixes, not one)."""
         e = self.cfg.ekf
         self.ekf.initialise(pos_ne, yaw_rad, max(sigma_pos_m, 0.1), max(sigma_yaw_rad, math.radians(0.5)), vel_ne,
                             sigma_vel_mps or e.init_sigma_vel_mps, e.init_sigma_accel_bias_mps2,
                             e.init_sigma_gyro_bias_rad_s)
         self.ins.anchor_state()
         self.last_fix_s = now_s
+        if kind is not None:
+            self._fused(kind, now_s)
         self._walk_t_s = now_s
         self.relocaliser.clear()
         self.starts += 1
@@ -104,8 +108,14 @@ class FixFusion:
         self.reset_counter += 1
         self.initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
                         now_s, f"scene {fix.scene_id} ({fix.method}){why} (reset_counter {self.reset_counter})",
-                        confirmed=False, keys=keys)
-        self.last_scene_fix_s = now_s
+                        confirmed=False, keys=keys, kind="scene")
+
+    def _fused(self, kind: str, now_s: float) -> None:
+        """``kind``'s fix fused (or started on) at ``now_s``: its last-fix time."""
+        if kind == "scene":
+            self.last_scene_fix_s = now_s
+        elif kind == "uav":
+            self.last_uav_fix_s = now_s
 
     def walk_sigma_m(self, now_s: float) -> float:
         """Without IMU: how far the vehicle may have gone since the sigma last grew."""
@@ -138,8 +148,7 @@ class FixFusion:
             self.relocaliser.clear()
             self.last_fix_s = now_s
             self.counts[f"{kind}_accepted"] += 1
-            if kind == "uav":
-                self.last_uav_fix_s = now_s
+            self._fused(kind, now_s)
             if heading is not None:
                 h = self.ekf.update_heading(*heading)
                 self.counts["heading_accepted" if h.accepted else "heading_rejected"] += 1

@@ -100,13 +100,13 @@ class StartPolicy:
         if independent:
             self.fusion.initialise(fix.pos_ne_m, sigma, heading[0], heading[1], now_s,
                                    f"scene {fix.scene_id} ({fix.method}), confirmed by an independent fix "
-                                   f"({independent[0][0]}, photo {independent[0][1]})", keys={key, independent[0]})
+                                   f"({independent[0][0]}, photo {independent[0][1]})", keys={key, independent[0]},
+                                   kind="scene")
         else:
             self.counts["provisional_starts"] += 1
             self.fusion.initialise(fix.pos_ne_m, sigma, heading[0], heading[1], now_s,
                                    f"scene {fix.scene_id} ({fix.method}), two fixes of one photo ({key[1]})",
-                                   confirmed=False, keys={key})
-        self.fusion.last_scene_fix_s = now_s
+                                   confirmed=False, keys={key}, kind="scene")
         return True
 
     def check_provisional(self, fix, heading, key, now_s: float) -> bool:
@@ -118,17 +118,13 @@ class StartPolicy:
             fusion.restart(fix, heading, now_s, ": first fix after a blind interval", {key})
             return True
         if heading is None:  # made with the EKF's own heading: it cannot vouch for it
-            ok = fusion.position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", None, key)
-            if ok:
-                fusion.last_scene_fix_s = now_s
-            return ok
+            return fusion.position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", None, key)
         state_hdg = (e.yaw_rad, e.sigma_yaw_rad)
         ok, sep, dh = agree(fix.pos_ne_m, fix.cov_ne_m2, heading, e.position_ne_m, e.P[0:2, 0:2], state_hdg, 0.0,
                             self.cfg.ekf.max_speed_mps)
         if ok and fusion.position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key):
             self.trust.confirm(self.journal, f"provisional start confirmed by an independent fix (scene {key[0]}, "
                                              f"photo {key[1]})")
-            fusion.last_scene_fix_s = now_s
             return True
         # both photos are now "seen": only a third, agreeing view confirms
         fusion.restart(fix, heading, now_s, f": an independent fix disagreed with the provisional start by "
@@ -211,6 +207,5 @@ class StandingConfirmation:
                                          f"following the gyro over {math.degrees(float(np.ptp(yaws))):.0f} deg of "
                                          f"camera rotation")
         self.counts["confirmed_standing"] += 1
-        self.fusion.last_scene_fix_s = now_s
         self._fixes = []
         return True

@@ -83,8 +83,8 @@ class UavFusion:
                 return False
             s_v = fix.vel_acc_mps / math.sqrt(2.0) if fix.vel_acc_mps else 1.0
             yaw, s_yaw = heading_from_course(v, s_v, mount_yaw_deg)
-            self.fusion.initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v)
-            self.fusion.last_uav_fix_s = now_s
+            self.fusion.initialise(pos, sigma, yaw, s_yaw, now_s, "the UAV's cross fix and course", v, s_v,
+                                   kind="uav")
             self._floor = (now_s, cov)
             return True
         self.ins.coast_to(now_s)

@@ -315,5 +315,5 @@ def test_the_autopilots_yaw_never_makes_the_uav_heading_better_than_its_own():
     solver = PositionSolver(VehicleInputs(1, 2), CrossFixNoise(), FreshnessConfig(), target_height_m=1.5)
     solver.ekf.initialise((0.0, 0.0), 0.5, 1.0, math.radians(5.0))
     for k in range(3000):  # 10 min at 5 Hz
-        solver._autopilot_heading(0.5, k * 0.2)
+        solver.imu.autopilot_heading(0.5, k * 0.2)
     assert math.degrees(solver.ekf.sigma_yaw_rad) == pytest.approx(3.0, abs=1e-6)
