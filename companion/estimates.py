@@ -60,12 +60,12 @@ class Estimates:
         if not ekf.initialised or self.track.last_fix_t_s is None or origin is None:
             return None
         pne = ekf.position_ne_m
-        cov2 = self.looks.floor(ekf.cov_position_ne_m2)
+        cov_ne_m2 = self.looks.floor(ekf.cov_position_ne_m2)
         ft = self.inputs.get("FOLLOW_TARGET")
         if ft is not None and ft.position_cov_m2 is not None:
             # The ground unit's own error is common to every look: repeated Eq. 16 fixes do not average
             # it away, so what we report can never be better than what the ground reports.
-            cov2 = cov2 + np.diag([max(ft.position_cov_m2[0], 0.0), max(ft.position_cov_m2[1], 0.0)])
+            cov_ne_m2 = cov_ne_m2 + np.diag([max(ft.position_cov_m2[0], 0.0), max(ft.position_cov_m2[1], 0.0)])
         gp = self.inputs.get("GLOBAL_POSITION_INT")
         alt = None
         if gp is not None and self.inputs.age_s("GLOBAL_POSITION_INT", now_s) <= self.fresh.position_max_age_s:
@@ -73,7 +73,7 @@ class Estimates:
         down = origin.alt_m - alt if alt is not None else 0.0
         lat, lon, _ = geodetic_from_ned(np.array([pne[0], pne[1], down]), origin)
         cov = np.zeros((3, 3))
-        cov[:2, :2] = cov2
+        cov[:2, :2] = cov_ne_m2
         cov[2, 2] = 1.0
         v = ekf.velocity_ne_mps
         vd = float(gp.vel_ned_mps[2]) if alt is not None else 0.0
@@ -81,7 +81,7 @@ class Estimates:
         # the age of a measured fix: an Eq. 18 propagation between looks does not make it younger
         measured_t_s = self.track.last_measured_fix_t_s
         age = now_s - (measured_t_s if measured_t_s is not None else -math.inf)
-        hacc = horizontal_accuracy_m(cov2)
+        hacc = horizontal_accuracy_m(cov_ne_m2)
         if not isinstance(health_policy, FixHealthPolicy):  # a bare number: the LOST age, the rest defaults
             health_policy = FixHealthPolicy(2.5, 10.0, min(1.0, float(health_policy)), float(health_policy))
         health = health_policy.classify(hacc, age)

@@ -24,6 +24,7 @@ from collections.abc import Callable
 
 from shared.mavlink import gimbal_commands as gc
 from shared.mavlink.gimbal_models import GimbalAttitudeModel
+from shared.mavlink.mavlink_decode import decode_param_id
 
 log = logging.getLogger(__name__)
 
@@ -32,13 +33,6 @@ MOUNT_TYPE_PARAMS = ("MNT1_TYPE", "MNT_TYPE")
 MNT_TYPE_NONE = 0
 MNT_TYPE_SERVO = 1
 MSG_GIMBAL_DEVICE_INFORMATION = 283
-
-
-def _param_id(msg) -> str:
-    pid = msg.param_id
-    if isinstance(pid, bytes):
-        pid = pid.decode("ascii", "replace")
-    return str(pid).rstrip("\x00").strip()
 
 
 class GimbalModelSource:
@@ -121,12 +115,12 @@ class GimbalModelSource:
         if not self.auto or self.decisive or msg.get_srcSystem() != self.target[0]:
             return
         kind = msg.get_type()
-        if kind == "PARAM_VALUE" and _param_id(msg) in MOUNT_TYPE_PARAMS:
+        if kind == "PARAM_VALUE" and decode_param_id(msg) in MOUNT_TYPE_PARAMS:
             v = float(msg.param_value)
             if not math.isfinite(v):
                 return
             self.mount_type = int(round(v))
-            name = _param_id(msg)
+            name = decode_param_id(msg)
             if self.mount_type == MNT_TYPE_SERVO:
                 self._decide(GimbalAttitudeModel.SERVO_JOINTS,
                              f"{name} = 1 (ArduPilot servo mount: its reports are body-frame servo demands)")

@@ -114,7 +114,8 @@ class Looks:
         self.look_correlation_s = look_correlation_s
         """``noise.look_correlation_s``: the looks' own errors are one error within this time
         (:func:`shared_look_floor_cov_ne_m2`); 0 = white (no floor)."""
-        self._own_covs: deque = deque(maxlen=512)
+        self._own_covs_ne_m2: deque = deque()
+        """(t_s, the look's own NE covariance) of the looks within ``look_correlation_s`` of the newest."""
         """(look time, own NE covariance) of the looks fused into the UAV EKF, newest last."""
         self._first_look: Fix | None = None
         self.fixes: list[Fix] = []
@@ -182,7 +183,10 @@ class Looks:
                 return fix
         self.track.fixed(now_s, OTHER_VEHICLE)
         self.counts["uav_fixes"] += 1
-        self._own_covs.append((fix.t_s, eq16_look_own_cov_ne_m2(cf.cov_ne_m2, noise.sigma_origin_m)))
+        own = self._own_covs_ne_m2
+        own.append((fix.t_s, eq16_look_own_cov_ne_m2(cf.cov_ne_m2, noise.sigma_origin_m)))
+        while own[0][0] < fix.t_s - self.look_correlation_s:  # older than the floor's window: no longer in it
+            own.popleft()
         return fix
 
     def _confirm_first_look(self, fix: Fix) -> str | None:
@@ -259,16 +263,17 @@ class Looks:
 
     def restart_floor(self) -> None:
         """The EKF is on the UAV's own fix: the looks' floor starts again with the next look."""
-        self._own_covs.clear()
+        self._own_covs_ne_m2.clear()
 
-    def floor(self, cov2: np.ndarray) -> np.ndarray:
+    def floor(self, cov_ne_m2: np.ndarray) -> np.ndarray:
         """While the looks position the UAV, its covariance is never better than what the looks of the
         last ``look_correlation_s`` before the newest are worth together
         (:func:`shared_look_floor_cov_ne_m2`): per axis, the larger of the two variances (as the ground
         unit's floor of the UAV's cross fixes). The partner's own error is added after, by the output
         (:class:`companion.estimates.Estimates`)."""
-        if self.look_correlation_s <= 0 or not self._own_covs or self.track.last_source != OTHER_VEHICLE:
-            return cov2
-        t_last = self._own_covs[-1][0]
-        recent = [c for t, c in self._own_covs if t >= t_last - self.look_correlation_s]
-        return floor_cov_per_axis(cov2, shared_look_floor_cov_ne_m2(recent))
+        own = self._own_covs_ne_m2
+        if self.look_correlation_s <= 0 or not own or self.track.last_source != OTHER_VEHICLE:
+            return cov_ne_m2
+        t_last_s = own[-1][0]
+        recent = [c for t, c in own if t >= t_last_s - self.look_correlation_s]
+        return floor_cov_per_axis(cov_ne_m2, shared_look_floor_cov_ne_m2(recent))

@@ -160,9 +160,9 @@ class PositionSolver:
         self.imu.flush()
         return self.estimates.target_estimate(now_s)
 
-    def shared_look_floor(self, cov2: np.ndarray) -> np.ndarray:
+    def shared_look_floor(self, cov_ne_m2: np.ndarray) -> np.ndarray:
         """The looks' floor of the UAV's covariance (:meth:`companion.looks.Looks.floor`)."""
-        return self.looks.floor(cov2)
+        return self.looks.floor(cov_ne_m2)
 
     def uav_estimate(self, now_s: float, t_unix_s: float, health_policy) -> PositionEstimate | None:
         """The UAV for the autopilot (:meth:`companion.estimates.Estimates.uav_estimate`)."""

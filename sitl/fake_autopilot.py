@@ -65,6 +65,7 @@ from shared.geometry.rotations import R_ned_from_body_euler, euler_from_quat, qu
 from shared.geometry.units import GRAVITY_MPS2
 from shared.mavlink.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
 from shared.mavlink.gimbal_models import servo_joint_quaternion
+from shared.mavlink.mavlink_decode import decode_param_id
 from sitl import telemetry
 from sitl.firmware_rules import GPS_TYPE_MAV, EkfSources, MavlinkGps
 from sitl.gimbal import GimbalLimits, GimbalModel
@@ -600,7 +601,7 @@ class FakeAutopilot:
         elif self.manager.message(m, self.t_s):
             return
         elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.sysid):
-            if param_name(m) == "MNT1_TYPE":  # the only parameter this fake has
+            if decode_param_id(m) == "MNT1_TYPE":  # the only parameter this fake has
                 self._send(mavlink.MAVLink_param_value_message(b"MNT1_TYPE", float(self.mnt1_type), 2, 1, 0), to=addr)
         elif mtype == "TIMESYNC":
             if m.tc1 == 0:
@@ -774,12 +775,6 @@ def command_params(m) -> list:
     if m.get_type() == "COMMAND_INT":
         return [m.param1, m.param2, m.param3, m.param4, float(m.x), float(m.y), m.z]
     return [m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7]
-
-
-def param_name(msg) -> str:
-    """A PARAM_REQUEST_READ's or PARAM_VALUE's ``param_id`` as text (bytes decoded, NUL padding cut)."""
-    pid = msg.param_id
-    return (pid.decode("ascii", "replace") if isinstance(pid, bytes) else str(pid)).rstrip("\x00")
 
 
 def _autopilot_version():

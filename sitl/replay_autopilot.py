@@ -29,6 +29,7 @@ from pathlib import Path
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink  # noqa: E402
 
+from shared.mavlink.mavlink_decode import decode_param_id  # noqa: E402
 from shared.process.log_once import log_once  # noqa: E402
 from sitl import telemetry  # noqa: E402
 from sitl.fake_autopilot import (  # noqa: E402
@@ -36,7 +37,6 @@ from sitl.fake_autopilot import (  # noqa: E402
     ReportedGimbal,
     _autopilot_version,
     command_params,
-    param_name,
 )
 from sitl.gimbal import GimbalModel  # noqa: E402
 from sitl.replay_log import ReplayItem, ReplayLog  # noqa: E402
@@ -107,7 +107,7 @@ class LogAutopilot:
         for it in replay_log.items:  # one-shot replies the log holds (sent once on request)
             self._first_of.setdefault(it.msg.get_type(), it.msg)
             if it.msg.get_type() == "PARAM_VALUE":
-                self._params.setdefault(param_name(it.msg), it.msg)
+                self._params.setdefault(decode_param_id(it.msg), it.msg)
 
     @property
     def port(self) -> int:
@@ -160,7 +160,7 @@ class LogAutopilot:
         self._boot_ref = (item.t_s, item.t_boot_s)
         self.latest[item.msg.get_type()] = item.msg
         if item.msg.get_type() == "PARAM_VALUE":
-            self._params_played[param_name(item.msg)] = item.msg
+            self._params_played[decode_param_id(item.msg)] = item.msg
         self._sendto_peers(item.buf)
         self.sent_log += 1
 
@@ -266,7 +266,7 @@ class LogAutopilot:
         """PARAM_REQUEST_READ by name: the log's recorded PARAM_VALUE of that parameter (the
         latest played, else the first in the log); ArduPilot sends nothing for a parameter it does
         not have, and neither does the replay."""
-        pid = param_name(m)
+        pid = decode_param_id(m)
         msg = self._params_played.get(pid) or self._params.get(pid)
         if msg is None and self.sim_gimbal and pid in ("MNT1_TYPE", "MNT_TYPE"):
             # the simulated gimbal's mount type, as ArduPilot would report it: 1 = servo mount (its

@@ -123,3 +123,19 @@ def test_boot_clock_detects_reboot():
     assert clock.observe(0.2)
     assert clock.reboots == 1 and clock.last_boot_s == 0.2
     assert not clock.observe(0.4)
+
+
+def test_param_id_as_text_from_pymavlink_and_from_bytes():
+    """PARAM_VALUE's param_id: pymavlink gives a str (NULs cut), a raw parse 16 NUL-padded bytes."""
+    from pymavlink.dialects.v20 import ardupilotmega as mavlink
+
+    from shared.mavlink.mavlink_decode import decode_param_id
+
+    mav = mavlink.MAVLink(None)
+    frame = mavlink.MAVLink_param_value_message(b"MNT1_TYPE", 1.0, 9, 900, 3).pack(mav)
+    assert decode_param_id(mav.decode(bytearray(frame))) == "MNT1_TYPE"
+
+    class Raw:
+        param_id = b"MNT1_TYPE\x00\x00\x00\x00\x00\x00\x00"
+
+    assert decode_param_id(Raw()) == "MNT1_TYPE"

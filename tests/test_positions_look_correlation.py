@@ -101,3 +101,12 @@ def test_the_floor_starts_again_after_the_uavs_own_fix():
     cov = solver.ekf.cov_position_ne_m2
     assert np.allclose(solver.shared_look_floor(cov), cov)
     assert float(np.trace(cov)) < hacc ** 2
+
+
+def test_the_floor_window_holds_every_look_of_a_long_correlation_time():
+    """The window is the looks of the last look_correlation_s, however many: 120 s (the config's
+    limit) of looks at 5 Hz are 601; a bounded list of 512 (before) silently dropped the oldest."""
+    solver, fixes, _ = _fly_looks(120.0, seconds=130.0)
+    window = solver.looks._own_covs_ne_m2
+    assert window[-1][0] - window[0][0] <= 120.0 and len(window) >= 595, len(window)
+    assert window[0][0] >= fixes[-1].t_s - 120.0 - 1e-9  # and nothing older is kept

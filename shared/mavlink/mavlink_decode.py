@@ -293,6 +293,15 @@ DECODERS = {
 }
 
 
+def decode_param_id(msg) -> str:
+    """A PARAM_REQUEST_READ's or PARAM_VALUE's ``param_id`` as text (bytes decoded, the NUL padding
+    and spaces cut)."""
+    pid = msg.param_id
+    if isinstance(pid, bytes):
+        pid = pid.decode("ascii", "replace")
+    return str(pid).rstrip("\x00").strip()
+
+
 class BootClock:
     """Tracks one autopilot's boot time and notices a reboot (time going backwards by more than
     ``backstep_tolerance_s``), so that handshakes can be redone."""
