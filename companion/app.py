@@ -118,7 +118,7 @@ class CompanionApp:
                               n.sigma_partner_position_m)
         self.solver = PositionSolver(self.inputs, noise, cfg.freshness, t.target_height_m, n.accel_noise_mps2_rthz,
                                      cfg.height.max_disagreement_m, cfg.height.max_disagreement_frac,
-                                     n.look_correlation_s)
+                                     n.look_correlation_s, n.sigma_velocity_floor_mps)
         self.roles = RoleSelector(cfg.fallback.role, cfg.fallback.own_fix_lost_s, cfg.fallback.own_fix_back_s)
         self.loop = CompanionLoop(cfg, self.clock, self.autopilot_link, self.partner_link, self.inputs,
                                   self.link_task, self.gimbal, self.tracker, self.detector, self.solver, self.roles,

@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass, field
 from typing import ClassVar
 
+from companion.estimates import MAX_SIGMA_VEL_MPS, VELOCITY_FLOOR_SIGMA_MPS
 from shared.estimation.tracking import PiGains
 from shared.geometry.validation import require_positive
 from shared.mavlink.gimbal_commands import GimbalLimits
@@ -290,6 +291,13 @@ class NoiseConfig:
     sigma_height_m: float = 0.5
     sigma_partner_position_m: float = 0.5
     accel_noise_mps2_rthz: float = 0.1
+    sigma_velocity_floor_mps: float = VELOCITY_FLOOR_SIGMA_MPS
+    """The UAV's velocity is never claimed better than this (1 sigma per horizontal axis; GPS_INPUT
+    speed_accuracy, the ODOMETRY velocity covariance). The UAV EKF integrates the IMU levelled with the
+    autopilot's own ATTITUDE, whose tilt errors (0.2-0.6 deg on ArduCopter 4.7 SITL flying on our
+    feed) read as g x tilt of acceleration for tens of seconds, an error its covariance does not hold
+    and that the autopilot's EKF shares (see :data:`companion.estimates.VELOCITY_FLOOR_SIGMA_MPS`).
+    0 = the EKF's own covariance."""
     look_correlation_s: float = 5.0
     """Averaging time of the Eq. 16 looks' own errors (s; gimbal angles, height, detection): within it
     the looks share one error, so while they position the UAV the accuracy it claims (GPS_INPUT
@@ -304,6 +312,10 @@ class NoiseConfig:
         require_positive(sigma_pitch_deg=self.sigma_pitch_deg, sigma_yaw_deg=self.sigma_yaw_deg,
                   sigma_height_m=self.sigma_height_m, sigma_partner_position_m=self.sigma_partner_position_m,
                   accel_noise_mps2_rthz=self.accel_noise_mps2_rthz)
+        floor = self.sigma_velocity_floor_mps
+        if not (math.isfinite(floor) and 0.0 <= floor <= MAX_SIGMA_VEL_MPS):
+            raise ValueError(f"sigma_velocity_floor_mps must be 0..{MAX_SIGMA_VEL_MPS} m/s (above it the velocity is "
+                             f"reported unknown), got {self.sigma_velocity_floor_mps}")
         if not (math.isfinite(self.look_correlation_s) and 0.0 <= self.look_correlation_s <= 120.0):
             raise ValueError(f"look_correlation_s must be 0..120 s (0 = white errors), got {self.look_correlation_s}")
 

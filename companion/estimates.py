@@ -19,6 +19,28 @@ MAX_SIGMA_VEL_MPS = 0.7
 """Above this velocity sigma (per axis) the velocity is reported unknown (GPS_INPUT ignore flags):
 only fixes spread over time shrink it from the prior (as the ground's ``MAX_SIGMA_VEL_MPS``)."""
 
+VELOCITY_FLOOR_SIGMA_MPS = 0.3
+"""The UAV's reported velocity sigma per horizontal axis is at least this (``noise.sigma_velocity_floor_mps``).
+The EKF integrates the IMU levelled with the autopilot's ATTITUDE. On ArduCopter 4.7 SITL flying on our
+feed (the test flight of ``tests/test_ardupilot_copter.py``), after the UAV's GPS was cut that tilt
+was 0.2-0.6 deg off the simulator's for tens of seconds: 0.05-0.1 m/s^2 of false horizontal
+acceleration, which the EKF's bias states (a random walk of 1e-3 m/s^2/sqrt(s)) do not follow. Without
+a floor the velocity sent was off by 0.20-0.24 m/s median, 0.55-0.74 m/s p95, with a steady
++0.1-0.3 m/s north, against the EKF's claim of 0.16 m/s per axis (speed_accuracy 0.22-0.23):
+error / claim median 0.86-1.02, 12-17 % beyond twice the claim (three flights). 0.3 m/s per axis is a
+2-D Gaussian whose p95 (2.45 sigma) is that p95.
+
+It also weakens a loop. The autopilot's EKF fuses the velocity with its own IMU at the weight the claim
+gives (per axis ``max(speed_accuracy, EK3_VELNE_M_NSE)``, 0.3 m/s by default on Copter); its attitude
+follows our velocity's error and comes back to us in ATTITUDE. With a floor of 0.32 m/s (three flights,
+alternating with the three without) the velocity error fell to 0.18-0.22 m/s median, 0.43-0.55 m/s p95
+(error / claim 0.40-0.49, 0 % beyond 2x: conservative), our position error to 0.49-0.69 m median (without:
+0.60-0.75), and the autopilot's own to 0.80-1.05 m median, 1.80-2.22 m p95 (without: 1.12-1.38 m, 2.36-2.98 m).
+Raising the bias random walk instead (0.015, one flight) made it worse: velocity error / claim 1.57, 38 %
+beyond 2x, the autopilot 15 m off in the last 2 m of the descent. Not sending the velocity at all
+(IGNORE_VEL_HORIZ, one flight, with EK3_SRC1_VELXY 3) is far worse: ArduPilot keeps the GPS's last velocity
+(zero) and fuses it, the autopilot's position 4.8 m median, 106 m p95 off."""
+
 
 class Estimates:
     """The outputs from ``inputs`` (:class:`companion.inputs.VehicleInputs`), ``frame``
@@ -26,8 +48,10 @@ class Estimates:
     ``relative`` (:class:`shared.estimation.relative_filter.RelativeFilter`) and ``looks``
     (:class:`companion.looks.Looks`, its floor)."""
 
-    def __init__(self, inputs, freshness, frame, track, relative, looks) -> None:
+    def __init__(self, inputs, freshness, frame, track, relative, looks,
+                 sigma_velocity_floor_mps: float = VELOCITY_FLOOR_SIGMA_MPS) -> None:
         self.inputs = inputs
+        self.velocity_floor_var_m2ps2 = sigma_velocity_floor_mps ** 2
         self.fresh = freshness
         self.frame = frame
         self.track = track
@@ -77,7 +101,9 @@ class Estimates:
         cov[2, 2] = 1.0
         v = ekf.velocity_ne_mps
         vd = float(gp.vel_ned_mps[2]) if alt is not None else 0.0
-        cov_v = np.diag([*np.diag(ekf.P)[2:4], 0.25])
+        var_vn, var_ve = np.diag(ekf.P)[2:4]
+        floor = self.velocity_floor_var_m2ps2
+        cov_v = np.diag([max(var_vn, floor), max(var_ve, floor), 0.25])
         # the age of a measured fix: an Eq. 18 propagation between looks does not make it younger
         measured_t_s = self.track.last_measured_fix_t_s
         age = now_s - (measured_t_s if measured_t_s is not None else -math.inf)
@@ -90,7 +116,7 @@ class Estimates:
         # the altitude and vertical speed (GLOBAL_POSITION_INT) and the yaw (the EKF's heading follows
         # ATTITUDE.yaw). A velocity whose sigma is still the start's prior is no evidence: unknown.
         echoed = {ECHO_YAW} | ({ECHO_ALT, ECHO_VEL_DOWN} if alt is not None else set())
-        vel_known = math.sqrt(max(cov_v[0, 0], cov_v[1, 1])) <= MAX_SIGMA_VEL_MPS
+        vel_known = math.sqrt(max(var_vn, var_ve)) <= MAX_SIGMA_VEL_MPS  # the EKF's own, not the floor
         return PositionEstimate(t_unix_s=t_unix_s, t_boot_us=int(round(now_s * 1e6)), lat_deg=float(lat),
                                 lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(float(pne[0]), float(pne[1]), down),
                                 cov_pos_ned_m2=cov, vel_ned_mps=(float(v[0]), float(v[1]), vd) if vel_known else None,

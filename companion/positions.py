@@ -26,7 +26,7 @@ import math
 import numpy as np
 
 from companion.aerial_fixes import AerialFixRecord, AerialFusion
-from companion.estimates import MAX_SIGMA_VEL_MPS, Estimates
+from companion.estimates import MAX_SIGMA_VEL_MPS, VELOCITY_FLOOR_SIGMA_MPS, Estimates
 from companion.height import TargetHeight
 from companion.imu_chain import IMU_PREDICT_PERIOD_S, ImuChain
 from companion.looks import LOOK_CORRELATION_S, Fix, Looks, eq16_look_own_cov_ne_m2, shared_look_floor_cov_ne_m2
@@ -61,7 +61,8 @@ class PositionSolver:
 
     def __init__(self, inputs, noise: CrossFixNoise, freshness, target_height_m: float,
                  accel_noise_mps2_rthz: float = 0.1, height_max_disagreement_m: float = 5.0,
-                 height_max_disagreement_frac: float = 0.15, look_correlation_s: float = LOOK_CORRELATION_S) -> None:
+                 height_max_disagreement_frac: float = 0.15, look_correlation_s: float = LOOK_CORRELATION_S,
+                 sigma_velocity_floor_mps: float = VELOCITY_FLOOR_SIGMA_MPS) -> None:
         self.inputs = inputs
         self.target_height_m = target_height_m
         self.counts = dict.fromkeys(COUNTS, 0)
@@ -78,7 +79,8 @@ class PositionSolver:
         self.looks = Looks(inputs, noise, freshness, target_height_m, self.frame, self.relative, self.track,
                            self.height, self.counts, self._once, look_correlation_s)
         self.aerial = AerialFusion(inputs, freshness, self.frame, self.track, self._once)
-        self.estimates = Estimates(inputs, freshness, self.frame, self.track, self.relative, self.looks)
+        self.estimates = Estimates(inputs, freshness, self.frame, self.track, self.relative, self.looks,
+                                   sigma_velocity_floor_mps)
 
     def _once(self, key: str, text: str) -> None:
         self.counts[key] = self.counts.get(key, 0) + 1

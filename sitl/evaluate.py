@@ -49,6 +49,13 @@ AUTOPILOT_KEYS = ("autopilot_accepted", "autopilot_accept_s", "autopilot_median_
 ACCURACY_KEYS = ("error_over_accuracy_median", "beyond_2x_accuracy_share")
 """Honesty of the claimed accuracy: every GPS_INPUT with fix_type >= 3 against the truth at its own
 time_usec, error / horiz_accuracy (a consistent 2-D estimator: median ~0.83, ~2 % beyond 2x)."""
+SPEED_ACCURACY_KEYS = ("speed_error_over_accuracy_median", "speed_beyond_2x_accuracy_share")
+"""The same for the velocity: each such GPS_INPUT whose horizontal velocity is not ignored, the norm of
+(vn, ve) minus the truth's velocity (the truth track's central difference over +/- TRUTH_VEL_HALF_S
+around time_usec) over ``speed_accuracy``. ArduPilot's EKF3 weights the velocity by that claim (or
+EK3_VELNE_M_NSE, whichever is larger)."""
+TRUTH_VEL_HALF_S = 0.1
+IGNORE_VEL_HORIZ = 8
 FIRMWARE_TYPES = ("EKF_STATUS_REPORT", "GLOBAL_POSITION_INT")
 EKF_POS_HORIZ_ABS = 16
 EKF_CONST_POS_MODE = 128
@@ -69,6 +76,10 @@ class TruthTrack:
     def at(self, vehicle: str, t_s: float) -> np.ndarray:
         ne = self.ground_ne_m if vehicle == "ground" else self.uav_ne_m
         return np.array([np.interp(t_s, self.t_s, ne[:, 0]), np.interp(t_s, self.t_s, ne[:, 1])])
+
+    def velocity_at(self, vehicle: str, t_s: float, half_s: float = TRUTH_VEL_HALF_S) -> np.ndarray:
+        """The true horizontal velocity (NE, m/s): the central difference of :meth:`at` over +/- ``half_s``."""
+        return (self.at(vehicle, t_s + half_s) - self.at(vehicle, t_s - half_s)) / (2.0 * half_s)
 
 
 def read_truth(scenario_dir: Path) -> tuple[GeodeticOrigin, float, TruthTrack]:
@@ -176,23 +187,30 @@ def vehicle_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTr
 
 def accuracy_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTrack, epoch_us: float,
                      t0_s: float, t1_s: float) -> dict:
-    """:data:`ACCURACY_KEYS` of one vehicle (None without a 3-D GPS_INPUT in [t0, t1]), and
-    ``n_accuracy``: how many were compared. The truth is taken at each message's time_usec (its
-    time of validity), not at its arrival."""
-    ratios = []
+    """:data:`ACCURACY_KEYS` and :data:`SPEED_ACCURACY_KEYS` of one vehicle (None without a 3-D
+    GPS_INPUT in [t0, t1]), and ``n_accuracy`` / ``n_speed_accuracy``: how many were compared. The
+    truth is taken at each message's time_usec (its time of validity), not at its arrival."""
+    ratios, speed_ratios = [], []
     for t, kind, f in stream:
         if kind != "GPS_INPUT" or f["fix_type"] < 3 or not t0_s <= t <= t1_s:
             continue
+        t_valid = f["time_usec"] * 1e-6 - epoch_us * 1e-6
+        speed_acc = float(f.get("speed_accuracy", 0.0))
+        if not int(f.get("ignore_flags", 0)) & IGNORE_VEL_HORIZ and speed_acc > 0:
+            v_err = np.array([f["vn"], f["ve"]], float) - truth.velocity_at(vehicle, t_valid)
+            speed_ratios.append(float(np.hypot(*v_err)) / speed_acc)
         acc = float(f.get("horiz_accuracy", 0.0))
         if not acc > 0:
             continue
-        t_valid = f["time_usec"] * 1e-6 - epoch_us * 1e-6
         ned = ned_from_geodetic(f["lat"] * 1e-7, f["lon"] * 1e-7, origin.alt_m, origin)
         ratios.append(float(np.hypot(*(ned[:2] - truth.at(vehicle, t_valid)))) / acc)
-    r = np.asarray(ratios, float)
+    r, rs = np.asarray(ratios, float), np.asarray(speed_ratios, float)
     return {"error_over_accuracy_median": float(np.median(r)) if r.size else None,
             "beyond_2x_accuracy_share": float((r > 2.0).mean()) if r.size else None,
-            "n_accuracy": int(r.size)}
+            "n_accuracy": int(r.size),
+            "speed_error_over_accuracy_median": float(np.median(rs)) if rs.size else None,
+            "speed_beyond_2x_accuracy_share": float((rs > 2.0).mean()) if rs.size else None,
+            "n_speed_accuracy": int(rs.size)}
 
 
 def autopilot_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthTrack, t0_s: float,
@@ -288,7 +306,7 @@ def broken_thresholds(result: dict, thresholds: dict) -> list[str]:
 def json_record(result: dict) -> dict:
     """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys (+ the ``autopilot_*``
     keys of a run on the real firmware), ``conformance``."""
-    keys = METRIC_KEYS + ACCURACY_KEYS + AUTOPILOT_KEYS + ("autopilot_kept_share",)
+    keys = METRIC_KEYS + ACCURACY_KEYS + SPEED_ACCURACY_KEYS + AUTOPILOT_KEYS + ("autopilot_kept_share",)
     rec = {v: {k: result[v][k] for k in keys if k in result[v]} for v in VEHICLES if v in result}
     rec["conformance"] = dict(result["conformance"])
     return rec
@@ -331,6 +349,10 @@ def format_table(result: dict) -> str:
             lines.append(f"{v}: error / claimed horiz_accuracy median {m['error_over_accuracy_median']:.2f}, "
                          f"{m['beyond_2x_accuracy_share']:.1%} beyond 2x (of {m['n_accuracy']} 3-D fixes; a consistent "
                          "estimator: ~0.83 and ~2 %)")
+        if m.get("speed_error_over_accuracy_median") is not None:
+            lines.append(f"{v}: velocity error / claimed speed_accuracy median "
+                         f"{m['speed_error_over_accuracy_median']:.2f}, "
+                         f"{m['speed_beyond_2x_accuracy_share']:.1%} beyond 2x (of {m['n_speed_accuracy']})")
     lines += autopilot_lines(result)
     for v, ps in result.get("pauses", {}).items():
         if ps:

@@ -181,6 +181,11 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     # the issue's bound (median <= 1.0); measured 0.44-0.83 in 20 flights with the looks' floor
     assert uav["n_accuracy"] > 100 and uav["error_over_accuracy_median"] <= 1.0, uav
     assert uav["beyond_2x_accuracy_share"] < 0.1, uav  # the clock's artefact gave 44 %
+    # the velocity's claim (speed_accuracy), the issue's bounds: without the velocity floor
+    # (companion.estimates.VELOCITY_FLOOR_SIGMA_MPS) 0.86-1.02 median and 12-17 % beyond 2x in three
+    # flights; with it 0.44-0.49 and 0 %
+    assert uav["n_speed_accuracy"] > 100 and uav["speed_error_over_accuracy_median"] <= 1.0, uav
+    assert uav["speed_beyond_2x_accuracy_share"] <= 0.05, uav
     descent = descent_accuracy(out)
     assert descent["n"] > 20 and descent["error_over_claim_max"] < 1.2, descent
     looks = look_errors(out)
@@ -194,7 +199,9 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
                    "looks' floor, which changes what the companion claims, not where it puts the UAV): below 3 m "
                    "in each, by 0.1 m in the worst; then 1.30-3.21 m in seven more of this flight (2.90-3.21 m "
                    "in four) on a quiet machine at the full speedup 3. SITL's own physics on the wall clock; the "
-                   "companion's looks 0.16-0.6 m off in their relative part alone. Remove this mark when every run "
+                   "companion's looks 0.16-0.6 m off in their relative part alone. With the velocity's floor "
+                   "(noise.sigma_velocity_floor_mps, 2026-12-21): 1.80-2.22 m in three flights, 2.36-2.98 m in the "
+                   "three without it alternating with them. Remove this mark when every run "
                    "meets it")
 def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight and where the

@@ -131,3 +131,40 @@ def test_a_velocity_that_is_only_the_starts_prior_is_sent_as_unknown(stream):
         assert abs(f["vn"] - SPEED_N_MPS) <= 2.0 * f["speed_accuracy"] and f["speed_accuracy"] < 1.0
         assert abs(f["ve"]) <= 2.0 * f["speed_accuracy"]
     assert abs(known[-1][1]["vn"] - SPEED_N_MPS) < 0.3
+
+
+def test_the_uavs_velocity_is_never_claimed_better_than_its_floor():
+    """``noise.sigma_velocity_floor_mps`` (companion.estimates.VELOCITY_FLOOR_SIGMA_MPS): the same flight
+    with the floor and without (0): the same velocity, known at the same moments, and each axis' sigma
+    the larger of the EKF's and the floor, so speed_accuracy (the horizontal part: the vertical one is
+    the autopilot's own) = sqrt(max(P_nn, f^2) + max(P_ee, f^2))."""
+    from companion.estimates import VELOCITY_FLOOR_SIGMA_MPS
+    from shared.mavlink.autopilot_feed import gps_input_fields
+
+    def fly(floor_mps):
+        inputs = VehicleInputs(1, 2)
+        solver = PositionSolver(inputs, CrossFixNoise(), FreshnessConfig(), target_height_m=ROOF_M,
+                                sigma_velocity_floor_mps=floor_mps)
+        inputs.imu_listeners.append(solver.on_imu)
+        out = []
+        for k in range(1, 301):
+            t = round(k * 0.02, 6)
+            _fly(solver, inputs, t)
+            if k % 5 == 0 and (est := solver.uav_estimate(t, 1.8e9 + t, 2.0)) is not None:
+                out.append((gps_input_fields(est), float(solver.ekf.P[2, 2]), float(solver.ekf.P[3, 3])))
+        return out
+
+    assert 0.0 < VELOCITY_FLOOR_SIGMA_MPS <= 0.7
+    floor = 0.5  # above this short flight's EKF sigma once it settles (the default bites on longer flights)
+    with_floor, without = fly(floor), fly(0.0)
+    assert len(with_floor) == len(without) > 40
+    n_floored = 0
+    for (f, p_nn, p_ee), (g, q_nn, q_ee) in zip(with_floor, without, strict=True):
+        assert (f["vn"], f["ve"], f["ignore_flags"]) == (g["vn"], g["ve"], g["ignore_flags"])
+        assert (p_nn, p_ee) == (q_nn, q_ee)  # the floor is in what is sent, not in the filter
+        if f["ignore_flags"] & IGNORE_VEL_HORIZ:
+            continue
+        assert g["speed_accuracy"] == pytest.approx(math.sqrt(p_nn + p_ee), rel=1e-6)
+        assert f["speed_accuracy"] == pytest.approx(math.sqrt(max(p_nn, floor ** 2) + max(p_ee, floor ** 2)), rel=1e-6)
+        n_floored += f["speed_accuracy"] > g["speed_accuracy"] * 1.01
+    assert n_floored > 10  # this flight's EKF claims better than the floor once its velocity settles

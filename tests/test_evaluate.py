@@ -25,16 +25,20 @@ from sitl.telemetry import EPOCH_UNIX_US, TlogWriter  # noqa: E402
 ORIGIN = GeodeticOrigin(32.06, 118.79, 10.0)
 
 
+GROUND_VE_ERROR_MPS = 0.1
+"""The ground's GPS_INPUT velocity: the truth's (2 m/s North) plus this East."""
+
+
 def truth_ne(t):
     """Ground drives North at 2 m/s; the UAV East at 5 m/s, 50 m up."""
     return np.array([2.0 * t, 0.0]), np.array([0.0, 5.0 * t])
 
 
-def _est(t, ne, alt):
+def _est(t, ne, alt, vel_ned_mps=(2.0, 0.0, 0.0)):
     lat, lon, _ = geodetic_from_ned(np.r_[ne, 0.0], ORIGIN)
     return PositionEstimate(t_unix_s=EPOCH_UNIX_US / 1e6 + t, t_boot_us=int((60 + t) * 1e6), lat_deg=float(lat),
                             lon_deg=float(lon), alt_amsl_m=alt, pos_ned_m=(ne[0], ne[1], 0.0),
-                            cov_pos_ned_m2=np.eye(3) * 0.25, vel_ned_mps=(2.0, 0.0, 0.0),
+                            cov_pos_ned_m2=np.eye(3) * 0.25, vel_ned_mps=vel_ned_mps,
                             cov_vel_ned_m2ps2=np.eye(3) * 0.01, yaw_rad=0.0, sigma_yaw_rad=0.05)
 
 
@@ -53,7 +57,7 @@ def make_run(tmp_path, uav_gap=(10.0, 13.0), ground_offset_m=0.5, thresholds=Non
     with TlogWriter(tmp_path / "ground_autopilot.tlog") as w:
         for t in np.arange(1.0, 20.0, 0.2):
             g, _ = truth_ne(t)
-            f = gps_input_fields(_est(t, g + [ground_offset_m, 0.0], 10.0))
+            f = gps_input_fields(_est(t, g + [ground_offset_m, 0.0], 10.0, (2.0, GROUND_VE_ERROR_MPS, 0.0)))
             w.write(t, mavlink.MAVLink_gps_input_message(**f).pack(mav))
     mav_u = mavlink.MAVLink(None, srcSystem=1, srcComponent=191)
     with TlogWriter(tmp_path / "uav_autopilot.tlog") as w:
@@ -87,7 +91,14 @@ def test_errors_fix_share_and_conformance_from_recorded_streams(tmp_path):
     rec = json_record(res)
     assert set(rec) == {"ground", "uav", "conformance"}
     assert set(rec["ground"]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share",
-                                  "error_over_accuracy_median", "beyond_2x_accuracy_share"}
+                                  "error_over_accuracy_median", "beyond_2x_accuracy_share",
+                                  "speed_error_over_accuracy_median", "speed_beyond_2x_accuracy_share"}
+    # hand-worked: the velocity 0.1 m/s off (East) against speed_accuracy sqrt(3 x 0.01) = 0.173 m/s
+    assert rec["ground"]["speed_error_over_accuracy_median"] == pytest.approx(GROUND_VE_ERROR_MPS / np.sqrt(0.03),
+                                                                              rel=1e-3)
+    # 1.0-19.0 s every 0.2 s
+    assert rec["ground"]["speed_beyond_2x_accuracy_share"] == 0.0 and res["ground"]["n_speed_accuracy"] == 91
+    assert rec["uav"]["speed_error_over_accuracy_median"] is None
     # hand-worked: 0.5 m off against a claimed DRMS of sqrt(0.25 + 0.25) = 0.707 m; the UAV sends
     # vision estimates only (no claimed accuracy to check)
     assert rec["ground"]["error_over_accuracy_median"] == pytest.approx(0.5 / np.sqrt(0.5), abs=0.02)
