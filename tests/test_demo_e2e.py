@@ -79,8 +79,10 @@ def test_evaluate_cli_json_contract(demo_dir, capsys):
     assert rc == 0
     assert set(rec) == {"ground", "uav", "conformance"}
     for v in VEHICLES:
+        # the issue's keys, and the velocity's honesty (added with issue #21's speed claim)
         assert set(rec[v]) == {"median_error_m", "p95_error_m", "max_error_m", "fix_share",
-                               "error_over_accuracy_median", "beyond_2x_accuracy_share"}
+                               "error_over_accuracy_median", "beyond_2x_accuracy_share",
+                               "speed_error_over_accuracy_median", "speed_beyond_2x_accuracy_share"}
     assert rec["conformance"] == {"ground": True, "uav": True}
 
 
