@@ -158,6 +158,8 @@ def write_report(run_dir: str | Path, result: dict) -> list[Path]:
         f"<td>{_fmt(result[v]['max_error_m'])}</td><td>{result[v]['fix_share']:.1%}</td>"
         f"<td>{_fmt(result[v].get('error_over_accuracy_median'))}</td>"
         f"<td>{_pct(result[v].get('beyond_2x_accuracy_share'))}</td>"
+        f"<td>{_fmt(result[v].get('speed_error_over_accuracy_median'))}</td>"
+        f"<td>{_pct(result[v].get('speed_beyond_2x_accuracy_share'))}</td>"
         f"<td>{'ok' if result['conformance'][v] else 'FAIL'}</td></tr>"
         for v in VEHICLES if v in result)
     viol = "".join(f"<li>{html.escape(v)}: {html.escape(x)}</li>" for v in VEHICLES
@@ -183,7 +185,8 @@ autopilot received (GPS_INPUT at fix_type 3, or vision estimates), at arrival, a
 <h2>Scenario</h2><table>{scen}</table>
 <h2>Accuracy</h2>
 <table><tr><th>vehicle</th><th>median m</th><th>p95 m</th><th>max m</th><th>time with a fix</th>
-<th>error / claimed accuracy, median</th><th>beyond 2x the claim</th><th>stream conformance</th></tr>
+<th>error / claimed accuracy, median</th><th>beyond 2x the claim</th>
+<th>velocity error / claimed speed accuracy, median</th><th>velocity beyond 2x</th><th>stream conformance</th></tr>
 {rows}</table>
 <p class="note">A consistent estimator has an error / claimed accuracy median of about 0.83 and about 2 % of its
 fixes beyond 2x its claim; larger means the accuracy sent to the autopilot is too optimistic.</p>
