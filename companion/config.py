@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from typing import ClassVar
 
 from companion.estimates import MAX_SIGMA_VEL_MPS, VELOCITY_FLOOR_SIGMA_MPS
+from companion.looks import LOOK_CORRELATION_S
 from shared.estimation.tracking import PiGains
 from shared.geometry.validation import require_positive
 from shared.mavlink.gimbal_commands import GimbalLimits
@@ -298,7 +299,7 @@ class NoiseConfig:
     feed) read as g x tilt of acceleration for tens of seconds, an error its covariance does not hold
     and that the autopilot's EKF shares (see :data:`companion.estimates.VELOCITY_FLOOR_SIGMA_MPS`).
     0 = the EKF's own covariance."""
-    look_correlation_s: float = 5.0
+    look_correlation_s: float = LOOK_CORRELATION_S
     """Averaging time of the Eq. 16 looks' own errors (s; gimbal angles, height, detection): within it
     the looks share one error, so while they position the UAV the accuracy it claims (GPS_INPUT
     horiz_accuracy) is never better than the mean own covariance of the looks of this time (then the
