@@ -200,8 +200,9 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
                    "in each, by 0.1 m in the worst; then 1.30-3.21 m in seven more of this flight (2.90-3.21 m "
                    "in four) on a quiet machine at the full speedup 3. SITL's own physics on the wall clock; the "
                    "companion's looks 0.16-0.6 m off in their relative part alone. With the velocity's floor "
-                   "(noise.sigma_velocity_floor_mps, 2026-12-21): 1.80-2.22 m in three flights, 2.36-2.98 m in the "
-                   "three without it alternating with them. Remove this mark when every run "
+                   "(noise.sigma_velocity_floor_mps, 2026-12-21): 1.54-2.22 m in six flights (the waypoint missed by "
+                   "1.47-2.31 m: the harness sends RTL once the firmware's own position is within 2 m), 2.36-2.98 m "
+                   "in the three without it alternating with three of them. Remove this mark when every run "
                    "meets it")
 def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight and where the
@@ -216,8 +217,8 @@ def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
                    "companion has no look at the roof marker (under 3 deg below the horizon at 8 m), our fix turns "
                    "2-D and the autopilot's EKF coasts on its own IMU; its worst error there measured 1.4-4.6 m in "
                    "four kept runs of the last session (3.87 m in CI's), and over 5 m in some of 27 runs under load "
-                   "(5.28 m with the looks' floor; 9.31 and 8.33 m without it). Remove this mark when every run "
-                   "meets it")
+                   "(5.28 m with the looks' floor; 9.31 and 8.33 m without it); with the velocity's floor 2.4-4.5 m "
+                   "in six flights. Remove this mark when every run meets it")
 def test_arducopter_touchdown_within_5_m(copter_run):
     """The last 2 m of the descent, where our feed ends by design: the autopilot's own position within 5 m
     of the truth, no EKF failsafe, and RTL itself disarming (measured once in make test: "EKF variance",
