@@ -180,7 +180,9 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     uav = result["uav"]
     # the issue's bound (median <= 1.0); measured 0.44-0.83 in 20 flights with the looks' floor
     assert uav["n_accuracy"] > 100 and uav["error_over_accuracy_median"] <= 1.0, uav
-    assert uav["beyond_2x_accuracy_share"] < 0.1, uav  # the clock's artefact gave 44 %
+    # the issue's bound (<= 5 %); the clock's artefact gave 44 %. Before the velocity's floor 0-5.9 % (braking
+    # at the waypoint: error / claim up to 2.05-2.29); with it 0-0.85 % in six flights, at most 1.61-1.76
+    assert uav["beyond_2x_accuracy_share"] <= 0.05, uav
     # the velocity's claim (speed_accuracy), the issue's bounds: without the velocity floor
     # (companion.estimates.VELOCITY_FLOOR_SIGMA_MPS) 0.86-1.02 median and 12-17 % beyond 2x in three
     # flights; with it 0.44-0.49 and 0 %
