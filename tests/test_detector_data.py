@@ -4,7 +4,7 @@ background images, augmentation keeping boxes on their objects, CenterNet target
 import cv2
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from shared.detector.data import (
@@ -130,6 +130,7 @@ def test_empty_split_is_error(tmp_path):
 
 @settings(max_examples=25, deadline=None)
 @given(seed=st.integers(0, 10_000))
+@example(seed=5061)  # found by hypothesis in make test: the edge sliver above
 def test_affine_boxes_follow_objects(seed):
     """A white box on black, warped: the transformed label box still covers the white pixels."""
     rng = np.random.default_rng(seed)
@@ -143,6 +144,11 @@ def test_affine_boxes_follow_objects(seed):
     ys, xs = np.nonzero(out[..., 0] > 128)
     if len(xs) < 4:  # pushed out of the frame: no box either, or only a sliver
         assert len(boxes) == 0 or (boxes[0, 2] - boxes[0, 0]) * (boxes[0, 3] - boxes[0, 1]) < 30
+        return
+    if min(xs.max() - xs.min(), ys.max() - ys.min()) + 1 <= 2:
+        # a sliver at the edge, at most 2 pixels across (seed 5061: 2 columns x 42 rows): random_affine drops a
+        # box clipped to under 2 px (its rule), which may still light 2 pixel columns; kept, it is that sliver
+        assert len(boxes) == 0 or min(boxes[0, 2] - boxes[0, 0], boxes[0, 3] - boxes[0, 1]) < 3
         return
     assert len(boxes) == 1 and classes[0] == 1
     bx1, by1, bx2, by2 = boxes[0]
