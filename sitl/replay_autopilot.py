@@ -45,6 +45,25 @@ log = logging.getLogger(__name__)
 
 GIMBAL_STATUS_HZ = 20.0
 GIMBAL_MANAGER_STATUS_HZ = 5.0
+ANSWERED = frozenset({"COMMAND_LONG", "COMMAND_INT", "PARAM_REQUEST_READ", "TIMESYNC"})
+"""What :meth:`LogAutopilot.poll` decodes to answer (the gimbal setpoints too when it simulates the gimbal)."""
+SETPOINTS = frozenset({"GIMBAL_MANAGER_SET_ATTITUDE", "GIMBAL_MANAGER_SET_PITCHYAW"})
+_MCRF4XX = getattr(mavlink, "mcrf4xx", None) if not getattr(mavlink, "MAVLINK_IGNORE_CRC", 0) else None
+
+
+def frame_kind(data: bytes) -> str | None:
+    """The message name of ``data`` when it is exactly one unsigned MAVLink 2 frame of a known id
+    with a good CRC (CRC_EXTRA included): the name pymavlink's robust parser would give the
+    message it decodes from it; None for anything else (pymavlink's parser then reads it)."""
+    n = len(data)
+    if _MCRF4XX is None or n < 12 or data[0] != 0xFD or data[2] or data[1] != n - 12:
+        return None
+    cls = mavlink.mavlink_map.get(data[7] | (data[8] << 8) | (data[9] << 16))
+    if cls is None:
+        return None
+    if _MCRF4XX(bytes(data[1:n - 2]) + bytes((cls.crc_extra,)), 0xFFFF) != data[n - 2] | (data[n - 1] << 8):
+        return None
+    return cls.msgname
 
 
 class TlogRecord(telemetry.TlogWriter):
@@ -228,6 +247,13 @@ class LogAutopilot:
                     self.pending.clear()
             if self.record is not None:
                 self.record.write(self.t_s, data)
+            parser = self.parser
+            kind = frame_kind(data) if parser.buf_index >= len(parser.buf) else None
+            if kind is not None and kind not in ANSWERED and not (self.sim_gimbal and kind in SETPOINTS):
+                self.received[kind] += 1  # counted as pymavlink would name it; nothing to answer: not decoded
+                if kind in SETPOINTS:
+                    self._unsteered()
+                continue
             try:
                 msgs = self.parser.parse_buffer(data) or []
             except mavlink.MAVError as exc:
@@ -254,13 +280,16 @@ class LogAutopilot:
             if self.sim_gimbal:
                 self.manager.message(m, self.t_s)
             else:
-                self._once("setpoints", "gimbal setpoints from the process are received but the log's own gimbal "
-                                        "attitude is played unchanged (a recording cannot be steered)")
+                self._unsteered()
         elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.log.autopilot_sysid):
             self._param(m, addr)
         elif mtype == "TIMESYNC" and m.tc1 == 0:
             self._send_new(mavlink.MAVLink_timesync_message(int(round(self.t_boot_s * 1e9)), m.ts1,
                                                             m.get_srcSystem(), m.get_srcComponent()), to=addr)
+
+    def _unsteered(self) -> None:
+        self._once("setpoints", "gimbal setpoints from the process are received but the log's own gimbal "
+                                "attitude is played unchanged (a recording cannot be steered)")
 
     def _param(self, m, addr) -> None:
         """PARAM_REQUEST_READ by name: the log's recorded PARAM_VALUE of that parameter (the
