@@ -6,6 +6,7 @@ place is the ``np.block`` form it replaced."""
 from __future__ import annotations
 
 import math
+import re
 
 import numpy as np
 import pytest
@@ -67,3 +68,65 @@ def test_a_kept_gimbal_rotation_is_the_product_and_a_copy(model):
     assert hit.tobytes() == direct.tobytes()
     hit[:] = 0.0  # writing into what a hit gave does not change the kept rotation
     assert gimbal_rotation(model, g, att).tobytes() == direct.tobytes()
+
+
+def _quats(rng: np.random.Generator) -> list:
+    """Random quaternions of every scale, and the edge cases: gimbal lock (pitch +/-90 deg and a
+    hair off it), negative w, signed and exact zeros, axis-aligned, a norm near the 1e-9 floor and
+    one whose squared norm overflows."""
+    qs = [rng.standard_normal(4) * 10.0 ** rng.uniform(-8, 8) for _ in range(20000)]
+    qs += [rng.uniform(-1.0, 1.0, 4) for _ in range(5000)]
+    h = math.sqrt(0.5)
+    for sign in (1.0, -1.0):
+        for eps in (0.0, 1e-13, 1e-9, 3e-7, 5e-7, 1e-6, 2e-6, 1e-4):
+            for yaw in (0.0, 0.3, -2.0, math.pi):
+                # pitch +/-90 deg (+eps) with a yaw: R[2,1], R[2,2] ~ 0 (the lock branch)
+                a = math.pi / 4 + eps
+                qs.append(np.array([math.cos(a) * math.cos(yaw / 2), -math.sin(a) * math.sin(yaw / 2),
+                                    sign * math.sin(a) * math.cos(yaw / 2), math.cos(a) * math.sin(yaw / 2)]))
+                qs.append(np.array([h, sign * eps, sign * h, -eps]))
+    qs += [np.array(v) for v in ([1.0, 0.0, 0.0, 0.0], [-1.0, 0.0, 0.0, 0.0], [-0.0, 1.0, -0.0, 0.0],
+                                 [0.0, -0.0, 0.0, 1.0], [-0.0, -0.0, -0.0, 1.0], [0.0, 0.0, -1.0, 0.0],
+                                 [-0.5, 0.5, -0.5, 0.5], [1e-9, 0.0, 0.0, 0.0], [2e-9, -1e-9, 0.0, 0.0],
+                                 [1e200, 1e200, -1e200, 1e200], [1e160, -1e160, 0.0, 0.0])]
+    return qs
+
+
+def test_euler_from_quat_is_the_matrix_path_to_the_bit():
+    """``euler_from_quat`` on floats is ``euler_from_R(R_from_quat(q))``, bit for bit (signed zeros
+    included), on random and edge-case quaternions, given as arrays, lists and float32."""
+    import struct
+
+    from shared.geometry.rotations import R_from_quat, euler_from_quat, euler_from_R
+
+    rng = np.random.default_rng(2025)
+    locked = 0
+    for q in _quats(rng):
+        with np.errstate(over="ignore"):  # 1e200 as float32 is inf: refused by both
+            args = (q, q.tolist(), q.astype(np.float32))
+        for arg in args:
+            try:
+                old = euler_from_R(R_from_quat(arg))
+            except ValueError as exc:  # a float32 norm under the floor: both refuse it, alike
+                with pytest.raises(ValueError, match=re.escape(str(exc))):
+                    euler_from_quat(arg)
+                continue
+            new = euler_from_quat(arg)
+            assert all(type(v) is float for v in new)
+            assert struct.pack("<3d", *new) == struct.pack("<3d", *old), (q.tolist(), old, new)
+            locked += old[0] == 0.0 and abs(old[1]) > 1.5
+    assert locked > 20  # the gimbal-lock branch was taken
+
+
+@pytest.mark.parametrize("bad", [[math.nan, 0.0, 0.0, 1.0], [1.0, math.inf, 0.0, 0.0], [0.0, 0.0, 0.0, 0.0],
+                                 [1e-10, 0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [[1.0, 0.0, 0.0, 0.0]] * 2, "abcd"])
+def test_euler_from_quat_refuses_what_the_matrix_path_refuses(bad):
+    from shared.geometry.rotations import R_from_quat, euler_from_quat, euler_from_R
+
+    with pytest.raises(ValueError) as old:
+        euler_from_R(R_from_quat(bad))
+    with pytest.raises(ValueError) as new:
+        euler_from_quat(bad)
+    assert str(new.value) == str(old.value)
+    if not isinstance(bad, str) and np.asarray(bad).shape == (4,):
+        assert "q_wxyz" in str(new.value)

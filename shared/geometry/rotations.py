@@ -99,7 +99,11 @@ def euler_from_R(R_ned_from_body) -> tuple[float, float, float]:
 
 def quat_normalize(q_wxyz) -> np.ndarray:
     """Unit quaternion (w >= 0) from ``q_wxyz``; a zero-norm quaternion raises ``ValueError``."""
-    q = as_vector("q_wxyz", q_wxyz, 4)
+    return _unit(as_vector("q_wxyz", q_wxyz, 4))
+
+
+def _unit(q: np.ndarray) -> np.ndarray:
+    """:func:`quat_normalize` of an already checked (finite, last dimension 4) array."""
     norm = math.sqrt(q.dot(q))  # np.linalg.norm's own arithmetic for a vector, without its overhead
     if norm < 1e-9:
         raise ValueError(f"q_wxyz has norm {norm:.3g}: not a rotation")
@@ -155,8 +159,24 @@ def quat_from_euler(roll_rad: float, pitch_rad: float, yaw_rad: float) -> np.nda
 
 
 def euler_from_quat(q_wxyz) -> tuple[float, float, float]:
-    """(roll_rad, pitch_rad, yaw_rad), ZYX, of a (w, x, y, z) quaternion."""
-    return euler_from_R(R_from_quat(q_wxyz))
+    """(roll_rad, pitch_rad, yaw_rad), ZYX, of a (w, x, y, z) quaternion.
+
+    ``euler_from_R(R_from_quat(q_wxyz))`` with the five matrix elements it reads computed on
+    Python floats (the same IEEE operations in the same order, so the same bits; the matrix of a
+    normalised finite quaternion is finite, so ``euler_from_R``'s check cannot fail), without the
+    matrix (issue #25: one per GIMBAL_DEVICE_ATTITUDE_STATUS). Squares inside ``euler_from_R`` are
+    numpy scalar powers (libm ``pow``, not always ``x * x``) and stay so."""
+    q = as_vector("q_wxyz", q_wxyz, 4)
+    if q.shape != (4,):
+        return euler_from_R(R_from_quat(q))  # what it did (and raised) for any other shape
+    w, x, y, z = _unit(q).tolist()
+    r20 = 2 * (x * z - w * y)
+    s_pitch = min(max(-r20, -1.0), 1.0)
+    pitch = math.asin(s_pitch)
+    r21, r22 = 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)
+    if math.sqrt(np.float64(r21) ** 2 + np.float64(r22) ** 2) < GIMBAL_LOCK_COS_EPS:
+        return 0.0, pitch, math.atan2(-(2 * (x * y - w * z)), 1 - 2 * (x * x + z * z))
+    return math.atan2(r21, r22), pitch, math.atan2(2 * (x * y + w * z), 1 - 2 * (y * y + z * z))
 
 
 def quat_multiply(q1_wxyz, q2_wxyz) -> np.ndarray:
