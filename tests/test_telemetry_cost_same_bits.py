@@ -130,3 +130,31 @@ def test_euler_from_quat_refuses_what_the_matrix_path_refuses(bad):
     assert str(new.value) == str(old.value)
     if not isinstance(bad, str) and np.asarray(bad).shape == (4,):
         assert "q_wxyz" in str(new.value)
+
+
+def test_require_finite_refuses_exactly_what_numpy_refuses():
+    """The small-array test of ``require_finite`` (each element on Python floats) refuses exactly
+    the arrays ``np.isfinite(arr).all()`` refuses, with the same message, at every size, shape
+    and position of a NaN / +inf / -inf; bigger arrays are numpy's own test."""
+    from shared.geometry.validation import require_finite
+
+    rng = np.random.default_rng(11)
+    shapes = [(), (0,), (1,), (2,), (3,), (4,), (3, 3), (2, 8), (16,), (4, 4), (17,), (5, 5), (2, 2, 2)]
+    for shape in shapes:
+        for trial in range(60):
+            arr = rng.standard_normal(shape) * 10.0 ** rng.uniform(-300, 300)
+            if arr.size and trial % 3:
+                flat = arr.reshape(-1)
+                for _ in range(int(rng.integers(1, 3))):
+                    flat[rng.integers(arr.size)] = rng.choice([math.nan, math.inf, -math.inf])
+            with np.errstate(over="ignore"):  # 1e300 as float32 is inf: refused by both
+                values = (arr, arr.tolist(), arr.astype(np.float32), arr.T)
+            for value in values:
+                bad = not np.isfinite(np.asarray(value, dtype=float)).all()
+                if bad:
+                    with pytest.raises(ValueError, match=re.escape(f"v must be finite, got {value!r}")):
+                        require_finite(v=value)
+                else:
+                    require_finite(v=value)
+    with pytest.raises(ValueError, match="w must be numeric"):
+        require_finite(w=["a", 1.0])
