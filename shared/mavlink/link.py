@@ -26,6 +26,8 @@
   packet-loss counters) is not done for the messages read either: nothing reads it, ``poll`` is
   the only way in. On a signed link it is
   (it adopts the partner's signing link id).
+- Sending (:meth:`MavLink.send`) on an unsigned link: the generated ``pack`` builds the payload,
+  :func:`fast_packer` the frame around it (pymavlink's bytes, without its per-frame objects).
 """
 
 from __future__ import annotations
@@ -39,6 +41,7 @@ import time
 from collections import Counter
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from functools import partial
 
 os.environ.setdefault("MAVLINK20", "1")  # before pymavlink picks its wire protocol: gimbal v2 ids > 255
 
@@ -200,6 +203,41 @@ def fast_decoder(cls, dialect_module) -> Callable | None:
     return decode
 
 
+def fast_packer(dialect_module) -> Callable | None:
+    """pymavlink's ``MAVLink_message._pack`` (header, MAVLink 2 trailing-zero trim, CRC with
+    CRC_EXTRA) for an unsigned MAVLink 2 frame, without its header object's packing, its two CRC
+    objects and its bytearray copies: ``pack(msg, mav, crc_extra, payload, force_mavlink1=False)``
+    returns the same bytes and leaves the same ``_payload``, ``_header``, ``_msgbuf`` and ``_crc``
+    on ``msg``; a signed or MAVLink 1 frame is pymavlink's own. None when the dialect is not
+    MAVLink 2 or has no C CRC (fastcrc). The payload itself stays the generated ``pack``'s."""
+    mcrf = getattr(dialect_module, "mcrf4xx", None)
+    if mcrf is None or float(getattr(dialect_module, "WIRE_PROTOCOL_VERSION", "1.0")) != 2.0:
+        return None
+    header_v2, crc_le = struct.Struct("<BBBBBBBHB"), struct.Struct("<H")
+    header = dialect_module.MAVLink_header
+    pymavlink_pack = dialect_module.MAVLink_message._pack
+
+    def pack(msg, mav, crc_extra: int, payload: bytes, force_mavlink1: bool = False) -> bytes:
+        if force_mavlink1 or mav.signing.sign_outgoing:
+            return pymavlink_pack(msg, mav, crc_extra, payload, force_mavlink1)
+        plen = len(payload)
+        while plen > 1 and payload[plen - 1] == 0:
+            plen -= 1
+        body = payload[:plen]
+        msgid, seq, src, comp = msg._header.msgId, mav.seq, mav.srcSystem, mav.srcComponent
+        head = header_v2.pack(MAGIC_V2, plen, 0, 0, seq, src, comp, msgid & 0xFFFF, msgid >> 16)
+        crc = mcrf(head[1:] + body + bytes((crc_extra,)), 0xFFFF)
+        buf = head + body + crc_le.pack(crc)
+        msg._payload = body
+        msg._header = header(msgid, incompat_flags=0, compat_flags=0, mlen=plen, seq=seq, srcSystem=src,
+                             srcComponent=comp)
+        msg._msgbuf = bytearray(buf)
+        msg._crc = crc
+        return buf
+
+    return pack
+
+
 class MavLink:
     """A MAVLink 2 connection with our identity. ``poll`` never blocks longer than asked."""
 
@@ -241,6 +279,7 @@ class MavLink:
         self._boot_offsets: dict[int, tuple[int, int]] = {}
         self._fast: dict[int, Callable] = {}
         self._recv = self.conn.recv_msg
+        self._fast_pack = fast_packer(self._dialect)
 
     # --- decode only what is read -----------------------------------------------------------------
     def read_only(self, names: Iterable[str] | None, skipped_boot_times: bool = True) -> None:
@@ -393,7 +432,15 @@ class MavLink:
     def send(self, msg_name: str, **fields) -> None:
         """Encode and send one message by its MAVLink name (``"GPS_INPUT"``), fields as in the XML."""
         msg = getattr(self.mav, f"{msg_name.lower()}_encode")(**fields)
-        self.conn.mav.send(msg)
+        fast = self._fast_pack
+        if fast is None or self.signing:
+            self.conn.mav.send(msg)
+        else:  # the generated pack() builds the payload and calls self._pack: the fast one, this once
+            msg._pack = partial(fast, msg)
+            try:
+                self.conn.mav.send(msg)
+            finally:
+                del msg._pack  # no msg -> partial -> msg cycle left for the garbage collector
         self.sent[msg_name.upper()] += 1
 
     def send_heartbeat(self) -> None:
