@@ -283,9 +283,11 @@ class LogAutopilot:
                 self._unsteered()
         elif mtype == "PARAM_REQUEST_READ" and getattr(m, "target_system", 0) in (0, self.log.autopilot_sysid):
             self._param(m, addr)
-        elif mtype == "TIMESYNC" and m.tc1 == 0:
-            self._send_new(mavlink.MAVLink_timesync_message(int(round(self.t_boot_s * 1e9)), m.ts1,
-                                                            m.get_srcSystem(), m.get_srcComponent()), to=addr)
+        elif mtype == "TIMESYNC" and m.tc1 == 0:  # a request: ArduPilot answers tc1 = its time (ns), ts1 echoed
+            fields = [int(round(self.t_boot_s * 1e9)), m.ts1]
+            if "target_system" in mavlink.MAVLink_timesync_message.fieldnames:  # MAVLink's later extension
+                fields += [m.get_srcSystem(), m.get_srcComponent()]
+            self._send_new(mavlink.MAVLink_timesync_message(*fields), to=addr)
 
     def _unsteered(self) -> None:
         self._once("setpoints", "gimbal setpoints from the process are received but the log's own gimbal "

@@ -139,3 +139,20 @@ def test_the_counts_and_answers_are_those_of_decoding_everything(monkeypatch):
         assert received["BAD_DATA"] > 0 and received["GIMBAL_MANAGER_SET_ATTITUDE"] >= 4
         assert answered[(511, mavlink.MAV_RESULT_ACCEPTED)] >= 3 and len(replies) >= 10
         assert len(steered) >= 8 if sim_gimbal else steered == []
+
+
+def test_a_timesync_request_is_answered_as_ardupilot_does():
+    """TIMESYNC with tc1 = 0 is a request: the answer carries the autopilot's boot time in ns as tc1 and
+    the request's ts1 (pymavlink 2.4's TIMESYNC has only these two fields: the reply used to pass four
+    and raised TypeError, unseen because no recorded process sends one)."""
+    enc = mavlink.MAVLink(None, 245, 191)
+    request = bytes(mavlink.MAVLink_timesync_message(0, 123456789).pack(enc))
+    ap = LogAutopilot(load_log(SIM_LOG))
+    try:
+        replies = _replies(ap, [request])
+        boot_ns = int(round(ap.t_boot_s * 1e9))
+    finally:
+        ap.close()
+    parser = mavlink.MAVLink(None)
+    answers = [m for r in replies for m in (parser.parse_buffer(r) or []) if m.get_type() == "TIMESYNC"]
+    assert len(answers) == 1 and answers[0].ts1 == 123456789 and answers[0].tc1 == boot_ns > 0
