@@ -217,7 +217,10 @@ class LogAutopilot:
         """Read what the process sent: record it, answer it. ``expect_total``: the number of
         packets the process says it has sent in all (its link counters): wait (up to 1 s) until
         that many arrived, so a deferred loopback delivery cannot move one to a later tick.
-        Returns the number of packets read."""
+        Returns the number of packets read. When that many are already here the socket is not read
+        (the usual tick: the process sent nothing new; its counters count every datagram it sends)."""
+        if expect_total is not None and self.received_packets >= expect_total:
+            return 0
         n = 0
         deadline = None
         while True:
