@@ -362,6 +362,7 @@ class RecordingMavLink(MavLink):
         msg = getattr(self.mav, f"{msg_name.lower()}_encode")(**fields)
         self.conn.mav.send(msg)
         self.sent[msg_name.upper()] += 1
+        self.sent_total += 1
         self.tlog.write(self.time_fn(), msg)
 
 

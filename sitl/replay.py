@@ -120,7 +120,7 @@ class CompanionTarget(ReplayTarget):
         self.app.step()
 
     def packets_sent(self) -> int | None:
-        return sum(self.app.autopilot_link.sent.values())
+        return self.app.autopilot_link.sent_total
 
     def summary(self) -> list[str]:
         app = self.app

@@ -271,6 +271,8 @@ def test_camera_stall_coasts_then_searches_then_recovers(sim):
         run.run_until(14.0)
         assert run.ap.gimbal.commands > 250 and run.app.autopilot_link.sent["GIMBAL_MANAGER_SET_PITCHYAW"] > 250
         assert run.app.autopilot_link.sent["GIMBAL_MANAGER_SET_ATTITUDE"] == 0
+        link = run.app.autopilot_link
+        assert link.sent_total == sum(link.sent.values())  # the replay's barrier reads the running total
         ev = run.app.tracker.events
         assert any("tracking -> cued" in e for e in ev)
         assert ev[-1].endswith("target detected") and run.app.tracker.state == "tracking"

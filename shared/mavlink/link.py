@@ -263,6 +263,8 @@ class MavLink:
         self.mav = self.conn.mav
         self.received: Counter = Counter()
         self.sent: Counter = Counter()
+        self.sent_total = 0
+        """Every message :meth:`send` sent (the sum of ``sent``, kept as it goes)."""
         self.rejected: Counter = Counter()
         """Messages dropped by policy: ``unsigned``, ``bad_signature``, ``replayed``, ``foreign_sysid``."""
         self.peers: dict[tuple[int, int], Peer] = {}
@@ -442,6 +444,7 @@ class MavLink:
             finally:
                 del msg._pack  # no msg -> partial -> msg cycle left for the garbage collector
         self.sent[msg_name.upper()] += 1
+        self.sent_total += 1
 
     def send_heartbeat(self) -> None:
         """HEARTBEAT as an onboard controller (MAV_TYPE_ONBOARD_CONTROLLER, no autopilot)."""
