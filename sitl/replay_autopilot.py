@@ -98,6 +98,7 @@ class LogAutopilot:
         self._marker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._marker.bind(("127.0.0.1", 0))
         self._marker.settimeout(1.0)
+        self._marker_addr = self._marker.getsockname()
         self._unfenced = False
         self.received_packets = 0
         self.late = 0
@@ -166,7 +167,7 @@ class LogAutopilot:
         if not self._unfenced:
             return
         self._unfenced = False
-        self.sock.sendto(b"fence", self._marker.getsockname())
+        self.sock.sendto(b"fence", self._marker_addr)
         try:
             self._marker.recv(64)
         except TimeoutError:
