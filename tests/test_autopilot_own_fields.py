@@ -168,3 +168,25 @@ def test_the_uavs_velocity_is_never_claimed_better_than_its_floor():
         assert f["speed_accuracy"] == pytest.approx(math.sqrt(max(p_nn, floor ** 2) + max(p_ee, floor ** 2)), rel=1e-6)
         n_floored += f["speed_accuracy"] > g["speed_accuracy"] * 1.01
     assert n_floored > 10  # this flight's EKF claims better than the floor once its velocity settles
+
+
+def test_the_velocity_floor_is_the_configs_and_checked():
+    """``noise.sigma_velocity_floor_mps`` reaches what the companion sends; outside 0..0.7 m/s (above it the
+    velocity would be reported unknown) the config is refused, naming the key."""
+    from companion.app import CompanionApp
+    from companion.config import CompanionConfig
+    from shared.mavlink.link import SimClock
+    from shared.process.config import load_config
+    from sitl.closed_loop import free_udp_port
+
+    base = [f'autopilot.connection="udpout:127.0.0.1:{free_udp_port()}"', 'partner.connection=""',
+            'camera.source="none"']
+    app = CompanionApp(load_config(CompanionConfig, None, base + ["noise.sigma_velocity_floor_mps=0.45"]), SimClock(),
+                       None)
+    try:
+        assert app.solver.estimates.velocity_floor_var_m2ps2 == pytest.approx(0.45 ** 2)
+    finally:
+        app.close()
+    for bad in ("0.8", "-0.1", "nan"):
+        with pytest.raises(ValueError, match="sigma_velocity_floor_mps"):
+            load_config(CompanionConfig, None, base + [f"noise.sigma_velocity_floor_mps={bad}"])

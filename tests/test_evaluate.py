@@ -190,3 +190,31 @@ def test_report_renders_in_a_real_browser(tmp_path):
             f.rename(f.with_suffix(".hidden"))
     without = blue_pixels("page_without_plots.png")
     assert with_plots > 10 * (without + 10), (with_plots, without)  # the page really shows its plots
+
+
+def test_velocity_honesty_hand_worked_on_an_accelerating_truth():
+    """``speed_*`` keys by hand: the ground vehicle accelerates North (n = t^2 / 2, v = t m/s). Taken at its
+    time_usec (2.0 s, v = 2) the first GPS_INPUT's 2.3 m/s is 0.3 off against a claim of 0.1: 3.0 (at its
+    arrival, 2.5 s, it would be 2.0, not beyond 2x); the second 0.05 off (0.5). Not compared: a fix with
+    IGNORE_VEL_HORIZ (100 m/s off), one with no speed_accuracy, a 2-D fix."""
+    from sitl.evaluate import IGNORE_VEL_HORIZ, TruthTrack, accuracy_metrics
+
+    t = np.arange(0.0, 10.001, 0.01)
+    ne = np.stack([0.5 * t * t, np.zeros_like(t)], axis=1)
+    truth = TruthTrack(t, ne, ne)
+
+    def gps(t_valid, vn, ve, speed_acc, fix_type=3, ignore=0):
+        lat, lon, _ = geodetic_from_ned(np.array([0.5 * t_valid ** 2, 0.0, 0.0]), ORIGIN)
+        return {"fix_type": fix_type, "time_usec": int(EPOCH_UNIX_US + t_valid * 1e6), "lat": int(round(lat * 1e7)),
+                "lon": int(round(lon * 1e7)), "horiz_accuracy": 1.0, "speed_accuracy": speed_acc,
+                "ignore_flags": ignore, "vn": vn, "ve": ve}
+
+    stream = [(2.5, "GPS_INPUT", gps(2.0, 2.3, 0.0, 0.1)),
+              (4.1, "GPS_INPUT", gps(4.0, 4.0, 0.05, 0.1)),
+              (5.0, "GPS_INPUT", gps(5.0, 105.0, 0.0, 0.1, ignore=IGNORE_VEL_HORIZ)),
+              (6.0, "GPS_INPUT", gps(6.0, 0.0, 0.0, 0.0)),
+              (7.0, "GPS_INPUT", gps(7.0, 0.0, 0.0, 0.1, fix_type=2))]
+    m = accuracy_metrics("ground", stream, ORIGIN, truth, EPOCH_UNIX_US, 0.0, 10.0)
+    assert m["n_speed_accuracy"] == 2 and m["n_accuracy"] == 4
+    assert m["speed_error_over_accuracy_median"] == pytest.approx((3.0 + 0.5) / 2, abs=1e-6)
+    assert m["speed_beyond_2x_accuracy_share"] == 0.5

@@ -92,6 +92,7 @@ def _quats(rng: np.random.Generator) -> list:
     return qs
 
 
+@pytest.mark.filterwarnings("ignore:overflow encountered in dot:RuntimeWarning")  # 1e200: both paths overflow alike
 def test_euler_from_quat_is_the_matrix_path_to_the_bit():
     """``euler_from_quat`` on floats is ``euler_from_R(R_from_quat(q))``, bit for bit (signed zeros
     included), on random and edge-case quaternions, given as arrays, lists and float32."""
