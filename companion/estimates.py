@@ -23,7 +23,7 @@ VELOCITY_FLOOR_SIGMA_MPS = 0.3
 """The UAV's reported velocity sigma per horizontal axis is at least this (``noise.sigma_velocity_floor_mps``).
 The EKF integrates the IMU levelled with the autopilot's ATTITUDE. On ArduCopter 4.7 SITL flying on our
 feed (the test flight of ``tests/test_ardupilot_copter.py``), after the UAV's GPS was cut that tilt
-was 0.2-0.6 deg off the simulator's for tens of seconds: 0.05-0.1 m/s^2 of false horizontal
+was 0.2-0.6 deg off the simulator's for tens of seconds: 0.03-0.1 m/s^2 of false horizontal
 acceleration, which the EKF's bias states (a random walk of 1e-3 m/s^2/sqrt(s)) do not follow. Without
 a floor the velocity sent was off by 0.20-0.24 m/s median, 0.55-0.74 m/s p95, with a steady
 +0.1-0.3 m/s north, against the EKF's claim of 0.16 m/s per axis (speed_accuracy 0.22-0.23):

@@ -304,8 +304,9 @@ def broken_thresholds(result: dict, thresholds: dict) -> list[str]:
 
 
 def json_record(result: dict) -> dict:
-    """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys (+ the ``autopilot_*``
-    keys of a run on the real firmware), ``conformance``."""
+    """The ``--json`` object: ``ground`` / ``uav`` with the four metric keys, the position's and the
+    velocity's honesty (:data:`ACCURACY_KEYS`, :data:`SPEED_ACCURACY_KEYS`), the ``autopilot_*`` keys of a
+    run on the real firmware; ``conformance``."""
     keys = METRIC_KEYS + ACCURACY_KEYS + SPEED_ACCURACY_KEYS + AUTOPILOT_KEYS + ("autopilot_kept_share",)
     rec = {v: {k: result[v][k] for k in keys if k in result[v]} for v in VEHICLES if v in result}
     rec["conformance"] = dict(result["conformance"])

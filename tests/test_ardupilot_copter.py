@@ -185,7 +185,7 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     assert uav["beyond_2x_accuracy_share"] <= 0.05, uav
     # the velocity's claim (speed_accuracy), the bounds: without the velocity floor
     # (companion.estimates.VELOCITY_FLOOR_SIGMA_MPS) 0.86-1.02 median and 12-17 % beyond 2x in three
-    # flights; with it 0.44-0.49 and 0 %
+    # flights; with it 0.40-0.49 and 0 % in six
     assert uav["n_speed_accuracy"] > 100 and uav["speed_error_over_accuracy_median"] <= 1.0, uav
     assert uav["speed_beyond_2x_accuracy_share"] <= 0.05, uav
     descent = descent_accuracy(out)
