@@ -52,8 +52,8 @@ time_usec, error / horiz_accuracy (a consistent 2-D estimator: median ~0.83, ~2 
 SPEED_ACCURACY_KEYS = ("speed_error_over_accuracy_median", "speed_beyond_2x_accuracy_share")
 """The same for the velocity: each such GPS_INPUT whose horizontal velocity is not ignored, the norm of
 (vn, ve) minus the truth's velocity (the truth track's central difference over +/- TRUTH_VEL_HALF_S
-around time_usec) over ``speed_accuracy``. ArduPilot's EKF3 weights the velocity by that claim (or
-EK3_VELNE_M_NSE, whichever is larger)."""
+around time_usec; not within that of the truth's ends) over ``speed_accuracy``. ArduPilot's EKF3
+weights the velocity by that claim (or EK3_VELNE_M_NSE, whichever is larger)."""
 TRUTH_VEL_HALF_S = 0.1
 IGNORE_VEL_HORIZ = 8
 FIRMWARE_TYPES = ("EKF_STATUS_REPORT", "GLOBAL_POSITION_INT")
@@ -196,7 +196,8 @@ def accuracy_metrics(vehicle: str, stream, origin: GeodeticOrigin, truth: TruthT
             continue
         t_valid = f["time_usec"] * 1e-6 - epoch_us * 1e-6
         speed_acc = float(f.get("speed_accuracy", 0.0))
-        if not int(f.get("ignore_flags", 0)) & IGNORE_VEL_HORIZ and speed_acc > 0:
+        inside = truth.t_s[0] + TRUTH_VEL_HALF_S <= t_valid <= truth.t_s[-1] - TRUTH_VEL_HALF_S  # no clamped truth
+        if not int(f.get("ignore_flags", 0)) & IGNORE_VEL_HORIZ and speed_acc > 0 and inside:
             v_err = np.array([f["vn"], f["ve"]], float) - truth.velocity_at(vehicle, t_valid)
             speed_ratios.append(float(np.hypot(*v_err)) / speed_acc)
         acc = float(f.get("horiz_accuracy", 0.0))

@@ -196,7 +196,8 @@ def test_velocity_honesty_hand_worked_on_an_accelerating_truth():
     """``speed_*`` keys by hand: the ground vehicle accelerates North (n = t^2 / 2, v = t m/s). Taken at its
     time_usec (2.0 s, v = 2) the first GPS_INPUT's 2.3 m/s is 0.3 off against a claim of 0.1: 3.0 (at its
     arrival, 2.5 s, it would be 2.0, not beyond 2x); the second 0.05 off (0.5). Not compared: a fix with
-    IGNORE_VEL_HORIZ (100 m/s off), one with no speed_accuracy, a 2-D fix."""
+    IGNORE_VEL_HORIZ (100 m/s off), one with no speed_accuracy, a 2-D fix, one 0.05 s before the truth ends
+    (its central difference would be clamped: half the speed)."""
     from sitl.evaluate import IGNORE_VEL_HORIZ, TruthTrack, accuracy_metrics
 
     t = np.arange(0.0, 10.001, 0.01)
@@ -213,8 +214,9 @@ def test_velocity_honesty_hand_worked_on_an_accelerating_truth():
               (4.1, "GPS_INPUT", gps(4.0, 4.0, 0.05, 0.1)),
               (5.0, "GPS_INPUT", gps(5.0, 105.0, 0.0, 0.1, ignore=IGNORE_VEL_HORIZ)),
               (6.0, "GPS_INPUT", gps(6.0, 0.0, 0.0, 0.0)),
-              (7.0, "GPS_INPUT", gps(7.0, 0.0, 0.0, 0.1, fix_type=2))]
+              (7.0, "GPS_INPUT", gps(7.0, 0.0, 0.0, 0.1, fix_type=2)),
+              (10.0, "GPS_INPUT", gps(9.95, 9.95, 0.0, 0.1))]  # the truth's end within 0.1 s: no velocity to take
     m = accuracy_metrics("ground", stream, ORIGIN, truth, EPOCH_UNIX_US, 0.0, 10.0)
-    assert m["n_speed_accuracy"] == 2 and m["n_accuracy"] == 4
+    assert m["n_speed_accuracy"] == 2 and m["n_accuracy"] == 5
     assert m["speed_error_over_accuracy_median"] == pytest.approx((3.0 + 0.5) / 2, abs=1e-6)
     assert m["speed_beyond_2x_accuracy_share"] == 0.5
