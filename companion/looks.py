@@ -115,8 +115,8 @@ class Looks:
         """``noise.look_correlation_s``: the looks' own errors are one error within this time
         (:func:`shared_look_floor_cov_ne_m2`); 0 = white (no floor)."""
         self._own_covs_ne_m2: deque = deque()
-        """(t_s, the look's own NE covariance) of the looks within ``look_correlation_s`` of the newest."""
-        """(look time, own NE covariance) of the looks fused into the UAV EKF, newest last."""
+        """(t_s, the look's own NE covariance) of the looks fused into the UAV EKF within
+        ``look_correlation_s`` of the newest, newest last (older ones are dropped as each arrives)."""
         self._first_look: Fix | None = None
         self.fixes: list[Fix] = []
 
@@ -274,6 +274,4 @@ class Looks:
         own = self._own_covs_ne_m2
         if self.look_correlation_s <= 0 or not own or self.track.last_source != OTHER_VEHICLE:
             return cov_ne_m2
-        t_last_s = own[-1][0]
-        recent = [c for t, c in own if t >= t_last_s - self.look_correlation_s]
-        return floor_cov_per_axis(cov_ne_m2, shared_look_floor_cov_ne_m2(recent))
+        return floor_cov_per_axis(cov_ne_m2, shared_look_floor_cov_ne_m2([c for _, c in own]))

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from shared.estimation.ins_ekf import PlanarInsEkf
+from shared.estimation.ins_ekf import PlanarInsEkf, chi2_gate
 from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic
 
 log = logging.getLogger("companion.positions")  # the position stages log under one name, as before the split
@@ -27,8 +27,8 @@ UNKNOWN_SPEED_SIGMA_MPS = 10.0
 """Velocity prior (1-sigma per axis) of an EKF started from looks or aerial signs: a flying UAV may
 do ~10 m/s (ArduCopter's WPNAV_SPEED default) and the looks do not say yet; a 1 m/s prior around 0
 would claim "nearly stationary" and keep pulling the estimate there (issue #20 item 4)."""
-CONFIRM_CHI2_2DOF = 9.21
-"""99 %: how far two first fixes may differ (Mahalanobis^2, 2 dof) and still start the EKF."""
+CONFIRM_CHI2_2DOF = chi2_gate(0.99, 2)
+"""99 % (9.21): how far two first fixes may differ (Mahalanobis^2, 2 dof) and still start the EKF."""
 
 
 def fixes_agree(d_ne_m, S_ne_m2) -> bool:

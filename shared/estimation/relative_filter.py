@@ -25,6 +25,7 @@ import math
 import numpy as np
 from filterpy.kalman import KalmanFilter
 
+from shared.estimation.ins_ekf import chi2_gate
 from shared.geometry.motion_models import white_acceleration_q
 from shared.geometry.validation import as_vector, require_finite
 
@@ -49,13 +50,13 @@ class RelativeFilter:
         agree with the first (else the filter restarts from the second): never one look alone."""
         self.restarts = 0
         self.refused = 0
+        """Looks refused by the innovation gate since start."""
         self.refused_last = False
         """The last look was refused by the gate (not a restart, not a first-look disagreement)."""
-        """Looks refused by the innovation gate since start."""
         self._refused: list = []
 
-    CONFIRM_CHI2_3DOF = 11.34  # 99 %
-    GATE_CHI2_3DOF = 16.27  # 99.9 %
+    CONFIRM_CHI2_3DOF = chi2_gate(0.99, 3)
+    GATE_CHI2_3DOF = chi2_gate(0.999, 3)
     REFUSED_RESTART = 3
 
     @property
