@@ -1,5 +1,6 @@
-"""``scenefix-sitl ardupilot``: the rover harness (:mod:`sitl.ardupilot`, truth-driven) or the
-copter's flight (:mod:`sitl.ardupilot_copter`, firmware-flown). Here, above both, so that neither
+"""``scenefix-sitl ardupilot``: the rover harnesses (:mod:`sitl.ardupilot`, truth-driven;
+:mod:`sitl.ardupilot_rover`, firmware-flown) or the copter's flight (:mod:`sitl.ardupilot_copter`,
+firmware-flown). Here, above both, so that neither
 harness module imports the other (tests/test_architecture.py: no import circle)."""
 
 from __future__ import annotations
@@ -8,16 +9,23 @@ import json
 
 from sitl.ardupilot import run_ardupilot
 from sitl.ardupilot_copter import CopterFlight, copter_lines, copter_ok, run_copter
+from sitl.ardupilot_rover import RoverDrive, rover_lines, rover_ok, run_rover_flown
 
 
 def cmd_ardupilot(args, out) -> int:
     """``scenefix-sitl ardupilot``: exit 2 without binaries, 1 when the EKF never accepted us (the
-    copter: when it lost our position after its own GPS was cut, or did not land in RTL)."""
+    copter: when it lost our position after its own GPS was cut, or did not land in RTL; the
+    firmware-flown rover: when it lost it, or did not reach every stop)."""
     from sitl.evaluate import format_table, json_record
 
     vehicle = getattr(args, "vehicle", "rover")
+    flown = vehicle == "rover" and getattr(args, "firmware_flown", False)
     try:
-        if vehicle == "copter":
+        if flown:
+            drive = RoverDrive() if args.speedup is None else RoverDrive(vision_speedup=args.speedup)
+            result = run_rover_flown(args.out, args.ardupilot_bin, args.seed, drive, args.set, args.ground_fps,
+                                     uav_fixes=not args.no_uav, progress=not args.json)
+        elif vehicle == "copter":
             flight = CopterFlight(vision_speedup=1.0 if args.speedup is None else args.speedup)
             result = run_copter(args.out, args.ardupilot_bin, args.seed, flight, args.set, progress=not args.json)
         else:
@@ -31,13 +39,17 @@ def cmd_ardupilot(args, out) -> int:
         return 2
     if args.json:
         rec = json_record(result)
-        if vehicle == "copter":
+        if vehicle == "copter" or flown:
             rec["ardupilot"] = {k: v for k, v in result["ardupilot"].items() if k not in ("params", "extra_params")}
         print(json.dumps(rec), file=out)
     else:
         print(format_table(result), file=out)
         if vehicle == "copter":
             print("\n".join(copter_lines(result["ardupilot"])), file=out)
+        elif flown:
+            print("\n".join(rover_lines(result["ardupilot"])), file=out)
     if vehicle == "copter":
         return 0 if copter_ok(result["ardupilot"]) else 1
+    if flown:
+        return 0 if rover_ok(result["ardupilot"]) else 1
     return 0 if result.get("ground", {}).get("autopilot_accepted") else 1

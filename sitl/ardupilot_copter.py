@@ -50,6 +50,7 @@ import os
 import sys
 import threading
 import time
+from collections import deque
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
@@ -165,11 +166,13 @@ class Pacer:
     """Keeps the free-running firmware at a speed the harness keeps up with: SITL does not wait for
     us, so a stalled harness loop (a slow frame, a busy machine) is firmware time in which the
     companion ticks not at all (a GPS_INPUT gap of stall x SIM_SPEEDUP). A loop iteration that let
-    the firmware run more than ``max_step_s`` lowers SIM_SPEEDUP by 0.7 (down to ``floor``); 5 s of
-    wall time without one raises it by 1.25 (up to ``target``)."""
+    the firmware run more than ``max_step_s`` lowers SIM_SPEEDUP by 0.7 (down to ``floor``); ``calm_s``
+    of wall time without one raises it by 1.25 (up to ``target``)."""
 
-    def __init__(self, set_speedup, target: float, floor: float = 0.5, max_step_s: float = 0.08) -> None:
+    def __init__(self, set_speedup, target: float, floor: float = 0.5, max_step_s: float = 0.08,
+                 calm_s: float = 5.0) -> None:
         self.set_speedup, self.target, self.floor, self.max_step_s = set_speedup, target, min(floor, target), max_step_s
+        self.calm_s = calm_s
         self.speedup: float | None = None
         self.lowest = math.inf
         self.changes = 0
@@ -196,7 +199,7 @@ class Pacer:
             self.worst_step_s = max(self.worst_step_s, dt)
             if dt > self.max_step_s and self.speedup > self.floor and wall_s - self._calm_since > 0.5:
                 self._apply(max(self.floor, self.speedup * 0.7), wall_s)
-            elif wall_s - self._calm_since > 5.0 and self.speedup < self.target:
+            elif wall_s - self._calm_since > self.calm_s and self.speedup < self.target:
                 self._apply(min(self.target, self.speedup * 1.25), wall_s)
             elif dt > self.max_step_s:
                 self._calm_since = wall_s
@@ -206,12 +209,21 @@ class Pacer:
 class CopterMonitor:
     """The ground station on serial 0: asks for :data:`MONITOR_STREAMS_HZ`, records every
     :data:`MONITOR_TYPES` message into ``tlog`` (on the firmware's clock) and keeps
-    :class:`FirmwareState`."""
+    :class:`FirmwareState`; ``sysid``: the vehicle's (the firmware-flown rover's monitor too),
+    ``streams_hz``: what it asks for (default :data:`MONITOR_STREAMS_HZ`), ``types``: what it records."""
 
-    def __init__(self, conn, tlog: TlogWriter) -> None:
-        self.conn, self.tlog = conn, tlog
+    def __init__(self, conn, tlog: TlogWriter, sysid: int = COPTER_SYSID, streams_hz: dict | None = None,
+                 types: tuple = MONITOR_TYPES) -> None:
+        self.conn, self.tlog, self.sysid = conn, tlog, sysid
+        self.streams_hz = MONITOR_STREAMS_HZ if streams_hz is None else streams_hz
+        self.types = types
+        self.on_message = None
+        """Called with (message, t_s) for every message taken (the rover's mission upload)."""
         self.state = FirmwareState()
         self._asked_at = -math.inf
+        self._times = {"SIM_STATE": deque(maxlen=200), "ATTITUDE": deque(maxlen=200)}
+        self.on_sim_state = None
+        """Called with (t_s, sim) for every SIM_STATE as it is taken (the rover's IMU samples)."""
 
     def poll(self) -> int:
         n = 0
@@ -225,21 +237,26 @@ class CopterMonitor:
         """One message into :attr:`state` (``t_s``: its time when replayed from a tlog; else the
         latest ATTITUDE's); False when it is not one of ours."""
         s = self.state
-        if m.get_srcSystem() != COPTER_SYSID:
+        if m.get_srcSystem() != self.sysid:
             return False
         kind = m.get_type()
-        if kind not in MONITOR_TYPES:
+        if kind not in self.types:
             return False
         if t_s is not None:
             s.t_s = t_s
         elif kind == "ATTITUDE":
             s.t_s = max(s.t_s, m.time_boot_ms * 1e-3)
+            self._times["ATTITUDE"].append(s.t_s)
         if kind == "SIM_STATE":
             lat = m.lat_int * 1e-7 if m.lat_int else float(m.lat)
             lon = m.lon_int * 1e-7 if m.lon_int else float(m.lon)
             s.sim = {"lat_deg": lat, "lon_deg": lon, "alt_m": float(m.alt), "roll_rad": float(m.roll),
-                     "pitch_rad": float(m.pitch), "yaw_rad": float(m.yaw), "vel_ned_mps": (m.vn, m.ve, m.vd)}
+                     "pitch_rad": float(m.pitch), "yaw_rad": float(m.yaw), "vel_ned_mps": (m.vn, m.ve, m.vd),
+                     "f_body_mps2": (m.xacc, m.yacc, m.zacc), "omega_body_rad_s": (m.xgyro, m.ygyro, m.zgyro)}
             s.truth.append((s.t_s, lat, lon, float(m.alt)))
+            self._times["SIM_STATE"].append(s.t_s)
+            if self.on_sim_state is not None:
+                self.on_sim_state(s.t_s, s.sim)
         elif kind == "SERVO_OUTPUT_RAW" and m.port == 0:
             s.pwm = {k: getattr(m, f"servo{k}_raw") for k in range(1, 17)}
         elif kind == "GLOBAL_POSITION_INT":
@@ -264,32 +281,48 @@ class CopterMonitor:
         elif kind == "STATUSTEXT":
             s.texts.append((round(s.t_s, 2), m.text))
             if t_s is None:
-                log.info("ArduCopter @%.1f s: %s", s.t_s, m.text)
+                log.info("%s @%.1f s: %s", "ArduCopter" if self.sysid == COPTER_SYSID else "ArduRover", s.t_s, m.text)
+        if self.on_message is not None:
+            self.on_message(m, s.t_s)
         return True
 
     def tick(self, wall_s: float) -> None:
-        """HEARTBEAT at 1 Hz of wall time; the streams asked for again until SIM_STATE flows."""
+        """HEARTBEAT at 1 Hz of wall time; the streams asked for again until SIM_STATE and ATTITUDE
+        (the clock) flow at half the rate asked at least (a request can come before the firmware takes
+        it, while its default stream rates already send one a second: measured, ATTITUDE at 1 Hz for
+        the first 40 s of an ArduRover run while SIM_STATE came at 50)."""
         if wall_s - self._asked_at < 1.0:
             return
         self._asked_at = wall_s
         self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        if self.state.sim is None or self.state.ekf_flags is None:
-            for msg_id, hz in MONITOR_STREAMS_HZ.items():
+        slow = any(self.rate_hz(kind) < 0.5 * self.streams_hz[msg_id] for kind, msg_id in (("SIM_STATE", 108),
+                                                                                             ("ATTITUDE", 30)))
+        if self.state.sim is None or self.state.ekf_flags is None or slow:
+            for msg_id, hz in self.streams_hz.items():
                 self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)
+
+    def rate_hz(self, kind: str) -> float:
+        """``kind`` (SIM_STATE or ATTITUDE) per second of firmware time over the last 2 s (0 before two)."""
+        t = self._times[kind]
+        if len(t) < 2:
+            return 0.0
+        now = max(self.state.t_s, t[-1])
+        recent = [x for x in t if x >= now - 2.0]
+        return (len(recent) - 1) / max(recent[-1] - recent[0], 1e-3) if len(recent) > 1 else 0.0
 
     def command(self, cmd: int, *p: float) -> None:
         p = [*p, *([0.0] * (7 - len(p)))]
-        self.conn.mav.command_long_send(COPTER_SYSID, 1, cmd, 0, *p)
+        self.conn.mav.command_long_send(self.sysid, 1, cmd, 0, *p)
 
     def set_mode(self, mode: int) -> None:
-        self.conn.mav.set_mode_send(COPTER_SYSID, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
+        self.conn.mav.set_mode_send(self.sysid, M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, mode)
 
     def set_param(self, name: str, value: float) -> None:
-        self.conn.mav.param_set_send(COPTER_SYSID, 1, name.encode(), float(value), M.MAV_PARAM_TYPE_REAL32)
+        self.conn.mav.param_set_send(self.sysid, 1, name.encode(), float(value), M.MAV_PARAM_TYPE_REAL32)
 
     def goto(self, lat_deg: float, lon_deg: float, rel_alt_m: float) -> None:
         self.conn.mav.set_position_target_global_int_send(
-            0, COPTER_SYSID, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
+            0, self.sysid, 1, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT, 0b110111111000,
             int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)), rel_alt_m, 0, 0, 0, 0, 0, 0, 0, 0)
 
 

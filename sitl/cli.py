@@ -149,6 +149,9 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
 
     if args.speedup is not None and not args.speedup > 0:
         args.parser.error(f"--speedup must be > 0, got {args.speedup}")
+    if args.firmware_flown and (args.vehicle != "rover" or args.scenario is not None):
+        args.parser.error("--firmware-flown is the rover's (the copter always flies on SITL's physics) and drives "
+                          "its own route: no --scenario")
     if not args.preroll_s >= 0:
         args.parser.error(f"--preroll-s must be >= 0, got {args.preroll_s}")
     return cmd_ardupilot(args, sys.stdout)
@@ -166,6 +169,11 @@ def add_ardupilot_arguments(p) -> None:
                         "ArduCopter, firmware-flown (take-off, its own GPS cut, a GUIDED waypoint and RTL on our "
                         "position); --scenario, --duration-s, --ground-fps, --no-uav and --preroll-s are the "
                         "rover's")
+    p.add_argument("--firmware-flown", action="store_true",
+                   help="rover: SITL's own rover physics, no GPS receiver; ArduRover drives the scenario's route "
+                        "(GUIDED, stop to stop) on scenefix-ground's GPS_INPUT alone, the camera rendered live at the "
+                        "pose SITL reports (--seed, --ground-fps, --no-uav, --speedup: at most this x real time once "
+                        "the camera runs, default 1)")
     p.add_argument("--scenario", metavar="DIR", default=None,
                    help="an existing scenefix-sitl scenario (default: generate one into RUN_DIR/scenario)")
     p.add_argument("--duration-s", type=_positive_float, default=60.0, help="scenario / run length, s (default 60)")

@@ -168,6 +168,17 @@ def ground_schedule(path: RoutePath, duration_s: float, start_node: int = 0, cru
     return segs
 
 
+def pan_sweep(u):
+    """The camera head's sweep at a stop, ``u`` = the dwell's fraction (0..1): (pan rad, d pan / d u).
+    pan(u) = -k sin(2 pi u) sin^2(pi u): left (negative yaw) then right, smooth ends, its extremes
+    +-``PAN_AMPLITUDE_RAD`` (max of sin(2 pi u) sin^2(pi u) = 0.6495...)."""
+    k = PAN_AMPLITUDE_RAD / 0.649519052838329
+    pan = -k * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2
+    dpdu = -k * (2 * np.pi * np.cos(2 * np.pi * u) * np.sin(np.pi * u) ** 2
+                 + np.sin(2 * np.pi * u) * 2 * np.sin(np.pi * u) * np.cos(np.pi * u) * np.pi)
+    return pan, dpdu
+
+
 def _eval_schedule(segs: list[Segment], t: np.ndarray):
     """(s, s_dot, s_ddot, pan, pan_rate, stop_index) at times t."""
     s = np.zeros_like(t)
@@ -185,11 +196,7 @@ def _eval_schedule(segs: list[Segment], t: np.ndarray):
         if g.kind == "dwell":
             s[m] = g.s0
             u = tau / (g.t1 - g.t0)
-            k = PAN_AMPLITUDE_RAD / 0.649519052838329
-            # pan(u) = -k sin(2 pi u) sin^2(pi u): left (negative yaw) then right, smooth ends
-            pan[m] = -k * np.sin(2 * np.pi * u) * np.sin(np.pi * u) ** 2
-            dpdu = -k * (2 * np.pi * np.cos(2 * np.pi * u) * np.sin(np.pi * u) ** 2
-                         + np.sin(2 * np.pi * u) * 2 * np.sin(np.pi * u) * np.cos(np.pi * u) * np.pi)
+            pan[m], dpdu = pan_sweep(u)
             pand[m] = dpdu / (g.t1 - g.t0)
         else:
             ta, tc, v, a = g.t_acc, g.t_cruise, g.v, g.a

@@ -1,0 +1,262 @@
+"""scenefix-ground on the real ArduRover 4.7 firmware, *firmware-flown* (:mod:`sitl.ardupilot_rover`;
+SITL binaries in ``../shared/tools/ardupilot-sitl``, or ``$SCENEFIX_ARDUPILOT_BIN``; skipped with the
+reason when they are absent): issue #21, "firmware-flown (SITL's own physics; the rover drives a route in
+GUIDED/AUTO ... frames rendered at the pose SITL reports)".
+
+SITL's own rover physics and controllers drive; the rover has no GPS receiver, GPS1 is our GPS_INPUT.
+It stands at the route's first stop (the camera head sweeping) until EKF3 takes our position, then
+drives its AUTO mission along the lane to the next stop (72 m). Measured, this machine, the suite's
+drive below (``legs=1``; 2026-12-21, 12 runs of the start, 5 of the drive): EKF3 took our position
+13.1-77.2 s after the ground process started (13.1-13.6 s in 8 of 12) and kept it in every report;
+the autopilot's own position 0.99-1.72 m median off the truth (p95 2.4-3.9 m); at rest 1.8-4.1 m
+from the stop; our fix 0.50-1.12 m median, error / claim 0.36-0.69, 0-5.8 % beyond twice the claim.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from sitl.ardupilot import find_ardupilot_bin
+from sitl.ardupilot_copter import FirmwareState
+from sitl.ardupilot_rover import CameraHead, FirmwareGroundCamera, RoverDrive, head_imu, route_targets
+
+BIN = find_ardupilot_bin()
+REASON = ("ArduPilot SITL binaries not found (../shared/tools/ardupilot-sitl/bin or $SCENEFIX_ARDUPILOT_BIN): "
+          "the real-firmware tests need them")
+
+
+def test_head_imu_is_the_body_turned_by_the_pan():
+    """The head's specific force and rates against scipy: f_head = Rz(pan)^T f_body, and the head's
+    angular rate is read off its attitude R_ned_from_head(t) = R_ned_from_body(t) Rz(pan(t)) by a
+    central difference (omega^ = R^T dR/dt), for a body rolling, pitching and yawing at once."""
+    rng = np.random.default_rng(4)
+    for _ in range(20):
+        eul0 = rng.uniform(-0.3, 0.3, 3)
+        eul_rate = rng.uniform(-0.5, 0.5, 3)
+        pan0, pan_rate = rng.uniform(-1.0, 1.0), rng.uniform(-0.8, 0.8)
+        f_body = rng.normal(0.0, 3.0, 3) + np.array([0.0, 0.0, -9.8])
+
+        def R_body(t, eul0=eul0, eul_rate=eul_rate):
+            r, p, y = eul0 + eul_rate * t
+            return Rotation.from_euler("ZYX", [y, p, r]).as_matrix()
+
+        def R_head(t, pan0=pan0, pan_rate=pan_rate):
+            return R_body(t) @ Rotation.from_euler("z", pan0 + pan_rate * t).as_matrix()
+
+        h = 1e-5
+        W_body = R_body(0).T @ (R_body(h) - R_body(-h)) / (2 * h)
+        omega_body = np.array([W_body[2, 1], W_body[0, 2], W_body[1, 0]])
+        W = R_head(0).T @ (R_head(h) - R_head(-h)) / (2 * h)
+        want_w = np.array([W[2, 1], W[0, 2], W[1, 0]])
+        want_f = Rotation.from_euler("z", pan0).inv().apply(f_body)
+        f, w = head_imu(f_body, omega_body, pan0, pan_rate)
+        np.testing.assert_allclose(f, want_f, atol=1e-12)
+        np.testing.assert_allclose(w, want_w, atol=1e-7)
+
+
+def test_the_head_sweeps_left_then_right_and_rests_between():
+    """The sweep (the scenario's, :func:`sitl.trajectory.pan_sweep`): 0 at both ends and at half time,
+    left (negative) first, extremes +-60 deg; its rate is the derivative of its pan; straight ahead
+    outside a sweep, and a later sweep is the one that counts."""
+    head = CameraHead(7.0)
+    head.sweep(10.0)
+    t = np.linspace(10.0, 17.0 - 1e-9, 7001)
+    pan = np.array([head.pan(x)[0] for x in t])
+    rate = np.array([head.pan(x)[1] for x in t])
+    assert abs(pan[0]) < 1e-12 and abs(head.pan(13.5)[0]) < 1e-12 and abs(pan[-1]) < 1e-6
+    assert pan[:3000].max() <= 1e-12 and pan[3600:].min() >= -1e-12  # left, then right
+    assert math.degrees(pan.min()) == pytest.approx(-60.0, abs=0.01)
+    assert math.degrees(pan.max()) == pytest.approx(60.0, abs=0.01)
+    np.testing.assert_allclose(np.gradient(pan, t)[5:-5], rate[5:-5], atol=2e-4)
+    assert head.pan(9.99) == (0.0, 0.0) and head.pan(17.0) == (0.0, 0.0) and not head.busy(17.0)
+    head.sweep(20.0)
+    assert head.busy(21.0) and head.pan(21.0) == head.pan(11.0)
+
+
+def test_route_targets_follow_the_lane_to_the_stop():
+    """The mission's waypoints lie on the scenario's lane (:class:`sitl.trajectory.RoutePath`), the
+    last one the stop itself, also across the loop's start (arc length wraps); the polyline through
+    them from the start stays within the sagitta of a 5 m chord on the corners' 6 m arcs
+    (6 (1 - cos(5 / 12)) = 0.51 m) of the lane, and a straight is one leg (no waypoint inside it)."""
+    from sitl.trajectory import RoutePath
+    from sitl.world import generate_world
+
+    path = RoutePath(generate_world(0, "street").route_nodes_en_m)
+    n = len(path.stop_s)
+    dense, _, _ = path.eval(np.linspace(0.0, path.length_m, 40001))
+    for a, b in [(0, 1), (n - 1, 0)]:
+        pts = route_targets(path, float(path.stop_s[a]), float(path.stop_s[b]), 5.0)
+        stop, _, _ = path.eval(float(path.stop_s[b]))
+        np.testing.assert_allclose(pts[-1], stop[0], atol=1e-9)
+        start, _, _ = path.eval(float(path.stop_s[a]))
+        poly = np.vstack([start, pts])
+        along = np.vstack([p0 + f * (p1 - p0) for p0, p1 in zip(poly, poly[1:], strict=False)
+                           for f in np.linspace(0.0, 1.0, 21)])
+        off_lane = [float(np.min(np.linalg.norm(dense - p, axis=1))) for p in along]
+        assert max(off_lane) < 6.0 * (1.0 - math.cos(5.0 / 12.0)) + 1e-3, max(off_lane)
+        gaps = np.linalg.norm(np.diff(poly, axis=0), axis=1)
+        assert len(pts) <= 12 and gaps.max() > 20.0  # a few on a corner (if any), the straights whole
+
+
+def test_the_live_camera_is_the_scenarios_camera_at_the_pose_sitl_reports():
+    """:class:`FirmwareGroundCamera` at SIM_STATE's pose is the scenario's ground camera
+    (:func:`sitl.scenario.ground_camera_pose`: the head ``CAMERA_HEIGHT_M`` up, yawed by the pan) at the
+    same truth sample, mid-sweep; a frame is due every 1/fps s of firmware time and carries the IMU
+    samples up to it, a repeated SIM_STATE time is dropped, and the rest go with the next frame."""
+    from shared.geometry.geodesy import geodetic_from_enu
+    from sitl.scenario import ground_camera_pose
+    from sitl.trajectory import simulate_truth
+    from sitl.world import generate_world
+
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 10.0, 40.0, 0)
+    k = 500  # 2.5 s into the first stop's dwell (the scenario starts with one): the head 58 deg left
+    assert truth.ground_stopped[k] and abs(truth.ground_pan_rad[k]) > 0.3
+    e, n, _ = truth.ground_pos_enu[k]
+    lat, lon, alt = geodetic_from_enu([e, n, 0.0], world.origin)
+    state = FirmwareState(t_s=float(truth.t_s[k]))
+    state.sim = {"lat_deg": float(lat), "lon_deg": float(lon), "alt_m": float(alt), "roll_rad": 0.0, "pitch_rad": 0.0,
+                 "yaw_rad": float(truth.ground_yaw_rad[k]), "vel_ned_mps": (0.0, 0.0, 0.0),
+                 "f_body_mps2": (0.0, 0.0, -9.80665), "omega_body_rad_s": (0.0, 0.0, 0.0)}
+    head = CameraHead(7.0)
+    head.sweep(0.0)  # the scenario's first dwell starts at 0
+    assets = SimpleNamespace(ground_renderer=_Renderer())
+    cam = FirmwareGroundCamera(SimpleNamespace(state=state), assets, world.origin, head, fps=5.0, seed=0)
+    want = ground_camera_pose(truth, k)
+    got = cam.pose()
+    np.testing.assert_allclose(got.position_enu_m, want.position_enu_m, atol=1e-6)
+    assert math.remainder(got.yaw_rad - want.yaw_rad, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
+    assert got.pitch_rad == pytest.approx(0.0, abs=1e-12) and got.roll_rad == pytest.approx(0.0, abs=1e-12)
+    # the IMU: the head's pan rate in its z rate, handed over with the frame that follows it
+    t0 = state.t_s
+    for j in range(10):
+        cam.push_imu(t0 - 0.2 + 0.02 * j, state.sim)
+    cam.push_imu(t0 - 0.02, state.sim)  # the same time again: dropped
+    cam.push_imu(t0 + 0.1, state.sim)  # after the frame: the next one's
+    assert cam.imu_samples == 11
+    cam.enabled, cam.next_s = True, t0
+    frame = cam.read(0.1)
+    assert frame is not None and frame.t_s == t0 and cam.next_s == pytest.approx(t0 + 0.2)
+    assert len(frame.imu) == 20 and all(s.t_s <= t0 for s in frame.imu)
+    for s in frame.imu:  # the scenario's pan rate at each sample's time, + the IMU's bias and white noise
+        j = int(round(s.t_s / 0.005))
+        if s.kind == "gyro":
+            got_z = s.value_frd[2] - cam.gyro_bias[2]
+            assert got_z == pytest.approx(truth.ground_pan_rate_rad_s[j], abs=5 * cam.noise.gyro_sigma_rad_s)
+        else:
+            np.testing.assert_allclose(np.asarray(s.value_frd) - cam.accel_bias, truth.ground_f_body[j],
+                                       atol=5 * cam.noise.accel_sigma_mps2)
+    assert cam.read(0.01) is None  # the next frame is 0.2 s of firmware time away
+    state.t_s = t0 + 0.2
+    frame = cam.read(0.1)
+    assert len(frame.imu) == 2 and frame.imu[0].t_s == pytest.approx(t0 + 0.1)
+
+
+class _Renderer:
+    """The render's shape only (the renderer itself is sitl.render's, tested there)."""
+
+    def render(self, pose, intr, *a, **kw):
+        return SimpleNamespace(colour_bgr=np.zeros((intr.height_px, intr.width_px, 3), np.uint8),
+                               depth_m=np.full((intr.height_px, intr.width_px), 5.0))
+
+
+def test_firmware_flown_is_the_rovers_and_drives_its_own_route(capsys):
+    from sitl.cli import main
+
+    for argv in (["--vehicle", "copter", "--firmware-flown"], ["--firmware-flown", "--scenario", "x"]):
+        with pytest.raises(SystemExit) as exc:
+            main(["ardupilot", "--out", "unused", *argv])
+        assert exc.value.code == 2 and "--firmware-flown" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def rover_run(tmp_path_factory):
+    if BIN is None:
+        pytest.skip(REASON)
+    from sitl.ardupilot_rover import run_rover_flown
+
+    out = tmp_path_factory.mktemp("ardupilot_rover")
+    # one leg (72 m, a corner), at most real time; the scene stages on every 2nd frame (the UAV's cross
+    # fixes carry the rest), as the truth-driven rover's test: the suite's time budget
+    result = run_rover_flown(out, BIN, drive=RoverDrive(legs=1, vision_speedup=1.0),
+                             overrides=["scene.every_n_frames=2"])
+    return out, result
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(rover_run):
+    from sitl.ardupilot import ekf_accepts
+    from sitl.evaluate import FIRMWARE_TYPES, read_tlog, read_truth
+
+    out, result = rover_run
+    m, g, summary = result["ardupilot"], result["ground"], result["summary"]
+    why = json.dumps({"drive": {k: v for k, v in m.items() if k not in ("params", "extra_params")},
+                      "summary": {k: v for k, v in summary.items() if k != "statustext"}}, default=str)[:3000]
+    # accepted standing (no other position source exists: the rover has no GPS receiver), kept to the end;
+    # how soon is test_ardurover_accepts_within_20_s_of_the_ground_process_start's
+    assert g["autopilot_accepted"] and g["autopilot_accept_s"] < RoverDrive().accept_timeout_s, why
+    assert m["ekf_kept_share"] == 1.0 and g["autopilot_kept_share"] == 1.0, why
+    assert m["armed"] and not m["failsafe_texts"], why
+    # it drove the leg on it, in AUTO, and came to rest at the stop (the truth's distance: its own position's
+    # error plus Rover's arrival radius, WP_RADIUS 3 m, measured 1.4-2.9 m)
+    assert m["stops_reached"] == 1 and m["driven_on_ours_m"] > 50.0, why
+    assert m["stop_miss_m"][0] < 5.0, why
+    origin, epoch_us, truth = read_truth(out / "scenario")
+    fw = read_tlog(out / "ground_ardupilot.tlog", epoch_us, FIRMWARE_TYPES)
+    t_accept = summary["events_s"]["accepted_s"]
+    moving = [t for t, k, f in fw if k == "EKF_STATUS_REPORT" and t >= t_accept and ekf_accepts(int(f["flags"]))
+              and float(np.hypot(*(truth.at("ground", t + 0.5) - truth.at("ground", t - 0.5)))) > 2.0]
+    assert len(moving) >= 50, why  # >= 5 s of reports while driving at > 2 m/s
+    # the autopilot's own position while it uses ours (ArduPilot's autotest asks 25 m; the issue 3 m)
+    assert g["autopilot_median_error_m"] < 3.0, why
+    # what the ground process sent: a 3-D fix most of the time, honest about its accuracy
+    assert g["fix_share"] > 0.6 and g["median_error_m"] < 2.0 and result["conformance"]["ground"], why
+    # measured 0.36-0.69 and 0-5.8 % in five drives (the velocity's claim: the xfail below)
+    assert g["error_over_accuracy_median"] < 1.0 and g["beyond_2x_accuracy_share"] <= 0.1, why
+    # the camera kept up on the firmware's clock (frames at most 1/fps apart, dropped when late)
+    assert summary["frames_per_s"] > 0.6 * 5.0, why
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+@pytest.mark.xfail(reason="issue #21, start-up: not met in every run. EKF3 takes our position 10 s after our first "
+                          "3-D fix; the ground process's start is provisional (two fixes of one photo, fix_type 2) "
+                          "until the standing confirmation (the start photo's views following the gyro as the head "
+                          "sweeps). Measured, the test's drive and the accept-only start (2026-12-21, firmware-flown, "
+                          "real time, no Pacer slow-down): accepted 13.1-13.6 s after the ground process's start in "
+                          "8 of 12 runs, 20.2-20.3 s in two, 54.2 and 77.2 s in the others (fix_type 2 from 33 s to "
+                          "96 s in the slowest). Remove this mark when every run meets it", strict=False)
+def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
+    _, result = rover_run
+    assert result["ground"]["autopilot_accept_s"] < 20.0
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+@pytest.mark.xfail(reason="issue #21, the ground unit's velocity claim on the firmware-flown rover: 11-17 % of "
+                          "our GPS_INPUT velocities beyond twice speed_accuracy in five drives (2026-12-21), all where "
+                          "the rover brakes (ours lags by 0.3-0.5 m/s at -1.2 m/s^2) or reverses to its last "
+                          "waypoint (ours -0.1..+0.1 m/s against -0.4..-0.5 m/s, claiming 0.11-0.13 m/s). Remove this "
+                          "mark when the claim covers them", strict=False)
+def test_the_ground_units_velocity_claim_holds_on_the_firmware_flown_rover(rover_run):
+    _, result = rover_run
+    assert result["ground"]["speed_beyond_2x_accuracy_share"] <= 0.05
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+def test_evaluate_and_the_report_of_the_firmware_flown_rover(rover_run, capsys):
+    from sitl.cli import main
+
+    out, _ = rover_run
+    assert main(["evaluate", str(out), "--json"]) == 0
+    rec = json.loads(capsys.readouterr().out)
+    for key in ("autopilot_accepted", "autopilot_accept_s", "autopilot_median_error_m"):
+        assert key in rec["ground"]
+    assert rec["ground"]["autopilot_accepted"] is True
+    run = json.loads((out / "run.json").read_text())
+    assert run["ardupilot"]["ground"]["mode"].startswith("firmware-flown")
+    assert (out / "ardupilot.png").is_file() or pytest.importorskip("matplotlib") is None
