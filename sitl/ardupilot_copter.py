@@ -295,8 +295,8 @@ class CopterMonitor:
             return
         self._asked_at = wall_s
         self.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
-        slow = any(self.rate_hz(kind) < 0.5 * self.streams_hz[msg_id] for kind, msg_id in (("SIM_STATE", 108),
-                                                                                             ("ATTITUDE", 30)))
+        slow = any(msg_id in self.streams_hz and self.rate_hz(kind) < 0.5 * self.streams_hz[msg_id]
+                   for kind, msg_id in (("SIM_STATE", 108), ("ATTITUDE", 30)))
         if self.state.sim is None or self.state.ekf_flags is None or slow:
             for msg_id, hz in self.streams_hz.items():
                 self.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, msg_id, 1e6 / hz)

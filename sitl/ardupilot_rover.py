@@ -48,6 +48,7 @@ import json
 import logging
 import math
 import os
+import re
 import sys
 import threading
 import time
@@ -160,6 +161,20 @@ class RoverDrive:
     leg_timeout_s: float = 90.0
     stop_after: str = "route"
     """``route`` (the whole drive) or ``accepted`` (end once EKF3 accepts our position, standing)."""
+
+    def __post_init__(self) -> None:
+        if not (isinstance(self.legs, int) and self.legs >= 1):
+            raise ValueError(f"legs must be an integer >= 1, got {self.legs!r}")
+        if not (self.dwell_s > 0 and float(self.dwell_s).is_integer()):
+            raise ValueError(f"dwell_s must be a whole number of seconds > 0 (Rover's hold time), got {self.dwell_s!r}")
+        for name in ("point_spacing_m", "vision_speedup", "boot_speedup", "max_step_s", "accept_timeout_s",
+                     "leg_timeout_s", "wall_timeout_s"):
+            if not getattr(self, name) > 0:
+                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        if self.stand_rest_s < 0 or self.min_boot_s < 0:
+            raise ValueError("stand_rest_s and min_boot_s must be >= 0")
+        if self.stop_after not in ("route", "accepted"):
+            raise ValueError(f"stop_after must be 'route' or 'accepted', got {self.stop_after!r}")
     wall_timeout_s: float = 900.0
 
 
@@ -277,7 +292,9 @@ class FirmwareGroundCamera:
             time.sleep(0.001)
         self.next_s = max(self.next_s + self.period_s, now)  # a slow harness drops frames, never bunches them
         imu = []
-        while self.samples and self.samples[0][0] <= now + 1e-9:
+        # strictly before the frame: a SIM_STATE stamped with this same ATTITUDE time can still be on
+        # its way from the harness's thread; it goes with the next frame
+        while self.samples and self.samples[0][0] < now:
             t, acc, gyr = self.samples.popleft()
             imu += [ImuSample(t, "accel", acc), ImuSample(t, "gyro", gyr)]
         res = self.assets.ground_renderer.render(pose, GROUND_INTRINSICS)
@@ -384,7 +401,8 @@ def drive_metrics(state, t_ground_s: float, t_end_s: float, origin, stops_en_m, 
             "ekf_first_loss_s": None if loss is None else round(loss - t_ground_s, 2),
             "driven_on_ours_m": round(dist, 1), "stops_asked": len(stops_en_m),
             "stops_reached": len(events.get("stops_reached_s", [])), "stop_miss_m": misses,
-            "armed": "armed_s" in events, "failsafe_texts": [x for _, x in state.texts if "ailsafe" in x]}
+            "armed": "armed_s" in events, "rest_timeouts": events.get("rest_timeouts", 0),
+            "failsafe_texts": [x for _, x in state.texts if "ailsafe" in x]}
 
 
 def rover_ok(m: dict) -> bool:
@@ -512,7 +530,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
             except BaseException as exc:  # noqa: BLE001 - handed to the harness's thread
                 ground_error.append(exc)
 
-        phase, t_phase, wall_phase, next_report = "boot", 0.0, 0.0, 0.0
+        phase, t_phase, wall_phase, next_report, rest_since = "boot", 0.0, 0.0, 0.0, None
         leg = 0
         while True:
             wall = time.monotonic() - wall0
@@ -523,6 +541,8 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                 raise RuntimeError(f"SITL exited: {sitl.console()[-2000:]}")
             if ground_error:
                 raise RuntimeError(f"the ground process failed: {ground_error[0]!r}") from ground_error[0]
+            if ground_thread is not None and not ground_thread.is_alive():
+                raise RuntimeError(f"the ground process stopped by itself in phase {phase!r}")
             got = monitor.poll()
             monitor.tick(wall)
             if s.sim is not None:
@@ -544,7 +564,11 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                     link = RecordingMavLink(ap.connection, ap.source_system, ap.source_component, clock,
                                             heartbeat_timeout_s=ap.heartbeat_timeout_s, tlog=tlog_sent,
                                             time_fn=clock.monotonic_s)
-                    app = GroundApp(cfg, clock, camera, autopilot_link=link)
+                    try:
+                        app = GroundApp(cfg, clock, camera, autopilot_link=link)
+                    except BaseException:
+                        link.close()
+                        raise
                 elif app is not None and t >= drive.min_boot_s and s.sim is not None:
                     pacer.start(wall)  # slow down first: a frame at the boot's speedup is seconds of firmware time
                     phase, t_phase, wall_phase = "slowing", t, wall
@@ -552,6 +576,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                 if wall - wall_phase >= 0.5:
                     if uav_fixes:
                         uav = UavEmulator(live_truth, origin, partner_port, seed=seed)
+                        uav.next_s = uav.t_bias_s = t  # its first fix now, not a burst from 0
                     camera.next_s = t
                     camera.enabled = True
                     head.sweep(t)
@@ -572,6 +597,9 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                         monitor.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                         phase, t_phase = "arming", t
                     elif t - events["ground_start_s"] > drive.accept_timeout_s:
+                        if "accepted_s" in events:  # accepted, but the mission is not on board
+                            raise RuntimeError("rover run: the firmware never acknowledged the mission upload "
+                                               f"(MISSION_ACK {mission.result})")
                         break
                     elif t >= head.starts[-1] + drive.dwell_s + drive.stand_rest_s:
                         head.sweep(t)
@@ -589,21 +617,29 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                     monitor.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                     t_phase = t
             elif phase == "drive":
-                if any(seq == stop_seqs[leg] for _, seq in mission.reached):
+                # Rover says "Reached waypoint #N" on arriving (within WP_RADIUS of its own position);
+                # MISSION_ITEM_REACHED comes when the item completes, i.e. after a stop's hold time
+                seq = stop_seqs[leg]
+                arrived = any(ts >= t_phase and re.match(rf"Reached waypoint #{seq}\b", x) for ts, x in s.texts)
+                if arrived or any(q == seq for _, q in mission.reached):
                     events["stops_reached_s"].append(t)
                     if leg + 1 < len(legs):
                         head.sweep(t)  # Rover holds there dwell_s (the waypoint's hold time) while the head sweeps
-                    phase, t_phase = "arrive", t
+                    phase, t_phase, rest_since = "arrive", t, None
                 elif t - t_phase > drive.leg_timeout_s:
                     break
-            elif phase == "arrive":  # reached is within WP_RADIUS: where does it come to rest?
-                if s.sim is not None and math.hypot(*s.sim["vel_ned_mps"][:2]) < 0.1 or t - t_phase > 10.0:
-                    events.setdefault("stops_stood_s", []).append(t)
+            elif phase == "arrive":  # where does it come to rest (1 s under 0.1 m/s: it may overshoot, reverse)?
+                slow = s.sim is not None and math.hypot(*s.sim["vel_ned_mps"][:2]) < 0.1
+                rest_since = (t if rest_since is None else rest_since) if slow else None
+                if (rest_since is not None and t - rest_since >= 1.0) or t - t_phase > 10.0:
+                    if rest_since is None:
+                        events["rest_timeouts"] = events.get("rest_timeouts", 0) + 1
+                    events.setdefault("stops_stood_s", []).append(t if rest_since is None else rest_since)
                     if leg + 1 >= len(legs):
                         break  # the last stop: the drive is done
                     phase = "dwell"
-            elif phase == "dwell" and not head.busy(t):
-                leg += 1
+            elif phase == "dwell" and not head.busy(t) and any(q == stop_seqs[leg] for _, q in mission.reached):
+                leg += 1  # the hold is over (its MISSION_ITEM_REACHED) and the head has swept
                 events["leg_start_s"].append(t)
                 phase, t_phase = "drive", t
             if progress and t >= next_report:
@@ -620,7 +656,11 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
         if app is not None:
             app.stop()
         if ground_thread is not None:
-            ground_thread.join(timeout=10.0)
+            ground_thread.join(timeout=15.0)  # its own vision and scene joins take up to 5 s each
+            if ground_thread.is_alive():
+                log.warning("the ground process's threads did not end within 15 s: closing its links anyway")
+            for exc in ground_error:
+                log.error("the ground process failed: %r", exc)
         sys.setswitchinterval(switch_interval)
         close_run(sitl, app, uav, monitor and monitor.conn, tlog_sent, tlog_fw)
     t_end = s.t_s
@@ -630,7 +670,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
     stand_s = t_end - t0
     summary = {"wall_s": round(wall_s, 1), "firmware_s": round(t_end, 2),
                "events_s": {k: (round(v, 2) if isinstance(v, float) else [round(x, 2) for x in v])
-                            for k, v in events.items() if k != "arm_retries"},
+                            for k, v in events.items() if k not in ("arm_retries", "rest_timeouts")},
                "arm_retries": events.get("arm_retries", 0),
                "frames": camera.rendered, "imu_samples": camera.imu_samples,
                "frames_per_s": round(camera.rendered / stand_s, 2) if stand_s > 0 else None,

@@ -171,9 +171,10 @@ def add_ardupilot_arguments(p) -> None:
                         "rover's")
     p.add_argument("--firmware-flown", action="store_true",
                    help="rover: SITL's own rover physics, no GPS receiver; ArduRover drives the scenario's route "
-                        "(GUIDED, stop to stop) on scenefix-ground's GPS_INPUT alone, the camera rendered live at the "
-                        "pose SITL reports (--seed, --ground-fps, --no-uav, --speedup: at most this x real time once "
-                        "the camera runs, default 1)")
+                        "(an AUTO mission, two legs stop to stop) on scenefix-ground's GPS_INPUT alone, the camera "
+                        "rendered live at the pose SITL reports (--seed, --ground-fps, --no-uav, --set, --speedup: at "
+                        "most this x real time once the camera runs, default 1; --duration-s and --preroll-s do not "
+                        "apply)")
     p.add_argument("--scenario", metavar="DIR", default=None,
                    help="an existing scenefix-sitl scenario (default: generate one into RUN_DIR/scenario)")
     p.add_argument("--duration-s", type=_positive_float, default=60.0, help="scenario / run length, s (default 60)")
