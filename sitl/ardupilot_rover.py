@@ -21,10 +21,11 @@ robot that must work where GPS never was. The run:
 The ground unit's D435i is :class:`FirmwareGroundCamera`: frames rendered (colour and the D435 depth
 model, :mod:`sitl.render`) at the pose the firmware's physics reports (SIM_STATE: position, attitude;
 the head ``CAMERA_HEIGHT_M`` up and yawed by its pan) on the firmware's clock, with the IMU samples
-since the previous frame: SIM_STATE's specific force and body rates (50 Hz) turned into the head's
-axes, plus the scenario's IMU model (:class:`sitl.imu.ImuNoise`: constant biases, white noise). So
-what the ground unit sees and feels follows where the firmware drove. The UAV's cross fixes
-(``uav_fixes``) are :class:`sitl.ground_loop.UavEmulator` on the partner link, on SIM_STATE's truth.
+since the previous frame (200 Hz): SIM_STATE's specific force and body rates (50 Hz, held) turned
+into the head's axes with the head's own pan rate, plus the scenario's IMU model
+(:class:`sitl.imu.ImuNoise`: constant biases, white noise). So what the ground unit sees and feels
+follows where the firmware drove. The UAV's cross fixes (``uav_fixes``) are
+:class:`sitl.ground_loop.UavEmulator` on the partner link, on SIM_STATE's truth.
 
 The clock is the copter's (:mod:`sitl.ardupilot_copter`): SITL runs on its own, at most
 ``vision_speedup`` times real time once the camera runs, lowered by
@@ -81,6 +82,8 @@ log = logging.getLogger(__name__)
 M = mavutil.mavlink
 
 ROVER_MODE_HOLD, ROVER_MODE_AUTO = 4, 10
+IMU_RATE_HZ = 200.0
+"""The ground unit's IMU samples per second (the scenario's D435i: 200 Hz), from SIM_STATE's 50 Hz."""
 ROVER_FLOWN_PARAMS = {
     "SYSID_THISMAV": ROVER_SYSID,  # the ground config's autopilot.target_system
     "SIM_RATE_HZ": 200,  # physics steps/s (default 1200; the rover loop runs at 50 Hz)
@@ -234,6 +237,8 @@ class FirmwareGroundCamera:
         self.gyro_bias = self.rng.normal(0.0, self.noise.gyro_bias_sigma_rad_s, 3)
         self.samples: deque = deque()
         self._last_imu_t = -math.inf
+        self._last_sim: dict | None = None
+        self._lock = threading.Lock()  # push_imu: the harness's thread; read: the ground's vision thread
         self.next_s = 0.0
         self.enabled = False
         self.rendered = 0
@@ -241,33 +246,51 @@ class FirmwareGroundCamera:
         self.closed = False
 
     def push_imu(self, t_s: float, sim: dict) -> None:
-        """One IMU sample from SIM_STATE at ``t_s`` (a repeated time, a second SIM_STATE before the next
-        ATTITUDE, is dropped: the IMU's clock never stands still)."""
-        if t_s <= self._last_imu_t:
-            return
-        self._last_imu_t = t_s
-        pan, rate = self.head.pan(t_s)
-        f, w = head_imu(sim["f_body_mps2"], sim["omega_body_rad_s"], pan, rate)
-        n = self.noise
-        acc = np.asarray(f) + self.accel_bias + self.rng.normal(0.0, n.accel_sigma_mps2, 3)
-        gyr = np.asarray(w) + self.gyro_bias + self.rng.normal(0.0, n.gyro_sigma_rad_s, 3)
-        self.samples.append((t_s, tuple(float(v) for v in acc), tuple(float(v) for v in gyr)))
-        self.imu_samples += 1
+        """SIM_STATE at ``t_s``: the IMU's samples up to it (a repeated time, a second SIM_STATE before
+        the next ATTITUDE, adds none: the IMU's clock never stands still)."""
+        with self._lock:
+            self._emit_until(t_s, sim)
 
-    def pose(self):
-        """The camera's CameraPose now (SIM_STATE + the head), or None before SIM_STATE."""
+    def _emit_until(self, t_s: float, sim: dict | None) -> None:
+        """Samples at :data:`IMU_RATE_HZ` from the last one to ``t_s``: the vehicle's specific force and
+        rates of ``sim`` (held since the previous SIM_STATE), the head's pan and pan rate at each
+        sample's own time. The head turns up to ~1 rad/s: a depth odometer that integrates the gyro
+        between two frames misses the rotation after the last sample before a frame (1 deg in 20 ms
+        at SIM_STATE's 50 Hz: false motion of 0.2-1.4 m/s read while the head swept, measured), so
+        the samples are dense and :meth:`read` closes each frame with one at its own time."""
+        if sim is None or t_s <= self._last_imu_t:
+            return
+        t0 = self._last_imu_t if math.isfinite(self._last_imu_t) else t_s - 1.0 / IMU_RATE_HZ
+        n = max(1, int(math.ceil((t_s - t0) * IMU_RATE_HZ - 1e-6)))
+        noise = self.noise
+        for k in range(1, n + 1):
+            t = t_s if k == n else t0 + (t_s - t0) * k / n
+            pan, rate = self.head.pan(t)
+            f, w = head_imu(sim["f_body_mps2"], sim["omega_body_rad_s"], pan, rate)
+            acc = np.asarray(f) + self.accel_bias + self.rng.normal(0.0, noise.accel_sigma_mps2, 3)
+            gyr = np.asarray(w) + self.gyro_bias + self.rng.normal(0.0, noise.gyro_sigma_rad_s, 3)
+            self.samples.append((t, tuple(float(v) for v in acc), tuple(float(v) for v in gyr)))
+            self.imu_samples += 1
+        self._last_imu_t = t_s
+        self._last_sim = sim
+
+    def pose(self, t_s: float | None = None):
+        """The camera's CameraPose at firmware time ``t_s`` (default: the monitor's now): the latest
+        SIM_STATE with the head's pan at ``t_s``; None before SIM_STATE. The frame's time and its pan
+        must be the same instant: the IMU's pan rate is the head's at each sample's time."""
         from shared.geometry.geodesy import enu_from_geodetic
         from shared.geometry.rotations import R_ned_from_body_euler, euler_from_R, rot_z
         from sitl.render import CameraPose
         from sitl.trajectory import CAMERA_HEIGHT_M
 
-        s = self.monitor.state
-        if s.sim is None:
+        state = self.monitor.state
+        sim = state.sim  # one SIM_STATE: the harness's thread replaces it meanwhile
+        if sim is None:
             return None
-        pan, _ = self.head.pan(s.t_s)
-        R = R_ned_from_body_euler(s.sim["roll_rad"], s.sim["pitch_rad"], s.sim["yaw_rad"]) @ rot_z(pan)
+        pan, _ = self.head.pan(state.t_s if t_s is None else t_s)
+        R = R_ned_from_body_euler(sim["roll_rad"], sim["pitch_rad"], sim["yaw_rad"]) @ rot_z(pan)
         roll, pitch, yaw = euler_from_R(R)
-        pos = np.asarray(enu_from_geodetic(s.sim["lat_deg"], s.sim["lon_deg"], s.sim["alt_m"], self.origin), float)
+        pos = np.asarray(enu_from_geodetic(sim["lat_deg"], sim["lon_deg"], sim["alt_m"], self.origin), float)
         pos[2] += CAMERA_HEIGHT_M
         return CameraPose(pos, float(yaw) % (2 * math.pi), float(pitch), float(roll))
 
@@ -284,7 +307,7 @@ class FirmwareGroundCamera:
 
                 raise CameraUnavailable("camera closed")
             now = self.monitor.state.t_s
-            pose = self.pose() if self.enabled and now + 1e-9 >= self.next_s else None
+            pose = self.pose(now) if self.enabled and now + 1e-9 >= self.next_s else None
             if pose is not None:
                 break
             if time.monotonic() >= t_wall_end:
@@ -292,11 +315,11 @@ class FirmwareGroundCamera:
             time.sleep(0.001)
         self.next_s = max(self.next_s + self.period_s, now)  # a slow harness drops frames, never bunches them
         imu = []
-        # strictly before the frame: a SIM_STATE stamped with this same ATTITUDE time can still be on
-        # its way from the harness's thread; it goes with the next frame
-        while self.samples and self.samples[0][0] < now:
-            t, acc, gyr = self.samples.popleft()
-            imu += [ImuSample(t, "accel", acc), ImuSample(t, "gyro", gyr)]
+        with self._lock:  # up to the frame's own time (a SIM_STATE stamped with it later adds nothing)
+            self._emit_until(now, self._last_sim)
+            while self.samples and self.samples[0][0] <= now + 1e-9:
+                t, acc, gyr = self.samples.popleft()
+                imu += [ImuSample(t, "accel", acc), ImuSample(t, "gyro", gyr)]
         res = self.assets.ground_renderer.render(pose, GROUND_INTRINSICS)
         rng = frame_rng(self.seed, 1, self.rendered)
         colour = apply_lighting(res.colour_bgr, self.lighting, rng)

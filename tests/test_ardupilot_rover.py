@@ -6,10 +6,11 @@ GUIDED/AUTO ... frames rendered at the pose SITL reports)".
 SITL's own rover physics and controllers drive; the rover has no GPS receiver, GPS1 is our GPS_INPUT.
 It stands at the route's first stop (the camera head sweeping) until EKF3 takes our position, then
 drives its AUTO mission along the lane to the next stop (72 m). Measured, this machine, the suite's
-drive below (``legs=1``; 2026-12-21, 12 runs of the start, 5 of the drive): EKF3 took our position
-13.1-77.2 s after the ground process started (13.1-13.6 s in 8 of 12) and kept it in every report;
-the autopilot's own position 0.99-1.72 m median off the truth (p95 2.4-3.9 m); at rest 1.8-4.1 m
-from the stop; our fix 0.50-1.12 m median, error / claim 0.36-0.69, 0-5.8 % beyond twice the claim.
+drive below (``legs=1``; 2026-12-21, with the camera's IMU at 200 Hz; 9 starts, 3 drives): EKF3 took
+our position 13.1-13.5 s after the ground process started in 8 of 9 (27.4 s in one) and kept it in
+every report; the autopilot's own position 0.71-1.22 m median off the truth (p95 2.4-3.9 m); at rest
+2.4-3.9 m from the stop; our fix 0.55-0.64 m median, error / claim 0.40-0.50, 0-0.5 % beyond twice the
+claim; our velocity 11.6-16.7 % beyond twice its claim (braking, reversing: the xfail below).
 """
 
 from __future__ import annotations
@@ -134,29 +135,40 @@ def test_the_live_camera_is_the_scenarios_camera_at_the_pose_sitl_reports():
     np.testing.assert_allclose(got.position_enu_m, want.position_enu_m, atol=1e-6)
     assert math.remainder(got.yaw_rad - want.yaw_rad, 2 * math.pi) == pytest.approx(0.0, abs=1e-9)
     assert got.pitch_rad == pytest.approx(0.0, abs=1e-12) and got.roll_rad == pytest.approx(0.0, abs=1e-12)
-    # the IMU: the head's pan rate in its z rate, handed over with the frame that follows it
+    # the IMU at 200 Hz between SIM_STATEs (50 Hz), the head's pan rate at each sample's own time, the
+    # frame closed with a sample at its own time; what comes after it goes with the next frame
     t0 = state.t_s
     for j in range(10):
-        cam.push_imu(t0 - 0.2 + 0.02 * j, state.sim)
-    cam.push_imu(t0 - 0.02, state.sim)  # the same time again: dropped
-    cam.push_imu(t0 + 0.1, state.sim)  # after the frame: the next one's
-    assert cam.imu_samples == 11
+        cam.push_imu(t0 - 0.2 + 0.02 * j, state.sim)  # the first one sample, then 4 per 20 ms
+    cam.push_imu(t0 - 0.02, state.sim)  # the same time again: nothing
+    assert cam.imu_samples == 1 + 9 * 4
+    cam.push_imu(t0 + 0.1, state.sim)
+    assert cam.imu_samples == 37 + 24
     cam.enabled, cam.next_s = True, t0
     frame = cam.read(0.1)
     assert frame is not None and frame.t_s == t0 and cam.next_s == pytest.approx(t0 + 0.2)
-    assert len(frame.imu) == 20 and all(s.t_s <= t0 for s in frame.imu)
+    assert len(frame.imu) == 2 * 41 and frame.imu[-1].t_s == pytest.approx(t0)
+    gyro = [s for s in frame.imu if s.kind == "gyro"]
     for s in frame.imu:  # the scenario's pan rate at each sample's time, + the IMU's bias and white noise
         j = int(round(s.t_s / 0.005))
+        assert s.t_s == pytest.approx(j * 0.005, abs=1e-9)
         if s.kind == "gyro":
             got_z = s.value_frd[2] - cam.gyro_bias[2]
             assert got_z == pytest.approx(truth.ground_pan_rate_rad_s[j], abs=5 * cam.noise.gyro_sigma_rad_s)
         else:
             np.testing.assert_allclose(np.asarray(s.value_frd) - cam.accel_bias, truth.ground_f_body[j],
                                        atol=5 * cam.noise.accel_sigma_mps2)
+    # what a depth odometer integrates between two frames (each rate over the interval ending at its
+    # sample, as ground.odometry does) is the head's turn: the scenario's pan 0.2 s apart
+    ts = np.array([s.t_s for s in gyro])
+    turned = float(np.sum((np.array([s.value_frd[2] for s in gyro[1:]]) - cam.gyro_bias[2]) * np.diff(ts)))
+    want = truth.ground_pan_rad[k] - truth.ground_pan_rad[k - 40]
+    assert turned == pytest.approx(want, abs=2e-3) and abs(want) > 0.02
     assert cam.read(0.01) is None  # the next frame is 0.2 s of firmware time away
     state.t_s = t0 + 0.2
     frame = cam.read(0.1)
-    assert len(frame.imu) == 2 and frame.imu[0].t_s == pytest.approx(t0 + 0.1)
+    assert len(frame.imu) == 2 * 40 and frame.imu[0].t_s == pytest.approx(t0 + 0.005)
+    assert frame.imu[-1].t_s == pytest.approx(t0 + 0.2)
 
 
 class _Renderer:
@@ -246,13 +258,15 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
     m, g, summary = result["ardupilot"], result["ground"], result["summary"]
     why = json.dumps({"drive": {k: v for k, v in m.items() if k not in ("params", "extra_params")},
                       "summary": {k: v for k, v in summary.items() if k != "statustext"}}, default=str)[:3000]
-    # accepted standing (no other position source exists: the rover has no GPS receiver), kept to the end;
-    # how soon is test_ardurover_accepts_within_20_s_of_the_ground_process_start's
-    assert g["autopilot_accepted"], why
+    # accepted standing (no other position source exists: the rover has no GPS receiver), kept to the end:
+    # EKF3 needs 10 s of our 3-D fix, which comes once the standing confirmation (3 agreeing views of the
+    # start's photo as the head sweeps, 7 s a sweep) has confirmed the start: within 4 sweeps, 40 s; measured
+    # 13.1-13.5 s in 8 of 9 runs, 27.4 s in one (the 20 s: the xfail below)
+    assert g["autopilot_accepted"] and g["autopilot_accept_s"] < 40.0, why
     assert m["ekf_kept_share"] == 1.0 and g["autopilot_kept_share"] == 1.0, why
     assert m["armed"] and not m["failsafe_texts"], why
     # it drove the leg on it, in AUTO, and came to rest at the stop (the truth's distance: its own position's
-    # error plus Rover's arrival radius, WP_RADIUS 3 m, measured 1.8-4.1 m)
+    # error plus Rover's arrival radius, WP_RADIUS 3 m, measured 1.8-4.1 m in eight drives)
     assert m["stops_reached"] == 1 and m["driven_on_ours_m"] > 50.0, why
     assert m["stop_miss_m"][0] < 5.0, why
     origin, epoch_us, truth = read_truth(out / "scenario")
@@ -268,8 +282,8 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
     # machine) is firmware time without an output tick, so a GPS_INPUT gap over 215 ms can come from here
     # (one of 220 ms in one run); it must stay well short of the 4 s the GPS driver waits, and nothing else
     # may be wrong with the stream
-    # (the share of fix_type 3 over the whole run depends on how long the start stayed provisional, the
-    # xfail below: 0.55-0.93 measured; from the acceptance on, every message is a 3-D fix)
+    # (the share of fix_type 3 over the whole run depends on how long the start stayed provisional:
+    # 0.55-0.93 measured; from the acceptance on, every message was a 3-D fix in every run)
     sent = read_tlog(out / "ground_autopilot.tlog", epoch_us, ("GPS_INPUT",))
     after = [f["fix_type"] for t, _, f in sent if t >= t_accept]
     assert len(after) > 100 and np.mean(np.array(after) >= 3) > 0.95 and g["median_error_m"] < 2.0, why
@@ -277,7 +291,7 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
     others = [v for v in result["violations"]["ground"] if v not in gaps]
     assert not others and all(int(re.search(r"max (\d+) ms", v).group(1)) < 1000 for v in gaps), \
         result["violations"]["ground"]
-    # measured 0.36-0.69 and 0-5.8 % in five drives (the velocity's claim: the xfail below)
+    # measured 0.36-0.69 and 0-5.8 % in eight drives (the velocity's claim: the xfail below)
     assert g["error_over_accuracy_median"] < 1.0 and g["beyond_2x_accuracy_share"] <= 0.1, why
     # the camera kept up on the firmware's clock (frames at most 1/fps apart, dropped when late)
     assert summary["frames_per_s"] > 0.6 * 5.0, why
@@ -286,11 +300,11 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
 @pytest.mark.skipif(BIN is None, reason=REASON)
 @pytest.mark.xfail(reason="issue #21, start-up: not met in every run. EKF3 takes our position 10 s after our first "
                           "3-D fix; the ground process's start is provisional (two fixes of one photo, fix_type 2) "
-                          "until the standing confirmation (the start photo's views following the gyro as the head "
-                          "sweeps). Measured, the test's drive and the accept-only start (2026-12-21, firmware-flown, "
-                          "real time, no Pacer slow-down): accepted 13.1-13.6 s after the ground process's start in "
-                          "8 of 12 runs, 20.2-20.3 s in two, 54.2 and 77.2 s in the others (fix_type 2 from 33 s to "
-                          "96 s in the slowest). Remove this mark when every run meets it", strict=False)
+                          "until the standing confirmation (3 agreeing views of the start photo, following the gyro, "
+                          "while the odometer says standing). Measured (2026-12-21, firmware-flown, the 200 Hz IMU): "
+                          "13.1-13.5 s after the ground process's start in 8 of 9 runs, 27.4 s in one (the odometer's "
+                          "standing broken twice in the first sweeps). Remove this mark when every run meets it",
+                   strict=False)
 def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
     _, result = rover_run
     assert result["ground"]["autopilot_accept_s"] < 20.0
@@ -298,8 +312,8 @@ def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
 @pytest.mark.xfail(reason="issue #21, the ground unit's velocity claim on the firmware-flown rover: 11-17 % of "
-                          "our GPS_INPUT velocities beyond twice speed_accuracy in five drives (2026-12-21), all where "
-                          "the rover brakes (ours lags by 0.3-0.5 m/s at -1.2 m/s^2) or reverses to its last "
+                          "our GPS_INPUT velocities beyond twice speed_accuracy in eight drives (2026-12-21), all "
+                          "where the rover brakes (ours lags by 0.3-0.5 m/s at -1.2 m/s^2) or reverses to its last "
                           "waypoint (ours -0.1..+0.1 m/s against -0.4..-0.5 m/s, claiming 0.11-0.13 m/s). Remove this "
                           "mark when the claim covers them", strict=False)
 def test_the_ground_units_velocity_claim_holds_on_the_firmware_flown_rover(rover_run):
