@@ -397,9 +397,9 @@ def write_truth_csv(path: Path, rows: list, origin) -> None:
 def drive_metrics(state, t_ground_s: float, t_end_s: float, origin, stops_en_m, events: dict) -> dict:
     """The drive's verdict from what the firmware reported: when EKF3 first accepted our position
     (from the ground process's start), the share of its reports that kept it from then on, how far
-    the rover drove on it (SIM_STATE's truth), the stops it reached (MISSION_ITEM_REACHED: within
-    WP_RADIUS of its own position) and how far from each it came to rest (``stop_miss_m``: truth
-    against the stop)."""
+    the rover drove on it (SIM_STATE's truth), the stops it reached (Rover's "Reached waypoint #N":
+    within WP_RADIUS of its own position) and how far from each it came to rest (``stop_miss_m``:
+    truth against the stop; ``rest_timeouts``: stops where it did not stand still within 10 s)."""
     from shared.geometry.geodesy import enu_from_geodetic
 
     ekf = [(t, f) for t, f in state.ekf if t >= t_ground_s]
