@@ -312,29 +312,29 @@ def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
     assert result["ground"]["autopilot_accept_s"] < 20.0
 
 
+POSITION_CLAIM = ("issue #21, the ground unit's position claim after a long stand: in the suite's run under load "
+                  "(2026-12-21) the start took 56 s, the rover then stood 17 s in front of the start's scene, "
+                  "1.2-1.4 m off while claiming 0.4-0.5 m (the fixes of its one photo: the same error each time; "
+                  "the cause not checked yet), 27 % of the run beyond twice the claim (0-0.5 % in the three drives "
+                  "with a 13 s start, error / claim 0.40-0.50). Remove this mark when every run meets it")
+VELOCITY_CLAIM = ("issue #21, the ground unit's velocity claim on the firmware-flown rover: 11-17 % of our "
+                  "GPS_INPUT velocities beyond twice speed_accuracy in eight drives (2026-12-21), all where the "
+                  "rover brakes (ours lags by 0.3-0.5 m/s at -1.2 m/s^2) or reverses to its last waypoint (ours "
+                  "-0.1..+0.1 m/s against -0.4..-0.5 m/s, claiming 0.11-0.13 m/s). Remove this mark when the claim "
+                  "covers them")
+
+
 @pytest.mark.skipif(BIN is None, reason=REASON)
-@pytest.mark.xfail(reason="issue #21, the ground unit's position claim after a long stand: in the suite's run under "
-                          "load (2026-12-21) the start took 56 s, the rover then stood 17 s in front of the start's "
-                          "scene, 1.2-1.4 m off while claiming 0.4-0.5 m (the fixes of its one photo: the same "
-                          "error each time; the cause not checked yet), 27 % of the run beyond twice the claim (0-0.5 "
-                          "% in the three drives with a 13 s start, error / claim 0.40-0.50). Remove this mark when "
-                          "every run meets it",
-                   strict=False)
-def test_the_ground_units_position_claim_holds_on_the_firmware_flown_rover(rover_run):
+@pytest.mark.parametrize("what", [pytest.param("", marks=pytest.mark.xfail(reason=POSITION_CLAIM, strict=False),
+                                               id="position"),
+                                  pytest.param("speed_", marks=pytest.mark.xfail(reason=VELOCITY_CLAIM, strict=False),
+                                               id="velocity")])
+def test_the_ground_units_claims_hold_on_the_firmware_flown_rover(rover_run, what):
+    """Our GPS_INPUT's error against its claimed accuracy (``evaluate``'s keys): the median under 1 and
+    at most 5 % beyond twice the claim, for the position (horiz_accuracy) and the velocity (speed_accuracy)."""
     _, result = rover_run
     g = result["ground"]
-    assert g["error_over_accuracy_median"] < 1.0 and g["beyond_2x_accuracy_share"] <= 0.05
-
-
-@pytest.mark.skipif(BIN is None, reason=REASON)
-@pytest.mark.xfail(reason="issue #21, the ground unit's velocity claim on the firmware-flown rover: 11-17 % of "
-                          "our GPS_INPUT velocities beyond twice speed_accuracy in eight drives (2026-12-21), all "
-                          "where the rover brakes (ours lags by 0.3-0.5 m/s at -1.2 m/s^2) or reverses to its last "
-                          "waypoint (ours -0.1..+0.1 m/s against -0.4..-0.5 m/s, claiming 0.11-0.13 m/s). Remove this "
-                          "mark when the claim covers them", strict=False)
-def test_the_ground_units_velocity_claim_holds_on_the_firmware_flown_rover(rover_run):
-    _, result = rover_run
-    assert result["ground"]["speed_beyond_2x_accuracy_share"] <= 0.05
+    assert g[f"{what}error_over_accuracy_median"] < 1.0 and g[f"{what}beyond_2x_accuracy_share"] <= 0.05
 
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
