@@ -607,7 +607,7 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
     from shared.geometry.geodesy import GeodeticOrigin
     from shared.mavlink.link import SimClock
     from sitl.closed_loop import free_udp_port
-    from sitl.evaluate import RUN_VERSION, evaluate_run
+    from sitl.evaluate import RUN_VERSION
     from sitl.ground_loop import ScenarioTruth, UavEmulator, ensure_database
     from sitl.telemetry import EPOCH_UNIX_US
 
@@ -733,10 +733,22 @@ def run_ardupilot(out: str | os.PathLike, bin_dir: str | os.PathLike | None = No
                                     "preroll_s": preroll_s,
                                     "params": [str(p) for p in rover_defaults(bins)], "extra_params": ROVER_PARAMS}},
            "uav_fixes": uav_fixes, "thresholds": {}, "summary": summary}
+    return finish_run(out, run, "ground", attach=False)
+
+
+def finish_run(out: Path, run: dict, vehicle: str, attach: bool = True) -> dict:
+    """What every harness ends with: ``run.json``, the evaluate record (:func:`sitl.evaluate.evaluate_run`),
+    ``ardupilot.png`` (:func:`plot_run`, when matplotlib is there). ``attach``: the record also carries
+    the run's ``ardupilot`` section of ``vehicle`` and its ``summary``."""
+    from sitl.evaluate import evaluate_run
+
     (out / "run.json").write_text(json.dumps(run, indent=1))
     result = evaluate_run(out)
+    if attach:
+        result["ardupilot"] = run["ardupilot"][vehicle]
+        result["summary"] = run["summary"]
     try:
-        plot_run(out)
+        plot_run(out, vehicle)
     except ImportError:  # matplotlib is the report extra
         log.info("matplotlib not installed: no ardupilot.png")
     return result

@@ -71,6 +71,7 @@ from sitl.ardupilot import (  # noqa: E402
     connect_tcp,
     ekf_accepts,
     find_ardupilot_bin,
+    finish_run,
 )
 
 log = logging.getLogger(__name__)
@@ -182,6 +183,12 @@ class Pacer:
 
     def start(self, wall_s: float) -> None:
         self._apply(self.target, wall_s)
+
+    def summary(self) -> dict:
+        """The run summary's pacing keys: the target, the lowest SIM_SPEEDUP set (None if never set),
+        how many changes, the worst firmware time one harness loop let pass."""
+        return {"speedup_target": self.target, "speedup_lowest": self.lowest if self.changes else None,
+                "speedup_changes": self.changes, "worst_loop_step_s": round(self.worst_step_s, 3)}
 
     def _apply(self, speedup: float, wall_s: float) -> None:
         self.speedup = speedup
@@ -749,7 +756,7 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
     from shared.process.config import load_config
     from sitl.assets import WorldAssets
     from sitl.closed_loop import GroundUnit, free_udp_port
-    from sitl.evaluate import RUN_VERSION, evaluate_run
+    from sitl.evaluate import RUN_VERSION
     from sitl.render import uav_intrinsics
     from sitl.telemetry import EPOCH_UNIX_US
     from sitl.trajectory import simulate_truth
@@ -907,8 +914,7 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
     summary = {"wall_s": round(wall_s, 1), "firmware_s": round(t_end, 2),
                "events_s": {k: round(v, 2) for k, v in events.items()}, "frames": camera.rendered,
                "frames_per_s": round(camera.rendered / vision_s, 2) if vision_s > 0 else None,
-               "speedup_target": flight.vision_speedup, "speedup_lowest": pacer.lowest if pacer.changes else None,
-               "speedup_changes": pacer.changes, "worst_loop_step_s": round(pacer.worst_step_s, 3),
+               **pacer.summary(),
                "role_events": list(app.roles.events) if app is not None else [],
                "companion_sent": dict(app.autopilot_link.sent) if app is not None else {},
                "statustext": [[t, x] for t, x in s.texts]}
@@ -918,17 +924,7 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
                                  "mode": "firmware-flown (SITL quad physics)", "flight": asdict(flight),
                                  "params": [str(p) for p in defaults], "extra_params": COPTER_PARAMS, **metrics}},
            "thresholds": {}, "summary": summary}
-    (out / "run.json").write_text(json.dumps(run, indent=1))
-    result = evaluate_run(out)
-    result["ardupilot"] = run["ardupilot"]["uav"]
-    result["summary"] = summary
-    try:
-        from sitl.ardupilot import plot_run
-
-        plot_run(out, "uav")
-    except ImportError:  # matplotlib is the report extra
-        log.info("matplotlib not installed: no ardupilot.png")
-    return result
+    return finish_run(out, run, "uav")
 
 
 def copter_ok(m: dict) -> bool:

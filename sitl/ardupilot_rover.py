@@ -45,7 +45,6 @@ window starts when the ground process starts.
 
 from __future__ import annotations
 
-import json
 import logging
 import math
 import os
@@ -74,6 +73,7 @@ from sitl.ardupilot import (  # noqa: E402
     connect_tcp,
     ekf_accepts,
     find_ardupilot_bin,
+    finish_run,
     rover_defaults,
 )
 from sitl.ardupilot_copter import MONITOR_TYPES, CopterMonitor, Pacer  # noqa: E402
@@ -81,7 +81,7 @@ from sitl.ardupilot_copter import MONITOR_TYPES, CopterMonitor, Pacer  # noqa: E
 log = logging.getLogger(__name__)
 M = mavutil.mavlink
 
-ROVER_MODE_HOLD, ROVER_MODE_AUTO = 4, 10
+ROVER_MODE_AUTO = 10
 IMU_RATE_HZ = 200.0
 """The ground unit's IMU samples per second (the scenario's D435i: 200 Hz), from SIM_STATE's 50 Hz."""
 ROVER_FLOWN_PARAMS = {
@@ -157,8 +157,6 @@ class RoverDrive:
     max_step_s: float = 0.25
     """The Pacer's limit: firmware time one harness loop may let pass (the ground process sends
     GPS_INPUT at 10 Hz; AP_GPS calls a MAVLink GPS unhealthy when its updates average over 245 ms)."""
-    stand_rest_s: float = 0.0
-    """Standing for the acceptance: the head rests this long between its sweeps."""
     accept_timeout_s: float = 90.0
     """Standing: give up when EKF3 has not accepted our position after this long (firmware s)."""
     leg_timeout_s: float = 90.0
@@ -174,8 +172,8 @@ class RoverDrive:
                      "leg_timeout_s", "wall_timeout_s"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
-        if self.stand_rest_s < 0 or self.min_boot_s < 0:
-            raise ValueError("stand_rest_s and min_boot_s must be >= 0")
+        if self.min_boot_s < 0:
+            raise ValueError(f"min_boot_s must be >= 0, got {self.min_boot_s!r}")
         if self.stop_after not in ("route", "accepted"):
             raise ValueError(f"stop_after must be 'route' or 'accepted', got {self.stop_after!r}")
     wall_timeout_s: float = 900.0
@@ -187,19 +185,19 @@ class CameraHead:
 
     def __init__(self, dwell_s: float) -> None:
         self.dwell_s = float(dwell_s)
-        self.starts: list[float] = []
+        self.starts_s: list[float] = []
 
     def sweep(self, t0_s: float) -> None:
-        self.starts.append(float(t0_s))
+        self.starts_s.append(float(t0_s))
 
     def busy(self, t_s: float) -> bool:
-        return bool(self.starts) and t_s < self.starts[-1] + self.dwell_s
+        return bool(self.starts_s) and t_s < self.starts_s[-1] + self.dwell_s
 
     def pan(self, t_s: float) -> tuple[float, float]:
         """(pan rad, pan rate rad/s) at ``t_s``; positive = clockwise seen from above (right)."""
         from sitl.trajectory import pan_sweep
 
-        for t0 in reversed(self.starts):
+        for t0 in reversed(self.starts_s):
             if t0 <= t_s < t0 + self.dwell_s:
                 p, dpdu = pan_sweep((t_s - t0) / self.dwell_s)
                 return float(p), float(dpdu) / self.dwell_s
@@ -394,7 +392,7 @@ def write_truth_csv(path: Path, rows: list, origin) -> None:
     path.write_text("\n".join(lines) + "\n")
 
 
-def drive_metrics(state, t_ground_s: float, t_end_s: float, origin, stops_en_m, events: dict) -> dict:
+def drive_metrics(state, t_ground_s: float, origin, stops_en_m, events: dict) -> dict:
     """The drive's verdict from what the firmware reported: when EKF3 first accepted our position
     (from the ground process's start), the share of its reports that kept it from then on, how far
     the rover drove on it (SIM_STATE's truth), the stops it reached (Rover's "Reached waypoint #N":
@@ -460,7 +458,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
     from shared.mavlink.link import SimClock
     from sitl.assets import WorldAssets
     from sitl.closed_loop import free_udp_port
-    from sitl.evaluate import RUN_VERSION, evaluate_run
+    from sitl.evaluate import RUN_VERSION
     from sitl.ground_loop import UavEmulator, ensure_database
     from sitl.survey import write_survey
     from sitl.telemetry import EPOCH_UNIX_US
@@ -624,7 +622,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                             raise RuntimeError("rover run: the firmware never acknowledged the mission upload "
                                                f"(MISSION_ACK {mission.result})")
                         break
-                    elif t >= head.starts[-1] + drive.dwell_s + drive.stand_rest_s:
+                    else:
                         head.sweep(t)
             elif phase == "arming":
                 if s.armed and s.mode == ROVER_MODE_AUTO:
@@ -689,7 +687,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
     t_end = s.t_s
     t0 = events.get("ground_start_s", 0.0)
     write_truth_csv(scenario_dir / "truth.csv", truth_rows, origin)
-    metrics = drive_metrics(s, t0, t_end, origin, stops_en, events)
+    metrics = drive_metrics(s, t0, origin, stops_en, events)
     stand_s = t_end - t0
     summary = {"wall_s": round(wall_s, 1), "firmware_s": round(t_end, 2),
                "events_s": {k: (round(v, 2) if isinstance(v, float) else [round(x, 2) for x in v])
@@ -697,8 +695,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                "arm_retries": events.get("arm_retries", 0),
                "frames": camera.rendered, "imu_samples": camera.imu_samples,
                "frames_per_s": round(camera.rendered / stand_s, 2) if stand_s > 0 else None,
-               "speedup_target": drive.vision_speedup, "speedup_lowest": pacer.lowest if pacer.changes else None,
-               "speedup_changes": pacer.changes, "worst_loop_step_s": round(pacer.worst_step_s, 3),
+               **pacer.summary(),
                "scene_outcomes": dict(app.fixer.counts) if app is not None and app.fixer else {},
                "estimator": {k: int(v) for k, v in app.estimator.counts.items()} if app is not None else {},
                "ground_sent": dict(app.autopilot_link.sent) if app is not None else {},
@@ -710,14 +707,4 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                                     "params": [str(p) for p in rover_defaults(bins)],
                                     "extra_params": fw_params, **metrics}},
            "uav_fixes": uav_fixes, "thresholds": {}, "summary": summary}
-    (out / "run.json").write_text(json.dumps(run, indent=1))
-    result = evaluate_run(out)
-    result["ardupilot"] = run["ardupilot"]["ground"]
-    result["summary"] = summary
-    try:
-        from sitl.ardupilot import plot_run
-
-        plot_run(out, "ground")
-    except ImportError:  # matplotlib is the report extra
-        log.info("matplotlib not installed: no ardupilot.png")
-    return result
+    return finish_run(out, run, "ground")
