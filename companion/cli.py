@@ -27,6 +27,7 @@ from shared.process.cli_common import (
     longitude_deg,
     pitch_deg,
     run_command,
+    stop_on_signals,
 )
 
 # numpy and the geometry are imported by the commands, not here: --help stays fast
@@ -121,8 +122,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     app = CompanionApp(cfg)
     try:
-        app.run(args.duration_s)
-    except KeyboardInterrupt:
+        with stop_on_signals(app.stop):
+            app.run(args.duration_s)
+    except KeyboardInterrupt:  # a second signal: forced
         pass
     finally:
         app.close()

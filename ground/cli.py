@@ -27,7 +27,7 @@ import argparse
 import sys
 
 from shared.process import cli_common
-from shared.process.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command
+from shared.process.cli_common import add_keygen_command, add_verbose, emit, finite_float, run_command, stop_on_signals
 
 # numpy, the geometry and the pipeline are imported by the commands, not here: --help stays fast
 
@@ -179,8 +179,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     app = GroundApp(cfg)
     try:
-        app.run(args.duration_s)
-    except KeyboardInterrupt:
+        with stop_on_signals(app.stop):
+            app.run(args.duration_s)
+    except KeyboardInterrupt:  # a second signal: forced
         pass
     finally:
         app.close()

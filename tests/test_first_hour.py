@@ -10,12 +10,18 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import typing
 from pathlib import Path
 
 import pytest
 
-from shared.process.cli_common import add_verbose_to_subcommands, negative_values, sigterm_as_interrupt
+from shared.process.cli_common import (
+    add_verbose_to_subcommands,
+    negative_values,
+    sigterm_as_interrupt,
+    stop_on_signals,
+)
 from shared.process.preflight import check_connection, check_file
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -136,6 +142,31 @@ def test_no_handler_is_left_installed_when_called_as_a_library(tmp_path):
             for _ in range(1000):
                 pass
     assert signal.getsignal(signal.SIGTERM) is before
+
+
+def test_a_signal_stops_a_running_loop_without_raising_into_it():
+    """``scenefix-companion`` / ``scenefix-ground`` run: SIGTERM or Ctrl-C calls the app's stop from a
+    watcher thread; the main thread, inside ``Event.wait`` when it comes, sees no exception (raised
+    there, one left the Event's lock released twice in CI: ``RuntimeError: release unlocked lock``,
+    exit 1) and leaves its loop as after its duration; a second signal still forces a stop."""
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGTERM, signal.SIGINT)}
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        stopped = threading.Event()
+        calls = []
+        threading.Timer(0.2, os.kill, (os.getpid(), sig)).start()
+        with stop_on_signals(lambda calls=calls, stopped=stopped: (calls.append(1), stopped.set())):
+            waits = 0
+            while not stopped.wait(0.0005):  # the loop's own wait, as the apps' 5 ms one
+                waits += 1
+                assert waits < 20000, "the signal never stopped the loop"
+            with pytest.raises(KeyboardInterrupt):  # the second one: forced
+                os.kill(os.getpid(), sig)
+                for _ in range(100000):
+                    pass
+        assert calls == [1]
+    assert {sig: signal.getsignal(sig) for sig in before} == before
+    with stop_on_signals(lambda: None, enabled=False):
+        assert signal.getsignal(signal.SIGTERM) is before[signal.SIGTERM]
 
 
 def test_product_processes_import_without_torch_onnx_matplotlib():

@@ -1,7 +1,8 @@
 """What every scenefix command line shares: finite-number arguments, text-or-JSON output, one
 convention for ``-v`` / ``-q`` (before or after the subcommand) and ``--version``, logging set-up
 (only in entry points), SIGTERM handled like Ctrl-C (only when run as a program, never when a
-test or a library calls ``main(argv)``), negative numbers as option values, and the
+test or a library calls ``main(argv)``), a long-running loop stopped by a signal without an exception
+(:func:`stop_on_signals`), negative numbers as option values, and the
 error-to-exit-status mapping."""
 
 from __future__ import annotations
@@ -157,6 +158,47 @@ def sigterm_as_interrupt(enabled: bool = True) -> Iterator[None]:
         yield
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: Callable[[], None], enabled: bool = True) -> Iterator[None]:
+    """While inside: the first SIGTERM or SIGINT (``systemctl stop``, ``docker stop``, Ctrl-C) calls
+    ``stop()`` from a watcher thread, so a long-running loop (``scenefix-companion`` and
+    ``scenefix-ground`` without a duration) ends as after its duration, every ``finally`` and
+    ``close`` run; a second one raises KeyboardInterrupt (a stop that hangs can still be forced).
+    The handler only sets an Event only it and the watcher touch, and never raises into the main
+    thread at an arbitrary instruction: KeyboardInterrupt raised there inside ``Event.wait`` can leave
+    the Event's lock released twice (``RuntimeError: release unlocked lock``, exit 1 instead of 0:
+    seen in CI). Not the main thread, or ``enabled`` False: nothing is installed."""
+    if not enabled or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    signalled = threading.Event()
+    done = False
+
+    def _handle(signum, frame):  # noqa: ARG001
+        if signalled.is_set():
+            raise KeyboardInterrupt(f"signal {signum}")
+        signalled.set()
+
+    def _watch() -> None:
+        signalled.wait()
+        if not done:
+            logging.getLogger(__name__).info("stop requested by a signal: shutting down")
+            stop()
+
+    watcher = threading.Thread(target=_watch, name="signal-watcher", daemon=True)
+    watcher.start()
+    previous = {sig: signal.signal(sig, _handle) for sig in (signal.SIGTERM, signal.SIGINT)}
+    try:
+        yield
+    finally:
+        for sig, handler in previous.items():  # restored before the watcher is woken: no handler runs
+            signal.signal(sig, handler)        # while this thread holds the Event's lock
+        done = True
+        if not signalled.is_set():
+            signalled.set()
+        watcher.join(timeout=1.0)
 
 
 def parse_command_line(parser: argparse.ArgumentParser, argv: Sequence[str] | None) -> argparse.Namespace:
