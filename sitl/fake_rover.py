@@ -10,7 +10,7 @@ What the real firmware does with the feed, as measured on ArduRover 4.7 SITL (:m
 - GPS_INPUT goes to the GPS instance its ``gps_id`` names, dropped unless that instance is of type 14
   (``gps_types``: GPS1_TYPE, GPS2_TYPE; default 14, 0 as ``params/gps-input.parm``); GPS_RAW_INT
   echoes what GPS1 took (NO_FIX before the first and 4 s after the last);
-- EKF3 uses it (:class:`sitl.firmware_rules.EkfSources`, EKF_STATUS_REPORT 167 -> 831 and "EKF3 IMU0
+- EKF3 uses it (:class:`sitl.firmware_rules.RoverEkfSources`, EKF_STATUS_REPORT 167 -> 831 and "EKF3 IMU0
   is using GPS") once the alignment checks passed for ``gps_accept_delay_s`` (10 s) and the gyro
   biases are learned (43 s after boot standing), keeps it through any 3-D fix and drops it 7 s after
   the last one (flags 37); VISION_POSITION_ESTIMATE is used after 0.2 s whatever its covariance;
@@ -35,7 +35,7 @@ import socket
 
 from shared.mavlink.autopilot_feed import GPS_EPOCH_UNIX_S, GPS_LEAP_SECONDS
 from sitl import telemetry
-from sitl.firmware_rules import EK3_SRC_GPS, GPS_TYPE_MAV, EkfSources, MavlinkGps
+from sitl.firmware_rules import EK3_SRC_GPS, GPS_TYPE_MAV, MavlinkGps, RoverEkfSources
 from sitl.telemetry import BOOT_OFFSET_S, mavlink
 
 log = logging.getLogger(__name__)
@@ -67,7 +67,7 @@ class FakeRover:
         self.t_s = 0.0
         self.boot_t0_s = booted_at_s
         self.gps = MavlinkGps(gps_types, booted_at_s)
-        self.ekf = EkfSources(gps_accept_delay_s, booted_at_s=booted_at_s, ek3_src1_posxy=ek3_src1_posxy)
+        self.ekf = RoverEkfSources(gps_accept_delay_s, booted_at_s=booted_at_s, ek3_src1_posxy=ek3_src1_posxy)
         self._events_sent = 0
         self._next_hb_s = 0.0
         self.dropped = 0
@@ -85,7 +85,8 @@ class FakeRover:
     def reboot(self) -> None:
         self.boot_t0_s = self.t_s
         self.gps = MavlinkGps(self.gps.types, self.t_s)
-        self.ekf = EkfSources(self.ekf.gps_accept_delay_s, booted_at_s=self.t_s, ek3_src1_posxy=self.ekf.ek3_src1_posxy)
+        self.ekf = RoverEkfSources(self.ekf.gps_accept_delay_s, booted_at_s=self.t_s,
+                                   ek3_src1_posxy=self.ekf.ek3_src1_posxy)
         self._events_sent = 0
         log.info("fake rover rebooted at t=%.2f s", self.t_s)
 
@@ -135,7 +136,7 @@ class FakeRover:
         self.t_s = t_s
         self._poll()
         self.ekf.step(t_s)
-        if self.is_down():
+        if self.is_down() or t_s < self.boot_t0_s:  # down, or not yet booted: silent
             return
         for i in self.gps.detected:
             self._statustext(f"GPS {i + 1}: detected MAV")

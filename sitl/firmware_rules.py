@@ -21,9 +21,13 @@ gave the same times to 0.1 s). Times are since the firmware's boot:
   origin set at 15.0 s, used at 43.0 s). Failing for 14 s each, never used: fix_type 2;
   horiz_accuracy 20 m; hdop 3.0; 4 satellites.
 - Once used: any 3-D fix keeps it (horiz_accuracy 20 m for 10 s: kept, it is fused with that
-  accuracy); 7.0-7.1 s without a 3-D fix (2-D fixes or nothing) ends it (831 -> 37, "AHRS: DCM
-  active"; ArduCopter also "EKF variance"); a 2-D fix for 5 s does not; the next 3-D fix is used
-  again at once (within 0.1 s, no new 10 s).
+  accuracy); 7.0-7.1 s (ArduCopter) or 7.17 s (ArduRover) without a 3-D fix (2-D fixes or
+  nothing) ends it (831 -> 37, "AHRS: DCM active"; ArduCopter also "EKF variance"); a 2-D fix for
+  5 s does not; the next 3-D fix is used again at once (within 0.1 s, no new 10 s).
+- The boot itself: in lock-step its whole sequence ("Calibrating barometer" at 1.2 s, "GPS 1: specified
+  as MAV", the EKF's start, alignment and gyro biases) came 1.0 s earlier in 7 of 23 live ArduRover
+  probes (2026-12-21; the clock's 0 is SITL's first physics frame), once in CI; the times here are from
+  the boot, which a comparison takes from "GPS 1: specified as MAV".
 - EKF_STATUS_REPORT flags: 1024 (uninitialised) until 5.9-6.0 s after boot (the EKF itself starts
   at 4.8-4.9 s, "EKF3 IMU0 initialised", and its alignment checks count from then), 0, 167
   (constant-position mode) from the tilt alignment (6.4-7.1 s), 831 while it uses the GPS, 37 once
@@ -138,6 +142,12 @@ class EkfSources:
     GPS_GAP_S = 1.0
     """A pause this long restarts the alignment count (the checks want a continuous stream)."""
     GPS_LOST_S = 7.0
+    """Without a 3-D fix this long, the use ends: ArduCopter 6.97-7.06 s (its 10 Hz reports: lost at
+    7.06 s after the last 3-D fix); ArduRover later, :class:`RoverEkfSources`."""
+    ORIGIN_AFTER_S = 0.0
+    """The origin is set this long after the checks passed for ``gps_accept_delay_s`` (ArduCopter: 0.02 s)."""
+    FIRST_USE_AFTER_ORIGIN_S = 0.0
+    """The first use this long after the origin (ArduCopter: 0.01 s); a use after a loss is at once."""
     VISION_ACCEPT_S = 0.2
     VISION_STOP_S = 8.0
     FLAGS_USING = FLAGS_USING
@@ -203,7 +213,7 @@ class EkfSources:
 
     def step(self, t_s: float) -> None:
         if self.origin_set_at_s is None and self.gps_steady_since_s is not None \
-                and t_s - self.gps_steady_since_s >= self.gps_accept_delay_s - 1e-9:
+                and t_s - self.gps_steady_since_s >= self.gps_accept_delay_s + self.ORIGIN_AFTER_S - 1e-9:
             self.origin_set_at_s = t_s
             self.events.append((t_s, "EKF3 IMU0 origin set"))
         recent = self.gps_last_3d_s is not None and t_s - self.gps_last_3d_s <= self.GPS_LOST_S
@@ -212,15 +222,21 @@ class EkfSources:
             self.gps_lost_at_s = t_s
             self.events.append((t_s, "AHRS: DCM active"))
             log.info("fake EKF3: lost GPS (no 3-D fix for %.1f s) at t=%.2f s", self.GPS_LOST_S, t_s)
-        elif not self.gps_using and recent and self.origin_set_at_s is not None \
-                and self.ek3_src1_posxy != EK3_SRC_EXTNAV and self._since_boot(t_s) >= self.gyro_bias_learned_s \
-                and t_s - self.gps_last_3d_s <= 0.5:
+        elif not self.gps_using and recent and self._may_use(t_s) and t_s - self.gps_last_3d_s <= 0.5:
             self.gps_using = True
             if self.gps_accepted_at_s is None:
                 self.gps_accepted_at_s = t_s
                 self.events.append((t_s, "EKF3 IMU0 is using GPS"))
                 log.info("fake EKF3: is using GPS (GPS_INPUT) at t=%.2f s", t_s)
             self.events.append((t_s, "AHRS: EKF3 active"))
+
+    def _may_use(self, t_s: float) -> bool:
+        """The origin set (and the first use's wait after it over), GPS the source, the biases learned."""
+        if self.origin_set_at_s is None or self.ek3_src1_posxy == EK3_SRC_EXTNAV \
+                or self._since_boot(t_s) < self.gyro_bias_learned_s:
+            return False
+        return self.gps_accepted_at_s is not None or \
+            t_s - self.origin_set_at_s >= self.FIRST_USE_AFTER_ORIGIN_S - 1e-9
 
     def vision_using(self, t_s: float) -> bool:
         return self.ek3_src1_posxy != EK3_SRC_GPS and self.vision_first_s is not None \
@@ -240,3 +256,19 @@ class EkfSources:
         if other_position or self.using_external(t_s):
             return FLAGS_USING
         return FLAGS_LOST if self.gps_lost_at_s is not None else FLAGS_ALIGNED
+
+
+class RoverEkfSources(EkfSources):
+    """:class:`EkfSources` as ArduRover, which acts about 0.1 s later than ArduCopter on the same
+    stream (the rules recordings; 16 live ArduRover probes, 2026-12-21, boots at 0 and at -1.0 s):
+    "origin set" 10.07 s after the first good message (ArduCopter 10.02 s), "is using GPS" 0.08 s
+    after it (ArduCopter 0.01 s), and the use lost 7.17 s after the last 3-D fix (ArduCopter 7.0 s).
+    Each real change is located to one 10 Hz report interval; every run's intervals hold these:
+    first use in 108.11-108.16 s (98.0 s + 10.15 s), loss in 142.06-142.09 s (134.9 s + 7.17 s). With
+    these, the fake's six changes of "uses our GPS" fell on the real one's report in 6 of 6 new probes
+    (3 of them booted at -1.0 s); with ArduCopter's times it was 0.1-0.2 s early (at the test's 0.2 s
+    tolerance: a CI failure)."""
+
+    ORIGIN_AFTER_S = 0.07
+    FIRST_USE_AFTER_ORIGIN_S = 0.08
+    GPS_LOST_S = 7.17

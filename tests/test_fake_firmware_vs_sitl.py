@@ -71,11 +71,21 @@ def _gps_input(fields: dict):
     return mavlink.MAVLink_gps_input_message(**{k: v for k, v in fields.items() if k != "mavpackettype"})
 
 
+def firmware_boot_s(rec: Behaviour) -> float:
+    """When the recorded firmware booted, on the recording's clock: its "GPS 1: specified as MAV"
+    less the 2.9 s it comes after the boot. The boot is not at the clock's 0 to the step: in lock-step
+    its whole sequence ("Calibrating barometer", "GPS 1: specified as MAV", the EKF's start and
+    alignment, the 43 s of gyro biases) came 1.0 s earlier in 7 of 23 live probes (at 1.9 s, not
+    2.9 s; the clock's 0 is SITL's first physics frame). The recordings: 0.0-0.02 s."""
+    t_spec = next(t for t, s in rec.texts if s == "GPS 1: specified as MAV")
+    return t_spec - MavlinkGps.DRIVER_START_AFTER_BOOT_S
+
+
 def fake_rover_on(rec: Behaviour, **kwargs) -> Behaviour:
-    """The fake ArduRover (``kwargs`` to it) fed ``rec.sent`` over real UDP at the recorded times (a
-    0.01 s clock), its flags and GPS_RAW_INT sampled at the recording's report times, its STATUSTEXT
-    off the wire."""
-    rover = FakeRover(booted_at_s=0.0, rtc_set_at_s=None, **kwargs)
+    """The fake ArduRover (``kwargs`` to it) booted when the recorded firmware booted
+    (:func:`firmware_boot_s`), fed ``rec.sent`` over real UDP at the recorded times (a 0.01 s clock),
+    its flags and GPS_RAW_INT sampled at the recording's report times, its STATUSTEXT off the wire."""
+    rover = FakeRover(booted_at_s=firmware_boot_s(rec), rtc_set_at_s=None, **kwargs)
     feed = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     feed.bind(("127.0.0.1", 0))
     feed.setblocking(False)
@@ -114,8 +124,9 @@ def fake_rover_on(rec: Behaviour, **kwargs) -> Behaviour:
 
 
 def rules_on(rec: Behaviour) -> Behaviour:
-    """The shared rules alone (:class:`MavlinkGps` + :class:`EkfSources`, booted at 0) on ``rec.sent``."""
-    gps, ekf = MavlinkGps(booted_at_s=0.0), EkfSources(booted_at_s=0.0)
+    """The shared rules alone (:class:`MavlinkGps` + :class:`EkfSources`, booted when the recorded
+    firmware booted) on ``rec.sent``."""
+    gps, ekf = MavlinkGps(booted_at_s=firmware_boot_s(rec)), EkfSources(booted_at_s=firmware_boot_s(rec))
     out = Behaviour(sent=rec.sent)
     events = sorted([(t, 0, f) for t, f in rec.sent] + [(t, 1, None) for t, _ in rec.ekf] +
                     [(t, 2, None) for t, _ in rec.raw], key=lambda e: (e[0], e[1]))
@@ -164,7 +175,7 @@ def assert_same_behaviour(real: Behaviour, fake: Behaviour, texts: bool = True) 
     assert compared > 0.8 * len(real.raw)
     if texts:  # each of the fake's texts where the firmware said it, as often
         for text in TEXTS:
-            tr = [t for t, s in real.texts if s == text and t > 2.92]  # after "GPS 1: specified as MAV"
+            tr = [t for t, s in real.texts if s == text and t > firmware_boot_s(real) + 2.92]  # after "GPS 1: ..."
             tf = [t for t, s in fake.texts if s == text]
             assert len(tf) == len(tr) and all(abs(a - b) <= ACCEPT_TOL_S for a, b in zip(tr, tf, strict=True)), \
                 (text, tr, tf)
@@ -212,7 +223,7 @@ def test_the_old_fake_rules_do_not_match_the_recording(tmp_path):
     class OldRules(EkfSources):
         GPS_LOST_S = 0.0  # "a 2-D fix is not used" -> use ends at the first one
 
-    gps, ekf = MavlinkGps(booted_at_s=0.0), OldRules(booted_at_s=0.0)
+    gps, ekf = MavlinkGps(booted_at_s=firmware_boot_s(real)), OldRules(booted_at_s=firmware_boot_s(real))
     fake = Behaviour(sent=real.sent)
     for t, f in real.sent:
         if gps.take(t, f):
