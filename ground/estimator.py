@@ -52,6 +52,12 @@ monotonic) stamps what goes out. ``CameraClock`` maps one onto the other and not
   wrong) is left to the gate: consistent refused fixes relocalise the filter.
 - The same photo's heading is fused at most once in ``ground.evidence.REF_HEADING_REPEAT_S``: consecutive frames
   matched to it share its error, and fusing each would shrink the heading sigma around it.
+- The same photo's position from the same place (within ``ground.evidence.SAME_PLACE_M`` of where
+  its previous fix was used: standing, the head panning, a crawl) is a repeat of the same error: it
+  brings the position's variance back to that fix's own at most, never below, and when the state
+  already knows as much it is only checked against the gate (the fix stays fresh, nothing is fused).
+  Fused as new, a rover standing 10 s in front of one sign after its start (50 fixes) claimed
+  0.4-0.5 m while 1.2-1.4 m off (the ArduRover-flown runs).
 - Blind intervals (camera and its IMU unplugged): measured on the process clock (a reconnected
   RealSense may restart its timestamps) and coasted exactly once; from ``BLIND_RESTART_S`` on the
   filter is provisional again. While blind nothing heading-related is trusted: the UAV's fix and

@@ -1,8 +1,11 @@
 """What counts as new evidence for the ground EKF (see :mod:`ground.estimator`'s module notes):
-which scene fixes are independent of each other, when a survey photo's heading is a repeat, and
-when the depth odometer says the vehicle stands. Bookkeeping only: no filter, no I/O."""
+which scene fixes are independent of each other, when a survey photo's heading or position is a
+repeat (and what a repeated position is worth), and when the depth odometer says the vehicle stands.
+Bookkeeping only: no filter, no I/O."""
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 
@@ -42,6 +45,51 @@ class PhotoHeadingMemory:
         if len(self.fused_s) > self.max_keys:
             self.fused_s = {k: t for k, t in self.fused_s.items() if now_s - t < self.repeat_s}
         return False
+
+
+SAME_PLACE_M = 0.5
+"""A survey photo's position fix is a *repeat* when the filter stands within this of where it was at
+that photo's previous fix: the same view from the same place (a stand, a pan of the head, a crawl),
+whose error (the scene's coordinate, the ranging, the homography) the earlier fix already carried.
+Driving at 2.5 m/s or more, 5 frames/s are further apart than this (each a new viewpoint)."""
+
+
+class PhotoPositionMemory:
+    """Where the filter stood (NE, m) when each survey photo (a :func:`fix_key`) last gave a position
+    fix that was used; :meth:`repeat` says whether a new one is from the same place."""
+
+    def __init__(self, same_place_m: float = SAME_PLACE_M, max_keys: int = 256) -> None:
+        self.same_place_m = same_place_m
+        self.max_keys = max_keys
+        self.at_ne_m: dict = {}
+
+    def remember(self, key, pos_ne_m) -> None:
+        if key is None:
+            return
+        self.at_ne_m.pop(key, None)  # most recent last: the oldest go first when full
+        self.at_ne_m[key] = np.array(pos_ne_m, dtype=float)
+        if len(self.at_ne_m) > self.max_keys:
+            del self.at_ne_m[next(iter(self.at_ne_m))]
+
+    def repeat(self, key, pos_ne_m) -> bool:
+        at = None if key is None else self.at_ne_m.get(key)
+        return at is not None and float(np.hypot(*(np.asarray(pos_ne_m, dtype=float) - at))) < self.same_place_m
+
+    def clear(self) -> None:
+        self.at_ne_m.clear()
+
+
+def repeat_variance_factor(prior_cov_m2, fix_cov_m2) -> float:
+    """How much a repeated view's fix is worth (:class:`PhotoPositionMemory`): the factor on its
+    covariance with which fusing it brings the state's position variance back to the fix's own, never
+    below it (a repeat cannot say more than the view said once). Scalar, on the mean of each
+    covariance's eigenvalues: prior p, fix r; p > r: p / (p - r) (the posterior 1 / (1/p + (p-r)/(p r))
+    is r); p <= r: infinite (nothing new: the state already knows what this view can say)."""
+    p = float(np.trace(np.asarray(prior_cov_m2, dtype=float))) / 2.0
+    r = float(np.trace(np.asarray(fix_cov_m2, dtype=float))) / 2.0
+    if not (math.isfinite(p) and math.isfinite(r)) or r <= 0.0:
+        raise ValueError(f"covariances must be finite and the fix's positive, got prior {p}, fix {r}")
+    return p / (p - r) if p > r else math.inf
 
 
 class StillWindow:

@@ -12,8 +12,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ground.evidence import REF_HEADING_REPEAT_S, PhotoHeadingMemory
+from ground.evidence import REF_HEADING_REPEAT_S, PhotoHeadingMemory, PhotoPositionMemory, repeat_variance_factor
 from ground.relocaliser import Relocaliser
+from shared.estimation.ins_ekf import chi2_gate
 
 log = logging.getLogger(__name__)
 
@@ -64,6 +65,7 @@ class FixFusion:
         self.trust, self.journal, self.counts = trust, journal, journal.counts
         self.relocaliser = Relocaliser()
         self.photo_headings = PhotoHeadingMemory(REF_HEADING_REPEAT_S)
+        self.photo_positions = PhotoPositionMemory()
         self.reset_counter = 0
         """Restarts of a running filter, for VISION_POSITION_ESTIMATE / ODOMETRY."""
         self.starts = 0  # initialisations so far (a fix made before one is not brought past it)
@@ -94,8 +96,10 @@ class FixFusion:
         t.confirmed = confirmed
         t.after_blind = False  # a fresh start: what it stands on is after the blind interval
         t.init_keys = set(keys)
-        for k in t.init_keys:  # the start used these photos' headings
+        self.photo_positions.clear()  # a new start: what the old state knew is gone
+        for k in t.init_keys:  # the start used these photos' headings and positions
             self.photo_headings.remember(k, now_s)
+            self.photo_positions.remember(k, pos_ne)
         self.journal.event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
                            f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
                            + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent "
@@ -109,6 +113,21 @@ class FixFusion:
         self.initialise(fix.pos_ne_m, math.sqrt(max(np.linalg.eigvalsh(fix.cov_ne_m2))), heading[0], heading[1],
                         now_s, f"scene {fix.scene_id} ({fix.method}){why} (reset_counter {self.reset_counter})",
                         confirmed=False, keys=keys, kind="scene")
+
+    def _repeat_checked(self, pos_ne, cov, now_s: float, key) -> bool:
+        """A repeated view (:class:`ground.evidence.PhotoPositionMemory`) that can add nothing: through
+        the gate with its own covariance, it says the state still holds (the fix is fresh: True)
+        without being fused, its heading neither (the same view's)."""
+        d = np.asarray(pos_ne, dtype=float) - self.ekf.position_ne_m
+        d2 = float(d @ np.linalg.solve(self.ekf.cov_position_ne_m2 + np.asarray(cov, dtype=float), d))
+        if math.isfinite(d2) and d2 <= chi2_gate(self.ekf.gate_probability, 2):
+            self.relocaliser.clear()
+            self.last_fix_s = now_s
+            self.counts["scene_same_place_checked"] += 1
+            self._fused("scene", now_s)
+            self.photo_positions.remember(key, self.ekf.position_ne_m)
+            return True
+        return False
 
     def _fused(self, kind: str, now_s: float) -> None:
         """``kind``'s fix fused (or started on) at ``now_s``: its last-fix time."""
@@ -136,14 +155,28 @@ class FixFusion:
         (rad, sigma rad) fused after it when accepted. ``landmark``: (L, m, cov) of an Eq. 8 fix made
         with the EKF's heading, fused as a landmark measurement
         (:meth:`shared.estimation.ins_ekf.PlanarInsEkf.update_landmark`) instead of ``pos_ne``. A
-        refused one goes to the :class:`ground.relocaliser.Relocaliser`."""
+        refused one goes to the :class:`ground.relocaliser.Relocaliser`. A scene fix of ``key``'s photo
+        from where its previous one was used (:class:`ground.evidence.PhotoPositionMemory`) is a
+        repeat: fused at most to the fix's own covariance (:func:`ground.evidence.repeat_variance_factor`),
+        or, when the state already knows as much, only checked against it."""
         if self.ekf.initialised and not self.has_imu:
             self.ekf.inflate_position(self.walk_sigma_m(now_s))
             self._walk_t_s = now_s
+        factor = 1.0
+        if kind == "scene" and self.photo_positions.repeat(key, self.ekf.position_ne_m):
+            factor = repeat_variance_factor(self.ekf.cov_position_ne_m2, cov)
+            if math.isinf(factor):  # nothing new: checked against the state (fresh), not fused
+                if self._repeat_checked(pos_ne, cov, now_s, key):
+                    return True
+                factor = 1.0  # refused: on through the gate as any fix (the relocaliser counts it)
+            else:
+                self.counts["scene_same_place_deweighted"] += 1
         if landmark is not None:
-            res = self.ekf.update_landmark(*landmark)
+            res = self.ekf.update_landmark(landmark[0], landmark[1], np.asarray(landmark[2], dtype=float) * factor)
         else:
-            res = self.ekf.update_position(pos_ne, cov)
+            res = self.ekf.update_position(pos_ne, np.asarray(cov, dtype=float) * factor)
+        if res.accepted and kind == "scene":
+            self.photo_positions.remember(key, self.ekf.position_ne_m)
         if res.accepted:
             self.relocaliser.clear()
             self.last_fix_s = now_s

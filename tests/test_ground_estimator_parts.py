@@ -9,6 +9,7 @@ import math
 import numpy as np
 import pytest
 
+from ground.evidence import PhotoPositionMemory, repeat_variance_factor
 from ground.journal import MAX_EVENTS, Journal
 from ground.relocaliser import Relocaliser
 from ground.start_policy import agree
@@ -47,6 +48,34 @@ def test_refused_fixes_that_disagree_or_are_spread_in_time_do_not_relocalise():
     for t in (0.0, 10.0, 21.0):  # over more than 20 s
         out = r.refused(t, (0.0, 0.0), np.eye(2), None, "scene", None)
     assert out is None
+
+
+def test_a_repeated_view_is_worth_what_brings_the_variance_back_to_its_own():
+    """Hand-worked: prior variance 1 m^2, a repeat of variance 0.25 m^2: factor 1 / (1 - 0.25) = 4/3,
+    and fused with 4/3 x 0.25 = 1/3 m^2 the posterior is 1 / (1 + 3) = 0.25 m^2, the fix's own; a
+    prior already at or below the fix's variance: nothing left to add (infinite)."""
+    k = repeat_variance_factor(np.eye(2), np.eye(2) * 0.25)
+    assert k == pytest.approx(4.0 / 3.0)
+    assert 1.0 / (1.0 / 1.0 + 1.0 / (0.25 * k)) == pytest.approx(0.25)
+    assert math.isinf(repeat_variance_factor(np.eye(2) * 0.2, np.eye(2) * 0.25))
+    assert math.isinf(repeat_variance_factor(np.eye(2) * 0.25, np.eye(2) * 0.25))
+    with pytest.raises(ValueError):
+        repeat_variance_factor(np.eye(2), np.zeros((2, 2)))
+
+
+def test_a_photos_fix_is_a_repeat_within_half_a_metre_of_where_its_last_one_was_used():
+    m = PhotoPositionMemory()
+    assert not m.repeat(("S", "a.jpg"), (0.0, 0.0))  # never seen
+    m.remember(("S", "a.jpg"), (0.0, 0.0))
+    assert m.repeat(("S", "a.jpg"), (0.3, 0.3))  # 0.42 m: the same place
+    assert not m.repeat(("S", "a.jpg"), (0.4, 0.4))  # 0.57 m: a new viewpoint
+    assert not m.repeat(("S", "b.jpg"), (0.0, 0.0)) and not m.repeat(None, (0.0, 0.0))
+    m.remember(None, (0.0, 0.0))  # a fix without a photo is never a repeat
+    assert not m.repeat(None, (0.0, 0.0))
+    small = PhotoPositionMemory(max_keys=2)
+    for i in range(3):
+        small.remember(("S", f"{i}.jpg"), (0.0, 0.0))
+    assert not small.repeat(("S", "0.jpg"), (0.0, 0.0)) and small.repeat(("S", "2.jpg"), (0.0, 0.0))
 
 
 def test_agree_within_three_sigma_plus_the_possible_motion():

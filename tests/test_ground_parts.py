@@ -200,6 +200,45 @@ def _start(est, t_s, cov):
     assert est.initialised and est.confirmed
 
 
+def test_a_standing_vehicle_seeing_one_view_claims_no_better_than_that_view():
+    """Standing in front of one sign: 50 fixes of one survey photo from the same place, 5 a second, all
+    1.2 m off (the view's own error, shared by each: the ArduRover-flown runs claimed 0.4-0.5 m while
+    1.2-1.4 m off after such a stand). One fix says sigma 0.5 m; fused as 50 independent ones the
+    claim would fall to 0.5 / sqrt(50) = 0.07 m. A repeat brings the position's variance back to the
+    fix's own at most: the claim stays at one fix's 0.5 m (the start's 2 m and the first fix: 0.485 m),
+    each repeat still keeps the fix fresh (HEALTHY), and a fix of another photo is new evidence."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 4.0)
+    t = 1.25
+    for _ in range(50):
+        est.add_frame_time(t + 0.2, t + 0.2)
+        est.add_imu(_imu(t + 0.005, 40), now_s=t + 0.2)
+        t += 0.2
+        assert est.add_scene_fix(SceneFix(t, np.array([1.2, 0.0]), np.eye(2) * 0.25, None, None, "eq8", "SC02", 1,
+                                          reference_image="c.jpg"), t)
+        sigma = math.sqrt(np.trace(est.estimate(t, 1.7e9).cov_pos_ned_m2[:2, :2]) / 2)
+        assert 0.45 <= sigma <= 0.55, sigma
+    e = est.estimate(t, 1.7e9)
+    assert e.health is FixHealth.HEALTHY
+    assert est.counts["scene_same_place_deweighted"] == 49 and est.counts["scene_accepted"] == 50
+    # a repeat that says less than the state knows (sigma 1 m against 0.5 m): checked, not fused
+    before = est.estimate(t, 1.7e9).pos_ned_m[:2]
+    assert est.add_scene_fix(SceneFix(t, np.array([1.5, 0.0]), np.eye(2), None, None, "eq8", "SC02", 1,
+                                      reference_image="c.jpg"), t)
+    assert est.counts["scene_same_place_checked"] == 1 and est.counts["scene_accepted"] == 50
+    assert est.estimate(t, 1.7e9).pos_ned_m[:2] == pytest.approx(before)
+    # ... and one beyond the gate is refused as any fix
+    assert not est.add_scene_fix(SceneFix(t, np.array([9.0, 0.0]), np.eye(2), None, None, "eq8", "SC02", 1,
+                                          reference_image="c.jpg"), t)
+    assert est.counts["scene_rejected"] == 1
+    c = dict(est.counts)
+    assert est.add_scene_fix(SceneFix(t, np.array([1.2, 0.0]), np.eye(2) * 0.25, None, None, "eq8", "SC03", 1,
+                                      reference_image="d.jpg"), t)
+    assert est.counts["scene_same_place_deweighted"] == c.get("scene_same_place_deweighted", 0)  # fused as new
+    assert math.sqrt(np.trace(est.estimate(t, 1.7e9).cov_pos_ned_m2[:2, :2]) / 2) < 0.4
+
+
 def test_first_scene_fixes_that_disagree_do_not_start_the_filter():
     est = _estimator()
     est.add_imu(_imu(0.0, 250), 1.25)
