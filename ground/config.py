@@ -219,6 +219,12 @@ class EkfConfig:
     ``ground.start_policy.StandingConfirmation.standing``): a zero-velocity update with this 1-sigma
     per axis replaces the odometer's speed (which reads 0.1-0.17 m/s of false motion while the
     head pans at a stop). 0 = off (the speed is fused as while moving)."""
+    max_jerk_mps3: float = 5.0
+    """How fast the vehicle's acceleration may change (m/s^3): the published velocity is the state's
+    carried to the present with the IMU's acceleration (the state is as old as the frame whose IMU
+    came last: 0.1-0.3 s), and what that acceleration may have become meanwhile widens its accuracy by
+    1/2 J dt^2 per axis. A rover braking from 4 m/s reaches -1.2 m/s^2 in ~0.25 s (ArduRover SITL):
+    about 5 m/s^3."""
     tilt_calibration_s: float = 1.0
     """Roll/pitch of the camera head from the mean specific force over the first seconds of IMU
     (the vehicle standing); afterwards the accelerometer bias state absorbs slow tilt changes."""
@@ -235,7 +241,7 @@ class EkfConfig:
                   healthy_max_hacc_m=self.healthy_max_hacc_m, lost_max_hacc_m=self.lost_max_hacc_m,
                   max_fix_age_s=self.max_fix_age_s, max_imu_gap_s=self.max_imu_gap_s,
                   blind_speed_mps=self.blind_speed_mps, max_speed_mps=self.max_speed_mps,
-                  tilt_calibration_s=self.tilt_calibration_s)
+                  tilt_calibration_s=self.tilt_calibration_s, max_jerk_mps3=self.max_jerk_mps3)
         if not (math.isfinite(self.zupt_sigma_mps) and 0.0 <= self.zupt_sigma_mps <= 1.0):
             raise ValueError("zupt_sigma_mps must be 0..1 m/s (0 = no zero-velocity update)")
         if not (math.isfinite(self.odometry_correlation_s) and 0.0 <= self.odometry_correlation_s <= 60.0):

@@ -21,6 +21,9 @@ BLIND_RESTART_S = 2.0
 """An IMU gap at least this long (camera unplugged) makes the filter provisional again."""
 BLIND_TURN_RATE_RAD_S = 0.3
 """How fast the heading may change while no gyro sample arrives (a ground vehicle turning)."""
+ACCEL_SMOOTH_S = 0.1
+"""Time constant of the levelled specific force's running mean (:attr:`InsDriver.accel_level_smooth_mps2`):
+what carries the published velocity to the present, without one sample's noise or vibration."""
 
 
 class InsDriver:
@@ -35,6 +38,9 @@ class InsDriver:
         self._since_nhc = 0.0
         self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
         self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
+        self.accel_level_smooth_mps2 = None
+        """Levelled specific force (forward, right; m/s^2, the accelerometer's bias not removed),
+        averaged over the last ~``ACCEL_SMOOTH_S`` of predictions; None before the first."""
 
     def anchor_state(self) -> None:
         """A (re)start: the state stands at the chain's last gyro sample."""
@@ -101,6 +107,10 @@ class InsDriver:
             self.counts["imu_dropped"] += 1
             return
         self.t_state_cam_s = t_s
+        a = self.imu.accel_level_mps2
+        w = dt / (ACCEL_SMOOTH_S + dt)
+        self.accel_level_smooth_mps2 = a.copy() if self.accel_level_smooth_mps2 is None else \
+            self.accel_level_smooth_mps2 + w * (a - self.accel_level_smooth_mps2)
         self._since_nhc += dt
         if self._since_nhc >= 1.0 / self.cfg.ekf.no_sideslip_rate_hz:
             self._since_nhc = 0.0

@@ -49,14 +49,39 @@ class ReportedEstimate:
             return np.zeros(3)
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # rotated into NED by a heading we do not know
             return None
+        return self._level_to_ned(self.ins.imu.accel_level_mps2)
+
+    def _level_to_ned(self, accel_level_mps2) -> np.ndarray:
+        """A levelled specific force (forward, right) as kinematic acceleration in NED (down 0): the
+        accelerometer's bias state removed, rotated by the heading."""
         x = self.ekf.x
-        f = self.ins.imu.accel_level_mps2 - x[5:7]
+        f = np.asarray(accel_level_mps2, dtype=float) - x[5:7]
         c, s = math.cos(x[4]), math.sin(x[4])
         return np.array([c * f[0] - s * f[1], s * f[0] + c * f[1], 0.0])
 
+    def carried_velocity(self, now_s: float, dt_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The state's velocity carried ``dt_s`` (the state's age) to ``now_s``: (velocity NE m/s,
+        its 2x2 covariance, the position's extra NE m for the same stretch). With the IMU's
+        acceleration (its running mean, the heading known): v + a dt and 1/2 a dt^2; what the
+        acceleration may have become meanwhile (``ekf.max_jerk_mps3``) adds (1/2 J dt^2)^2 per axis.
+        Not carried (the state's velocity as it is), the variance still grows so: an IMU gone
+        silent leaves the age itself to say how stale it is. The state's velocity 0.25-0.3 s old,
+        uncarried, was 0.25-0.38 m/s off while a rover braked at 1.2 m/s^2 and claimed 0.11-0.14."""
+        x, P = self.ekf.x, self.ekf.P
+        v = np.array(x[2:4], dtype=float)
+        extra = np.zeros(2)
+        smooth = self.ins.accel_level_smooth_mps2
+        if smooth is not None and self.ins.imu_live(now_s) and self.ekf.sigma_yaw_rad <= COURSE_RESET_SIGMA_YAW_RAD:
+            a = self._level_to_ned(smooth)[:2]
+            v = v + a * dt_s
+            extra = 0.5 * a * dt_s * dt_s
+        jerk = 0.5 * self.cfg.ekf.max_jerk_mps3 * dt_s * dt_s
+        return v, P[2:4, 2:4] + np.eye(2) * jerk ** 2, extra
+
     def estimate(self, now_s: float, t_unix_s: float, origin) -> PositionEstimate | None:
         """The position to publish at process time ``now_s`` (extrapolated from the EKF state with
-        its velocity; ``origin``: the EKF's :class:`shared.geometry.geodesy.GeodeticOrigin`), with
+        its velocity and the IMU's acceleration, :meth:`carried_velocity`; ``origin``: the EKF's
+        :class:`shared.geometry.geodesy.GeodeticOrigin`), with
         honest accuracies and health; None before the first fix."""
         if not self.ekf.initialised or origin is None:
             return None
@@ -66,6 +91,8 @@ class ReportedEstimate:
         x = self.ekf.x
         P = self.ekf.P
         pos, cov2 = carry_position(x[0:2], P[0:2, 0:2], x[2:4], P[2:4, 2:4], dt)
+        v, cov_v2, extra = self.carried_velocity(now_s, dt)
+        pos = pos + extra
         gap = self.ins.imu_gap_s(now_s)
         if not self.fusion.has_imu:
             cov2 = cov2 + np.eye(2) * self.fusion.walk_sigma_m(now_s) ** 2
@@ -87,11 +114,12 @@ class ReportedEstimate:
         cov = np.zeros((3, 3))
         cov[:2, :2] = cov2
         cov[2, 2] = 0.5 ** 2
-        v = x[2:4]
-        cov_v = np.diag([P[2, 2], P[3, 3], 0.1 ** 2])
+        cov_v = np.zeros((3, 3))
+        cov_v[:2, :2] = cov_v2
+        cov_v[2, 2] = 0.1 ** 2
         # a velocity we do not know (just started, long blind stretch) is not sent: GPS_INPUT sets its
         # ignore flags instead of asserting one (zeros would say "stationary")
-        vel_known = math.sqrt(max(P[2, 2], P[3, 3])) <= MAX_SIGMA_VEL_MPS
+        vel_known = math.sqrt(max(cov_v2[0, 0], cov_v2[1, 1])) <= MAX_SIGMA_VEL_MPS
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov)) and np.all(np.isfinite(v))):
             self.journal.once("nonfinite_state", "EKF state not finite: nothing published", logging.ERROR)
             return None
