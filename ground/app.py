@@ -263,7 +263,8 @@ class GroundApp:
                 speed = None
             if speed is not None:
                 with self.lock:
-                    self.estimator.add_forward_speed(*speed, now_s)
+                    self.estimator.add_forward_speed(speed.speed_mps, speed.sigma_mps, now_s, speed.lateral_mps,
+                                                     speed.sigma_lateral_mps)
             t, stages["odometry_s"] = time.perf_counter(), time.perf_counter() - t
         if self.fixer is not None and (self.frame_index - 1) % self.cfg.scene.every_n_frames == 0:
             if self._scene_async:  # real time: the scene thread takes it when free (newest wins)

@@ -146,7 +146,7 @@ class GroundEstimator:
         self.fusion = FixFusion(cfg, self.ekf, self.has_imu, self.ins, self.trust, self.journal)
         self.start = StartPolicy(self.fusion)
         self.standing_confirmation = StandingConfirmation(self.fusion, self.ins)
-        self.speed = SpeedFusion(self.fusion, self.standing_confirmation)
+        self.speed = SpeedFusion(self.fusion, self.standing_confirmation, self.ins)
         self.uav = UavFusion(self.fusion, self.ins, self.ensure_origin)
         self.reported = ReportedEstimate(self.fusion, self.ins, self.uav)
 
@@ -208,12 +208,14 @@ class GroundEstimator:
         return self.fusion.position_update(fix.pos_ne_m, fix.cov_ne_m2, now_s, "scene", heading, key,
                                            getattr(fix, "landmark", None))
 
-    def add_forward_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None = None) -> bool:
-        """The depth odometer's speed along the boresight, at the frame's time (= the state's);
-        ``now_s``: the frame's arrival (process time; default the last IMU batch's)."""
+    def add_forward_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None = None,
+                          lateral_mps: float | None = None, sigma_lateral_mps: float | None = None) -> bool:
+        """The depth odometer's speed along the boresight, at the frame's time (= the state's), and
+        its sideways speed (to the right) where measured; ``now_s``: the frame's arrival (process
+        time; default the last IMU batch's)."""
         if now_s is None:
             now_s = self.last_imu_rx_s
-        return self.speed.add(speed_mps, sigma_mps, now_s)
+        return self.speed.add(speed_mps, sigma_mps, now_s, lateral_mps, sigma_lateral_mps)
 
     def add_heading(self, heading_rad: float, sigma_rad: float, key=None, now_s: float | None = None) -> None:
         """A heading from a reference photo (``key``: its scene and photo) without a position."""

@@ -94,26 +94,43 @@ def repeat_variance_factor(prior_cov_m2, fix_cov_m2) -> float:
 
 class StillWindow:
     """The depth odometer's speeds since it last said "standing" (each within 3 sigma, at least
-    ``2 * STILL_SPEED_MPS``, of zero, with a sigma of at most that)."""
+    ``2 * STILL_SPEED_MPS``, of zero, with a sigma of at most that): along the boresight and, where
+    the odometer measures it, sideways. The boresight alone cannot tell a stop from motion across it:
+    ArduRover creeping back to its waypoint at 0.7 m/s while the camera head had panned 90 deg read
+    as standing, and the zero-velocity updates held the estimate while the rover went 5.6 m."""
 
     def __init__(self, still_speed_mps: float = STILL_SPEED_MPS, keep: int = 50) -> None:
         self.still_speed_mps = still_speed_mps
         self.keep = keep
         self.since_s: float | None = None
         self.speeds: list = []
+        self.lateral: list = []
 
-    def observe(self, speed_mps: float, sigma_mps: float, now_s: float | None) -> bool:
-        """One odometer speed; False (and the window emptied) when it says the vehicle moves."""
+    def _still_one(self, speed_mps: float, sigma_mps: float) -> bool:
         lim = 2 * self.still_speed_mps
-        if abs(speed_mps) <= max(3.0 * sigma_mps, lim) and sigma_mps <= lim:
+        return abs(speed_mps) <= max(3.0 * sigma_mps, lim) and sigma_mps <= lim
+
+    def observe(self, speed_mps: float, sigma_mps: float, now_s: float | None, lateral_mps: float | None = None,
+                sigma_lateral_mps: float | None = None) -> bool:
+        """One odometer reading (forward, and sideways when measured: finite ``lateral_mps`` and
+        ``sigma_lateral_mps``); False (and the window emptied) when it says the vehicle moves."""
+        lateral = lateral_mps is not None and sigma_lateral_mps is not None and math.isfinite(lateral_mps) \
+            and math.isfinite(sigma_lateral_mps)
+        if self._still_one(speed_mps, sigma_mps) and (not lateral or self._still_one(lateral_mps, sigma_lateral_mps)):
             if self.since_s is None:
-                self.since_s, self.speeds = now_s, []
+                self.since_s, self.speeds, self.lateral = now_s, [], []
             self.speeds.append(speed_mps)
             del self.speeds[:-self.keep]
+            if lateral:
+                self.lateral.append(lateral_mps)
+                del self.lateral[:-self.keep]
             return True
         self.since_s = None
         return False
 
     def still(self) -> bool:
-        """Standing since :attr:`since_s`: the mean of the speeds since then below ``still_speed_mps``."""
-        return self.since_s is not None and abs(float(np.mean(self.speeds))) <= self.still_speed_mps
+        """Standing since :attr:`since_s`: the mean of the speeds since then (each axis) below
+        ``still_speed_mps``."""
+        if self.since_s is None or abs(float(np.mean(self.speeds))) > self.still_speed_mps:
+            return False
+        return not self.lateral or abs(float(np.mean(self.lateral))) <= self.still_speed_mps

@@ -38,6 +38,8 @@ class InsDriver:
         self._since_nhc = 0.0
         self._coasted_to_s: float | None = None  # process time up to which an IMU gap was coasted
         self._gap_coasted = False  # this batch's IMU gap was coasted on the process clock already
+        self.no_sideslip_held_s = 0.0
+        """Camera time the no-side-slip constraint stays off for (:meth:`hold_no_sideslip`)."""
         self.accel_level_smooth_mps2 = None
         """Levelled specific force (forward, right; m/s^2, the accelerometer's bias not removed),
         averaged over the last ~``ACCEL_SMOOTH_S`` of predictions; None before the first."""
@@ -112,15 +114,23 @@ class InsDriver:
         self.accel_level_smooth_mps2 = a.copy() if self.accel_level_smooth_mps2 is None else \
             self.accel_level_smooth_mps2 + w * (a - self.accel_level_smooth_mps2)
         self._since_nhc += dt
+        self.no_sideslip_held_s = max(self.no_sideslip_held_s - dt, 0.0)
         if self._since_nhc >= 1.0 / self.cfg.ekf.no_sideslip_rate_hz:
             self._since_nhc = 0.0
             # linearised around a heading that may be off by anything (after a blind interval), the
             # constraint would rotate the velocity onto the wrong axis: wait for a heading first
-            if self.ekf.sigma_yaw_rad <= COURSE_RESET_SIGMA_YAW_RAD:
+            if self.no_sideslip_held_s > 0.0:
+                self.counts["no_sideslip_held_camera_sideways"] += 1
+            elif self.ekf.sigma_yaw_rad <= COURSE_RESET_SIGMA_YAW_RAD:
                 self.ekf.update_no_sideslip(self.cfg.ekf.no_sideslip_sigma_mps,
                                             math.radians(self.cfg.camera.mount_yaw_deg))
             else:
                 self.counts["no_sideslip_skipped_no_heading"] += 1
+
+    def hold_no_sideslip(self, duration_s: float) -> None:
+        """The camera moves sideways (the depth odometer says so): its axis is not the vehicle's, and
+        the no-side-slip constraint is not applied for the next ``duration_s`` of IMU time."""
+        self.no_sideslip_held_s = max(self.no_sideslip_held_s, duration_s)
 
     def _coast(self, gap_s: float, blind_s: float | None = None) -> None:
         """No IMU for ``gap_s`` (camera unplugged, USB reset): constant velocity and heading (the

@@ -1,4 +1,4 @@
-"""The depth-camera odometer stage: forward speed between consecutive frames from their grey images,
+"""The depth-camera odometer stage: forward (and sideways) speed between consecutive frames from their grey images,
 the previous depth and the gyro's rotation in between (:mod:`shared.estimation.depth_odometry`), for the EKF's
 forward-speed update. Keeps only the previous frame."""
 
@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import NamedTuple
 
 import cv2
 import numpy as np
@@ -14,9 +15,18 @@ from ground.camera import Frame
 from shared.estimation.depth_odometry import forward_motion_photometric, rotation_from_gyro_frd
 
 
+class OdometerSpeed(NamedTuple):
+    """One reading: along the boresight and sideways (to the right), m/s, each with its 1-sigma."""
+
+    speed_mps: float
+    sigma_mps: float
+    lateral_mps: float
+    sigma_lateral_mps: float
+
+
 class DepthOdometer:
-    """``process(frame) -> (speed_mps, sigma_mps) | None``; ``max_speed_mps`` bounds the search;
-    frames further apart than ``max_dt_s`` (drops, reconnects) restart it."""
+    """``process(frame) -> OdometerSpeed | None``; ``max_speed_mps`` bounds the search; frames
+    further apart than ``max_dt_s`` (drops, reconnects) restart it."""
 
     def __init__(self, max_speed_mps: float = 10.0, max_dt_s: float = 0.6, sigma_floor_mps: float = 0.05) -> None:
         self.max_speed_mps = max_speed_mps
@@ -48,7 +58,8 @@ class DepthOdometer:
                                                 d_min_m=-0.3 * d_max, step_m=max(0.01, d_max / 80.0))
                 if fm is not None:
                     self.results += 1
-                    out = (fm.d_m / dt, max(fm.sigma_m / dt, self.sigma_floor_mps))
+                    out = OdometerSpeed(fm.d_m / dt, max(fm.sigma_m / dt, self.sigma_floor_mps), fm.lateral_m / dt,
+                                        max(fm.sigma_lateral_m / dt, self.sigma_floor_mps))
                 else:
                     self.refused += 1
         self.last_s = time.perf_counter() - t0

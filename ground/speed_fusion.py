@@ -1,6 +1,7 @@
 """The depth odometer's forward speed fused into the ground EKF (:mod:`ground.odometry` measures
 it): along the boresight while the heading is known, consecutive speeds' shared error accounted
-for, or, while its speeds say the vehicle stands, a zero-velocity update in its place. One job; the
+for, or, while its speeds say the vehicle stands, a zero-velocity update in its place; a sideways
+speed beyond :data:`SIDEWAYS_MPS` replaces the no-side-slip constraint for a while. One job; the
 "standing" itself is :class:`ground.start_policy.StandingConfirmation`'s. No I/O."""
 
 from __future__ import annotations
@@ -10,20 +11,33 @@ import math
 from ground.fusion import COURSE_RESET_SIGMA_YAW_RAD
 from shared.estimation.ins_ekf import CorrelatedStream
 
+SIDEWAYS_MPS = 0.2
+"""The odometer's sideways speed beyond this (and beyond 2 sigma) says the camera moves across its
+own axis: not a wheeled vehicle's forward camera (a panned head, a hand-held one). At 3 sigma (0.375
+m/s at the odometer's 0.125 m/s floor) ArduRover's 0.3-0.5 m/s creep back to its waypoint under a
+panned head went unseen and the estimate fell 2.6 m behind."""
+SIDEWAYS_HOLD_S = 1.0
+"""After such a reading the no-side-slip constraint stays off this long (IMU time) and the measured
+sideways speed is fused in its place."""
+
 
 class SpeedFusion:
     """Fuses into ``fusion``'s EKF (:class:`ground.fusion.FixFusion`); ``standing``: the
-    :class:`ground.start_policy.StandingConfirmation` each speed goes to first."""
+    :class:`ground.start_policy.StandingConfirmation` each speed goes to first; ``ins``: the
+    :class:`ground.ins_driver.InsDriver` whose no-side-slip constraint a sideways camera holds off."""
 
-    def __init__(self, fusion, standing) -> None:
+    def __init__(self, fusion, standing, ins) -> None:
         self.cfg, self.ekf, self.counts = fusion.cfg, fusion.ekf, fusion.journal.counts
-        self.standing = standing
+        self.standing, self.ins = standing, ins
         self._stream = CorrelatedStream(self.cfg.ekf.odometry_correlation_s)
 
-    def add(self, speed_mps: float, sigma_mps: float, now_s: float | None) -> bool:
-        """The odometer's speed along the boresight, at the frame's time (= the state's); ``now_s``:
-        the frame's arrival (process time, None if unknown). True when fused."""
-        self.standing.observe_speed(speed_mps, sigma_mps, now_s)
+    def add(self, speed_mps: float, sigma_mps: float, now_s: float | None, lateral_mps: float | None = None,
+            sigma_lateral_mps: float | None = None) -> bool:
+        """The odometer's speed along the boresight, at the frame's time (= the state's), and its
+        sideways one where measured (``lateral_mps``, to the right); ``now_s``: the frame's arrival
+        (process time, None if unknown). True when the forward speed (or the standing's v = 0) was
+        fused."""
+        self.standing.observe_speed(speed_mps, sigma_mps, now_s, lateral_mps, sigma_lateral_mps)
         if not self.ekf.initialised:
             return False
         zupt_sigma = self.cfg.ekf.zupt_sigma_mps
@@ -40,4 +54,10 @@ class SpeedFusion:
         k = self._stream.variance_factor(now_s) if now_s is not None else 1.0
         r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k))
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
+        if lateral_mps is not None and sigma_lateral_mps is not None and math.isfinite(lateral_mps) \
+                and math.isfinite(sigma_lateral_mps) and abs(lateral_mps) > max(2.0 * sigma_lateral_mps, SIDEWAYS_MPS):
+            # the camera moves across its axis: no side-slip does not hold; what was measured replaces it
+            self.ins.hold_no_sideslip(SIDEWAYS_HOLD_S)
+            lat = self.ekf.update_lateral_speed(lateral_mps, sigma_lateral_mps * math.sqrt(k))
+            self.counts["lateral_speed_accepted" if lat.accepted else "lateral_speed_rejected"] += 1
         return r.accepted

@@ -145,9 +145,11 @@ class StandingConfirmation:
         self._still = StillWindow(STILL_SPEED_MPS)  # the odometer's speeds since it last said "standing"
         self._fixes: list = []  # standing fixes of the start's photo: (now_s, pos, cov, heading, ranges, yaw)
 
-    def observe_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None) -> None:
-        """One depth-odometer speed; motion starts the count of standing fixes again."""
-        if not self._still.observe(speed_mps, sigma_mps, now_s):
+    def observe_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None, lateral_mps: float | None = None,
+                      sigma_lateral_mps: float | None = None) -> None:
+        """One depth-odometer reading (forward, and sideways where measured); motion starts the count
+        of standing fixes again."""
+        if not self._still.observe(speed_mps, sigma_mps, now_s, lateral_mps, sigma_lateral_mps):
             self._fixes.clear()
 
     def standing(self, now_s: float) -> bool:

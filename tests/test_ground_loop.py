@@ -257,6 +257,35 @@ def test_depth_odometer_measures_forward_speed_on_rendered_frames(scenario, rend
     assert len(errs) >= 2 and max(abs(e) for e in errs) < 0.5
 
 
+def test_depth_odometer_measures_the_cameras_sideways_speed_on_rendered_frames(scenario, rendered_world):
+    """A camera head panned across the vehicle's motion: two frames rendered 0.07 m apart to the
+    camera's right in 0.1 s (0.7 m/s, ArduRover creeping back to its waypoint while the head had
+    panned; the head also turns 3 deg, told by the gyro). The boresight speed must read ~0 and the
+    sideways one 0.7 m/s: without it such a camera reads as standing (the estimator's zero-velocity
+    updates then hold it still). Measured: forward 0.01-0.03 m/s, sideways 0.698-0.703 m/s."""
+    from ground.camera import ImuSample
+    from ground.odometry import DepthOdometer
+
+    _, assets = rendered_world
+    K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
+    got = []
+    for start, hdg_deg in (((0.0, -30.0), 90.0), ((2.0, 40.0), 270.0), ((-40.0, 2.0), 0.0)):
+        hdg = math.radians(hdg_deg)
+        p0 = np.array([start[0], start[1], 1.6])
+        odo = DepthOdometer()
+        assert odo.process(_render_frame(assets, p0, hdg, K, 0.0)) is None
+        turn = math.radians(3.0)
+        gyro = [ImuSample(0.005 * (i + 1), "gyro", (0.0, 0.0, turn / 0.1)) for i in range(20)]
+        right = hdg + turn / 2 + math.pi / 2
+        p1 = p0 + 0.07 * np.array([math.sin(right), math.cos(right), 0.0])
+        out = odo.process(_render_frame(assets, p1, hdg + turn, K, 0.1, gyro))
+        if out is not None:
+            got.append(out)
+            assert abs(out.speed_mps) < 0.15 and out.lateral_mps == pytest.approx(0.7, abs=0.1), out
+            assert 0.0 < out.sigma_lateral_mps < 0.3
+    assert len(got) >= 2
+
+
 def test_scene_boxes_are_the_shipped_detectors_sign_regions(scenario, rendered_world):
     """What the recogniser is given on rendered frames near survey viewpoints: the shipped detector's
     sign boxes from the configured floor (0.15), one region per sign (no two boxes overlap by more

@@ -271,6 +271,38 @@ def test_the_published_velocity_is_carried_to_the_present_with_the_imus_accelera
     assert e0.vel_ned_mps[0] == pytest.approx(x[2]) and e0.cov_vel_ned_m2ps2[0, 0] == pytest.approx(P[2, 2])
 
 
+@pytest.mark.parametrize("sideways_measured", [True, False])
+def test_a_camera_moving_sideways_is_not_standing_and_its_sideways_speed_replaces_no_side_slip(sideways_measured):
+    """ArduRover creeping back to its waypoint at 0.7 m/s while the camera head had panned 90 deg: the
+    boresight speed reads ~0, so "standing" (zero-velocity updates) and the no-side-slip constraint
+    held the estimate while the rover went 5.6 m (5.7 m off, claiming 1.7 m). Here the camera faces
+    north and moves east, 1 s accelerating to 0.7 m/s then 4 s at it: with the odometer's sideways
+    speed the estimate goes east with it (3.15 m); without it (an odometer that does not measure it)
+    it stays behind, as before."""
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 0.04)
+    t = 1.25
+    for _ in range(25):  # 5 s of 0.2 s frames
+        a = 0.7 if t - 1.25 < 1.0 - 1e-9 else 0.0
+        est.add_frame_time(t + 0.2, t + 0.2)
+        est.add_imu([ImuSample(t + 0.005 * (i + 1), kind, (0.0, a, -9.80665) if kind == "accel" else (0.0, 0.0, 0.0))
+                     for i in range(40) for kind in ("accel", "gyro")], now_s=t + 0.2)
+        t += 0.2
+        v = min(0.7 * (t - 1.25), 0.7)
+        if sideways_measured:
+            est.add_forward_speed(0.0, 0.05, t, v, 0.05)
+        else:
+            est.add_forward_speed(0.0, 0.05, t)
+    e = est.estimate(t, 1.7e9)
+    if sideways_measured:
+        assert e.pos_ned_m[1] == pytest.approx(0.35 + 0.7 * 4.0, abs=0.5)
+        assert e.vel_ned_mps[1] == pytest.approx(0.7, abs=0.15)
+        assert est.counts["lateral_speed_accepted"] >= 15 and est.counts["no_sideslip_held_camera_sideways"] > 0
+    else:
+        assert e.pos_ned_m[1] < 1.5  # held back by "standing" and no side-slip
+
+
 def test_first_scene_fixes_that_disagree_do_not_start_the_filter():
     est = _estimator()
     est.add_imu(_imu(0.0, 250), 1.25)

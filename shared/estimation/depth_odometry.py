@@ -22,11 +22,15 @@ from shared.geometry.validation import require_positive
 @dataclass(frozen=True)
 class ForwardMotion:
     """Translation along the boresight ``d_m`` (positive = forward) between the frames, its
-    1-sigma ``sigma_m`` (from the spread of the per-point estimates), the ``n_points`` used."""
+    1-sigma ``sigma_m`` (from the spread of the per-point estimates), the ``n_points`` used; the
+    sideways translation ``lateral_m`` (positive = right) with its ``sigma_lateral_m`` where the
+    method measures it (:func:`forward_motion_photometric`; NaN / infinite where it does not)."""
 
     d_m: float
     sigma_m: float
     n_points: int
+    lateral_m: float = math.nan
+    sigma_lateral_m: float = math.inf
 
 
 def rotation_from_gyro_frd(omega_frd_rad_s, dt_s) -> np.ndarray:
@@ -195,4 +199,5 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     if abs(d) > 2 * step_m and not c_fit < 0.9 * c_still:
         return None  # motion not clearly better than standing still: no texture to tell
     sigma = max(step_m, 3.0 * math.sqrt(max(cov[0, 0], 0.0)))
-    return ForwardMotion(d, sigma, int(ok.sum()))
+    sigma_lat = max(step_m, 3.0 * math.sqrt(max(cov[1, 1], 0.0)))
+    return ForwardMotion(d, sigma, int(ok.sum()), lat, sigma_lat)

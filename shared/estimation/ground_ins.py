@@ -4,9 +4,11 @@ the two constraints a wheeled vehicle gives for free, and the two non-GPS fixes 
 - Non-holonomic constraint: a wheeled vehicle does not slide sideways, so the velocity across
   the *vehicle's* axis is ~0. The state's yaw is the camera's (the IMU is the D435i's), and the
   camera may be mounted turned by ``mount_yaw_rad`` (clockwise from the vehicle's forward axis:
-  ``camera.mount_yaw_deg``), so the vehicle's axis is yaw - mount_yaw. (While the simulator's head
-  pans the vehicle is stopped, so the constraint still holds.) It ties the velocity direction to
-  the heading and stops lateral drift between scene fixes.
+  ``camera.mount_yaw_deg``), so the vehicle's axis is yaw - mount_yaw. It ties the velocity
+  direction to the heading and stops lateral drift between scene fixes. It does not hold while a
+  camera head panned off that axis moves (the simulator's head pans only at stops, but ArduRover
+  creeps back to its waypoint while it pans): then the odometer's sideways speed replaces it
+  (:meth:`GroundInsEkf.update_lateral_speed`).
 - Forward speed: from the depth camera itself (:mod:`shared.estimation.depth_odometry`), like a wheel
   odometer; it measures the speed along the camera's optical axis (v . boresight, at any mount);
   with the constraint above it observes the whole velocity (and the accelerometer bias). The
@@ -71,6 +73,28 @@ class GroundInsEkf(PlanarInsEkf):
         H = np.zeros((1, DIM_X))
         H[0, 2], H[0, 3] = c, s
         H[0, IX_YAW] = -s * vn + c * ve
+
+        def residual(z, _hx):
+            return np.array([[float(z[0, 0]) - h_x]])
+
+        return self._update([float(speed_mps)], H, np.array([[sigma_mps ** 2]]), residual)
+
+    def update_lateral_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
+        """Speed across the boresight, to the camera's right (the depth odometer's sideways
+        translation, :class:`shared.estimation.depth_odometry.ForwardMotion`): h(x) = -sin(yaw) v_N +
+        cos(yaw) v_E, Jacobian at the current state, exact innovation. What replaces the no-side-slip
+        constraint while the camera moves sideways (a head panned off the vehicle's axis)."""
+        require_positive(sigma_mps=sigma_mps)
+        if not math.isfinite(speed_mps):
+            raise ValueError(f"speed_mps must be finite, got {speed_mps}")
+        x = self.x
+        yaw = float(x[IX_YAW])
+        vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
+        s, c = math.sin(yaw), math.cos(yaw)
+        h_x = -s * vn + c * ve
+        H = np.zeros((1, DIM_X))
+        H[0, 2], H[0, 3] = -s, c
+        H[0, IX_YAW] = -c * vn - s * ve
 
         def residual(z, _hx):
             return np.array([[float(z[0, 0]) - h_x]])
