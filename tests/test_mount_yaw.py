@@ -86,6 +86,23 @@ def test_no_sideslip_is_across_the_vehicles_axis():
         ekf.update_no_sideslip(0.1, mount_yaw_rad=float("nan"))
 
 
+def test_the_cameras_sideways_speed_is_across_its_own_axis():
+    """The camera looks east (yaw 90 deg), the vehicle moves north at 0.7 m/s (a head panned across the
+    motion): to the camera's left, a sideways speed of -0.7 m/s, which leaves the velocity as it is and
+    says nothing of the speed along the boresight; +0.7 m/s pulls the north velocity towards -0.7."""
+    ekf = GroundInsEkf()
+    ekf.initialise((0.0, 0.0), math.radians(90.0), 1.0, math.radians(1.0), vel_ne_mps=(0.7, 0.0), sigma_vel_mps=0.5)
+    r = ekf.update_lateral_speed(-0.7, 0.1)
+    assert r.accepted and r.mahalanobis_sq == pytest.approx(0.0, abs=1e-12)
+    assert np.allclose(ekf.velocity_ne_mps, [0.7, 0.0], atol=1e-9)
+    ekf = GroundInsEkf()  # afresh: the first update left it sure of -0.7 (+0.7 would be refused by the gate)
+    ekf.initialise((0.0, 0.0), math.radians(90.0), 1.0, math.radians(1.0), vel_ne_mps=(0.7, 0.0), sigma_vel_mps=0.5)
+    assert ekf.update_lateral_speed(0.7, 0.1).accepted
+    assert ekf.velocity_ne_mps[0] < 0.0 and abs(ekf.velocity_ne_mps[1]) < 1e-6
+    with pytest.raises(ValueError):
+        ekf.update_lateral_speed(float("nan"), 0.1)
+
+
 def test_the_depth_odometer_is_refused_with_a_camera_turned_off_the_vehicles_axis():
     for mount in (45.0, -90.0, 180.0):
         with pytest.raises(ConfigError, match=r"ekf\.depth_odometry.*camera\.mount_yaw_deg"):

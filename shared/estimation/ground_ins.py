@@ -35,40 +35,17 @@ from shared.geometry.validation import require_positive
 class GroundInsEkf(PlanarInsEkf):
     """:class:`PlanarInsEkf` with a non-holonomic (no side-slip) velocity constraint."""
 
-    def update_no_sideslip(self, sigma_mps: float, mount_yaw_rad: float = 0.0) -> UpdateResult:
-        """Velocity across the vehicle's axis = 0 with 1-sigma ``sigma_mps``; the camera (whose
-        heading the state's yaw is) is mounted ``mount_yaw_rad`` clockwise off that axis.
-
-        h(x) = -sin(psi) v_N + cos(psi) v_E with psi = yaw - mount_yaw (the velocity along the
-        vehicle's right axis); the Jacobian is taken at the current state and the innovation uses
-        the exact h(x)."""
+    def _axis_speed(self, offset_rad: float, speed_mps: float, sigma_mps: float) -> UpdateResult:
+        """The velocity along the axis at ``offset_rad`` clockwise from the state's heading = ``speed_mps``
+        (1-sigma ``sigma_mps``): h(x) = cos(psi) v_N + sin(psi) v_E with psi = yaw + offset, the
+        Jacobian (d psi / d yaw = 1) at the current state, the innovation on the exact h(x)."""
         require_positive(sigma_mps=sigma_mps)
-        if not math.isfinite(mount_yaw_rad):
-            raise ValueError(f"mount_yaw_rad must be finite, got {mount_yaw_rad}")
+        if not (math.isfinite(speed_mps) and math.isfinite(offset_rad)):
+            raise ValueError(f"speed_mps and the axis must be finite, got {speed_mps}, {offset_rad}")
         x = self.x
-        psi = float(x[IX_YAW]) - mount_yaw_rad  # the vehicle's heading (d psi / d yaw = 1)
+        psi = float(x[IX_YAW]) + offset_rad
         vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
-        s, c = math.sin(psi), math.cos(psi)
-        h_x = -s * vn + c * ve
-        H = np.zeros((1, DIM_X))
-        H[0, 2], H[0, 3] = -s, c
-        H[0, IX_YAW] = -c * vn - s * ve
-
-        def residual(z, _hx):
-            return np.array([[float(z[0, 0]) - h_x]])
-
-        return self._update([0.0], H, np.array([[sigma_mps ** 2]]), residual)
-
-    def update_forward_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
-        """Speed along the boresight (e.g. from the depth camera, :mod:`shared.estimation.depth_odometry`):
-        h(x) = cos(yaw) v_N + sin(yaw) v_E, Jacobian at the current state, exact innovation."""
-        require_positive(sigma_mps=sigma_mps)
-        if not math.isfinite(speed_mps):
-            raise ValueError(f"speed_mps must be finite, got {speed_mps}")
-        x = self.x
-        yaw = float(x[IX_YAW])
-        vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
-        s, c = math.sin(yaw), math.cos(yaw)
+        c, s = math.cos(psi), math.sin(psi)
         h_x = c * vn + s * ve
         H = np.zeros((1, DIM_X))
         H[0, 2], H[0, 3] = c, s
@@ -79,27 +56,26 @@ class GroundInsEkf(PlanarInsEkf):
 
         return self._update([float(speed_mps)], H, np.array([[sigma_mps ** 2]]), residual)
 
+    def update_no_sideslip(self, sigma_mps: float, mount_yaw_rad: float = 0.0) -> UpdateResult:
+        """Velocity across the vehicle's axis = 0 with 1-sigma ``sigma_mps``; the camera (whose
+        heading the state's yaw is) is mounted ``mount_yaw_rad`` clockwise off that axis: the
+        vehicle's right axis is yaw - mount_yaw + 90 deg, h(x) = -sin(psi) v_N + cos(psi) v_E with
+        psi = yaw - mount_yaw."""
+        if not math.isfinite(mount_yaw_rad):
+            raise ValueError(f"mount_yaw_rad must be finite, got {mount_yaw_rad}")
+        return self._axis_speed(math.pi / 2 - mount_yaw_rad, 0.0, sigma_mps)
+
+    def update_forward_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
+        """Speed along the boresight (e.g. from the depth camera, :mod:`shared.estimation.depth_odometry`):
+        h(x) = cos(yaw) v_N + sin(yaw) v_E."""
+        return self._axis_speed(0.0, speed_mps, sigma_mps)
+
     def update_lateral_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
         """Speed across the boresight, to the camera's right (the depth odometer's sideways
         translation, :class:`shared.estimation.depth_odometry.ForwardMotion`): h(x) = -sin(yaw) v_N +
-        cos(yaw) v_E, Jacobian at the current state, exact innovation. What replaces the no-side-slip
-        constraint while the camera moves sideways (a head panned off the vehicle's axis)."""
-        require_positive(sigma_mps=sigma_mps)
-        if not math.isfinite(speed_mps):
-            raise ValueError(f"speed_mps must be finite, got {speed_mps}")
-        x = self.x
-        yaw = float(x[IX_YAW])
-        vn, ve = float(x[IX_V][0]), float(x[IX_V][1])
-        s, c = math.sin(yaw), math.cos(yaw)
-        h_x = -s * vn + c * ve
-        H = np.zeros((1, DIM_X))
-        H[0, 2], H[0, 3] = -s, c
-        H[0, IX_YAW] = -c * vn - s * ve
-
-        def residual(z, _hx):
-            return np.array([[float(z[0, 0]) - h_x]])
-
-        return self._update([float(speed_mps)], H, np.array([[sigma_mps ** 2]]), residual)
+        cos(yaw) v_E. What replaces the no-side-slip constraint while the camera moves sideways (a head
+        panned off the vehicle's axis)."""
+        return self._axis_speed(math.pi / 2, speed_mps, sigma_mps)
 
     def update_zero_velocity(self, sigma_mps: float) -> UpdateResult:
         """The vehicle is stopped: v_N = v_E = 0 with 1-sigma ``sigma_mps``."""
