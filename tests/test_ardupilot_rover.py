@@ -10,9 +10,13 @@ drive below (``legs=1``; 2026-12-21, with the camera's IMU at 200 Hz; 9 starts, 
 our position 13.1-13.5 s after the ground process started in 8 of 9 (27.4 s in one) and kept it in
 every report; the autopilot's own position 0.71-1.22 m median off the truth (p95 2.4-3.9 m); at rest
 2.4-3.9 m from the stop; our fix 0.55-0.64 m median, error / claim 0.40-0.50, 0-0.5 % beyond twice the
-claim; our velocity 11.6-16.7 % beyond twice its claim (braking, reversing: the xfail below). In the
-suite under load (one run) the start took 56.4 s and our position claim was over-confident after the
-long stand that followed (27 % beyond twice the claim: an xfail below).
+claim; our velocity 11.6-16.7 % beyond twice its claim (braking, reversing). In the suite under load
+(one run) the start took 56.4 s and our position claim was over-confident after the long stand that
+followed (27 % beyond twice the claim: an xfail below). The next session (4 drives, with the velocity
+carried to the present, repeated views of one photo not fused as new, the odometer's sideways speed):
+EKF3 took our position 19.5-19.8 s after the start (19.7 s with the old code that day too: the slower
+start is not these changes'), the autopilot 0.25-0.90 m median off, at rest 0.5-1.2 m from the stop, our
+fix 0.31-0.37 m median, 0 % beyond twice the claim, our velocity 0.5-2.3 %.
 """
 
 from __future__ import annotations
@@ -293,7 +297,7 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
     others = [v for v in result["violations"]["ground"] if v not in gaps]
     assert not others and all(int(re.search(r"max (\d+) ms", v).group(1)) < 1000 for v in gaps), \
         result["violations"]["ground"]
-    # how honest the claim is: the xfails below (the position's after a long stand, the velocity's)
+    # how honest the claim is: the test below (the position's after a long stand still an xfail)
     # the camera kept up on the firmware's clock (frames at most 1/fps apart, dropped when late)
     assert summary["frames_per_s"] > 0.6 * 5.0, why
 
@@ -314,24 +318,24 @@ def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
 
 POSITION_CLAIM = ("issue #21, the ground unit's position claim after a long stand: in the suite's run under load "
                   "(2026-12-21) the start took 56 s, the rover then stood 17 s in front of the start's scene, "
-                  "1.2-1.4 m off while claiming 0.4-0.5 m (the fixes of its one photo: the same error each time; "
-                  "the cause not checked yet), 27 % of the run beyond twice the claim (0-0.5 % in the three drives "
-                  "with a 13 s start, error / claim 0.40-0.50). Remove this mark when every run meets it")
-VELOCITY_CLAIM = ("issue #21, the ground unit's velocity claim on the firmware-flown rover: 11-17 % of our "
-                  "GPS_INPUT velocities beyond twice speed_accuracy in eight drives (2026-12-21), all where the "
-                  "rover brakes (ours lags by 0.3-0.5 m/s at -1.2 m/s^2) or reverses to its last waypoint (ours "
-                  "-0.1..+0.1 m/s against -0.4..-0.5 m/s, claiming 0.11-0.13 m/s). Remove this mark when the claim "
-                  "covers them")
+                  "1.2-1.4 m off while claiming 0.4-0.5 m, 27 % of the run beyond twice the claim (0-0.5 % in the "
+                  "three drives with a 13 s start). The cause, fixes of one photo from one place fused as new (each "
+                  "the same error), is mended since (ground.evidence.PhotoPositionMemory: 0 % beyond twice the claim "
+                  "in 4 drives and the test's own, error / claim 0.25-0.51); a long stand was not measured again. "
+                  "Remove this mark when every run meets it")
 
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
 @pytest.mark.parametrize("what", [pytest.param("", marks=pytest.mark.xfail(reason=POSITION_CLAIM, strict=False),
                                                id="position"),
-                                  pytest.param("speed_", marks=pytest.mark.xfail(reason=VELOCITY_CLAIM, strict=False),
-                                               id="velocity")])
+                                  pytest.param("speed_", id="velocity")])
 def test_the_ground_units_claims_hold_on_the_firmware_flown_rover(rover_run, what):
     """Our GPS_INPUT's error against its claimed accuracy (``evaluate``'s keys): the median under 1 and
-    at most 5 % beyond twice the claim, for the position (horiz_accuracy) and the velocity (speed_accuracy)."""
+    at most 5 % beyond twice the claim, for the position (horiz_accuracy) and the velocity (speed_accuracy).
+    The velocity was 11-17 % beyond twice its claim in eight drives (braking, reversing: the state's
+    velocity 0.2-0.3 s old, uncarried); carried to the present with the IMU's acceleration and its claim
+    widened by the possible change of acceleration (``ekf.max_jerk_mps3``): 0.5-2.3 % in 4 drives
+    (2026-12-21, one with a CPU burner beside it; 12.6 % with the old code in the same session)."""
     _, result = rover_run
     g = result["ground"]
     assert g[f"{what}error_over_accuracy_median"] < 1.0 and g[f"{what}beyond_2x_accuracy_share"] <= 0.05
