@@ -1,7 +1,7 @@
 """What counts as new evidence for the ground EKF (see :mod:`ground.estimator`'s module notes):
 which scene fixes are independent of each other, when a survey photo's heading or position is a
-repeat (and what a repeated position is worth), and when the depth odometer says the vehicle stands.
-Bookkeeping only: no filter, no I/O."""
+repeat (and what a repeated position is worth, :func:`repeat_covariance`), and when the depth
+odometer says the vehicle stands. Bookkeeping only: no filter, no I/O."""
 
 from __future__ import annotations
 
@@ -56,7 +56,9 @@ Driving at 2.5 m/s or more, 5 frames/s are further apart than this (each a new v
 
 class PhotoPositionMemory:
     """Where the filter stood (NE, m) when each survey photo (a :func:`fix_key`) last gave a position
-    fix that was used; :meth:`repeat` says whether a new one is from the same place."""
+    fix that was fused as a new view (a repeat does not move it: a slow crawl is the same view until
+    it has gone ``same_place_m`` from there); :meth:`repeat` says whether a new one is from the same
+    place."""
 
     def __init__(self, same_place_m: float = SAME_PLACE_M, max_keys: int = 256) -> None:
         self.same_place_m = same_place_m
@@ -79,17 +81,35 @@ class PhotoPositionMemory:
         self.at_ne_m.clear()
 
 
-def repeat_variance_factor(prior_cov_m2, fix_cov_m2) -> float:
-    """How much a repeated view's fix is worth (:class:`PhotoPositionMemory`): the factor on its
-    covariance with which fusing it brings the state's position variance back to the fix's own, never
-    below it (a repeat cannot say more than the view said once). Scalar, on the mean of each
-    covariance's eigenvalues: prior p, fix r; p > r: p / (p - r) (the posterior 1 / (1/p + (p-r)/(p r))
-    is r); p <= r: infinite (nothing new: the state already knows what this view can say)."""
-    p = float(np.trace(np.asarray(prior_cov_m2, dtype=float))) / 2.0
-    r = float(np.trace(np.asarray(fix_cov_m2, dtype=float))) / 2.0
-    if not (math.isfinite(p) and math.isfinite(r)) or r <= 0.0:
-        raise ValueError(f"covariances must be finite and the fix's positive, got prior {p}, fix {r}")
-    return p / (p - r) if p > r else math.inf
+REPEAT_NOTHING_NEW = 1e6
+"""A repeat's variance factor along a direction where the state already knows as much as the view
+(in units of the fix's own variance there): it adds nothing there."""
+
+
+def repeat_covariance(prior_cov_m2, fix_cov_m2) -> np.ndarray | None:
+    """The covariance with which a repeated view's fix (:class:`PhotoPositionMemory`) is fused: in
+    each direction it brings the state's position variance back to the fix's own at most, never
+    below it (a repeat cannot say more than the view said once), and where the state is already
+    surer (from the first time, or from the no-side-slip constraint across the track) it adds
+    nothing. With R = L L^T and the prior P whitened by it, L^-1 P L^-T = V diag(mu) V^T: along each
+    eigenvector the factor is mu / (mu - 1) (the posterior 1 / (1/mu + (mu-1)/mu) = 1, the fix's own)
+    where mu > 1, else :data:`REPEAT_NOTHING_NEW`; the result is L V diag(f) V^T L^T. Round
+    covariances: R p / (p - r). None when no direction is left (only a check against the state)."""
+    P = np.asarray(prior_cov_m2, dtype=float)
+    R = np.asarray(fix_cov_m2, dtype=float)
+    if P.shape != (2, 2) or R.shape != (2, 2) or not (np.all(np.isfinite(P)) and np.all(np.isfinite(R))):
+        raise ValueError(f"covariances must be finite 2x2, got {P!r}, {R!r}")
+    try:
+        L = np.linalg.cholesky(0.5 * (R + R.T))
+    except np.linalg.LinAlgError:
+        raise ValueError(f"the fix's covariance must be positive definite, got {R!r}") from None
+    Li = np.linalg.inv(L)
+    mu, V = np.linalg.eigh(Li @ (0.5 * (P + P.T)) @ Li.T)
+    new = mu > 1.0 + 1e-9
+    if not new.any():
+        return None
+    f = np.where(new, mu / np.where(new, mu - 1.0, 1.0), REPEAT_NOTHING_NEW)
+    return L @ V @ np.diag(f) @ V.T @ L.T
 
 
 class StillWindow:

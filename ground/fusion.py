@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from ground.evidence import REF_HEADING_REPEAT_S, PhotoHeadingMemory, PhotoPositionMemory, repeat_variance_factor
+from ground.evidence import REF_HEADING_REPEAT_S, PhotoHeadingMemory, PhotoPositionMemory, repeat_covariance
 from ground.relocaliser import Relocaliser
 from shared.estimation.ins_ekf import chi2_gate
 
@@ -97,9 +97,8 @@ class FixFusion:
         t.after_blind = False  # a fresh start: what it stands on is after the blind interval
         t.init_keys = set(keys)
         self.photo_positions.clear()  # a new start: what the old state knew is gone
-        for k in t.init_keys:  # the start used these photos' headings and positions
+        for k in t.init_keys:  # the start used these photos' headings
             self.photo_headings.remember(k, now_s)
-            self.photo_positions.remember(k, pos_ne)
         self.journal.event(f"EKF initialised from {why}: N {pos_ne[0]:.1f} E {pos_ne[1]:.1f} m, heading "
                            f"{math.degrees(yaw_rad) % 360:.1f} deg (sigma {math.degrees(sigma_yaw_rad):.1f})"
                            + ("" if confirmed else "; provisional (one survey photo): DEGRADED until an independent "
@@ -114,7 +113,7 @@ class FixFusion:
                         now_s, f"scene {fix.scene_id} ({fix.method}){why} (reset_counter {self.reset_counter})",
                         confirmed=False, keys=keys, kind="scene")
 
-    def _repeat_checked(self, pos_ne, cov, now_s: float, key) -> bool:
+    def _repeat_checked(self, pos_ne, cov, now_s: float) -> bool:
         """A repeated view (:class:`ground.evidence.PhotoPositionMemory`) that can add nothing: through
         the gate with its own covariance, it says the state still holds (the fix is fresh: True)
         without being fused, its heading neither (the same view's)."""
@@ -123,9 +122,8 @@ class FixFusion:
         if math.isfinite(d2) and d2 <= chi2_gate(self.ekf.gate_probability, 2):
             self.relocaliser.clear()
             self.last_fix_s = now_s
-            self.counts["scene_same_place_checked"] += 1
+            self.counts["scene_same_place_checked"] += 1  # not "scene_accepted": nothing fused
             self._fused("scene", now_s)
-            self.photo_positions.remember(key, self.ekf.position_ne_m)
             return True
         return False
 
@@ -157,25 +155,28 @@ class FixFusion:
         (:meth:`shared.estimation.ins_ekf.PlanarInsEkf.update_landmark`) instead of ``pos_ne``. A
         refused one goes to the :class:`ground.relocaliser.Relocaliser`. A scene fix of ``key``'s photo
         from where its previous one was used (:class:`ground.evidence.PhotoPositionMemory`) is a
-        repeat: fused at most to the fix's own covariance (:func:`ground.evidence.repeat_variance_factor`),
-        or, when the state already knows as much, only checked against it."""
+        repeat: fused at most to the fix's own covariance in each direction
+        (:func:`ground.evidence.repeat_covariance`), or, when the state already knows as much in
+        every direction, only checked against it."""
         if self.ekf.initialised and not self.has_imu:
             self.ekf.inflate_position(self.walk_sigma_m(now_s))
             self._walk_t_s = now_s
-        factor = 1.0
+        repeat_cov = None
         if kind == "scene" and self.photo_positions.repeat(key, self.ekf.position_ne_m):
-            factor = repeat_variance_factor(self.ekf.cov_position_ne_m2, cov)
-            if math.isinf(factor):  # nothing new: checked against the state (fresh), not fused
-                if self._repeat_checked(pos_ne, cov, now_s, key):
+            repeat_cov = repeat_covariance(self.ekf.cov_position_ne_m2, cov)
+            if repeat_cov is None:  # nothing new: checked against the state (fresh), not fused
+                if self._repeat_checked(pos_ne, cov, now_s):
                     return True
-                factor = 1.0  # refused: on through the gate as any fix (the relocaliser counts it)
+                # refused: on through the gate as any fix (the relocaliser counts it)
             else:
                 self.counts["scene_same_place_deweighted"] += 1
-        if landmark is not None:
-            res = self.ekf.update_landmark(landmark[0], landmark[1], np.asarray(landmark[2], dtype=float) * factor)
+        if repeat_cov is not None:  # as a plain position (its covariance holds the heading's share)
+            res = self.ekf.update_position(pos_ne, repeat_cov)
+        elif landmark is not None:
+            res = self.ekf.update_landmark(*landmark)
         else:
-            res = self.ekf.update_position(pos_ne, np.asarray(cov, dtype=float) * factor)
-        if res.accepted and kind == "scene":
+            res = self.ekf.update_position(pos_ne, cov)
+        if res.accepted and kind == "scene" and repeat_cov is None:  # a new view: where it was used
             self.photo_positions.remember(key, self.ekf.position_ne_m)
         if res.accepted:
             self.relocaliser.clear()

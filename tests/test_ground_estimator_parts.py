@@ -9,7 +9,7 @@ import math
 import numpy as np
 import pytest
 
-from ground.evidence import PhotoPositionMemory, repeat_variance_factor
+from ground.evidence import PhotoPositionMemory, repeat_covariance
 from ground.journal import MAX_EVENTS, Journal
 from ground.relocaliser import Relocaliser
 from ground.start_policy import agree
@@ -50,17 +50,35 @@ def test_refused_fixes_that_disagree_or_are_spread_in_time_do_not_relocalise():
     assert out is None
 
 
+def _posterior(P, R):
+    return np.linalg.inv(np.linalg.inv(P) + np.linalg.inv(R))
+
+
 def test_a_repeated_view_is_worth_what_brings_the_variance_back_to_its_own():
-    """Hand-worked: prior variance 1 m^2, a repeat of variance 0.25 m^2: factor 1 / (1 - 0.25) = 4/3,
-    and fused with 4/3 x 0.25 = 1/3 m^2 the posterior is 1 / (1 + 3) = 0.25 m^2, the fix's own; a
-    prior already at or below the fix's variance: nothing left to add (infinite)."""
-    k = repeat_variance_factor(np.eye(2), np.eye(2) * 0.25)
-    assert k == pytest.approx(4.0 / 3.0)
-    assert 1.0 / (1.0 / 1.0 + 1.0 / (0.25 * k)) == pytest.approx(0.25)
-    assert math.isinf(repeat_variance_factor(np.eye(2) * 0.2, np.eye(2) * 0.25))
-    assert math.isinf(repeat_variance_factor(np.eye(2) * 0.25, np.eye(2) * 0.25))
+    """Hand-worked: prior variance 1 m^2, a repeat of variance 0.25 m^2: fused with 4/3 x 0.25 = 1/3 m^2
+    (the factor p / (p - r)) the posterior is 1 / (1 + 3) = 0.25 m^2, the fix's own; a prior already at
+    or below the fix's variance: nothing left to add (None). Elongated (a scene fix: sure in range,
+    loose across it), P = diag(2, 2), R = diag(0.1, 1.9): one factor for both (the mean variances':
+    2) would leave the east variance at 1 / (1/2 + 1/3.8) = 1.31 < 1.9; per direction (P whitened by
+    R: diag(20, 1.053)) the factors are 20/19 and 20, and the posterior is R exactly. A prior surer
+    across the track (no side-slip) than the fix, looser along it: nothing added across, along back
+    to the fix's own."""
+    assert np.allclose(repeat_covariance(np.eye(2), np.eye(2) * 0.25), np.eye(2) / 3.0)
+    assert np.allclose(_posterior(np.eye(2), repeat_covariance(np.eye(2), np.eye(2) * 0.25)), np.eye(2) * 0.25)
+    assert repeat_covariance(np.eye(2) * 0.2, np.eye(2) * 0.25) is None
+    assert repeat_covariance(np.eye(2) * 0.25, np.eye(2) * 0.25) is None
     with pytest.raises(ValueError):
-        repeat_variance_factor(np.eye(2), np.zeros((2, 2)))
+        repeat_covariance(np.eye(2), np.zeros((2, 2)))
+    P, R = np.diag([2.0, 2.0]), np.diag([0.1, 1.9])
+    Rr = repeat_covariance(P, R)
+    assert np.allclose(Rr, np.diag([0.1 * 20.0 / 19.0, 1.9 * 20.0]))
+    assert np.allclose(_posterior(P, Rr), R)
+    rot = np.array([[0.6, -0.8], [0.8, 0.6]])  # the same, turned: nothing depends on the axes
+    assert np.allclose(_posterior(rot @ P @ rot.T, repeat_covariance(rot @ P @ rot.T, rot @ R @ rot.T)),
+                       rot @ R @ rot.T)
+    P = np.diag([4.0, 0.05])  # along the track (north) loose, across (east) sure
+    post = _posterior(P, repeat_covariance(P, np.eye(2) * 0.25))
+    assert post[0, 0] == pytest.approx(0.25) and post[1, 1] == pytest.approx(0.05, rel=1e-4)
 
 
 def test_a_photos_fix_is_a_repeat_within_half_a_metre_of_where_its_last_one_was_used():
