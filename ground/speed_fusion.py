@@ -1,7 +1,8 @@
 """The depth odometer's forward speed fused into the ground EKF (:mod:`ground.odometry` measures
 it): along the boresight while the heading is known, consecutive speeds' shared error accounted
-for, or, while its speeds say the vehicle stands, a zero-velocity update in its place; a sideways
-speed beyond :data:`SIDEWAYS_MPS` replaces the no-side-slip constraint for a while. One job; the
+for, or, while its speeds say the vehicle stands, a zero-velocity update in its place; a slow camera
+moving sideways (:data:`SIDEWAYS_MPS`) has its sideways speed replace the no-side-slip constraint for a
+while. One job; the
 "standing" itself is :class:`ground.start_policy.StandingConfirmation`'s. No I/O."""
 
 from __future__ import annotations
@@ -16,9 +17,16 @@ SIDEWAYS_MPS = 0.2
 own axis: not a wheeled vehicle's forward camera (a panned head, a hand-held one). At 3 sigma (0.375
 m/s at the odometer's 0.125 m/s floor) ArduRover's 0.3-0.5 m/s creep back to its waypoint under a
 panned head went unseen and the estimate fell 2.6 m behind."""
+SIDEWAYS_MAX_FORWARD_MPS = 0.5
+"""... read while the boresight speed is at most this: at driving speed the fit's sideways term is
+not a measurement (the street scenario, head ahead, no sideways motion: +-0.25-1.6 m/s of it at 2-4 m/s,
+in turns and while accelerating), and a camera panned across the motion reads little along it."""
+SIDEWAYS_RUN = 2
+"""Consecutive such readings that start the hold (one is an outlier as often as not: 35.2 s of the
+street scenario, standing, read +0.34 m/s)."""
 SIDEWAYS_HOLD_S = 1.0
-"""After such a reading the no-side-slip constraint stays off this long (IMU time) and the measured
-sideways speed is fused in its place."""
+"""Once started (or extended by another such reading), the no-side-slip constraint stays off this long
+(IMU time) and every sideways reading meanwhile is fused in its place."""
 
 
 class SpeedFusion:
@@ -30,6 +38,7 @@ class SpeedFusion:
         self.cfg, self.ekf, self.counts = fusion.cfg, fusion.ekf, fusion.journal.counts
         self.standing, self.ins = standing, ins
         self._stream = CorrelatedStream(self.cfg.ekf.odometry_correlation_s)
+        self._sideways_run = 0
 
     def add(self, speed_mps: float, sigma_mps: float, now_s: float | None, lateral_mps: float | None = None,
             sigma_lateral_mps: float | None = None) -> bool:
@@ -54,10 +63,26 @@ class SpeedFusion:
         k = self._stream.variance_factor(now_s) if now_s is not None else 1.0
         r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k))
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
-        if lateral_mps is not None and sigma_lateral_mps is not None and math.isfinite(lateral_mps) \
-                and math.isfinite(sigma_lateral_mps) and abs(lateral_mps) > max(2.0 * sigma_lateral_mps, SIDEWAYS_MPS):
-            # the camera moves across its axis: no side-slip does not hold; what was measured replaces it
-            self.ins.hold_no_sideslip(SIDEWAYS_HOLD_S)
-            lat = self.ekf.update_lateral_speed(lateral_mps, sigma_lateral_mps * math.sqrt(k))
-            self.counts["lateral_speed_accepted" if lat.accepted else "lateral_speed_rejected"] += 1
+        self._sideways(speed_mps, lateral_mps, sigma_lateral_mps, k)
         return r.accepted
+
+    def _sideways(self, speed_mps: float, lateral_mps: float | None, sigma_lateral_mps: float | None,
+                  k: float) -> None:
+        """The camera moving across its axis (:data:`SIDEWAYS_RUN` readings in a row beyond
+        :data:`SIDEWAYS_MPS`, slow along it): no side-slip does not hold; while it is held off, what
+        the odometer measures sideways replaces it (``k``: the stream's variance factor)."""
+        if lateral_mps is None or sigma_lateral_mps is None or not (math.isfinite(lateral_mps)
+                                                                     and math.isfinite(sigma_lateral_mps)):
+            self._sideways_run = 0
+            return
+        sideways = abs(speed_mps) <= SIDEWAYS_MAX_FORWARD_MPS \
+            and abs(lateral_mps) > max(2.0 * sigma_lateral_mps, SIDEWAYS_MPS)
+        self._sideways_run = self._sideways_run + 1 if sideways else 0
+        if self._sideways_run < SIDEWAYS_RUN and self.ins.no_sideslip_held_s <= 0.0:
+            return
+        if abs(speed_mps) > SIDEWAYS_MAX_FORWARD_MPS:  # driving on: the sideways term is no measurement
+            return
+        lat = self.ekf.update_lateral_speed(lateral_mps, sigma_lateral_mps * math.sqrt(k))
+        self.counts["lateral_speed_accepted" if lat.accepted else "lateral_speed_rejected"] += 1
+        if lat.accepted and self._sideways_run >= SIDEWAYS_RUN:
+            self.ins.hold_no_sideslip(SIDEWAYS_HOLD_S)
