@@ -179,7 +179,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     app = GroundApp(cfg)
     try:
-        with stop_on_signals(app.stop):
+        with stop_on_signals(app.stop, enabled=getattr(args, "as_program", False)):
             app.run(args.duration_s)
     except KeyboardInterrupt:  # a second signal: forced
         pass

@@ -67,6 +67,7 @@ class InsDriver:
     def restart_chain(self, why: str) -> None:
         self.imu.restart(why)
         self.t_state_cam_s = None
+        self.accel_level_smooth_mps2 = None  # what the vehicle did before is not what it does now
 
     def add_imu(self, samples, now_s: float, new_batch: bool = True) -> None:
         """Feed the IMU samples that came with a frame (camera time, FRD); a frame's samples may
@@ -137,6 +138,7 @@ class InsDriver:
         bias-compensated input is zero), and the position / velocity sigmas grown by what the
         vehicle could have done meanwhile (``blind_speed_mps``). ``blind_s``: the whole outage so
         far (it may be coasted in several pieces), which decides whether the filter restarts."""
+        self.accel_level_smooth_mps2 = None  # the acceleration before the gap says nothing of after
         blind_s = gap_s if blind_s is None else blind_s
         x = self.ekf.x
         remaining = min(gap_s, 60.0)

@@ -37,7 +37,7 @@ class DepthOdometer:
         self.results = 0
         self.refused = 0
 
-    def process(self, frame: Frame) -> tuple[float, float] | None:
+    def process(self, frame: Frame) -> OdometerSpeed | None:
         t0 = time.perf_counter()
         gray = cv2.cvtColor(frame.color_bgr, cv2.COLOR_BGR2GRAY).astype(np.float32)
         depth = frame.depth_raw.astype(np.float32) * np.float32(frame.depth_scale_m)

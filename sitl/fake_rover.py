@@ -12,8 +12,8 @@ What the real firmware does with the feed, as measured on ArduRover 4.7 SITL (:m
   echoes what GPS1 took (NO_FIX before the first and 4 s after the last);
 - EKF3 uses it (:class:`sitl.firmware_rules.RoverEkfSources`, EKF_STATUS_REPORT 167 -> 831 and "EKF3 IMU0
   is using GPS") once the alignment checks passed for ``gps_accept_delay_s`` (10 s) and the gyro
-  biases are learned (43 s after boot standing), keeps it through any 3-D fix and drops it 7 s after
-  the last one (flags 37); VISION_POSITION_ESTIMATE is used after 0.2 s whatever its covariance;
+  biases are learned (43 s after boot standing), keeps it through any 3-D fix and drops it 7.17 s
+  after the last one (flags 37); VISION_POSITION_ESTIMATE is used after 0.2 s whatever its covariance;
   which of the two: ``ek3_src1_posxy`` (3 = GPS, as params/gps-input.parm; 6 = external navigation,
   as params/vision.parm: a GPS_INPUT then sets the origin and is never used, measured);
 - STATUSTEXT as the firmware words it: "GPS 1: detected MAV", "EKF3 IMU0 origin set", "EKF3 IMU0 is

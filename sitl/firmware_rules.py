@@ -145,9 +145,11 @@ class EkfSources:
     """Without a 3-D fix this long, the use ends: ArduCopter 6.97-7.06 s (its 10 Hz reports: lost at
     7.06 s after the last 3-D fix); ArduRover later, :class:`RoverEkfSources`."""
     ORIGIN_AFTER_S = 0.0
-    """The origin is set this long after the checks passed for ``gps_accept_delay_s`` (ArduCopter: 0.02 s)."""
+    """The origin is set this long after the checks passed for ``gps_accept_delay_s`` (ArduCopter:
+    0.02 s measured, taken as 0)."""
     FIRST_USE_AFTER_ORIGIN_S = 0.0
-    """The first use this long after the origin (ArduCopter: 0.01 s); a use after a loss is at once."""
+    """The first use this long after the origin (ArduCopter: 0.01 s measured, taken as 0); a use after
+    a loss is at once."""
     VISION_ACCEPT_S = 0.2
     VISION_STOP_S = 8.0
     FLAGS_USING = FLAGS_USING

@@ -6,7 +6,8 @@ The recordings (``tests/data/ardupilot47_gps_input_*.tlog.gz``, made by
 the SITL vehicle standing still in JSON lock-step, fed on serial 1) hold what we sent and what the
 firmware reported: EKF_STATUS_REPORT at 10 Hz, GPS_RAW_INT at 5 Hz, STATUSTEXT. The same GPS_INPUT
 messages, at the same times since boot, go over real UDP into :class:`sitl.fake_rover.FakeRover`
-(booted at 0), and what it reports must be what ArduRover reported: the same EKF flag sequence (1024,
+(booted when the recording's firmware booted: :func:`firmware_boot_s`), and what it reports must be
+what ArduRover reported: the same EKF flag sequence (1024,
 0, 167, 831, 37, ...), each change of "uses our GPS" within 0.2 s, GPS_RAW_INT's fix type and echoed
 fields, and the same status texts. The ArduCopter recording checks the rules the fake ArduCopter
 (:class:`sitl.fake_autopilot.FakeAutopilot`) shares (:mod:`sitl.firmware_rules`). With the SITL
@@ -77,7 +78,8 @@ def firmware_boot_s(rec: Behaviour) -> float:
     its whole sequence ("Calibrating barometer", "GPS 1: specified as MAV", the EKF's start and
     alignment, the 43 s of gyro biases) came 1.0 s earlier in 7 of 23 live probes (at 1.9 s, not
     2.9 s; the clock's 0 is SITL's first physics frame). The recordings: 0.0-0.02 s."""
-    t_spec = next(t for t, s in rec.texts if s == "GPS 1: specified as MAV")
+    t_spec = next((t for t, s in rec.texts if s == "GPS 1: specified as MAV"), None)
+    assert t_spec is not None, "the recording has no 'GPS 1: specified as MAV': its boot is unknown"
     return t_spec - MavlinkGps.DRIVER_START_AFTER_BOOT_S
 
 

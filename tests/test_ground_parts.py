@@ -242,12 +242,15 @@ def test_a_standing_vehicle_seeing_one_view_claims_no_better_than_that_view():
 def test_the_published_velocity_is_carried_to_the_present_with_the_imus_acceleration():
     """The state is as old as the frame whose IMU came last (0.1-0.3 s at 5 frames/s): braking at
     1.2 m/s^2, its velocity uncarried was 0.25-0.38 m/s off claiming 0.11-0.14 (the ArduRover-flown
-    runs). Hand-worked: heading north, accelerating forward at 1 m/s^2, published 0.25 s after the
-    state: the state's velocity + 0.25 m/s, the position + 1/2 a dt^2 = 0.03125 m beyond the velocity's
-    carry, and each axis's variance + (1/2 x 5 m/s^3 x 0.25^2)^2 = 0.15625^2."""
+    runs). Hand-worked: heading east, accelerating forward at 1 m/s^2, published 0.25 s after the state:
+    the east velocity + 0.25 m/s, the north one unchanged, the east position + 1/2 a dt^2 = 0.031 m
+    beyond the velocity's carry, and each axis's variance + (1/2 x 5 m/s^3 x 0.25^2)^2 = 0.15625^2."""
     est = _estimator()
     est.add_imu(_imu(0.0, 250), 1.25)
-    _start(est, 1.25, np.eye(2) * 0.25)
+    for photo in ("a.jpg", "b.jpg"):  # a confirmed start facing east
+        est.add_scene_fix(SceneFix(1.25, np.zeros(2), np.eye(2) * 0.25, math.pi / 2, 0.02, "resection", "S", 2,
+                                   reference_image=photo), 1.25)
+    assert est.confirmed
     t = 1.25
     for _ in range(10):  # 1 s at 1 m/s^2 forward (FRD x), the frames' IMU batches every 0.1 s
         est.add_frame_time(t + 0.1, t + 0.1)
@@ -255,20 +258,15 @@ def test_the_published_velocity_is_carried_to_the_present_with_the_imus_accelera
                      for i in range(20) for kind in ("accel", "gyro")], now_s=t + 0.1)
         t += 0.1
         est.add_forward_speed(t - 1.25, 0.05, t)  # the depth odometer: the speed known
-    rep = est.reported
     x, P = est.ekf.x.copy(), est.ekf.P.copy()
-    a_ned = rep._level_to_ned(est.ins.accel_level_smooth_mps2)
-    assert a_ned[:2] == pytest.approx([1.0, 0.0], abs=0.05)  # the bias state barely moved
-    now = t + 0.25
-    e = est.estimate(now, 1.7e9)
-    assert e.vel_ned_mps[0] == pytest.approx(x[2] + a_ned[0] * 0.25, abs=1e-9)
-    assert e.vel_ned_mps[1] == pytest.approx(x[3] + a_ned[1] * 0.25, abs=1e-9)
+    e = est.estimate(t + 0.25, 1.7e9)
+    assert e.vel_ned_mps[1] == pytest.approx(x[3] + 1.0 * 0.25, abs=0.02)
+    assert e.vel_ned_mps[0] == pytest.approx(x[2], abs=0.02)
     assert e.cov_vel_ned_m2ps2[0, 0] == pytest.approx(P[2, 2] + 0.15625 ** 2)
     assert e.cov_vel_ned_m2ps2[1, 1] == pytest.approx(P[3, 3] + 0.15625 ** 2)
-    assert e.pos_ned_m[0] == pytest.approx(x[0] + x[2] * 0.25 + 0.5 * a_ned[0] * 0.25 ** 2, abs=1e-9)
-    # at the state's own time nothing is carried
-    e0 = est.estimate(t, 1.7e9)
-    assert e0.vel_ned_mps[0] == pytest.approx(x[2]) and e0.cov_vel_ned_m2ps2[0, 0] == pytest.approx(P[2, 2])
+    assert e.pos_ned_m[1] == pytest.approx(x[1] + x[3] * 0.25 + 0.5 * 1.0 * 0.25 ** 2, abs=0.005)
+    e0 = est.estimate(t, 1.7e9)  # at the state's own time nothing is carried
+    assert e0.vel_ned_mps[1] == pytest.approx(x[3]) and e0.cov_vel_ned_m2ps2[1, 1] == pytest.approx(P[3, 3])
 
 
 @pytest.mark.parametrize("sideways_measured", [True, False])

@@ -175,9 +175,11 @@ def stop_on_signals(stop: Callable[[], None], enabled: bool = True) -> Iterator[
         return
     signalled = threading.Event()
     done = False
+    count = [0]
 
     def _handle(signum, frame):  # noqa: ARG001
-        if signalled.is_set():
+        count[0] += 1  # counted before anything that takes a lock: a second signal inside set() forces
+        if count[0] > 1:
             raise KeyboardInterrupt(f"signal {signum}")
         signalled.set()
 
@@ -223,6 +225,7 @@ def run_command(parser: argparse.ArgumentParser, argv: list[str] | None, prog: s
         exit_codes = exit_codes()
     configure_logging(getattr(args, "verbose", 0), getattr(args, "quiet_log", 0))
     func: Callable = args.func
+    args.as_program = as_program  # a long-running command's stop_on_signals: only then
     try:
         with sigterm_as_interrupt(as_program):
             return int(func(args) or 0)
