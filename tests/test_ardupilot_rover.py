@@ -308,8 +308,9 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
                           "until the standing confirmation (3 agreeing views of the start photo, following the gyro, "
                           "while the odometer says standing). Measured (2026-12-21, firmware-flown, the 200 Hz IMU): "
                           "13.1-13.5 s after the ground process's start in 8 of 9 runs, 27.4 s in one (the odometer's "
-                          "standing broken twice in the first sweeps), 56.4 s in the suite under load. Remove this "
-                          "mark when every run meets it",
+                          "standing broken twice in the first sweeps), 56.4 s in the suite under load; 19.5-19.8 s in "
+                          "the five drives of the next day (the code of the day before too: not found why). Remove "
+                          "this mark when every run meets it",
                    strict=False)
 def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
     _, result = rover_run
