@@ -14,9 +14,10 @@ claim; our velocity 11.6-16.7 % beyond twice its claim (braking, reversing). In 
 (one run) the start took 56.4 s and our position claim was over-confident after the long stand that
 followed (27 % beyond twice the claim: an xfail below). The next session (4 drives, with the velocity
 carried to the present, repeated views of one photo not fused as new, the odometer's sideways speed):
-EKF3 took our position 19.5-19.8 s after the start (19.7 s with the old code that day too: the slower
-start is not these changes'), the autopilot 0.25-0.90 m median off, at rest 0.5-1.2 m from the stop, our
-fix 0.31-0.37 m median, 0 % beyond twice the claim, our velocity 0.5-2.3 %.
+EKF3 took our position 19.5-19.8 s after the start, the old code too (with the scene stage on every frame,
+the command's default, three drives gave 13.1 s: the 13.1-13.5 s above match that setting, not this test's
+every 2nd frame), the autopilot 0.25-0.90 m median off, at rest 0.5-1.2 m from the stop, our fix 0.31-0.37 m
+median, 0 % beyond twice the claim, our velocity 0.3-2.3 %.
 """
 
 from __future__ import annotations
@@ -308,9 +309,10 @@ def test_ardurover_drives_its_auto_mission_on_scenefix_grounds_position_alone(ro
                           "until the standing confirmation (3 agreeing views of the start photo, following the gyro, "
                           "while the odometer says standing). Measured (2026-12-21, firmware-flown, the 200 Hz IMU): "
                           "13.1-13.5 s after the ground process's start in 8 of 9 runs, 27.4 s in one (the odometer's "
-                          "standing broken twice in the first sweeps), 56.4 s in the suite under load; 19.5-19.8 s in "
-                          "the five drives of the next day (the code of the day before too: not found why). Remove "
-                          "this mark when every run meets it",
+                          "standing broken twice in the first sweeps), which matches the scene stage on every frame "
+                          "(13.1 s in three drives the next day); with this test's every 2nd frame 19.5-19.8 s in five "
+                          "drives (42.0 s once), 56.4 s in the suite under load. Remove this mark when every run "
+                          "meets it",
                    strict=False)
 def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
     _, result = rover_run
