@@ -61,6 +61,7 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
+from shared.geometry.validation import require_finite, require_positive  # noqa: E402
 from sitl.ardupilot import (  # noqa: E402
     DEFAULT_BIN,
     ENV_BIN,
@@ -160,6 +161,8 @@ class RoverDrive:
     accept_timeout_s: float = 90.0
     """Standing: give up when EKF3 has not accepted our position after this long (firmware s)."""
     leg_timeout_s: float = 90.0
+    wall_timeout_s: float = 900.0
+    """The whole run, in wall-clock seconds (a harness that stalls ends instead of hanging)."""
     stop_after: str = "route"
     """``route`` (the whole drive) or ``accepted`` (end once EKF3 accepts our position, standing)."""
 
@@ -168,15 +171,15 @@ class RoverDrive:
             raise ValueError(f"legs must be an integer >= 1, got {self.legs!r}")
         if not (self.dwell_s > 0 and float(self.dwell_s).is_integer()):
             raise ValueError(f"dwell_s must be a whole number of seconds > 0 (Rover's hold time), got {self.dwell_s!r}")
-        for name in ("point_spacing_m", "vision_speedup", "boot_speedup", "max_step_s", "accept_timeout_s",
-                     "leg_timeout_s", "wall_timeout_s"):
-            if not getattr(self, name) > 0:
-                raise ValueError(f"{name} must be > 0, got {getattr(self, name)!r}")
+        require_positive(point_spacing_m=self.point_spacing_m, vision_speedup=self.vision_speedup,
+                         boot_speedup=self.boot_speedup, max_step_s=self.max_step_s,
+                         accept_timeout_s=self.accept_timeout_s, leg_timeout_s=self.leg_timeout_s,
+                         wall_timeout_s=self.wall_timeout_s)
+        require_finite(min_boot_s=self.min_boot_s)
         if self.min_boot_s < 0:
             raise ValueError(f"min_boot_s must be >= 0, got {self.min_boot_s!r}")
         if self.stop_after not in ("route", "accepted"):
             raise ValueError(f"stop_after must be 'route' or 'accepted', got {self.stop_after!r}")
-    wall_timeout_s: float = 900.0
 
 
 class CameraHead:

@@ -237,7 +237,7 @@ def test_the_mission_goes_up_as_the_firmware_asks_and_its_verdict_counts():
 
 def test_a_drive_that_cannot_be_flown_is_refused_before_anything_starts():
     for bad in ({"legs": 0}, {"dwell_s": 6.5}, {"point_spacing_m": 0.0}, {"stop_after": "landed"},
-                {"vision_speedup": -1.0}):
+                {"vision_speedup": -1.0}, {"wall_timeout_s": math.inf}, {"min_boot_s": math.nan}):
         with pytest.raises(ValueError):
             RoverDrive(**bad)
 

@@ -232,27 +232,38 @@ def _survey_views_moved(root, origin, assets, K, keep):
         yield pos, hdg, _render_frame(assets, pos, hdg, K)
 
 
-def test_depth_odometer_measures_forward_speed_on_rendered_frames(scenario, rendered_world):
-    """Two frames rendered 0.4 m apart along the heading (while the head also turns 3 deg, told by
-    the gyro): the odometer's speed against the renderer's truth."""
+def _odometer_readings(assets, heading_offset_deg: float, move_m: float, move_off_rad: float) -> list:
+    """The depth odometer on two frames 0.1 s apart at three places of the rendered street, the head
+    turning 3 deg between them (told by the gyro), the camera moved ``move_m`` along its mid-turn
+    heading + ``move_off_rad``; ``heading_offset_deg`` turns each place's heading. Its readings (None
+    where it refuses); the first frame of each pair must give none."""
     from ground.camera import ImuSample
     from ground.odometry import DepthOdometer
 
-    origin, assets = rendered_world
     K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
-    errs = []
+    turn = math.radians(3.0)
+    gyro = [ImuSample(0.005 * (i + 1), "gyro", (0.0, 0.0, turn / 0.1)) for i in range(20)]
+    out = []
     for start, hdg_deg in (((0.0, -30.0), 0.0), ((2.0, 40.0), 180.0), ((-40.0, 2.0), 90.0)):
-        hdg = math.radians(hdg_deg)
+        hdg = math.radians(hdg_deg + heading_offset_deg)
         p0 = np.array([start[0], start[1], 1.6])
         odo = DepthOdometer()
         assert odo.process(_render_frame(assets, p0, hdg, K, 0.0)) is None  # the first frame: nothing yet
-        turn = math.radians(3.0)
-        gyro = [ImuSample(0.005 * (i + 1), "gyro", (0.0, 0.0, turn / 0.1)) for i in range(20)]
-        p1 = p0 + 0.4 * np.array([math.sin(hdg + turn / 2), math.cos(hdg + turn / 2), 0.0])
-        out = odo.process(_render_frame(assets, p1, hdg + turn, K, 0.1, gyro))
+        d = hdg + turn / 2 + move_off_rad
+        p1 = p0 + move_m * np.array([math.sin(d), math.cos(d), 0.0])
+        out.append(odo.process(_render_frame(assets, p1, hdg + turn, K, 0.1, gyro)))
+    return out
+
+
+def test_depth_odometer_measures_forward_speed_on_rendered_frames(scenario, rendered_world):
+    """Two frames rendered 0.4 m apart along the heading (while the head also turns 3 deg, told by
+    the gyro): the odometer's speed against the renderer's truth."""
+    _, assets = rendered_world
+    errs = []
+    for out in _odometer_readings(assets, 0.0, 0.4, 0.0):
         if out is not None:
-            errs.append(out[0] - 4.0)
-            assert 0.0 < out[1] < 1.0
+            errs.append(out.speed_mps - 4.0)
+            assert 0.0 < out.sigma_mps < 1.0
     # measured: -0.07 and -0.29 m/s of 4 m/s
     assert len(errs) >= 2 and max(abs(e) for e in errs) < 0.5
 
@@ -262,27 +273,12 @@ def test_depth_odometer_measures_the_cameras_sideways_speed_on_rendered_frames(s
     camera's right in 0.1 s (0.7 m/s, ArduRover creeping back to its waypoint while the head had
     panned; the head also turns 3 deg, told by the gyro). The boresight speed must read ~0 and the
     sideways one 0.7 m/s: without it such a camera reads as standing (the estimator's zero-velocity
-    updates then hold it still). Measured: forward 0.01-0.03 m/s, sideways 0.698-0.703 m/s."""
-    from ground.camera import ImuSample
-    from ground.odometry import DepthOdometer
-
+    updates then hold it still). Measured: forward -0.04..+0.02 m/s, sideways 0.701-0.710 m/s."""
     _, assets = rendered_world
-    K = CameraIntrinsics(615.0, 615.0, 320.0, 240.0, 640, 480)
-    got = []
-    for start, hdg_deg in (((0.0, -30.0), 90.0), ((2.0, 40.0), 270.0), ((-40.0, 2.0), 0.0)):
-        hdg = math.radians(hdg_deg)
-        p0 = np.array([start[0], start[1], 1.6])
-        odo = DepthOdometer()
-        assert odo.process(_render_frame(assets, p0, hdg, K, 0.0)) is None
-        turn = math.radians(3.0)
-        gyro = [ImuSample(0.005 * (i + 1), "gyro", (0.0, 0.0, turn / 0.1)) for i in range(20)]
-        right = hdg + turn / 2 + math.pi / 2
-        p1 = p0 + 0.07 * np.array([math.sin(right), math.cos(right), 0.0])
-        out = odo.process(_render_frame(assets, p1, hdg + turn, K, 0.1, gyro))
-        if out is not None:
-            got.append(out)
-            assert abs(out.speed_mps) < 0.15 and out.lateral_mps == pytest.approx(0.7, abs=0.1), out
-            assert 0.0 < out.sigma_lateral_mps < 0.3
+    got = [out for out in _odometer_readings(assets, 90.0, 0.07, math.pi / 2) if out is not None]
+    for out in got:
+        assert abs(out.speed_mps) < 0.15 and out.lateral_mps == pytest.approx(0.7, abs=0.1), out
+        assert 0.0 < out.sigma_lateral_mps < 0.3
     assert len(got) >= 2
 
 
