@@ -67,7 +67,15 @@ ROVER_SYSID = 2
 MONITOR_SYSID = 255
 EKF_POS_HORIZ_ABS = 16
 EKF_CONST_POS_MODE = 128
+FEED_PARAMS = {"GPS1_DELAY_MS": 1}
+"""The README's wiring beyond ``params/gps-input.parm``, in every harness: scenefix stamps each GPS_INPUT
+for the moment it sends it (its filters carry the estimate there), so the feed's delay is ~0; at the
+default 0 ArduPilot takes a MAVLink GPS to be 0.2 s old and projects it 0.2 s forward. Measured
+(2026-12-21): the truth-driven ArduCopter's own position 1.37-1.49 m median off the truth at the default,
+0.51-0.55 m with 1 (leading the truth by 0.23-0.25 s before, 0.03 s behind after); the firmware-flown copter's
+GUIDED leg 1.26 -> 0.59 m median; the rover's lead over our fix along the track +0.29-0.36 m -> +0.0 m."""
 ROVER_PARAMS = {
+    **FEED_PARAMS,
     "SYSID_THISMAV": ROVER_SYSID,  # the ground config's autopilot.target_system
     "SIM_RATE_HZ": 200,  # physics steps/s (default 1200; the rover loop runs at 50 Hz): fewer lock-step round trips
     "SR0_POSITION": 10, "SR0_EXTRA3": 5, "SR0_RAW_SENS": 5, "SR0_EXTENDED_STATUS": 2,  # to the monitor

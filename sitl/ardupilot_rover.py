@@ -65,6 +65,7 @@ from shared.geometry.validation import require_finite, require_positive  # noqa:
 from sitl.ardupilot import (  # noqa: E402
     DEFAULT_BIN,
     ENV_BIN,
+    FEED_PARAMS,
     MONITOR_SYSID,
     ROVER_SYSID,
     ArduPilotSitl,
@@ -86,6 +87,7 @@ ROVER_MODE_AUTO = 10
 IMU_RATE_HZ = 200.0
 """The ground unit's IMU samples per second (the scenario's D435i: 200 Hz), from SIM_STATE's 50 Hz."""
 ROVER_FLOWN_PARAMS = {
+    **FEED_PARAMS,
     "SYSID_THISMAV": ROVER_SYSID,  # the ground config's autopilot.target_system
     "SIM_RATE_HZ": 200,  # physics steps/s (default 1200; the rover loop runs at 50 Hz)
     "WP_SPEED": 4.0,  # the scenario's cruise speed (sitl.trajectory.CRUISE_MPS), m/s
