@@ -63,6 +63,7 @@ from sitl.ardupilot import (  # noqa: E402
     COPTER_SYSID,
     DEFAULT_BIN,
     ENV_BIN,
+    FEED_PARAMS,
     MONITOR_SYSID,
     ArduPilotSitl,
     RecordingMavLink,
@@ -81,6 +82,7 @@ ARMING_CHECK_NO_GPS_LOCK = (1 << 20) - 1 - 1 - 8
 """Every ARMING_CHECK bit but 1 (all) and 8 (GPS lock): the other checks (EKF position, compass, INS,
 RC, GPS configuration, ...) stay on."""
 COPTER_PARAMS = {
+    **FEED_PARAMS,
     "SYSID_THISMAV": COPTER_SYSID,
     "GPS2_TYPE": 1,  # the UAV's own receiver is GPS2: SITL's simulated receiver 1 feeds it (see run_copter)
     "ARMING_CHECK": ARMING_CHECK_NO_GPS_LOCK,
@@ -333,6 +335,33 @@ class CopterMonitor:
             int(round(lat_deg * 1e7)), int(round(lon_deg * 1e7)), rel_alt_m, 0, 0, 0, 0, 0, 0, 0, 0)
 
 
+def mount_joints_rad(pwm: dict, mount: dict) -> tuple[float, float, float] | None:
+    """The servo mount's joint angles (pan, tilt, roll; rad) from the servo outputs ``pwm`` (servo
+    number -> µs: SERVO_OUTPUT_RAW's, or the JSON backend's servo packet), ``mount``: MNT1_* limits;
+    None before any output."""
+    if not pwm:
+        return None
+    out = []
+    for name in ("yaw", "pitch", "roll"):
+        servo, prefix = MOUNT_SERVOS[name]
+        lo, hi = mount[f"{prefix}_MIN"], mount[f"{prefix}_MAX"]
+        out.append(math.radians(servo_angle_deg(pwm[servo], lo, hi)))
+    return out[0], out[1], out[2]
+
+
+def mount_camera_pose(pos_enu_m, roll_rad: float, pitch_rad: float, yaw_rad: float, joints_rad):
+    """The CameraPose of the servo mount's camera on a vehicle at ``pos_enu_m`` with attitude
+    (``roll_rad``, ``pitch_rad``, ``yaw_rad``): the body turned by the pan joint about its z, then
+    roll about x, then tilt about y (:func:`mount_joints_rad`'s order)."""
+    from shared.geometry.rotations import R_ned_from_body_euler, euler_from_R, rot_x, rot_y, rot_z
+    from sitl.render import CameraPose
+
+    yaw_j, pitch_j, roll_j = joints_rad
+    R = R_ned_from_body_euler(roll_rad, pitch_rad, yaw_rad) @ rot_z(yaw_j) @ rot_x(roll_j) @ rot_y(pitch_j)
+    roll, pitch, yaw = euler_from_R(R)
+    return CameraPose(np.asarray(pos_enu_m, float), yaw, pitch, roll)
+
+
 class FirmwareCamera:
     """The companion's camera port: a frame every 1/``fps`` s of firmware time, rendered at the
     SIM_STATE pose with the mount's joint angles from the servo outputs (``mount``: MNT1_* limits),
@@ -354,32 +383,18 @@ class FirmwareCamera:
         self.rendered = 0
 
     def joints_rad(self) -> tuple[float, float, float] | None:
-        pwm = self.monitor.state.pwm
-        if not pwm:
-            return None
-        out = []
-        for name in ("yaw", "pitch", "roll"):
-            servo, prefix = MOUNT_SERVOS[name]
-            lo, hi = self.mount[f"{prefix}_MIN"], self.mount[f"{prefix}_MAX"]
-            out.append(math.radians(servo_angle_deg(pwm[servo], lo, hi)))
-        return out[0], out[1], out[2]
+        return mount_joints_rad(self.monitor.state.pwm, self.mount)
 
     def pose(self):
         """The camera's CameraPose now, or None before SIM_STATE and the servo outputs arrive."""
         from shared.geometry.geodesy import enu_from_geodetic
-        from shared.geometry.rotations import R_ned_from_body_euler, euler_from_R, rot_x, rot_y, rot_z
-        from sitl.render import CameraPose
 
         s = self.monitor.state
         joints = self.joints_rad()
         if s.sim is None or joints is None:
             return None
-        yaw_j, pitch_j, roll_j = joints
-        R = R_ned_from_body_euler(s.sim["roll_rad"], s.sim["pitch_rad"], s.sim["yaw_rad"]) @ rot_z(yaw_j) \
-            @ rot_x(roll_j) @ rot_y(pitch_j)
-        roll, pitch, yaw = euler_from_R(R)
         pos = np.asarray(enu_from_geodetic(s.sim["lat_deg"], s.sim["lon_deg"], s.sim["alt_m"], self.origin), float)
-        return CameraPose(pos, yaw, pitch, roll)
+        return mount_camera_pose(pos, s.sim["roll_rad"], s.sim["pitch_rad"], s.sim["yaw_rad"], joints)
 
     def read(self, timeout_s: float):
         """The next frame, blocking up to ``timeout_s`` of wall time until it is due on the

@@ -150,8 +150,12 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
     if args.speedup is not None and not args.speedup > 0:
         args.parser.error(f"--speedup must be > 0, got {args.speedup}")
     if args.firmware_flown and (args.vehicle != "rover" or args.scenario is not None):
-        args.parser.error("--firmware-flown is the rover's (the copter always flies on SITL's physics) and drives "
-                          "its own route: no --scenario")
+        args.parser.error("--firmware-flown is the rover's (the copter flies on SITL's physics without "
+                          "--truth-driven) and drives its own route: no --scenario")
+    if args.truth_driven and (args.firmware_flown or (args.vehicle == "copter" and args.scenario is not None)):
+        args.parser.error("--truth-driven excludes --firmware-flown; the copter replays the UAV of the scenario "
+                          "of --seed and --duration-s (no --scenario: its frames are rendered live through the "
+                          "firmware's gimbal)")
     if not args.preroll_s >= 0:
         args.parser.error(f"--preroll-s must be >= 0, got {args.preroll_s}")
     return cmd_ardupilot(args, sys.stdout)
@@ -167,8 +171,15 @@ def add_ardupilot_arguments(p) -> None:
     p.add_argument("--vehicle", choices=("rover", "copter"), default="rover",
                    help="rover (default): scenefix-ground on ArduRover, truth-driven; copter: scenefix-companion on "
                         "ArduCopter, firmware-flown (take-off, its own GPS cut, a GUIDED waypoint and RTL on our "
-                        "position); --scenario, --duration-s, --ground-fps, --no-uav and --preroll-s are the "
-                        "rover's")
+                        "position; --truth-driven: the scenario's UAV replayed); --scenario, --ground-fps, --no-uav "
+                        "and --preroll-s are the rover's")
+    p.add_argument("--truth-driven", action="store_true",
+                   help="copter: SITL's JSON physics replays the scenario's UAV (--seed, --duration-s) in lock-step, "
+                        "standing until its EKF uses its own GPS, climbing to the start, then flying the scenario "
+                        "over the driving ground vehicle; the companion's camera is rendered at the replayed pose "
+                        "through the firmware's own servo gimbal; the UAV's own GPS cut 15 s into the scenario "
+                        "(deterministic up to the firmware's sensor noise, faster than real time; --speedup: "
+                        "SITL's pacing limit, default 10). The rover is truth-driven without it")
     p.add_argument("--firmware-flown", action="store_true",
                    help="rover: SITL's own rover physics, no GPS receiver; ArduRover drives the scenario's route "
                         "(an AUTO mission, two legs stop to stop) on scenefix-ground's GPS_INPUT alone, the camera "
@@ -177,14 +188,15 @@ def add_ardupilot_arguments(p) -> None:
                         "apply)")
     p.add_argument("--scenario", metavar="DIR", default=None,
                    help="an existing scenefix-sitl scenario (default: generate one into RUN_DIR/scenario)")
-    p.add_argument("--duration-s", type=_positive_float, default=60.0, help="scenario / run length, s (default 60)")
+    p.add_argument("--duration-s", type=_positive_float, default=60.0,
+                   help="scenario / run length, s (default 60; rover, and copter --truth-driven)")
     p.add_argument("--seed", type=int, default=0, help="scenario seed (default 0)")
     p.add_argument("--ground-fps", type=_positive_float, default=5.0,
                    help="ground frame rate of a generated scenario (default 5)")
     p.add_argument("--speedup", type=float, default=None,
                    help="rover: SITL's pacing limit (lock-step: it never runs ahead of the ground process; default "
                         "10); copter: SITL's speed from the take-off on, while the companion's camera runs (default "
-                        "1: real time; the boot runs at 10)")
+                        "1: real time; the boot runs at 10); copter --truth-driven: the pacing limit (default 10)")
     p.add_argument("--no-uav", action="store_true", help="no UAV cross fixes on the partner link (scene fixes only)")
     p.add_argument("--preroll-s", type=float, default=30.0,
                    help="the firmware runs this long (simulated s, standing) before the ground process starts, "
@@ -359,7 +371,8 @@ def build_parser() -> argparse.ArgumentParser:
             "autopilot_median_error_m (the autopilot's own GLOBAL_POSITION_INT against the truth while "
             "its EKF uses our position). --vehicle copter: the real ArduCopter flies (its own physics), "
             "scenefix-companion on serial 1 with the rendered view of its servo gimbal, the UAV's own GPS "
-            "(GPS2) cut at altitude, then a GUIDED waypoint and RTL on the companion's GPS_INPUT (GPS1). "
+            "(GPS2) cut at altitude, then a GUIDED waypoint and RTL on the companion's GPS_INPUT (GPS1); with "
+            "--truth-driven its physics replays the scenario's UAV instead (JSON backend, lock-step). "
             "Exit 1 when the EKF never accepted it (copter: lost it, or no landing in RTL), 2 without binaries."
         ),
     )

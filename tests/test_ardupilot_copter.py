@@ -204,8 +204,9 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
                    "companion's looks 0.16-0.6 m off in their relative part alone. With the velocity's floor "
                    "(noise.sigma_velocity_floor_mps, 2026-12-21): 1.54-2.22 m in six flights (the waypoint missed by "
                    "1.47-2.31 m: the harness sends RTL once the firmware's own position is within 2 m), 2.36-2.98 m "
-                   "in the three without it alternating with three of them. Remove this mark when every run "
-                   "meets it")
+                   "in the three without it alternating with three of them. With GPS1_DELAY_MS 1 in the harness "
+                   "(2026-12-21; ArduPilot no longer projects our fix 0.2 s forward): 1.08 m, 1.87 m at the "
+                   "default beside it, one flight each. Remove this mark when every run meets it")
 def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight and where the
     GUIDED move ended (the truth at the RTL command against the waypoint: 0.3-1.1 m in five runs, 1.65 m
