@@ -73,6 +73,7 @@ class CompanionLoop:
         self.clock = clock
         self.ap = autopilot_link
         self.partner = partner_link
+        self._next_partner_heartbeat_s = -math.inf
         self.inputs = inputs
         self.link_task = link_task
         self.gimbal = gimbal
@@ -231,6 +232,7 @@ class CompanionLoop:
                 self._on_message(msg, False)
         now = self.clock.monotonic_s()
         self.link_task.tick()
+        self._partner_heartbeat(now)
         if self.link_task.link_up:
             self.gimbal.tick()
             self.gimbal_model.tick()
@@ -333,6 +335,21 @@ class CompanionLoop:
                 if len(self.latencies_s) >= 10 and len(self.latencies_s) % 10 == 0:
                     lat = float(np.median(list(self.latencies_s)[-50:]))
                     self.tracker.set_loop_delay(lat + self.setpoints.period_s)
+
+    def _partner_heartbeat(self, now_s: float) -> None:
+        """HEARTBEAT at 1 Hz on the partner link (its own; none when the ground unit is heard on the
+        autopilot link, which the link task heartbeats): the ground unit's shipped link listens
+        (``udpin``) and can answer only a peer it has heard from. Before, the companion sent nothing there
+        until it had a target estimate, which needs the ground unit's FOLLOW_TARGET first: with the ground
+        on ``udpin`` the link never started (both vehicles on the real firmware, 2026-12-21: "FOLLOW_TARGET
+        is never received", the copter's EKF failsafe 8 s after its own GPS was cut)."""
+        if self.partner is None or now_s < self._next_partner_heartbeat_s:
+            return
+        self._next_partner_heartbeat_s = now_s + 1.0
+        try:
+            self.partner.send_heartbeat()
+        except OSError as exc:  # the partner's network down: the loop goes on, the link task does not care
+            log.debug("partner heartbeat not sent: %s", exc)
 
     def _publish_target(self, now_s: float) -> None:
         est = self.solver.target_estimate(now_s)

@@ -321,3 +321,37 @@ def test_eq17_18_propagation_between_looks_beats_holding_the_last_look(sim):
         assert float(np.max(err)) < 2.0
     finally:
         run.close()
+
+
+def test_a_listening_ground_unit_hears_the_companion_first_and_its_answer_is_taken(sim):
+    """The ground unit's shipped partner link listens (``udpin``, ground/ground.example.toml) and can only
+    answer a peer it has heard from; the companion's ``udpout`` must speak first. It sends HEARTBEAT at
+    1 Hz there before it has anything to publish; the ground's FOLLOW_TARGET, sent back to where that came
+    from, is then taken. Before, it sent nothing there until it had a target estimate, which needs that
+    FOLLOW_TARGET: both vehicles on the real firmware stayed without a partner link (2026-12-21)."""
+    import os
+
+    os.environ.setdefault("MAVLINK20", "1")
+    from pymavlink import mavutil
+
+    from sitl.net import free_udp_port
+
+    world, truth, assets = sim
+    port = free_udp_port()
+    listener = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=2, source_component=1)
+    run = start_closed_loop(world, truth, assets, overrides=[f'partner.connection="udpout:127.0.0.1:{port}"'])
+    try:
+        heard = []
+        for k in range(1, 31):  # 3 s of simulated time, the listener read between ticks
+            run.run_until(0.1 * k)
+            while (m := listener.recv_match(blocking=False)) is not None:
+                heard.append((round(run.clock.monotonic_s(), 2), m.get_type(), m.get_srcSystem()))
+        beats = [t for t, kind, src in heard if kind == "HEARTBEAT" and src == 1]
+        assert len(beats) >= 2 and beats[0] <= 1.0, heard[:10]
+        f = run.ground.fields(run.clock.monotonic_s())  # the ground's FOLLOW_TARGET, to the companion's address
+        listener.mav.send(listener.mav.follow_target_encode(**f))
+        run.run_until(3.2)
+        assert run.app.inputs.get("FOLLOW_TARGET") is not None
+    finally:
+        run.close()
+        listener.close()
