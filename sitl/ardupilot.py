@@ -73,7 +73,8 @@ for the moment it sends it (its filters carry the estimate there), so the feed's
 default 0 ArduPilot takes a MAVLink GPS to be 0.2 s old and projects it 0.2 s forward. Measured
 (2026-12-21): the truth-driven ArduCopter's own position 1.37-1.49 m median off the truth at the default,
 0.51-0.55 m with 1 (leading the truth by 0.23-0.25 s before, 0.03 s behind after); the firmware-flown copter's
-GUIDED leg 1.26 -> 0.59 m median; the rover's lead over our fix along the track +0.29-0.36 m -> +0.0 m."""
+GUIDED leg 1.26 -> 0.59 m median; the firmware-flown rover's lead over our fix along the track +0.38 m ->
+-0.01 m (one drive each; +0.29-0.46 m in seven earlier drives at the default, README.md)."""
 ROVER_PARAMS = {
     **FEED_PARAMS,
     "SYSID_THISMAV": ROVER_SYSID,  # the ground config's autopilot.target_system
@@ -762,10 +763,10 @@ def finish_run(out: Path, run: dict, vehicle: str, attach: bool = True) -> dict:
     return result
 
 
-def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground") -> Path:
-    """``RUN_DIR/ardupilot.png``: the truth, what we sent (GPS_INPUT, by fix type) and the autopilot's
+def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground", name: str = "ardupilot.png") -> Path:
+    """``RUN_DIR/<name>``: the truth, what we sent (GPS_INPUT, by fix type) and the autopilot's
     own track (GLOBAL_POSITION_INT) on the map, and both errors over time with the EKF's acceptance;
-    ``vehicle``: ``ground`` (ArduRover) or ``uav`` (ArduCopter)."""
+    ``vehicle``: ``ground`` (ArduRover) or ``uav`` (ArduCopter), over its own window when the run gives one."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -777,7 +778,8 @@ def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground") -> Path:
     run_dir = Path(run_dir)
     run = load_run(run_dir)
     origin, epoch_us, truth = read_truth(run_dir / run["scenario_dir"])
-    t0, t1 = float(run["t_start_s"]), float(run["t_end_s"])
+    spec = run["vehicles"][vehicle]
+    t0, t1 = float(spec.get("t_start_s", run["t_start_s"])), float(spec.get("t_end_s", run["t_end_s"]))
     sent = [(t, f) for t, k, f in read_tlog(run_dir / run["vehicles"][vehicle]["autopilot_tlog"], epoch_us,
                                             ("GPS_INPUT",)) if t0 <= t <= t1]
     fw = read_tlog(run_dir / run["ardupilot"][vehicle]["tlog"], epoch_us, FIRMWARE_TYPES)
@@ -821,7 +823,7 @@ def plot_run(run_dir: str | os.PathLike, vehicle: str = "ground") -> Path:
     ax2.set_ylabel("horizontal error vs truth (m)")
     ax2.legend(loc="best", fontsize=8)
     fig.tight_layout()
-    path = run_dir / "ardupilot.png"
+    path = run_dir / name
     fig.savefig(path, dpi=100, metadata={"Software": None})
     plt.close(fig)
     return path

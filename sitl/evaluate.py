@@ -5,7 +5,8 @@ same layout) holds:
 
 - ``run.json``: ``version``; ``scenario_dir`` (relative path of the scenario folder with its
   ``world.json`` and ``truth.csv``); ``vehicles`` (``ground`` / ``uav`` ->
-  ``{"autopilot_tlog": FILE}``); ``t_start_s`` / ``t_end_s`` (evaluation window, scenario time);
+  ``{"autopilot_tlog": FILE}``, optionally ``"t_start_s"`` / ``"t_end_s"``: that vehicle's own window);
+  ``t_start_s`` / ``t_end_s`` (evaluation window, scenario time);
   ``thresholds`` (see :func:`broken_thresholds`).
 - ``*_autopilot.tlog``: everything the vehicle's (fake) autopilot received from our process; tlog
   timestamps = the scenario's epoch + ``t_s``.
@@ -265,8 +266,10 @@ def evaluate_run(run_dir: str | Path) -> dict:
         if spec is None:
             continue
         stream = read_tlog(run_dir / spec["autopilot_tlog"], epoch_us)
-        metrics, _, _ = vehicle_metrics(vehicle, stream, origin, truth, t0, t1)
-        metrics.update(accuracy_metrics(vehicle, stream, origin, truth, epoch_us, t0, t1))
+        # a vehicle's own window (the pair: the UAV's from its cut, the rover's to its last stop)
+        v0, v1 = float(spec.get("t_start_s", t0)), float(spec.get("t_end_s", t1))
+        metrics, _, _ = vehicle_metrics(vehicle, stream, origin, truth, v0, v1)
+        metrics.update(accuracy_metrics(vehicle, stream, origin, truth, epoch_us, v0, v1))
         out[vehicle] = metrics
         violations = check_stream(stream)
         out["conformance"][vehicle] = not violations
@@ -275,7 +278,7 @@ def evaluate_run(run_dir: str | Path) -> dict:
         fw = run.get("ardupilot", {}).get(vehicle)
         if fw is not None:
             fw_stream = read_tlog(run_dir / fw["tlog"], epoch_us, FIRMWARE_TYPES)
-            out[vehicle].update(autopilot_metrics(vehicle, fw_stream, origin, truth, t0, t1))
+            out[vehicle].update(autopilot_metrics(vehicle, fw_stream, origin, truth, v0, v1))
     out["thresholds_broken"] = broken_thresholds(out, run.get("thresholds", {}))
     return out
 

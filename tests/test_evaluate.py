@@ -220,3 +220,19 @@ def test_velocity_honesty_hand_worked_on_an_accelerating_truth():
     assert m["n_speed_accuracy"] == 2 and m["n_accuracy"] == 5
     assert m["speed_error_over_accuracy_median"] == pytest.approx((3.0 + 0.5) / 2, abs=1e-6)
     assert m["speed_beyond_2x_accuracy_share"] == 0.5
+
+
+def test_a_vehicles_own_window_counts_only_its_estimates(tmp_path):
+    """``vehicles.<v>.t_start_s`` / ``t_end_s`` (the pair of ``scenefix-sitl ardupilot --vehicle pair``: the
+    UAV from the cut of its own GPS, the rover to its last stop): the ground's GPS_INPUT every 0.2 s from 1
+    to 20 s, counted only in its own 5-12 s; the UAV keeps the run's 1-19 s."""
+    run_dir = make_run(tmp_path)
+    whole = evaluate_run(run_dir)
+    run = json.loads((run_dir / "run.json").read_text())
+    run["vehicles"]["ground"].update({"t_start_s": 5.0, "t_end_s": 12.0})
+    (run_dir / "run.json").write_text(json.dumps(run))
+    res = evaluate_run(run_dir)
+    assert whole["ground"]["n_estimates"] == 91  # 1.0, 1.2, ... 19.0
+    assert res["ground"]["n_estimates"] == 36  # 5.0, 5.2, ... 12.0
+    assert res["ground"]["n_accuracy"] == 36 and res["ground"]["fix_share"] == pytest.approx(1.0, abs=0.01)
+    assert res["uav"] == whole["uav"]
