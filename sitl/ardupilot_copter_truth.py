@@ -87,8 +87,10 @@ TRUTH_STREAMS_HZ = {33: 10.0, 193: 10.0, 24: 5.0, 124: 5.0}
 """The monitor's streams (message id: Hz): GLOBAL_POSITION_INT, EKF_STATUS_REPORT, GPS_RAW_INT (GPS1 =
 our echo), GPS2_RAW. No SIM_STATE: the truth is the replayed one."""
 NOT_FLOWN = ("disarmed", "disarmed_in_rtl", "landing_miss_m", "end_enu_m", "ekf_touchdown_s",
-             "ekf_touchdown_kept_share", "failsafe_texts_touchdown", "land_mode_touchdown")
-""":func:`~sitl.ardupilot_copter.flight_metrics` keys of a flight that lands: a replay neither arms nor lands."""
+             "ekf_touchdown_kept_share", "failsafe_texts_touchdown", "land_mode_touchdown",
+             "autopilot_hover_median_error_m", "autopilot_hover_p95_error_m", "autopilot_hover_max_error_m")
+""":func:`~sitl.ardupilot_copter.flight_metrics` keys of a flight that hovers, lands: a replay neither arms,
+hovers nor lands (its hover leg would be the whole replay again)."""
 STEP_S = 0.01
 """The companion, the ground unit and the monitor are stepped every this of physics time."""
 
@@ -106,7 +108,7 @@ class CopterReplay:
     stand_timeout_s: float = 120.0
     """... and until EKF3 uses the UAV's own receiver, at most this long."""
     climb_s: float = 10.0
-    """The vertical climb from the ground to the scenario's start (a half-cosine profile)."""
+    """The vertical climb from the ground to the scenario's start (minimum jerk, arriving at its climb rate)."""
     track_s: float = 15.0
     """Scenario time with the UAV's own receiver (the companion tracking) before the cut."""
     speedup: float = 10.0
@@ -125,34 +127,64 @@ class CopterReplay:
         require_finite(min_stand_s=self.min_stand_s, track_s=self.track_s)
         if self.min_stand_s < 0 or self.track_s < 0:
             raise ValueError(f"min_stand_s and track_s must be >= 0, got {self.min_stand_s!r}, {self.track_s!r}")
+        if self.min_stand_s >= self.stand_timeout_s:
+            raise ValueError(f"min_stand_s ({self.min_stand_s}) must be under stand_timeout_s ({self.stand_timeout_s})")
         if self.track_s >= self.duration_s:
             raise ValueError(f"track_s ({self.track_s}) must end before duration_s ({self.duration_s})")
         if self.stop_after not in ("end", "accepted"):
             raise ValueError(f"stop_after must be 'end' or 'accepted', got {self.stop_after!r}")
 
 
-def climb_profile(tau: float, height_m: float, climb_s: float) -> tuple[float, float, float]:
-    """Height, climb rate and vertical acceleration (m, m/s, m/s^2; up positive) of a half-cosine climb
-    from 0 to ``height_m`` in ``climb_s``, ``tau`` in [0, 1] the share of it done: at rest at both ends."""
+def climb_profile(tau: float, height_m: float, climb_s: float, end_rate_mps: float = 0.0) -> tuple[float, float, float]:
+    """Height, climb rate and vertical acceleration (m, m/s, m/s^2; up positive) of a minimum-jerk climb
+    (a quintic) from rest at 0 to ``height_m`` in ``climb_s``, arriving at ``end_rate_mps`` with no
+    acceleration (the scenario's start: its vertical velocity, so the firmware sees no step), ``tau`` in
+    [0, 1] the share of it done."""
     tau = min(max(tau, 0.0), 1.0)
-    h = 0.5 * height_m * (1.0 - math.cos(math.pi * tau))
-    v = 0.5 * height_m * math.pi / climb_s * math.sin(math.pi * tau)
-    a = 0.5 * height_m * (math.pi / climb_s) ** 2 * math.cos(math.pi * tau)
+    T = float(climb_s)
+    h = height_m * (10 * tau**3 - 15 * tau**4 + 6 * tau**5) + end_rate_mps * T * (-4 * tau**3 + 7 * tau**4 - 3 * tau**5)
+    v = (height_m * (30 * tau**2 - 60 * tau**3 + 30 * tau**4) / T
+         + end_rate_mps * (-12 * tau**2 + 28 * tau**3 - 15 * tau**4))
+    a = (height_m * (60 * tau - 180 * tau**2 + 120 * tau**3) / T**2
+         + end_rate_mps * (-24 * tau + 84 * tau**2 - 60 * tau**3) / T)
     return h, v, a
 
 
-class CopterTruthPhysics(JsonPhysics):
-    """SITL's JSON physics backend replaying the UAV of ``truth`` (:class:`sitl.trajectory.Truth`):
-    NED position relative to home (the ground below the UAV's start), NED velocity, attitude, body rates
-    and specific force, linearly interpolated on its 200 Hz grid. Before :attr:`t0_ground_s` minus
-    ``climb_s`` the copter stands level on the ground facing the start's heading; then it climbs
-    (:func:`climb_profile`) to the start; from ``t0_ground_s`` the scenario plays (its end held)."""
+AP_EARTH_RADIUS_M = 6378100.0
+"""ArduPilot's sphere (``LOCATION_SCALING_FACTOR``): SITL turns a JSON position (NED from home) into its
+lat/lon (its simulated GPS, SIM_STATE) with ``Location::offset`` on it."""
 
-    def __init__(self, truth, port: int, climb_s: float) -> None:
+
+def sitl_ne_from_geodetic(lat_deg, lon_deg, home_lat_deg: float, home_lon_deg: float) -> tuple:
+    """The JSON position (north, east m from home) whose lat/lon SITL computes as ``lat_deg``, ``lon_deg``:
+    ``Location::offset`` inverted (north = dlat R, east = dlon R cos(lat of home)). A flat ENU offset instead
+    puts SITL's GPS 0.39 % short north and 0.1 % long east of the WGS84 truth (at 32 deg)."""
+    k = math.pi / 180.0 * AP_EARTH_RADIUS_M
+    north = (np.asarray(lat_deg, float) - home_lat_deg) * k
+    east = (np.asarray(lon_deg, float) - home_lon_deg) * k * math.cos(math.radians(home_lat_deg))
+    return north, east
+
+
+class CopterTruthPhysics(JsonPhysics):
+    """SITL's JSON physics backend replaying the UAV of ``truth`` (:class:`sitl.trajectory.Truth`, ENU
+    around ``origin``): position relative to home (the ground below the UAV's start; the WGS84 truth as
+    SITL's own arithmetic will read it back, :func:`sitl_ne_from_geodetic`), NED velocity, attitude, body
+    rates and specific force, linearly interpolated on its 200 Hz grid (:meth:`sample`). Before
+    :attr:`t0_ground_s` minus ``climb_s`` the copter stands level on the ground facing the start's heading;
+    then it climbs (:func:`climb_profile`) to the start; from ``t0_ground_s`` the scenario plays (its end
+    held)."""
+
+    def __init__(self, truth, origin, port: int, climb_s: float) -> None:
+        from shared.geometry.geodesy import geodetic_from_enu
+
         self.truth = truth
         self.climb_s = float(climb_s)
-        self.home_en = truth.uav_pos_enu[0, :2].copy()
+        home = np.array([truth.uav_pos_enu[0, 0], truth.uav_pos_enu[0, 1], 0.0])
+        self.home_lat_deg, self.home_lon_deg, _ = (float(v) for v in geodetic_from_enu(home, origin))
+        lat, lon, _ = geodetic_from_enu(truth.uav_pos_enu, origin)
+        self.north_m, self.east_m = sitl_ne_from_geodetic(lat, lon, self.home_lat_deg, self.home_lon_deg)
         self.start_up_m = float(truth.uav_pos_enu[0, 2])
+        self.start_rate_mps = float(truth.uav_vel_enu[0, 2])
         self.yaw0 = float(truth.uav_yaw_rad[0])
         self.yaw = np.unwrap(truth.uav_yaw_rad)
         self.dt_s = float(truth.t_s[1] - truth.t_s[0])
@@ -160,13 +192,10 @@ class CopterTruthPhysics(JsonPhysics):
         self.t0_ground_s = math.inf
         """Physics time at which scenario time 0 starts (set when the stand ends: the climb before it)."""
 
-    def state(self, t_s: float) -> dict:
-        if t_s < 0.0:  # standing, or climbing to the start
-            tau = (t_s + self.climb_s) / self.climb_s if math.isfinite(t_s) else 0.0
-            h, v, a = climb_profile(tau, self.start_up_m, self.climb_s) if tau > 0 else (0.0, 0.0, 0.0)
-            return {"imu": {"gyro": [0.0, 0.0, 0.0], "accel_body": [0.0, 0.0, -GRAVITY_MPS2 - a]},
-                    "position": [0.0, 0.0, -h], "attitude": [0.0, 0.0, math.remainder(self.yaw0, 2 * math.pi)],
-                    "velocity": [0.0, 0.0, -v]}
+    def sample(self, t_s: float) -> dict:
+        """The truth at scenario time ``t_s`` (>= 0), interpolated: ``pos_enu`` (3,), ``vel_enu`` (3,),
+        ``roll``, ``pitch``, ``yaw`` rad, ``omega_body`` (3,), ``f_body`` (3,), ``north_m`` / ``east_m`` (the
+        JSON position)."""
         tr = self.truth
         x = t_s / self.dt_s
         i = int(min(max(math.floor(x), 0), len(tr.t_s) - 2))
@@ -175,12 +204,23 @@ class CopterTruthPhysics(JsonPhysics):
         def at(a):
             return (1.0 - w) * a[i] + w * a[i + 1]
 
-        p, v = at(tr.uav_pos_enu), at(tr.uav_vel_enu)
-        return {"imu": {"gyro": [float(c) for c in at(tr.uav_omega_body)],
-                        "accel_body": [float(c) for c in at(tr.uav_f_body)]},
-                "position": [float(p[1] - self.home_en[1]), float(p[0] - self.home_en[0]), -float(p[2])],
-                "attitude": [float(at(tr.uav_roll_rad)), float(at(tr.uav_pitch_rad)),
-                             math.remainder(float(at(self.yaw)), 2 * math.pi)],
+        return {"pos_enu": at(tr.uav_pos_enu), "vel_enu": at(tr.uav_vel_enu), "roll": float(at(tr.uav_roll_rad)),
+                "pitch": float(at(tr.uav_pitch_rad)), "yaw": math.remainder(float(at(self.yaw)), 2 * math.pi),
+                "omega_body": at(tr.uav_omega_body), "f_body": at(tr.uav_f_body),
+                "north_m": float(at(self.north_m)), "east_m": float(at(self.east_m))}
+
+    def state(self, t_s: float) -> dict:
+        if t_s < 0.0:  # standing, or climbing to the start
+            tau = (t_s + self.climb_s) / self.climb_s if math.isfinite(t_s) else 0.0
+            h, v, a = climb_profile(tau, self.start_up_m, self.climb_s, self.start_rate_mps) if tau > 0 \
+                else (0.0, 0.0, 0.0)
+            return {"imu": {"gyro": [0.0, 0.0, 0.0], "accel_body": [0.0, 0.0, -GRAVITY_MPS2 - a]},
+                    "position": [0.0, 0.0, -h], "attitude": [0.0, 0.0, math.remainder(self.yaw0, 2 * math.pi)],
+                    "velocity": [0.0, 0.0, -v]}
+        q = self.sample(t_s)
+        p, v = q["pos_enu"], q["vel_enu"]
+        return {"imu": {"gyro": [float(c) for c in q["omega_body"]], "accel_body": [float(c) for c in q["f_body"]]},
+                "position": [q["north_m"], q["east_m"], -float(p[2])], "attitude": [q["roll"], q["pitch"], q["yaw"]],
                 "velocity": [float(v[1]), float(v[0]), -float(v[2])]}
 
 
@@ -209,14 +249,13 @@ class ReplayCopterCamera:
         return mount_joints_rad({k + 1: int(v) for k, v in enumerate(pwm)}, self.mount) if len(pwm) >= 11 else None
 
     def pose(self, t_s: float):
-        """The camera's CameraPose at scenario time ``t_s``, None before the first servo packet."""
+        """The camera's CameraPose at scenario time ``t_s`` (the physics' interpolation), None before the
+        first servo packet."""
         joints = self.joints_rad()
         if joints is None:
             return None
-        k = self.truth.index(t_s)
-        tr = self.truth
-        return mount_camera_pose(tr.uav_pos_enu[k], float(tr.uav_roll_rad[k]), float(tr.uav_pitch_rad[k]),
-                                 float(tr.uav_yaw_rad[k]), joints)
+        q = self.physics.sample(t_s)
+        return mount_camera_pose(q["pos_enu"], q["roll"], q["pitch"], q["yaw"], joints)
 
     def read(self, timeout_s: float):
         from companion.ports import Frame
@@ -264,13 +303,13 @@ def with_mount(truth, t0_s: float, mount_track: list):
     """``truth`` on the run's clock (its times + ``t0_s``) with the gimbal columns of the real mount:
     the camera's earth-frame roll, pitch, yaw (and yaw relative to the UAV) as the firmware's servos
     set them, ``mount_track`` = (scenario t_s, roll, pitch, yaw) per tick, held between ticks; NaN before
-    the first; ``gimbal_flags`` 0 (the servo mount reports none)."""
+    the first tick and after the last; ``gimbal_flags`` 0 (the servo mount reports none)."""
     n = len(truth.t_s)
     g = np.full((n, 3), np.nan)
     if mount_track:
         tr = np.asarray(mount_track, float)
         k = np.searchsorted(tr[:, 0], truth.t_s + 1e-9, side="right") - 1
-        ok = k >= 0
+        ok = (k >= 0) & (truth.t_s <= tr[-1, 0] + STEP_S)  # none after the run
         g[ok] = tr[k[ok], 1:]
     yaw = np.mod(g[:, 2], 2 * np.pi)
     return dataclasses.replace(truth, t_s=truth.t_s + t0_s, gimbal_roll_rad=g[:, 0], gimbal_pitch_rad=g[:, 1],
@@ -331,7 +370,7 @@ def run_copter_truth(out: str | os.PathLike, bin_dir: str | os.PathLike | None =
     mount_track: list[tuple[float, float, float, float]] = []  # (scenario t_s, camera roll, pitch, yaw) per tick
     wall0 = time.monotonic()
     try:
-        physics = CopterTruthPhysics(truth, sitl.json_port, replay.climb_s)
+        physics = CopterTruthPhysics(truth, origin, sitl.json_port, replay.climb_s)
         sitl.start()
         monitor = CopterMonitor(connect_tcp(sitl.port(0), MONITOR_SYSID, proc_alive=sitl.alive), tlog_fw,
                                 streams_hz=TRUTH_STREAMS_HZ)
@@ -347,6 +386,9 @@ def run_copter_truth(out: str | os.PathLike, bin_dir: str | os.PathLike | None =
         t0 = t_last = math.inf
         while True:
             t = t_last = physics.step()
+            while (m := monitor.conn.recv_match(blocking=False)) is not None:  # each physics step: on time
+                if monitor.take(m, t):
+                    tlog_fw.write(t, m)
             if t + 1e-9 < next_tick:
                 continue
             next_tick = round(next_tick + STEP_S, 6)
@@ -355,9 +397,6 @@ def run_copter_truth(out: str | os.PathLike, bin_dir: str | os.PathLike | None =
                 raise TimeoutError(f"copter replay: {wall:.0f} s of wall time in phase {phase!r} (physics {t:.1f} s)")
             if not sitl.alive():
                 raise RuntimeError(f"SITL exited: {sitl.console()[-2000:]}")
-            while (m := monitor.conn.recv_match(blocking=False)) is not None:
-                if monitor.take(m, t):
-                    tlog_fw.write(t, m)
             if t >= next_ask:  # a ground station's heartbeat, and the streams until they flow
                 next_ask = t + 1.0
                 monitor.conn.mav.heartbeat_send(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 0)
@@ -429,8 +468,8 @@ def run_copter_truth(out: str | os.PathLike, bin_dir: str | os.PathLike | None =
         "duration_s": replay.duration_s, "t0_s": None if not math.isfinite(t0) else round(t0, 3)}}))
     if app is not None:
         write_looks_csv(out / LOOKS_CSV, app.solver, origin)
-    # the flight's truth as flight_metrics reads SIM_STATE's: (t_s, lat, lon, alt AMSL) at 10 Hz
-    every = max(1, int(round(0.1 / float(truth.t_s[1] - truth.t_s[0]))))
+    # the flight's truth as flight_metrics reads SIM_STATE's: (t_s, lat, lon, alt AMSL) at 50 Hz
+    every = max(1, int(round(0.02 / float(truth.t_s[1] - truth.t_s[0]))))
     lat, lon, alt = geodetic_from_enu(truth.uav_pos_enu[::every], origin)
     s.truth = [(float(t0 + tt), float(a), float(b), float(c))
                for tt, a, b, c in zip(truth.t_s[::every], lat, lon, alt, strict=True) if t0 + tt <= t_end]

@@ -152,6 +152,15 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
     if args.firmware_flown and (args.vehicle != "rover" or args.scenario is not None):
         args.parser.error("--firmware-flown is the rover's (the copter flies on SITL's physics without "
                           "--truth-driven) and drives its own route: no --scenario")
+    if args.keep_uav_gps and args.vehicle != "pair":
+        args.parser.error("--keep-uav-gps is the pair's (--vehicle pair)")
+    if args.vehicle == "pair" and (args.truth_driven or args.firmware_flown or args.scenario is not None
+                                   or args.no_uav):
+        args.parser.error("--vehicle pair is firmware-flown, both vehicles, on its own route: no --truth-driven, "
+                          "--firmware-flown, --scenario or --no-uav")
+    if args.truth_driven and args.vehicle == "copter" and not args.duration_s > 15.0:
+        args.parser.error(f"--truth-driven copter: --duration-s must be over 15 (its own GPS is cut 15 s into the "
+                          f"scenario), got {args.duration_s:g}")
     if args.truth_driven and (args.firmware_flown or (args.vehicle == "copter" and args.scenario is not None)):
         args.parser.error("--truth-driven excludes --firmware-flown; the copter replays the UAV of the scenario "
                           "of --seed and --duration-s (no --scenario: its frames are rendered live through the "
@@ -168,11 +177,13 @@ def add_ardupilot_arguments(p) -> None:
     p.add_argument("--ardupilot-bin", metavar="DIR", default=None,
                    help="folder with the SITL binaries (default $SCENEFIX_ARDUPILOT_BIN, else "
                         "../shared/tools/ardupilot-sitl/bin beside the repository)")
-    p.add_argument("--vehicle", choices=("rover", "copter"), default="rover",
+    p.add_argument("--vehicle", choices=("rover", "copter", "pair"), default="rover",
                    help="rover (default): scenefix-ground on ArduRover, truth-driven; copter: scenefix-companion on "
                         "ArduCopter, firmware-flown (take-off, its own GPS cut, a GUIDED waypoint and RTL on our "
-                        "position; --truth-driven: the scenario's UAV replayed); --scenario, --ground-fps, --no-uav "
-                        "and --preroll-s are the rover's")
+                        "position; --truth-driven: the scenario's UAV replayed); pair: both at once, firmware-flown "
+                        "(ArduRover drives a leg of the route on scenefix-ground, ArduCopter follows it in FOLLOW "
+                        "mode on scenefix-companion, its own GPS cut, then RTL; the two processes on one partner "
+                        "link); --scenario, --no-uav and --preroll-s are the rover's")
     p.add_argument("--truth-driven", action="store_true",
                    help="copter: SITL's JSON physics replays the scenario's UAV (--seed, --duration-s) in lock-step, "
                         "standing until its EKF uses its own GPS, climbing to the start, then flying the scenario "
@@ -202,7 +213,12 @@ def add_ardupilot_arguments(p) -> None:
                    help="the firmware runs this long (simulated s, standing) before the ground process starts, "
                         "as a rover powered up before it drives: its EKF learns its gyro biases (default 30)")
     p.add_argument("--set", action="append", default=[], metavar="SECTION.KEY=VALUE",
-                   help="ground (rover) or companion (copter) config override, repeatable")
+                   help="ground (rover, pair) or companion (copter) config override, repeatable")
+    p.add_argument("--set-uav", action="append", default=[], metavar="SECTION.KEY=VALUE",
+                   help="pair: companion config override, repeatable")
+    p.add_argument("--keep-uav-gps", action="store_true",
+                   help="pair: the copter keeps its own GPS (it positions the rover throughout) instead of losing "
+                        "it 10 s into FOLLOW")
     p.add_argument("--json", action="store_true",
                    help="print the evaluate record (with the autopilot_* keys per vehicle) as one JSON object")
 

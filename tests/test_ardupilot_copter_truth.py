@@ -23,15 +23,20 @@ REASON = ("ArduPilot SITL binaries not found (../shared/tools/ardupilot-sitl/bin
           "the real-firmware tests need them")
 
 
-def test_climb_profile_is_at_rest_at_both_ends_and_integrates_to_its_height():
+@pytest.mark.parametrize("end_rate_mps", [0.0, 0.134, -0.5])
+def test_climb_profile_starts_at_rest_and_joins_the_scenario_without_a_step(end_rate_mps):
     h_m, climb_s = 40.0, 10.0
     tau = np.linspace(0.0, 1.0, 20001)
-    h, v, a = (np.array(x) for x in zip(*(climb_profile(float(u), h_m, climb_s) for u in tau), strict=True))
-    assert h[0] == 0.0 and abs(h[-1] - h_m) < 1e-12 and abs(v[0]) < 1e-12 and abs(v[-1]) < 1e-12
+    h, v, a = (np.array(x) for x in zip(*(climb_profile(float(u), h_m, climb_s, end_rate_mps) for u in tau),
+                                          strict=True))
+    assert h[0] == 0.0 and v[0] == 0.0 and a[0] == 0.0  # from the ground, at rest
+    assert abs(h[-1] - h_m) < 1e-9 and abs(v[-1] - end_rate_mps) < 1e-9 and abs(a[-1]) < 1e-9  # the join
     dt = climb_s / (len(tau) - 1)
-    assert abs(np.trapezoid(v, dx=dt) - h_m) < 1e-6  # the climb rate integrates to the height
-    assert abs(np.trapezoid(a[: len(a) // 2 + 1], dx=dt) - v.max()) < 1e-6  # and the acceleration to the rate
-    assert abs(v.max() - h_m * math.pi / (2 * climb_s)) < 1e-9  # the half-cosine's peak rate, closed form
+    trapezoid = lambda y: float(np.sum(y[1:] + y[:-1]) * dt / 2)  # noqa: E731
+    assert abs(trapezoid(v) - h_m) < 1e-6  # the climb rate integrates to the height
+    assert abs(trapezoid(a) - end_rate_mps) < 1e-6  # and the acceleration to the rate
+    if end_rate_mps == 0.0:
+        assert abs(v.max() - 1.875 * h_m / climb_s) < 1e-6  # the minimum-jerk peak rate, closed form
 
 
 @pytest.fixture(scope="module")
@@ -39,26 +44,34 @@ def physics():
     from sitl.trajectory import simulate_truth
     from sitl.world import generate_world
 
-    truth = simulate_truth(generate_world(0, "street"), 30.0, 40.0, 0)
-    p = CopterTruthPhysics(truth, 0, climb_s=10.0)  # port 0: any free one, nothing is sent
+    world = generate_world(0, "street")
+    truth = simulate_truth(world, 30.0, 40.0, 0)
+    p = CopterTruthPhysics(truth, world.origin, 0, climb_s=10.0)  # port 0: any free one, nothing is sent
     p.close()
+    p.origin = world.origin
     return p
 
 
-@pytest.mark.parametrize("t_s", [-25.0, -8.0, -5.0, -1.5, 2.0, 7.3, 13.0, 21.7, 28.0])
+def _R(state):
+    return R_ned_from_body_euler(*state["attitude"])
+
+
+@pytest.mark.parametrize("t_s", [-25.0, -8.0, -5.0, -1.5, -0.01, 0.01, 2.0, 7.3, 13.0, 21.7, 28.0])
 def test_replayed_imu_agrees_with_the_replayed_motion(physics, t_s):
-    """What the JSON backend is told at ``t_s`` (scenario time; before 0 standing and climbing): the
-    specific force it gives the firmware's IMU equals the central difference of the velocity it gives
-    minus gravity, turned into the body; the velocity is the central difference of the position. A frame
-    mix-up (ENU for NED, a sign) fails here, as the firmware's EKF would."""
+    """What the JSON backend is told at ``t_s`` (scenario time; before 0 standing and climbing, across the
+    join): the specific force it gives the firmware's IMU equals the central difference of the velocity
+    minus gravity, turned into the body; the gyro is the attitude's rate (R^T dR/dt); the velocity is
+    the position's rate (to SITL's sphere: its north and east are WGS84's scaled by < 0.4 %). A frame
+    mix-up (ENU for NED, a sign, an axis) fails here, as the firmware's EKF would."""
     dt = 0.005
     a, b, c = physics.state(t_s - dt), physics.state(t_s), physics.state(t_s + dt)
     v_fd = (np.array(c["position"]) - np.array(a["position"])) / (2 * dt)
-    np.testing.assert_allclose(v_fd, b["velocity"], atol=0.02)
+    np.testing.assert_allclose(v_fd, b["velocity"], rtol=0.005, atol=0.02)
     acc_ned = (np.array(c["velocity"]) - np.array(a["velocity"])) / (2 * dt)
-    R = R_ned_from_body_euler(*b["attitude"])
-    f_body = R.T @ (acc_ned - np.array([0.0, 0.0, GRAVITY_MPS2]))
+    f_body = _R(b).T @ (acc_ned - np.array([0.0, 0.0, GRAVITY_MPS2]))
     np.testing.assert_allclose(f_body, b["imu"]["accel_body"], atol=0.08)
+    omega = _R(b).T @ (_R(c) - _R(a)) / (2 * dt)
+    np.testing.assert_allclose([omega[2, 1], omega[0, 2], omega[1, 0]], b["imu"]["gyro"], atol=0.02)
 
 
 def test_replay_starts_standing_at_home_and_ends_the_climb_at_the_scenarios_start(physics):
@@ -66,14 +79,32 @@ def test_replay_starts_standing_at_home_and_ends_the_climb_at_the_scenarios_star
     stand, top, start = physics.state(-math.inf), physics.state(-1e-9), physics.state(0.0)
     assert stand["position"] == [0.0, 0.0, 0.0] and stand["velocity"] == [0.0, 0.0, 0.0]
     np.testing.assert_allclose(top["position"], [0.0, 0.0, -tr.uav_pos_enu[0, 2]], atol=1e-6)
-    np.testing.assert_allclose(start["position"], [0.0, 0.0, -tr.uav_pos_enu[0, 2]], atol=1e-6)
-    k = 800  # 4 s in: north and east of home, and up, as the truth's ENU says
-    p = physics.state(float(tr.t_s[k]))["position"]
-    np.testing.assert_allclose(p, [tr.uav_pos_enu[k, 1] - tr.uav_pos_enu[0, 1], tr.uav_pos_enu[k, 0] -
-                                   tr.uav_pos_enu[0, 0], -tr.uav_pos_enu[k, 2]], atol=1e-9)
+    # over home to 1 mm (40 m up along the origin's vertical is 0.3 mm off home's own, 50 m away)
+    np.testing.assert_allclose(start["position"], [0.0, 0.0, -tr.uav_pos_enu[0, 2]], atol=1e-3)
+    np.testing.assert_allclose(top["velocity"], start["velocity"], atol=1e-6)  # no step at the join
+
+
+@pytest.mark.parametrize("t_s", [4.0, 17.5, 29.0])
+def test_sitl_reads_the_replayed_position_back_as_the_wgs84_truth(physics, t_s):
+    """SITL's GPS and SIM_STATE come from the JSON position by ``Location::offset`` (ArduPilot's sphere, R
+    = 6378100 m: lat += north / R, lon += east / (R cos lat)); pymap3d's WGS84 for the truth. Read back that
+    way, the position is the truth's lat/lon to 1 mm (a flat ENU offset would be 0.1-0.4 m off here)."""
+    from shared.geometry.geodesy import geodetic_from_enu
+
+    tr = physics.truth
+    k = int(round(t_s / physics.dt_s))
+    north, east, _ = physics.state(float(tr.t_s[k]))["position"]
+    R = 6378100.0
+    lat = physics.home_lat_deg + math.degrees(north / R)
+    lon = physics.home_lon_deg + math.degrees(east / (R * math.cos(math.radians(physics.home_lat_deg))))
+    lat_t, lon_t, _ = geodetic_from_enu(tr.uav_pos_enu[k], physics.origin)
+    m_per_deg = math.pi / 180 * R
+    assert abs(lat - lat_t) * m_per_deg < 1e-3
+    assert abs(lon - lon_t) * m_per_deg * math.cos(math.radians(lat_t)) < 1e-3
 
 
 @pytest.mark.parametrize("bad", [dict(duration_s=0.0), dict(track_s=70.0), dict(min_stand_s=-1.0),
+                                 dict(min_stand_s=130.0),
                                  dict(climb_s=math.nan), dict(stop_after="landed"), dict(wall_timeout_s=math.inf)])
 def test_replay_settings_are_checked(bad):
     with pytest.raises(ValueError):
@@ -120,7 +151,7 @@ def test_arducopter_fuses_the_companions_feed_while_it_moves_like_the_rendered_u
     # 0.33 m, in this run; 0.33 m median at GPS1_DELAY_MS 0) and ours (0.20-0.23 m) within the issue's 3 m
     assert m["autopilot_median_error_m"] < 1.5 and m["autopilot_max_error_m"] < 3.0, why
     uav = result["uav"]
-    assert uav["autopilot_accepted"] and uav["autopilot_kept_share"] == 1.0, uav
+    assert uav["autopilot_kept_share"] == 1.0, uav  # every EKF report from the cut on
     assert uav["median_error_m"] < 1.0 and uav["fix_share"] > 0.8 and result["conformance"]["uav"], \
         json.dumps({"uav": uav, "violations": result["violations"]["uav"][:5]}, default=str)
     # the claim is honest here too (a consistent one: median 0.83, ~2 % beyond twice)
@@ -147,8 +178,8 @@ def test_the_camera_looks_through_the_firmwares_gimbal_at_the_ground_vehicle(rep
 
     rows = list(csv.DictReader((out / "scenario" / "truth.csv").open()))
     pitch = np.array([float(r["gimbal_pitch_rad"]) for r in rows], float)
-    aimed = pitch[np.isfinite(pitch)]  # the truth's gimbal columns are the mount's, looking down at it
-    assert aimed.size > 100 and np.median(aimed) < -math.radians(45), np.median(aimed)
+    aimed = pitch[np.isfinite(pitch)]  # the truth's gimbal columns are the mount's while the companion ran
+    assert aimed.size > 1000 and np.median(aimed) < -math.radians(45), np.median(aimed)
 
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
