@@ -11,6 +11,7 @@ import sys
 from sitl.ardupilot import run_ardupilot
 from sitl.ardupilot_copter import CopterFlight, copter_lines, copter_ok, run_copter
 from sitl.ardupilot_copter_truth import CopterReplay, copter_truth_lines, copter_truth_ok, run_copter_truth
+from sitl.ardupilot_pair import PairRun, pair_lines, pair_ok, run_pair
 from sitl.ardupilot_rover import RoverDrive, rover_lines, rover_ok, run_rover_flown
 
 
@@ -24,8 +25,14 @@ def cmd_ardupilot(args, out) -> int:
     vehicle = getattr(args, "vehicle", "rover")
     flown = vehicle == "rover" and getattr(args, "firmware_flown", False)
     replayed = vehicle == "copter" and getattr(args, "truth_driven", False)
+    paired = vehicle == "pair"
     try:
-        if replayed:
+        if paired:
+            pair = PairRun(cut_uav_gps=not getattr(args, "keep_uav_gps", False),
+                           vision_speedup=1.0 if args.speedup is None else args.speedup)
+            result = run_pair(args.out, args.ardupilot_bin, args.seed, pair, args.set, getattr(args, "set_uav", []),
+                              args.ground_fps, progress=not args.json)
+        elif replayed:
             replay = CopterReplay(duration_s=args.duration_s, speedup=10.0 if args.speedup is None else args.speedup)
             result = run_copter_truth(args.out, args.ardupilot_bin, args.seed, replay, args.set,
                                       progress=not args.json)
@@ -45,17 +52,23 @@ def cmd_ardupilot(args, out) -> int:
         return 2
     if args.json:
         rec = json_record(result)
-        if vehicle == "copter" or flown:
+        if paired:
+            rec["ardupilot"] = result["ardupilot"]
+        elif vehicle == "copter" or flown:
             rec["ardupilot"] = {k: v for k, v in result["ardupilot"].items() if k not in ("params", "extra_params")}
         print(json.dumps(rec), file=out)
     else:
         print(format_table(result), file=out)
-        if replayed:
+        if paired:
+            print("\n".join(pair_lines(result["ardupilot"])), file=out)
+        elif replayed:
             print("\n".join(copter_truth_lines(result["ardupilot"])), file=out)
         elif vehicle == "copter":
             print("\n".join(copter_lines(result["ardupilot"])), file=out)
         elif flown:
             print("\n".join(rover_lines(result["ardupilot"])), file=out)
+    if paired:
+        return 0 if pair_ok(result["ardupilot"]) else 1
     if replayed:
         return 0 if copter_truth_ok(result["ardupilot"]) else 1
     if vehicle == "copter":

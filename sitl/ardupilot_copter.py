@@ -381,6 +381,9 @@ class FirmwareCamera:
         self.enabled = False
         self.captured: list[tuple[float, np.ndarray]] = []
         self.rendered = 0
+        self.vehicle_fn = None
+        """None: the vehicle stays parked; else called per frame for its (ENU position, heading rad), or
+        None to keep the last (the pair's rover, :mod:`sitl.ardupilot_pair`)."""
 
     def joints_rad(self) -> tuple[float, float, float] | None:
         return mount_joints_rad(self.monitor.state.pwm, self.mount)
@@ -414,6 +417,10 @@ class FirmwareCamera:
                 return None
             time.sleep(0.001)
         self.next_s = max(self.next_s + self.period_s, now)  # a slow harness drops frames, never bunches them
+        vehicle = self.vehicle_fn() if self.vehicle_fn is not None else None
+        if vehicle is not None:
+            self.vehicle_enu_m, self.vehicle_heading_rad = np.asarray(vehicle[0], float), float(vehicle[1])
+            self.planes = self.assets.vehicle_planes(self.vehicle_enu_m, self.vehicle_heading_rad)
         res = self.assets.uav_renderer.render(pose, self.intr, self.planes)
         self.rendered += 1
         tgt = self.vehicle_enu_m.copy()
