@@ -291,14 +291,18 @@ def start_ground_loop(scenario_dir: str | Path, database: str | Path | None, ove
 
 def ensure_database(scenario_dir: str | Path, out: str | Path | None = None, progress: bool = True) -> Path:
     """The scene database of a scenario's survey (built once, next to it by default; ``progress``:
-    the build's progress bar)."""
+    the build's progress bar). The build's summary goes to stderr: the harnesses' ``--json`` prints one
+    object on stdout (``scenefix-sitl ardupilot --firmware-flown --json`` had the database table before it)."""
+    import contextlib
+
     root = Path(scenario_dir)
     db = Path(out) if out else root / "scenes.sqlite"
     if not db.is_file():
         from shared.scenedb.cli import main as db_main
 
-        rc = db_main(["build", "--manifest", str(root / "survey" / "manifest.csv"), "--out", str(db),
-                      "--images-root", str(root / "survey"), *([] if progress else ["--quiet"])])
+        with contextlib.redirect_stdout(sys.stderr):
+            rc = db_main(["build", "--manifest", str(root / "survey" / "manifest.csv"), "--out", str(db),
+                          "--images-root", str(root / "survey"), *([] if progress else ["--quiet"])])
         if rc:
             raise RuntimeError(f"scenefix-db build failed ({rc})")
     return db

@@ -391,3 +391,13 @@ def test_scene_fix_from_sign_sizes_when_depth_is_all_invalid(scenario, rendered_
     assert len(errs) >= 3
     assert np.median(errs) < 5.0 and max(ratios) < 2.0
     rec.close()
+
+
+def test_building_the_database_leaves_stdout_to_the_command(scenario, tmp_path, capsys):
+    """``ensure_database`` in a harness whose command prints one JSON object (``scenefix-sitl ardupilot
+    --json``): the build's summary goes to stderr, nothing to stdout."""
+    out, _ = scenario
+    capsys.readouterr()
+    db = ensure_database(out, out=tmp_path / "again.sqlite", progress=False)
+    got = capsys.readouterr()
+    assert db.is_file() and got.out == "" and "scenes" in got.err
