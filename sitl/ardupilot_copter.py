@@ -657,6 +657,9 @@ def look_errors(run_dir: str | os.PathLike, min_height_m: float = 0.0, max_heigh
 
     run_dir = Path(run_dir)
     run = json.loads((run_dir / "run.json").read_text())
+    if "pair" in run.get("ardupilot", {}):
+        raise ValueError(f"{run_dir}: a pair run (sitl.ardupilot_pair): its truth.csv carries each vehicle on its "
+                         "own firmware's clock, so a look cannot be compared with the ground vehicle's truth there")
     t0 = run["summary"]["events_s"].get("gps2_cut_s", 0.0)
     tr = np.genfromtxt(run_dir / "scenario" / "truth.csv", delimiter=",", names=True)
     rows = [r for r in csv.DictReader((run_dir / LOOKS_CSV).open()) if r["who"] == "uav" and float(r["t_s"]) >= t0]

@@ -19,11 +19,12 @@ is when FOLLOW starts) flies after it. The rover's position there is its own EKF
   SIM_STATE pose through the firmware's servo mount, the ground vehicle drawn where the rover's SIM_STATE
   says it is at that moment; its FOLLOW_TARGET is the ground unit's.
 - One clock for the world: both firmwares run at the same SIM_SPEEDUP (:class:`~sitl.ardupilot_copter.Pacer`
-  lowers both when the harness lags), so a frame of either camera shows the other vehicle where it is at the
-  same instant. Each process is on its own vehicle's firmware clock (a :class:`~shared.mavlink.link.SimClock`
-  set from its ATTITUDE), as on two real vehicles; each vehicle's tlogs and truth are on its own clock, so
-  ``evaluate`` compares each with its own truth whatever the offset between the two boots
-  (``summary.clock_offset_s``: copter minus rover).
+  lowers both when the harness lags), so the copter's camera shows the rover where it is at the same instant
+  (the ground unit's camera draws no UAV). Each process is on its own vehicle's firmware clock (a
+  :class:`~shared.mavlink.link.SimClock` set from its ATTITUDE), as on two real vehicles; each vehicle's tlogs
+  and truth are on its own clock, so ``evaluate`` compares each with its own truth whatever the offset between
+  the two boots (``summary.clock_offset_s``: copter minus rover; events ``*_s`` of the rover are on its clock,
+  of the copter on its own).
 
 The run: both boot (fast), the copter takes off on its own GPS to ``altitude_m`` beside the standing
 rover while the ground process starts and the head sweeps; once the rover's EKF3 takes our position and
@@ -72,6 +73,7 @@ from sitl.ardupilot import (  # noqa: E402
     ekf_accepts,
     find_ardupilot_bin,
     finish_run,
+    free_instance,
     plot_run,
     rover_defaults,
 )
@@ -180,7 +182,9 @@ class TwoSpeedup:
 def write_pair_truth_csv(path: Path, rover_truth: list, copter_truth: list, origin, grid_s: float = 0.02) -> None:
     """``truth.csv`` of both: ``rover_truth`` / ``copter_truth`` = (t_s, lat, lon, alt) per SIM_STATE, each on
     its own firmware's clock, interpolated onto one grid of ``grid_s`` (row time t: the rover at its time t,
-    the copter at its time t; :mod:`sitl.evaluate` compares each vehicle with its own columns only)."""
+    the copter at its time t; :mod:`sitl.evaluate` compares each vehicle with its own columns only). The grid
+    spans both tracks; outside its own a vehicle's columns hold its end (each vehicle's evaluation window is
+    kept inside its own track: :func:`own_span`)."""
     from shared.geometry.geodesy import enu_from_geodetic
 
     def track(rows):
@@ -191,7 +195,7 @@ def write_pair_truth_csv(path: Path, rover_truth: list, copter_truth: list, orig
 
     tg, g = track(rover_truth)
     tu, u = track(copter_truth)
-    grid = np.arange(max(tg[0], tu[0]), min(tg[-1], tu[-1]), grid_s)
+    grid = np.arange(min(tg[0], tu[0]), max(tg[-1], tu[-1]) + grid_s / 2, grid_s)
     ge = [np.interp(grid, tg, g[:, i]) for i in range(2)]
     ue = [np.interp(grid, tu, u[:, i]) for i in range(3)]
     vn, ve = np.gradient(ge[1], grid), np.gradient(ge[0], grid)
@@ -203,6 +207,13 @@ def write_pair_truth_csv(path: Path, rover_truth: list, copter_truth: list, orig
         lines.append(f"{t:.3f},{ge[0][k]:.3f},{ge[1][k]:.3f},{vn[k]:.3f},{ve[k]:.3f},{yaw[k]:.4f},{stopped},"
                      f"{ue[0][k]:.3f},{ue[1][k]:.3f},{ue[2][k]:.3f}")
     path.write_text("\n".join(lines) + "\n")
+
+
+def own_span(rows: list, t0_s: float, t1_s: float) -> tuple[float, float]:
+    """[``t0_s``, ``t1_s``] cut to the time span of one vehicle's SIM_STATE ``rows`` (its truth)."""
+    if not rows:
+        return t0_s, t1_s
+    return max(t0_s, rows[0][0]), min(t1_s, rows[-1][0])
 
 
 def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, seed: int = 0,
@@ -269,7 +280,8 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                           keep_log=out / "ground_sitl.log", start_time_unix_s=EPOCH_UNIX_US * 1e-6)
     copter = ArduPilotSitl(bins / "arducopter", (float(copter_home[0]), float(copter_home[1]), float(origin.alt_m),
                                                  0.0), copter_defaults, PAIR_COPTER_PARAMS, model="+",
-                           speedup=pair.boot_speedup, instance=rover.instance + 1, keep_log=out / "uav_sitl.log",
+                           speedup=pair.boot_speedup, instance=free_instance(rover.instance + 1),
+                           keep_log=out / "uav_sitl.log",
                            start_time_unix_s=EPOCH_UNIX_US * 1e-6)
     tlogs = {k: TlogWriter(out / f"{k}.tlog", EPOCH_UNIX_US) for k in
              ("ground_autopilot", "ground_ardupilot", "uav_autopilot", "uav_ardupilot")}
@@ -406,6 +418,13 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
             booted = (rphase == "boot" and cphase == "boot" and ground is not None and companion is not None
                       and tr >= pair.min_boot_s and tc >= pair.min_boot_s and r.sim is not None
                       and c.ekf_flags is not None and ekf_accepts(c.ekf_flags))
+            if rphase == "boot" and max(tr, tc) > pair.min_boot_s + 60.0 and not booted:
+                raise RuntimeError(f"pair run: not booted {pair.min_boot_s + 60:.0f} s in (rover SIM_STATE "
+                                   f"{r.sim is not None}, copter EKF flags {c.ekf_flags}, processes "
+                                   f"{ground is not None}/{companion is not None}; copter statustext {c.texts[-5:]})")
+            if cphase in ("arming", "takeoff", "follow_asked") and tc - events.get(f"{cphase}_since_s", tc) > 60.0:
+                raise RuntimeError(f"pair run: the copter stuck in {cphase!r} for 60 s (mode {c.mode}, armed "
+                                   f"{c.armed}, statustext {c.texts[-5:]})")
             if booted:
                 pacer.start(wall)  # both to the cameras' speed at once
                 gcam.next_s = tr + 0.5
@@ -417,6 +436,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                 mon_c.set_mode(MODE_GUIDED)
                 mon_c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                 rphase, cphase, t_rphase, t_cphase = "stand", "arming", tr, tc
+                events["arming_since_s"] = tc
             # --- the copter
             if cphase == "arming":
                 if c.armed:
@@ -424,6 +444,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                     events["takeoff_s"] = tc
                     ucam.enabled = True
                     cphase, t_cphase = "takeoff", tc
+                    events["takeoff_since_s"] = tc
                 elif tc - t_cphase > 5.0:
                     mon_c.set_mode(MODE_GUIDED)
                     mon_c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
@@ -434,6 +455,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
             elif cphase == "up" and "accepted_s" in events:
                 mon_c.set_mode(COPTER_MODE_FOLLOW)
                 cphase, t_cphase = "follow_asked", tc
+                events["follow_asked_since_s"] = tc
             elif cphase == "follow_asked":
                 if c.mode == COPTER_MODE_FOLLOW:
                     events["follow_s"] = tc
@@ -467,9 +489,11 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                         mon_r.set_mode(ROVER_MODE_AUTO)
                         mon_r.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                         rphase, t_rphase = "arming", tr
-                    elif "accepted_s" not in events and tr - events["ground_start_s"] > pair.accept_timeout_s:
-                        raise RuntimeError(f"pair run: ArduRover did not take our position in "
-                                           f"{pair.accept_timeout_s:.0f} s standing (flags {r.ekf_flags})")
+                    elif tr - events["ground_start_s"] > pair.accept_timeout_s and (
+                            "accepted_s" not in events or not mission.accepted):
+                        why = "never took our position" if "accepted_s" not in events else "has no mission"
+                        raise RuntimeError(f"pair run: {pair.accept_timeout_s:.0f} s standing and ArduRover {why} "
+                                           f"(flags {r.ekf_flags}, MISSION_ACK {mission.result})")
                     else:
                         head.sweep(tr)
             elif rphase == "arming":
@@ -494,6 +518,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                         head.sweep(tr)
                     rphase, t_rphase, rest_since = "arrive", tr, None
                 elif tr - t_rphase > pair.leg_timeout_s or lost_for(r, tr) > LOST_END_S:
+                    events["drive_end_s"] = tr
                     rphase = "done"  # the leg timed out, or EKF3 lost our position (Rover holds then)
             elif rphase == "arrive":
                 slow = r.sim is not None and math.hypot(*r.sim["vel_ned_mps"][:2]) < 0.1
@@ -524,7 +549,11 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
         if ground is not None:
             ground.stop()
         if ground_thread is not None:
-            ground_thread.join(timeout=15.0)
+            ground_thread.join(timeout=15.0)  # its own vision and scene joins take up to 5 s each
+            if ground_thread.is_alive():
+                log.warning("the ground process's threads did not end within 15 s: closing its links anyway")
+        for exc in ground_error:
+            log.error("the ground process failed: %r", exc)
         if vision_thread is not None:
             vision_thread.join(timeout=5.0)
         sys.setswitchinterval(switch_interval)
@@ -539,7 +568,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
         write_looks_csv(out / LOOKS_CSV, companion.solver, origin)
     # the rover's verdict ends where its drive does (its last stop): after it, it stands until the copter has
     # landed, where the run's scene has nothing to recognise and no UAV positions it any more
-    t_drive_end = (events.get("stops_stood_s") or [r.t_s])[-1]
+    t_drive_end = (events.get("stops_stood_s") or [events.get("drive_end_s", r.t_s)])[-1]
     drive = drive_metrics(dataclasses.replace(r, ekf=[(t, f) for t, f in r.ekf if t <= t_drive_end],
                                               truth=[row for row in r.truth if row[0] <= t_drive_end],
                                               texts=[(t, x) for t, x in r.texts if t <= t_drive_end]),
@@ -549,7 +578,8 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                                                 4) if any(t > t_drive_end for t, _ in r.ekf) else None
     flight = flight_metrics(c, t_cut, c.t_s, origin, copter_home_enu, None, events.get("follow_s"),
                             events.get("rtl_s"))
-    flight = {k.replace("_guided_", "_follow_"): v for k, v in flight.items() if k != "waypoint_miss_m"}
+    flight = {k.replace("_guided_", "_follow_").replace("guided_leg_s", "follow_leg_s"): v for k, v in flight.items()
+              if k != "waypoint_miss_m"}
     flight.update({"uav_gps_cut": pair.cut_uav_gps, "disarmed": not c.armed,
                    "disarmed_in_rtl": not c.armed and c.mode == MODE_RTL})
     if c.truth:
@@ -566,12 +596,15 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                "companion_sent": dict(companion.autopilot_link.sent) if companion is not None else {},
                "role_events": list(companion.roles.events) if companion is not None else [],
                "rover_statustext": [[t, x] for t, x in r.texts], "copter_statustext": [[t, x] for t, x in c.texts]}
-    run = {"version": RUN_VERSION, "scenario_dir": "scenario", "t_start_s": t_ground, "t_end_s": min(r.t_s, c.t_s),
-           "vehicles": {"ground": {"autopilot_tlog": "ground_autopilot.tlog", "t_start_s": t_ground,
-                                   "t_end_s": t_drive_end},
+    g_span = own_span(rover_rows, t_ground, t_drive_end)
+    u_span = own_span(c.truth, t_cut if t_cut is not None else t_ground, c.t_s)
+    run = {"version": RUN_VERSION, "scenario_dir": "scenario", "t_start_s": min(g_span[0], u_span[0]),
+           "t_end_s": max(g_span[1], u_span[1]),
+           "vehicles": {"ground": {"autopilot_tlog": "ground_autopilot.tlog", "t_start_s": g_span[0],
+                                   "t_end_s": g_span[1]},
                         # the UAV on our feed only once its own GPS is cut (kept: nothing of ours to evaluate)
-                        **({"uav": {"autopilot_tlog": "uav_autopilot.tlog", "t_start_s": t_cut}}
-                           if t_cut is not None else {})},
+                        **({"uav": {"autopilot_tlog": "uav_autopilot.tlog", "t_start_s": u_span[0],
+                                    "t_end_s": u_span[1]}} if t_cut is not None else {})},
            "ardupilot": {
                "ground": {"tlog": "ground_ardupilot.tlog", "binary": str(bins / "ardurover"),
                           "mode": "firmware-flown (SITL rover physics), with the UAV", **drive},
@@ -595,9 +628,11 @@ def pair_ok(m: dict) -> bool:
     stop; the copter (when its GPS was cut) kept ours from cut + 7.1 s with no failsafe, and landed in RTL."""
     g, u = m.get("ground", {}), m.get("uav", {})
     fed = not u.get("uav_gps_cut", True) or (u.get("gps1_first_3d_fix_s") is not None
-                                             and u.get("ekf_kept_share") == 1.0 and not u.get("land_mode"))
+                                             and u.get("ekf_kept_share") == 1.0 and not u.get("land_mode")
+                                             and not u.get("failsafe_texts"))
     return g.get("ekf_first_accept_s") is not None and g.get("ekf_kept_share") == 1.0 \
-        and g.get("stops_reached") == g.get("stops_asked") and fed and bool(u.get("disarmed_in_rtl"))
+        and g.get("stops_reached") == g.get("stops_asked") and not g.get("failsafe_texts") and fed \
+        and bool(u.get("disarmed_in_rtl"))
 
 
 def pair_lines(m: dict) -> list[str]:

@@ -152,8 +152,8 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
     if args.firmware_flown and (args.vehicle != "rover" or args.scenario is not None):
         args.parser.error("--firmware-flown is the rover's (the copter flies on SITL's physics without "
                           "--truth-driven) and drives its own route: no --scenario")
-    if args.keep_uav_gps and args.vehicle != "pair":
-        args.parser.error("--keep-uav-gps is the pair's (--vehicle pair)")
+    if (args.keep_uav_gps or args.set_uav) and args.vehicle != "pair":
+        args.parser.error("--keep-uav-gps and --set-uav are the pair's (--vehicle pair)")
     if args.vehicle == "pair" and (args.truth_driven or args.firmware_flown or args.scenario is not None
                                    or args.no_uav):
         args.parser.error("--vehicle pair is firmware-flown, both vehicles, on its own route: no --truth-driven, "
@@ -183,7 +183,7 @@ def add_ardupilot_arguments(p) -> None:
                         "position; --truth-driven: the scenario's UAV replayed); pair: both at once, firmware-flown "
                         "(ArduRover drives a leg of the route on scenefix-ground, ArduCopter follows it in FOLLOW "
                         "mode on scenefix-companion, its own GPS cut, then RTL; the two processes on one partner "
-                        "link); --scenario, --no-uav and --preroll-s are the rover's")
+                        "link; --duration-s does not apply); --scenario, --no-uav and --preroll-s are the rover's")
     p.add_argument("--truth-driven", action="store_true",
                    help="copter: SITL's JSON physics replays the scenario's UAV (--seed, --duration-s) in lock-step, "
                         "standing until its EKF uses its own GPS, climbing to the start, then flying the scenario "

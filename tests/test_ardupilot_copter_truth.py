@@ -58,9 +58,10 @@ def _R(state):
 
 @pytest.mark.parametrize("t_s", [-25.0, -8.0, -5.0, -1.5, -0.01, 0.01, 2.0, 7.3, 13.0, 21.7, 28.0])
 def test_replayed_imu_agrees_with_the_replayed_motion(physics, t_s):
-    """What the JSON backend is told at ``t_s`` (scenario time; before 0 standing and climbing, across the
-    join): the specific force it gives the firmware's IMU equals the central difference of the velocity
-    minus gravity, turned into the body; the gyro is the attitude's rate (R^T dR/dt); the velocity is
+    """What the JSON backend is told at ``t_s`` (scenario time; before 0 standing and climbing, either side
+    of the join: at the join itself the body rates step, from the climb's none to the scenario's first):
+    the specific force it gives the firmware's IMU equals the central difference of the velocity minus
+    gravity, turned into the body; the gyro is the attitude's rate (R^T dR/dt); the velocity is
     the position's rate (to SITL's sphere: its north and east are WGS84's scaled by < 0.4 %). A frame
     mix-up (ENU for NED, a sign, an axis) fails here, as the firmware's EKF would."""
     dt = 0.005
@@ -88,7 +89,9 @@ def test_replay_starts_standing_at_home_and_ends_the_climb_at_the_scenarios_star
 def test_sitl_reads_the_replayed_position_back_as_the_wgs84_truth(physics, t_s):
     """SITL's GPS and SIM_STATE come from the JSON position by ``Location::offset`` (ArduPilot's sphere, R
     = 6378100 m: lat += north / R, lon += east / (R cos lat)); pymap3d's WGS84 for the truth. Read back that
-    way, the position is the truth's lat/lon to 1 mm (a flat ENU offset would be 0.1-0.4 m off here)."""
+    way, the position is the truth's lat/lon to 1 mm (a flat ENU offset would be 0.1-0.4 m off here). The formula
+    is ArduPilot's as read (newer versions take the longitude scale at the mid latitude: a millimetre here),
+    not measured on the binary."""
     from shared.geometry.geodesy import geodetic_from_enu
 
     tr = physics.truth

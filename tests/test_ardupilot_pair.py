@@ -35,12 +35,13 @@ def test_each_vehicle_keeps_its_own_clock_in_the_pairs_truth(tmp_path):
     write_pair_truth_csv(path, rover, copter, ORIGIN)
     rows = list(csv.DictReader(path.open()))
     t = np.array([float(r["t_s"]) for r in rows])
-    assert t[0] == pytest.approx(50.0, abs=0.02) and t[-1] == pytest.approx(70.5, abs=0.05)  # the overlap
+    # both tracks whole: from the copter's first to the rover's last (each held outside its own)
+    assert t[0] == pytest.approx(40.6, abs=0.02) and t[-1] == pytest.approx(79.98, abs=0.03)
     for r in rows[::100]:
         tt = float(r["t_s"])
-        assert float(r["ground_n_m"]) == pytest.approx(2.0 * (tt - 50.0), abs=0.01)
+        assert float(r["ground_n_m"]) == pytest.approx(2.0 * (min(max(tt, 50.0), 79.98) - 50.0), abs=0.01)
         assert float(r["ground_e_m"]) == pytest.approx(1.0, abs=0.01)
-        assert float(r["uav_e_m"]) == pytest.approx(5.0 * (tt - 40.6), abs=0.01)
+        assert float(r["uav_e_m"]) == pytest.approx(5.0 * (min(tt, 70.5) - 40.6), abs=0.01)
         assert float(r["uav_u_m"]) == pytest.approx(40.0, abs=0.01)
     k = len(rows) // 2  # the ground's velocity and heading from its own track: north, 2 m/s
     assert float(rows[k]["ground_vn_mps"]) == pytest.approx(2.0, abs=0.01)
@@ -66,6 +67,8 @@ def test_the_pairs_verdict():
     assert not pair_ok({"ground": ground, "uav": {**uav, "ekf_kept_share": 0.18}})  # the copter lost ours
     assert not pair_ok({"ground": {**ground, "ekf_kept_share": 0.28}, "uav": uav})  # the rover lost ours
     assert not pair_ok({"ground": ground, "uav": {**uav, "disarmed_in_rtl": False}})  # landed elsewhere
+    assert not pair_ok({"ground": ground, "uav": {**uav, "failsafe_texts": [[105.0, "EKF variance"]]}})
+    assert not pair_ok({"ground": {**ground, "failsafe_texts": ["EKF failsafe"]}, "uav": uav})
     # its own GPS kept: nothing of ours to keep on the copter, the rest as before
     assert pair_ok({"ground": ground, "uav": {"uav_gps_cut": False, "gps1_first_3d_fix_s": None,
                                               "disarmed_in_rtl": True}})
@@ -73,6 +76,7 @@ def test_the_pairs_verdict():
 
 @pytest.mark.parametrize("argv", [["--vehicle", "pair", "--firmware-flown"], ["--vehicle", "pair", "--truth-driven"],
                                   ["--vehicle", "pair", "--no-uav"], ["--vehicle", "copter", "--keep-uav-gps"],
+                                  ["--vehicle", "rover", "--set-uav", "noise.sigma_partner_position_m=1"],
                                   ["--vehicle", "copter", "--truth-driven", "--duration-s", "10"]])
 def test_the_command_refuses_what_does_not_apply(tmp_path, argv, capsys):
     from sitl.cli import main
@@ -80,6 +84,25 @@ def test_the_command_refuses_what_does_not_apply(tmp_path, argv, capsys):
     with pytest.raises(SystemExit) as exc:
         main(["ardupilot", "--out", str(tmp_path / "run"), *argv])
     assert exc.value.code == 2 and "error:" in capsys.readouterr().err
+
+
+def test_each_vehicles_window_stays_inside_its_own_truth():
+    from sitl.ardupilot_pair import own_span
+
+    rover = [(50.0, 0, 0, 0), (80.0, 0, 0, 0)]
+    assert own_span(rover, 55.0, 120.0) == (55.0, 80.0)  # the copter landed at 120 s of its clock
+    assert own_span(rover, 40.0, 60.0) == (50.0, 60.0)
+    assert own_span([], 40.0, 60.0) == (40.0, 60.0)
+
+
+def test_the_looks_of_a_pair_run_are_refused(tmp_path):
+    import json
+
+    from sitl.ardupilot_copter import look_errors
+
+    (tmp_path / "run.json").write_text(json.dumps({"ardupilot": {"pair": {}, "uav": {}}, "summary": {}}))
+    with pytest.raises(ValueError, match="own firmware's clock"):
+        look_errors(tmp_path)
 
 
 def test_how_long_the_rover_has_been_without_our_position():
