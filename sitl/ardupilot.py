@@ -71,7 +71,7 @@ FEED_PARAMS = {"GPS1_DELAY_MS": 1}
 """The README's wiring beyond ``params/gps-input.parm``, in every harness: scenefix stamps each GPS_INPUT
 for the moment it sends it (its filters carry the estimate there), so the feed's delay is ~0; at the
 default 0 ArduPilot takes a MAVLink GPS to be 0.2 s old and projects it 0.2 s forward. Measured
-(2026-12-21): the truth-driven ArduCopter's own position 1.37-1.49 m median off the truth at the default,
+(2026-12-21): the truth-driven ArduCopter's own position 1.37-1.58 m median off the truth at the default,
 0.51-0.59 m with 1 (leading the truth by 0.23-0.25 s before, 0.03 s behind after); the firmware-flown copter's
 GUIDED leg 1.26 -> 0.59 m median; the firmware-flown rover's lead over our fix along the track +0.38 m ->
 -0.01 m (one drive each; +0.29-0.46 m in seven earlier drives at the default, README.md)."""
