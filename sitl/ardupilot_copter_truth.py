@@ -83,9 +83,10 @@ COPTER_TRUTH_PARAMS = {
     **COPTER_PARAMS,
     "SIM_RATE_HZ": 400,  # physics steps/s (default 1200): one per main loop (SCHED_LOOP_RATE 400), fewer round trips
 }
-TRUTH_STREAMS_HZ = {33: 10.0, 193: 10.0, 24: 5.0, 124: 5.0}
+TRUTH_STREAMS_HZ = {33: 10.0, 193: 10.0, 24: 5.0, 124: 5.0, 108: 10.0}
 """The monitor's streams (message id: Hz): GLOBAL_POSITION_INT, EKF_STATUS_REPORT, GPS_RAW_INT (GPS1 =
-our echo), GPS2_RAW. No SIM_STATE: the truth is the replayed one."""
+our echo), GPS2_RAW, and SIM_STATE: where SITL itself puts the replayed UAV (recorded only to check it
+against the truth; the metrics take the replayed truth)."""
 NOT_FLOWN = ("disarmed", "disarmed_in_rtl", "landing_miss_m", "end_enu_m", "ekf_touchdown_s",
              "ekf_touchdown_kept_share", "failsafe_texts_touchdown", "land_mode_touchdown",
              "autopilot_hover_median_error_m", "autopilot_hover_p95_error_m", "autopilot_hover_max_error_m")
@@ -185,17 +186,17 @@ class CopterTruthPhysics(JsonPhysics):
         self.north_m, self.east_m = sitl_ne_from_geodetic(lat, lon, self.home_lat_deg, self.home_lon_deg)
         self.start_up_m = float(truth.uav_pos_enu[0, 2])
         self.start_rate_mps = float(truth.uav_vel_enu[0, 2])
-        self.yaw0 = float(truth.uav_yaw_rad[0])
-        self.yaw = np.unwrap(truth.uav_yaw_rad)
+        self.yaw0_rad = float(truth.uav_yaw_rad[0])
+        self.yaw_unwrapped_rad = np.unwrap(truth.uav_yaw_rad)
         self.dt_s = float(truth.t_s[1] - truth.t_s[0])
         super().__init__(port)
         self.t0_ground_s = math.inf
         """Physics time at which scenario time 0 starts (set when the stand ends: the climb before it)."""
 
     def sample(self, t_s: float) -> dict:
-        """The truth at scenario time ``t_s`` (>= 0), interpolated: ``pos_enu`` (3,), ``vel_enu`` (3,),
-        ``roll``, ``pitch``, ``yaw`` rad, ``omega_body`` (3,), ``f_body`` (3,), ``north_m`` / ``east_m`` (the
-        JSON position)."""
+        """The truth at scenario time ``t_s`` (>= 0), interpolated: ``pos_enu_m`` (3,), ``vel_enu_mps`` (3,),
+        ``roll_rad``, ``pitch_rad``, ``yaw_rad``, ``omega_body_rad_s`` (3,), ``f_body_mps2`` (3,), ``north_m`` /
+        ``east_m`` (the JSON position)."""
         tr = self.truth
         x = t_s / self.dt_s
         i = int(min(max(math.floor(x), 0), len(tr.t_s) - 2))
@@ -204,9 +205,10 @@ class CopterTruthPhysics(JsonPhysics):
         def at(a):
             return (1.0 - w) * a[i] + w * a[i + 1]
 
-        return {"pos_enu": at(tr.uav_pos_enu), "vel_enu": at(tr.uav_vel_enu), "roll": float(at(tr.uav_roll_rad)),
-                "pitch": float(at(tr.uav_pitch_rad)), "yaw": math.remainder(float(at(self.yaw)), 2 * math.pi),
-                "omega_body": at(tr.uav_omega_body), "f_body": at(tr.uav_f_body),
+        return {"pos_enu_m": at(tr.uav_pos_enu), "vel_enu_mps": at(tr.uav_vel_enu),
+                "roll_rad": float(at(tr.uav_roll_rad)), "pitch_rad": float(at(tr.uav_pitch_rad)),
+                "yaw_rad": math.remainder(float(at(self.yaw_unwrapped_rad)), 2 * math.pi),
+                "omega_body_rad_s": at(tr.uav_omega_body), "f_body_mps2": at(tr.uav_f_body),
                 "north_m": float(at(self.north_m)), "east_m": float(at(self.east_m))}
 
     def state(self, t_s: float) -> dict:
@@ -215,12 +217,14 @@ class CopterTruthPhysics(JsonPhysics):
             h, v, a = climb_profile(tau, self.start_up_m, self.climb_s, self.start_rate_mps) if tau > 0 \
                 else (0.0, 0.0, 0.0)
             return {"imu": {"gyro": [0.0, 0.0, 0.0], "accel_body": [0.0, 0.0, -GRAVITY_MPS2 - a]},
-                    "position": [0.0, 0.0, -h], "attitude": [0.0, 0.0, math.remainder(self.yaw0, 2 * math.pi)],
+                    "position": [0.0, 0.0, -h], "attitude": [0.0, 0.0, math.remainder(self.yaw0_rad, 2 * math.pi)],
                     "velocity": [0.0, 0.0, -v]}
         q = self.sample(t_s)
-        p, v = q["pos_enu"], q["vel_enu"]
-        return {"imu": {"gyro": [float(c) for c in q["omega_body"]], "accel_body": [float(c) for c in q["f_body"]]},
-                "position": [q["north_m"], q["east_m"], -float(p[2])], "attitude": [q["roll"], q["pitch"], q["yaw"]],
+        p, v = q["pos_enu_m"], q["vel_enu_mps"]
+        return {"imu": {"gyro": [float(c) for c in q["omega_body_rad_s"]],
+                        "accel_body": [float(c) for c in q["f_body_mps2"]]},
+                "position": [q["north_m"], q["east_m"], -float(p[2])],
+                "attitude": [q["roll_rad"], q["pitch_rad"], q["yaw_rad"]],
                 "velocity": [float(v[1]), float(v[0]), -float(v[2])]}
 
 
@@ -255,7 +259,7 @@ class ReplayCopterCamera:
         if joints is None:
             return None
         q = self.physics.sample(t_s)
-        return mount_camera_pose(q["pos_enu"], q["roll"], q["pitch"], q["yaw"], joints)
+        return mount_camera_pose(q["pos_enu_m"], q["roll_rad"], q["pitch_rad"], q["yaw_rad"], joints)
 
     def read(self, timeout_s: float):
         from companion.ports import Frame

@@ -537,7 +537,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                 print(f"  rover {tr:6.1f} s {rphase:6s} EKF {r.ekf_flags} GPS1 {r.gps1_fix} frames {gcam.rendered} | "
                       f"copter {tc:6.1f} s {cphase:8s} EKF {c.ekf_flags} GPS1 {c.gps1_fix} GPS2 {c.gps2_fix} "
                       f"frames {ucam.rendered} | wall {wall:6.1f} s", flush=True)
-            pacer.step(max(tr, tc) if pacer.speedup is None else tc, time.monotonic() - wall0)
+            pacer.step(tc, time.monotonic() - wall0)  # the copter's steps: its loop is the heavier
             if not got:
                 time.sleep(0.0005)
         wall_s = time.monotonic() - wall0

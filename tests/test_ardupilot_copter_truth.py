@@ -90,8 +90,8 @@ def test_sitl_reads_the_replayed_position_back_as_the_wgs84_truth(physics, t_s):
     """SITL's GPS and SIM_STATE come from the JSON position by ``Location::offset`` (ArduPilot's sphere, R
     = 6378100 m: lat += north / R, lon += east / (R cos lat)); pymap3d's WGS84 for the truth. Read back that
     way, the position is the truth's lat/lon to 1 mm (a flat ENU offset would be 0.1-0.4 m off here). The formula
-    is ArduPilot's as read (newer versions take the longitude scale at the mid latitude: a millimetre here),
-    not measured on the binary."""
+    is ArduPilot's as read (newer versions take the longitude scale at the mid latitude: a millimetre here);
+    the binary's own read-back is :func:`test_sitl_puts_the_replayed_uav_where_the_truth_is`."""
     from shared.geometry.geodesy import geodetic_from_enu
 
     tr = physics.truth
@@ -194,3 +194,28 @@ def test_evaluate_reads_the_replay_run(replay_run, capsys):
     rec = json.loads(capsys.readouterr().out)
     for key in ("median_error_m", "fix_share", "autopilot_accepted", "autopilot_accept_s", "autopilot_median_error_m"):
         assert rec["uav"][key] == result["uav"][key]
+
+
+@pytest.mark.skipif(BIN is None, reason=REASON)
+def test_sitl_puts_the_replayed_uav_where_the_truth_is(replay_run):
+    """SIM_STATE, where the real SITL itself puts the UAV it is told (its simulated GPS2 reads it), against
+    the replayed WGS84 truth at the same physics time, over the flight (up to ~40 m from home). The monitor
+    stamps each SIM_STATE at the physics step it is read (2.5 ms steps, up to 7 m/s): within 0.1 m."""
+    from shared.geometry.geodesy import enu_from_geodetic
+    from sitl.evaluate import read_tlog, read_truth
+    from sitl.telemetry import EPOCH_UNIX_US
+
+    out, _ = replay_run
+    origin, _, truth = read_truth(out / "scenario")
+    t0 = json.loads((out / "run.json").read_text())["summary"]["t0_s"]
+    errs, far = [], []
+    for t, _, f in read_tlog(out / "uav_ardupilot.tlog", EPOCH_UNIX_US, ("SIM_STATE",)):
+        if not t0 + 1.0 <= t <= truth.t_s[-1] - 1.0:
+            continue
+        lat = f["lat_int"] * 1e-7 if f.get("lat_int") else f["lat"]
+        lon = f["lon_int"] * 1e-7 if f.get("lon_int") else f["lon"]
+        e, n, _ = enu_from_geodetic(lat, lon, origin.alt_m, origin)
+        errs.append(float(np.hypot(*(np.array([n, e], float) - truth.at("uav", t)))))
+        far.append(float(np.hypot(*(truth.at("uav", t) - truth.at("uav", t0)))))
+    assert len(errs) > 100 and max(far) > 15.0, (len(errs), max(far, default=0.0))
+    assert float(np.median(errs)) < 0.05 and max(errs) < 0.1, (np.median(errs), max(errs))
