@@ -130,8 +130,10 @@ class GroundApp:
         self.fixer = SceneFixer(self.recogniser, cfg.scene, detector, poses) if self.recogniser is not None else None
         self.estimator = GroundEstimator(cfg)
         # a photo folder has no depth to run the odometer on
-        self.odometer = DepthOdometer(cfg.ekf.max_speed_mps) if cfg.ekf.depth_odometry and c.source != "frames" \
-            else None
+        e = cfg.ekf
+        self.odometer = DepthOdometer(e.max_speed_mps, gyro_bias_sigma_rad_s=e.odometry_gyro_bias_sigma_rad_s,
+                                      gyro_time_sigma_s=e.odometry_gyro_time_sigma_s) \
+            if e.depth_odometry and c.source != "frames" else None
         # UTC for GPS_INPUT: the host clock, or the rover autopilot's SYSTEM_TIME when the host's is
         # not set or is off it (shared.process.utc_clock); unknown -> GPS_INPUT says so (time_week 0)
         self.unix = UtcClock(self.clock)

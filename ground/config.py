@@ -204,6 +204,16 @@ class EkfConfig:
     """While no IMU arrives (camera unplugged), the position sigma grows by this speed (m/s)."""
     depth_odometry: bool = True
     """Forward speed from consecutive RGB-D frames + gyro (a visual wheel odometer) as an EKF update."""
+    odometry_gyro_bias_sigma_rad_s: float = 0.01
+    """The gyro's bias the odometer allows for (1-sigma, rad/s, about the camera's pitch and yaw axes;
+    the EKF estimates only the yaw rate's): between two frames the gyro's rotation is known to this
+    times the interval and the image corrects it. The D435i's BMI055 specifies a zero-rate offset of
+    +-1 deg/s (0.017 rad/s) uncalibrated. Trusted as it was, the simulator's 0.002 rad/s bias alone
+    (0.001 rad of pitch over a frame pair) made ArduRover backing at 0.35 m/s onto its waypoint read
+    0.17 m/s, and every standing frame 0.05-0.2 m/s of false motion. 0 (with the time's 0): the gyro
+    trusted."""
+    odometry_gyro_time_sigma_s: float = 0.005
+    """... and to this much of its rate (1-sigma, s: the IMU's and the frame's clocks)."""
     max_speed_mps: float = 10.0
     odometry_correlation_s: float = 1.5
     """How long the depth odometer's speed errors stay correlated (s): each speed is fused with its
@@ -217,8 +227,9 @@ class EkfConfig:
     """Standing (the depth odometer's speeds since it last said "standing" average under
     ``ground.evidence.STILL_SPEED_MPS``, the IMU live, not just after a blind interval:
     ``ground.start_policy.StandingConfirmation.standing``): a zero-velocity update with this 1-sigma
-    per axis replaces the odometer's speed (which reads 0.1-0.17 m/s of false motion while the
-    head pans at a stop). 0 = off (the speed is fused as while moving)."""
+    per axis replaces the odometer's speed (which read 0.1-0.17 m/s of false motion while the
+    head panned at a stop: the gyro's bias, corrected since, ``odometry_gyro_bias_sigma_rad_s``).
+    0 = off (the speed is fused as while moving)."""
     max_jerk_mps3: float = 5.0
     """How fast the vehicle's acceleration may change (m/s^3): the published velocity is the state's
     carried to the present with the IMU's acceleration (the state is as old as the frame whose IMU
@@ -244,6 +255,10 @@ class EkfConfig:
                   tilt_calibration_s=self.tilt_calibration_s, max_jerk_mps3=self.max_jerk_mps3)
         if not (math.isfinite(self.zupt_sigma_mps) and 0.0 <= self.zupt_sigma_mps <= 1.0):
             raise ValueError("zupt_sigma_mps must be 0..1 m/s (0 = no zero-velocity update)")
+        for name in ("odometry_gyro_bias_sigma_rad_s", "odometry_gyro_time_sigma_s"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and 0.0 <= value <= 1.0):
+                raise ValueError(f"{name} must be 0..1 (0 = the gyro trusted)")
         if not (math.isfinite(self.odometry_correlation_s) and 0.0 <= self.odometry_correlation_s <= 60.0):
             raise ValueError("odometry_correlation_s must be 0..60 s (0 = white errors)")
         if not 0.5 < self.gate_probability < 1.0:

@@ -14,7 +14,13 @@ REF_HEADING_REPEAT_S = 30.0
 consecutive frames matched to one photo share its error (its tag, the parallax of the view), and
 fusing each as independent would shrink the heading sigma around a wrong heading."""
 STILL_SPEED_MPS = 0.15
-"""Standing: every depth-odometer speed within 3 sigma (at least 0.3 m/s) of zero, their mean below this."""
+"""Standing: every depth-odometer speed within 3 sigma (at least 0.3 m/s) of zero, their mean below this,
+and the mean of the last :data:`STILL_RECENT` too."""
+STILL_RECENT = 3
+"""... readings whose mean must also be below :data:`STILL_SPEED_MPS`: a vehicle braking to a stop and then
+creeping back (ArduRover reversing 1.2 m onto its waypoint at 0.2-0.3 m/s, each reading within 3 sigma
+of zero) kept the whole window's mean under it (the braking's readings cancelling the creep's), and the
+zero-velocity updates held the estimate still, 0.25-0.36 m/s off the truth while claiming 0.11-0.16."""
 
 
 def fix_key(fix) -> tuple:
@@ -149,8 +155,12 @@ class StillWindow:
         return False
 
     def still(self) -> bool:
-        """Standing since :attr:`since_s`: the mean of the speeds since then (each axis) below
-        ``still_speed_mps``."""
-        if self.since_s is None or abs(float(np.mean(self.speeds))) > self.still_speed_mps:
+        """Standing since :attr:`since_s`: the mean of the speeds since then and of the last
+        :data:`STILL_RECENT` (each axis) below ``still_speed_mps``."""
+        if self.since_s is None:
             return False
-        return not self.lateral or abs(float(np.mean(self.lateral))) <= self.still_speed_mps
+        for speeds in (self.speeds, self.lateral):
+            if speeds and max(abs(float(np.mean(speeds))), abs(float(np.mean(speeds[-STILL_RECENT:])))) \
+                    > self.still_speed_mps:
+                return False
+        return bool(self.speeds)

@@ -651,10 +651,35 @@ def test_follow_target_drops_the_acceleration_and_rates_bits_it_does_not_know():
     assert ft.vel_ned_mps is not None and ft.position_cov_m2 is not None
 
 
+def test_standing_is_not_a_creep_after_braking():
+    """:class:`ground.evidence.StillWindow` on odometer readings written by hand (sigma 0.12 m/s, the
+    odometer's floor at 5 frames/s): a stop with +-0.05 m/s of noise is standing; ArduRover's run onto its
+    waypoint (braking 0.24 -> 0.10, then backing at 0.17-0.28 m/s, every reading within 3 sigma of zero)
+    is not standing once the last three readings say it moves, although the whole window's mean (-0.04
+    at the third backing reading: the braking cancels it) is under 0.15 m/s."""
+    from ground.evidence import StillWindow
+
+    w = StillWindow()
+    for k, v in enumerate([0.03, -0.05, 0.01, 0.04, -0.02, 0.05, -0.04]):
+        assert w.observe(v, 0.12, 0.2 * k)
+    assert w.still()
+    w = StillWindow()
+    w.observe(0.51, 0.12, 0.0)  # still braking: moving
+    assert not w.still()
+    seen = []
+    for k, v in enumerate([0.24, 0.10, -0.08, -0.17, -0.27, -0.27, -0.28, -0.26, -0.24]):
+        assert w.observe(v, 0.12, 0.2 * (k + 1))  # each reading alone could be a stop
+        seen.append(w.still())
+    assert abs(np.mean(w.speeds[:5])) < 0.15  # the window's mean alone would have said standing
+    # standing between braking and backing (the readings cross zero), then moving from the third backing
+    assert seen[:4] == [False, False, True, True] and not any(seen[4:]), seen
+
+
 @pytest.mark.parametrize("zupt_sigma_mps", [0.05, 0.0])
 def test_standing_the_zero_velocity_update_holds_the_position_against_the_odometers_false_motion(zupt_sigma_mps):
-    """The street scenario's stops: the head pans and the depth odometer reads 0.10-0.17 m/s of
-    motion that is not there (measured on the demo, seed 0: 0.125 m/s mean while truly stopped).
+    """The street scenario's stops: the head pans and the depth odometer read 0.10-0.17 m/s of
+    motion that is not there (measured on the demo, seed 0: 0.125 m/s mean while truly stopped; the
+    gyro's bias read as motion, 0.007 m/s since the image corrects it: benchmarks.odometer_accuracy).
     Standing (its speeds average under 0.15 m/s, the IMU at rest), the zero-velocity update replaces
     that speed: over 10 s at a stop the position stays within 0.1 m of where it was (truth: the
     vehicle does not move). Without it (0 = off) the false speed is fused and the state walks off by

@@ -97,6 +97,23 @@ def forward_motion_from_depth(depth_before_m, depth_now_m, fx_px: float, fy_px: 
     return est
 
 
+GN_STARTS = 2
+"""Grid minima that :func:`forward_motion_photometric` refines besides the standing point."""
+
+
+def _grid_minima(costs: np.ndarray, n: int) -> list[tuple[int, int]]:
+    """The ``n`` lowest local minima (no lower 8-neighbour) of a 2-D cost grid (inf = no value)."""
+    h, w = costs.shape
+    padded = np.pad(costs, 1, constant_values=np.inf)
+    minima = []
+    for i in range(h):
+        for j in range(w):
+            c = costs[i, j]
+            if np.isfinite(c) and c <= padded[i:i + 3, j:j + 3].min():
+                minima.append((float(c), i, j))
+    return [(i, j) for _, i, j in sorted(minima)[:n]]
+
+
 def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     """Bilinear samples of a 2-D float image at (u, v) (caller keeps them inside)."""
     u0 = np.floor(u).astype(int)
@@ -106,18 +123,35 @@ def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
             + a * b * img[v0 + 1, u0 + 1])
 
 
+def _small_rotation(theta_x_rad: float, theta_y_rad: float) -> np.ndarray:
+    """The rotation by the vector (theta_x, theta_y, 0) (optical axes; Rodrigues)."""
+    th = np.array([theta_x_rad, theta_y_rad, 0.0])
+    a = float(np.linalg.norm(th))
+    if a < 1e-15:
+        return np.eye(3)
+    k = th / a
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
+
+
 def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: float, fy_px: float, cx_px: float,
                                cy_px: float, R_now_from_before, d_max_m: float, d_min_m: float = -0.2,
                                step_m: float = 0.01, min_gradient: float = 12.0, max_depth_m: float = 15.0,
-                               min_points: int = 150) -> ForwardMotion | None:
+                               min_points: int = 150, sigma_rotation_rad: float = 0.0) -> ForwardMotion | None:
     """Translation d along the optical axis between two frames (a 1-D direct method with a lateral
     nuisance term): the previous frame's textured points (gradient >= ``min_gradient``, valid depth)
     are moved by the gyro's rotation and by t = (l, 0, d) (l: the small sideways shift of a turning
     vehicle, which the image cannot tell from forward motion otherwise) and compared with the
     current grey image. A coarse grid over d in [d_min_m, d_max_m] and l in +-15 % of d_max, then
-    Gauss-Newton on (d, l) with Huber weights. ``sigma_m`` from the Gauss-Newton covariance (at
-    least ``step_m``); None when the fit does not converge or is not clearly better than no motion."""
+    Gauss-Newton with Huber weights from the standing point and the grid's best minima, the lowest
+    cost wins. ``sigma_rotation_rad`` > 0: the gyro's rotation is known to that (1-sigma, about the
+    image's x and y axes: its bias over the interval) and the fit also corrects it, with that prior: a
+    tilt of 0.001 rad left uncorrected moves the ground's image as forward motion would (a camera
+    backing 0.12 m read 0.065 m). ``sigma_m`` from the Gauss-Newton covariance (d's marginal, at least
+    ``step_m``); None when the fit does not converge or is not clearly better than no motion."""
     require_positive(fx_px=fx_px, fy_px=fy_px, step_m=step_m)
+    if not (math.isfinite(sigma_rotation_rad) and sigma_rotation_rad >= 0.0):
+        raise ValueError("sigma_rotation_rad must be >= 0")
     g0 = np.asarray(gray_before, dtype=float)
     g1 = np.asarray(gray_now, dtype=float)
     z0 = np.asarray(depth_before_m, dtype=float)
@@ -140,9 +174,11 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     u, v, z = uu[ok].astype(float), vv[ok].astype(float), z[ok]
     ref = g0[vv[ok], uu[ok]]
     X = np.asarray(R_now_from_before, dtype=float) @ np.stack([(u - cx_px) / fx_px * z, (v - cy_px) / fy_px * z, z])
+    n_par = 4 if sigma_rotation_rad > 0.0 else 2  # (d, l) or (d, l, theta_x, theta_y)
 
-    def residuals(d: float, lat: float, with_jac: bool = False):
-        xc, yc, zc = X[0] - lat, X[1], X[2] - d
+    def residuals(p, with_jac: bool = False):
+        Xr = X if n_par == 2 or (p[2] == 0.0 and p[3] == 0.0) else _small_rotation(p[2], p[3]) @ X
+        xc, yc, zc = Xr[0] - p[1], Xr[1], Xr[2] - p[0]
         front = zc > 0.3
         uc = fx_px * xc / np.where(front, zc, 1.0) + cx_px
         vc = fy_px * yc / np.where(front, zc, 1.0) + cy_px
@@ -153,50 +189,77 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
         r = _sample(g1, uc, vc) - ref[inside]
         if not with_jac:
             return r
-        iz = 1.0 / zc[inside]
+        xi, yi, zi = xc[inside], yc[inside], zc[inside]
+        iz = 1.0 / zi
         gu, gv = _sample(gx1, uc, vc), _sample(gy1, uc, vc)
-        j_d = gu * fx_px * xc[inside] * iz * iz + gv * fy_px * yc[inside] * iz * iz  # d(u,v)/dd
-        j_l = -gu * fx_px * iz
-        return r, np.stack([j_d, j_l], axis=1)
+
+        def image_jacobian(dx, dy, dz):  # d(grey)/d(parameter) for the camera-frame point moving by (dx, dy, dz)
+            return gu * fx_px * (dx - xi * iz * dz) * iz + gv * fy_px * (dy - yi * iz * dz) * iz
+
+        cols = [image_jacobian(0.0, 0.0, -1.0), image_jacobian(-1.0, 0.0, 0.0)]
+        if n_par == 4:  # a further rotation e_k x X of the rotated point
+            xr, yr, zr = Xr[0][inside], Xr[1][inside], Xr[2][inside]
+            cols += [image_jacobian(0.0, -zr, yr), image_jacobian(zr, 0.0, -xr)]
+        return r, np.stack(cols, axis=1)
 
     def cost(r) -> float:
         return float(np.median(np.abs(r)))
 
     span_l = 0.15 * max(d_max_m, 0.05)
-    best = None
-    for d in np.linspace(d_min_m, d_max_m, 17):
-        for lat in np.linspace(-span_l, span_l, 5):
-            r = residuals(float(d), float(lat))
-            if r is not None and (best is None or cost(r) < best[0]):
-                best = (cost(r), float(d), float(lat))
-    if best is None:
+    d_grid, l_grid = np.linspace(d_min_m, d_max_m, 17), np.linspace(-span_l, span_l, 5)
+    costs = np.full((d_grid.size, l_grid.size), np.inf)
+    for i, d in enumerate(d_grid):
+        for j, lat in enumerate(l_grid):
+            r = residuals((float(d), float(lat), 0.0, 0.0))
+            if r is not None:
+                costs[i, j] = cost(r)
+    if not np.isfinite(costs).any():
         return None
-    r0 = residuals(0.0, 0.0)
+    r0 = residuals((0.0, 0.0, 0.0, 0.0))
     c_still = cost(r0) if r0 is not None else math.inf
-    _, d, lat = best
-    cov = None
-    for _ in range(8):
-        out = residuals(d, lat, with_jac=True)
-        if out is None:
+    # the rotation's prior (information per unit of the residuals' variance, set each iteration)
+    prior_info = np.zeros(n_par)
+    if n_par == 4:
+        prior_info[2:] = 1.0 / sigma_rotation_rad ** 2
+
+    def gauss_newton(d: float, lat: float):
+        p = np.array([d, lat, 0.0, 0.0][:n_par])
+        cov = None
+        for _ in range(8):
+            out = residuals(np.append(p, [0.0, 0.0])[:4], with_jac=True)
+            if out is None:
+                return None
+            r, J = out
+            k = 1.345 * max(1.4826 * float(np.median(np.abs(r))), 1.0)
+            wts = np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-9))
+            s2 = max(float(np.sum(wts * r * r) / max(r.size - n_par, 1)), 1e-9)
+            A = J.T @ (J * wts[:, None]) / s2 + np.diag(prior_info)
+            b = J.T @ (wts * r) / s2 + prior_info * p
+            try:
+                step = -np.linalg.solve(A + np.eye(n_par) * 1e-6 * np.trace(A) / n_par, b)
+                cov = np.linalg.inv(A)
+            except np.linalg.LinAlgError:
+                return None
+            p = p + step
+            if abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4 and (n_par == 2 or np.all(np.abs(step[2:]) < 1e-5)):
+                break
+        d, lat = float(p[0]), float(p[1])
+        if cov is None or not (d_min_m - 0.1 <= d <= d_max_m + 0.1) or abs(lat) > 2 * span_l + 0.1:
             return None
-        r, J = out
-        k = 1.345 * max(1.4826 * float(np.median(np.abs(r))), 1.0)
-        wts = np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-9))
-        A = J.T @ (J * wts[:, None])
-        b = J.T @ (wts * r)
-        try:
-            step = -np.linalg.solve(A + np.eye(2) * 1e-6 * np.trace(A), b)
-        except np.linalg.LinAlgError:
-            return None
-        d, lat = d + float(step[0]), lat + float(step[1])
-        s2 = float(np.sum(wts * r * r) / max(r.size - 2, 1))
-        cov = np.linalg.inv(A) * s2
-        if abs(step[0]) < 1e-4 and abs(step[1]) < 1e-4:
-            break
-    if cov is None or not (d_min_m - 0.1 <= d <= d_max_m + 0.1) or abs(lat) > 2 * span_l + 0.1:
+        r = residuals(np.append(p, [0.0, 0.0])[:4])
+        return None if r is None else (cost(r), d, lat, cov)
+
+    # the cost has valleys (forward and sideways motion trade off against a facade to one side) and, with
+    # repeated texture (windows, crossing stripes), more than one minimum: Gauss-Newton from the standing
+    # point and from the grid's best local minima, the lowest cost wins (from the grid's best node alone it
+    # converged 0.3 m sideways while the camera backed 0.08 m: ArduRover reversing onto its waypoint, at
+    # twice the cost of the true motion)
+    starts = [(0.0, 0.0)] + [(float(d_grid[i]), float(l_grid[j])) for i, j in _grid_minima(costs, GN_STARTS)]
+    fits = [f for f in (gauss_newton(d, lat) for d, lat in starts) if f is not None]
+    if not fits:
         return None
-    c_fit = cost(residuals(d, lat) if residuals(d, lat) is not None else np.array([np.inf]))
-    if abs(d) > 2 * step_m and not c_fit < 0.9 * c_still:
+    c_fit, d, lat, cov = min(fits, key=lambda f: f[0])
+    if math.hypot(d, lat) > 2 * step_m and not c_fit < 0.9 * c_still:
         return None  # motion not clearly better than standing still: no texture to tell
     sigma = max(step_m, 3.0 * math.sqrt(max(cov[0, 0], 0.0)))
     sigma_lat = max(step_m, 3.0 * math.sqrt(max(cov[1, 1], 0.0)))
