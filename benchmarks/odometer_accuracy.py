@@ -1,15 +1,19 @@
-"""The depth odometer's speeds against the truth (printed tables), the gyro trusted (as before
-2026-12-21) against the gyro corrected by the image (``ekf.odometry_gyro_*``, the default):
+"""The depth odometer's speeds against the truth (printed tables), the gyro's rotation and the depths
+taken as exact (as before 2026-12-21) against their noise modelled (the default): the rotation corrected
+by the image with the gyro's prior (``ekf.odometry_gyro_*``, the grid also searched at +-1 sigma of
+pitch) and each point weighted by what its depth noise does to it (``scene.depth_sigma_at_1m_m``):
 
 the street scenario's ground vehicle (simulator: frames rendered by ``sitl.render`` at the truth's
 camera pose, the D435i's depth noise, the camera head panning at stops), 5 frames/s, the camera's IMU
 simulated at 200 Hz with a gyro bias drawn at ``sitl.imu.ImuNoise``'s 0.002 rad/s (the scenario's own)
 and at 0.01 rad/s (the D435i's BMI055 specifies +-0.017 rad/s uncalibrated). Per reading the truth is
 the camera's mean velocity over the frame pair along (forward) and across (right) its mid-pair
-boresight. Columns: readings given / refused, the forward speed's mean error (its bias), rms, the share
-beyond twice the claimed sigma, the lag-1 (0.2 s) and lag-5 (1 s) autocorrelation of its error, the
-standing frames' mean reading; then the same for the sideways speed; the time per reading as a ratio
-to the trusted gyro in the same run (the machine is shared).
+boresight. Rows: the truth standing (the head may pan), below 1 m/s, from 1 m/s. Columns: readings
+given / refused, the forward speed's mean error (its bias), rms, the share beyond twice the claimed
+sigma, the share more than 0.5 m/s off, the lag-1 (0.2 s) autocorrelation of its error; the sideways
+speed's bias, rms and share beyond twice its sigma; the time per reading as a ratio
+to the exact one in the same run (the machine is shared). Both start the fit from standing and from the
+grid's best minima (not switchable).
 
     python -m benchmarks.odometer_accuracy [--quick] [--duration-s S] [--seed N]
 """
@@ -82,8 +86,8 @@ def run(duration_s: float, seed: int, bias: float) -> dict:
     and the seconds spent per odometer."""
     from ground.odometry import DepthOdometer
 
-    modes = {"gyro trusted": DepthOdometer(gyro_bias_sigma_rad_s=0.0, gyro_time_sigma_s=0.0),
-             "gyro corrected": DepthOdometer()}
+    exact = DepthOdometer(gyro_bias_sigma_rad_s=0.0, gyro_time_sigma_s=0.0, depth_sigma_at_1m_m=0.0)
+    modes = {"exact gyro+depth": exact, "noise modelled": DepthOdometer()}
     got: dict = {m: [] for m in modes}
     spent = {m: 0.0 for m in modes}
     for frame, fwd, right, _ in frames(duration_s, seed, bias):
@@ -107,13 +111,13 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     duration = args.duration_s or (40.0 if args.quick else 120.0)
     print(f"street scenario seed {args.seed}, {duration:g} s, 5 frames/s (simulator-rendered frames)")
-    hdr = (f"{'gyro bias':>9} {'odometer':<15} {'truth':<9} {'n':>4} {'refused':>7} {'fwd bias':>8} {'rms':>5} "
+    hdr = (f"{'gyro bias':>9} {'odometer':<16} {'truth':<9} {'n':>4} {'refused':>7} {'fwd bias':>8} {'rms':>5} "
            f"{'>2 sig':>6} {'>0.5':>5} {'ac 0.2s':>7} | {'side bias':>9} {'rms':>5} {'>2 sig':>6} | {'time':>5}")
     print(hdr)
     print("-" * len(hdr))
     for bias in (0.002, 0.01):
         got, spent = run(duration, args.seed, bias)
-        base = spent["gyro trusted"]
+        base = spent["exact gyro+depth"]
         for m, readings in got.items():
             for name, inside in CLASSES:
                 sel = [r for s, r in readings if inside(s)]
@@ -123,11 +127,11 @@ def main(argv: list[str] | None = None) -> int:
                 e, s, el, sl = (np.array(c) for c in zip(*r, strict=True))
                 rms, out2, gross = np.sqrt(np.mean(e * e)), np.mean(np.abs(e) > 2 * s), np.mean(np.abs(e) > 0.5)
                 side_rms, side_out2 = np.sqrt(np.mean(el * el)), np.mean(np.abs(el) > 2 * sl)
-                print(f"{bias:>7.3f}/s {m:<15} {name:<9} {len(r):>4} {len(sel) - len(r):>7} {e.mean():>+8.3f} "
+                print(f"{bias:>7.3f}/s {m:<16} {name:<9} {len(r):>4} {len(sel) - len(r):>7} {e.mean():>+8.3f} "
                       f"{rms:>5.3f} {out2:>6.1%} {gross:>5.1%} {autocorr(e, 1):>7.2f} | {el.mean():>+9.3f} "
                       f"{side_rms:>5.3f} {side_out2:>6.1%} | {spent[m] / base:>4.2f}x")
     print("m/s; '>0.5': readings more than 0.5 m/s off; 'ac 0.2s': the error's autocorrelation at the next reading "
-          "(of the class, in order); time: all readings, to the trusted gyro's at the same bias")
+          "(of the class, in order); time: all readings, to the exact one's at the same bias")
     return 0
 
 

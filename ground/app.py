@@ -132,7 +132,8 @@ class GroundApp:
         # a photo folder has no depth to run the odometer on
         e = cfg.ekf
         self.odometer = DepthOdometer(e.max_speed_mps, gyro_bias_sigma_rad_s=e.odometry_gyro_bias_sigma_rad_s,
-                                      gyro_time_sigma_s=e.odometry_gyro_time_sigma_s) \
+                                      gyro_time_sigma_s=e.odometry_gyro_time_sigma_s,
+                                      depth_sigma_at_1m_m=cfg.scene.depth_sigma_at_1m_m) \
             if e.depth_odometry and c.source != "frames" else None
         # UTC for GPS_INPUT: the host clock, or the rover autopilot's SYSTEM_TIME when the host's is
         # not set or is off it (shared.process.utc_clock); unknown -> GPS_INPUT says so (time_week 0)

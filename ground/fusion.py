@@ -73,6 +73,10 @@ class FixFusion:
         self.last_scene_fix_s: float | None = None
         self.last_uav_fix_s: float | None = None  # process time of the last fused UAV fix
         self._walk_t_s: float | None = None  # without IMU: process time up to which the sigma has grown
+        self.velocity_measured = False
+        """A velocity measurement (the odometer's speed, a zero-velocity update, the UAV's velocity) fused
+        since the filter (re)started: before it the state's velocity is the start's prior (exactly 0),
+        and published it would say the vehicle stands (``ground.reported``)."""
 
     def initialise(self, pos_ne, sigma_pos_m: float, yaw_rad: float, sigma_yaw_rad: float, now_s: float,
                    why: str, vel_ne=(0.0, 0.0), sigma_vel_mps: float | None = None, confirmed: bool = True,
@@ -87,6 +91,7 @@ class FixFusion:
                             e.init_sigma_gyro_bias_rad_s)
         self.ins.anchor_state()
         self.last_fix_s = now_s
+        self.velocity_measured = sigma_vel_mps is not None  # a start with a measured velocity (the UAV's)
         if kind is not None:
             self._fused(kind, now_s)
         self._walk_t_s = now_s

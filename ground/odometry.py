@@ -30,15 +30,18 @@ class DepthOdometer:
     frames is taken as known to ``gyro_bias_sigma_rad_s`` times the interval (its uncorrected bias) and
     ``gyro_time_sigma_s`` times its rate (the IMU's and the frame's clocks), and the image corrects it
     (:func:`shared.estimation.depth_odometry.forward_motion_photometric`'s ``sigma_rotation_rad``;
-    0 and 0: the gyro trusted)."""
+    0 and 0: the gyro trusted). ``depth_sigma_at_1m_m``: the depth's noise (times z^2) each point is
+    weighted by (0: depths taken as exact)."""
 
     def __init__(self, max_speed_mps: float = 10.0, max_dt_s: float = 0.6, sigma_floor_mps: float = 0.05,
-                 gyro_bias_sigma_rad_s: float = 0.01, gyro_time_sigma_s: float = 0.005) -> None:
+                 gyro_bias_sigma_rad_s: float = 0.01, gyro_time_sigma_s: float = 0.005,
+                 depth_sigma_at_1m_m: float = 0.0026) -> None:
         self.max_speed_mps = max_speed_mps
         self.max_dt_s = max_dt_s
         self.sigma_floor_mps = sigma_floor_mps
         self.gyro_bias_sigma_rad_s = gyro_bias_sigma_rad_s
         self.gyro_time_sigma_s = gyro_time_sigma_s
+        self.depth_sigma_at_1m_m = depth_sigma_at_1m_m
         self._prev = None
         self.last_s = 0.0
         self.results = 0
@@ -65,7 +68,8 @@ class DepthOdometer:
                 sigma_rot = math.hypot(self.gyro_bias_sigma_rad_s * dt, self.gyro_time_sigma_s * turned_rad / dt)
                 fm = forward_motion_photometric(g0, z0, gray, i.fx_px, i.fy_px, i.cx_px, i.cy_px, R, d_max,
                                                 d_min_m=-0.3 * d_max, step_m=max(0.01, d_max / 80.0),
-                                                sigma_rotation_rad=sigma_rot)
+                                                sigma_rotation_rad=sigma_rot,
+                                                depth_sigma_at_1m_m=self.depth_sigma_at_1m_m)
                 if fm is not None:
                     self.results += 1
                     out = OdometerSpeed(fm.d_m / dt, max(fm.sigma_m / dt, self.sigma_floor_mps), fm.lateral_m / dt,

@@ -118,8 +118,10 @@ class ReportedEstimate:
         cov_v[:2, :2] = cov_v2
         cov_v[2, 2] = 0.1 ** 2
         # a velocity we do not know (just started, long blind stretch) is not sent: GPS_INPUT sets its
-        # ignore flags instead of asserting one (zeros would say "stationary")
-        vel_known = math.sqrt(max(cov_v2[0, 0], cov_v2[1, 1])) <= MAX_SIGMA_VEL_MPS
+        # ignore flags instead of asserting one (zeros would say "stationary"); nor the start's prior
+        # before anything measured it (exactly 0: the rover's second GPS_INPUT on ArduRover carried it,
+        # its sigma 0.69 m/s, the no-side-slip constraint's work)
+        vel_known = math.sqrt(max(cov_v2[0, 0], cov_v2[1, 1])) <= MAX_SIGMA_VEL_MPS and self.fusion.velocity_measured
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov)) and np.all(np.isfinite(v))):
             self.journal.once("nonfinite_state", "EKF state not finite: nothing published", logging.ERROR)
             return None

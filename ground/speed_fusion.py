@@ -35,6 +35,7 @@ class SpeedFusion:
     :class:`ground.ins_driver.InsDriver` whose no-side-slip constraint a sideways camera holds off."""
 
     def __init__(self, fusion, standing, ins) -> None:
+        self.fusion = fusion
         self.cfg, self.ekf, self.counts = fusion.cfg, fusion.ekf, fusion.journal.counts
         self.standing, self.ins = standing, ins
         self._stream = CorrelatedStream(self.cfg.ekf.odometry_correlation_s)
@@ -55,6 +56,7 @@ class SpeedFusion:
             # which reads false motion while the head pans
             r = self.ekf.update_zero_velocity(zupt_sigma)
             self.counts["zupt_accepted" if r.accepted else "zupt_rejected"] += 1
+            self.fusion.velocity_measured |= r.accepted
             return r.accepted
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)
             self.counts["speed_skipped_no_heading"] += 1
@@ -63,6 +65,7 @@ class SpeedFusion:
         k = self._stream.variance_factor(now_s) if now_s is not None else 1.0
         r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k))
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
+        self.fusion.velocity_measured |= r.accepted
         self._sideways(speed_mps, lateral_mps, sigma_lateral_mps, k)
         return r.accepted
 
@@ -84,5 +87,6 @@ class SpeedFusion:
             return
         lat = self.ekf.update_lateral_speed(lateral_mps, sigma_lateral_mps * math.sqrt(k))
         self.counts["lateral_speed_accepted" if lat.accepted else "lateral_speed_rejected"] += 1
+        self.fusion.velocity_measured |= lat.accepted
         if lat.accepted and self._sideways_run >= SIDEWAYS_RUN:
             self.ins.hold_no_sideslip(SIDEWAYS_HOLD_S)

@@ -125,6 +125,7 @@ class UavFusion:
         k = self._vel_stream.variance_factor(now_s)
         r = self.ekf.update_velocity(fix.vel_ne_mps, np.eye(2) * sv ** 2 * k)
         self.counts["uav_velocity_accepted" if r.accepted else "uav_velocity_rejected"] += 1
+        self.fusion.velocity_measured |= r.accepted
         if r.accepted and not self.trust.confirmed and speed >= MIN_CONFIRM_SPEED_MPS:
             if not imu_live or self.ekf.sigma_yaw_rad > MAX_SIGMA_YAW_RAD:
                 # position and velocity agree, but the heading is not known yet: stay provisional

@@ -11,6 +11,7 @@ alone led the fit 0.3 m sideways (the reading ArduRover's suite run failed on, 2
 from __future__ import annotations
 
 import math
+import sys
 
 import numpy as np
 import pytest
@@ -146,3 +147,84 @@ def test_the_odometer_reads_ardurover_reversing_on_the_street(tmp_path):
     assert got is not None
     assert got.speed_mps == pytest.approx(-back / 0.33, abs=0.06), got
     assert abs(got.lateral_mps) < 0.1, got
+
+
+def test_depths_chosen_on_their_noisy_value_read_a_driving_camera_short_unless_weighted():
+    """The simulator's street (seed 0) at 4 m/s, pairs of frames 0.2 s apart (0.8 m) on straight road, the
+    D435-like depth noise (``sitl.render.depth_to_z16``), the gyro exact. The odometer keeps the points whose
+    *measured* depth is within 15 m: near the cut those reading short stay and those reading long go, so the
+    kept depths are short and the fit reads the motion short (measured over 54 pairs: -0.0069 m mean, -0.0007 m
+    with the points chosen on the true depth). Weighted by what its depth noise does to each point
+    (``depth_sigma_at_1m_m``, the D435's 0.0026): +0.0015 m (clean depths so weighted: +0.0010 m). Here
+    over the first 30 such pairs."""
+    import cv2
+
+    from sitl.assets import WorldAssets
+    from sitl.render import GROUND_INTRINSICS, depth_to_z16
+    from sitl.scenario import ScenarioConfig, ground_camera_pose, validate_config
+    from sitl.trajectory import simulate_truth
+
+    world = validate_config(ScenarioConfig(out="unused", seed=0, duration_s=60.0))
+    truth = simulate_truth(world, 60.0, ScenarioConfig.altitude_m, 0)
+    assets, K = WorldAssets(world), GROUND_INTRINSICS
+    errs: dict = {0.0: [], 0.0026: []}
+    for k in range(int(12.2 * 200), int(25 * 200), 80):
+        if abs(truth.ground_cam_yaw_rad[k + 40] - truth.ground_cam_yaw_rad[k]) > 0.01 or len(errs[0.0]) >= 30:
+            continue
+        r0 = assets.ground_renderer.render(ground_camera_pose(truth, k), K)
+        r1 = assets.ground_renderer.render(ground_camera_pose(truth, k + 40), K)
+        g0 = cv2.cvtColor(r0.colour_bgr, cv2.COLOR_BGR2GRAY).astype(float)
+        g1 = cv2.cvtColor(r1.colour_bgr, cv2.COLOR_BGR2GRAY).astype(float)
+        moved = float(np.hypot(*(truth.ground_pos_enu[k + 40, :2] - truth.ground_pos_enu[k, :2])))
+        z0 = depth_to_z16(r0.depth_m, np.random.default_rng(k)) * 0.001
+        for ds in errs:
+            f = forward_motion_photometric(g0, z0, g1, K.fx_px, K.fy_px, K.cx_px, K.cy_px, np.eye(3), 2.0,
+                                           d_min_m=-0.6, step_m=0.025, sigma_rotation_rad=0.003, depth_sigma_at_1m_m=ds)
+            if f is not None and abs(f.d_m - moved) < 0.1:  # the readings that are right (gross ones apart)
+                errs[ds].append(f.d_m - moved)
+    assert len(errs[0.0]) >= 25 and len(errs[0.0026]) >= 25, {k: len(v) for k, v in errs.items()}
+    assert np.mean(errs[0.0]) < -0.004, np.mean(errs[0.0])  # the cut's bias, unweighted
+    assert abs(np.mean(errs[0.0026])) < 0.003, np.mean(errs[0.0026])
+
+
+def test_a_motion_the_images_cannot_tell_from_another_is_refused(monkeypatch):
+    """A road painted with stripes across it every 1.0 m and nothing else textured: driving 0.5 m, the
+    images match as well at 0.5 - 1.0 and 0.5 + 1.0 m (both inside the search). Nothing is read (here no
+    fit is clearly better than standing: ``MOTION_COST_RATIO``; the odometer before read 0.155 m, its
+    0.9 let it through); the same road with its stripes 2.5 m apart reads the motion."""
+    def striped(period_m):
+        def texture(a, b, seed):
+            return 128.0 + 60.0 * np.sin(2 * math.pi * b / period_m) if seed == 1 else np.full(a.shape, 90.0)
+        return texture
+
+    got = {}
+    for period in (1.0, 2.5):
+        monkeypatch.setattr(sys.modules[__name__], "_texture", striped(period))
+        g0, z0, g1, R_now = _pair(0.5, 0.0, np.eye(3))
+        got[period] = _fit(g0, z0, g1, R_now, 0.003)
+    assert got[1.0] is None, got[1.0]
+    assert got[2.5] is not None and abs(got[2.5].d_m - 0.5) < 0.02, got[2.5]
+
+
+@pytest.mark.parametrize("irregular", [5.0, 2.0])
+def test_a_repeated_texture_reads_the_motion_or_nothing(monkeypatch, irregular):
+    """The same 1.0 m stripes with a weak irregular texture over them (``irregular`` grey levels against
+    the stripes' 50): the true motion (0.5 m) is the best match, its aliases at -0.5 and 1.5 m nearly as
+    good. At 5: from the standing point and the grid's two best minima (both at 1.5 m) the fit read 1.5 m;
+    from four at distinct motions it reads the motion. At 2 an alias's cost is within 1.3x of the motion's:
+    nothing is read (``AMBIGUOUS_COST_RATIO``; without that rule, 0.496 m: a right reading given up, not a
+    wrong one given)."""
+    base = _texture
+
+    def texture(a, b, seed):
+        if seed != 1:
+            return np.full(a.shape, 90.0)
+        return 128.0 + 50.0 * np.sin(2 * math.pi * b) + irregular * (base(a, b, 7) - 128.0) / 40.0
+
+    monkeypatch.setattr(sys.modules[__name__], "_texture", texture)
+    g0, z0, g1, R_now = _pair(0.5, 0.0, np.eye(3))
+    got = _fit(g0, z0, g1, R_now, 0.003)
+    if irregular >= 5.0:
+        assert got is not None and abs(got.d_m - 0.5) < 0.02, got
+    else:
+        assert got is None, got

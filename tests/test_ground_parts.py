@@ -651,6 +651,22 @@ def test_follow_target_drops_the_acceleration_and_rates_bits_it_does_not_know():
     assert ft.vel_ned_mps is not None and ft.position_cov_m2 is not None
 
 
+def test_the_starts_zero_velocity_is_not_published_until_something_measured_it():
+    """Started on two scene fixes, the state's velocity is the start's prior: exactly 0, its sigma shrunk
+    by the no-side-slip constraint alone (0.69 m/s on ArduRover, under the 0.7 m/s limit of
+    ``ground.reported.MAX_SIGMA_VEL_MPS``: one GPS_INPUT asserted a standing vehicle that nothing had
+    measured). Not published until the odometer's speed (or a zero-velocity update) is fused; then it is."""
+    est = _estimator(**{"ekf.init_sigma_vel_mps": 0.6})  # a prior under the limit: only the rule withholds it
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 0.04)
+    est.add_imu(_imu(1.255, 40), now_s=1.45)
+    e = est.estimate(1.45, 1.7e9)
+    assert e is not None and e.vel_ned_mps is None and e.cov_vel_ned_m2ps2 is None
+    est.add_forward_speed(0.0, 0.08, 1.45)
+    e = est.estimate(1.5, 1.7e9)
+    assert e.vel_ned_mps is not None and max(abs(v) for v in e.vel_ned_mps[:2]) < 0.1
+
+
 def test_standing_is_not_a_creep_after_braking():
     """:class:`ground.evidence.StillWindow` on odometer readings written by hand (sigma 0.12 m/s, the
     odometer's floor at 5 frames/s): a stop with +-0.05 m/s of noise is standing; ArduRover's run onto its

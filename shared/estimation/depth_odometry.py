@@ -97,8 +97,24 @@ def forward_motion_from_depth(depth_before_m, depth_now_m, fx_px: float, fy_px: 
     return est
 
 
-GN_STARTS = 2
-"""Grid minima that :func:`forward_motion_photometric` refines besides the standing point."""
+GN_STARTS = 4
+"""Grid minima (at distinct motions) that :func:`forward_motion_photometric` refines besides the standing
+point: a road striped every 1 m under a weak irregular texture (the test's) read its 0.5 m motion as 1.5 m
+from 2 of them; on the street scenario's driving frames (60 s) 2.1 % of the readings were more than 0.5 m/s
+off against 2.6 % from 2, for 10 % more time."""
+MOTION_COST_RATIO = 1.8
+"""A motion is read only where it explains the images this many times better than standing (the median
+absolute residual): on the street scenario's frames (60 s, 5 frames/s) the readings that were right had
+2.8x (below 1 m/s) and 3.4x (from 1 m/s) at their 5th percentile, the 12 more than 0.5 m/s off 1.45-7.6x,
+5 of them under 2x (the test was 1 / 0.9, and skipped for a sideways-only motion)."""
+AMBIGUOUS_COST_RATIO = 1.3
+"""... and none of the other fits, at a motion 0.1 m (and 3 sigma) apart, within this of its cost (the
+facades' repeated windows, the lane's dashes): with the ratio above, 4-5 % of the readings more than
+0.5 m/s off became 2.1-2.5 % (60 s runs, gyro biases 0.002 and 0.01 rad/s), 2-4 of 280 right ones refused."""
+GRID_PITCH_SIGMAS = 1.0
+"""With the rotation corrected, the grid is also searched at +-this many sigmas of the gyro's pitch: a
+driving camera's true minimum is narrow and, with the pitch 1 sigma off, the grid at the gyro's own pitch
+missed it (a 0.01 rad/s bias: 34 % of the readings at >= 1 m/s more than 0.5 m/s low, 3.5 % so)."""
 
 
 def _grid_minima(costs: np.ndarray, n: int) -> list[tuple[int, int]]:
@@ -137,7 +153,8 @@ def _small_rotation(theta_x_rad: float, theta_y_rad: float) -> np.ndarray:
 def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: float, fy_px: float, cx_px: float,
                                cy_px: float, R_now_from_before, d_max_m: float, d_min_m: float = -0.2,
                                step_m: float = 0.01, min_gradient: float = 12.0, max_depth_m: float = 15.0,
-                               min_points: int = 150, sigma_rotation_rad: float = 0.0) -> ForwardMotion | None:
+                               min_points: int = 150, sigma_rotation_rad: float = 0.0,
+                               depth_sigma_at_1m_m: float = 0.0) -> ForwardMotion | None:
     """Translation d along the optical axis between two frames (a 1-D direct method with a lateral
     nuisance term): the previous frame's textured points (gradient >= ``min_gradient``, valid depth)
     are moved by the gyro's rotation and by t = (l, 0, d) (l: the small sideways shift of a turning
@@ -147,11 +164,18 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     cost wins. ``sigma_rotation_rad`` > 0: the gyro's rotation is known to that (1-sigma, about the
     image's x and y axes: its bias over the interval) and the fit also corrects it, with that prior: a
     tilt of 0.001 rad left uncorrected moves the ground's image as forward motion would (a camera
-    backing 0.12 m read 0.065 m). ``sigma_m`` from the Gauss-Newton covariance (d's marginal, at least
-    ``step_m``); None when the fit does not converge or is not clearly better than no motion."""
+    backing 0.12 m read 0.065 m). ``depth_sigma_at_1m_m`` > 0: each point's depth is taken as noisy
+    (1-sigma this times z^2, the D435's) and weighted by what that noise does to its residual: the
+    points are chosen on their measured depth (<= ``max_depth_m``), so near the cut those whose depth
+    reads short are kept and those reading long dropped, and unweighted their short depths read a camera
+    driving 0.8 m per frame on the simulator's street 0.84 % short (0.03 % chosen on the true depth;
+    weighted, 0.19 % long). ``sigma_m`` from the Gauss-Newton covariance (d's marginal, at least ``step_m``);
+    None when the fit does not converge, is not clearly better than no motion
+    (:data:`MOTION_COST_RATIO`) or another fit is nearly as good (:data:`AMBIGUOUS_COST_RATIO`)."""
     require_positive(fx_px=fx_px, fy_px=fy_px, step_m=step_m)
-    if not (math.isfinite(sigma_rotation_rad) and sigma_rotation_rad >= 0.0):
-        raise ValueError("sigma_rotation_rad must be >= 0")
+    for name, value in (("sigma_rotation_rad", sigma_rotation_rad), ("depth_sigma_at_1m_m", depth_sigma_at_1m_m)):
+        if not (math.isfinite(value) and value >= 0.0):
+            raise ValueError(f"{name} must be >= 0")
     g0 = np.asarray(gray_before, dtype=float)
     g1 = np.asarray(gray_now, dtype=float)
     z0 = np.asarray(depth_before_m, dtype=float)
@@ -197,23 +221,41 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
             return gu * fx_px * (dx - xi * iz * dz) * iz + gv * fy_px * (dy - yi * iz * dz) * iz
 
         cols = [image_jacobian(0.0, 0.0, -1.0), image_jacobian(-1.0, 0.0, 0.0)]
+        xr, yr, zr = Xr[0][inside], Xr[1][inside], Xr[2][inside]
         if n_par == 4:  # a further rotation e_k x X of the rotated point
-            xr, yr, zr = Xr[0][inside], Xr[1][inside], Xr[2][inside]
             cols += [image_jacobian(0.0, -zr, yr), image_jacobian(zr, 0.0, -xr)]
-        return r, np.stack(cols, axis=1)
+        # each point's grey as its measured depth moves (the point moves along its ray): its depth noise
+        # enters the residual through this; depth-independent without translation
+        z_in = z[inside]
+        j_depth = image_jacobian(xr / z_in, yr / z_in, zr / z_in)
+        return r, np.stack(cols, axis=1), j_depth * depth_sigma_at_1m_m * z_in * z_in
 
     def cost(r) -> float:
         return float(np.median(np.abs(r)))
 
     span_l = 0.15 * max(d_max_m, 0.05)
     d_grid, l_grid = np.linspace(d_min_m, d_max_m, 17), np.linspace(-span_l, span_l, 5)
-    costs = np.full((d_grid.size, l_grid.size), np.inf)
-    for i, d in enumerate(d_grid):
-        for j, lat in enumerate(l_grid):
-            r = residuals((float(d), float(lat), 0.0, 0.0))
-            if r is not None:
-                costs[i, j] = cost(r)
-    if not np.isfinite(costs).any():
+    pitches = (0.0,) if n_par == 2 else tuple(k * GRID_PITCH_SIGMAS * sigma_rotation_rad for k in (0, -1, 1))
+    D, L = (a.reshape(-1, 1) for a in np.meshgrid(d_grid, l_grid, indexing="ij"))
+
+    def grid_costs(pitch: float) -> np.ndarray:
+        """``cost`` at every (d, l) node at once (the loop's numbers: one array call instead of 85)."""
+        Xr = X if pitch == 0.0 else _small_rotation(pitch, 0.0) @ X
+        xc, zc = Xr[0][None, :] - L, Xr[2][None, :] - D
+        front = zc > 0.3
+        uc = fx_px * xc / np.where(front, zc, 1.0) + cx_px
+        vc = fy_px * np.broadcast_to(Xr[1], zc.shape) / np.where(front, zc, 1.0) + cy_px
+        inside = front & (uc >= 0) & (uc < w - 1) & (vc >= 0) & (vc < h - 1)
+        r = np.full(inside.shape, np.nan)
+        r[inside] = _sample(g1, uc[inside], vc[inside]) - np.broadcast_to(ref, inside.shape)[inside]
+        ok_nodes = inside.sum(axis=1) >= min_points
+        out = np.full(inside.shape[0], np.inf)
+        if ok_nodes.any():
+            out[ok_nodes] = np.nanmedian(np.abs(r[ok_nodes]), axis=1)
+        return out.reshape(d_grid.size, l_grid.size)
+
+    grids = [(pitch, grid_costs(pitch)) for pitch in pitches]
+    if not any(np.isfinite(c).any() for _, c in grids):
         return None
     r0 = residuals((0.0, 0.0, 0.0, 0.0))
     c_still = cost(r0) if r0 is not None else math.inf
@@ -222,17 +264,19 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     if n_par == 4:
         prior_info[2:] = 1.0 / sigma_rotation_rad ** 2
 
-    def gauss_newton(d: float, lat: float):
-        p = np.array([d, lat, 0.0, 0.0][:n_par])
+    def gauss_newton(d: float, lat: float, pitch: float = 0.0):
+        p = np.array([d, lat, pitch, 0.0][:n_par])
         cov = None
         for _ in range(8):
             out = residuals(np.append(p, [0.0, 0.0])[:4], with_jac=True)
             if out is None:
                 return None
-            r, J = out
+            r, J, depth_part = out
             k = 1.345 * max(1.4826 * float(np.median(np.abs(r))), 1.0)
             wts = np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-9))
             s2 = max(float(np.sum(wts * r * r) / max(r.size - n_par, 1)), 1e-9)
+            if depth_sigma_at_1m_m > 0.0:  # a point's variance: the image's plus what its depth noise adds
+                wts = wts * s2 / (s2 + depth_part * depth_part)
             A = J.T @ (J * wts[:, None]) / s2 + np.diag(prior_info)
             b = J.T @ (wts * r) / s2 + prior_info * p
             try:
@@ -253,14 +297,23 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     # repeated texture (windows, crossing stripes), more than one minimum: Gauss-Newton from the standing
     # point and from the grid's best local minima, the lowest cost wins (from the grid's best node alone it
     # converged 0.3 m sideways while the camera backed 0.08 m: ArduRover reversing onto its waypoint, at
-    # twice the cost of the true motion)
-    starts = [(0.0, 0.0)] + [(float(d_grid[i]), float(l_grid[j])) for i, j in _grid_minima(costs, GN_STARTS)]
-    fits = [f for f in (gauss_newton(d, lat) for d, lat in starts) if f is not None]
+    # twice the cost of the true motion). The minima of all the grids at different motions: a texture that a
+    # sideways shift leaves alike (stripes across the road) has a row of equal minima at one d
+    minima = sorted((float(c[i, j]), i, j, pitch) for pitch, c in grids for i, j in _grid_minima(c, c.size))
+    chosen: list = []
+    for _, i, j, pitch in minima:
+        if len(chosen) < GN_STARTS and all(abs(i - i0) > 1 for i0, _, _ in chosen):
+            chosen.append((i, j, pitch))
+    starts = [(0.0, 0.0, 0.0)] + [(float(d_grid[i]), float(l_grid[j]), pitch) for i, j, pitch in chosen]
+    fits = [f for f in (gauss_newton(*start) for start in starts) if f is not None]
     if not fits:
         return None
     c_fit, d, lat, cov = min(fits, key=lambda f: f[0])
-    if math.hypot(d, lat) > 2 * step_m and not c_fit < 0.9 * c_still:
+    if math.hypot(d, lat) > 2 * step_m and not c_fit * MOTION_COST_RATIO < c_still:
         return None  # motion not clearly better than standing still: no texture to tell
+    sigma_d = math.sqrt(max(cov[0, 0], 0.0))
+    if any(abs(f[1] - d) > max(0.1, 3.0 * sigma_d) and f[0] < AMBIGUOUS_COST_RATIO * c_fit for f in fits):
+        return None  # another motion explains the images nearly as well: which one is not known
     sigma = max(step_m, 3.0 * math.sqrt(max(cov[0, 0], 0.0)))
     sigma_lat = max(step_m, 3.0 * math.sqrt(max(cov[1, 1], 0.0)))
     return ForwardMotion(d, sigma, int(ok.sum()), lat, sigma_lat)
