@@ -61,9 +61,12 @@ class SpeedFusion:
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)
             self.counts["speed_skipped_no_heading"] += 1
             return False
-        # consecutive speeds share their error (see EkfConfig.odometry_correlation_s)
+        # consecutive speeds share their error (see EkfConfig.odometry_correlation_s): each weighs as a share
+        # of one independent speed, but is judged by its own noise (widened, 0.12 m/s became ~0.33 m/s at
+        # 5 frames/s and the gate let readings 0.5-4 m/s low in: the firmware-flown rover's speed 0.02-0.05 m/s
+        # low while driving)
         k = self._stream.variance_factor(now_s) if now_s is not None else 1.0
-        r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k))
+        r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k), gate_sigma_mps=sigma_mps)
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
         self.fusion.velocity_measured |= r.accepted
         self._sideways(speed_mps, lateral_mps, sigma_lateral_mps, k)

@@ -18,7 +18,8 @@ EKF3 took our position 19.5-19.8 s after the start, the old code too (with the s
 the command's default, three drives gave 13.1 s: the 13.1-13.5 s above match that setting, not this test's
 every 2nd frame), the autopilot 0.25-0.90 m median off, at rest 0.5-1.2 m from the stop, our fix 0.31-0.37 m
 median, 0 % beyond twice the claim, our velocity 0.3-2.3 % (then 0.5-7.8 % in four drives and CI's 5.9 %, 0-1.0 %
-in three after the depth odometer's mends: the velocity claim's test below; our fix then 0.36-0.68 m median).
+in three after the depth odometer's mends: the velocity claim's test below; our fix then 0.36-0.68 m median, 0.30-0.55 m
+with each odometer reading gated on its own noise).
 """
 
 from __future__ import annotations
@@ -346,7 +347,8 @@ def test_the_ground_units_claims_hold_on_the_firmware_flown_rover(rover_run, wha
     the backing), so the zero-velocity updates held us 0.25-0.4 m/s off while claiming 0.11-0.16. With
     the rotation corrected by the image, more than one start for the fit and the last three readings'
     mean (``ground.evidence.STILL_RECENT``), and the odometer's depth noise weighted and its ambiguous
-    readings refused: 0-1.0 % in three drives, error / claim 0.27-0.31."""
+    readings refused: 0-1.0 % in three drives, error / claim 0.27-0.31; each reading then gated on its own
+    noise (``ground.speed_fusion``): 0-0.25 % in three, error / claim 0.23-0.31."""
     _, result = rover_run
     g = result["ground"]
     assert g[f"{what}error_over_accuracy_median"] < 1.0 and g[f"{what}beyond_2x_accuracy_share"] <= 0.05

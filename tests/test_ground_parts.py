@@ -87,6 +87,27 @@ def test_no_sideslip_pulls_the_velocity_onto_the_heading():
     assert np.linalg.norm(v) > 1.0  # the forward part stays
 
 
+def test_a_correlated_readings_gate_is_its_own_noise_not_its_widened_weight():
+    """A forward speed of 4.0 m/s known to 0.1 m/s; the odometer reads 3.2 m/s with 0.12 m/s of noise, fused
+    with its sigma widened to 0.33 m/s (a 1.5 s correlation at 5 frames/s). Judged by the widened sigma the
+    innovation (0.8 m/s) is 2.3 sigma: inside the 99 % gate (2.58), and the state takes 0.067 m/s of it (the
+    hand-worked gain 0.1^2 / (0.1^2 + 0.33^2) = 0.084). Judged by its own 0.12 m/s it is 5.1 sigma: refused."""
+    def fresh():
+        ekf = GroundInsEkf(gate_probability=0.99)
+        ekf.initialise((0.0, 0.0), 0.0, 1.0, math.radians(0.5), vel_ne_mps=(4.0, 0.0), sigma_vel_mps=0.1)
+        return ekf
+
+    widened = fresh()
+    r = widened.update_forward_speed(3.2, 0.33)
+    assert r.accepted and widened.velocity_ne_mps[0] == pytest.approx(4.0 - 0.8 * 0.1 ** 2 / (0.1 ** 2 + 0.33 ** 2),
+                                                                      abs=1e-3)
+    judged = fresh()
+    r = judged.update_forward_speed(3.2, 0.33, gate_sigma_mps=0.12)
+    assert not r.accepted and judged.velocity_ne_mps[0] == pytest.approx(4.0)
+    ok = fresh().update_forward_speed(3.95, 0.33, gate_sigma_mps=0.12)  # a reading within its noise still counts
+    assert ok.accepted
+
+
 def test_inflate_position_grows_only_the_covariance():
     ekf = GroundInsEkf()
     ekf.initialise((1.0, 2.0), 0.0, 0.5, 0.1)

@@ -35,11 +35,16 @@ from shared.geometry.validation import require_positive
 class GroundInsEkf(PlanarInsEkf):
     """:class:`PlanarInsEkf` with a non-holonomic (no side-slip) velocity constraint."""
 
-    def _axis_speed(self, offset_rad: float, speed_mps: float, sigma_mps: float) -> UpdateResult:
+    def _axis_speed(self, offset_rad: float, speed_mps: float, sigma_mps: float,
+                    gate_sigma_mps: float | None = None) -> UpdateResult:
         """The velocity along the axis at ``offset_rad`` clockwise from the state's heading = ``speed_mps``
         (1-sigma ``sigma_mps``): h(x) = cos(psi) v_N + sin(psi) v_E with psi = yaw + offset, the
-        Jacobian (d psi / d yaw = 1) at the current state, the innovation on the exact h(x)."""
+        Jacobian (d psi / d yaw = 1) at the current state, the innovation on the exact h(x);
+        ``gate_sigma_mps``: the reading's own noise for the gate, where ``sigma_mps`` is widened for its
+        weight (a correlated stream)."""
         require_positive(sigma_mps=sigma_mps)
+        if gate_sigma_mps is not None:
+            require_positive(gate_sigma_mps=gate_sigma_mps)
         if not (math.isfinite(speed_mps) and math.isfinite(offset_rad)):
             raise ValueError(f"speed_mps and the axis must be finite, got {speed_mps}, {offset_rad}")
         x = self.x
@@ -54,7 +59,8 @@ class GroundInsEkf(PlanarInsEkf):
         def residual(z, _hx):
             return np.array([[float(z[0, 0]) - h_x]])
 
-        return self._update([float(speed_mps)], H, np.array([[sigma_mps ** 2]]), residual)
+        return self._update([float(speed_mps)], H, np.array([[sigma_mps ** 2]]), residual,
+                            None if gate_sigma_mps is None else np.array([[gate_sigma_mps ** 2]]))
 
     def update_no_sideslip(self, sigma_mps: float, mount_yaw_rad: float = 0.0) -> UpdateResult:
         """Velocity across the vehicle's axis = 0 with 1-sigma ``sigma_mps``; the camera (whose
@@ -65,10 +71,11 @@ class GroundInsEkf(PlanarInsEkf):
             raise ValueError(f"mount_yaw_rad must be finite, got {mount_yaw_rad}")
         return self._axis_speed(math.pi / 2 - mount_yaw_rad, 0.0, sigma_mps)
 
-    def update_forward_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
+    def update_forward_speed(self, speed_mps: float, sigma_mps: float,
+                             gate_sigma_mps: float | None = None) -> UpdateResult:
         """Speed along the boresight (e.g. from the depth camera, :mod:`shared.estimation.depth_odometry`):
-        h(x) = cos(yaw) v_N + sin(yaw) v_E."""
-        return self._axis_speed(0.0, speed_mps, sigma_mps)
+        h(x) = cos(yaw) v_N + sin(yaw) v_E; ``gate_sigma_mps`` as :meth:`_axis_speed`'s."""
+        return self._axis_speed(0.0, speed_mps, sigma_mps, gate_sigma_mps)
 
     def update_lateral_speed(self, speed_mps: float, sigma_mps: float) -> UpdateResult:
         """Speed across the boresight, to the camera's right (the depth odometer's sideways

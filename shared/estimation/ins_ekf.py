@@ -223,14 +223,16 @@ class PlanarInsEkf:
         return True
 
     # --- updates -------------------------------------------------------------------------------
-    def _update(self, z, H: np.ndarray, R: np.ndarray, residual) -> UpdateResult:
+    def _update(self, z, H: np.ndarray, R: np.ndarray, residual, R_gate: np.ndarray | None = None) -> UpdateResult:
+        """The gated EKF update; ``R_gate``: the noise the gate judges the innovation by, where it is not the
+        noise the measurement is weighted with (a correlated stream's reading weighs less than it is noisy)."""
         if not self.initialised:
             raise RuntimeError("PlanarInsEkf update before initialise")
         ekf = self._ekf
         z = np.asarray(z, dtype=float).reshape(-1, 1)
         hx = H @ ekf.x
         y = residual(z, hx)
-        S = H @ ekf.P @ H.T + R
+        S = H @ ekf.P @ H.T + (R if R_gate is None else R_gate)
         d2 = float((y.T @ np.linalg.solve(S, y)).item())
         gate = chi2_gate(self.gate_probability, z.shape[0])
         if not math.isfinite(d2) or d2 > gate:
