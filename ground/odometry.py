@@ -65,10 +65,10 @@ class DepthOdometer:
                 d_max = self.max_speed_mps * dt
                 i = frame.intrinsics
                 turned_rad = math.acos(max(-1.0, min(1.0, (float(np.trace(R)) - 1.0) / 2.0)))
-                sigma_rot = math.hypot(self.gyro_bias_sigma_rad_s * dt, self.gyro_time_sigma_s * turned_rad / dt)
+                sigma_rot_rad = math.hypot(self.gyro_bias_sigma_rad_s * dt, self.gyro_time_sigma_s * turned_rad / dt)
                 fm = forward_motion_photometric(g0, z0, gray, i.fx_px, i.fy_px, i.cx_px, i.cy_px, R, d_max,
                                                 d_min_m=-0.3 * d_max, step_m=max(0.01, d_max / 80.0),
-                                                sigma_rotation_rad=sigma_rot,
+                                                sigma_rotation_rad=sigma_rot_rad,
                                                 depth_sigma_at_1m_m=self.depth_sigma_at_1m_m)
                 if fm is not None:
                     self.results += 1

@@ -41,14 +41,19 @@ def rotation_from_gyro_frd(omega_frd_rad_s, dt_s) -> np.ndarray:
     dts = np.broadcast_to(np.asarray(dt_s, dtype=float), (w.shape[0],))
     R_cam = np.eye(3)  # orientation of the camera now relative to before (optical axes)
     for (wx, wy, wz), dt in zip(w, dts, strict=True):
-        theta = np.array([wy, wz, wx]) * dt  # FRD -> optical (right, down, forward)
-        a = float(np.linalg.norm(theta))
-        if a < 1e-12:
-            continue
-        k = theta / a
-        Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-        R_cam = R_cam @ (np.eye(3) + math.sin(a) * Kx + (1 - math.cos(a)) * Kx @ Kx)
+        R_cam = R_cam @ _rotation_from_rotvec(np.array([wy, wz, wx]) * dt)  # FRD -> optical (right, down, forward)
     return R_cam.T
+
+
+def _rotation_from_rotvec(theta_rad) -> np.ndarray:
+    """The rotation by the vector ``theta_rad`` (its axis, its norm the angle; Rodrigues)."""
+    theta = np.asarray(theta_rad, dtype=float)
+    a = float(np.linalg.norm(theta))
+    if a < 1e-12:
+        return np.eye(3)
+    k = theta / a
+    Kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * Kx + (1 - math.cos(a)) * Kx @ Kx
 
 
 def forward_motion_from_depth(depth_before_m, depth_now_m, fx_px: float, fy_px: float, cx_px: float, cy_px: float,
@@ -117,8 +122,8 @@ driving camera's true minimum is narrow and, with the pitch 1 sigma off, the gri
 missed it (a 0.01 rad/s bias: 34 % of the readings at >= 1 m/s more than 0.5 m/s low, 3.5 % so)."""
 
 
-def _grid_minima(costs: np.ndarray, n: int) -> list[tuple[int, int]]:
-    """The ``n`` lowest local minima (no lower 8-neighbour) of a 2-D cost grid (inf = no value)."""
+def _grid_minima(costs: np.ndarray) -> list[tuple[int, int]]:
+    """The local minima (no lower 8-neighbour) of a 2-D cost grid (inf = no value), lowest first."""
     h, w = costs.shape
     padded = np.pad(costs, 1, constant_values=np.inf)
     minima = []
@@ -127,7 +132,7 @@ def _grid_minima(costs: np.ndarray, n: int) -> list[tuple[int, int]]:
             c = costs[i, j]
             if np.isfinite(c) and c <= padded[i:i + 3, j:j + 3].min():
                 minima.append((float(c), i, j))
-    return [(i, j) for _, i, j in sorted(minima)[:n]]
+    return [(i, j) for _, i, j in sorted(minima)]
 
 
 def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -137,17 +142,6 @@ def _sample(img: np.ndarray, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     a, b = u - u0, v - v0
     return ((1 - a) * (1 - b) * img[v0, u0] + a * (1 - b) * img[v0, u0 + 1] + (1 - a) * b * img[v0 + 1, u0]
             + a * b * img[v0 + 1, u0 + 1])
-
-
-def _small_rotation(theta_x_rad: float, theta_y_rad: float) -> np.ndarray:
-    """The rotation by the vector (theta_x, theta_y, 0) (optical axes; Rodrigues)."""
-    th = np.array([theta_x_rad, theta_y_rad, 0.0])
-    a = float(np.linalg.norm(th))
-    if a < 1e-15:
-        return np.eye(3)
-    k = th / a
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
 
 
 def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: float, fy_px: float, cx_px: float,
@@ -201,7 +195,7 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     n_par = 4 if sigma_rotation_rad > 0.0 else 2  # (d, l) or (d, l, theta_x, theta_y)
 
     def residuals(p, with_jac: bool = False):
-        Xr = X if n_par == 2 or (p[2] == 0.0 and p[3] == 0.0) else _small_rotation(p[2], p[3]) @ X
+        Xr = X if n_par == 2 or (p[2] == 0.0 and p[3] == 0.0) else _rotation_from_rotvec((p[2], p[3], 0.0)) @ X
         xc, yc, zc = Xr[0] - p[1], Xr[1], Xr[2] - p[0]
         front = zc > 0.3
         uc = fx_px * xc / np.where(front, zc, 1.0) + cx_px
@@ -235,12 +229,12 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
 
     span_l = 0.15 * max(d_max_m, 0.05)
     d_grid, l_grid = np.linspace(d_min_m, d_max_m, 17), np.linspace(-span_l, span_l, 5)
-    pitches = (0.0,) if n_par == 2 else tuple(k * GRID_PITCH_SIGMAS * sigma_rotation_rad for k in (0, -1, 1))
+    pitches_rad = (0.0,) if n_par == 2 else tuple(k * GRID_PITCH_SIGMAS * sigma_rotation_rad for k in (0, -1, 1))
     D, L = (a.reshape(-1, 1) for a in np.meshgrid(d_grid, l_grid, indexing="ij"))
 
-    def grid_costs(pitch: float) -> np.ndarray:
+    def grid_costs(pitch_rad: float) -> np.ndarray:
         """``cost`` at every (d, l) node at once (the loop's numbers: one array call instead of 85)."""
-        Xr = X if pitch == 0.0 else _small_rotation(pitch, 0.0) @ X
+        Xr = X if pitch_rad == 0.0 else _rotation_from_rotvec((pitch_rad, 0.0, 0.0)) @ X
         xc, zc = Xr[0][None, :] - L, Xr[2][None, :] - D
         front = zc > 0.3
         uc = fx_px * xc / np.where(front, zc, 1.0) + cx_px
@@ -254,7 +248,7 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
             out[ok_nodes] = np.nanmedian(np.abs(r[ok_nodes]), axis=1)
         return out.reshape(d_grid.size, l_grid.size)
 
-    grids = [(pitch, grid_costs(pitch)) for pitch in pitches]
+    grids = [(pitch, grid_costs(pitch)) for pitch in pitches_rad]
     if not any(np.isfinite(c).any() for _, c in grids):
         return None
     r0 = residuals((0.0, 0.0, 0.0, 0.0))
@@ -299,7 +293,7 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     # converged 0.3 m sideways while the camera backed 0.08 m: ArduRover reversing onto its waypoint, at
     # twice the cost of the true motion). The minima of all the grids at different motions: a texture that a
     # sideways shift leaves alike (stripes across the road) has a row of equal minima at one d
-    minima = sorted((float(c[i, j]), i, j, pitch) for pitch, c in grids for i, j in _grid_minima(c, c.size))
+    minima = sorted((float(c[i, j]), i, j, pitch) for pitch, c in grids for i, j in _grid_minima(c))
     chosen: list = []
     for _, i, j, pitch in minima:
         if len(chosen) < GN_STARTS and all(abs(i - i0) > 1 for i0, _, _ in chosen):
