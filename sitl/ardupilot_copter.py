@@ -165,17 +165,31 @@ class FirmwareState:
     positions: list = field(default_factory=list)  # (t_s, lat_deg, lon_deg) per GLOBAL_POSITION_INT with one
 
 
+def missed_slots(now_s: float, due_s: float, period_s: float, rendered: int) -> int:
+    """Frame slots a camera read at firmware time ``now_s`` let pass unread: whole periods since the
+    frame due at ``due_s`` (none before the first frame: the camera starts when the process reads)."""
+    if rendered <= 0 or now_s < due_s + period_s:
+        return 0
+    return int((now_s - due_s) / period_s + 1e-9)
+
+
 class Pacer:
     """Keeps the free-running firmware at a speed the harness keeps up with: SITL does not wait for
     us, so a stalled harness loop (a slow frame, a busy machine) is firmware time in which the
     companion ticks not at all (a GPS_INPUT gap of stall x SIM_SPEEDUP). A loop iteration that let
     the firmware run more than ``max_step_s`` lowers SIM_SPEEDUP by 0.7 (down to ``floor``); ``calm_s``
-    of wall time without one raises it by 1.25 (up to ``target``)."""
+    of wall time without one raises it by 1.25 (up to ``target``). ``missed_fn``: how many frame slots
+    the cameras have let pass unread so far (their ``missed``): a vehicle process that cannot keep up
+    with its camera on the firmware's clock (a slow or busy machine) lags too, and is paced the same way,
+    so what a run measures does not depend on the machine's speed (the throughput is the benchmarks')."""
 
     def __init__(self, set_speedup, target: float, floor: float = 0.5, max_step_s: float = 0.08,
-                 calm_s: float = 5.0) -> None:
+                 calm_s: float = 5.0, missed_fn=None) -> None:
         self.set_speedup, self.target, self.floor, self.max_step_s = set_speedup, target, min(floor, target), max_step_s
         self.calm_s = calm_s
+        self.missed_fn = missed_fn
+        self._missed = 0
+        self.lagged_frames = 0
         self.speedup: float | None = None
         self.lowest = math.inf
         self.changes = 0
@@ -190,7 +204,8 @@ class Pacer:
         """The run summary's pacing keys: the target, the lowest SIM_SPEEDUP set (None if never set),
         how many changes, the worst firmware time one harness loop let pass."""
         return {"speedup_target": self.target, "speedup_lowest": self.lowest if self.changes else None,
-                "speedup_changes": self.changes, "worst_loop_step_s": round(self.worst_step_s, 3)}
+                "speedup_changes": self.changes, "worst_loop_step_s": round(self.worst_step_s, 3),
+                "frames_missed": self._missed}
 
     def _apply(self, speedup: float, wall_s: float) -> None:
         self.speedup = speedup
@@ -203,14 +218,17 @@ class Pacer:
         """After each harness loop iteration: ``t_fw_s`` the firmware's time now."""
         if self.speedup is None:
             return
+        missed = self._missed if self.missed_fn is None else int(self.missed_fn())
+        camera_lag, self._missed = missed > self._missed, max(missed, self._missed)
         if self._t_fw is not None:
             dt = t_fw_s - self._t_fw
             self.worst_step_s = max(self.worst_step_s, dt)
-            if dt > self.max_step_s and self.speedup > self.floor and wall_s - self._calm_since > 0.5:
+            lag = dt > self.max_step_s or camera_lag
+            if lag and self.speedup > self.floor and wall_s - self._calm_since > 0.5:
                 self._apply(max(self.floor, self.speedup * 0.7), wall_s)
-            elif wall_s - self._calm_since > self.calm_s and self.speedup < self.target:
+            elif not lag and wall_s - self._calm_since > self.calm_s and self.speedup < self.target:
                 self._apply(min(self.target, self.speedup * 1.25), wall_s)
-            elif dt > self.max_step_s:
+            elif lag:
                 self._calm_since = wall_s
         self._t_fw = t_fw_s
 
@@ -381,6 +399,8 @@ class FirmwareCamera:
         self.enabled = False
         self.captured: list[tuple[float, np.ndarray]] = []
         self.rendered = 0
+        self.missed = 0
+        """Frame slots let pass unread (:func:`~sitl.ardupilot_copter.missed_slots`): the process lagged."""
         self.vehicle_fn = None
         """None: the vehicle stays parked; else called per frame for its (ENU position, heading rad), or
         None to keep the last (the pair's rover, :mod:`sitl.ardupilot_pair`)."""
@@ -416,6 +436,7 @@ class FirmwareCamera:
             if time.monotonic() >= t_wall_end:
                 return None
             time.sleep(0.001)
+        self.missed += missed_slots(now, self.next_s, self.period_s, self.rendered)
         self.next_s = max(self.next_s + self.period_s, now)  # a slow harness drops frames, never bunches them
         vehicle = self.vehicle_fn() if self.vehicle_fn is not None else None
         if vehicle is not None:
@@ -845,7 +866,8 @@ def run_copter(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None,
         sys.setswitchinterval(min(switch_interval, 0.001))  # as CompanionApp.run: the control loop wakes on time
         vision_thread = threading.Thread(target=vision, name="copter-vision", daemon=True)
         vision_thread.start()
-        pacer = Pacer(lambda v: monitor.set_param("SIM_SPEEDUP", v), flight.vision_speedup)
+        pacer = Pacer(lambda v: monitor.set_param("SIM_SPEEDUP", v), flight.vision_speedup,
+                      missed_fn=lambda: camera.missed)
         phase, t_phase, next_report = "boot", 0.0, 0.0
         while True:
             wall = time.monotonic() - wall0

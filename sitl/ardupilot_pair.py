@@ -354,7 +354,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
             f"camera.height_px={height_px}",
             f"camera.hfov_deg={math.degrees(2 * math.atan(intr.cx_px / intr.fx_px))!r}", *companion_overrides])
         pacer = Pacer(TwoSpeedup(mon_r, mon_c), pair.vision_speedup, floor=0.1, max_step_s=pair.max_step_s,
-                      calm_s=2.0)
+                      calm_s=2.0, missed_fn=lambda: gcam.missed + ucam.missed)
 
         def run_ground() -> None:
             try:

@@ -29,11 +29,12 @@ follows where the firmware drove. The UAV's cross fixes (``uav_fixes``) are
 
 The clock is the copter's (:mod:`sitl.ardupilot_copter`): SITL runs on its own, at most
 ``vision_speedup`` times real time once the camera runs, lowered by
-:class:`~sitl.ardupilot_copter.Pacer` while the harness lags; the ground process is on a
+:class:`~sitl.ardupilot_copter.Pacer` while the harness lags or the ground process leaves a frame
+unread (``camera.missed``); the ground process is on a
 :class:`~shared.mavlink.link.SimClock` set to the firmware's boot time (ATTITUDE at 50 Hz), and SITL's
 RTC starts at the run's epoch (``--start-time``), so ``evaluate`` compares on one timeline. What the
-machine's load still changes is how many frames the ground unit gets per simulated second
-(``summary.frames_per_s``).
+machine's load changes is the wall time; how many frames the ground unit gets per simulated second
+(``summary.frames_per_s``) only as far as the Pacer's floor (0.1) allows.
 
 The run folder is a ``scenefix-sitl evaluate`` folder: ``scenario/`` (``world.json``, the survey, the
 scene database, and a ``truth.csv`` whose ground vehicle is SIM_STATE; no UAV flies: its columns
@@ -78,7 +79,7 @@ from sitl.ardupilot import (  # noqa: E402
     finish_run,
     rover_defaults,
 )
-from sitl.ardupilot_copter import MONITOR_TYPES, CopterMonitor, Pacer  # noqa: E402
+from sitl.ardupilot_copter import MONITOR_TYPES, CopterMonitor, Pacer, missed_slots  # noqa: E402
 
 log = logging.getLogger(__name__)
 M = mavutil.mavlink
@@ -245,6 +246,8 @@ class FirmwareGroundCamera:
         self.next_s = 0.0
         self.enabled = False
         self.rendered = 0
+        self.missed = 0
+        """Frame slots let pass unread (:func:`~sitl.ardupilot_copter.missed_slots`): the process lagged."""
         self.imu_samples = 0
         self.closed = False
 
@@ -316,6 +319,7 @@ class FirmwareGroundCamera:
             if time.monotonic() >= t_wall_end:
                 return None
             time.sleep(0.001)
+        self.missed += missed_slots(now, self.next_s, self.period_s, self.rendered)
         self.next_s = max(self.next_s + self.period_s, now)  # a slow harness drops frames, never bunches them
         imu = []
         with self._lock:  # up to the frame's own time (a SIM_STATE stamped with it later adds nothing)
@@ -548,7 +552,7 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
             base.append('partner.connection=""')
         cfg = load_ground_config(None, base + list(overrides))
         pacer = Pacer(lambda v: monitor.set_param("SIM_SPEEDUP", v), drive.vision_speedup, floor=0.1,
-                      max_step_s=drive.max_step_s, calm_s=2.0)
+                      max_step_s=drive.max_step_s, calm_s=2.0, missed_fn=lambda: camera.missed)
 
         def run_ground() -> None:
             try:

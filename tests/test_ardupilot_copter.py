@@ -257,3 +257,35 @@ def test_averaging_time_of_white_and_of_gauss_markov_errors():
     want = np.mean([(1 - m) ** 2, (1 + m) ** 2, (1 - m) ** 2]) * 10.0 / var
     assert averaging_time_s(np.concatenate([t1, t2]), ev, 10.0) == pytest.approx(want, rel=1e-9)
     assert math.isnan(averaging_time_s(t[:10], e[:10], 10.0))  # shorter than one block
+
+
+def test_the_pacer_slows_the_firmware_when_a_camera_is_left_unread():
+    """A process that cannot keep up with its camera on the firmware's clock (the suite's machine
+    slower one day: the rover's ground unit got 2.63 frames/s of the 5 asked, 2026-12-21) slows SITL as a
+    stalled harness loop does: the run then measures the firmware's behaviour, not the machine's speed."""
+    from sitl.ardupilot_copter import Pacer, missed_slots
+
+    # by hand: a frame due at 1.0 s, 5 frames/s; the read at 1.19 s takes it late but misses none,
+    # at 1.2 s the next slot is gone too, at 1.65 s three are; nothing before the first frame
+    assert [missed_slots(t, 1.0, 0.2, 7) for t in (1.0, 1.19, 1.2, 1.65)] == [0, 0, 1, 3]
+    assert missed_slots(30.0, 0.0, 0.2, 0) == 0
+    set_to, missed = [], [0]
+    pacer = Pacer(set_to.append, 1.0, floor=0.1, max_step_s=0.25, calm_s=2.0, missed_fn=lambda: missed[0])
+    pacer.start(0.0)
+    pacer.step(10.0, 0.0)
+    for k in range(1, 10):  # firmware steps of 0.02 s: the harness keeps up, the camera does not
+        missed[0] = k
+        pacer.step(10.0 + 0.02 * k, 0.6 * k)
+    assert set_to[0] == 1.0 and len(set_to) > 3 and all(b < a for a, b in zip(set_to, set_to[1:], strict=False))
+    assert pacer.summary()["frames_missed"] == 9
+    low = set_to[-1]
+    for k in range(1, 80):  # then it keeps up: back up, step by step, to the target
+        pacer.step(10.2 + 0.02 * k, 6.0 + 0.5 * k)
+    assert set_to[-1] == 1.0 and min(set_to) == low
+    # without missed_fn, only the harness's own steps count (the copter's truth-driven runs)
+    quiet = []
+    p2 = Pacer(quiet.append, 1.0, floor=0.1, max_step_s=0.25, calm_s=2.0)
+    p2.start(0.0)
+    for k in range(10):
+        p2.step(0.02 * k, 0.6 * k)
+    assert quiet == [1.0]
