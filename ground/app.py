@@ -395,6 +395,7 @@ class GroundApp:
             last_scene, last_uav, last_fix = est_obj.last_scene_fix_s, est_obj.last_uav_fix_s, est_obj.last_fix_s
             initialised, confirmed = est_obj.initialised, est_obj.confirmed
             imu_gap = est_obj.imu_gap_s(now_s)
+            health_age = est_obj.fusion.health_fix_age_s(now_s)
             counters = {"scene": c["scene_accepted"], "uav": c["uav_accepted"], "reloc": c["relocalisations"]
                         + c["provisional_restarts"], "frames": self.counts["frames"]}
         est = self.published[-1][1] if self.published and now_s - self.published[-1][0] < 1.0 else None
@@ -415,7 +416,7 @@ class GroundApp:
         counters["fix"] = "-" if health is None else health.name.lower()
         reason = ""
         if health is not FixHealth.HEALTHY:
-            reason = self._degraded_reason(now_s, initialised, confirmed, imu_gap, sigma, last_fix)
+            reason = self._degraded_reason(now_s, initialised, confirmed, imu_gap, sigma, last_fix, health_age)
         ap = self.cfg.autopilot
         ap_age = self.autopilot_link.heartbeat_age_s(ap.target_system, ap.target_component) \
             if hasattr(self.autopilot_link, "heartbeat_age_s") else None
@@ -427,7 +428,7 @@ class GroundApp:
         meas = None if last_fix is None else now_s - last_fix
         return HealthSnapshot("ground", now_s, source, sigma, meas, ap_age, partner_age, dropped, counters, reason)
 
-    def _degraded_reason(self, now_s, initialised, confirmed, imu_gap_s, sigma_m, last_fix_s) -> str:
+    def _degraded_reason(self, now_s, initialised, confirmed, imu_gap_s, sigma_m, last_fix_s, health_age_s) -> str:
         if not self.camera.connected:
             return "camera disconnected"
         if not self.estimator.has_imu and initialised:
@@ -441,8 +442,10 @@ class GroundApp:
         if not confirmed:
             return "provisional: one survey photo"
         e = self.cfg.ekf
-        if last_fix_s is None or now_s - last_fix_s > e.max_fix_age_s:
-            return f"no fix for >{e.max_fix_age_s:.0f}s"
+        if health_age_s > e.max_fix_age_s:  # the odometer carries a fix up to max_odometry_coast_s
+            age = math.inf if last_fix_s is None else now_s - last_fix_s
+            return (f"no fix for >{max(e.max_fix_age_s, e.max_odometry_coast_s):.0f}s"
+                    if age > e.max_odometry_coast_s else f"no fix for >{e.max_fix_age_s:.0f}s, the odometer silent")
         if sigma_m is not None and sigma_m > e.healthy_max_hacc_m:
             o = self.last_outcome
             why = "" if o is None or o.fix is not None else f", {o.reason}"

@@ -184,7 +184,8 @@ class EkfConfig:
     horizontal accuracy (DRMS, m) fix_type drops to 2; ``lost_max_hacc_m``: above it, to 1 (no fix;
     ArduPilot ignores it). ``max_fix_age_s``: no scene or UAV fix for this long -> degraded (10 s: on
     the street scenario the coasting filter drifted ~0.5 m/s while its covariance stayed ~1.5 m, so
-    a healthy fix is only claimed as long as the drift is verified to stay under 3 m)."""
+    a healthy fix is only claimed as long as the drift is verified to stay under 3 m; that was the
+    odometer before its gyro and depth models, 2026-12-21: while it is fused, ``max_odometry_coast_s``)."""
 
     accel_noise_mps2_rthz: float = 0.05
     gyro_noise_rad_s_rthz: float = 0.003
@@ -199,6 +200,12 @@ class EkfConfig:
     healthy_max_hacc_m: float = 2.5
     lost_max_hacc_m: float = 10.0
     max_fix_age_s: float = 10.0
+    max_odometry_coast_s: float = 60.0
+    """While the depth odometer's speeds keep being fused, a 3-D fix outlives ``max_fix_age_s`` up to this
+    long after the last scene or UAV fix; its horizontal accuracy (``healthy_max_hacc_m``) still ends it
+    (:meth:`ground.fusion.FixFusion.health_fix_age_s`: the claim measured honest coasting on the odometer,
+    error / claim at most 1.31 in three drives of the firmware-flown rover).
+    ``max_fix_age_s`` or less: off (the age rule alone)."""
     max_imu_gap_s: float = 0.25
     blind_speed_mps: float = 2.0
     """While no IMU arrives (camera unplugged), the position sigma grows by this speed (m/s)."""
@@ -250,7 +257,8 @@ class EkfConfig:
                   init_sigma_accel_bias_mps2=self.init_sigma_accel_bias_mps2,
                   init_sigma_gyro_bias_rad_s=self.init_sigma_gyro_bias_rad_s,
                   healthy_max_hacc_m=self.healthy_max_hacc_m, lost_max_hacc_m=self.lost_max_hacc_m,
-                  max_fix_age_s=self.max_fix_age_s, max_imu_gap_s=self.max_imu_gap_s,
+                  max_fix_age_s=self.max_fix_age_s, max_odometry_coast_s=self.max_odometry_coast_s,
+                  max_imu_gap_s=self.max_imu_gap_s,
                   blind_speed_mps=self.blind_speed_mps, max_speed_mps=self.max_speed_mps,
                   tilt_calibration_s=self.tilt_calibration_s, max_jerk_mps3=self.max_jerk_mps3)
         if not (math.isfinite(self.zupt_sigma_mps) and 0.0 <= self.zupt_sigma_mps <= 1.0):

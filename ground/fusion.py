@@ -25,6 +25,9 @@ COURSE_RESET_SIGMA_YAW_RAD = math.radians(30.0)
 """Heading sigma above which a moving vehicle's course (the UAV's velocity) replaces the heading
 outright instead of being linearised around a heading that may be off by anything; above it the
 no-sideslip and forward-speed updates, and the acceleration sent to the UAV, wait for a heading."""
+ODOMETRY_LIVE_S = 1.0
+"""The depth odometer counts as carrying the position while its last fused speed (or zero-velocity
+update) is at most this old (s): 5 readings at 5 frames/s, 2-3 where frames are dropped."""
 
 
 @dataclass
@@ -73,6 +76,10 @@ class FixFusion:
         self.last_scene_fix_s: float | None = None
         self.last_uav_fix_s: float | None = None  # process time of the last fused UAV fix
         self._walk_t_s: float | None = None  # without IMU: process time up to which the sigma has grown
+        self.last_motion_s: float | None = None
+        """Process time of the last odometer speed (or zero-velocity update) the EKF took: while they keep
+        coming the position's growth since the last fix is measured, not only the IMU's prediction
+        (:meth:`health_fix_age_s`)."""
         self.velocity_measured = False
         """A velocity measurement (the odometer's speed, a zero-velocity update, the UAV's velocity) fused
         since the filter (re)started: before it the state's velocity is the start's prior (exactly 0),
@@ -138,6 +145,25 @@ class FixFusion:
             self.last_scene_fix_s = now_s
         elif kind == "uav":
             self.last_uav_fix_s = now_s
+
+    def health_fix_age_s(self, now_s: float) -> float:
+        """The age the fix-type rule judges (:class:`shared.process.health.FixHealthPolicy`): the last
+        scene or UAV fix's; while the depth odometer is fused (its last speed or zero-velocity update at
+        most :data:`ODOMETRY_LIVE_S` old) and that fix at most ``ekf.max_odometry_coast_s`` old, the
+        odometer's, so that the horizontal accuracy alone ends a 3-D fix while the odometer carries it.
+        Measured on the firmware-flown ArduRover (2026-12-21, three drives of 52-72 m with no scene after
+        the start's stop, one alone, two with the jammed UAV): coasting on the odometer the position ended
+        1.3, 2.8 and 7.5 m off, claiming 3.7, 5.5 and 6.5 m (the heading at the drive's start decides it);
+        error / claim at most 1.31, in the first seconds of a drive, 0.3-1.2 after. ``max_fix_age_s`` (10 s)
+        had ended the fix 8 s into one of them at 1.1 m off claiming 1.3 m. inf before any fix."""
+        if self.last_fix_s is None:
+            return math.inf
+        age = now_s - self.last_fix_s
+        coast_s = self.cfg.ekf.max_odometry_coast_s
+        motion = self.last_motion_s
+        if motion is not None and age <= coast_s and now_s - motion <= ODOMETRY_LIVE_S:
+            return min(age, max(now_s - motion, 0.0))
+        return age
 
     def walk_sigma_m(self, now_s: float) -> float:
         """Without IMU: how far the vehicle may have gone since the sigma last grew."""

@@ -104,8 +104,7 @@ class ReportedEstimate:
         if not confirmed:
             cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
         hacc = horizontal_accuracy_m(cov2)
-        last_fix_s = self.fusion.last_fix_s
-        fix_age = math.inf if last_fix_s is None else now_s - last_fix_s
+        fix_age = self.fusion.health_fix_age_s(now_s)
         trusted = gap <= e.max_imu_gap_s and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and confirmed
         health = self.health_policy.classify(hacc, fix_age, trusted)
         alt = self.cfg.vehicle.ground_alt_amsl_m

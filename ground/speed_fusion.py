@@ -56,7 +56,7 @@ class SpeedFusion:
             # which reads false motion while the head pans
             r = self.ekf.update_zero_velocity(zupt_sigma)
             self.counts["zupt_accepted" if r.accepted else "zupt_rejected"] += 1
-            self.fusion.velocity_measured |= r.accepted
+            self._measured(r.accepted, now_s)
             return r.accepted
         if self.ekf.sigma_yaw_rad > COURSE_RESET_SIGMA_YAW_RAD:  # along which axis? (see the constraint)
             self.counts["speed_skipped_no_heading"] += 1
@@ -68,9 +68,16 @@ class SpeedFusion:
         k = self._stream.variance_factor(now_s) if now_s is not None else 1.0
         r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k), gate_sigma_mps=sigma_mps)
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
-        self.fusion.velocity_measured |= r.accepted
+        self._measured(r.accepted, now_s)
         self._sideways(speed_mps, lateral_mps, sigma_lateral_mps, k)
         return r.accepted
+
+    def _measured(self, accepted: bool, now_s: float | None) -> None:
+        """A speed (or v = 0) the EKF took: the velocity is measured, and the odometer carries the
+        position (:meth:`ground.fusion.FixFusion.health_fix_age_s`) as of ``now_s``."""
+        self.fusion.velocity_measured |= accepted
+        if accepted and now_s is not None:
+            self.fusion.last_motion_s = now_s
 
     def _sideways(self, speed_mps: float, lateral_mps: float | None, sigma_lateral_mps: float | None,
                   k: float) -> None:

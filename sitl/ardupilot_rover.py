@@ -102,17 +102,25 @@ GLOBAL_POSITION_INT, EKF_STATUS_REPORT, GPS_RAW_INT (GPS1 = our echo)."""
 MISSION_TYPES = ("MISSION_REQUEST_INT", "MISSION_REQUEST", "MISSION_ACK", "MISSION_ITEM_REACHED", "MISSION_CURRENT")
 
 
+MISSION_RETRIES = 3
+"""Mission uploads :class:`MissionUpload` starts again after the firmware ended one out of sequence."""
+
+
 class MissionUpload:
     """The route as an AUTO mission, uploaded the way a ground station does (MISSION_COUNT, then each
     MISSION_ITEM_INT the firmware asks for with MISSION_REQUEST_INT, until its MISSION_ACK): item 0 is
     home (ArduPilot keeps its own), then NAV_WAYPOINTs (``items``: (lat_deg, lon_deg, hold_s); Rover
     waits ``hold_s`` at one, passes the others at speed). Fed every monitor message (:meth:`take`);
-    :meth:`tick` sends the count again while the firmware has asked for nothing."""
+    :meth:`tick` sends the count again while the firmware has asked for nothing. An upload the
+    firmware ends as out of sequence or cancelled is started again, as a ground station does, up to
+    :data:`MISSION_RETRIES` times (a pair run's, 2026-12-21, the machine busy and the firmware at
+    SIM_SPEEDUP 10: MISSION_ACK 13, MAV_MISSION_INVALID_SEQUENCE, and the run ended)."""
 
     def __init__(self, monitor: CopterMonitor, items: list) -> None:
         self.monitor, self.items = monitor, list(items)
         self.accepted: bool | None = None  # None: under way; then the MISSION_ACK's verdict
         self.result: int | None = None
+        self.retries = 0
         self.reached: list[tuple[float, int]] = []  # (t_s, seq) per MISSION_ITEM_REACHED
         self._asked_wall = -math.inf
         self._requested = False
@@ -139,6 +147,14 @@ class MissionUpload:
                 float(hold), 0.0, 0.0, 0.0, int(round(lat * 1e7)), int(round(lon * 1e7)), 0.0, 0)
         elif kind == "MISSION_ACK" and self.accepted is None and self._requested:
             self.result = int(m.type)
+            if self.result in (M.MAV_MISSION_INVALID_SEQUENCE, M.MAV_MISSION_OPERATION_CANCELLED) \
+                    and self.retries < MISSION_RETRIES:
+                self.retries += 1
+                self._requested = False  # tick() sends the count again
+                self._asked_wall = -math.inf
+                log.warning("the firmware ended the mission upload (MISSION_ACK %d): uploading it again (%d of %d)",
+                            self.result, self.retries, MISSION_RETRIES)
+                return
             self.accepted = self.result == M.MAV_MISSION_ACCEPTED
         elif kind == "MISSION_ITEM_REACHED":
             self.reached.append((t_s, int(m.seq)))

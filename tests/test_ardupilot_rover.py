@@ -235,6 +235,16 @@ def test_the_mission_goes_up_as_the_firmware_asks_and_its_verdict_counts():
     refused.take(msg("MISSION_REQUEST_INT", seq=0), 0.0)
     refused.take(msg("MISSION_ACK", type=4), 0.0)  # MAV_MISSION_NO_SPACE
     assert refused.accepted is False and refused.result == 4
+    # out of sequence (a pair run on a busy machine, the firmware at SIM_SPEEDUP 10): uploaded again, from
+    # the count, up to MISSION_RETRIES times; then it is the verdict
+    sent.clear()
+    again = MissionUpload(monitor, [(32.0, 118.0, 0.0)])
+    for k in range(4):
+        again.tick(10.0 * k)
+        again.take(msg("MISSION_REQUEST_INT", seq=0), 10.0 * k)
+        again.take(msg("MISSION_ACK", type=13), 10.0 * k)  # MAV_MISSION_INVALID_SEQUENCE
+        assert again.accepted is (None if k < 3 else False)
+    assert sum(kind == "count" for kind, _ in sent) == 4 and again.retries == 3 and again.result == 13
 
 
 def test_a_drive_that_cannot_be_flown_is_refused_before_anything_starts():

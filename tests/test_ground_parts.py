@@ -736,3 +736,48 @@ def test_standing_the_zero_velocity_update_holds_the_position_against_the_odomet
     else:
         assert est.counts["zupt_accepted"] == 0 and est.counts["speed_accepted"] >= 45
         assert drift_m > 0.3, drift_m  # the false motion, fused
+
+
+def test_a_fix_the_odometer_carries_outlives_the_fix_age_rule_until_its_own_limit():
+    """``ekf.max_fix_age_s`` (10 s) ended our 3-D fix 8 s into a drive without scenes, 1.1 m off claiming
+    1.3 m, while the firmware-flown rover's claim stayed honest coasting on the odometer (three drives,
+    2026-12-21: error / claim at most 1.31; :meth:`ground.fusion.FixFusion.health_fix_age_s`): while the
+    depth odometer is fused the accuracy ends the fix, up to ``ekf.max_odometry_coast_s``; without it (the
+    odometer silent 1 s) the age rule does, as before."""
+    # the gyro's bias known to 0.002 rad/s: the heading stays within MAX_SIGMA_YAW_RAD for the 30 s (at
+    # the default 0.01 rad/s it is 10 deg after 15 s, and an unknown heading is no 3-D fix either)
+    gyro = {"ekf.init_sigma_gyro_bias_rad_s": 0.002}
+    est = _estimator(**{"ekf.max_odometry_coast_s": 30.0}, **gyro)
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 0.04)
+    t = 1.25
+
+    def run(until_s, odometer=True):
+        nonlocal t
+        while t < until_s - 1e-9:
+            est.add_frame_time(t + 0.2, t + 0.2)
+            est.add_imu(_imu(t + 0.005, 40), now_s=t + 0.2)
+            t += 0.2
+            if odometer:
+                est.add_forward_speed(0.0, 0.1, t)
+
+    run(16.25)  # 15 s after the last fix, standing on the odometer's word
+    e = est.estimate(t, 1.7e9)
+    assert e.health is FixHealth.HEALTHY and est.fusion.health_fix_age_s(t) < 0.5, est.counts
+    assert est.counts["zupt_accepted"] + est.counts["speed_accepted"] > 50
+    run(17.45, odometer=False)  # the odometer silent 1.2 s: the fix is 16 s old, beyond the age rule
+    assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED
+    assert est.fusion.health_fix_age_s(t) == pytest.approx(t - 1.25)
+    run(30.25)  # the odometer back: carried again, up to 30 s after the fix
+    assert est.estimate(t, 1.7e9).health is FixHealth.HEALTHY
+    run(31.65)
+    assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED  # 30.4 s: the coast's own limit
+    # the default: the odometer's coast off where it is no longer than the age rule
+    off = _estimator(**{"ekf.max_odometry_coast_s": 10.0}, **gyro)
+    off.add_imu(_imu(0.0, 250), 1.25)
+    _start(off, 1.25, np.eye(2) * 0.04)
+    est, t = off, 1.25
+    run(11.05)
+    assert est.estimate(t, 1.7e9).health is FixHealth.HEALTHY
+    run(11.45)
+    assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED
