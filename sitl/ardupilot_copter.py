@@ -189,7 +189,6 @@ class Pacer:
         self.calm_s = calm_s
         self.missed_fn = missed_fn
         self._missed = 0
-        self.lagged_frames = 0
         self.speedup: float | None = None
         self.lowest = math.inf
         self.changes = 0

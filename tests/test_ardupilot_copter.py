@@ -282,7 +282,7 @@ def test_the_pacer_slows_the_firmware_when_a_camera_is_left_unread():
     for k in range(1, 80):  # then it keeps up: back up, step by step, to the target
         pacer.step(10.2 + 0.02 * k, 6.0 + 0.5 * k)
     assert set_to[-1] == 1.0 and min(set_to) == low
-    # without missed_fn, only the harness's own steps count (the copter's truth-driven runs)
+    # without missed_fn, only the harness's own steps count (as before)
     quiet = []
     p2 = Pacer(quiet.append, 1.0, floor=0.1, max_step_s=0.25, calm_s=2.0)
     p2.start(0.0)
