@@ -204,7 +204,7 @@ class EkfConfig:
     """While the depth odometer's speeds keep being fused, a 3-D fix outlives ``max_fix_age_s`` up to this
     long after the last scene or UAV fix; its horizontal accuracy (``healthy_max_hacc_m``) still ends it
     (:meth:`ground.fusion.FixFusion.health_fix_age_s`: the claim measured honest coasting on the odometer,
-    error / claim at most 1.31 in three drives of the firmware-flown rover).
+    error / claim at most 1.47 in four drives of the firmware-flown rover).
     ``max_fix_age_s`` or less: off (the age rule alone)."""
     max_imu_gap_s: float = 0.25
     blind_speed_mps: float = 2.0

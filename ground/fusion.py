@@ -151,11 +151,12 @@ class FixFusion:
         scene or UAV fix's; while the depth odometer is fused (its last speed or zero-velocity update at
         most :data:`ODOMETRY_LIVE_S` old) and that fix at most ``ekf.max_odometry_coast_s`` old, the
         odometer's, so that the horizontal accuracy alone ends a 3-D fix while the odometer carries it.
-        Measured on the firmware-flown ArduRover (2026-12-21, three drives of 52-72 m with no scene after
-        the start's stop, one alone, two with the jammed UAV): coasting on the odometer the position ended
-        1.3, 2.8 and 7.5 m off, claiming 3.7, 5.5 and 6.5 m (the heading at the drive's start decides it);
-        error / claim at most 1.31, in the first seconds of a drive, 0.3-1.2 after. ``max_fix_age_s`` (10 s)
-        had ended the fix 8 s into one of them at 1.1 m off claiming 1.3 m. inf before any fix."""
+        Measured on the firmware-flown ArduRover (2026-12-21, four drives of 52-75 m with no scene after
+        the start's stop, one alone, three with the jammed UAV): coasting on the odometer the position ended
+        1.3, 1.6, 2.8 and 7.5 m off, claiming 3.7, 5.9, 5.5 and 6.5 m (the heading at the drive's start
+        decides it); error / claim at most 1.47, at the drive-off (the claim not grown yet), 0.2-1.2 after.
+        ``max_fix_age_s`` (10 s) had ended the fix 8 s into one of them at 1.1 m off claiming 1.3 m. inf
+        before any fix."""
         if self.last_fix_s is None:
             return math.inf
         age = now_s - self.last_fix_s

@@ -740,8 +740,8 @@ def test_standing_the_zero_velocity_update_holds_the_position_against_the_odomet
 
 def test_a_fix_the_odometer_carries_outlives_the_fix_age_rule_until_its_own_limit():
     """``ekf.max_fix_age_s`` (10 s) ended our 3-D fix 8 s into a drive without scenes, 1.1 m off claiming
-    1.3 m, while the firmware-flown rover's claim stayed honest coasting on the odometer (three drives,
-    2026-12-21: error / claim at most 1.31; :meth:`ground.fusion.FixFusion.health_fix_age_s`): while the
+    1.3 m, while the firmware-flown rover's claim stayed honest coasting on the odometer (four drives,
+    2026-12-21: error / claim at most 1.47; :meth:`ground.fusion.FixFusion.health_fix_age_s`): while the
     depth odometer is fused the accuracy ends the fix, up to ``ekf.max_odometry_coast_s``; without it (the
     odometer silent 1 s) the age rule does, as before."""
     # the gyro's bias known to 0.002 rad/s: the heading stays within MAX_SIGMA_YAW_RAD for the 30 s (at
