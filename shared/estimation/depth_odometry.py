@@ -218,6 +218,8 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
         xr, yr, zr = Xr[0][inside], Xr[1][inside], Xr[2][inside]
         if n_par == 4:  # a further rotation e_k x X of the rotated point
             cols += [image_jacobian(0.0, -zr, yr), image_jacobian(zr, 0.0, -xr)]
+        if depth_sigma_at_1m_m <= 0.0:
+            return r, np.stack(cols, axis=1), None
         # each point's grey as its measured depth moves (the point moves along its ray): its depth noise
         # enters the residual through this; depth-independent without translation
         z_in = z[inside]
@@ -269,7 +271,7 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
             k = 1.345 * max(1.4826 * float(np.median(np.abs(r))), 1.0)
             wts = np.where(np.abs(r) <= k, 1.0, k / np.maximum(np.abs(r), 1e-9))
             s2 = max(float(np.sum(wts * r * r) / max(r.size - n_par, 1)), 1e-9)
-            if depth_sigma_at_1m_m > 0.0:  # a point's variance: the image's plus what its depth noise adds
+            if depth_part is not None:  # a point's variance: the image's plus what its depth noise adds
                 wts = wts * s2 / (s2 + depth_part * depth_part)
             A = J.T @ (J * wts[:, None]) / s2 + np.diag(prior_info)
             b = J.T @ (wts * r) / s2 + prior_info * p
@@ -308,6 +310,6 @@ def forward_motion_photometric(gray_before, depth_before_m, gray_now, fx_px: flo
     sigma_d = math.sqrt(max(cov[0, 0], 0.0))
     if any(abs(f[1] - d) > max(0.1, 3.0 * sigma_d) and f[0] < AMBIGUOUS_COST_RATIO * c_fit for f in fits):
         return None  # another motion explains the images nearly as well: which one is not known
-    sigma = max(step_m, 3.0 * math.sqrt(max(cov[0, 0], 0.0)))
+    sigma = max(step_m, 3.0 * sigma_d)
     sigma_lat = max(step_m, 3.0 * math.sqrt(max(cov[1, 1], 0.0)))
     return ForwardMotion(d, sigma, int(ok.sum()), lat, sigma_lat)
