@@ -60,8 +60,8 @@ def test_projection_matches_opencv(yaw, pitch, roll, pn, pe, pd):
     point = np.array([pn, pe, 0.0]) + [10.0, 5.0, 0.0]
     uv, valid = pixel_from_ned_point(point, cam_pos, CAM, yaw, pitch, roll)
     p_cam = R.T @ (point - cam_pos)
-    if p_cam[2] <= 0.0:  # at or behind the camera: no image (pixel_from_camera_point's rule, z <= 1e-9)
-        assert not valid
+    if p_cam[2] <= 1e-9:  # at or behind the camera: no image (pixel_from_camera_point's rule, z <= 1e-9;
+        assert not valid  # hypothesis found z = 5.9e-37 from a pitch of -1.2e-38 rad when this said z <= 0)
         return
     if p_cam[2] <= 0.01:  # in front, a hair from the image plane: valid, too ill-conditioned to compare
         assert valid      # (the old test called z <= 0.01 invalid: hypothesis found z = 0.006, valid)

@@ -97,9 +97,9 @@ def ray_from_pixel(u_px, v_px, intrinsics: CameraIntrinsics) -> np.ndarray:
 def pixel_from_camera_point(p_cam_m, intrinsics: CameraIntrinsics) -> tuple[np.ndarray, np.ndarray]:
     """Inverse of Eq. 13: camera-frame point(s) (..., 3) -> pixels (..., 2) and a validity mask.
 
-    Points with z <= 0 (at or behind the camera) have no image: their pixel is NaN and their
-    mask entry False. Points in front but outside the image are returned with mask True; use
-    :func:`in_image` to test the bounds.
+    Points with z <= 1e-9 m (behind the camera, or within a nanometre of its plane, where u, v
+    overflow) have no image: their pixel is NaN and their mask entry False. Points in front but
+    outside the image are returned with mask True; use :func:`in_image` to test the bounds.
     """
     p = as_vector("p_cam_m", p_cam_m, 3)
     z = p[..., 2]
