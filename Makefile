@@ -27,8 +27,10 @@ install: $(STAMP)
 demo: $(STAMP)
 	$(BIN)/scenefix-sitl demo
 
+# the suite on the machine's CPUs (logical cores, at most 4 workers), one test file per worker at a time (a module's
+# fixtures, e.g. a firmware run, then run once); plain `pytest` runs it serially
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n logical --maxprocesses 4 --dist loadfile
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -27,14 +27,16 @@ phases: the rules in :mod:`sitl.firmware_rules` were measured with it) and what 
 the companion on ArduCopter, firmware-flown, is :mod:`sitl.ardupilot_copter` (``--vehicle copter``).
 
 Each SITL instance gets its own temporary working directory and a free instance number (ports
-5760 + 10 I ...); :class:`ArduPilotSitl` always ends its process group (context manager, atexit, and
-PR_SET_PDEATHSIG so that a killed test run leaves no orphan).
+5760 + 10 I ..., reserved by a lock file while it runs: :func:`reserve_instance`); :class:`ArduPilotSitl`
+always ends its process group (context manager, atexit, and PR_SET_PDEATHSIG so that a killed test run
+leaves no orphan).
 """
 
 from __future__ import annotations
 
 import atexit
 import ctypes
+import fcntl
 import json
 import logging
 import math
@@ -113,13 +115,31 @@ def _port_free(port: int, kind=socket.SOCK_STREAM) -> bool:
         s.close()
 
 
-def free_instance(first: int = 0, last: int = 40) -> int:
-    """A SITL instance number whose ports (TCP 5760-5763 + 10 I, UDP 9002/9003 + 10 I) are free."""
+def _ports_free(i: int) -> bool:
+    tcp = [5760 + 10 * i + k for k in (0, 2, 3)]
+    udp = [9002 + 10 * i, 9003 + 10 * i]
+    return all(_port_free(p) for p in tcp) and all(_port_free(p, socket.SOCK_DGRAM) for p in udp)
+
+
+def reserve_instance(first: int = 0, last: int = 40) -> tuple[int, int]:
+    """(instance, lock fd): a SITL instance number whose ports (TCP 5760-5763 + 10 I, UDP 9002/9003 + 10 I)
+    are free, held by an exclusive lock on ``$TMPDIR/scenefix-sitl-I<n>.lock`` until the fd is closed.
+    Without it two harnesses started at once (two test workers, two ``scenefix-sitl ardupilot`` runs)
+    both find the same ports free before either SITL binds them. A lock file another user owns counts
+    as taken."""
     for i in range(first, last):
-        tcp = [5760 + 10 * i + k for k in (0, 2, 3)]
-        udp = [9002 + 10 * i, 9003 + 10 * i]
-        if all(_port_free(p) for p in tcp) and all(_port_free(p, socket.SOCK_DGRAM) for p in udp):
-            return i
+        try:
+            fd = os.open(Path(tempfile.gettempdir()) / f"scenefix-sitl-I{i}.lock", os.O_CREAT | os.O_RDWR, 0o666)
+        except OSError:
+            continue
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            os.close(fd)
+            continue
+        if _ports_free(i):
+            return i, fd
+        os.close(fd)
     raise RuntimeError(f"no free SITL instance among {first}..{last - 1}")
 
 
@@ -160,7 +180,11 @@ class ArduPilotSitl:
         self.params = dict(params or {})
         self.model = model
         self.speedup = float(speedup)
-        self.instance = free_instance() if instance is None else int(instance)
+        self._lock_fd: int | None = None
+        if instance is None:
+            self.instance, self._lock_fd = reserve_instance()
+        else:
+            self.instance = int(instance)
         self.keep_log = Path(keep_log) if keep_log else None
         self.workdir: Path | None = None
         self.proc: subprocess.Popen | None = None
@@ -225,6 +249,9 @@ class ArduPilotSitl:
                 shutil.copyfile(self.workdir / "sitl.log", self.keep_log)
             shutil.rmtree(self.workdir, ignore_errors=True)
             self.workdir = None
+        if self._lock_fd is not None:  # the instance number is free for the next harness
+            os.close(self._lock_fd)
+            self._lock_fd = None
         _LIVE.discard(self)
 
     def __enter__(self) -> ArduPilotSitl:

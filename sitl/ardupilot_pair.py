@@ -73,7 +73,6 @@ from sitl.ardupilot import (  # noqa: E402
     ekf_accepts,
     find_ardupilot_bin,
     finish_run,
-    free_instance,
     plot_run,
     rover_defaults,
 )
@@ -280,7 +279,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                           keep_log=out / "ground_sitl.log", start_time_unix_s=EPOCH_UNIX_US * 1e-6)
     copter = ArduPilotSitl(bins / "arducopter", (float(copter_home[0]), float(copter_home[1]), float(origin.alt_m),
                                                  0.0), copter_defaults, PAIR_COPTER_PARAMS, model="+",
-                           speedup=pair.boot_speedup, instance=free_instance(rover.instance + 1),
+                           speedup=pair.boot_speedup,
                            keep_log=out / "uav_sitl.log",
                            start_time_unix_s=EPOCH_UNIX_US * 1e-6)
     tlogs = {k: TlogWriter(out / f"{k}.tlog", EPOCH_UNIX_US) for k in

@@ -63,6 +63,35 @@ def test_the_sitl_process_goes_on_close_and_on_an_exception(tmp_path):
         os.killpg(pid, 0)  # the whole process group is gone: no orphan
 
 
+def test_a_reserved_instance_is_not_given_twice_until_released():
+    """Two harnesses at once (two test workers) must not both take the first instance whose ports are free;
+    the reservation is a lock file, so this holds across processes as it does here."""
+    import socket
+
+    from sitl.ardupilot import reserve_instance
+
+    a, fd_a = reserve_instance(30, 40)
+    b, fd_b = reserve_instance(30, 40)
+    try:
+        assert a != b
+        busy = socket.socket(socket.AF_INET, socket.SOCK_STREAM)  # a port of the next instance in use
+        try:
+            nxt = max(a, b) + 1
+            busy.bind(("127.0.0.1", 5760 + 10 * nxt))
+            busy.listen()
+            c, fd_c = reserve_instance(nxt, 40)
+            os.close(fd_c)
+            assert c > nxt
+        finally:
+            busy.close()
+    finally:
+        os.close(fd_a)
+    again, fd = reserve_instance(a, 40)  # released: the same number is free again
+    os.close(fd)
+    os.close(fd_b)
+    assert again == a
+
+
 @pytest.fixture(scope="module")
 def sitl_run(tmp_path_factory):
     if BIN is None:
