@@ -29,7 +29,8 @@ def cmd_ardupilot(args, out) -> int:
     try:
         if paired:
             pair = PairRun(cut_uav_gps=not getattr(args, "keep_uav_gps", False),
-                           vision_speedup=1.0 if args.speedup is None else args.speedup)
+                           vision_speedup=1.0 if args.speedup is None else args.speedup,
+                           uav_aerial=getattr(args, "uav_aerial", False))
             result = run_pair(args.out, args.ardupilot_bin, args.seed, pair, args.set, getattr(args, "set_uav", []),
                               args.ground_fps, progress=not args.json)
         elif replayed:

@@ -107,6 +107,9 @@ log = logging.getLogger(__name__)
 M = mavutil.mavlink
 
 COPTER_MODE_FOLLOW = 23
+AERIAL_SCENES_M = 50.0
+"""``PairRun.uav_aerial``: the aerial database holds the scenes within this distance of the rover's legs."""
+AERIAL_FRAME_PX = (1280, 720)
 LOST_END_S = 15.0
 """The drive ends when the rover's EKF3 has not used our position for this long (its failsafe holds it)."""
 
@@ -144,6 +147,11 @@ class PairRun:
     settle_s: float = 10.0
     """After the cut, before the rover drives (the copter's EKF switches to our feed meanwhile)."""
     point_spacing_m: float = 5.0
+    uav_aerial: bool = False
+    """The companion's aerial sign ranging on (Eq. 9-10, ``[aerial]``): an aerial database of the scenes within
+    :data:`AERIAL_SCENES_M` of the legs, surveyed at ``altitude_m`` with the UAV camera (``scenario/aerial``,
+    :func:`sitl.aerial_survey.build_survey_databases`), and 1280 x 720 UAV frames as the aerial ranging needs
+    (:func:`run_pair`'s ``width_px`` / ``height_px`` at least that)."""
     min_boot_s: float = 45.0
     """Both firmwares boot this long (the copter's gyro biases: ~43 s) at ``boot_speedup``."""
     boot_speedup: float = 10.0
@@ -215,6 +223,34 @@ def own_span(rows: list, t0_s: float, t1_s: float) -> tuple[float, float]:
     return max(t0_s, rows[0][0]), min(t1_s, rows[-1][0])
 
 
+def pair_aerial_database(world, assets, folder: Path, legs: list, altitude_m: float, intrinsics,
+                         progress: bool = False) -> tuple[Path, list[str]]:
+    """(aerial database, its scene ids) for ``PairRun.uav_aerial``: the scenes within :data:`AERIAL_SCENES_M`
+    of the ``legs``' route points (EN m; the rover's start as a leg of one point), surveyed from the ground
+    (depth: the signs' sizes, Eq. 9) and from ``altitude_m`` with ``intrinsics``; built once per scenario
+    folder and height."""
+    from sitl.aerial_survey import build_survey_databases, scenes_near
+
+    pts = np.concatenate([np.asarray(leg, float).reshape(-1, 2) for leg in legs])
+    ids = scenes_near(world, pts, AERIAL_SCENES_M)
+    if not ids:
+        raise ValueError(f"uav_aerial: no scene within {AERIAL_SCENES_M:.0f} m of the rover's legs")
+    folder = Path(folder) / f"h{altitude_m:.0f}m_{intrinsics.width_px}x{intrinsics.height_px}"
+    aerial = folder / "aerial.sqlite"
+    if not aerial.is_file():
+        _, aerial = build_survey_databases(world, assets, folder, altitude_m, intrinsics, ids, progress=progress)
+    return aerial, ids
+
+
+def aerial_counts(companion) -> dict:
+    """What the companion's aerial ranging did (``PairRun.uav_aerial``): the recogniser's counts (frames,
+    ``scene_fixes``, ``signs_observed`` ...) and the solver's (``fixes``, ``fused``, ``sigma_too_large`` ...)."""
+    if companion is None or companion.aerial is None:
+        return {}
+    rec = getattr(companion.aerial, "recogniser", None)
+    return {"recogniser": dict(getattr(rec, "counts", {})), "solver": dict(companion.solver.aerial_counts)}
+
+
 def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, seed: int = 0,
              pair: PairRun | None = None, ground_overrides=(), companion_overrides=(), ground_fps: float = 5.0,
              uav_fps: float = 5.0, width_px: int = 640, height_px: int = 360, progress: bool = False) -> dict:
@@ -273,6 +309,15 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
         "stops_en_m": [[round(float(v), 3) for v in p] for p in stops_en],
         "copter_home_enu_m": [round(float(v), 3) for v in copter_home_enu]}}))
     db = ensure_database(scenario_dir, progress=progress)
+    if pair.uav_aerial:
+        width_px, height_px = max(width_px, AERIAL_FRAME_PX[0]), max(height_px, AERIAL_FRAME_PX[1])
+        aerial_db, aerial_ids = pair_aerial_database(world, assets, scenario_dir / "aerial",
+                                                     [[(float(rover_enu[0]), float(rover_enu[1]))], *legs],
+                                                     pair.altitude_m, uav_intrinsics(width_px, height_px), progress)
+        log.info("aerial ranging on: %s (scenes %s, surveyed at %.0f m)", aerial_db, ", ".join(aerial_ids),
+                 pair.altitude_m)
+        companion_overrides = ["aerial.enabled=true", f'aerial.database="{aerial_db.as_posix()}"',
+                               "aerial.rate_hz=1.0", *companion_overrides]
     rover = ArduPilotSitl(bins / "ardurover", (float(rover_home[0]), float(rover_home[1]), float(origin.alt_m),
                                                math.degrees(float(h0[0])) % 360), rover_defaults(bins),
                           ROVER_FLOWN_PARAMS, model="rover", speedup=pair.boot_speedup,
@@ -594,6 +639,7 @@ def run_pair(out: str | os.PathLike, bin_dir: str | os.PathLike | None = None, s
                "ground_sent": dict(ground.autopilot_link.sent) if ground is not None else {},
                "companion_sent": dict(companion.autopilot_link.sent) if companion is not None else {},
                "role_events": list(companion.roles.events) if companion is not None else [],
+               "aerial_counts": aerial_counts(companion),
                "rover_statustext": [[t, x] for t, x in r.texts], "copter_statustext": [[t, x] for t, x in c.texts]}
     g_span = own_span(rover_rows, t_ground, t_drive_end)
     u_span = own_span(c.truth, t_cut if t_cut is not None else t_ground, c.t_s)

@@ -152,8 +152,8 @@ def _cmd_ardupilot(args: argparse.Namespace) -> int:
     if args.firmware_flown and (args.vehicle != "rover" or args.scenario is not None):
         args.parser.error("--firmware-flown is the rover's (the copter flies on SITL's physics without "
                           "--truth-driven) and drives its own route: no --scenario")
-    if (args.keep_uav_gps or args.set_uav) and args.vehicle != "pair":
-        args.parser.error("--keep-uav-gps and --set-uav are the pair's (--vehicle pair)")
+    if (args.keep_uav_gps or args.set_uav or args.uav_aerial) and args.vehicle != "pair":
+        args.parser.error("--keep-uav-gps, --uav-aerial and --set-uav are the pair's (--vehicle pair)")
     if args.vehicle == "pair" and (args.truth_driven or args.firmware_flown or args.scenario is not None
                                    or args.no_uav):
         args.parser.error("--vehicle pair is firmware-flown, both vehicles, on its own route: no --truth-driven, "
@@ -219,6 +219,9 @@ def add_ardupilot_arguments(p) -> None:
     p.add_argument("--keep-uav-gps", action="store_true",
                    help="pair: the copter keeps its own GPS (it positions the rover throughout) instead of losing "
                         "it 10 s into FOLLOW")
+    p.add_argument("--uav-aerial", action="store_true",
+                   help="pair: the companion's aerial sign ranging on (Eq. 9-10): an aerial database of the scenes "
+                        "near the rover's legs, surveyed at the flight's height, and 1280 x 720 UAV frames")
     p.add_argument("--json", action="store_true",
                    help="print the evaluate record (with the autopilot_* keys per vehicle) as one JSON object")
 

@@ -115,3 +115,35 @@ def test_how_long_the_rover_has_been_without_our_position():
     assert lost_for(s, 20.0) == pytest.approx(8.0)  # since the first report without it, 12 s
     assert lost_for(SimpleNamespace(ekf=[*s.ekf, (15.0, 831)]), 20.0) == 0.0
     assert lost_for(SimpleNamespace(ekf=[]), 20.0) == 0.0
+
+
+def test_the_pairs_aerial_database_holds_the_scenes_near_the_legs_with_sizes(tmp_path):
+    """``PairRun.uav_aerial``: the aerial database of the scenes within 50 m of the rover's legs (a leg past
+    SC03 here), surveyed at the flight's height, with the signs' sizes the aerial ranging needs (Eq. 9-10);
+    built once per folder and height, and refused with the reason when no scene is near."""
+    from shared.scenedb.store import SceneDatabase
+    from sitl.ardupilot_pair import AERIAL_SCENES_M, pair_aerial_database
+    from sitl.assets import WorldAssets
+    from sitl.render import uav_intrinsics
+    from sitl.world import generate_world
+
+    world = generate_world(0, "street")
+    sc = next(s for s in world.scenes if s["scene_id"] == "SC03")
+    e, n = (float(v) for v in sc["node_en_m"])
+    legs = [[(e + 30.0, n), (e + 45.0, n)]]  # 30-45 m east of SC03's node
+    intr = uav_intrinsics(1280, 720)
+    db, ids = pair_aerial_database(world, WorldAssets(world), tmp_path, legs, 30.0, intr)
+    assert "SC03" in ids
+    for s in world.scenes:  # exactly the scenes near the leg
+        near = min(math.hypot(px - s["node_en_m"][0], py - s["node_en_m"][1]) for px, py in legs[0])
+        assert (s["scene_id"] in ids) == (near <= AERIAL_SCENES_M), (s["scene_id"], near)
+    d = SceneDatabase(db)
+    try:
+        assert d.photos and {d.scenes[p.scene_index].scene_id for p in d.photos} <= set(ids)
+        assert any(f.has_size for p in d.photos for f in p.features)
+    finally:
+        d.close()
+    mtime = db.stat().st_mtime_ns
+    assert pair_aerial_database(world, WorldAssets(world), tmp_path, legs, 30.0, intr)[0].stat().st_mtime_ns == mtime
+    with pytest.raises(ValueError, match="no scene within"):
+        pair_aerial_database(world, WorldAssets(world), tmp_path, [[(e + 5000.0, n)]], 30.0, intr)
