@@ -398,6 +398,9 @@ class GroundApp:
             health_age = est_obj.fusion.health_fix_age_s(now_s)
             counters = {"scene": c["scene_accepted"], "uav": c["uav_accepted"], "reloc": c["relocalisations"]
                         + c["provisional_restarts"], "frames": self.counts["frames"]}
+            if initialised:  # the camera's heading and its sigma: what a coast's drift follows
+                counters["hdg"] = f"{math.degrees(est_obj.ekf.yaw_rad) % 360:.1f}deg"
+                counters["hdg_sd"] = f"{math.degrees(est_obj.ekf.sigma_yaw_rad):.1f}deg"
         est = self.published[-1][1] if self.published and now_s - self.published[-1][0] < 1.0 else None
 
         def recent(t):

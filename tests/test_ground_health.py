@@ -137,6 +137,27 @@ def test_health_snapshot_names_the_source_and_why_it_is_degraded():
         rover.close()
 
 
+def test_the_status_line_carries_the_heading_and_its_sigma_once_initialised():
+    """A coast drifts with the heading the vehicle drives off with (sitl/README.md, the pair runs): the 1 Hz
+    status line says the EKF's heading and its sigma, nothing before the filter starts."""
+    from shared.process.health import status_line
+
+    rover = FakeRover()
+    clock = SimClock(t0_unix_s=1_800_000_000.0, t0_monotonic_s=0.0)
+    cfg = load_ground_config(None, [f'autopilot.connection="udpout:127.0.0.1:{rover.port}"', 'camera.source="external"',
+                                    "vehicle.ground_alt_amsl_m=10.0"])
+    app = GroundApp(cfg, clock, _NoFrames())
+    try:
+        assert "hdg" not in app.health_snapshot(0.0).counters
+        app.estimator.fusion.initialise(np.array([3.0, 4.0]), 0.5, math.radians(-30.0), math.radians(6.0), 0.0,
+                                        "the test")
+        line = status_line(app.health_snapshot(0.0))
+        assert " hdg=330.0deg " in line and " hdg_sd=6.0deg " in line, line
+    finally:
+        app.close()
+        rover.close()
+
+
 def _drain(rover, clock):
     for _ in range(20):
         rover.step(clock.monotonic_s())
