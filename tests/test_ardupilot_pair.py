@@ -128,11 +128,12 @@ def test_the_pairs_aerial_database_holds_the_scenes_near_the_legs_with_sizes(tmp
     from sitl.world import generate_world
 
     world = generate_world(0, "street")
+    assets = WorldAssets(world)
     sc = next(s for s in world.scenes if s["scene_id"] == "SC03")
     e, n = (float(v) for v in sc["node_en_m"])
     legs = [[(e + 30.0, n), (e + 45.0, n)]]  # 30-45 m east of SC03's node
     intr = uav_intrinsics(1280, 720)
-    db, ids = pair_aerial_database(world, WorldAssets(world), tmp_path, legs, 30.0, intr)
+    db, ids = pair_aerial_database(world, assets, tmp_path, legs, 30.0, intr)
     assert "SC03" in ids
     for s in world.scenes:  # exactly the scenes near the leg
         near = min(math.hypot(px - s["node_en_m"][0], py - s["node_en_m"][1]) for px, py in legs[0])
@@ -144,6 +145,6 @@ def test_the_pairs_aerial_database_holds_the_scenes_near_the_legs_with_sizes(tmp
     finally:
         d.close()
     mtime = db.stat().st_mtime_ns
-    assert pair_aerial_database(world, WorldAssets(world), tmp_path, legs, 30.0, intr)[0].stat().st_mtime_ns == mtime
+    assert pair_aerial_database(world, assets, tmp_path, legs, 30.0, intr)[0].stat().st_mtime_ns == mtime
     with pytest.raises(ValueError, match="no scene within"):
-        pair_aerial_database(world, WorldAssets(world), tmp_path, [[(e + 5000.0, n)]], 30.0, intr)
+        pair_aerial_database(world, assets, tmp_path, [[(e + 5000.0, n)]], 30.0, intr)

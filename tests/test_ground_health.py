@@ -116,12 +116,17 @@ def test_signed_partner_link_drops_unsigned_and_foreign_fixes_over_udp(tmp_path)
         rover.close()
 
 
-def test_health_snapshot_names_the_source_and_why_it_is_degraded():
+def _app_on_a_fake_rover():
+    """(fake rover, clock, ground process on it with no camera frames): the health tests' set-up."""
     rover = FakeRover()
     clock = SimClock(t0_unix_s=1_800_000_000.0, t0_monotonic_s=0.0)
     cfg = load_ground_config(None, [f'autopilot.connection="udpout:127.0.0.1:{rover.port}"', 'camera.source="external"',
                                     "vehicle.ground_alt_amsl_m=10.0"])
-    app = GroundApp(cfg, clock, _NoFrames())
+    return rover, clock, GroundApp(cfg, clock, _NoFrames())
+
+
+def test_health_snapshot_names_the_source_and_why_it_is_degraded():
+    rover, clock, app = _app_on_a_fake_rover()
     try:
         snap = app.health_snapshot(0.0)
         assert snap.source == "none" and snap.sigma_h_m is None and snap.reason
@@ -142,11 +147,7 @@ def test_the_status_line_carries_the_heading_and_its_sigma_once_initialised():
     status line says the EKF's heading and its sigma, nothing before the filter starts."""
     from shared.process.health import status_line
 
-    rover = FakeRover()
-    clock = SimClock(t0_unix_s=1_800_000_000.0, t0_monotonic_s=0.0)
-    cfg = load_ground_config(None, [f'autopilot.connection="udpout:127.0.0.1:{rover.port}"', 'camera.source="external"',
-                                    "vehicle.ground_alt_amsl_m=10.0"])
-    app = GroundApp(cfg, clock, _NoFrames())
+    rover, clock, app = _app_on_a_fake_rover()
     try:
         assert "hdg" not in app.health_snapshot(0.0).counters
         app.estimator.fusion.initialise(np.array([3.0, 4.0]), 0.5, math.radians(-30.0), math.radians(6.0), 0.0,
