@@ -43,10 +43,14 @@ class InsDriver:
         self.accel_level_smooth_mps2 = None
         """Levelled specific force (forward, right; m/s^2, the accelerometer's bias not removed),
         averaged over the last ~``ACCEL_SMOOTH_S`` of predictions; None before the first."""
+        self.imu_steps_since_start = 0
+        """IMU samples the EKF predicted over since the last (re)start (:meth:`anchor_state`); a coast
+        over a gap is none (its input is the bias itself: the velocity stays as it was)."""
 
     def anchor_state(self) -> None:
-        """A (re)start: the state stands at the chain's last gyro sample."""
+        """A (re)start: the state stands at the chain's last gyro sample, no IMU step taken yet."""
         self.t_state_cam_s = self.imu.last_gyro_t_s
+        self.imu_steps_since_start = 0
 
     def state_time_s(self, now_s: float) -> float:
         """Process time of the EKF state (``now_s`` while it has none)."""
@@ -110,6 +114,7 @@ class InsDriver:
             self.counts["imu_dropped"] += 1
             return
         self.t_state_cam_s = t_s
+        self.imu_steps_since_start += 1
         a = self.imu.accel_level_mps2
         w = dt / (ACCEL_SMOOTH_S + dt)
         self.accel_level_smooth_mps2 = a.copy() if self.accel_level_smooth_mps2 is None else \

@@ -119,8 +119,13 @@ class ReportedEstimate:
         # a velocity we do not know (just started, long blind stretch) is not sent: GPS_INPUT sets its
         # ignore flags instead of asserting one (zeros would say "stationary"); nor the start's prior
         # before anything measured it (exactly 0: the rover's second GPS_INPUT on ArduRover carried it,
-        # its sigma 0.69 m/s, the no-side-slip constraint's work)
-        vel_known = math.sqrt(max(cov_v2[0, 0], cov_v2[1, 1])) <= MAX_SIGMA_VEL_MPS and self.fusion.velocity_measured
+        # its sigma 0.69 m/s, the no-side-slip constraint's work); nor before an IMU step has carried the
+        # state since the start: the scene thread started the filter between a frame's IMU and its odometer
+        # speed, whose zero-velocity update left the start's 0 bit for bit (innovation 0 - 0), and the first
+        # GPS_INPUT sent vn = ve = 0 at speed_accuracy 0.17 m/s (ArduRover standing, 1 run in 6), on the wire
+        # the start's unmeasured zero; one frame (0.2 s) later the IMU has carried it
+        vel_known = math.sqrt(max(cov_v2[0, 0], cov_v2[1, 1])) <= MAX_SIGMA_VEL_MPS and self.fusion.velocity_measured \
+            and (self.ins.imu_steps_since_start > 0 or not self.fusion.has_imu)
         if not (np.all(np.isfinite(pos)) and np.all(np.isfinite(cov)) and np.all(np.isfinite(v))):
             self.journal.once("nonfinite_state", "EKF state not finite: nothing published", logging.ERROR)
             return None

@@ -28,7 +28,8 @@ from shared.estimation.ground_ins import GroundInsEkf  # noqa: E402
 from shared.geometry.geodesy import geodetic_from_ned  # noqa: E402
 from shared.geometry.scene_fix_geometry import eq8_fix_covariance_ne, mean_eq8_position_en  # noqa: E402
 from shared.geometry.scene_geometry import camera_position_from_landmark  # noqa: E402
-from shared.mavlink.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate  # noqa: E402
+from shared.mavlink.autopilot_feed import AutopilotFeed, FixHealth, PositionEstimate, gps_input_fields  # noqa: E402
+from shared.mavlink.feed_conformance import check_stream  # noqa: E402
 from shared.mavlink.mavlink_decode import Rejected, decode_follow_target  # noqa: E402
 from shared.process.config import ConfigError  # noqa: E402
 
@@ -686,6 +687,50 @@ def test_the_starts_zero_velocity_is_not_published_until_something_measured_it()
     est.add_forward_speed(0.0, 0.08, 1.45)
     e = est.estimate(1.5, 1.7e9)
     assert e.vel_ned_mps is not None and max(abs(v) for v in e.vel_ned_mps[:2]) < 0.1
+
+
+def test_a_zero_velocity_update_on_the_start_is_not_published_before_the_imu_carries_it():
+    """In real time the scene thread may start the filter between a frame's IMU and its odometer speed
+    (the odometer runs outside the lock): the standing vehicle's zero-velocity update then lands on the
+    start's prior before any IMU step, and leaves its 0 bit for bit (innovation 0 - 0) with a sigma of
+    0.05 m/s. ArduRover's first GPS_INPUT of one run in six sent that: vn = ve = 0 at speed_accuracy 0.17 m/s
+    (0.18 s after the state's time, as here), which the conformance check reads as the start's unmeasured
+    zero. Not published until an IMU step has carried the state; the next frame's does, and then it is sent,
+    measured and carried (not exactly 0 on a noisy IMU: the SITL camera's noise, a bias), and the stream
+    conforms."""
+    rng = np.random.default_rng(3)
+
+    def imu(t0, n, dt=0.005):  # a standing camera's IMU with a bias and white noise (sitl.imu.ImuNoise-like)
+        out = []
+        for i in range(n):
+            a = np.array([0.03, -0.02, -9.80665]) + rng.normal(0.0, 0.05, 3)
+            g = rng.normal(0.0, 0.002, 3)
+            out += [ImuSample(t0 + i * dt, "accel", tuple(a)), ImuSample(t0 + i * dt, "gyro", tuple(g))]
+        return out
+
+    def frame(est, t):  # one 0.2 s frame's IMU (the vision thread, under the lock)
+        est.add_frame_time(t + 0.2, t + 0.2)
+        est.add_imu(imu(t + 0.005, 40), now_s=t + 0.2)
+        return t + 0.2
+
+    est = _estimator()
+    t = frame(est, -0.2)
+    for _ in range(10):  # standing before the start: the odometer reads ~0 on both axes
+        t = frame(est, t)
+        est.add_forward_speed(0.01, 0.12, t, 0.0, 0.12)
+    t = frame(est, t)
+    _start(est, t, np.eye(2))  # the scene thread, between this frame's IMU and its speed
+    est.add_forward_speed(0.01, 0.12, t, 0.0, 0.12)
+    assert est.counts["zupt_accepted"] == 1 and est.fusion.velocity_measured
+    assert est.ekf.velocity_ne_mps.tolist() == [0.0, 0.0]  # the start's 0, untouched by the update
+    sent = [est.estimate(t + 0.18, 1.7e9)]
+    assert sent[0].vel_ned_mps is None and sent[0].cov_vel_ned_m2ps2 is None
+    t = frame(est, t)
+    est.add_forward_speed(0.01, 0.12, t, 0.0, 0.12)
+    sent.append(est.estimate(t + 0.05, 1.7e9))
+    v = sent[1].vel_ned_mps
+    assert v is not None and 0.0 < max(abs(v[0]), abs(v[1])) < 0.1
+    assert check_stream([(0.2 * k, "GPS_INPUT", gps_input_fields(e)) for k, e in enumerate(sent)]) == []
 
 
 def test_standing_is_not_a_creep_after_braking():
