@@ -37,8 +37,10 @@ class ImuChain:
     its ATTITUDE and FOLLOW_TARGET; ``freshness``: their age limits) into ``ekf``
     (:class:`shared.estimation.ins_ekf.PlanarInsEkf`) and ``relative``."""
 
-    def __init__(self, inputs, freshness, ekf, relative, period_s: float = IMU_PREDICT_PERIOD_S) -> None:
+    def __init__(self, inputs, freshness, ekf, relative, period_s: float = IMU_PREDICT_PERIOD_S, track=None) -> None:
         self.inputs = inputs
+        self.track = track
+        """:class:`companion.uav_track.UavTrack` of ``ekf``, whose ``state_t_s`` each predict moves on (or None)."""
         self.fresh = freshness
         self.ekf = ekf
         self.relative = relative
@@ -122,7 +124,9 @@ class ImuChain:
     def _predict_ekf(self, f_frd_mps2, yaw_rate_rad_s: float, dt: float, att, now_s: float) -> None:
         """The EKF's predict over ``dt`` (s) with the mean specific force (FRD) and yaw rate, and every
         :data:`HEADING_PERIOD_S` the autopilot's yaw."""
-        self.ekf.predict(level_specific_force(f_frd_mps2, att.roll_rad, att.pitch_rad), yaw_rate_rad_s, dt)
+        if self.ekf.predict(level_specific_force(f_frd_mps2, att.roll_rad, att.pitch_rad), yaw_rate_rad_s, dt) \
+                and self.track is not None:
+            self.track.state_t_s = now_s
         if self._last_heading_t_s is None or now_s - self._last_heading_t_s >= HEADING_PERIOD_S:
             self._last_heading_t_s = now_s
             self.autopilot_heading(att.yaw_rad, now_s)

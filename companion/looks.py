@@ -172,11 +172,14 @@ class Looks:
             if reason is not None:
                 self.counts[reason] += 1
                 return fix
-            self.track.start(p_uav[:2], self.inputs.get("ATTITUDE").yaw_rad, cf.sigma_horizontal_m)
+            self.track.start(p_uav[:2], self.inputs.get("ATTITUDE").yaw_rad, cf.sigma_horizontal_m, look.t_s)
             log.info("UAV EKF started from two agreeing looks (%.2f s apart)", fix.t_s - self._first_look.t_s)
             self._first_look = None
         else:
-            res = ekf.update_position(p_uav[:2], cf.cov_ne_m2)
+            # the frame was taken before the IMU moved the state on to now: compared with where the state
+            # says the UAV was then (on ArduCopter SITL the looks were 0.08 s old median, 0.18 s p95, 0.32 s
+            # at most, on a quiet machine; fused as current, 1.1 m behind at the GUIDED leg's 5 m/s)
+            res = ekf.update_position(p_uav[:2], cf.cov_ne_m2, age_s=self.track.fix_age_s(look.t_s))
             if not res.accepted:
                 self.counts["ekf_rejected"] += 1
                 log.debug("EKF refused a UAV fix: %s", res.reason)

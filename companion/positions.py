@@ -72,7 +72,7 @@ class PositionSolver:
         self.frame = LocalFrame()
         self.track = UavTrack(PlanarInsEkf(InsNoise(accel_noise_mps2_rthz=accel_noise_mps2_rthz)))
         self.relative = RelativeFilter()
-        self.imu = ImuChain(inputs, freshness, self.track.ekf, self.relative, self.imu_predict_period_s)
+        self.imu = ImuChain(inputs, freshness, self.track.ekf, self.relative, self.imu_predict_period_s, self.track)
         self.height = TargetHeight(inputs, freshness, target_height_m, height_max_disagreement_m,
                                    height_max_disagreement_frac, self._once)
         """The Eq. 16 height and its cross-checks (:mod:`companion.height`)."""

@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from shared.estimation.ins_ekf import PlanarInsEkf, chi2_gate
+from shared.estimation.ins_ekf import MAX_FIX_AGE_S, PlanarInsEkf, chi2_gate
 from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic
 
 log = logging.getLogger("companion.positions")  # the position stages log under one name, as before the split
@@ -67,12 +67,26 @@ class UavTrack:
         self.last_source: str | None = None
         """:data:`OTHER_VEHICLE` (Eq. 16-18) or :data:`AERIAL_SIGNS` (Eq. 10): the source of the last
         fused UAV fix."""
+        self.state_t_s: float | None = None
+        """Companion time the EKF's state is at: the start's fix, then the receive time of the newest IMU
+        sample predicted into it (:class:`companion.imu_chain.ImuChain`); None when not known. A look
+        fused later is that much older than the state (:meth:`fix_age_s`)."""
 
-    def start(self, pos_ne_m, yaw_rad: float, sigma_horizontal_m: float) -> None:
+    def start(self, pos_ne_m, yaw_rad: float, sigma_horizontal_m: float, t_s: float | None = None) -> None:
         """Start the EKF at two agreeing fixes' position (NE, m) with the autopilot's yaw: 1-sigma at
-        least 1 m, heading 5 deg, velocity unknown (:data:`UNKNOWN_SPEED_SIGMA_MPS`)."""
+        least 1 m, heading 5 deg, velocity unknown (:data:`UNKNOWN_SPEED_SIGMA_MPS`); ``t_s``: the
+        companion time of that position (None: not known)."""
         self.ekf.initialise(pos_ne_m, yaw_rad, max(sigma_horizontal_m, 1.0), math.radians(5.0),
                             sigma_vel_mps=UNKNOWN_SPEED_SIGMA_MPS)
+        self.state_t_s = t_s
+
+    def fix_age_s(self, t_s: float) -> float:
+        """How much older a fix of companion time ``t_s`` is than the EKF's state (s; negative: newer,
+        the IMU behind), within :data:`shared.estimation.ins_ekf.MAX_FIX_AGE_S`; 0 when the state's time
+        is not known."""
+        if self.state_t_s is None:
+            return 0.0
+        return min(max(self.state_t_s - t_s, -MAX_FIX_AGE_S), MAX_FIX_AGE_S)
 
     def fixed(self, now_s: float, source: str, measured: bool = True) -> None:
         """A fix from ``source`` was fused at ``now_s``; ``measured`` False: an Eq. 18 propagation,

@@ -168,7 +168,13 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
     0.83-0.91 m, the error at most 0.74-1.50 / 0.54-1.85 m). Beyond 2x
     with the floor in 13 runs of this flight in all: 0-5.9 % (5.9 % once, 5.2 % twice, on a quiet
     machine at the full speedup 3: a few seconds of the RTL leg, as the copter brakes, where the looks
-    lag 1-1.3 m and the fix is 1.8-2.1 m off against a claim of 0.8-0.9 m: still over-confident there)."""
+    lag 1-1.3 m and the fix is 1.8-2.1 m off against a claim of 0.8-0.9 m: still over-confident there).
+    CI's run of stop 34 (a slower host): 14.3 %; its likely cause, reproduced here: the looks were fused as if
+    current, though they reach the UAV EKF after their frame (0.08 s median, 0.18 s p95 here on a quiet
+    machine); with each frame's detection 0.1 s (wall) slower they were 0.48 s late and the same flight gave
+    12.9 %, our median 0.80 m, p95 1.97 m, the autopilot's p95 9.8 m. Fused where the UAV was when the frame was taken
+    (``tests/test_companion_look_delay.py``): 0 % at both speeds (median 0.34-0.43 m, p95 0.74 m, the
+    autopilot's p95 1.14 m when slowed)."""
     from sitl.ardupilot_copter import descent_accuracy, look_errors
     from sitl.evaluate import read_tlog
     from sitl.telemetry import EPOCH_UNIX_US

@@ -271,3 +271,38 @@ def test_correlated_stream_worth_one_sample_per_averaging_time():
     assert info == pytest.approx(1.0 + 29 * 0.1, rel=1e-9)  # the first white, then 0.1 each: ~T / tau
     with pytest.raises(ValueError):
         CorrelatedStream(-1.0)
+
+
+def test_a_fix_of_where_the_vehicle_was_equals_fusing_it_then_and_predicting_on():
+    """A linear check with an independent path: with no process noise, no acceleration and biases
+    known, p(t) = p(t - age) + v age exactly. So a fix of t - age fused with ``age_s`` into the state of
+    t must give what fusing it into the state of t - age and predicting on to t gives (mean and
+    covariance). Fused as current (the old call), it does not: the state is pulled back by v age."""
+    quiet = InsNoise(1e-9, 1e-9, 1e-9, 1e-9)
+    age_s, dt_s = 0.3, 0.01
+    z, R = np.array([1.2, -0.4]), np.diag([0.3, 0.5])
+
+    def started() -> PlanarInsEkf:
+        ekf = PlanarInsEkf(quiet)
+        ekf.initialise((0.0, 0.0), 0.7, 1.5, 0.05, vel_ne_mps=(4.0, -2.0), sigma_vel_mps=0.8,
+                       sigma_accel_bias_mps2=1e-9, sigma_gyro_bias_rad_s=1e-9)
+        return ekf
+
+    then = started()
+    assert then.update_position(z, R).accepted
+    for _ in range(round(age_s / dt_s)):
+        then.predict((0.0, 0.0), 0.0, dt_s)
+    now, current = started(), started()
+    for _ in range(round(age_s / dt_s)):
+        now.predict((0.0, 0.0), 0.0, dt_s)
+        current.predict((0.0, 0.0), 0.0, dt_s)
+    assert now.update_position(z, R, age_s=age_s).accepted
+    assert current.update_position(z, R).accepted
+    np.testing.assert_allclose(now.position_ne_m, then.position_ne_m, atol=1e-6)
+    np.testing.assert_allclose(now.velocity_ne_mps, then.velocity_ne_mps, atol=1e-6)
+    np.testing.assert_allclose(now.cov_position_ne_m2, then.cov_position_ne_m2, atol=1e-6)
+    assert np.hypot(*(current.position_ne_m - then.position_ne_m)) > 0.3  # v age = 1.34 m, partly taken
+    with pytest.raises(ValueError, match="age_s"):
+        now.update_position(z, R, age_s=float("nan"))
+    with pytest.raises(ValueError, match="age_s"):
+        now.update_position(z, R, age_s=5.0)

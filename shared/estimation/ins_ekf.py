@@ -36,6 +36,9 @@ IX_YAW = 4
 IX_BA = slice(5, 7)
 IX_BG = 7
 DIM_X = 8
+MAX_FIX_AGE_S = 2.0
+"""A position fix at most this far (s) from the state's time (:meth:`PlanarInsEkf.update_position`):
+beyond it the velocity held over the age is no model of where the vehicle was."""
 
 
 @lru_cache(maxsize=64)
@@ -243,15 +246,26 @@ class PlanarInsEkf:
         self.n_accepted += 1
         return UpdateResult(True, d2, gate)
 
-    def update_position(self, pos_ne_m, cov_ne_m2) -> UpdateResult:
-        """A scene fix: horizontal position (N, E) in m with its 2x2 covariance (m^2)."""
+    def update_position(self, pos_ne_m, cov_ne_m2, age_s: float = 0.0) -> UpdateResult:
+        """A scene fix: horizontal position (N, E) in m with its 2x2 covariance (m^2), of where the
+        vehicle was ``age_s`` before the state's time (a camera frame processed after the IMU has
+        moved the state on).
+
+        h(x) = p - v age (the velocity held over the age), H = [I, -age I] on (p, v): the fix is
+        compared with where the state says the vehicle was then, and what it says about the
+        position now goes through the filter's position-velocity covariance. Fused as if current, a
+        fix 0.18 s old (p95 of the companion's looks on ArduCopter SITL) is 0.9 m behind a UAV at
+        5 m/s. The acceleration over the age is left out (1/2 a age^2: 0.05 m at 3 m/s^2 and 0.18 s)."""
         z = as_vector("pos_ne_m", pos_ne_m, 2)
         R = np.asarray(cov_ne_m2, dtype=float)
         if R.shape != (2, 2):
             raise ValueError(f"cov_ne_m2 must be 2x2, got shape {R.shape}")
         require_finite(cov_ne_m2=R)
+        if not (math.isfinite(age_s) and abs(age_s) <= MAX_FIX_AGE_S):
+            raise ValueError(f"age_s must be finite and within {MAX_FIX_AGE_S} s of the state, got {age_s}")
         H = np.zeros((2, DIM_X))
         H[0, 0] = H[1, 1] = 1.0
+        H[0, 2] = H[1, 3] = -float(age_s)
         return self._update(z, H, R, lambda a, b: a - b)
 
     def update_landmark(self, landmark_ne_m, offset_fr_m, cov_ne_m2) -> UpdateResult:
