@@ -35,6 +35,20 @@ TELEMETRY_KINDS = frozenset({"ATTITUDE", "GLOBAL_POSITION_INT", "HIGHRES_IMU", "
                              "GPS_RAW_INT", "GIMBAL_DEVICE_ATTITUDE_STATUS"})
 
 
+def sample_times_s(t_rx_s, t_boot_s) -> np.ndarray:
+    """Telemetry samples' own times on our clock (s): each one's boot time (the autopilot's stamp) plus
+    the smallest delay among them, ``t_rx - t_boot`` of the one that came through fastest. A link or a
+    loop that stalled delivers seconds of telemetry at once, every sample at one receive time: by receive
+    time a frame taken after it was paired with the burst's oldest gimbal sample, seconds stale (at 40 m
+    up and 1 deg/s of pan, a stale second is 0.7 m on the ground). Where the boot times go backwards in
+    arrival order (a reboot) or do not advance (a sender without a clock): the receive times, as before."""
+    t_rx = np.asarray(t_rx_s, dtype=float)
+    t_boot = np.asarray(t_boot_s, dtype=float)
+    if len(t_boot) < 2 or np.any(np.diff(t_boot) < 0) or t_boot[-1] <= t_boot[0]:
+        return t_rx
+    return t_boot + float(np.min(t_rx - t_boot))
+
+
 @dataclass(frozen=True)
 class VisionResult:
     """What the vision thread hands the control loop: frame time and the best detection (px)."""
@@ -98,7 +112,7 @@ class CompanionLoop:
         self.setpoints = Periodic(cfg.gimbal.setpoint_rate_hz)
         self.output = Periodic(cfg.output.rate_hz)
         self.publish = Periodic(cfg.partner.publish_rate_hz)
-        self.gimbal_history: deque = deque(maxlen=64)  # (t_rx_s, R_ned_from_gimbal)
+        self.gimbal_history: deque = deque(maxlen=64)  # (t_rx_s, t_boot_s, R_ned_from_gimbal)
         self.setpoint_times_s: deque = deque(maxlen=20000)
         self.latencies_s: deque = deque(maxlen=20000)
         self.pixel_errors_px: deque = deque(maxlen=20000)  # (frame time, px from the image centre)
@@ -147,18 +161,17 @@ class CompanionLoop:
 
     # --- control side ------------------------------------------------------------------------
     def _gimbal_R_at(self, t_s: float):
-        # the history is in receive order (non-decreasing t_rx): walk back from the newest while
-        # getting closer (ties: the earlier sample, as a forward scan would pick)
-        best = None
-        best_d = math.inf
-        for t_rx, R in reversed(self.gimbal_history):
-            d = abs(t_rx - t_s)
-            if d > best_d:
-                break
-            best, best_d = R, d
-        if best is None or best_d > self.cfg.freshness.gimbal_status_max_age_s:
+        """The gimbal rotation of the kept sample nearest frame time ``t_s`` by the sample's own time
+        (:func:`sample_times_s`; ties: the earlier), None when none is within the gimbal's age limit."""
+        hist = self.gimbal_history
+        if not hist:
             return None
-        return best
+        times = sample_times_s([h[0] for h in hist], [h[1] for h in hist])
+        d = np.abs(times - t_s)
+        k = int(np.argmin(d))
+        if d[k] > self.cfg.freshness.gimbal_status_max_age_s:
+            return None
+        return hist[k][2]
 
     @property
     def model(self):
@@ -204,7 +217,7 @@ class CompanionLoop:
             g, att = self.inputs.get(kind), self.inputs.get("ATTITUDE")
             if g is not None and att is not None and self.inputs.t_rx(kind) == now \
                     and self.inputs.age_s("ATTITUDE", now) <= self.cfg.freshness.attitude_max_age_s:
-                self.gimbal_history.append((now, gimbal_rotation(model, g, att)))
+                self.gimbal_history.append((now, g.t_boot_s, gimbal_rotation(model, g, att)))
 
     def own_fix_ok(self, now_s: float) -> tuple[bool, str]:
         fix, t = self.inputs.gps_fix_type, self.inputs.gps_fix_t_rx_s

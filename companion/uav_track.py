@@ -17,6 +17,9 @@ import numpy as np
 from shared.estimation.ins_ekf import MAX_FIX_AGE_S, PlanarInsEkf, chi2_gate
 from shared.geometry.geodesy import GeodeticOrigin, ned_from_geodetic
 
+IMU_SILENT_S = 0.5
+"""A fix this much newer than the UAV EKF's state (s) finds the IMU silent (:meth:`UavTrack.fix_age_s`)."""
+
 log = logging.getLogger("companion.positions")  # the position stages log under one name, as before the split
 
 OTHER_VEHICLE = "other_vehicle"
@@ -82,11 +85,15 @@ class UavTrack:
 
     def fix_age_s(self, t_s: float) -> float:
         """How much older a fix of companion time ``t_s`` is than the EKF's state (s; negative: newer,
-        the IMU behind), within :data:`shared.estimation.ins_ekf.MAX_FIX_AGE_S`; 0 when the state's time
-        is not known."""
+        the IMU a little behind), at most :data:`shared.estimation.ins_ekf.MAX_FIX_AGE_S`. 0 when the
+        state's time is not known, or when it is more than :data:`IMU_SILENT_S` older than the fix: the IMU
+        has stopped moving the state on, which then holds still (fused as current, as without an IMU)."""
         if self.state_t_s is None:
             return 0.0
-        return min(max(self.state_t_s - t_s, -MAX_FIX_AGE_S), MAX_FIX_AGE_S)
+        age = self.state_t_s - t_s
+        if age < -IMU_SILENT_S:
+            return 0.0
+        return min(age, MAX_FIX_AGE_S)
 
     def fixed(self, now_s: float, source: str, measured: bool = True) -> None:
         """A fix from ``source`` was fused at ``now_s``; ``measured`` False: an Eq. 18 propagation,

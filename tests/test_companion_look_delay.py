@@ -11,6 +11,8 @@ frame, through the real solver (its IMU path, its inputs decoded from real MAVLi
 
 import math
 import os
+from collections import deque
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -19,10 +21,13 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink.dialects.v20 import ardupilotmega as mavlink2  # noqa: E402
 
 from companion.config import FreshnessConfig  # noqa: E402
+from companion.control_loop import CompanionLoop, sample_times_s  # noqa: E402
 from companion.inputs import VehicleInputs  # noqa: E402
 from companion.positions import GROUND_POSITIONS_UAV, PositionSolver  # noqa: E402
 from companion.tracking_task import Look  # noqa: E402
+from companion.uav_track import IMU_SILENT_S  # noqa: E402
 from shared.estimation.cross_fix import CrossFixNoise  # noqa: E402
+from shared.estimation.ins_ekf import MAX_FIX_AGE_S  # noqa: E402
 from shared.geometry.geodesy import GeodeticOrigin, geodetic_from_ned  # noqa: E402
 from tests.test_companion_parts import wire  # noqa: E402
 
@@ -80,11 +85,33 @@ def test_a_late_look_is_fused_where_the_uav_was_when_its_frame_was_taken():
     assert solver.track.fix_age_s(solver.track.state_t_s - LOOK_DELAY_S) == pytest.approx(LOOK_DELAY_S)
 
 
-def test_the_age_is_none_before_the_state_has_a_time_and_is_bounded():
+def test_the_age_is_bounded_and_none_without_a_moving_state():
     solver, _ = fly(0.0, duration_s=0.5)
     track = solver.track
     assert track.state_t_s is not None and track.fix_age_s(track.state_t_s) == 0.0
-    assert track.fix_age_s(track.state_t_s - 60.0) == pytest.approx(2.0)  # MAX_FIX_AGE_S, not a minute
+    assert track.fix_age_s(track.state_t_s - 60.0) == pytest.approx(MAX_FIX_AGE_S)  # not a minute
+    assert track.fix_age_s(track.state_t_s + 0.1) == pytest.approx(-0.1)  # the IMU a sample behind
+    # the IMU silent (no predict for more than IMU_SILENT_S): the state holds still, fused as current
+    assert track.fix_age_s(track.state_t_s + IMU_SILENT_S + 0.1) == 0.0
     track.state_t_s = None
     assert track.fix_age_s(123.0) == 0.0
     assert math.isfinite(solver.ekf.position_ne_m[0])
+
+
+def test_a_burst_of_telemetry_is_placed_by_the_autopilots_own_clock():
+    """A hand-worked table: samples every 0.1 s of the autopilot's clock, the first three received 0.02 s
+    after they were stamped, then a stall, and the next 20 (2 s of them) all received at once at 2.32 s.
+    Their own times are the boot time plus the fastest delay (0.02 s): a frame taken at 2.3 s pairs with the
+    newest sample, not with the burst's oldest (1.9 s stale) as by receive time."""
+    t_boot = [round(0.1 * k, 6) for k in range(23)]
+    t_rx = [t + 0.02 for t in t_boot[:3]] + [2.32] * 20
+    times = sample_times_s(t_rx, t_boot)
+    np.testing.assert_allclose(times, np.asarray(t_boot) + 0.02, atol=1e-9)
+    history = deque((r, b, f"R{k}") for k, (r, b) in enumerate(zip(t_rx, t_boot, strict=True)))
+    loop = SimpleNamespace(gimbal_history=history, cfg=SimpleNamespace(freshness=FreshnessConfig()))
+    assert CompanionLoop._gimbal_R_at(loop, 2.3) == "R22"  # by receive time: R3, the burst's first
+    assert CompanionLoop._gimbal_R_at(loop, 1.0) == "R10"
+    assert CompanionLoop._gimbal_R_at(loop, 3.0) is None  # 0.78 s after the newest: stale
+    # boot times that go back (a reboot) or stand still (no clock): the receive times
+    np.testing.assert_allclose(sample_times_s([1.0, 1.1, 1.2], [5.0, 0.1, 0.2]), [1.0, 1.1, 1.2])
+    np.testing.assert_allclose(sample_times_s([1.0, 1.1, 1.2], [0.0, 0.0, 0.0]), [1.0, 1.1, 1.2])
