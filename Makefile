@@ -30,7 +30,7 @@ demo: $(STAMP)
 # the suite on the machine's CPUs (logical cores, at most 4 workers), one test file per worker at a time (a module's
 # fixtures, e.g. a firmware run, then run once); plain `pytest` runs it serially
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n logical --maxprocesses 4 --dist loadfile
+	$(BIN)/python -m pytest -q -n logical --maxprocesses 4 --dist loadgroup
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
