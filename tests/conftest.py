@@ -16,8 +16,9 @@ def no_flush_to_zero_leak():
 
 
 FIRMWARE_FILES = frozenset({"test_ardupilot_copter.py", "test_ardupilot_copter_truth.py", "test_ardupilot_rover.py",
-                            "test_ardupilot_sitl.py"})
-"""The test files that fly the real ArduPilot SITL firmware. Under ``make test`` (``--dist loadgroup``) they run one
+                            "test_ardupilot_sitl.py", "test_fake_firmware_vs_sitl.py"})
+"""The test files that run the real ArduPilot SITL firmware (each finds it with ``find_ardupilot_bin``:
+``tests/test_suite_groups.py`` checks the list against them). Under ``make test`` (``--dist loadgroup``) they run one
 after another on one worker, never two at once: SITL runs on the wall clock, and beside another worker on a 2-core
 machine the harness loop stalled (1.0-1.4 s of firmware time in one step), which ended in a 1.1 s GPS_INPUT gap in
 the rover's stream once and in the copter's looks lost for 3 s once (two of the first three suite runs on both

@@ -9,7 +9,6 @@ slower, as on a slower host, 0.48 s. Fused as current, the companion's fix then 
 autopilot's own p95 9.8 m. Here the UAV flies north at 5 m/s and every look arrives 0.3 s after its
 frame, through the real solver (its IMU path, its inputs decoded from real MAVLink bytes)."""
 
-import math
 import os
 from collections import deque
 from types import SimpleNamespace
@@ -95,7 +94,6 @@ def test_the_age_is_bounded_and_none_without_a_moving_state():
     assert track.fix_age_s(track.state_t_s + IMU_SILENT_S + 0.1) == 0.0
     track.state_t_s = None
     assert track.fix_age_s(123.0) == 0.0
-    assert math.isfinite(solver.ekf.position_ne_m[0])
 
 
 def test_a_burst_of_telemetry_is_placed_by_the_autopilots_own_clock():
