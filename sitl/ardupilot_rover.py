@@ -179,6 +179,9 @@ class RoverDrive:
     GPS_INPUT at 10 Hz; AP_GPS calls a MAVLink GPS unhealthy when its updates average over 245 ms)."""
     accept_timeout_s: float = 90.0
     """Standing: give up when EKF3 has not accepted our position after this long (firmware s)."""
+    min_stand_s: float = 0.0
+    """Standing: arm no sooner than this after the ground process's start (firmware s), however soon EKF3
+    accepts: a rover that stands long in front of its start's scene (a slow start, an operator's wait)."""
     leg_timeout_s: float = 90.0
     wall_timeout_s: float = 900.0
     """The whole run, in wall-clock seconds (a harness that stalls ends instead of hanging)."""
@@ -194,9 +197,11 @@ class RoverDrive:
                          boot_speedup=self.boot_speedup, max_step_s=self.max_step_s,
                          accept_timeout_s=self.accept_timeout_s, leg_timeout_s=self.leg_timeout_s,
                          wall_timeout_s=self.wall_timeout_s)
-        require_finite(min_boot_s=self.min_boot_s)
+        require_finite(min_boot_s=self.min_boot_s, min_stand_s=self.min_stand_s)
         if self.min_boot_s < 0:
             raise ValueError(f"min_boot_s must be >= 0, got {self.min_boot_s!r}")
+        if self.min_stand_s < 0:
+            raise ValueError(f"min_stand_s must be >= 0, got {self.min_stand_s!r}")
         if self.stop_after not in ("route", "accepted"):
             raise ValueError(f"stop_after must be 'route' or 'accepted', got {self.stop_after!r}")
 
@@ -638,7 +643,10 @@ def run_rover_flown(out: str | os.PathLike, bin_dir: str | os.PathLike | None = 
                 if accepted and drive.stop_after == "accepted":
                     break
                 if not head.busy(t):
-                    if "accepted_s" in events and mission.accepted:
+                    if "accepted_s" in events and mission.accepted \
+                            and t - events["ground_start_s"] < drive.min_stand_s:
+                        head.sweep(t)  # accepted; standing on as asked
+                    elif "accepted_s" in events and mission.accepted:
                         monitor.set_mode(ROVER_MODE_AUTO)
                         monitor.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)
                         phase, t_phase = "arming", t

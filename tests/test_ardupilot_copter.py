@@ -201,22 +201,18 @@ def test_the_companions_fixes_are_on_the_runs_clock_and_their_accuracy_honest(co
 
 
 @pytest.mark.skipif(BIN is None, reason=REASON)
-@pytest.mark.xfail(strict=False, reason="issue #21, not met in every run yet: the autopilot's p95 error in flight "
-                   "measured 1.1-2.3 m in five runs and 3.17 m in one (GUIDED-leg median 2.2 m); again 1.24-2.91 m "
-                   "in 20 runs at load 3-11 (8 of this flight, 12 of the command's; 1.59-2.68 m in the 10 with the "
-                   "looks' floor, which changes what the companion claims, not where it puts the UAV): below 3 m "
-                   "in each, by 0.1 m in the worst; then 1.30-3.21 m in seven more of this flight (2.90-3.21 m "
-                   "in four) on a quiet machine at the full speedup 3. SITL's own physics on the wall clock; the "
-                   "companion's looks 0.16-0.6 m off in their relative part alone. With the velocity's floor "
-                   "(noise.sigma_velocity_floor_mps, 2026-12-21): 1.54-2.22 m in six flights (the waypoint missed by "
-                   "1.47-2.31 m: the harness sends RTL once the firmware's own position is within 2 m), 2.36-2.98 m "
-                   "in the three without it alternating with three of them. With GPS1_DELAY_MS 1 in the harness "
-                   "(2026-12-21; ArduPilot no longer projects our fix 0.2 s forward): 1.08 m, 1.87 m at the "
-                   "default beside it, one flight each. Remove this mark when every run meets it")
 def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
     """The issue's bound as it asks it: "within 3 m" of the truth, here the p95 in flight and where the
-    GUIDED move ended (the truth at the RTL command against the waypoint: 0.3-1.1 m in five runs, 1.65 m
-    in CI's, 3.05 m once in make test, its GUIDED-leg median error 2.06 m)."""
+    GUIDED move ended (the truth at the RTL command against the waypoint).
+
+    An xfail until 2026-12-22: before the looks were fused where the UAV was when their frame was taken
+    (``tests/test_companion_look_delay.py``) and ``GPS1_DELAY_MS`` 1, the p95 measured 1.1-3.21 m in about 40
+    flights (2.90-3.21 m in four on a quiet machine) and the waypoint 3.05 m off once. Since, this flight
+    five times beside a loaded second core (one in ``make test``, four beside a loop of three test files):
+    the p95 0.94-1.78 m, the waypoint 0.48-1.47 m off; met too in the four ``make test`` runs of the session
+    before since the firmware files run on one worker. Not met in its first run, with two SITLs at once:
+    EKF3's yaw went 7.7 deg off after a 1.4 s harness stall (sitl/README.md, the copter's table; not mended).
+    A run over 3 m now is a regression, or that stall again."""
     m = copter_run[1]["ardupilot"]
     assert m["autopilot_p95_error_m"] < 3.0 and m["waypoint_miss_m"] < 3.0, m
 
@@ -227,7 +223,8 @@ def test_arducopter_flies_within_3_m_p95_on_the_companions_position(copter_run):
                    "2-D and the autopilot's EKF coasts on its own IMU; its worst error there measured 1.4-4.6 m in "
                    "four kept runs of the last session (3.87 m in CI's), and over 5 m in some of 27 runs under load "
                    "(5.28 m with the looks' floor; 9.31 and 8.33 m without it); with the velocity's floor 2.4-4.5 m "
-                   "in six flights. Remove this mark when every run meets it")
+                   "in six flights; with the looks fused where the UAV was (2026-12-22) 0.98-3.81 m in five beside "
+                   "a loaded core (landed 0.56-2.36 m from home). Remove this mark when every run meets it")
 def test_arducopter_touchdown_within_5_m(copter_run):
     """The last 2 m of the descent, where our feed ends by design: the autopilot's own position within 5 m
     of the truth, no EKF failsafe, and RTL itself disarming (measured once in make test: "EKF variance",

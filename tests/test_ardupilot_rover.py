@@ -249,6 +249,7 @@ def test_the_mission_goes_up_as_the_firmware_asks_and_its_verdict_counts():
 
 def test_a_drive_that_cannot_be_flown_is_refused_before_anything_starts():
     for bad in ({"legs": 0}, {"dwell_s": 6.5}, {"point_spacing_m": 0.0}, {"stop_after": "landed"},
+                {"min_stand_s": -1.0}, {"min_stand_s": math.nan},
                 {"vision_speedup": -1.0}, {"wall_timeout_s": math.inf}, {"min_boot_s": math.nan}):
         with pytest.raises(ValueError):
             RoverDrive(**bad)
@@ -331,19 +332,8 @@ def test_ardurover_accepts_within_20_s_of_the_ground_process_start(rover_run):
     assert result["ground"]["autopilot_accept_s"] < 20.0
 
 
-POSITION_CLAIM = ("issue #21, the ground unit's position claim after a long stand: in the suite's run under load "
-                  "(2026-12-21) the start took 56 s, the rover then stood 17 s in front of the start's scene, "
-                  "1.2-1.4 m off while claiming 0.4-0.5 m, 27 % of the run beyond twice the claim (0-0.5 % in the "
-                  "three drives with a 13 s start). The cause, fixes of one photo from one place fused as new (each "
-                  "the same error), is mended since (ground.evidence.PhotoPositionMemory: 0 % beyond twice the claim "
-                  "in 4 drives and the test's own, error / claim 0.25-0.51); a long stand was not measured again. "
-                  "Remove this mark when every run meets it")
-
-
 @pytest.mark.skipif(BIN is None, reason=REASON)
-@pytest.mark.parametrize("what", [pytest.param("", marks=pytest.mark.xfail(reason=POSITION_CLAIM, strict=False),
-                                               id="position"),
-                                  pytest.param("speed_", id="velocity")])
+@pytest.mark.parametrize("what", [pytest.param("", id="position"), pytest.param("speed_", id="velocity")])
 def test_the_ground_units_claims_hold_on_the_firmware_flown_rover(rover_run, what):
     """Our GPS_INPUT's error against its claimed accuracy (``evaluate``'s keys): the median under 1 and
     at most 5 % beyond twice the claim, for the position (horiz_accuracy) and the velocity (speed_accuracy).
@@ -358,7 +348,15 @@ def test_the_ground_units_claims_hold_on_the_firmware_flown_rover(rover_run, wha
     the rotation corrected by the image, more than one start for the fit and the last three readings'
     mean (``ground.evidence.STILL_RECENT``), and the odometer's depth noise weighted and its ambiguous
     readings refused: 0-1.0 % in three drives, error / claim 0.27-0.31; each reading then gated on its own
-    noise (``ground.speed_fusion``): 0-0.25 % in three, error / claim 0.23-0.31."""
+    noise (``ground.speed_fusion``): 0-0.25 % in three, error / claim 0.23-0.31.
+
+    The position's was an xfail until 2026-12-22: in a suite run under load (2026-12-21) the start took 56 s
+    and the rover stood 17 s in front of the start's scene, 1.2-1.4 m off claiming 0.4-0.5 m, 27 % beyond
+    twice the claim: fixes of one photo from one place fused as new, mended since by
+    ``ground.evidence.PhotoPositionMemory``. A long stand measured again (``RoverDrive.min_stand_s`` 60: the
+    rover armed 63 s after the ground process's start, 37-43 s after EKF3 took us; two drives beside a
+    loaded core): 0 % beyond twice the claim, error / claim 0.73 and 0.91 median; the test's own drive the same
+    day 0.16 and 0.48 (0 %)."""
     _, result = rover_run
     g = result["ground"]
     assert g[f"{what}error_over_accuracy_median"] < 1.0 and g[f"{what}beyond_2x_accuracy_share"] <= 0.05
