@@ -305,9 +305,13 @@ class GroundApp:
         with self.lock:
             est = self.estimator.estimate(now_s, self.unix.now_unix_s(now_s))
             e = self.estimator.ekf
-            # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading
-            heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and self.estimator.confirmed \
-                and e.sigma_yaw_rad < math.radians(20) else None
+            # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading;
+            # the frame's own time's, not now's (the head sweeps at the stops and turned meanwhile)
+            heading = None
+            if e.initialised and self.estimator.confirmed:
+                heading = (e.yaw_rad, e.sigma_yaw_rad) if snapshot is False else self.estimator.heading_then(snapshot)
+            if heading is not None and not heading[1] < math.radians(20):
+                heading = None
         prior = None if est is None else (est.lat_deg, est.lon_deg)
         prior_sigma = None if est is None else horizontal_accuracy_m(est.cov_pos_ned_m2)
         try:
@@ -326,7 +330,11 @@ class GroundApp:
                     self.estimator.add_scene_fix(self.estimator.bring_forward(outcome.fix, snapshot),
                                                  self.clock.monotonic_s())
             elif outcome.heading_only is not None:
-                self.estimator.add_heading(*outcome.heading_only, key=outcome.reference_key, now_s=now_s)
+                # the head may have turned since the frame (it sweeps at the stops): the heading at the state's time
+                heading = outcome.heading_only if snapshot is False else \
+                    self.estimator.bring_heading_forward(outcome.heading_only, snapshot)
+                if heading is not None:
+                    self.estimator.add_heading(*heading, key=outcome.reference_key, now_s=now_s)
         stages.update(detect_s=outcome.times.detect_s, recognise_s=outcome.times.recognise_s,
                       range_fix_s=outcome.times.range_s, ekf_update_s=time.perf_counter() - t)
 
