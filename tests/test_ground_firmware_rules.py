@@ -31,6 +31,24 @@ def _imu(t0, n, gyro_z=0.0, dt=0.005):
     return out
 
 
+class NullLink:
+    """An autopilot link that sends nowhere and hears nothing (a GroundApp driven by hand)."""
+
+    peers: dict = {}
+
+    def send(self, _msg, **fields):
+        pass
+
+    def send_heartbeat(self):
+        pass
+
+    def poll(self):
+        return []
+
+    def close(self):
+        pass
+
+
 def _estimator(*over) -> GroundEstimator:
     return GroundEstimator(load_ground_config(None, ["vehicle.ground_alt_amsl_m=10.0", "vehicle.origin_lat_deg=32.06",
                                                      "vehicle.origin_lon_deg=118.79", *over]))
@@ -232,25 +250,10 @@ def test_in_real_time_slow_scene_stages_do_not_hold_up_the_imu_and_odometer():
         def close(self):
             pass
 
-    class _Link:
-        peers: dict = {}
-
-        def send(self, _msg, **fields):
-            pass
-
-        def send_heartbeat(self):
-            pass
-
-        def poll(self):
-            return []
-
-        def close(self):
-            pass
-
     cfg = load_ground_config(None, ['camera.source="external"', 'partner.connection=""',
                                     "vehicle.ground_alt_amsl_m=10", "ekf.depth_odometry=false"])
     cam = _Camera()
-    app = GroundApp(cfg, camera=cam, autopilot_link=_Link(), recogniser=False)
+    app = GroundApp(cfg, camera=cam, autopilot_link=NullLink(), recogniser=False)
     app.fixer = _SlowFixer()
     cam.app = app
     app.run(120.0)  # a time-out on a loaded machine: the camera stops the run once the scene stage moved on

@@ -18,7 +18,7 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from ground.config import load_ground_config  # noqa: E402
 from ground.scene_fix import FrameOutcome, StageTimes  # noqa: E402
-from tests.test_ground_firmware_rules import _imu, _standing_pan  # noqa: E402
+from tests.test_ground_firmware_rules import NullLink, _imu, _standing_pan  # noqa: E402
 
 PAN_RATE_RAD_S = 0.6  # the harness's sweep: +-60 deg in 7 s, about 0.6 rad/s mid-sweep
 LATE_S = 0.5
@@ -83,24 +83,9 @@ def test_the_scene_stages_get_the_frames_heading_and_their_heading_comes_back_tu
         def close(self):
             pass
 
-    class _Link:
-        peers: dict = {}
-
-        def send(self, _msg, **fields):
-            pass
-
-        def send_heartbeat(self):
-            pass
-
-        def poll(self):
-            return []
-
-        def close(self):
-            pass
-
     cfg = load_ground_config(None, ['camera.source="external"', 'partner.connection=""',
                                     "vehicle.ground_alt_amsl_m=10", "ekf.depth_odometry=false"])
-    app = GroundApp(cfg, camera=_Camera(), autopilot_link=_Link(), recogniser=False)
+    app = GroundApp(cfg, camera=_Camera(), autopilot_link=NullLink(), recogniser=False)
     try:
         app.estimator, app.fixer = est, _Fixer()
         snap, t_now = _turned_while_late(est, t)
