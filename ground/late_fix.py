@@ -5,9 +5,9 @@ fix comes back, :func:`bring_heading_forward` when only a heading does.
 
 The state's yaw is the camera's (the D435i's IMU), and the camera head sweeps at the stops: a photo's
 heading fused as if current is off by all the head turned while the scene stages ran. In a pair run
-(2026-12-22, the rover standing 50 s, the head sweeping) one such heading, 18 deg off the truth at the
-frame's time plus the turn, was fused at 6 deg against a prior of 14.6 deg, and the rover drove off
-18-20 deg off its course while claiming 5.6 deg: 22 m off after 75 m, claiming 6.6 m."""
+(2026-12-22, the rover standing 50 s, the head sweeping) one such heading, fused at 6 deg against a prior
+of 14.6 deg, left the heading 18 deg off the truth at a claimed 5.6 deg; the rover drove off 18-20 deg off
+its course: 22 m off after 75 m, claiming 6.6 m."""
 
 from __future__ import annotations
 
