@@ -305,13 +305,11 @@ class GroundApp:
         with self.lock:
             est = self.estimator.estimate(now_s, self.unix.now_unix_s(now_s))
             e = self.estimator.ekf
-            # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading;
-            # the frame's own time's, not now's (the head sweeps at the stops and turned meanwhile)
-            heading = None
-            if e.initialised and self.estimator.confirmed:
-                heading = (e.yaw_rad, e.sigma_yaw_rad) if snapshot is False else self.estimator.heading_then(snapshot)
-            if heading is not None and not heading[1] < math.radians(20):
-                heading = None
+            # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading.
+            # Now's heading, not the frame's (the snapshot's): a confirmation or a correction since the frame would
+            # be undone by it (one pair run, the frame's heading: 1.9 m off at the start claiming 0.66 m)
+            heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and self.estimator.confirmed \
+                and e.sigma_yaw_rad < math.radians(20) else None
         prior = None if est is None else (est.lat_deg, est.lon_deg)
         prior_sigma = None if est is None else horizontal_accuracy_m(est.cov_pos_ned_m2)
         try:

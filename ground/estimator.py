@@ -87,7 +87,7 @@ from ground.fusion import FixFusion, Trust
 from ground.imu_chain import CameraClock, ImuChain
 from ground.ins_driver import InsDriver
 from ground.journal import Journal
-from ground.late_fix import bring_forward, bring_heading_forward, heading_then, motion_snapshot
+from ground.late_fix import bring_forward, bring_heading_forward, motion_snapshot
 from ground.reported import ReportedEstimate
 from ground.speed_fusion import SpeedFusion
 from ground.start_policy import StandingConfirmation, StartPolicy
@@ -186,10 +186,6 @@ class GroundEstimator:
     def bring_forward(self, fix, snapshot):
         """A scene fix of an older frame brought to the state's time (:func:`ground.late_fix.bring_forward`)."""
         return bring_forward(fix, snapshot, self.ekf, self.fusion.starts, self.counts)
-
-    def heading_then(self, snapshot):
-        """The state's (yaw, sigma) when the snapshot was taken, or None (:func:`ground.late_fix.heading_then`)."""
-        return heading_then(snapshot, self.ekf, self.fusion.starts)
 
     def bring_heading_forward(self, heading, snapshot):
         """A reference photo's (heading, sigma) of an older frame at the state's time, or None

@@ -40,14 +40,6 @@ def _turned(heading_rad: float, sigma_rad: float, snapshot, ekf) -> tuple[float,
     return float(heading_rad + turn), float(math.sqrt(sigma_rad ** 2 + grown))
 
 
-def heading_then(snapshot, ekf, starts: int) -> tuple[float, float] | None:
-    """The state's (yaw rad, 1-sigma rad) at the snapshot's time, for the scene stages to make that frame's
-    fix with (Eq. 8 turns the camera's offset by it); None when the two times are not linked."""
-    if not _linked(snapshot, ekf, starts):
-        return None
-    return float(snapshot[2]), float(math.sqrt(snapshot[4]))
-
-
 def bring_heading_forward(heading, snapshot, ekf, starts: int, counts):
     """``heading`` = (rad, 1-sigma rad) of a reference photo seen in an older frame, at the state's time
     (:func:`_turned`); None when the two times are not linked (the filter not running then, or restarted

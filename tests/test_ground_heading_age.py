@@ -53,13 +53,14 @@ def test_a_heading_of_an_older_frame_is_turned_by_what_the_gyro_turned_since():
     # a restart between the frame and now: the two times are not linked, and the heading is not fused
     est.fusion.initialise(np.zeros(2), 1.0, 0.0, 0.1, t, "a restart")
     assert est.bring_heading_forward((true_then, sigma), snap) is None
-    assert est.heading_then(snap) is None and est.counts["heading_not_brought_forward"] == 1
+    assert est.counts["heading_not_brought_forward"] == 1
 
 
-def test_the_scene_stages_get_the_frames_heading_and_their_heading_comes_back_turned():
-    """Through :meth:`ground.app.GroundApp._scene_fix` as the scene thread calls it: the fixer is handed
-    the state's heading at the frame's snapshot (not the one the head turned to since), and a heading-only
-    outcome is fused at the state's time."""
+def test_a_heading_only_outcome_of_the_scene_thread_comes_back_turned():
+    """Through :meth:`ground.app.GroundApp._scene_fix` as the scene thread calls it: a heading-only outcome
+    of an older frame is fused at the state's time. The fixer is handed the state's heading of now, as
+    before: handing it the frame's (the snapshot's) was tried, and in one pair run the start then went 1.9 m
+    off claiming 0.66 m (cause not found; not kept)."""
     from ground.app import GroundApp
     from ground.camera import Frame
 
@@ -89,11 +90,10 @@ def test_the_scene_stages_get_the_frames_heading_and_their_heading_comes_back_tu
     try:
         app.estimator, app.fixer = est, _Fixer()
         snap, t_now = _turned_while_late(est, t)
-        yaw_now = est.ekf.yaw_rad
+        yaw_now, sigma_now = est.ekf.yaw_rad, est.ekf.sigma_yaw_rad
         frame = Frame(t, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), 0.001, None, ())
         app._scene_fix(frame, t, {}, snap)
-        assert seen[0] == pytest.approx((snap[2], math.sqrt(snap[4])))  # the frame's, 0.3 rad from now's
-        assert abs(seen[0][0] - yaw_now) > 0.25
+        assert seen[0] == pytest.approx((yaw_now, sigma_now))  # now's, 0.3 rad from the frame's
         assert est.counts["heading_brought_forward"] == 1 and est.counts["ref_heading_accepted"] == 1
         assert abs(math.degrees(est.ekf.yaw_rad - yaw_now)) < 0.1
     finally:
