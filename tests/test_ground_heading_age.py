@@ -3,7 +3,7 @@ and the state's yaw is the camera's: a head sweeping at the stops turns it meanw
 ArduRover in a pair run (2026-12-22): after 50 s of standing sweeps (the heading's sigma 14.6 deg), one
 heading-only outcome, fused as if current, set the heading 18 deg off the truth at a claimed 5.6 deg; the rover
 drove off 18-20 deg off its course (its sent velocity against the truth) and was 22 m off after 75 m, claiming
-6.6 m. The frame's heading is what the stages must use, and what they give back is turned by the gyro's turn."""
+6.6 m. What the stages give back is turned by what the INS turned since the frame."""
 
 from __future__ import annotations
 
