@@ -306,8 +306,8 @@ class GroundApp:
             est = self.estimator.estimate(now_s, self.unix.now_unix_s(now_s))
             e = self.estimator.ekf
             # a provisional start's heading is what is in doubt: fixes then use their own (reference photo) heading.
-            # Now's heading, not the frame's (the snapshot's): a confirmation or a correction since the frame would
-            # be undone by it (one pair run, the frame's heading: 1.9 m off at the start claiming 0.66 m)
+            # Now's heading, as before. The frame's (the snapshot's) was tried: in one pair run the start then went
+            # 1.9 m off claiming 0.66 m, and why was not found (tests/test_ground_heading_age.py)
             heading = (e.yaw_rad, e.sigma_yaw_rad) if e.initialised and self.estimator.confirmed \
                 and e.sigma_yaw_rad < math.radians(20) else None
         prior = None if est is None else (est.lat_deg, est.lon_deg)
