@@ -248,12 +248,12 @@ class CompanionApp:
         sigma = None
         if solver.ekf.initialised:
             sigma = horizontal_accuracy_m(solver.ekf.cov_position_ne_m2)
-        last = self.loop.last_uav_estimate
-        if last is not None and now_s - last.t_boot_us * 1e-6 <= 2.0:
-            # what the autopilot is told: the EKF's own plus the ground unit's error and the looks' floor (in a pair
-            # run the EKF's 1.5-1.9 m stood here while GPS_INPUT claimed 6.8-7.9 m from a coasting ground unit)
-            sigma = horizontal_accuracy_m(last.cov_pos_ned_m2)
         if roles.role == GROUND_POSITIONS_UAV:
+            # what the autopilot is told: the EKF's own plus the ground unit's error and the looks' floor (in a pair
+            # run the EKF's 1.5-1.9 m stood here while GPS_INPUT claimed 6.8-8.0 m from a coasting ground unit)
+            est = solver.uav_estimate(now_s, None, self.cfg.output.health_policy)
+            if est is not None:
+                sigma = horizontal_accuracy_m(est.cov_pos_ned_m2)
             fresh = solver.last_measured_uav_fix_t_s is not None and \
                 now_s - solver.last_measured_uav_fix_t_s <= self.cfg.output.max_fix_age_s
             source = (solver.last_uav_fix_source or "other_vehicle") if fresh else \

@@ -96,8 +96,6 @@ class CompanionLoop:
         self.solver = solver
         self.roles = roles
         self.feed = feed
-        self.last_uav_estimate = None
-        """The last UAV position offered to the autopilot (:class:`PositionEstimate`, its claim included)."""
         self.utc = UtcClock(clock)
         """UTC for GPS_INPUT: the host clock, or the autopilot's SYSTEM_TIME when the host's is not set
         or is off it; unknown -> GPS_INPUT says so (:mod:`shared.process.utc_clock`)."""
@@ -274,7 +272,6 @@ class CompanionLoop:
             est = self.solver.uav_estimate(now, self.utc.now_unix_s(now), self._health_policy)
             if est is not None:
                 self.feed.publish(est, self.solver.origin)
-                self.last_uav_estimate = est  # what the status line reports as our accuracy
         if self.publish.due(now) and role == UAV_POSITIONS_GROUND:
             self._publish_target(now)
 

@@ -108,7 +108,7 @@ def test_uav_never_claims_better_than_the_ground_it_is_positioned_from():
     assert all(m["horiz_accuracy"] >= 8.0 * math.sqrt(2) - 1e-3 for m in msgs)
     assert not any(m["fix_type"] >= 3 for m in msgs)
     # and the status line says the accuracy the autopilot is told, not the UAV EKF's own (it said 1.5-1.9 m
-    # in a pair run on the firmware while GPS_INPUT claimed 6.8-7.9 m)
+    # in a pair run on the firmware while GPS_INPUT claimed 6.8-8.0 m)
     snap = run.app.health_snapshot(run.clock.monotonic_s())
     assert snap.sigma_h_m == pytest.approx(msgs[-1]["horiz_accuracy"], rel=0.05)
     assert snap.sigma_h_m > horizontal_accuracy_m(run.app.solver.ekf.cov_position_ne_m2) + 5.0
