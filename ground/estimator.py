@@ -214,13 +214,15 @@ class GroundEstimator:
                                            getattr(fix, "landmark", None))
 
     def add_forward_speed(self, speed_mps: float, sigma_mps: float, now_s: float | None = None,
-                          lateral_mps: float | None = None, sigma_lateral_mps: float | None = None) -> bool:
-        """The depth odometer's speed along the boresight, at the frame's time (= the state's), and
-        its sideways speed (to the right) where measured; ``now_s``: the frame's arrival (process
+                          lateral_mps: float | None = None, sigma_lateral_mps: float | None = None,
+                          interval_cam_s: tuple | None = None) -> bool:
+        """The depth odometer's speed along the boresight, and its sideways speed (to the right) where
+        measured; ``interval_cam_s``: the camera times (t0, t1) of the two frames whose mean speed it is
+        (None: the speed at the frame's time, = the state's); ``now_s``: the frame's arrival (process
         time; default the last IMU batch's)."""
         if now_s is None:
             now_s = self.last_imu_rx_s
-        return self.speed.add(speed_mps, sigma_mps, now_s, lateral_mps, sigma_lateral_mps)
+        return self.speed.add(speed_mps, sigma_mps, now_s, lateral_mps, sigma_lateral_mps, interval_cam_s)
 
     def add_heading(self, heading_rad: float, sigma_rad: float, key=None, now_s: float | None = None) -> None:
         """A heading from a reference photo (``key``: its scene and photo) without a position."""

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import logging
 import math
+from collections import deque
 
 from ground.fusion import COURSE_RESET_SIGMA_YAW_RAD
 
@@ -24,6 +25,9 @@ BLIND_TURN_RATE_RAD_S = 0.3
 ACCEL_SMOOTH_S = 0.1
 """Time constant of the levelled specific force's running mean (:attr:`InsDriver.accel_level_smooth_mps2`):
 what carries the published velocity to the present, without one sample's noise or vibration."""
+BORESIGHT_RATE_KEEP = 512
+"""IMU steps of the boresight speed's rate kept (:meth:`InsDriver.boresight_speed_lead_mps`): 2.5 s at the
+D435i's 200 Hz, beyond the depth odometer's longest interval (``max_dt_s`` 0.6 s)."""
 
 
 class InsDriver:
@@ -46,11 +50,14 @@ class InsDriver:
         self.imu_steps_since_start = 0
         """IMU samples the EKF predicted over since the last (re)start (:meth:`anchor_state`); a coast
         over a gap is none (its input is the bias itself: the velocity stays as it was)."""
+        self._bore_rate = deque(maxlen=BORESIGHT_RATE_KEEP)
+        """(camera time at the step's end, dt_s, d(v . boresight)/dt) of each IMU step since the last restart."""
 
     def anchor_state(self) -> None:
         """A (re)start: the state stands at the chain's last gyro sample, no IMU step taken yet."""
         self.t_state_cam_s = self.imu.last_gyro_t_s
         self.imu_steps_since_start = 0
+        self._bore_rate.clear()
 
     def state_time_s(self, now_s: float) -> float:
         """Process time of the EKF state (``now_s`` while it has none)."""
@@ -72,6 +79,7 @@ class InsDriver:
         self.imu.restart(why)
         self.t_state_cam_s = None
         self.accel_level_smooth_mps2 = None  # what the vehicle did before is not what it does now
+        self._bore_rate.clear()
 
     def add_imu(self, samples, now_s: float, new_batch: bool = True) -> None:
         """Feed the IMU samples that came with a frame (camera time, FRD); a frame's samples may
@@ -115,6 +123,7 @@ class InsDriver:
             return
         self.t_state_cam_s = t_s
         self.imu_steps_since_start += 1
+        self._bore_rate.append((t_s, dt, self._boresight_rate(float(step.gyro_frd_rad_s[2]))))
         a = self.imu.accel_level_mps2
         w = dt / (ACCEL_SMOOTH_S + dt)
         self.accel_level_smooth_mps2 = a.copy() if self.accel_level_smooth_mps2 is None else \
@@ -132,6 +141,39 @@ class InsDriver:
                                             math.radians(self.cfg.camera.mount_yaw_deg))
             else:
                 self.counts["no_sideslip_skipped_no_heading"] += 1
+
+    def _boresight_rate(self, gyro_z_rad_s: float) -> float:
+        """d(v . b)/dt of the state just predicted, b the boresight (the state's heading): the forward
+        specific force less its bias plus the yaw rate times the speed across the boresight
+        (d b / dt = yaw rate x the right axis)."""
+        x = self.ekf.x
+        yaw = float(x[4])
+        v_right = -math.sin(yaw) * float(x[2]) + math.cos(yaw) * float(x[3])
+        return float(self.imu.accel_level_mps2[0] - x[5]) + (gyro_z_rad_s - float(x[7])) * v_right
+
+    def boresight_speed_lead_mps(self, t0_cam_s: float, t1_cam_s: float) -> float | None:
+        """How much the state's speed along the boresight exceeds that speed's mean over camera times
+        [``t0_cam_s``, ``t1_cam_s``] (a depth-odometer reading's two frames), by the IMU alone:
+        v(t_state) - mean = integral over (t1, t_state] of the rate + (1 / T) integral over [t0, t1] of the rate
+        times (s - t0) (constant acceleration a: a T / 2). None when the IMU steps since the last restart
+        do not cover ``t0_cam_s`` or the interval is not positive."""
+        T = t1_cam_s - t0_cam_s
+        if not (math.isfinite(T) and T > 0.0) or not self._bore_rate:
+            return None
+        first_t, first_dt, _ = self._bore_rate[0]
+        if first_t - first_dt > t0_cam_s + 1e-6:
+            return None
+        lead = 0.0
+        for t_end, dt, rate in self._bore_rate:
+            s0, s1 = t_end - dt, t_end
+            if s1 <= t0_cam_s:
+                continue
+            after = max(s1 - max(s0, t1_cam_s), 0.0)  # the part past the second frame: all of it counts
+            lead += rate * after
+            a, b = max(s0, t0_cam_s), min(s1, t1_cam_s)
+            if b > a:  # the part inside: weighted by (s - t0) / T at its middle
+                lead += rate * (b - a) * ((a + b) / 2.0 - t0_cam_s) / T
+        return lead
 
     def hold_no_sideslip(self, duration_s: float) -> None:
         """The camera moves sideways (the depth odometer says so): its axis is not the vehicle's, and

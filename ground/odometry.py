@@ -16,12 +16,15 @@ from shared.estimation.depth_odometry import forward_motion_photometric, rotatio
 
 
 class OdometerSpeed(NamedTuple):
-    """One reading: along the boresight and sideways (to the right), m/s, each with its 1-sigma."""
+    """One reading: along the boresight and sideways (to the right), m/s, each with its 1-sigma: the mean
+    speeds between the two frames, at camera times ``t0_s`` and ``t1_s`` (None: not known)."""
 
     speed_mps: float
     sigma_mps: float
     lateral_mps: float
     sigma_lateral_mps: float
+    t0_s: float | None = None
+    t1_s: float | None = None
 
 
 class DepthOdometer:
@@ -73,7 +76,7 @@ class DepthOdometer:
                 if fm is not None:
                     self.results += 1
                     out = OdometerSpeed(fm.d_m / dt, max(fm.sigma_m / dt, self.sigma_floor_mps), fm.lateral_m / dt,
-                                        max(fm.sigma_lateral_m / dt, self.sigma_floor_mps))
+                                        max(fm.sigma_lateral_m / dt, self.sigma_floor_mps), t_prev, frame.t_s)
                 else:
                     self.refused += 1
         self.last_s = time.perf_counter() - t0

@@ -42,11 +42,12 @@ class SpeedFusion:
         self._sideways_run = 0
 
     def add(self, speed_mps: float, sigma_mps: float, now_s: float | None, lateral_mps: float | None = None,
-            sigma_lateral_mps: float | None = None) -> bool:
-        """The odometer's speed along the boresight, at the frame's time (= the state's), and its
-        sideways one where measured (``lateral_mps``, to the right); ``now_s``: the frame's arrival
-        (process time, None if unknown). True when the forward speed (or the standing's v = 0) was
-        fused."""
+            sigma_lateral_mps: float | None = None, interval_cam_s: tuple | None = None) -> bool:
+        """The odometer's speed along the boresight, and its sideways one where measured (``lateral_mps``,
+        to the right); ``interval_cam_s``: the camera times (t0, t1) of the frames it spans, whose mean
+        speed it is (None or unknown times: taken as the speed at the state's time); ``now_s``: the
+        frame's arrival (process time, None if unknown). True when the forward speed (or the standing's
+        v = 0) was fused."""
         self.standing.observe_speed(speed_mps, sigma_mps, now_s, lateral_mps, sigma_lateral_mps)
         if not self.ekf.initialised:
             return False
@@ -66,11 +67,26 @@ class SpeedFusion:
         # 5 frames/s and the gate let readings 0.5-4 m/s low in: the firmware-flown rover's speed 0.02-0.05 m/s
         # low while driving)
         k = self._stream.variance_factor(now_s) if now_s is not None else 1.0
-        r = self.ekf.update_forward_speed(speed_mps, sigma_mps * math.sqrt(k), gate_sigma_mps=sigma_mps)
+        r = self.ekf.update_forward_speed(speed_mps + self._lead_mps(interval_cam_s), sigma_mps * math.sqrt(k),
+                                          gate_sigma_mps=sigma_mps)
         self.counts["speed_accepted" if r.accepted else "speed_rejected"] += 1
         self._measured(r.accepted, now_s)
         self._sideways(speed_mps, lateral_mps, sigma_lateral_mps, k)
         return r.accepted
+
+    def _lead_mps(self, interval_cam_s: tuple | None) -> float:
+        """What carries a mean speed over the reading's frames to the state's time: the IMU's change of the
+        boresight speed (:meth:`ground.ins_driver.InsDriver.boresight_speed_lead_mps`; 0 where unknown).
+        Fused as the speed at the frame's time, a reading lagged by half its interval times the
+        acceleration: the firmware-flown rover's drive-off at 1 m/s^2 and 3-4 frames/s read 0.1-0.2 m/s
+        under the truth, the EKF's speed with it, and the estimate fell 1.3 m behind along the track."""
+        if interval_cam_s is None or any(t is None or not math.isfinite(t) for t in interval_cam_s):
+            return 0.0
+        lead = self.ins.boresight_speed_lead_mps(float(interval_cam_s[0]), float(interval_cam_s[1]))
+        if lead is None:
+            self.counts["speed_interval_uncovered"] += 1
+            return 0.0
+        return lead
 
     def _measured(self, accepted: bool, now_s: float | None) -> None:
         """A speed (or v = 0) the EKF took: the velocity is measured, and the odometer carries the
