@@ -267,7 +267,7 @@ class GroundApp:
             if speed is not None:
                 with self.lock:
                     self.estimator.add_forward_speed(speed.speed_mps, speed.sigma_mps, now_s, speed.lateral_mps,
-                                                     speed.sigma_lateral_mps)
+                                                     speed.sigma_lateral_mps, (speed.t0_s, speed.t1_s))
             t, stages["odometry_s"] = time.perf_counter(), time.perf_counter() - t
         if self.fixer is not None and (self.frame_index - 1) % self.cfg.scene.every_n_frames == 0:
             if self._scene_async:  # real time: the scene thread takes it when free (newest wins)
@@ -288,16 +288,19 @@ class GroundApp:
         frame handed over, beside the vision thread, which keeps feeding every frame's IMU and
         odometer at the camera's rate. A fix made on an older frame is brought forward by what the
         INS says the vehicle did meanwhile (:meth:`GroundEstimator.bring_forward`)."""
-        while not self._stop.is_set():
-            with self._scene_cond:
-                while self._scene_slot is None and not self._stop.is_set():
-                    self._scene_cond.wait(0.1)
-                if self._stop.is_set():
-                    return
-                frame, t_frame_s, snap = self._scene_slot
-                self._scene_slot = None
-            self.counts["scene_async"] += 1
-            self._scene_fix(frame, t_frame_s, {}, snap)
+        try:
+            while not self._stop.is_set():
+                with self._scene_cond:
+                    while self._scene_slot is None and not self._stop.is_set():
+                        self._scene_cond.wait(0.1)
+                    if self._stop.is_set():
+                        return
+                    frame, t_frame_s, snap = self._scene_slot
+                    self._scene_slot = None
+                self.counts["scene_async"] += 1
+                self._scene_fix(frame, t_frame_s, {}, snap)
+        except Exception as exc:  # noqa: BLE001 - see _thread_failed
+            self._thread_failed("scene", exc)
 
     def _scene_fix(self, frame, now_s: float, stages: dict, snapshot=False) -> None:
         """``snapshot``: False = inline (the EKF is at the frame's time); else the estimator's
@@ -498,6 +501,19 @@ class GroundApp:
         except FinalCameraError as exc:  # e.g. the recording is not there: no retrying for ever
             self._fatal = exc
             self._stop.set()
+        except Exception as exc:  # noqa: BLE001 - a defect: the process ends (and its service restarts it)
+            self._thread_failed("vision", exc)
+
+    def _thread_failed(self, name: str, exc: Exception) -> None:
+        """A worker thread died of an unexpected error (a defect, not a bad frame: those are caught per
+        stage). Left alone, the output loop would go on publishing a state that no frame or IMU sample
+        moves any more, in a process that looks alive to its service: instead it is logged, and
+        :meth:`run` stops and raises it (exit status 1, ``Restart=on-failure``)."""
+        log.critical("the %s thread failed (%s: %s): stopping the ground process", name, type(exc).__name__, exc,
+                     exc_info=exc)
+        if self._fatal is None:
+            self._fatal = exc
+        self._stop.set()
 
     def run(self, duration_s: float | None = None) -> None:
         """Run until :meth:`stop` (or ``duration_s``): vision in a thread, links and outputs here."""

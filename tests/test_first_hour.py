@@ -11,6 +11,7 @@ import subprocess
 import sys
 import textwrap
 import threading
+import time
 import typing
 from pathlib import Path
 
@@ -255,6 +256,55 @@ def test_ground_process_fails_on_a_missing_recording():
     finally:
         app.close()
     assert app.ended is None
+
+
+class _Frames:
+    """A camera that always has a (tiny, blank) frame."""
+
+    def __init__(self):
+        self.t = 0.0
+
+    def read(self, timeout_s):
+        import numpy as np
+
+        from ground.camera import Frame
+
+        time.sleep(0.01)
+        self.t += 0.01
+        return Frame(self.t, np.zeros((4, 4, 3), np.uint8), np.zeros((4, 4), np.uint16), 0.001, None, ())
+
+    def close(self):
+        pass
+
+
+@pytest.mark.parametrize("thread", ["vision", "scene"])
+def test_a_worker_thread_that_dies_of_a_defect_stops_the_ground_process(caplog, thread):
+    """Found on the firmware-flown rover (2026-12-22): a TypeError in the vision thread killed it, the
+    process went on (its output loop publishing a state no frame moved any more) and looked alive to
+    its service. Now :meth:`GroundApp.run` stops and raises it, logged critical with the thread's name
+    (a camera's own errors stay outages: :class:`ground.sources.ReconnectingCamera`); without it the run
+    would go on to its 600 s."""
+    import logging
+
+    app = _ground_app(_Frames())
+    defect = TypeError("add() takes from 4 to 6 positional arguments but 7 were given")
+
+    def broken(*_args, **_kw):
+        raise defect
+
+    if thread == "vision":
+        app.process_frame = broken
+    else:  # the real vision thread hands every frame to the scene thread, whose stage is broken
+        app.fixer = object()
+        app._scene_fix = broken
+    t0 = time.monotonic()
+    try:
+        with caplog.at_level(logging.CRITICAL, logger="ground.app"), pytest.raises(TypeError, match="positional"):
+            app.run(duration_s=600.0)
+    finally:
+        app.close()
+    assert time.monotonic() - t0 < 60.0
+    assert any(r.levelno == logging.CRITICAL and f"{thread} thread failed" in r.getMessage() for r in caplog.records)
 
 
 def test_ctrl_c_during_the_demo_is_one_line_not_a_traceback(tmp_path):
