@@ -79,7 +79,7 @@ class SpeedFusion:
         boresight speed (:meth:`ground.ins_driver.InsDriver.boresight_speed_lead_mps`; 0 where unknown).
         Fused as the speed at the frame's time, a reading lagged by half its interval times the
         acceleration: the firmware-flown rover's drive-off at 1 m/s^2 and 3-4 frames/s read 0.1-0.2 m/s
-        under the truth, the EKF's speed with it, and the estimate fell 1.3 m behind along the track."""
+        under the truth, the EKF's speed with it, and the estimate fell 1.1 m behind along the track."""
         if interval_cam_s is None or any(t is None or not math.isfinite(t) for t in interval_cam_s):
             return 0.0
         lead = self.ins.boresight_speed_lead_mps(float(interval_cam_s[0]), float(interval_cam_s[1]))

@@ -3,7 +3,8 @@ one (``ground.odometry.OdometerSpeed.t0_s`` / ``t1_s``). Fused as the speed at t
 reading lags half its interval times the acceleration. Found on the firmware-flown ArduRover
 (2026-12-22, no UAV fixes): at the drive-off, 1 m/s^2 and 3-4 frames/s, the odometer read 0.10-0.19 m/s
 under SIM_STATE's speed, the EKF's speed followed it (and its accelerometer bias took up the
-difference: +0.011 m/s^2), and the estimate fell 1.3 m behind along the track in the first 12 s.
+difference: +0.011 m/s^2), and our fix fell 1.07 m further behind along the track between the first
+0.3 m/s and the 4 m/s cruise.
 :meth:`ground.ins_driver.InsDriver.boresight_speed_lead_mps` carries the mean to the state's time with
 the IMU's own change of the speed; checked here against the closed forms of constant acceleration and
 of a turning camera."""
