@@ -279,11 +279,11 @@ class _Frames:
 
 @pytest.mark.parametrize("thread", ["vision", "scene"])
 def test_a_worker_thread_that_dies_of_a_defect_stops_the_ground_process(caplog, thread):
-    """Found on the firmware-flown rover (2026-12-22): a TypeError in the vision thread killed it, the
-    process went on (its output loop publishing a state no frame moved any more) and looked alive to
-    its service. Now :meth:`GroundApp.run` stops and raises it, logged critical with the thread's name
-    (a camera's own errors stay outages: :class:`ground.sources.ReconnectingCamera`); without it the run
-    would go on to its 600 s."""
+    """Found in a firmware-flown rover run (2026-12-22) when a study script wrapped the odometer's fusion
+    with an old signature: the TypeError killed the vision thread, the process went on (its output loop
+    publishing a state no frame moved any more) and looked alive to its service. Now :meth:`GroundApp.run`
+    stops and raises it, logged critical with the thread's name (a camera's own errors stay outages:
+    :class:`ground.sources.ReconnectingCamera`); without it the run would go on to its 600 s."""
     import logging
 
     app = _ground_app(_Frames())
