@@ -148,7 +148,7 @@ class GroundEstimator:
         self.standing_confirmation = StandingConfirmation(self.fusion, self.ins)
         self.speed = SpeedFusion(self.fusion, self.standing_confirmation, self.ins)
         self.uav = UavFusion(self.fusion, self.ins, self.ensure_origin)
-        self.reported = ReportedEstimate(self.fusion, self.ins, self.uav)
+        self.reported = ReportedEstimate(self.fusion, self.ins, self.uav, self.standing_confirmation.standing)
 
     # --- what the parts know -------------------------------------------------------------------
     def ensure_origin(self, lat_deg: float, lon_deg: float) -> GeodeticOrigin:

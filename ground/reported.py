@@ -26,11 +26,12 @@ MAX_SIGMA_VEL_MPS = 0.7
 
 class ReportedEstimate:
     """Reads ``fusion`` (:class:`ground.fusion.FixFusion`: the EKF, what was fused, the trust),
-    ``ins`` (:class:`ground.ins_driver.InsDriver`: the state's time, the IMU) and ``uav``
-    (:class:`ground.uav_fusion.UavFusion`: the cross fixes' floor)."""
+    ``ins`` (:class:`ground.ins_driver.InsDriver`: the state's time, the IMU), ``uav``
+    (:class:`ground.uav_fusion.UavFusion`: the cross fixes' floor) and ``standing`` (``now_s -> bool``:
+    :meth:`ground.start_policy.StandingConfirmation.standing`; None: never taken as standing)."""
 
-    def __init__(self, fusion, ins, uav) -> None:
-        self.fusion, self.ins, self.uav = fusion, ins, uav
+    def __init__(self, fusion, ins, uav, standing=None) -> None:
+        self.fusion, self.ins, self.uav, self.standing = fusion, ins, uav, standing
         self.cfg, self.ekf, self.trust, self.journal = fusion.cfg, fusion.ekf, fusion.trust, fusion.journal
         self.health_policy = self.cfg.ekf.health_policy
 
@@ -78,6 +79,14 @@ class ReportedEstimate:
         jerk = 0.5 * self.cfg.ekf.max_jerk_mps3 * dt_s * dt_s
         return v, P[2:4, 2:4] + np.eye(2) * jerk ** 2, extra
 
+    def _held_standing(self, now_s: float) -> bool:
+        """Standing, and the zero-velocity updates hold the position: then it does not hang on the
+        heading, and an uncertain heading does not make it a 2-D fix (the yaw is still sent as unknown).
+        In two pair runs (2026-12-22) the head's sweeps at a stop took the heading's sigma past 10 deg,
+        the gyro's bias unobserved there: our fix went 2-D for 10.4-10.5 s while claiming 0.31 m, and
+        ArduRover's EKF3 dropped our position meanwhile. Moving, the heading's rule holds again."""
+        return self.standing is not None and self.cfg.ekf.zupt_sigma_mps > 0.0 and bool(self.standing(now_s))
+
     def estimate(self, now_s: float, t_unix_s: float, origin) -> PositionEstimate | None:
         """The position to publish at process time ``now_s`` (extrapolated from the EKF state with
         its velocity and the IMU's acceleration, :meth:`carried_velocity`; ``origin``: the EKF's
@@ -105,7 +114,8 @@ class ReportedEstimate:
             cov2 = cov2 + np.eye(2) * UNCONFIRMED_SIGMA_M ** 2
         hacc = horizontal_accuracy_m(cov2)
         fix_age = self.fusion.health_fix_age_s(now_s)
-        trusted = gap <= e.max_imu_gap_s and self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD and confirmed
+        trusted = gap <= e.max_imu_gap_s and confirmed and (self.ekf.sigma_yaw_rad <= MAX_SIGMA_YAW_RAD
+                                                            or self._held_standing(now_s))
         health = self.health_policy.classify(hacc, fix_age, trusted)
         alt = self.cfg.vehicle.ground_alt_amsl_m
         down = 0.0 if alt is None else origin.alt_m - alt

@@ -826,3 +826,33 @@ def test_a_fix_the_odometer_carries_outlives_the_fix_age_rule_until_its_own_limi
     assert est.estimate(t, 1.7e9).health is FixHealth.HEALTHY
     run(11.45)
     assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED
+
+
+def test_a_standing_vehicle_keeps_its_3d_fix_while_its_heading_grows_uncertain():
+    """The pair runs of 2026-12-22: at a stop the head's sweeps left the gyro's bias unobserved, the heading's
+    sigma passed ``MAX_SIGMA_YAW_RAD`` (10 deg) and our fix went 2-D for 10.4-10.5 s while claiming 0.31 m, so
+    ArduRover's EKF3 dropped our position. Standing under zero-velocity updates the position does not hang on
+    the heading: it stays a 3-D fix (its yaw sent as unknown). Here the default gyro-bias sigma (0.01 rad/s)
+    takes the heading past 10 deg within 30 s of standing; once the odometer says the vehicle moves, the
+    heading's rule holds again."""
+    from ground.fusion import MAX_SIGMA_YAW_RAD
+
+    est = _estimator()
+    est.add_imu(_imu(0.0, 250), 1.25)
+    _start(est, 1.25, np.eye(2) * 0.04)
+    t = 1.25
+    while t < 31.25 - 1e-9:  # 30 s standing: the odometer reads 0
+        est.add_frame_time(t + 0.2, t + 0.2)
+        est.add_imu(_imu(t + 0.005, 40), now_s=t + 0.2)
+        t += 0.2
+        est.add_forward_speed(0.0, 0.1, t)
+    assert est.ekf.sigma_yaw_rad > MAX_SIGMA_YAW_RAD and est.counts["zupt_accepted"] > 100
+    e = est.estimate(t, 1.7e9)
+    assert e.health is FixHealth.HEALTHY and e.yaw_rad is None, (e.health, math.degrees(est.ekf.sigma_yaw_rad))
+    for _ in range(3):  # the odometer says it moves at 1 m/s: no longer standing
+        est.add_frame_time(t + 0.2, t + 0.2)
+        est.add_imu(_imu(t + 0.005, 40), now_s=t + 0.2)
+        t += 0.2
+        est.add_forward_speed(1.0, 0.1, t)
+    assert not est.standing_confirmation.standing(t)
+    assert est.estimate(t, 1.7e9).health is FixHealth.DEGRADED
